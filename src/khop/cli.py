@@ -1,0 +1,288 @@
+"""The ``khop`` command: a thin layer over the public API.
+
+Parses arguments, calls :mod:`khop.results` and :mod:`khop.scenario`, prints
+tables or JSON and writes files.  No maths lives here.  Bad input of any kind
+ends in one line on stderr, ``khop: error: ...``, and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+
+from khop import __version__
+from khop.design import KhopWarning
+from khop.errors import KhopInputError
+
+EXIT_BAD_INPUT = 2
+#: Show a progress bar only for runs that take longer than this.
+PROGRESS_AFTER_S = 2.0
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="khop",
+        description="k-hop distributed observers for multi-agent control "
+        "(Zaccherini, Liu, Dimarogonas, ECC 2025).",
+    )
+    p.add_argument("--version", action="version", version=f"khop {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def scenario_arg(sp):
+        sp.add_argument(
+            "scenario", nargs="?", help="scenario TOML file (default: the paper's scenario)"
+        )
+
+    run = sub.add_parser("run", help="simulate a scenario and write results, summary and figures")
+    scenario_arg(run)
+    run.add_argument("--out", type=Path, help="output folder (default: results/<scenario name>)")
+    run.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no table")
+    run.add_argument("--json", action="store_true", help="print the summary as JSON")
+    run.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+
+    des = sub.add_parser("design", help="observer gains, their bounds and the step-size bound")
+    scenario_arg(des)
+    des.add_argument("--json", action="store_true", help="print JSON")
+
+    ana = sub.add_parser("analyze", help="k-hop neighbourhoods, pairs and the spectra of M_l")
+    scenario_arg(ana)
+    ana.add_argument("--json", action="store_true", help="print JSON")
+
+    plot = sub.add_parser("plot", help="draw the figures of a results.nc file")
+    plot.add_argument("results", type=Path, help="a results.nc written by 'khop run'")
+    plot.add_argument("--out", type=Path, help="figure folder (default: figures/ beside the file)")
+
+    ex = sub.add_parser("example", help="print a built-in scenario's TOML, to copy and edit")
+    ex.add_argument("name", nargs="?", help="example name ('paper' is the paper's scenario)")
+    ex.add_argument("--list", action="store_true", help="list the built-in examples")
+    return p
+
+
+# ----------------------------------------------------------------- commands
+def _load(path: str | None):
+    from khop.scenario import builtin_scenario, load_scenario
+
+    return builtin_scenario("paper") if path is None else load_scenario(path)
+
+
+def _cmd_run(args) -> int:
+    from khop.results import check_writable, simulate
+
+    scenario = _load(args.scenario)
+    out = args.out if args.out is not None else Path("results") / scenario.name
+    check_writable(out)
+    show_progress = not args.quiet and not args.json and sys.stderr.isatty()
+    with _Progress(enabled=show_progress, label=scenario.name) as progress:
+        result = simulate(scenario, progress=progress)
+    written = result.save(out, figures=not args.no_figures)
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    elif not args.quiet:
+        _print_run_table(summary)
+        print(f"wrote {', '.join(str(p) for p in written.values())}")
+    return 0
+
+
+def _cmd_design(args) -> int:
+    from khop.results import design
+
+    report = design(_load(args.scenario))
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    rows = [
+        [
+            a["label"], a["estimators"], a["omega"], a["omega_min"], a["theta"], a["theta_min"],
+            a["pi"], a["pi_min"], a["Tx_bound"], a["Tu_bound"],
+        ]
+        for a in report["agents"]
+    ]
+    _table(
+        f"Observer design ({report['scenario']}, scheme {report['scheme']})",
+        ["agent", "|K|", "omega", ">=", "theta", ">", "pi", ">", "Tx bound", "Tu bound"],
+        rows,
+    )
+    g = report["G"]
+    print(f"G = {g if len(g) > 1 else g[0]}; G^T A + A^T G - 2 G^T G: largest eigenvalue "
+          f"{report['G_condition']:.4g} (< 0 required)")
+    print(f"explicit Euler stable for dt < {_fmt(report['euler_dt_max'])} (scenario dt = "
+          f"{report['dt']:g}, method {report['method']})")
+    return 0
+
+
+def _cmd_analyze(args) -> int:
+    from khop.results import analyze
+
+    report = analyze(_load(args.scenario))
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    rows = [
+        [a["label"], _short(a["neighbors"]), _short(a["khop"]), _short(a["estimated_by"]),
+         a["M_eigmin"], a["M_eigmax"]]
+        for a in report["agents"]
+    ]
+    _table(
+        f"k-hop structure ({report['scenario']}: n = {report['n']}, k = {report['k']}, "
+        f"{report['pairs']} pairs)",
+        ["agent", "neighbours", "estimates (K_i)", "estimated by", "lmin(M)", "lmax(M)"],
+        rows,
+    )
+    return 0
+
+
+def _cmd_plot(args) -> int:
+    import xarray as xr
+
+    from khop.plotting import plot_run, save_figures
+    from khop.results import check_writable
+
+    path: Path = args.results
+    if not path.is_file():
+        raise KhopInputError(f"{path}: results file not found")
+    try:
+        ds = xr.load_dataset(path)
+    except Exception as exc:  # netCDF4/xarray raise many types for a bad file
+        raise KhopInputError(f"{path}: not a readable NetCDF results file ({exc})") from None
+    missing = {"x", "u", "xhat", "uhat", "state_error"} - set(ds.data_vars)
+    if missing:
+        raise KhopInputError(f"{path}: not a khop results file (missing {', '.join(sorted(missing))})")
+    out = args.out if args.out is not None else path.parent / "figures"
+    check_writable(out)
+    written = save_figures(plot_run(ds), out)
+    print(f"wrote {', '.join(str(p) for p in written.values())}")
+    return 0
+
+
+def _cmd_example(args) -> int:
+    from khop.scenario import example_names, example_text
+
+    if args.list or args.name is None:
+        for name, description in example_names().items():
+            print(f"{name:<20} {description}")
+        return 0
+    sys.stdout.write(example_text(args.name))
+    return 0
+
+
+COMMANDS = {
+    "run": _cmd_run,
+    "design": _cmd_design,
+    "analyze": _cmd_analyze,
+    "plot": _cmd_plot,
+    "example": _cmd_example,
+}
+
+
+# ----------------------------------------------------------------- output
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def _short(items: list, limit: int = 10) -> str:
+    text = ", ".join(str(v) for v in items[:limit])
+    return text + (f", ... (+{len(items) - limit})" if len(items) > limit else "")
+
+
+def _table(title: str, header: list[str], rows: list[list]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title, title_justify="left")
+    for h in header:
+        table.add_column(h, justify="right")
+    for r in rows:
+        table.add_row(*(_fmt(v) for v in r))
+    # Off a terminal rich would wrap at 80 columns; scripts and logs read better wide.
+    Console(width=None if sys.stdout.isatty() else 140).print(table)
+
+
+def _print_run_table(summary: dict) -> None:
+    rows = [
+        [
+            a["label"], a["state_error_initial"], a["state_error_final"], a["state_converged_at"],
+            a["Tx_bound"], a["input_error_final"], a["input_converged_at"], a["Tu_bound"],
+        ]
+        for a in summary["agents"]
+    ]
+    _table(
+        f"{summary['scenario']}: {summary['method']} dt = {summary['dt']:g}, T = {summary['T']:g}, "
+        f"tolerance {summary['tolerance']:g}",
+        ["agent", "|x~(0)|", "|x~(T)|", "x conv. at", "Tx bound", "|u~(T)|", "u conv. at", "Tu bound"],
+        rows,
+    )
+    print(
+        f"{summary['objective']} error: {summary['objective_error_initial']:.4g} -> "
+        f"{summary['objective_error_final']:.4g} ({summary['steps']} steps in "
+        f"{summary['wall_time']:.2f} s)"
+    )
+
+
+class _Progress:
+    """A rich progress bar that appears only once a run has taken a couple of seconds."""
+
+    def __init__(self, *, enabled: bool, label: str):
+        self.enabled = enabled
+        self.label = label
+        self.start = time.perf_counter()
+        self.bar = None
+        self.task = None
+
+    def __enter__(self):
+        self.start = time.perf_counter()
+        return self if self.enabled else None
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.bar is None:
+            if time.perf_counter() - self.start < PROGRESS_AFTER_S or done >= total:
+                return
+            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.bar = Progress(
+                TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                TimeRemainingColumn(), transient=True,
+            )
+            self.bar.start()
+            self.task = self.bar.add_task(f"simulating {self.label}", total=total)
+        self.bar.update(self.task, completed=done)
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+# ----------------------------------------------------------------- entry point
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; returns the exit status (2 for bad input)."""
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    args = _parser().parse_args(argv)
+
+    def show_warning(message, category, filename, lineno, file=None, line=None):
+        prefix = "warning" if issubclass(category, KhopWarning) else category.__name__
+        print(f"khop: {prefix}: {message}", file=sys.stderr)
+
+    warnings.showwarning = show_warning
+    try:
+        return COMMANDS[args.command](args)
+    except KhopInputError as exc:
+        print(f"khop: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("khop: interrupted; no partial results were written", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,25 @@
+"""The one exception type khop raises for bad input.
+
+Every check of user input (a scenario file, a graph, gains, a step size)
+raises :class:`KhopInputError` with a single line that names the problem and,
+where it helps, what would be valid.  The command-line interface prints that
+line and exits with status 2; library users can catch it like any
+``ValueError``.
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Iterable
+
+__all__ = ["KhopInputError", "closest"]
+
+
+class KhopInputError(ValueError):
+    """Bad input: a one-line message that says what is wrong and what is valid."""
+
+
+def closest(word: str, choices: Iterable[str]) -> str:
+    """Return ``" (did you mean 'x'?)"`` for the nearest valid name, else ``""``."""
+    match = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.5)
+    return f" (did you mean '{match[0]}'?)" if match else ""
