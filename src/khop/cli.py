@@ -71,7 +71,8 @@ def _load(path: str | None):
 
 
 def _cmd_run(args) -> int:
-    from khop.results import check_writable, simulate
+    from khop.fileio import check_writable
+    from khop.results import simulate
 
     scenario = _load(args.scenario)
     out = args.out if args.out is not None else Path("results") / scenario.name
@@ -98,8 +99,16 @@ def _cmd_design(args) -> int:
         return 0
     rows = [
         [
-            a["label"], a["estimators"], a["omega"], a["omega_min"], a["theta"], a["theta_min"],
-            a["pi"], a["pi_min"], a["Tx_bound"], a["Tu_bound"],
+            a["label"],
+            a["estimators"],
+            a["omega"],
+            a["omega_min"],
+            a["theta"],
+            a["theta_min"],
+            a["pi"],
+            a["pi_min"],
+            a["Tx_bound"],
+            a["Tu_bound"],
         ]
         for a in report["agents"]
     ]
@@ -109,10 +118,14 @@ def _cmd_design(args) -> int:
         rows,
     )
     g = report["G"]
-    print(f"G = {g if len(g) > 1 else g[0]}; G^T A + A^T G - 2 G^T G: largest eigenvalue "
-          f"{report['G_condition']:.4g} (< 0 required)")
-    print(f"explicit Euler stable for dt < {_fmt(report['euler_dt_max'])} (scenario dt = "
-          f"{report['dt']:g}, method {report['method']})")
+    print(
+        f"G = {g if len(g) > 1 else g[0]}; G^T A + A^T G - 2 G^T G: largest eigenvalue "
+        f"{report['G_condition']:.4g} (< 0 required)"
+    )
+    print(
+        f"explicit Euler stable for dt < {_fmt(report['euler_dt_max'])} (scenario dt = "
+        f"{report['dt']:g}, method {report['method']})"
+    )
     return 0
 
 
@@ -124,8 +137,14 @@ def _cmd_analyze(args) -> int:
         print(json.dumps(report, indent=2))
         return 0
     rows = [
-        [a["label"], _short(a["neighbors"]), _short(a["khop"]), _short(a["estimated_by"]),
-         a["M_eigmin"], a["M_eigmax"]]
+        [
+            a["label"],
+            _short(a["neighbors"]),
+            _short(a["khop"]),
+            _short(a["estimated_by"]),
+            a["M_eigmin"],
+            a["M_eigmax"],
+        ]
         for a in report["agents"]
     ]
     _table(
@@ -140,8 +159,8 @@ def _cmd_analyze(args) -> int:
 def _cmd_plot(args) -> int:
     import xarray as xr
 
+    from khop.fileio import check_writable
     from khop.plotting import plot_run, save_figures
-    from khop.results import check_writable
 
     path: Path = args.results
     if not path.is_file():
@@ -152,7 +171,9 @@ def _cmd_plot(args) -> int:
         raise KhopInputError(f"{path}: not a readable NetCDF results file ({exc})") from None
     missing = {"x", "u", "xhat", "uhat", "state_error"} - set(ds.data_vars)
     if missing:
-        raise KhopInputError(f"{path}: not a khop results file (missing {', '.join(sorted(missing))})")
+        raise KhopInputError(
+            f"{path}: not a khop results file (missing {', '.join(sorted(missing))})"
+        )
     out = args.out if args.out is not None else path.parent / "figures"
     check_writable(out)
     written = save_figures(plot_run(ds), out)
@@ -210,15 +231,30 @@ def _table(title: str, header: list[str], rows: list[list]) -> None:
 def _print_run_table(summary: dict) -> None:
     rows = [
         [
-            a["label"], a["state_error_initial"], a["state_error_final"], a["state_converged_at"],
-            a["Tx_bound"], a["input_error_final"], a["input_converged_at"], a["Tu_bound"],
+            a["label"],
+            a["state_error_initial"],
+            a["state_error_final"],
+            a["state_converged_at"],
+            a["Tx_bound"],
+            a["input_error_final"],
+            a["input_converged_at"],
+            a["Tu_bound"],
         ]
         for a in summary["agents"]
     ]
     _table(
         f"{summary['scenario']}: {summary['method']} dt = {summary['dt']:g}, T = {summary['T']:g}, "
         f"tolerance {summary['tolerance']:g}",
-        ["agent", "|x~(0)|", "|x~(T)|", "x conv. at", "Tx bound", "|u~(T)|", "u conv. at", "Tu bound"],
+        [
+            "agent",
+            "|x~(0)|",
+            "|x~(T)|",
+            "x conv. at",
+            "Tx bound",
+            "|u~(T)|",
+            "u conv. at",
+            "Tu bound",
+        ],
         rows,
     )
     print(
@@ -249,8 +285,11 @@ class _Progress:
             from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
             self.bar = Progress(
-                TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-                TimeRemainingColumn(), transient=True,
+                TextColumn("{task.description}"),
+                BarColumn(),
+                TextColumn("{task.percentage:>3.0f}%"),
+                TimeRemainingColumn(),
+                transient=True,
             )
             self.bar.start()
             self.task = self.bar.add_task(f"simulating {self.label}", total=total)

@@ -64,7 +64,9 @@ def make_G(G, A: np.ndarray) -> np.ndarray:
     sym_a_max = float(np.linalg.eigvalsh((A + A.T) / 2)[-1])
     if isinstance(G, str):
         if G != "auto":
-            raise KhopInputError(f"observer.G = {G!r}; give a number g (G = g I), a matrix or 'auto'")
+            raise KhopInputError(
+                f"observer.G = {G!r}; give a number g (G = g I), a matrix or 'auto'"
+            )
         G = max(1.0, 2.0 * sym_a_max)
     if np.ndim(G) == 0:
         g = float(G)
@@ -80,7 +82,9 @@ def make_G(G, A: np.ndarray) -> np.ndarray:
         if not np.all(np.isfinite(matrix)):
             raise KhopInputError("observer.G contains NaN or infinity")
         if not np.allclose(matrix, matrix.T, rtol=0, atol=1e-12 * max(1.0, np.abs(matrix).max())):
-            raise KhopInputError("observer.G is not symmetric; G must be symmetric positive definite")
+            raise KhopInputError(
+                "observer.G is not symmetric; G must be symmetric positive definite"
+            )
         if np.linalg.eigvalsh(matrix)[0] <= 0:
             raise KhopInputError(
                 "observer.G is not positive definite (smallest eigenvalue "
@@ -293,16 +297,23 @@ def _gain(name, spec, lower, margin, labels, empty, found, *, strict) -> np.ndar
         elif arr.shape == (n,):
             values = np.array([_number(name, v) for v in arr])
         else:
-            raise KhopInputError(f"observer.{name} has shape {arr.shape}, expected a number or ({n},)")
-    values = np.where(empty, 0.0, values)
-    for i in np.flatnonzero(~empty):
-        below = values[i] <= lower[i] if strict else values[i] < lower[i]
-        if below:
-            relation = ">" if strict else ">="
-            found.append(
-                f"{name} for agent {labels[i]!r} is {values[i]:.4g}, below its bound "
-                f"{name} {relation} {lower[i]:.4g}; the paper's convergence guarantee does not apply"
+            raise KhopInputError(
+                f"observer.{name} has shape {arr.shape}, expected a number or ({n},)"
             )
+    values = np.where(empty, 0.0, values)
+    live = ~empty
+    below = live & ((values <= lower) if strict else (values < lower))
+    if np.any(below):
+        relation = ">" if strict else ">="
+        listed = ", ".join(
+            f"agent {labels[i]!r} {values[i]:.4g} (bound {name} {relation} {lower[i]:.4g})"
+            for i in np.flatnonzero(below)[:6]
+        )
+        more = f", and {below.sum() - 6} more" if below.sum() > 6 else ""
+        found.append(
+            f"{name} is below its bound for {listed}{more}; "
+            "the paper's convergence guarantee does not apply there"
+        )
     return values
 
 
@@ -318,7 +329,9 @@ def _number(name: str, value) -> float:
     return v
 
 
-def euler_dt_max(structure: PairStructure, A: np.ndarray, G: np.ndarray, omega: np.ndarray) -> float:
+def euler_dt_max(
+    structure: PairStructure, A: np.ndarray, G: np.ndarray, omega: np.ndarray
+) -> float:
     """Largest step for which forward Euler is stable on the observers' linear part.
 
     The linear part of the state-error dynamics of target ``l`` is

@@ -345,7 +345,8 @@ def pair_structure(network: Network, k: int, scheme: str = "khop") -> PairStruct
             if ev[0] <= 1e-12:
                 raise KhopInputError(
                     f"M for agent {network.labels[l]!r} is not positive definite "
-                    f"(smallest eigenvalue {ev[0]:.3g}); the paper's Lemma 2 needs a connected graph"
+                    f"(smallest eigenvalue {ev[0]:.3g}); "
+                    "the paper's Lemma 2 needs a connected graph"
                 )
     M = sp.block_diag(blocks, format="csr") if len(targets) else sp.csr_array((0, 0))
     M = sp.csr_array(M)

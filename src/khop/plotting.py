@@ -79,7 +79,9 @@ def plot_errors(ds):
             if np.all(err[:, i] == 0) and ds["omega"].values[i] == 0:
                 continue  # nobody estimates this agent
             # Exact zeros (implicit method) cannot show on a log axis: floor them.
-            ax.semilogy(t, np.maximum(err[:, i], 1e-16), color=colors[i], lw=1.2, label=f"agent {label}")
+            ax.semilogy(
+                t, np.maximum(err[:, i], 1e-16), color=colors[i], lw=1.2, label=f"agent {label}"
+            )
         if tol:
             ax.axhline(tol, color="0.4", ls=":", lw=1, label="tolerance")
         ax.set_ylabel(sym)
@@ -144,7 +146,7 @@ def plot_run(ds) -> dict:
 
 def save_figures(figures: dict, folder: str | Path, dpi: int = 120) -> dict[str, Path]:
     """Write each figure as ``folder/<name>.png``, atomically; returns name -> path."""
-    from khop.results import atomic_write
+    from khop.fileio import atomic_write
 
     folder = Path(folder)
     written = {}

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,15 +18,13 @@ from pathlib import Path
 import numpy as np
 
 from khop import __version__
-from khop.errors import KhopInputError
+from khop.fileio import atomic_write, check_writable
 from khop.integrate import Trajectory, integrate
 from khop.scenario import Scenario, System
 
 __all__ = [
     "SimulationResult",
     "analyze",
-    "atomic_write",
-    "check_writable",
     "converged_at",
     "design",
     "error_norms",
@@ -82,36 +78,13 @@ def converged_at(t: np.ndarray, error: np.ndarray, tolerance: float) -> np.ndarr
         NaN where the error is not below tolerance at the end.
     """
     above = error >= tolerance
-    last_above = np.where(above.any(axis=0), above.shape[0] - 1 - np.argmax(above[::-1], axis=0), -1)
+    last_above = np.where(
+        above.any(axis=0), above.shape[0] - 1 - np.argmax(above[::-1], axis=0), -1
+    )
     out = np.full(error.shape[1], np.nan)
     ok = last_above < len(t) - 1
     out[ok] = t[last_above[ok] + 1]
     return out
-
-
-def check_writable(folder: Path) -> None:
-    """Create ``folder`` and make sure a file can be written there, before any work."""
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=folder, prefix=".khop-probe-"):
-            pass
-    except OSError as exc:
-        reason = exc.strerror or str(exc)
-        raise KhopInputError(f"cannot write to output folder {folder}: {reason}") from None
-
-
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        write(tmp_path)
-        os.replace(tmp_path, path)
-    finally:
-        if tmp_path.exists():
-            tmp_path.unlink()
 
 
 # ------------------------------------------------------------------ reports

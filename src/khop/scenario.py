@@ -48,8 +48,16 @@ _SCHEMA: dict[str, set[str]] = {
     "agents": {"dim", "model", "A", "amplitude", "x0"},
     "controller": {"type", "task_edges", "offsets", "gain"},
     "observer": {
-        "scheme", "G", "omega", "theta", "pi", "margin",
-        "input_bound", "input_rate_bound", "xhat0", "uhat0",
+        "scheme",
+        "G",
+        "omega",
+        "theta",
+        "pi",
+        "margin",
+        "input_bound",
+        "input_rate_bound",
+        "xhat0",
+        "uhat0",
     },
     "simulation": {"T", "dt", "method", "record_every", "tolerance"},
 }
@@ -239,7 +247,9 @@ class Scenario:
             offsets=self.controller.get("offsets"),
             gain=self.controller.get("gain", 1.0),
         )
-        loop = ClosedLoop(structure, self.model, controller, ObserverGains.from_design(structure, design))
+        loop = ClosedLoop(
+            structure, self.model, controller, ObserverGains.from_design(structure, design)
+        )
         return System(structure, self.model, controller, design, loop)
 
     def initial_state(self, structure: PairStructure) -> LoopState:
@@ -439,7 +449,9 @@ def _gain_spec(value, where: str):
     if isinstance(value, str) or isinstance(value, Mapping):
         return dict(value) if isinstance(value, Mapping) else value
     if isinstance(value, bool) or not isinstance(value, (int, float, list)):
-        raise KhopInputError(f"{where} = {value!r}; give 'auto', a number or a table {{label = value}}")
+        raise KhopInputError(
+            f"{where} = {value!r}; give 'auto', a number or a table {{label = value}}"
+        )
     return value
 
 
@@ -501,7 +513,10 @@ def _build(data: dict, text: str | None) -> Scenario:
         )
     if "task_edges" not in ct:
         raise KhopInputError("[controller] task_edges is missing; give the task graph's edges")
-    controller = {"type": kind, "task_edges": _edge_list(ct["task_edges"], "[controller] task_edges")}
+    controller = {
+        "type": kind,
+        "task_edges": _edge_list(ct["task_edges"], "[controller] task_edges"),
+    }
     if "offsets" in ct:
         controller["offsets"] = _matrix(
             ct["offsets"], (n, dim), "[controller] offsets", f"one row of {dim} per agent"
@@ -513,7 +528,8 @@ def _build(data: dict, text: str | None) -> Scenario:
     scheme = ob.get("scheme", "khop")
     if scheme not in SCHEMES:
         raise KhopInputError(
-            f"[observer] scheme = {scheme!r}{closest(str(scheme), SCHEMES)}; valid: {', '.join(SCHEMES)}"
+            f"[observer] scheme = {scheme!r}{closest(str(scheme), SCHEMES)}; "
+            f"valid: {', '.join(SCHEMES)}"
         )
     observer = ObserverSpec(
         scheme=scheme,
@@ -539,7 +555,9 @@ def _build(data: dict, text: str | None) -> Scenario:
         T=float(_positive(sm.get("T", 15.0), "[simulation] T")),
         dt=float(_positive(sm.get("dt", 1e-3), "[simulation] dt")),
         method=method,
-        record_every=int(_positive(sm.get("record_every", 10), "[simulation] record_every", integer=True)),
+        record_every=int(
+            _positive(sm.get("record_every", 10), "[simulation] record_every", integer=True)
+        ),
         tolerance=float(_positive(sm.get("tolerance", 1e-2), "[simulation] tolerance")),
     )
     if simulation.dt > simulation.T:

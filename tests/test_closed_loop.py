@@ -1,0 +1,182 @@
+"""The closed loop: controllers against hand-derived laws, the observers against closed
+forms, and the paper's guarantees along the demo run."""
+
+from __future__ import annotations
+
+import networkx as nx
+import numpy as np
+import pytest
+import scipy.linalg as sla
+
+import khop
+from khop.controllers import make_controller, objective_error
+from khop.design import KhopWarning, design_observer
+from khop.dynamics import make_model
+from khop.errors import KhopInputError
+from khop.graph import Network, pair_structure
+from khop.integrate import ClosedLoop, LoopState, integrate
+from khop.observer import ObserverGains, innovation, observer_rates, sign
+
+PATH = Network.from_edges([[1, 2], [2, 3], [3, 4]])
+
+
+@pytest.fixture(scope="module")
+def demo():
+    """The paper's scenario as `make demo` runs it, recorded at every step."""
+    return khop.simulate(khop.builtin_scenario("paper").replace(simulation={"record_every": 1}))
+
+
+def test_sign_is_plus_one_at_zero():
+    np.testing.assert_array_equal(sign(np.array([-2.0, -0.0, 0.0, 3.0])), [-1, 1, 1, 1])
+
+
+def test_consensus_controller_by_hand():
+    """Path 1-2-3-4, task edges 1-3, 1-4, 2-4, 1-2: agent 1 uses x_2 (true) and its
+    estimates of 3 and 4; agent 2 uses x_1 and its estimate of 4."""
+    st = pair_structure(PATH, 3)
+    c = make_controller(st, "consensus", [[1, 3], [1, 4], [2, 4], [1, 2]], dim=1)
+    x = np.array([[1.0], [2.0], [4.0], [8.0]])
+    xhat = np.zeros((st.n_pairs, 1))
+    est = {(1, 3): 5.0, (1, 4): 9.0, (2, 4): 7.0, (3, 1): 0.5, (4, 1): 1.5, (4, 2): 2.5}
+    for (i, l), v in est.items():
+        xhat[st.pair_index(PATH.index(i), PATH.index(l))] = v
+    u = c.input(x, xhat)
+    expected = [
+        (2 - 1) + (5 - 1) + (9 - 1),  # agent 1: x_2, xhat^1_3, xhat^1_4
+        (1 - 2) + (7 - 2),  # agent 2: x_1, xhat^2_4
+        (0.5 - 4),  # agent 3: xhat^3_1
+        (1.5 - 8) + (2.5 - 8),  # agent 4: xhat^4_1, xhat^4_2
+    ]
+    np.testing.assert_allclose(u[:, 0], expected)
+    # With exact estimates the law is -L_T x, the centralised reference.
+    exact = x[st.target]
+    lap = nx.laplacian_matrix(nx.Graph([(0, 2), (0, 3), (1, 3), (0, 1)]), nodelist=range(4))
+    np.testing.assert_allclose(c.input(x, exact), -lap.toarray() @ x)
+    np.testing.assert_allclose(c.centralised_input(x), -lap.toarray() @ x)
+
+
+def test_formation_controller_by_hand():
+    st = pair_structure(PATH, 3)
+    offsets = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    c = make_controller(st, "formation", [[1, 3], [2, 4]], dim=2, offsets=offsets)
+    x = offsets + np.array([3.0, -2.0])  # already in formation, translated
+    np.testing.assert_allclose(c.input(x, x[st.target]), 0.0, atol=1e-14)
+    assert objective_error(x, offsets) == pytest.approx(0.0, abs=1e-14)
+    x2 = x.copy()
+    x2[0] += [1.0, 0.0]
+    # u_1 = (xhat^1_3 - c_3) - (x_1 - c_1) = (x_3 - c_3) - (x_1 - c_1) = -[1, 0]
+    np.testing.assert_allclose(c.input(x2, x2[st.target])[0], [-1.0, 0.0])
+
+
+def test_task_edge_beyond_k_refused_naming_distance():
+    st = pair_structure(PATH, 2)
+    with pytest.raises(
+        KhopInputError, match=r"task edge \[1, 4\] joins agents 3 hops apart, beyond k = 2"
+    ):
+        make_controller(st, "consensus", [[1, 4]], dim=2)
+    with pytest.raises(KhopInputError, match="unknown agent 9"):
+        make_controller(st, "consensus", [[1, 9]], dim=2)
+
+
+def test_state_innovation_is_M_times_error():
+    """xi_l = (M_l ⊗ I) x~_l (the paper's equation (13))."""
+    rng = np.random.default_rng(0)
+    g = nx.connected_watts_strogatz_graph(12, 4, 0.4, seed=1)
+    st = pair_structure(Network.from_networkx(g), 3)
+    x = rng.normal(size=(12, 2))
+    xhat = rng.normal(size=(st.n_pairs, 2))
+    xi = innovation(st, x, xhat)
+    for l in range(12):
+        b = st.block(l)
+        np.testing.assert_allclose(xi[b], st.blocks[l] @ (x[l] - xhat[b]), atol=1e-12)
+
+
+def test_linear_observer_part_against_expm():
+    """With theta = pi = 0, static agents and u = 0 the state error obeys
+    x~' = (I ⊗ A - omega (M ⊗ G)) x~, solved by expm; Euler agrees to O(dt)."""
+    rng = np.random.default_rng(4)
+    net = Network.from_networkx(nx.cycle_graph(7))
+    st = pair_structure(net, 3)
+    model = make_model("single_integrator", 2)
+    with pytest.warns(KhopWarning, match="below its bound"):  # theta = 0: no finite time
+        d = design_observer(
+            st,
+            model,
+            np.array([[2.0, 0.3], [0.3, 1.0]]),
+            theta=0.0,
+            pi=0.0,
+            input_bound=0.0,
+            input_rate_bound=0.0,
+        )
+    x = np.ones((7, 2)) * [1.0, -2.0]  # consensus already, and a 1-hop task edge: u = 0
+    c = make_controller(st, "consensus", [[0, 1]], dim=2)
+    loop = ClosedLoop(st, model, c, ObserverGains.from_design(st, d))
+    xhat0 = rng.normal(size=(st.n_pairs, 2))
+    T = 0.2
+    errors = []
+    for dt in (1e-3, 5e-4):
+        tr = integrate(loop, LoopState(x, xhat0, np.zeros_like(xhat0)), T, dt, record_every=10**6)
+        exact = np.empty_like(xhat0)
+        for l, M in enumerate(st.blocks):
+            b = st.block(l)
+            J = -d.omega[l] * np.kron(M, d.G)
+            e0 = (x[l] - xhat0[b]).ravel()
+            exact[b] = (sla.expm(J * T) @ e0).reshape(-1, 2)
+        got = x[st.target] - tr.xhat[-1]
+        errors.append(np.abs(got - exact).max())
+    assert errors[0] < 5e-3
+    assert errors[0] / errors[1] == pytest.approx(2.0, rel=0.1)  # first order in dt
+
+
+def test_observer_rates_zero_at_exact_estimates():
+    """At exact estimates xi = rho = 0, so xhat' = theta sign(0) + u (sign(0) = +1): the
+    drift of a correct estimate is the true input plus theta, which the paper's sign
+    convention implies."""
+    st = pair_structure(PATH, 3)
+    model = make_model("single_integrator", 1)
+    d = design_observer(st, model, 1.0)
+    gains = ObserverGains.from_design(st, d)
+    x = np.arange(4.0)[:, None]
+    u = np.array([[1.0], [-1.0], [0.5], [2.0]])
+    xdot, udot = observer_rates(st, model, gains, x, u, x[st.target], u[st.target])
+    np.testing.assert_allclose(xdot, u[st.target] + gains.theta)
+    np.testing.assert_allclose(udot, gains.pi)
+
+
+def test_demo_meets_the_must_show(demo):
+    s = demo.summary()
+    for a in s["agents"]:
+        assert a["state_converged_at"] is not None, a
+        assert a["state_error_final"] < 1e-2
+        assert a["state_within_bound"] is True
+    assert s["objective_error_final"] < 1e-2
+
+
+def test_corollary_1_along_the_demo(demo):
+    """||x~(t)|| <= ||x~(0)|| (+ theta dt for the discrete chattering), per target and per
+    estimator, at every step."""
+    theta, dt = demo.system.design.theta, demo.scenario.simulation.dt
+    ex = demo.state_errors()
+    assert np.all(ex <= ex[0] + theta * dt)
+    st, tr = demo.system.structure, demo.trajectory
+    err2 = ((tr.x[:, st.target] - tr.xhat) ** 2).sum(axis=-1)
+    by_estimator = np.zeros_like(ex)
+    np.add.at(by_estimator, (slice(None), st.estimator), err2)
+    by_estimator = np.sqrt(by_estimator)
+    assert np.all(by_estimator <= by_estimator[0] + theta.max() * dt)
+
+
+def test_euler_floor_is_of_order_theta_dt(demo):
+    """Forward Euler on the sign terms chatters: the error settles near theta * dt."""
+    ex = demo.state_errors()
+    floor = ex[-1000:].max(axis=0)
+    theta, dt = demo.system.design.theta, demo.scenario.simulation.dt
+    assert np.all(floor > 0)
+    assert np.all(floor < 10 * theta * dt * np.sqrt(demo.system.design.block_size * 2))
+
+
+def test_consensus_point_is_near_the_initial_mean(demo):
+    """Estimation errors during the transient move the agreement point, but only a little."""
+    x = demo.trajectory.x
+    shift = np.linalg.norm(x[-1].mean(axis=0) - x[0].mean(axis=0))
+    assert shift < 0.5
