@@ -15,7 +15,7 @@ demo: $(STAMP)
 	$(VENV)/bin/khop run --out results/paper-consensus
 
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -q
 
 bench: $(STAMP)
 	$(PY) benchmarks/observer_step.py

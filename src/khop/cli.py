@@ -163,12 +163,15 @@ def _cmd_plot(args) -> int:
     from khop.plotting import plot_run, save_figures
 
     path: Path = args.results
+    if path.is_dir():
+        raise KhopInputError(f"{path}: is a folder; give the results.nc file inside it")
     if not path.is_file():
         raise KhopInputError(f"{path}: results file not found")
     try:
         ds = xr.load_dataset(path)
     except Exception as exc:  # netCDF4/xarray raise many types for a bad file
-        raise KhopInputError(f"{path}: not a readable NetCDF results file ({exc})") from None
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise KhopInputError(f"{path}: not a readable NetCDF results file ({first})") from None
     missing = {"x", "u", "xhat", "uhat", "state_error"} - set(ds.data_vars)
     if missing:
         raise KhopInputError(

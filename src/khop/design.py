@@ -68,6 +68,12 @@ def make_G(G, A: np.ndarray) -> np.ndarray:
                 f"observer.G = {G!r}; give a number g (G = g I), a matrix or 'auto'"
             )
         G = max(1.0, 2.0 * sym_a_max)
+    if isinstance(G, bool):
+        raise KhopInputError(f"observer.G = {G!r}; give a number g (G = g I), a matrix or 'auto'")
+    try:
+        G = G if np.ndim(G) == 0 else np.asarray(G, dtype=float)
+    except (TypeError, ValueError):
+        raise KhopInputError(f"observer.G is not a number or a {dim} x {dim} numeric matrix") from None
     if np.ndim(G) == 0:
         g = float(G)
         if not np.isfinite(g):
@@ -289,13 +295,15 @@ def _gain(name, spec, lower, margin, labels, empty, found, *, strict) -> np.ndar
                 raise KhopInputError(
                     f"observer.{name} names unknown agent {key!r}; agents are {list(labels)!r}"
                 )
-            values[i] = _number(name, val)
+            values[i] = _number(f"{name} for agent {labels[i]!r}", val)
     else:
         arr = np.asarray(spec, dtype=float)
         if arr.ndim == 0:
             values = np.full(n, _number(name, float(arr)))
         elif arr.shape == (n,):
-            values = np.array([_number(name, v) for v in arr])
+            values = np.array(
+                [_number(f"{name} for agent {lab!r}", v) for lab, v in zip(labels, arr, strict=True)]
+            )
         else:
             raise KhopInputError(
                 f"observer.{name} has shape {arr.shape}, expected a number or ({n},)"

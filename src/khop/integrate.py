@@ -20,7 +20,15 @@ from khop.errors import KhopInputError
 from khop.graph import PairStructure
 from khop.observer import ObserverGains, observer_rates
 
-__all__ = ["METHODS", "ClosedLoop", "LoopState", "Trajectory", "euler_step", "integrate"]
+__all__ = [
+    "METHODS",
+    "ClosedLoop",
+    "LoopState",
+    "Trajectory",
+    "euler_step",
+    "integrate",
+    "recorded_steps",
+]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -69,6 +77,12 @@ StepFn = Callable[[ClosedLoop, LoopState, float, np.ndarray], LoopState]
 
 #: Step functions by method name.
 METHODS: dict[str, StepFn] = {"euler": euler_step}
+
+
+def recorded_steps(total: int, record_every: int) -> np.ndarray:
+    """Indices of the recorded steps: every ``record_every``-th, plus the last one."""
+    at = np.arange(0, total + 1, record_every)
+    return at if at[-1] == total else np.append(at, total)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -128,9 +142,7 @@ def integrate(
         raise KhopInputError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
     step = METHODS[method]
     total = max(1, int(round(T / dt)))
-    record_at = list(range(0, total + 1, record_every))
-    if record_at[-1] != total:
-        record_at.append(total)
+    record_at = recorded_steps(total, record_every)
     n_rec = len(record_at)
     xs = np.empty((n_rec,) + initial.x.shape)
     us = np.empty_like(xs)

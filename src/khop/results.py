@@ -404,6 +404,7 @@ def simulate(
     """
     system = scenario.build(scheme)
     scenario.check_step(system.design)
+    scenario.check_recording(system.structure)
     sim = scenario.simulation
     trajectory = integrate(
         system.loop,

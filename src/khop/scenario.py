@@ -24,7 +24,7 @@ import tomli_w
 
 from khop.controllers import CONTROLLERS, TaskController, make_controller
 from khop.design import KhopWarning, ObserverDesign, design_observer
-from khop.dynamics import AgentModel, make_model
+from khop.dynamics import MODELS, AgentModel, make_model
 from khop.errors import KhopInputError, closest
 from khop.graph import SCHEMES, Network, PairStructure, pair_structure
 from khop.integrate import METHODS, ClosedLoop, LoopState
@@ -61,6 +61,12 @@ _SCHEMA: dict[str, set[str]] = {
     },
     "simulation": {"T", "dt", "method", "record_every", "tolerance"},
 }
+
+
+#: The most steps one run may take (T / dt): beyond this a run is almost surely a typo.
+MAX_STEPS = 1e9
+#: The most memory the recorded samples of one run may take.
+MAX_RECORD_BYTES = 4 * 2**30
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,6 +126,8 @@ class Scenario:
         Initial states in label order.
     text : str
         The scenario as TOML (the file's own text when it came from one).
+    source : str
+        Where it came from (a file name), for messages.
     """
 
     name: str
@@ -133,6 +141,7 @@ class Scenario:
     simulation: SimulationSpec
     x0: np.ndarray
     text: str = field(repr=False)
+    source: str = field(default="<scenario>", repr=False)
 
     # ----------------------------------------------------------------- builders
     @classmethod
@@ -266,9 +275,21 @@ class Scenario:
         sim = self.simulation
         if sim.method == "euler" and sim.dt >= design.euler_dt_max:
             raise KhopInputError(
-                f"simulation.dt = {sim.dt:g} is above the explicit-Euler stability bound "
+                f"{self.source}: [simulation] dt = {sim.dt:g} is above the explicit-Euler stability bound "
                 f"{design.euler_dt_max:.4g} for these gains (dt * omega_l * lambda_max(M_l) * "
                 f"lambda_max(G) < 2); use dt <= {_round_down(0.9 * design.euler_dt_max)}"
+            )
+
+    def check_recording(self, structure: PairStructure) -> None:
+        """Refuse a run whose recorded samples would not fit in memory."""
+        sim = self.simulation
+        samples = round(sim.T / sim.dt) // sim.record_every + 2
+        size = samples * 2 * (structure.network.n + structure.n_pairs) * self.model.dim * 8
+        if size > MAX_RECORD_BYTES:
+            raise KhopInputError(
+                f"{self.source}: recording {samples} samples of {structure.n_pairs} pairs needs "
+                f"{size / 2**30:.1f} GiB; raise [simulation] record_every to at least "
+                f"{int(np.ceil(sim.record_every * size / MAX_RECORD_BYTES))}"
             )
 
     def to_toml(self) -> str:
@@ -311,7 +332,7 @@ def load_scenario(path: str | Path) -> Scenario:
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # tolerate a byte-order mark
     except FileNotFoundError:
         raise KhopInputError(f"{path}: scenario file not found") from None
     except IsADirectoryError:
@@ -328,7 +349,7 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise KhopInputError(f"{source}: malformed TOML: {exc}") from None
     try:
-        return _build(data, text)
+        return _build(data, text, source)
     except KhopInputError as exc:
         raise KhopInputError(f"{source}: {exc}") from None
 
@@ -455,7 +476,7 @@ def _gain_spec(value, where: str):
     return value
 
 
-def _build(data: dict, text: str | None) -> Scenario:
+def _build(data: dict, text: str | None, source: str = "<scenario>") -> Scenario:
     _check_finite(data, "")
     _check_keys(data, _TOP, "")
     name = data.get("name", "scenario")
@@ -492,6 +513,10 @@ def _build(data: dict, text: str | None) -> Scenario:
     if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
         raise KhopInputError(f"[agents] dim = {dim!r} is not a positive integer")
     model_name = ag.get("model", "single_integrator")
+    if not isinstance(model_name, str):
+        raise KhopInputError(
+            f"[agents] model = {model_name!r} is not a name; valid: {', '.join(MODELS)}"
+        )
     A = None
     if "A" in ag:
         A = _matrix(ag["A"], (dim, dim), "[agents] A", f"a {dim} x {dim} matrix for dim = {dim}")
@@ -501,12 +526,12 @@ def _build(data: dict, text: str | None) -> Scenario:
     try:
         model = make_model(model_name, dim, A=A, amplitude=amplitude)
     except KhopInputError as exc:
-        raise KhopInputError(f"[agents] {exc}") from None
+        raise KhopInputError(str(exc)) from None
     x0 = _initial(ag.get("x0", {"uniform": [-5.0, 5.0]}), n, dim, rng, "[agents] x0")
 
     ct = _table(data, "controller")
     kind = ct.get("type", "consensus")
-    if kind not in CONTROLLERS:
+    if not isinstance(kind, str) or kind not in CONTROLLERS:
         raise KhopInputError(
             f"[controller] type = {kind!r}{closest(str(kind), CONTROLLERS)}; "
             f"valid: {', '.join(CONTROLLERS)}"
@@ -526,14 +551,21 @@ def _build(data: dict, text: str | None) -> Scenario:
 
     ob = _table(data, "observer")
     scheme = ob.get("scheme", "khop")
-    if scheme not in SCHEMES:
+    if not isinstance(scheme, str) or scheme not in SCHEMES:
         raise KhopInputError(
             f"[observer] scheme = {scheme!r}{closest(str(scheme), SCHEMES)}; "
             f"valid: {', '.join(SCHEMES)}"
         )
+    G = ob.get("G", 20.0)
+    if isinstance(G, list):
+        G = _matrix(G, (dim, dim), "[observer] G", f"a symmetric {dim} x {dim} matrix")
+    elif isinstance(G, bool) or not isinstance(G, (int, float, str)):
+        raise KhopInputError(
+            f"[observer] G = {G!r}; give a number g (G = g I), a {dim} x {dim} matrix or 'auto'"
+        )
     observer = ObserverSpec(
         scheme=scheme,
-        G=ob.get("G", 20.0),
+        G=G,
         omega=_gain_spec(ob.get("omega", "auto"), "[observer] omega"),
         theta=_gain_spec(ob.get("theta", "auto"), "[observer] theta"),
         pi=_gain_spec(ob.get("pi", "auto"), "[observer] pi"),
@@ -546,7 +578,7 @@ def _build(data: dict, text: str | None) -> Scenario:
 
     sm = _table(data, "simulation")
     method = sm.get("method", "euler")
-    if method not in METHODS:
+    if not isinstance(method, str) or method not in METHODS:
         raise KhopInputError(
             f"[simulation] method = {method!r}{closest(str(method), METHODS)}; "
             f"valid: {', '.join(METHODS)}"
@@ -564,6 +596,13 @@ def _build(data: dict, text: str | None) -> Scenario:
         raise KhopInputError(
             f"[simulation] dt = {simulation.dt:g} is longer than T = {simulation.T:g}"
         )
+    steps = simulation.T / simulation.dt
+    if steps > MAX_STEPS:
+        raise KhopInputError(
+            f"[simulation] T = {simulation.T:g} with dt = {simulation.dt:g} is {steps:.3g} steps, "
+            f"more than khop runs ({MAX_STEPS:.0e}); "
+            "shorten T or lengthen dt"
+        )
 
     scenario = Scenario(
         name=name,
@@ -577,6 +616,7 @@ def _build(data: dict, text: str | None) -> Scenario:
         simulation=simulation,
         x0=x0,
         text=text if text is not None else tomli_w.dumps(_plain(data)),
+        source=source,
     )
     # Build once now so that every error (G, gains, task edges) surfaces at
     # load time; gain warnings are left to the build that is used.
@@ -585,9 +625,10 @@ def _build(data: dict, text: str | None) -> Scenario:
             warnings.simplefilter("ignore", KhopWarning)
             scenario.build()
     except KhopInputError as exc:
-        table = "[controller] " if "task edge" in str(exc) or "controller" in str(exc) else ""
-        table = "[observer] " if str(exc).startswith("observer.") else table
-        raise KhopInputError(f"{table}{exc}") from None
+        message = str(exc)
+        if message.startswith("task edge"):
+            message = f"[controller] {message}"
+        raise KhopInputError(message) from None
     return scenario
 
 
