@@ -73,7 +73,9 @@ def make_G(G, A: np.ndarray) -> np.ndarray:
     try:
         G = G if np.ndim(G) == 0 else np.asarray(G, dtype=float)
     except (TypeError, ValueError):
-        raise KhopInputError(f"observer.G is not a number or a {dim} x {dim} numeric matrix") from None
+        raise KhopInputError(
+            f"observer.G is not a number or a {dim} x {dim} numeric matrix"
+        ) from None
     if np.ndim(G) == 0:
         g = float(G)
         if not np.isfinite(g):
@@ -302,7 +304,10 @@ def _gain(name, spec, lower, margin, labels, empty, found, *, strict) -> np.ndar
             values = np.full(n, _number(name, float(arr)))
         elif arr.shape == (n,):
             values = np.array(
-                [_number(f"{name} for agent {lab!r}", v) for lab, v in zip(labels, arr, strict=True)]
+                [
+                    _number(f"{name} for agent {lab!r}", v)
+                    for lab, v in zip(labels, arr, strict=True)
+                ]
             )
         else:
             raise KhopInputError(
