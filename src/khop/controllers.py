@@ -3,7 +3,7 @@
 Agent ``i``'s controller sees the true states of its 1-hop neighbours and its
 own estimates ``xhat^i_j`` of the agents 2..k hops away.  For a task edge
 ``(i, j)`` it uses ``y_ij = x_j`` when ``j`` is a communication neighbour and
-``y_ij = xhat^i_j`` otherwise (the paper's equation (36)).  A task edge to an
+``y_ij = xhat^i_j`` otherwise (the paper's equation (56)).  A task edge to an
 agent farther than k hops cannot be served and is refused at set-up.
 """
 
@@ -32,7 +32,7 @@ class TaskController:
 
     Consensus (``kind = "consensus"``): under perfect knowledge ``u = -L_T x``,
     and with estimates ``u = -L_T x - v``, ``v_i = sum_{j in N^T_i \\ N_i}
-    x~^i_j``.  The paper's (37) shows ``||x||_A <= e^{-lambda_2 t}
+    x~^i_j``.  The paper's (57) shows ``||x||_A <= e^{-lambda_2 t}
     ||x(0)||_A + sup ||v|| / lambda_2`` (``A`` the consensus set): set-ISS
     with respect to the estimation error, so Theorem 3 gives consensus once
     the observers converge.

@@ -3,14 +3,16 @@
 Per target ``l`` with ``lmin, lmax`` the extreme eigenvalues of ``M_l``:
 
 * ``G``: symmetric positive definite with ``G^T A + A^T G - 2 G^T G < 0``
-  (condition (20)); ``G = g I`` passes iff ``g > lambda_max((A + A^T) / 2)``.
-* ``omega_l >= (1/lmin) (1 + l_f ||M_l ⊗ G|| / (lmin lambda_min(G^T G)))`` (19).
-* ``theta_l > lmax lambda_max(G) / (lmin lambda_min(G)) d_utilde`` (22).
+  (condition (26)); ``G = g I`` passes iff ``g > lambda_max((A + A^T) / 2)``.
+* ``omega_l >= (1/lmin) (1 + l_f ||M_l ⊗ G|| / (lmin lambda_min(G^T G)))`` (25).
+* ``theta_l > lmax lambda_max(G) / (lmin lambda_min(G)) d_utilde`` (34).
 * ``pi_l > lmax / lmin sqrt(|K_l|) d_udot`` (Theorem 2).
 * ``T_x,l <= lmax lambda_max(G) / phi_l ||x~_l(0)||``,
-  ``phi_l = theta_l lmin lambda_min(G) - ||M_l ⊗ G|| d_utilde`` (23, 24).
+  ``phi_l = theta_l lmin lambda_min(G) - ||M_l ⊗ G|| d_utilde`` (35, 36).
 * ``T_u,l <= lmax / psi_l ||u~_l(0)||``,
-  ``psi_l = pi_l lmin - ||M_l ⊗ I|| sqrt(|K_l|) d_udot``.
+  ``psi_l = pi_l lmin - ||M_l ⊗ I|| sqrt(|K_l|) d_udot`` (46).
+
+Equation numbers are those of the paper's source as it compiles.
 
 An ``"auto"`` gain is ``margin`` times its lower bound.  Agents that nobody
 estimates (``K_l`` empty) get gain 0 and NaN bounds.
@@ -58,7 +60,7 @@ def make_G(G, A: np.ndarray) -> np.ndarray:
     Raises
     ------
     KhopInputError
-        If ``G`` is not symmetric positive definite or fails condition (20).
+        If ``G`` is not symmetric positive definite or fails condition (26).
     """
     dim = A.shape[0]
     sym_a_max = float(np.linalg.eigvalsh((A + A.T) / 2)[-1])
@@ -108,7 +110,7 @@ def make_G(G, A: np.ndarray) -> np.ndarray:
 
 
 def g_condition(G: np.ndarray, A: np.ndarray) -> float:
-    """Largest eigenvalue of ``G^T A + A^T G - 2 G^T G``; negative means (20) holds."""
+    """Largest eigenvalue of ``G^T A + A^T G - 2 G^T G``; negative means (26) holds."""
     lhs = G.T @ A + A.T @ G - 2.0 * G.T @ G
     return float(np.linalg.eigvalsh((lhs + lhs.T) / 2)[-1])
 
@@ -125,7 +127,7 @@ class ObserverDesign:
     omega, theta, pi : ndarray
         The gains used.
     omega_min, theta_min, pi_min : ndarray
-        Lower bounds from (19), (22) and Theorem 2 (NaN where ``K_l`` is empty).
+        Lower bounds from (25), (34) and Theorem 2 (NaN where ``K_l`` is empty).
     phi, psi : ndarray
         The decrease rates of Theorems 1 and 2 (positive when the bounds hold).
     eig_min, eig_max : ndarray

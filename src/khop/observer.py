@@ -80,7 +80,10 @@ def innovation(structure: PairStructure, true: np.ndarray, estimate: np.ndarray)
     -------
     ndarray, shape (n_pairs, N)
     """
-    return structure.pin[:, None] * true[structure.target] - structure.M @ estimate
+    # np.take is several times faster than fancy indexing for this row gather.
+    relayed = np.take(true, structure.target, axis=0)
+    relayed *= structure.pin[:, None]
+    return relayed - structure.M @ estimate
 
 
 def observer_rates(
@@ -92,7 +95,7 @@ def observer_rates(
     xhat: np.ndarray,
     uhat: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Right-hand sides of both observers (equations (9) and (27)).
+    """Right-hand sides of both observers (the paper's equations (12) and (44)).
 
     Parameters
     ----------

@@ -276,8 +276,9 @@ class Scenario:
         if sim.method == "euler" and sim.dt >= design.euler_dt_max:
             raise KhopInputError(
                 f"{self.source}: [simulation] dt = {sim.dt:g} is above the explicit-Euler "
-                f"stability bound {design.euler_dt_max:.4g} for these gains (dt * omega_l * lambda_max(M_l) * "
-                f"lambda_max(G) < 2); use dt <= {_round_down(0.9 * design.euler_dt_max)}"
+                f"stability bound {design.euler_dt_max:.4g} for these gains "
+                "(dt * omega_l * lambda_max(M_l) * lambda_max(G) < 2); "
+                f"use dt <= {_round_down(0.9 * design.euler_dt_max)}"
             )
 
     def check_recording(self, structure: PairStructure) -> None:

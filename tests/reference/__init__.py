@@ -1,0 +1,1 @@
+"""Literal, independent transcriptions of the paper's formulas, used as test oracles."""
