@@ -33,15 +33,23 @@ __all__ = [
 
 @dataclass(frozen=True, slots=True, eq=False)
 class ClosedLoop:
-    """Everything a step needs: the pair structure, the model, the controller, the gains."""
+    """Everything a step needs: the pair structure, the model, the controller, the gains.
+
+    With ``centralised=True`` the controller is fed true states everywhere (the
+    reference that the observers are compared against); the observers still
+    run, so their errors can be read off the same way.
+    """
 
     structure: PairStructure
     model: AgentModel
     controller: TaskController
     gains: ObserverGains
+    centralised: bool = False
 
     def input(self, x: np.ndarray, xhat: np.ndarray) -> np.ndarray:
         """Control inputs from true neighbour states and estimates, shape (n, N)."""
+        if self.centralised:
+            return self.controller.centralised_input(x)
         return self.controller.input(x, xhat)
 
 

@@ -9,6 +9,7 @@ interrupted run never leaves a half-written file under the final name.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Callable
@@ -385,6 +386,7 @@ def simulate(
     scenario: Scenario,
     *,
     scheme: str | None = None,
+    centralised: bool = False,
     progress: Callable[[int, int], None] | None = None,
 ) -> SimulationResult:
     """Run a scenario: build, check the step, integrate.
@@ -394,6 +396,9 @@ def simulate(
     scenario : Scenario
     scheme : {"khop", "predecessor"}, optional
         Override the scenario's observer scheme.
+    centralised : bool
+        Feed the controller true states everywhere (the reference run); the
+        observers still run alongside.
     progress : callable, optional
         ``progress(done, total)``, called now and then.
 
@@ -406,8 +411,9 @@ def simulate(
     scenario.check_step(system.design)
     scenario.check_recording(system.structure)
     sim = scenario.simulation
+    loop = dataclasses.replace(system.loop, centralised=True) if centralised else system.loop
     trajectory = integrate(
-        system.loop,
+        loop,
         scenario.initial_state(system.structure),
         sim.T,
         sim.dt,
