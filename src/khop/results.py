@@ -196,6 +196,7 @@ class SimulationResult:
     scenario: Scenario
     system: System
     trajectory: Trajectory
+    centralised: bool = False
 
     @property
     def t(self) -> np.ndarray:
@@ -259,6 +260,7 @@ class SimulationResult:
         return {
             "scenario": sc.name,
             "scheme": self.system.structure.scheme,
+            "controller_feed": "true states (centralised)" if self.centralised else "observers",
             "method": sc.simulation.method,
             "dt": sc.simulation.dt,
             "T": sc.simulation.T,
@@ -421,4 +423,4 @@ def simulate(
         method=sim.method,
         progress=progress,
     )
-    return SimulationResult(scenario, system, trajectory)
+    return SimulationResult(scenario, system, trajectory, centralised=centralised)
