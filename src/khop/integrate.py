@@ -1,9 +1,19 @@
 """Fixed-step integration of the closed loop: agents, controllers and both observers.
 
 A method is an ``init``/``step`` pair over a frozen :class:`LoopState`
-(after jax-md's integrators): :func:`euler_step` is the paper's forward
-Euler.  :func:`integrate` owns the bookkeeping (step count, recording every
-m-th step, progress) so that a method only writes one step.
+(after jax-md's integrators): ``init`` builds what a run needs once (for the
+implicit method, the per-target problems for this step size), ``step``
+advances one step.  :func:`integrate` owns the bookkeeping (step count,
+recording every m-th step, progress) so that a method only writes one step.
+
+Two methods:
+
+* ``"euler"``: forward Euler on everything, the paper's method.  Sign terms
+  chatter: the error settles on a floor of order ``theta dt``.
+* ``"implicit"``: backward Euler on the observers' ``omega``, ``theta`` and
+  ``pi`` terms with the set-valued sign, the rest explicit
+  (:mod:`khop.implicit`).  Errors reach exactly zero in finite time and stay
+  there, as in continuous time.
 """
 
 from __future__ import annotations
@@ -18,14 +28,19 @@ from khop.controllers import TaskController
 from khop.dynamics import AgentModel
 from khop.errors import KhopInputError
 from khop.graph import PairStructure
+from khop.implicit import ActiveSets, BlockLasso
 from khop.observer import ObserverGains, observer_rates
 
 __all__ = [
     "METHODS",
     "ClosedLoop",
+    "ImplicitBlocks",
     "LoopState",
+    "Method",
     "Trajectory",
     "euler_step",
+    "implicit_init",
+    "implicit_step",
     "integrate",
     "recorded_steps",
 ]
@@ -61,14 +76,23 @@ class LoopState:
     ----------
     x : ndarray, shape (n, N)
     xhat, uhat : ndarray, shape (n_pairs, N)
+    warm : tuple of ActiveSets, optional
+        The implicit method's warm start (state observer, input observer):
+        solver bookkeeping, not part of the dynamics.
+    resolved : int
+        Blocks the implicit step had to re-solve (0 once every error slides).
     """
 
     x: np.ndarray
     xhat: np.ndarray
     uhat: np.ndarray
+    warm: tuple[ActiveSets, ActiveSets] | None = None
+    resolved: int = 0
 
 
-def euler_step(loop: ClosedLoop, state: LoopState, dt: float, u: np.ndarray) -> LoopState:
+def euler_step(
+    loop: ClosedLoop, aux: None, state: LoopState, dt: float, u: np.ndarray
+) -> LoopState:
     """One forward-Euler step of agents and observers, with ``u`` the input at ``state``."""
     xhat_dot, uhat_dot = observer_rates(
         loop.structure, loop.model, loop.gains, state.x, u, state.xhat, state.uhat
@@ -81,10 +105,92 @@ def euler_step(loop: ClosedLoop, state: LoopState, dt: float, u: np.ndarray) -> 
     )
 
 
-StepFn = Callable[[ClosedLoop, LoopState, float, np.ndarray], LoopState]
+@dataclass(frozen=True, slots=True, eq=False)
+class ImplicitBlocks:
+    """The implicit method's per-run constants: one :class:`BlockLasso` per observer."""
 
-#: Step functions by method name.
-METHODS: dict[str, StepFn] = {"euler": euler_step}
+    state: BlockLasso
+    input: BlockLasso
+
+
+def implicit_init(loop: ClosedLoop, dt: float) -> ImplicitBlocks:
+    """Build the per-target problems of both observers for step ``dt``."""
+    st, g = loop.structure, loop.gains
+    n = st.network.n
+    omega = np.zeros(n)
+    theta = np.zeros(n)
+    pi = np.zeros(n)
+    # Gains are stored per pair; every pair of a target carries the target's gain.
+    has = st.block_sizes() > 0
+    first = st.target_ptr[:-1][has]
+    omega[has], theta[has], pi[has] = g.omega[first, 0], g.theta[first, 0], g.pi[first, 0]
+    dim = loop.model.dim
+    return ImplicitBlocks(
+        state=BlockLasso.build(st, dim, g.G, dt * omega, dt * theta),
+        input=BlockLasso.build(st, dim, None, np.zeros(n), dt * pi),
+    )
+
+
+def implicit_step(
+    loop: ClosedLoop, blocks: ImplicitBlocks, state: LoopState, dt: float, u: np.ndarray
+) -> LoopState:
+    """One semi-implicit step: explicit plant, implicit sign terms in both observers.
+
+    1. ``x+ = x + h (f(x) + A x + u)``.
+    2. State observer: with ``r = x_l+ - xhat - h (f(xhat) + A xhat + uhat)``
+       per pair, solve each target's lasso for ``w = (M ⊗ G) x~+`` and set
+       ``xhat+ = x_l+ - x~+``.
+    3. ``u+ = q(x+, xhat+)``, the input the agents apply next.
+    4. Input observer: with ``r = u_l+ - uhat``, solve for ``(M ⊗ I) u~+``
+       and set ``uhat+ = u_l+ - u~+``.
+    """
+    st, model = loop.structure, loop.model
+    drift = None if model.is_zero else model.drift
+    x_next = state.x + dt * (u if drift is None else drift(state.x) + u)
+    explicit = state.uhat if drift is None else drift(state.xhat) + state.uhat
+    true_next = np.take(x_next, st.target, axis=0)
+    r = (true_next - state.xhat - dt * explicit).ravel()
+    if state.warm is None:
+        warm_x = blocks.state.cold_start(r)
+    else:
+        warm_x = state.warm[0]
+    err_x, warm_x, bad_x = blocks.state.solve(r, warm_x)
+    xhat_next = true_next - err_x.reshape(true_next.shape)
+
+    u_next = loop.input(x_next, xhat_next)
+    u_true = np.take(u_next, st.target, axis=0)
+    r_u = (u_true - state.uhat).ravel()
+    warm_u = blocks.input.cold_start(r_u) if state.warm is None else state.warm[1]
+    err_u, warm_u, bad_u = blocks.input.solve(r_u, warm_u)
+    uhat_next = u_true - err_u.reshape(u_true.shape)
+    return LoopState(x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u)
+
+
+@dataclass(frozen=True, slots=True)
+class Method:
+    """A time-stepping method: ``init(loop, dt) -> aux`` once, ``step(loop, aux, state, dt, u)``."""
+
+    name: str
+    init: Callable[[ClosedLoop, float], object]
+    step: Callable[[ClosedLoop, object, LoopState, float, np.ndarray], LoopState]
+    description: str
+
+
+#: Methods by name.
+METHODS: dict[str, Method] = {
+    "euler": Method(
+        "euler",
+        lambda loop, dt: None,
+        euler_step,
+        "forward Euler, the paper's method (error floor of order theta dt)",
+    ),
+    "implicit": Method(
+        "implicit",
+        implicit_init,
+        implicit_step,
+        "backward Euler on the sign terms: exact finite-time convergence",
+    ),
+}
 
 
 def recorded_steps(total: int, record_every: int) -> np.ndarray:
@@ -148,7 +254,8 @@ def integrate(
     """
     if method not in METHODS:
         raise KhopInputError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
-    step = METHODS[method]
+    chosen = METHODS[method]
+    aux = chosen.init(loop, dt)
     total = max(1, int(round(T / dt)))
     record_at = recorded_steps(total, record_every)
     n_rec = len(record_at)
@@ -168,7 +275,7 @@ def integrate(
             next_rec += 1
         if k == total:
             break
-        state = step(loop, state, dt, u)
+        state = chosen.step(loop, aux, state, dt, u)
         if progress is not None and (k + 1) % report_every == 0:
             progress(k + 1, total)
     wall = time.perf_counter() - start

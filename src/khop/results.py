@@ -27,6 +27,7 @@ __all__ = [
     "SimulationResult",
     "analyze",
     "converged_at",
+    "reached_at",
     "design",
     "error_norms",
     "simulate",
@@ -63,6 +64,20 @@ def error_norms(structure, true: np.ndarray, estimate: np.ndarray) -> np.ndarray
     out = np.zeros(true.shape[:2])
     np.add.at(out, (slice(None), structure.target), err2)
     return np.sqrt(out)
+
+
+def reached_at(t: np.ndarray, error: np.ndarray, tolerance: float) -> np.ndarray:
+    """First recorded time each error is below ``tolerance``, shape (m,); NaN if never."""
+    below = error < tolerance
+    out = np.full(error.shape[1], np.nan)
+    hit = below.any(axis=0)
+    out[hit] = t[np.argmax(below[:, hit], axis=0)]
+    return out
+
+
+#: "Exactly zero", relative to the largest magnitude of the estimated quantity:
+#: what the implicit method reaches and forward Euler never does.
+EXACT_RTOL = 1e-12
 
 
 def converged_at(t: np.ndarray, error: np.ndarray, tolerance: float) -> np.ndarray:
@@ -228,13 +243,21 @@ class SimulationResult:
             "state_error_initial", "state_error_final", "state_converged_at",
             "Tx_bound", "input_error_final", "input_converged_at",
             "Tu_bound", ...}]}``; ``*_converged_at`` is null if the error is
-            not below tolerance at the end.
+            not below tolerance at the end.  The events per agent:
+            ``*_reached_at`` (first time below tolerance), ``*_stays_below``
+            (whether it never rises above again), and ``*_exact_at`` (first
+            time after which the error stays below ``EXACT_RTOL`` times the
+            largest state or input magnitude: exact zero to round-off).
         """
         sc, d = self.scenario, self.system.design
         tol = sc.simulation.tolerance
         ex, eu = self.state_errors(), self.input_errors()
         tx, tu = d.state_time_bound(ex[0]), d.input_time_bound(eu[0])
         cx, cu = converged_at(self.t, ex, tol), converged_at(self.t, eu, tol)
+        rx, ru = reached_at(self.t, ex, tol), reached_at(self.t, eu, tol)
+        tr = self.trajectory
+        zx = converged_at(self.t, ex, EXACT_RTOL * max(np.abs(tr.x).max(), 1e-300))
+        zu = converged_at(self.t, eu, EXACT_RTOL * max(np.abs(tr.u).max(), 1e-300))
         labels = self.system.structure.network.labels
         agents = []
         for i in range(len(labels)):
@@ -248,12 +271,20 @@ class SimulationResult:
                     "state_converged_at": _num(cx[i]),
                     "Tx_bound": _num(tx[i]),
                     "state_within_bound": _within(cx[i], tx[i]),
+                    "state_reached_at": _num(rx[i]),
+                    "state_stays_below": bool(rx[i] == cx[i]),
+                    "state_exact_at": _num(zx[i]),
+                    "state_exact_within_bound": _within(zx[i], tx[i]),
                     "input_error_initial": float(eu[0, i]),
                     "input_error_max": float(eu[:, i].max()),
                     "input_error_final": float(eu[-1, i]),
                     "input_converged_at": _num(cu[i]),
                     "Tu_bound": _num(tu[i]),
                     "input_within_bound": _within(cu[i], tu[i]),
+                    "input_reached_at": _num(ru[i]),
+                    "input_stays_below": bool(ru[i] == cu[i]),
+                    "input_exact_at": _num(zu[i]),
+                    "input_exact_within_bound": _within(zu[i], tu[i]),
                 }
             )
         obj = self.objective_errors()

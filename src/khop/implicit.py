@@ -1,0 +1,412 @@
+"""Chattering-free time stepping: backward Euler on the observers' sign terms.
+
+Forward Euler on ``theta sign(G xi)`` never reaches zero: the error settles on
+a floor of order ``theta dt``.  Treating the ``omega`` and ``theta`` terms of
+the state observer (and the ``pi`` term of the input observer) implicitly,
+with the set-valued sign ``Sgn(0) = [-1, 1]``, reproduces the continuous
+system's finite-time convergence exactly (after Acary and Brogliato, "Implicit
+Euler numerical scheme and chattering-free implementation of sliding mode
+systems", Systems & Control Letters 59, 2010).
+
+The step, per target ``l``
+--------------------------
+With ``x~+ = 1 x_l(t+h)^T - E+`` the next state-estimation error and
+``e_pred = 1 x_l(t+h)^T - E - h (f(E) + A E + Uhat)`` the error the explicit
+part alone would leave, the implicit step is
+``x~+ = e_pred - h omega (M ⊗ G) x~+ - h theta Sgn((M ⊗ G) x~+)``.  In
+``w = (M ⊗ G) x~+`` this is the optimality condition of the strictly convex
+problem (a small lasso)::
+
+    min_w 1/2 w^T Q w - r^T w + lam ||w||_1,
+    Q = (M ⊗ G)^{-1} + h omega I,   r = e_pred,   lam = h theta.
+
+The input observer gives the same problem with ``Q = (M ⊗ I)^{-1}``,
+``r = 1 u_l(t+h)^T - Uhat`` and ``lam = h pi``.  With ``G = g I`` both split
+further by component.  The solution ``w = 0`` (the estimate *equals* the true
+value) holds exactly iff ``|r|_inf <= lam``: once an error is zero it stays
+exactly zero while ``|u~|_inf <= theta`` (state) or ``|du/dt|_inf <= pi``
+(input), the discrete counterpart of Theorems 1 and 2.
+
+Solving
+-------
+All blocks are held in padded batches.  Each step first tries, for every
+block at once, the previous step's active set and signs (with its cached
+inverse of ``Q_AA``): after reaching, the guess ``w = 0`` is exact and one
+vectorised optimality check settles every block.  Blocks whose guess fails
+are solved exactly, one by one, by a primal-dual active-set (semismooth
+Newton) iteration from the guess, and, should that cycle, by the lasso
+homotopy from ``lam = |r|_inf`` down to ``lam``, which terminates in finitely
+many breakpoints.  Either way the answer is checked against the set-valued
+optimality condition.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from khop.graph import PairStructure
+
+__all__ = [
+    "ActiveSets",
+    "BlockLasso",
+    "kkt_residual",
+    "lasso_homotopy",
+    "lasso_pdas",
+    "solve_lasso",
+]
+
+#: Relative slack in the optimality check, for round-off only.
+_RTOL = 1e-12
+
+
+# ------------------------------------------------------------- one small problem
+def kkt_residual(Q: np.ndarray, r: np.ndarray, lam: float, w: np.ndarray) -> float:
+    """Distance of ``w`` from the set-valued optimality condition ``0 in Q w - r + lam Sgn(w)``.
+
+    Returns ``max_i`` of ``|z_i - lam sign(w_i)|`` where ``w_i != 0`` and
+    ``max(|z_i| - lam, 0)`` where ``w_i == 0``, with ``z = r - Q w``.
+    """
+    z = r - Q @ w
+    nz = w != 0
+    res_active = np.abs(z[nz] - lam * np.sign(w[nz]))
+    res_zero = np.maximum(np.abs(z[~nz]) - lam, 0.0)
+    return float(max(res_active.max(initial=0.0), res_zero.max(initial=0.0)))
+
+
+def _solve_active(Q, r, lam, active, sign):
+    w = np.zeros_like(r)
+    if active.any():
+        idx = np.flatnonzero(active)
+        w[idx] = np.linalg.solve(Q[np.ix_(idx, idx)], r[idx] - lam * sign[idx])
+    return w
+
+
+def _optimal(Q, r, lam, w, active, sign) -> bool:
+    """Optimality up to round-off: active entries keep their sign, inactive duals stay in the box.
+
+    An active entry that is zero to round-off (``lam = 0`` with a structurally
+    zero solution entry, say) counts as having its sign.
+    """
+    scale = _RTOL * (np.abs(r).max(initial=0.0) + lam + 1e-300)
+    z = r - Q @ w
+    w_tol = _RTOL * (np.abs(w).max(initial=0.0) + 1e-300)
+    return bool(
+        np.all(w[active] * sign[active] > -w_tol) and np.all(np.abs(z[~active]) <= lam + scale)
+    )
+
+
+def lasso_pdas(
+    Q: np.ndarray,
+    r: np.ndarray,
+    lam: float,
+    active: np.ndarray | None = None,
+    sign: np.ndarray | None = None,
+    max_iter: int | None = None,
+):
+    """Primal-dual active-set (semismooth Newton) iteration for the lasso.
+
+    Uses ``w = prox_{c lam |.|}(w + c z)`` to predict the active set and its
+    signs, then solves ``Q_AA w_A = r_A - lam s_A`` exactly.  Locally it
+    terminates in one step once the active set is right.
+
+    Returns
+    -------
+    (w, active, sign) or None
+        ``None`` if it did not settle within ``max_iter`` iterations.
+    """
+    m = len(r)
+    if active is None:
+        active = np.abs(r) > lam
+        sign = np.where(active, np.sign(r), 0.0)
+    c = 1.0 / np.max(np.diag(Q))
+    seen = set()
+    for _ in range(max_iter or 2 * m + 5):
+        w = _solve_active(Q, r, lam, active, sign)
+        if _optimal(Q, r, lam, w, active, sign):
+            return w, active, np.where(active, sign, 0.0)
+        key = active.tobytes() + np.sign(sign).tobytes()
+        if key in seen:
+            return None  # cycling: let the homotopy finish it
+        seen.add(key)
+        v = w + c * (r - Q @ w)
+        active = np.abs(v) > c * lam
+        sign = np.where(active, np.sign(v), 0.0)
+    return None
+
+
+def lasso_homotopy(Q: np.ndarray, r: np.ndarray, lam: float, max_breaks: int | None = None):
+    """Exact lasso solution by following the piecewise-linear path from ``|r|_inf`` to ``lam``.
+
+    For ``lam' >= |r|_inf`` the solution is 0; below, on each segment the
+    active set ``A`` and signs ``s`` are fixed and ``w_A(lam') = Q_AA^{-1}(r_A
+    - lam' s_A)``.  A breakpoint is where an active entry crosses zero or an
+    inactive dual ``|z_i(lam')|`` reaches ``lam'``.  With ``Q`` positive
+    definite the path is unique and has finitely many breakpoints.
+
+    Returns
+    -------
+    (w, active, sign)
+    """
+    m = len(r)
+    w = np.zeros(m)
+    active = np.zeros(m, dtype=bool)
+    sign = np.zeros(m)
+    r_exact = r
+    lam_c = np.abs(r).max(initial=0.0)
+    if lam >= lam_c:
+        return w, active, sign
+    # Ties (several events at one breakpoint) are common on symmetric graphs and
+    # make the path's next active set ambiguous.  Follow the path of a slightly
+    # perturbed r, whose breakpoints are distinct, then re-solve the found
+    # active set with the exact r.
+    ramp = (np.arange(1, m + 1) * 0.6180339887498949) % 1.0
+    r = r + 1e-8 * lam_c * (ramp - 0.5)
+    lam_c = np.abs(r).max()
+    j = int(np.argmax(np.abs(r)))
+    active[j], sign[j] = True, np.sign(r[j])
+    # Entries that changed at the current breakpoint sit exactly on their own
+    # event there; only a later event (clearly below lam_c) counts for them.
+    # Other entries may have an event at lam_c itself (ties, common on
+    # symmetric graphs): those are processed one by one at zero length.
+    changed = {j}
+    for _ in range(max_breaks or 20 * m + 20):
+        idx = np.flatnonzero(active)
+        Q_AA = Q[np.ix_(idx, idx)]
+        a = np.linalg.solve(Q_AA, r[idx])
+        b = np.linalg.solve(Q_AA, sign[idx])
+        inact = np.flatnonzero(~active)
+        Q_IA = Q[np.ix_(inact, idx)]
+        c = r[inact] - Q_IA @ a  # z_I(lam') = c + lam' d
+        d = Q_IA @ b
+        best, event = lam, None
+        near = lam_c * (1 - 1e-13)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cross = a / b  # w_i(lam') = a_i - lam' b_i = 0
+            up = c / (1.0 - d)  # an inactive entry joins with z_i = +lam'
+            down = -c / (1.0 + d)  # ... or with z_i = -lam'
+        done = np.fromiter(changed, dtype=np.intp)
+        cross[np.isin(idx, done) & (cross >= near)] = -np.inf
+        for values in (up, down):
+            values[np.isin(inact, done) & (values >= near)] = -np.inf
+        ceiling = lam_c * (1 + 1e-13)
+        for values, kind, owners, new_sign in (
+            (cross, "drop", idx, 0.0),
+            (up, "add", inact, 1.0),
+            (down, "add", inact, -1.0),
+        ):
+            valid = np.flatnonzero((values <= ceiling) & (values > best))
+            if valid.size:
+                k = valid[np.argmax(values[valid])]
+                best, event = values[k], (kind, owners[k], new_sign)
+        if event is None:
+            w[:] = 0.0
+            w[idx] = np.linalg.solve(Q_AA, r_exact[idx] - lam * sign[idx])
+            return w, active, np.where(active, sign, 0.0)
+        if best < near:
+            changed = set()
+        lam_c = min(best, lam_c)
+        k = int(event[1])
+        changed.add(k)
+        active[k], sign[k] = event[0] == "add", event[2]
+    raise RuntimeError("lasso homotopy did not terminate")  # pragma: no cover
+
+
+def solve_lasso(Q, r, lam, active=None, sign=None):
+    """Solve ``min 1/2 w^T Q w - r^T w + lam ||w||_1`` exactly, warm-started if given.
+
+    Returns
+    -------
+    w, active, sign : ndarray, shape (m,)
+    """
+    if lam == 0:  # no l1 term: a plain linear solve
+        w = np.linalg.solve(Q, r)
+        return w, w != 0, np.sign(w)
+    found = lasso_pdas(Q, r, lam, active, sign)
+    if found is None:
+        found = lasso_homotopy(Q, r, lam)
+        if kkt_residual(Q, r, lam, found[0]) > 1e-9 * (np.abs(r).max(initial=0.0) + lam):
+            # A degenerate path (ties at a breakpoint): polish from its active set.
+            found = lasso_pdas(Q, r, lam, found[1], found[2], max_iter=10 * len(r) + 50)
+            if found is None:  # pragma: no cover - never seen on 3000 random problems
+                raise RuntimeError("the implicit step's l1 problem was not solved to round-off")
+    return found
+
+
+# ------------------------------------------------------------- many blocks
+@dataclass(frozen=True, slots=True, eq=False)
+class ActiveSets:
+    """Warm start for a :class:`BlockLasso`: per block, the active set, signs and ``Q_AA^{-1}``.
+
+    Attributes
+    ----------
+    active : ndarray of bool, shape (B, m)
+    sign : ndarray, shape (B, m)
+        ``+1``/``-1`` on active entries, 0 elsewhere.
+    inverse : ndarray, shape (B, m, m)
+        ``Q_AA^{-1}`` embedded in the active rows and columns, 0 elsewhere.
+    """
+
+    active: np.ndarray
+    sign: np.ndarray
+    inverse: np.ndarray
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class BlockLasso:
+    """A batch of independent small lasso problems, one per block, padded to a common size.
+
+    Block ``b`` owns the entries ``index[b, :size[b]]`` of a flat vector (a
+    ``(n_pairs, N)`` array raveled row-major) and solves
+    ``min 1/2 w^T Q_b w - r_b^T w + lam_b ||w||_1``; its error is
+    ``R_b w``.
+
+    Attributes
+    ----------
+    index : ndarray of int, shape (B, m)
+        Flat indices, padded with 0 (masked).
+    mask : ndarray of bool, shape (B, m)
+    size : ndarray of int, shape (B,)
+    Q, R : ndarray, shape (B, m, m)
+        Zero-padded.
+    lam : ndarray, shape (B,)
+    """
+
+    index: np.ndarray
+    mask: np.ndarray
+    size: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    lam: np.ndarray
+
+    @classmethod
+    def build(
+        cls,
+        structure: PairStructure,
+        dim: int,
+        G: np.ndarray | None,
+        linear_gain: np.ndarray,
+        lam: np.ndarray,
+    ) -> BlockLasso:
+        """Blocks for one observer.
+
+        Parameters
+        ----------
+        structure : PairStructure
+        dim : int
+            ``N``.
+        G : ndarray, shape (N, N), or None
+            ``None`` for the input observer (``G`` replaced by ``I``).
+        linear_gain : ndarray, shape (n,)
+            ``h omega_l`` per target (zeros for the input observer).
+        lam : ndarray, shape (n,)
+            ``h theta_l`` or ``h pi_l`` per target.
+        """
+        G = np.eye(dim) if G is None else G
+        isotropic = np.allclose(G, G[0, 0] * np.eye(dim), rtol=0, atol=1e-14 * abs(G[0, 0]))
+        blocks = []  # (flat indices, Q, R, lam)
+        for l, M in enumerate(structure.blocks):
+            if M.size == 0:
+                continue
+            pairs = np.arange(structure.target_ptr[l], structure.target_ptr[l + 1])
+            Minv = np.linalg.inv(M)
+            if isotropic:
+                R = Minv / G[0, 0]
+                Q = R + linear_gain[l] * np.eye(len(M))
+                for c in range(dim):
+                    blocks.append((pairs * dim + c, Q, R, lam[l]))
+            else:
+                R = np.kron(Minv, np.linalg.inv(G))
+                Q = R + linear_gain[l] * np.eye(len(R))
+                flat = (pairs[:, None] * dim + np.arange(dim)[None, :]).ravel()
+                blocks.append((flat, Q, R, lam[l]))
+        B = len(blocks)
+        m = max((len(b[0]) for b in blocks), default=1)
+        index = np.zeros((B, m), dtype=np.intp)
+        mask = np.zeros((B, m), dtype=bool)
+        Qs = np.zeros((B, m, m))
+        Rs = np.zeros((B, m, m))
+        lams = np.zeros(B)
+        size = np.zeros(B, dtype=np.intp)
+        for b, (flat, Q, R, lb) in enumerate(blocks):
+            k = len(flat)
+            index[b, :k], mask[b, :k], size[b] = flat, True, k
+            Qs[b, :k, :k], Rs[b, :k, :k], lams[b] = Q, R, lb
+        return cls(index, mask, size, Qs, Rs, lams)
+
+    @property
+    def n_blocks(self) -> int:
+        """Number of blocks ``B``."""
+        return len(self.size)
+
+    def cold_start(self, r_flat: np.ndarray) -> ActiveSets:
+        """Guess from ``clip(r / lam)``: ``|r| > lam`` active, with the sign of ``r``."""
+        r = np.where(self.mask, r_flat[self.index], 0.0)
+        active = (np.abs(r) > self.lam[:, None]) & self.mask
+        sign = np.where(active, np.sign(r), 0.0)
+        inverse = np.zeros_like(self.Q)
+        for b in np.flatnonzero(active.any(axis=1)):
+            idx = np.flatnonzero(active[b])
+            inverse[b][np.ix_(idx, idx)] = np.linalg.inv(self.Q[b][np.ix_(idx, idx)])
+        return ActiveSets(active, sign, inverse)
+
+    def solve(self, r_flat: np.ndarray, warm: ActiveSets) -> tuple[np.ndarray, ActiveSets, int]:
+        """Solve every block; returns the flat error ``R w``, the new warm start, blocks re-solved.
+
+        Parameters
+        ----------
+        r_flat : ndarray, shape (n_pairs * N,)
+        warm : ActiveSets
+
+        Returns
+        -------
+        error : ndarray, shape (n_pairs * N,)
+            ``R_b w_b`` scattered back (exact zeros where ``w_b = 0``).
+        warm : ActiveSets
+        resolved : int
+            How many blocks the guess did not settle.
+        """
+        r = np.where(self.mask, r_flat[self.index], 0.0)
+        lam = self.lam[:, None]
+        w = np.zeros_like(r)
+        busy = np.flatnonzero(warm.active.any(axis=1))
+        ok = np.ones(self.n_blocks, dtype=bool)
+        scale = _RTOL * (np.abs(r).max(axis=1) + self.lam + 1e-300)
+        if busy.size:
+            rb = r[busy] - lam[busy] * warm.sign[busy]
+            w[busy] = np.einsum("bij,bj->bi", warm.inverse[busy], rb)
+            z = r[busy] - np.einsum("bij,bj->bi", self.Q[busy], w[busy])
+            act = warm.active[busy]
+            w_tol = _RTOL * (np.abs(w[busy]).max(axis=1, keepdims=True) + 1e-300)
+            good_active = np.where(act, w[busy] * warm.sign[busy] > -w_tol, True).all(axis=1)
+            good_zero = np.where(act, True, np.abs(z) <= lam[busy] + scale[busy, None]).all(axis=1)
+            ok[busy] = good_active & good_zero
+        idle = np.setdiff1d(np.arange(self.n_blocks), busy, assume_unique=True)
+        if idle.size:
+            ok[idle] = (np.abs(r[idle]) <= lam[idle] + scale[idle, None]).all(axis=1)
+        bad = np.flatnonzero(~ok)
+        if bad.size:
+            active, sign, inverse = warm.active.copy(), warm.sign.copy(), warm.inverse.copy()
+            for b in bad:
+                k = self.size[b]
+                Q = self.Q[b, :k, :k]
+                wb, ab, sb = solve_lasso(Q, r[b, :k], self.lam[b], active[b, :k], sign[b, :k])
+                w[b] = 0.0
+                w[b, :k] = wb
+                active[b] = False
+                active[b, :k] = ab
+                sign[b] = 0.0
+                sign[b, :k] = sb
+                inverse[b] = 0.0
+                idx = np.flatnonzero(ab)
+                if idx.size:
+                    inverse[b][np.ix_(idx, idx)] = np.linalg.inv(Q[np.ix_(idx, idx)])
+            warm = ActiveSets(active, sign, inverse)
+        error = np.zeros_like(r_flat)
+        nonzero = np.flatnonzero(warm.active.any(axis=1))
+        if nonzero.size:
+            e = np.einsum("bij,bj->bi", self.R[nonzero], w[nonzero])
+            m = self.mask[nonzero]
+            error[self.index[nonzero][m]] = e[m]
+        return error, warm, int(bad.size)
