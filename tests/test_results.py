@@ -105,7 +105,12 @@ def test_cli_run_writes_results(tmp_path, capsys):
     assert main(["run", str(scenario), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "Tx bound" in printed and "consensus error" in printed
-    assert {p.name for p in out.iterdir()} == {"results.nc", "summary.json", "figures"}
+    assert {p.name for p in out.iterdir()} == {
+        "results.nc",
+        "summary.json",
+        "figures",
+        "report.html",
+    }
     assert {p.name for p in (out / "figures").iterdir()} == {
         "states.png",
         "errors.png",
@@ -187,6 +192,7 @@ def test_core_modules_do_not_import_upper_layers():
         "dynamics",
         "design",
         "observer",
+        "implicit",
         "controllers",
         "integrate",
         "scenario",
