@@ -5,12 +5,21 @@ own estimates ``xhat^i_j`` of the agents 2..k hops away.  For a task edge
 ``(i, j)`` it uses ``y_ij = x_j`` when ``j`` is a communication neighbour and
 ``y_ij = xhat^i_j`` otherwise (the paper's equation (56)).  A task edge to an
 agent farther than k hops cannot be served and is refused at set-up.
+
+Every controller here is one linear law
+
+    u_i = K sum_{j in N^T_i} ((y_ij - c_j) - (x_i - c_i)) - K_d x_i,
+
+with offsets ``c`` (zero for consensus), a feedback matrix ``K`` (``gain I``
+for consensus and formation, ``[[0, 0], [k_p I, k_v I]]`` for flocking) and a
+damping matrix ``K_d`` (flocking only).  The sum is two sparse products, one
+over true states and one over estimates, so a step has no Python loop.
 """
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Hashable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -18,55 +27,113 @@ import scipy.sparse as sp
 from khop.errors import KhopInputError, closest
 from khop.graph import PairStructure
 
-__all__ = ["CONTROLLERS", "TaskController", "make_controller", "objective_error"]
+__all__ = [
+    "CONTROLLERS",
+    "FLOCKING_GAINS",
+    "TaskController",
+    "flocking_error",
+    "flocking_gains",
+    "make_controller",
+    "objective_error",
+]
 
 CONTROLLERS = {
     "consensus": "u_i = sum over task neighbours j of (y_ij - x_i)",
     "formation": "u_i = sum over task neighbours j of ((y_ij - c_j) - (x_i - c_i)), offsets c",
+    "flocking": "double integrators x = [p, v]: a_i = sum over task neighbours j of "
+    "(-k_p ((p_i - p_j) - (c_i - c_j)) - k_v (v_i - v_j)) - k_d v_i",
 }
+
+#: Keys of a flocking ``gain`` table and their defaults: ``k_p``, ``k_v``, ``k_d``.
+FLOCKING_GAINS = {"position": 1.0, "velocity": 1.0, "damping": 0.0}
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class TaskController:
-    """A linear task-graph controller ``u = gain (C_true x + C_est xhat - D x + b)``.
+    """A linear task-graph controller ``u = (C_true x + C_est xhat - D x + b) K^T - x K_d^T``.
 
     Consensus (``kind = "consensus"``): under perfect knowledge ``u = -L_T x``,
     and with estimates ``u = -L_T x - v``, ``v_i = sum_{j in N^T_i \\ N_i}
     x~^i_j``.  The paper's (57) shows ``||x||_A <= e^{-lambda_2 t}
     ||x(0)||_A + sup ||v|| / lambda_2`` (``A`` the consensus set): set-ISS
     with respect to the estimation error, so Theorem 3 gives consensus once
-    the observers converge.
+    the observers converge.  With a drift ``f`` of Lipschitz constant
+    ``l_f`` (the same ``f`` for every agent), the disagreement ``z = x -
+    1 mean(x)`` obeys ``z' = Pi (F(x) - F(1 mean(x))) - L_T z - Pi v``
+    (``Pi`` the projection off ``1``), so ``d/dt ||z|| <= -(lambda_2 -
+    l_f) ||z|| + ||v||``: set-ISS again when ``lambda_2(L_T) > l_f`` (with
+    ``gain``, ``gain lambda_2 > l_f``).
 
     Formation (``kind = "formation"``): the same argument applied to
     ``z_i = x_i - c_i``, which obeys the consensus dynamics; the set is
     ``{x : x_i - c_i = x_j - c_j}``.
 
+    Flocking (``kind = "flocking"``, double integrators ``x_i = [p_i, v_i]``,
+    ``A = [[0, I], [0, 0]]``): the input acts on the velocities only, ``u_i =
+    [0, a_i]`` with ``a_i = sum_j (-k_p ((p_i - p_j) - (c_i - c_j)) - k_v (v_i
+    - v_j)) - k_d v_i``.  With ``z = p - c`` and perfect knowledge the stacked
+    loop is linear, ``[z; v]' = ([[0, I], [-k_p L_T, -k_v L_T - k_d I]] ⊗ I)
+    [z; v]``.  On each eigenvector of ``L_T`` with eigenvalue ``lambda > 0``
+    it is ``s^2 + (k_v lambda + k_d) s + k_p lambda``, Hurwitz for ``k_p, k_v
+    > 0, k_d >= 0``; a connected task graph has ``lambda > 0`` on the whole
+    disagreement subspace (``1_n``'s complement), so the loop decays
+    exponentially, at the slowest of those roots' rates ``alpha``, to the set
+    ``A = {x : z_i = z_j, v_i = v_j}`` (the offsets' shape, translating at a
+    common velocity).  With estimates, ``a_i`` gains the additive term ``w_i
+    = -sum_{j in N^T_i \\ N_i} (k_p p~^i_j + k_v v~^i_j)``, so by variation
+    of constants ``||x(t)||_A <= c e^{-alpha t} ||x(0)||_A + (c / alpha) sup
+    ||w||`` for a constant ``c`` of the modal transformation: set-ISS with
+    respect to the estimation error, and Theorem 3 gives the flock once the
+    observers converge.
+
     Attributes
     ----------
     kind : str
     task_edges : ndarray of int, shape (m, 2)
-        Undirected task edges as agent indices.
-    gain : float
+        Undirected task edges as agent indices, ``i < j``.
+    feedback : ndarray, shape (N, N)
+        ``K``.
+    damping : ndarray, shape (N, N)
+        ``K_d`` (zero except for a damped flock).
     true_part : scipy.sparse.csr_array, shape (n, n)
         ``C_true[i, j] = 1`` for task edges served by the true ``x_j``.
     estimate_part : scipy.sparse.csr_array, shape (n, n_pairs)
         ``C_est[i, p] = 1`` for task edges served by the estimate of pair ``p = (i, j)``.
+    adjacency : scipy.sparse.csr_array, shape (n, n)
+        The task graph's adjacency ``C_true + C_est`` seen on true states.
     degree : ndarray, shape (n, 1)
         Task degrees.
     bias : ndarray, shape (n, N)
-        ``L_T c`` for a formation, zero for consensus.
+        ``L_T c`` (zero for consensus).
     offsets : ndarray, shape (n, N)
-        Formation offsets ``c`` (zero for consensus).
+        Offsets ``c`` in state coordinates (zero for consensus; for flocking
+        the position offsets, with zero velocity offsets).
     """
 
     kind: str
     task_edges: np.ndarray
-    gain: float
+    feedback: np.ndarray
+    damping: np.ndarray
     true_part: sp.csr_array
     estimate_part: sp.csr_array
+    adjacency: sp.csr_array
     degree: np.ndarray
     bias: np.ndarray
     offsets: np.ndarray
+    # K = k I and K_d = 0 (consensus, formation) skip the dense products.
+    _scale: float | None = field(init=False, repr=False)
+    _damped: bool = field(init=False, repr=False)
+
+    def __post_init__(self):
+        K = self.feedback
+        scalar = np.array_equal(K, K[0, 0] * np.eye(K.shape[0]))
+        object.__setattr__(self, "_scale", float(K[0, 0]) if scalar else None)
+        object.__setattr__(self, "_damped", bool(np.any(self.damping)))
+
+    @property
+    def gain(self) -> float:
+        """The scalar gain ``k`` of ``K = k I``; for flocking, ``k_p``."""
+        return self._scale if self._scale is not None else float(self.feedback[-1, 0])
 
     def input(self, x: np.ndarray, xhat: np.ndarray) -> np.ndarray:
         """Control inputs of all agents.
@@ -80,24 +147,33 @@ class TaskController:
         -------
         ndarray, shape (n, N)
         """
-        u = self.true_part @ x + self.estimate_part @ xhat - self.degree * x + self.bias
-        return self.gain * u if self.gain != 1.0 else u
+        e = self.true_part @ x + self.estimate_part @ xhat - self.degree * x + self.bias
+        return self._apply(e, x)
 
     def centralised_input(self, x: np.ndarray) -> np.ndarray:
         """The same law with true states everywhere (the reference controller), shape (n, N)."""
-        lap_x = self.degree * x - self._adjacency() @ x
-        return self.gain * (-lap_x + self.bias)
+        e = self.adjacency @ x - self.degree * x + self.bias
+        return self._apply(e, x)
 
-    def _adjacency(self) -> sp.csr_array:
-        n = self.degree.shape[0]
-        e = self.task_edges
-        return sp.csr_array(
-            (np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)
-        )
+    def _apply(self, e: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """``e K^T - x K_d^T`` for the task-graph sum ``e``, shape (n, N)."""
+        if self._scale is not None:
+            u = e if self._scale == 1.0 else self._scale * e
+        else:
+            u = e @ self.feedback.T
+        return u - x @ self.damping.T if self._damped else u
 
     def objective_error(self, x: np.ndarray) -> np.ndarray:
-        """See :func:`objective_error`; shape ``(...,)`` for ``x`` of shape ``(..., n, N)``."""
-        return objective_error(x, self.offsets)
+        """The objective error of DESIGN.md section 3, shape ``(...,)`` for ``x`` of shape
+        ``(..., n, N)``.
+
+        Consensus and formation: :func:`objective_error` (after the offsets);
+        flocking: :func:`flocking_error`.
+        """
+        if self.kind == "flocking":
+            half = self.offsets.shape[-1] // 2
+            return flocking_error(x, self.offsets[:, :half])
+        return objective_error(x, self.offsets if self.kind == "formation" else None)
 
 
 def objective_error(x: np.ndarray, offsets: np.ndarray | None = None) -> np.ndarray:
@@ -117,6 +193,64 @@ def objective_error(x: np.ndarray, offsets: np.ndarray | None = None) -> np.ndar
     return np.linalg.norm(dev, axis=-1).max(axis=-1)
 
 
+def flocking_error(x: np.ndarray, offsets: np.ndarray | None = None) -> np.ndarray:
+    """Velocity disagreement plus spacing error of double integrators ``x = [p, v]``.
+
+    ``max_i ||v_i - mean(v)|| + max_i ||(p_i - c_i) - mean(p - c)||``: zero
+    exactly on a flock, the offsets' shape translating at a common velocity.
+
+    Parameters
+    ----------
+    x : ndarray, shape (..., n, N)
+        Positions in the first ``N / 2`` components, velocities in the rest.
+    offsets : ndarray, shape (n, N / 2), optional
+        Position offsets ``c`` (default zero: all positions agree).
+
+    Returns
+    -------
+    ndarray, shape (...)
+    """
+    half = x.shape[-1] // 2
+    return objective_error(x[..., half:]) + objective_error(x[..., :half], offsets)
+
+
+def flocking_gains(gain) -> tuple[float, float, float]:
+    """``(k_p, k_v, k_d)`` from a flocking ``gain``: a number (``k_p = k_v``, ``k_d = 0``)
+    or a mapping with keys of :data:`FLOCKING_GAINS`.
+
+    Raises
+    ------
+    KhopInputError
+        For an unknown key, a non-positive ``k_p`` or ``k_v`` or a negative ``k_d``.
+    """
+    if not isinstance(gain, Mapping):
+        k = _gain_value("controller.gain", gain, positive=True)
+        return k, k, 0.0
+    for key in gain:
+        if key not in FLOCKING_GAINS:
+            raise KhopInputError(
+                f"unknown key controller.gain.{key}{closest(str(key), FLOCKING_GAINS)}; "
+                f"valid keys: {', '.join(FLOCKING_GAINS)}"
+            )
+    values = {**FLOCKING_GAINS, **gain}
+    return (
+        _gain_value("controller.gain.position", values["position"], positive=True),
+        _gain_value("controller.gain.velocity", values["velocity"], positive=True),
+        _gain_value("controller.gain.damping", values["damping"], positive=False),
+    )
+
+
+def _gain_value(where: str, value, *, positive: bool) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)):
+        raise KhopInputError(f"{where} = {value!r} is not a number")
+    v = float(value)
+    if not np.isfinite(v) or v < 0 or (positive and v == 0):
+        raise KhopInputError(
+            f"{where} = {value!r} is not a {'positive' if positive else 'non-negative'} number"
+        )
+    return v
+
+
 def make_controller(
     structure: PairStructure,
     kind: str,
@@ -124,27 +258,32 @@ def make_controller(
     dim: int,
     *,
     offsets=None,
-    gain: float = 1.0,
+    gain=1.0,
 ) -> TaskController:
     """Build a task-graph controller served by the observer of ``structure``.
 
     Parameters
     ----------
     structure : PairStructure
-    kind : {"consensus", "formation"}
+    kind : {"consensus", "formation", "flocking"}
     task_edges : iterable of (label, label)
     dim : int
-        State dimension ``N``.
-    offsets : array_like, shape (n, N), optional
-        Formation offsets ``c_i``, one row per agent in label order.
-    gain : float
+        State dimension ``N`` (even for flocking: positions, then velocities).
+    offsets : array_like, optional
+        Formation offsets ``c_i``, shape (n, N), one row per agent in label
+        order (required); flocking position offsets, shape (n, N / 2)
+        (default zero).
+    gain : float or mapping
+        ``k`` of ``K = k I``.  For flocking a number sets ``k_p = k_v``, or a
+        mapping ``{"position": k_p, "velocity": k_v, "damping": k_d}`` (keys
+        optional, defaults :data:`FLOCKING_GAINS`).
 
     Raises
     ------
     KhopInputError
-        For an unknown kind or label, a self-loop, or a task edge whose
-        endpoints are farther apart than ``k`` hops (naming the edge and
-        its distance).
+        For an unknown kind or label, a self-loop, bad offsets or gains, or a
+        task edge whose endpoints are farther apart than ``k`` hops (naming
+        the edge and its distance).
     """
     if kind not in CONTROLLERS:
         raise KhopInputError(
@@ -153,8 +292,65 @@ def make_controller(
         )
     network = structure.network
     n = network.n
-    if not np.isfinite(gain) or gain <= 0:
-        raise KhopInputError(f"controller.gain = {gain} is not a positive number")
+    if kind == "flocking":
+        if dim % 2:
+            raise KhopInputError(
+                f"a flocking controller needs an even state dimension (positions, then "
+                f"velocities), got dim = {dim}"
+            )
+        k_p, k_v, k_d = flocking_gains(gain)
+        half = dim // 2
+        feedback = np.zeros((dim, dim))
+        feedback[half:, :half] = k_p * np.eye(half)
+        feedback[half:, half:] = k_v * np.eye(half)
+        damping = np.zeros((dim, dim))
+        damping[half:, half:] = k_d * np.eye(half)
+    else:
+        if isinstance(gain, Mapping):
+            raise KhopInputError(
+                f"controller.gain is a table; a table of gains is for flocking, {kind} takes "
+                "one positive number"
+            )
+        feedback = _gain_value("controller.gain", gain, positive=True) * np.eye(dim)
+        damping = np.zeros((dim, dim))
+    edges = _task_edges(structure, task_edges)
+    directed = np.r_[edges, edges[:, ::-1]]
+    rows, cols = directed[:, 0], directed[:, 1]
+    adjacent = structure.distances[rows, cols] == 1
+    true_part = sp.csr_array(
+        (np.ones(adjacent.sum()), (rows[adjacent], cols[adjacent])), shape=(n, n)
+    )
+    far = ~adjacent
+    pair_idx = np.array(
+        [structure.pair_index(i, j) for i, j in zip(rows[far], cols[far], strict=True)],
+        dtype=np.intp,
+    )
+    if np.any(pair_idx < 0):  # cannot happen for distance 2..k, kept as a guard
+        raise KhopInputError("a task edge has no estimate to serve it")
+    estimate_part = sp.csr_array(
+        (np.ones(far.sum()), (rows[far], pair_idx)), shape=(n, structure.n_pairs)
+    )
+    degree = np.bincount(rows, minlength=n).astype(float)[:, None]
+    c = _offsets(kind, offsets, n, dim)
+    adjacency = sp.csr_array((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    bias = degree * c - adjacency @ c  # L_T c
+    return TaskController(
+        kind=kind,
+        task_edges=edges,
+        feedback=feedback,
+        damping=damping,
+        true_part=true_part,
+        estimate_part=estimate_part,
+        adjacency=adjacency,
+        degree=degree,
+        bias=bias,
+        offsets=c,
+    )
+
+
+def _task_edges(structure: PairStructure, task_edges) -> np.ndarray:
+    """Task edges as sorted index pairs, each checked against the network and ``k``."""
+    network = structure.network
     pairs = set()
     for edge in task_edges:
         edge = tuple(edge)
@@ -179,45 +375,25 @@ def make_controller(
         pairs.add((min(i, j), max(i, j)))
     if not pairs:
         raise KhopInputError("controller.task_edges is empty; give at least one task edge")
-    edges = np.array(sorted(pairs), dtype=np.intp)
-    directed = np.r_[edges, edges[:, ::-1]]
-    rows, cols = directed[:, 0], directed[:, 1]
-    adjacent = structure.distances[rows, cols] == 1
-    true_part = sp.csr_array(
-        (np.ones(adjacent.sum()), (rows[adjacent], cols[adjacent])), shape=(n, n)
-    )
-    far = ~adjacent
-    pair_idx = np.array(
-        [structure.pair_index(i, j) for i, j in zip(rows[far], cols[far], strict=True)],
-        dtype=np.intp,
-    )
-    if np.any(pair_idx < 0):  # cannot happen for distance 2..k, kept as a guard
-        raise KhopInputError("a task edge has no estimate to serve it")
-    estimate_part = sp.csr_array(
-        (np.ones(far.sum()), (rows[far], pair_idx)), shape=(n, structure.n_pairs)
-    )
-    degree = np.bincount(rows, minlength=n).astype(float)[:, None]
-    if kind == "formation":
-        if offsets is None:
-            raise KhopInputError("controller.offsets is required for a formation")
-        c = np.asarray(offsets, dtype=float)
-        if c.shape != (n, dim):
-            raise KhopInputError(
-                f"controller.offsets has shape {c.shape}, expected ({n}, {dim}): one row per agent"
-            )
-        if not np.all(np.isfinite(c)):
-            raise KhopInputError("controller.offsets contains NaN or infinity")
-    else:
-        c = np.zeros((n, dim))
-    adjacency = sp.csr_array((np.ones(len(rows)), (rows, cols)), shape=(n, n))
-    bias = degree * c - adjacency @ c  # L_T c
-    return TaskController(
-        kind=kind,
-        task_edges=edges,
-        gain=float(gain),
-        true_part=true_part,
-        estimate_part=estimate_part,
-        degree=degree,
-        bias=bias,
-        offsets=c,
-    )
+    return np.array(sorted(pairs), dtype=np.intp)
+
+
+def _offsets(kind: str, offsets, n: int, dim: int) -> np.ndarray:
+    """Offsets in state coordinates, shape (n, dim): zero, as given, or positions padded."""
+    if kind == "consensus" or (kind == "flocking" and offsets is None):
+        return np.zeros((n, dim))
+    if offsets is None:
+        raise KhopInputError("controller.offsets is required for a formation")
+    c = np.asarray(offsets, dtype=float)
+    width = dim // 2 if kind == "flocking" else dim
+    what = "position offset" if kind == "flocking" else "offset"
+    if c.shape != (n, width):
+        raise KhopInputError(
+            f"controller.offsets has shape {c.shape}, expected ({n}, {width}): one {what} row "
+            "per agent"
+        )
+    if not np.all(np.isfinite(c)):
+        raise KhopInputError("controller.offsets contains NaN or infinity")
+    if kind == "flocking":  # positions only: a velocity offset has no steady flock
+        c = np.concatenate([c, np.zeros((n, dim - width))], axis=1)
+    return c

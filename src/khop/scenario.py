@@ -27,7 +27,7 @@ from khop.design import KhopWarning, ObserverDesign, design_observer
 from khop.dynamics import MODELS, AgentModel, make_model
 from khop.errors import KhopInputError, closest
 from khop.graph import SCHEMES, Network, PairStructure, pair_structure
-from khop.integrate import METHODS, ClosedLoop, LoopState
+from khop.integrate import METHODS, ClosedLoop, LoopState, plant_dt_max
 from khop.observer import ObserverGains
 
 __all__ = [
@@ -270,15 +270,30 @@ class Scenario:
             uhat=np.full(shape, float(self.observer.uhat0)),
         )
 
-    def check_step(self, design: ObserverDesign) -> None:
-        """Refuse an explicit step above the stability bound, saying what would work."""
+    def check_step(self, system: System) -> None:
+        """Refuse a step that the chosen method cannot take stably, saying what would work.
+
+        Forward Euler must stay below the observers' bound
+        (:func:`khop.design.euler_dt_max`); both methods step the plant
+        explicitly, so both must stay below the nominal closed loop's bound
+        (:func:`khop.integrate.plant_dt_max`).
+        """
         sim = self.simulation
+        design = system.design
         if sim.method == "euler" and sim.dt >= design.euler_dt_max:
             raise KhopInputError(
                 f"{self.source}: [simulation] dt = {sim.dt:g} is above the explicit-Euler "
                 f"stability bound {design.euler_dt_max:.4g} for these gains "
                 "(dt * omega_l * lambda_max(M_l) * lambda_max(G) < 2); "
-                f"use dt <= {_round_down(0.9 * design.euler_dt_max)}"
+                f"use dt <= {_round_down(0.9 * design.euler_dt_max)}, or method = 'implicit', "
+                "which has no such bound"
+            )
+        plant = plant_dt_max(system.loop)
+        if sim.dt >= plant:
+            raise KhopInputError(
+                f"{self.source}: [simulation] dt = {sim.dt:g} is above the stability bound "
+                f"{plant:.4g} of the plant's explicit step under its controller; "
+                f"use dt <= {_round_down(0.9 * plant)}"
             )
 
     def check_recording(self, structure: PairStructure) -> None:
@@ -543,12 +558,27 @@ def _build(data: dict, text: str | None, source: str = "<scenario>") -> Scenario
         "type": kind,
         "task_edges": _edge_list(ct["task_edges"], "[controller] task_edges"),
     }
+    if kind == "flocking" and model.name != "double_integrator":
+        raise KhopInputError(
+            f"[controller] type = 'flocking' needs [agents] model = 'double_integrator' "
+            f"(x = [position, velocity]), got {model.name!r}"
+        )
     if "offsets" in ct:
+        # A flock's offsets are positions only: the first half of the state.
+        width = dim // 2 if kind == "flocking" else dim
         controller["offsets"] = _matrix(
-            ct["offsets"], (n, dim), "[controller] offsets", f"one row of {dim} per agent"
+            ct["offsets"],
+            (n, width),
+            "[controller] offsets",
+            f"one row of {width} {'positions ' if kind == 'flocking' else ''}per agent",
         )
     if "gain" in ct:
-        controller["gain"] = _positive(ct["gain"], "[controller] gain")
+        if kind == "flocking" and isinstance(ct["gain"], Mapping):
+            # {position = k_p, velocity = k_v, damping = k_d}: make_controller checks it
+            # when the scenario is built below.
+            controller["gain"] = dict(ct["gain"])
+        else:
+            controller["gain"] = _positive(ct["gain"], "[controller] gain")
 
     ob = _table(data, "observer")
     scheme = ob.get("scheme", "khop")

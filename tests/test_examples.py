@@ -1,0 +1,83 @@
+"""Every built-in example reaches its objective, and every agent's state estimate
+converges within Theorem 1's bound on the run (DESIGN.md section 2, issue 3)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import khop
+
+NAMES = list(khop.example_names())
+
+
+@pytest.fixture(scope="module", params=NAMES)
+def run(request):
+    """One full run of each example, at its own horizon and step."""
+    scenario = khop.builtin_scenario(request.param)
+    return scenario, khop.simulate(scenario)
+
+
+def test_the_issue_examples_are_built_in():
+    assert {"paper", "formation", "flocking", "nonlinear-consensus"} <= set(NAMES)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_example_has_a_name_description_and_seed(name):
+    text = khop.scenario.example_text(name)
+    for key in ("name = ", "description = ", "seed = "):
+        assert key in text, f"example {name!r} has no {key.strip(' =')}"
+    assert khop.example_names()[name] and "\n" not in khop.example_names()[name]
+
+
+def test_example_reaches_its_objective(run):
+    scenario, result = run
+    summary = result.summary()
+    assert summary["objective_error_final"] < 1e-2, scenario.name
+    for agent in summary["agents"]:
+        assert agent["state_converged_at"] is not None, (scenario.name, agent["label"])
+        assert agent["state_within_bound"] is True, (scenario.name, agent["label"])
+    # Converged means below the tolerance at every recorded time after that.
+    tol = scenario.simulation.tolerance
+    errors = result.state_errors()
+    at = np.array([a["state_converged_at"] for a in summary["agents"]])
+    after = result.t[:, None] >= at[None, :] - 1e-12
+    assert np.all(errors[after] < tol)
+
+
+def _distance(structure, a, b) -> int:
+    net = structure.network
+    return int(structure.distances[net.index(a), net.index(b)])
+
+
+def test_formation_example_uses_three_hop_neighbours():
+    sc = khop.builtin_scenario("formation")
+    st = sc.build().structure
+    assert sc.network.n >= 6 and sc.k == 3
+    assert sc.model.name == "single_integrator" and sc.model.dim == 2
+    assert sc.controller["type"] == "formation"
+    assert 3 in {_distance(st, a, b) for a, b in sc.controller["task_edges"]}
+    # The offsets are a regular polygon: equal radii about their centre, equal sides.
+    c = np.asarray(sc.controller["offsets"])
+    radii = np.linalg.norm(c - c.mean(axis=0), axis=1)
+    sides = np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)
+    np.testing.assert_allclose(radii, radii[0], rtol=1e-4)
+    np.testing.assert_allclose(sides, sides[0], rtol=1e-4)
+
+
+def test_flocking_example_is_a_flock_of_double_integrators():
+    sc = khop.builtin_scenario("flocking")
+    st = sc.build().structure
+    assert sc.network.n >= 10
+    assert sc.model.name == "double_integrator" and sc.model.dim == 4
+    assert sc.controller["type"] == "flocking"
+    assert min(_distance(st, a, b) for a, b in sc.controller["task_edges"]) >= 2
+
+
+def test_nonlinear_example_feeds_the_omega_bound():
+    sc = khop.builtin_scenario("nonlinear-consensus")
+    assert sc.model.name in ("sinusoidal", "saturated") and sc.model.lipschitz > 0
+    d = sc.build().design
+    live = d.block_size > 0
+    # l_f > 0 lifts omega's bound above the linear value 1 / lambda_min(M_l).
+    assert np.all(d.omega_min[live] > 1.0 / d.eig_min[live])
