@@ -120,7 +120,9 @@ def lasso_pdas(
     if active is None:
         active = np.abs(r) > lam
         sign = np.where(active, np.sign(r), 0.0)
-    c = 1.0 / np.max(np.diag(Q))
+    # A large c weights the dual residual: measured on the observers' blocks it
+    # settles in about one iteration and, unlike c = 1 / max diag(Q), never cycles.
+    c = 1.0 / np.min(np.diag(Q))
     seen = set()
     for _ in range(max_iter or 2 * m + 5):
         w = _solve_active(Q, r, lam, active, sign)
@@ -170,7 +172,8 @@ def lasso_homotopy(Q: np.ndarray, r: np.ndarray, lam: float, max_breaks: int | N
     # event there; only a later event (clearly below lam_c) counts for them.
     # Other entries may have an event at lam_c itself (ties, common on
     # symmetric graphs): those are processed one by one at zero length.
-    changed = {j}
+    changed = np.zeros(m, dtype=bool)
+    changed[j] = True
     for _ in range(max_breaks or 20 * m + 20):
         idx = np.flatnonzero(active)
         Q_AA = Q[np.ix_(idx, idx)]
@@ -186,10 +189,9 @@ def lasso_homotopy(Q: np.ndarray, r: np.ndarray, lam: float, max_breaks: int | N
             cross = a / b  # w_i(lam') = a_i - lam' b_i = 0
             up = c / (1.0 - d)  # an inactive entry joins with z_i = +lam'
             down = -c / (1.0 + d)  # ... or with z_i = -lam'
-        done = np.fromiter(changed, dtype=np.intp)
-        cross[np.isin(idx, done) & (cross >= near)] = -np.inf
+        cross[changed[idx] & (cross >= near)] = -np.inf
         for values in (up, down):
-            values[np.isin(inact, done) & (values >= near)] = -np.inf
+            values[changed[inact] & (values >= near)] = -np.inf
         ceiling = lam_c * (1 + 1e-13)
         for values, kind, owners, new_sign in (
             (cross, "drop", idx, 0.0),
@@ -205,10 +207,10 @@ def lasso_homotopy(Q: np.ndarray, r: np.ndarray, lam: float, max_breaks: int | N
             w[idx] = np.linalg.solve(Q_AA, r_exact[idx] - lam * sign[idx])
             return w, active, np.where(active, sign, 0.0)
         if best < near:
-            changed = set()
+            changed[:] = False
         lam_c = min(best, lam_c)
         k = int(event[1])
-        changed.add(k)
+        changed[k] = True
         active[k], sign[k] = event[0] == "add", event[2]
     raise RuntimeError("lasso homotopy did not terminate")  # pragma: no cover
 

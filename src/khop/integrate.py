@@ -42,6 +42,7 @@ __all__ = [
     "implicit_init",
     "implicit_step",
     "integrate",
+    "plant_dt_max",
     "recorded_steps",
 ]
 
@@ -164,6 +165,40 @@ def implicit_step(
     err_u, warm_u, bad_u = blocks.input.solve(r_u, warm_u)
     uhat_next = u_true - err_u.reshape(u_true.shape)
     return LoopState(x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u)
+
+
+def plant_dt_max(loop: ClosedLoop) -> float:
+    """Largest stable forward-Euler step of the plant under its nominal (centralised) controller.
+
+    The nominal closed loop ``x' = A x + q(x)`` is affine for khop's
+    controllers; its Jacobian is read off column by column and the Euler
+    condition ``dt < -2 Re(mu) / |mu|^2`` applied to its decaying
+    eigenvalues (the zero ones are the objective's invariant directions, e.g.
+    the consensus value; imaginary ones come from ``A``).  The Lipschitz
+    drift ``f`` is not included.
+
+    Returns
+    -------
+    float
+        ``inf`` when the nominal loop has no decaying mode.
+    """
+    n, dim = loop.structure.network.n, loop.model.dim
+    base = loop.controller.centralised_input(np.zeros((n, dim)))
+    size = n * dim
+    jac = np.empty((size, size))
+    unit = np.zeros((n, dim))
+    for col in range(size):
+        unit.flat[col] = 1.0
+        du = loop.controller.centralised_input(unit) - base
+        jac[:, col] = (unit @ loop.model.A.T + du).ravel()
+        unit.flat[col] = 0.0
+    mu = np.linalg.eigvals(jac)
+    # Zero and purely imaginary modes (invariant directions, rotations in A)
+    # carry no stability bound; round-off moves them a little off the axis.
+    decaying = mu[mu.real < -1e-9 * max(1.0, np.abs(mu).max())]
+    if decaying.size == 0:
+        return float("inf")
+    return float(np.min(-2.0 * decaying.real / np.abs(decaying) ** 2))
 
 
 @dataclass(frozen=True, slots=True)

@@ -20,7 +20,7 @@ import numpy as np
 
 from khop import __version__
 from khop.fileio import atomic_write, check_writable
-from khop.integrate import Trajectory, integrate
+from khop.integrate import Trajectory, integrate, plant_dt_max
 from khop.scenario import Scenario, System
 
 __all__ = [
@@ -28,6 +28,7 @@ __all__ = [
     "analyze",
     "converged_at",
     "reached_at",
+    "recommended_steps",
     "design",
     "error_norms",
     "simulate",
@@ -150,7 +151,8 @@ def design(scenario: Scenario, system: System | None = None) -> dict:
     Returns
     -------
     dict
-        ``{"G", "G_condition", "euler_dt_max", "dt", "agents": [{"label",
+        ``{"G", "G_condition", "euler_dt_max", "plant_dt_max",
+        "recommended_dt": {"euler", "implicit"}, "dt", "agents": [{"label",
         "omega", "omega_min", "theta", "theta_min", "pi", "pi_min",
         "Tx_bound", "Tu_bound", ...}]}``
     """
@@ -161,6 +163,8 @@ def design(scenario: Scenario, system: System | None = None) -> dict:
     ex0 = error_norms(st, init.x[None], init.xhat[None])[0]
     eu0 = error_norms(st, u0[None], init.uhat[None])[0]
     tx, tu = d.state_time_bound(ex0), d.input_time_bound(eu0)
+    plant = plant_dt_max(system.loop)
+    recommended = recommended_steps(d, plant, scenario.simulation.tolerance)
     labels = st.network.labels
     agents = []
     for i in range(st.network.n):
@@ -191,11 +195,39 @@ def design(scenario: Scenario, system: System | None = None) -> dict:
         "input_bound": d.input_bound,
         "input_rate_bound": d.input_rate_bound,
         "euler_dt_max": _num(d.euler_dt_max),
+        "plant_dt_max": _num(plant),
+        "recommended_dt": recommended,
         "dt": scenario.simulation.dt,
         "method": scenario.simulation.method,
         "warnings": list(d.warnings),
         "agents": agents,
     }
+
+
+def recommended_steps(design, plant_bound: float, tolerance: float) -> dict[str, float]:
+    """The step each method is recommended to run with.
+
+    * ``euler``: half of the smaller stability bound (observers, plant), and
+      small enough that the chattering floor, measured at about
+      ``1.1 theta_max dt`` on the paper's scenario, stays below half the
+      tolerance: ``dt <= tolerance / (2.2 theta_max)``.
+    * ``implicit``: the observers impose no bound; a tenth of the plant's
+      bound keeps the plant's explicit step accurate.
+
+    Each is rounded down to two significant digits.
+    """
+    theta_max = float(np.max(design.theta, initial=0.0))
+    floor_dt = tolerance / (2.2 * theta_max) if theta_max > 0 else np.inf
+    euler = min(0.5 * design.euler_dt_max, 0.5 * plant_bound, floor_dt)
+    implicit = 0.1 * plant_bound
+    return {"euler": _round_sig(euler), "implicit": _round_sig(implicit)}
+
+
+def _round_sig(value: float) -> float | None:
+    if not math.isfinite(value) or value <= 0:
+        return None
+    exp = math.floor(math.log10(value)) - 1
+    return round(math.floor(value / 10**exp) * 10**exp, max(0, -exp))
 
 
 # ------------------------------------------------------------------ results
@@ -441,7 +473,7 @@ def simulate(
         If ``dt`` is above the explicit-Euler bound.
     """
     system = scenario.build(scheme)
-    scenario.check_step(system.design)
+    scenario.check_step(system)
     scenario.check_recording(system.structure)
     sim = scenario.simulation
     loop = dataclasses.replace(system.loop, centralised=True) if centralised else system.loop

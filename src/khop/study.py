@@ -1,0 +1,213 @@
+"""Convergence studies: how the error floor and the cost depend on the step size.
+
+:func:`study_dt` runs a scenario with each method over a range of steps and
+measures, per run, the *error floor* (the largest state-estimation error of
+any agent over the last part of the horizon, after the transient) and the
+wall time.  Forward Euler's floor grows in proportion to ``dt`` (the sign
+terms chatter with amplitude of order ``theta dt``); the implicit method's
+floor is exactly zero.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from khop.errors import KhopInputError
+from khop.fileio import atomic_write, check_writable
+from khop.results import simulate
+from khop.scenario import Scenario
+
+__all__ = ["DEFAULT_DTS", "DtStudy", "study_dt"]
+
+#: The default grid: 1e-4 .. 1e-2, three points a decade.
+DEFAULT_DTS = (1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2)
+#: The floor is measured over this last fraction of the horizon.
+TAIL_FRACTION = 0.2
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class DtStudy:
+    """Results of :func:`study_dt`.
+
+    Attributes
+    ----------
+    scenario : Scenario
+    T : float
+        The horizon every run used.
+    rows : tuple of dict
+        One per (method, dt): ``method, dt, steps, floor, floor_relative,
+        input_floor, wall_time, objective_error_final, status`` (``status``
+        is ``"ok"`` or why the run was skipped).
+    """
+
+    scenario: Scenario
+    T: float
+    rows: tuple[dict, ...]
+
+    def to_dict(self) -> dict:
+        """JSON-ready: ``{"scenario", "T", "tail_fraction", "runs": [...]}``."""
+        return {
+            "scenario": self.scenario.name,
+            "T": self.T,
+            "tail_fraction": TAIL_FRACTION,
+            "runs": [dict(r) for r in self.rows],
+        }
+
+    def slope(self, method: str) -> float | None:
+        """Least-squares slope of log(floor) against log(dt) over the positive floors."""
+        pts = [
+            (r["dt"], r["floor"])
+            for r in self.rows
+            if r["method"] == method and r["status"] == "ok" and r["floor"] > 0
+        ]
+        if len(pts) < 2:
+            return None
+        x, y = np.log10(np.array(pts)).T
+        return float(np.polyfit(x, y, 1)[0])
+
+    def plot(self):
+        """Log-log figure: floor against dt (left) and wall time against dt (right)."""
+        from matplotlib.figure import Figure
+
+        fig = Figure(figsize=(10, 4), layout="constrained")
+        ax_floor, ax_time = fig.subplots(1, 2)
+        # A floor of exactly zero cannot sit on a log axis; draw it at round-off.
+        zero_at = 1e-16
+        for method, marker in (("euler", "o"), ("implicit", "s")):
+            ok = [r for r in self.rows if r["method"] == method and r["status"] == "ok"]
+            if not ok:
+                continue
+            dts = [r["dt"] for r in ok]
+            floors = [max(r["floor_relative"], zero_at) for r in ok]
+            label = method
+            slope = self.slope(method)
+            if slope is not None:
+                label += f" (slope {slope:.2f})"
+            elif all(r["floor"] == 0 for r in ok):
+                label += " (exactly 0)"
+            ax_floor.loglog(dts, floors, marker=marker, label=label)
+            if method == "euler" and len(ok) > 1:
+                # A slope-1 guide through the smallest step: floor proportional to dt.
+                guide = floors[0] * np.array(dts) / dts[0]
+                ax_floor.loglog(dts, guide, color="0.5", ls="--", lw=1, label="proportional to dt")
+            ax_time.loglog(dts, [r["wall_time"] for r in ok], marker=marker, label=method)
+        ax_floor.axhline(zero_at, color="0.5", ls=":", lw=1)
+        ax_floor.text(
+            1e-4, zero_at * 2, "exact zero (drawn at 1e-16)", fontsize="small", color="0.4"
+        )
+        ax_floor.set_xlabel("dt [s]")
+        ax_floor.set_ylabel("state-error floor / max |x|")
+        ax_floor.set_title("error floor after the transient")
+        ax_time.set_xlabel("dt [s]")
+        ax_time.set_ylabel("wall time [s]")
+        ax_time.set_title("cost of the run")
+        for ax in (ax_floor, ax_time):
+            ax.grid(alpha=0.3, which="both")
+            ax.legend(fontsize="small")
+        fig.suptitle(f"Step-size study: {self.scenario.name}, T = {self.T:g} s")
+        return fig
+
+    def save(self, folder: str | Path) -> dict[str, Path]:
+        """Write ``study_dt.json`` and ``study_dt.png`` atomically."""
+        folder = Path(folder)
+        check_writable(folder)
+        text = json.dumps(self.to_dict(), indent=2) + "\n"
+        json_path = folder / "study_dt.json"
+        atomic_write(json_path, lambda p: p.write_text(text, encoding="utf-8"))
+        fig = self.plot()
+        png = folder / "study_dt.png"
+        atomic_write(png, lambda p: fig.savefig(p, format="png", dpi=120))
+        return {"json": json_path, "figure": png}
+
+
+def study_dt(
+    scenario: Scenario,
+    dts: Sequence[float] = DEFAULT_DTS,
+    methods: Sequence[str] = ("euler", "implicit"),
+    *,
+    T: float | None = None,
+    progress=None,
+) -> DtStudy:
+    """Run ``scenario`` for every method and step; measure error floors and wall times.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    dts : sequence of float
+        Steps to try.  A step a method cannot take stably is skipped, with the
+        reason in its row.
+    methods : sequence of str
+    T : float, optional
+        Horizon (default: the scenario's).  It must leave the transient
+        behind in the first ``1 - TAIL_FRACTION`` of the run.
+    progress : callable, optional
+        ``progress(done, total)`` over the runs.
+
+    Returns
+    -------
+    DtStudy
+    """
+    dts = sorted(float(d) for d in dts)
+    if not dts or any(not np.isfinite(d) or d <= 0 for d in dts):
+        raise KhopInputError(f"study steps {dts!r} must be positive numbers")
+    horizon = scenario.simulation.T if T is None else float(T)
+    if not np.isfinite(horizon) or horizon <= 0:
+        raise KhopInputError(f"study horizon T = {T!r} is not a positive number")
+    rows = []
+    total = len(dts) * len(methods)
+    for method in methods:
+        for dt in dts:
+            # About 1,000 recorded samples a run, whatever the step.
+            every = max(1, int(round(horizon / dt / 1000)))
+            try:
+                sc = scenario.replace(
+                    simulation={"method": method, "dt": dt, "T": horizon, "record_every": every}
+                )
+                start = time.perf_counter()
+                result = simulate(sc)
+                wall = time.perf_counter() - start
+            except KhopInputError as exc:
+                rows.append(_skipped(method, dt, str(exc).split(": ", 1)[-1]))
+            else:
+                rows.append(_measure(result, method, dt, wall))
+            if progress is not None:
+                progress(len(rows), total)
+    return DtStudy(scenario, horizon, tuple(rows))
+
+
+def _skipped(method: str, dt: float, why: str) -> dict:
+    return {
+        "method": method,
+        "dt": dt,
+        "steps": None,
+        "floor": None,
+        "floor_relative": None,
+        "input_floor": None,
+        "wall_time": None,
+        "objective_error_final": None,
+        "status": why,
+    }
+
+
+def _measure(result, method: str, dt: float, wall: float) -> dict:
+    t = result.t
+    tail = t >= t[-1] * (1 - TAIL_FRACTION)
+    floor = float(result.state_errors()[tail].max())
+    scale = float(np.abs(result.trajectory.x).max()) or 1.0
+    return {
+        "method": method,
+        "dt": dt,
+        "steps": result.trajectory.steps,
+        "floor": floor,
+        "floor_relative": floor / scale,
+        "input_floor": float(result.input_errors()[tail].max()),
+        "wall_time": wall,
+        "objective_error_final": float(result.objective_errors()[-1]),
+        "status": "ok",
+    }
