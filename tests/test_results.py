@@ -197,9 +197,15 @@ def test_core_modules_do_not_import_upper_layers():
         "integrate",
         "scenario",
         "results",
+        "study",
         "plotting",
+        "report",
+        "compare",
+        "animation",
         "cli",
     ]
+    modules = {p.stem for p in (ROOT / "src" / "khop").glob("*.py")} - {"__init__"}
+    assert modules == set(order), "place every module in a layer"
     rank = {name: i for i, name in enumerate(order)}
     # A result's .plot() delegates to the plotting layer, importing it lazily.
     same_layer = {("results", "plotting")}

@@ -1,6 +1,7 @@
 """The ``khop`` command: a thin layer over the public API.
 
-Parses arguments, calls :mod:`khop.results` and :mod:`khop.scenario`, prints
+Parses arguments, calls :mod:`khop.results`, :mod:`khop.scenario`,
+:mod:`khop.compare`, :mod:`khop.report` and :mod:`khop.animation`, prints
 tables or JSON and writes files.  No maths lives here.  Bad input of any kind
 ends in one line on stderr, ``khop: error: ...``, and exit status 2.
 """
@@ -44,6 +45,20 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no table")
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
     run.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    run.add_argument(
+        "--animate", action="store_true", help="also write animation.gif (2-D positions only)"
+    )
+
+    cmp = sub.add_parser(
+        "compare",
+        help="run the k-hop observer, its predecessor and the centralised reference side by side",
+    )
+    scenario_arg(cmp)
+    cmp.add_argument(
+        "--out", type=Path, help="output folder (default: results/<scenario name>/compare)"
+    )
+    cmp.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no table")
+    cmp.add_argument("--json", action="store_true", help="print compare.json to stdout")
 
     des = sub.add_parser("design", help="observer gains, their bounds and the step-size bound")
     scenario_arg(des)
@@ -72,20 +87,52 @@ def _load(path: str | None):
 
 def _cmd_run(args) -> int:
     from khop.fileio import check_writable
+    from khop.report import run_report, write_report
     from khop.results import simulate
 
     scenario = _load(args.scenario)
+    if args.animate:
+        from khop.animation import position_components
+
+        position_components(scenario.model)  # refuse before any work
     out = args.out if args.out is not None else Path("results") / scenario.name
     check_writable(out)
     show_progress = not args.quiet and not args.json and sys.stderr.isatty()
     with _Progress(enabled=show_progress, label=scenario.name) as progress:
         result = simulate(scenario, progress=progress)
     written = result.save(out, figures=not args.no_figures)
+    # The report embeds the PNGs just written rather than drawing them again.
+    figures = {k: p for k, p in written.items() if k.startswith("figures/")}
+    written["report"] = write_report(run_report(result, figures=figures), out / "report.html")
+    if args.animate:
+        from khop.animation import animate
+
+        written["animation"] = animate(result, out / "animation.gif")
     summary = result.summary()
     if args.json:
         print(json.dumps(summary, indent=2))
     elif not args.quiet:
         _print_run_table(summary)
+        print(f"wrote {', '.join(str(p) for p in written.values())}")
+    return 0
+
+
+def _cmd_compare(args) -> int:
+    from khop.compare import compare
+    from khop.fileio import check_writable
+
+    scenario = _load(args.scenario)
+    out = args.out if args.out is not None else Path("results") / scenario.name / "compare"
+    check_writable(out)
+    show_progress = not args.quiet and not args.json and sys.stderr.isatty()
+    with _Progress(enabled=show_progress, label=f"{scenario.name} (3 runs)") as progress:
+        comparison = compare(scenario, progress=progress)
+    written = comparison.save(out)
+    report = comparison.to_dict()
+    if args.json:
+        print(json.dumps(report, indent=2))
+    elif not args.quiet:
+        _print_compare_tables(report)
         print(f"wrote {', '.join(str(p) for p in written.values())}")
     return 0
 
@@ -197,6 +244,7 @@ def _cmd_example(args) -> int:
 
 COMMANDS = {
     "run": _cmd_run,
+    "compare": _cmd_compare,
     "design": _cmd_design,
     "analyze": _cmd_analyze,
     "plot": _cmd_plot,
@@ -265,6 +313,66 @@ def _print_run_table(summary: dict) -> None:
         f"{summary['objective_error_final']:.4g} ({summary['steps']} steps in "
         f"{summary['wall_time']:.2f} s)"
     )
+
+
+def _print_compare_tables(report: dict) -> None:
+    schemes = report["schemes"]
+    _table(
+        f"{report['scenario']}: {report['objective']}, {report['method']} dt = {report['dt']:g}, "
+        f"T = {report['T']:g}",
+        ["run", "estimates", "floats/step", "objective error (T)", "slowest x~ conv. at"],
+        [
+            [
+                name,
+                s["estimates_total"],
+                s["floats_per_step_total"],
+                s["objective_error_final"],
+                s.get("state_converged_max"),
+            ]
+            for name, s in schemes.items()
+        ],
+    )
+    rows = []
+    for a, b in zip(schemes["khop"]["agents"], schemes["predecessor"]["agents"], strict=True):
+        rows.append(
+            [
+                a["label"],
+                a["M_eigmin"],
+                a["M_eigmax"],
+                b["M_eigmin"],
+                b["M_eigmax"],
+                a["state_converged_at"],
+                a["Tx_bound"],
+                b["state_converged_at"],
+                b["Tx_bound"],
+            ]
+        )
+    _table(
+        "Per target: k-hop | predecessor",
+        [
+            "agent",
+            "lmin",
+            "lmax",
+            "pre lmin",
+            "pre lmax",
+            "x conv. at",
+            "Tx bound",
+            "pre x conv. at",
+            "pre Tx bound",
+        ],
+        rows,
+    )
+    for name in ("khop", "predecessor"):
+        g = report["final_configuration_gap"][name]
+        shift = (
+            f", agreement point shifted by {g['agreement_shift']:.4g}"
+            if "agreement_shift" in g
+            else f", means {g['mean_distance']:.4g} apart"
+        )
+        print(
+            f"final configuration, {name} vs centralised: largest agent distance "
+            f"{g['max_agent_distance']:.4g}{shift}"
+        )
 
 
 class _Progress:

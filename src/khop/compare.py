@@ -1,0 +1,614 @@
+"""The k-hop observer beside its predecessor and the centralised reference.
+
+:func:`compare` runs one scenario three times from the same initial
+conditions: with the paper's k-hop observer (``scheme = "khop"``), with the
+earlier observer it improves on (``scheme = "predecessor"``: every agent of
+the closed k-hop ball of ``l`` estimates ``x_l``, only ``l`` pinned), and with
+the controller fed true states everywhere (the centralised reference).  The
+:class:`Comparison` it returns reports, per scheme, the spectra of the
+``M_l``, the designed gains, the convergence-time bounds beside the measured
+times, how many estimates each agent stores and how many floats it sends per
+step, and how far the observer-fed runs end from the reference.
+
+Communication accounting
+------------------------
+Per step, agent ``i`` sends to each communication neighbour ``j``:
+
+* its own state and input: ``2N`` floats;
+* (k-hop scheme only) the true state and input of each of its neighbours
+  ``m != j`` that ``j`` estimates: ``2N`` each.  This is the relay of the
+  paper's Assumption 3: ``i`` is a common neighbour of ``j`` and ``m``, one of
+  the ``h_j[m] = |N_j ∩ N_m|`` that pin ``j``'s estimate of ``m``;
+* its own state and input estimates of every target ``l`` that ``j`` also
+  estimates: ``2N`` each (the off-diagonal couplings of ``M_l``).
+
+The predecessor follows the same rule on its own estimator sets (balls of
+radius k).  Only the target is pinned, by itself, so nothing is relayed.
+Its ball contains the target, so the target keeps an estimate of itself,
+and its neighbours' observers couple to that estimate through ``M_l^pre``.
+The target therefore sends that estimate as well as its true state.  The
+centralised reference has no observer: each agent receives the true state
+(``N`` floats) of each task neighbour over a direct link, not over the
+communication graph.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from khop import __version__
+from khop.errors import KhopInputError
+from khop.fileio import atomic_write, check_writable
+from khop.graph import PairStructure
+from khop.results import SimulationResult, design, simulate
+from khop.scenario import Scenario
+
+__all__ = ["SCHEME_NAMES", "Comparison", "CommunicationLoad", "communication_load", "compare"]
+
+#: The three runs of a comparison, in report order.
+SCHEME_NAMES = ("khop", "predecessor", "centralised")
+
+#: One sentence per accounting rule, stored in ``compare.json`` beside the counts.
+COMMUNICATION_RULE = (
+    "per step, agent i sends to each neighbour j: its own state and input (2N floats); "
+    "(khop only) the true state and input of each neighbour m != j of i that j estimates "
+    "(2N each, the relay of Assumption 3); its state and input estimates of every target "
+    "that j also estimates (2N each). Predecessor: the same rule on its ball-shaped "
+    "estimator sets, so no relays, and each target also sends its estimate of itself. "
+    "Centralised: each agent receives the true state (N floats) of each task neighbour "
+    "over a direct link."
+)
+
+
+# --------------------------------------------------------------- accounting
+@dataclass(frozen=True, slots=True, eq=False)
+class CommunicationLoad:
+    """What the agents store and send per step under one observer scheme.
+
+    Directed links ``i -> j`` are listed once per direction.
+
+    Attributes
+    ----------
+    dim : int
+        State dimension ``N``.
+    sender, receiver : ndarray of int, shape (n_links,)
+        Agent indices of each directed link.
+    relayed : ndarray of int, shape (n_links,)
+        Neighbour states (and inputs) ``i`` relays to ``j``.
+    shared_estimates : ndarray of int, shape (n_links,)
+        Targets whose estimates ``i`` sends to ``j``.
+    estimates_stored : ndarray of int, shape (n,)
+        State estimates each agent keeps (its pairs as estimator).
+    """
+
+    dim: int
+    sender: np.ndarray
+    receiver: np.ndarray
+    relayed: np.ndarray
+    shared_estimates: np.ndarray
+    estimates_stored: np.ndarray
+
+    @property
+    def floats(self) -> np.ndarray:
+        """Floats sent per step on each directed link, shape (n_links,)."""
+        return 2 * self.dim * (1 + self.relayed + self.shared_estimates)
+
+    def floats_sent(self) -> np.ndarray:
+        """Floats each agent sends per step to all its neighbours, shape (n,)."""
+        n = len(self.estimates_stored)
+        return np.bincount(self.sender, weights=self.floats, minlength=n).astype(int)
+
+    @property
+    def floats_total(self) -> int:
+        """Floats all agents send per step."""
+        return int(self.floats.sum())
+
+    @property
+    def estimates_total(self) -> int:
+        """State estimates stored by all agents (the number of pairs)."""
+        return int(self.estimates_stored.sum())
+
+
+def communication_load(structure: PairStructure, dim: int) -> CommunicationLoad:
+    """Count stored estimates and per-step floats for a pair structure.
+
+    Parameters
+    ----------
+    structure : PairStructure
+        The ``"khop"`` or ``"predecessor"`` pair structure.
+    dim : int
+        State dimension ``N`` (inputs have the same dimension).
+
+    Returns
+    -------
+    CommunicationLoad
+        Under the rule in this module's docstring.
+    """
+    n = structure.network.n
+    adj = structure.network.adjacency.toarray() > 0
+    est = np.zeros((n, n), dtype=bool)  # est[i, l]: i estimates l
+    est[structure.estimator, structure.target] = True
+    sender, receiver = np.nonzero(adj)
+    # Targets both ends estimate: exactly the couplings of M_l between neighbours.
+    shared = (est[sender] & est[receiver]).sum(axis=1)
+    if structure.scheme == "khop":
+        # i relays x_m to j for m in N_i \ {j} with j estimating m (then d(j, m) = 2).
+        relay = adj[sender] & est[receiver]
+        relay[np.arange(len(sender)), receiver] = False
+        relayed = relay.sum(axis=1)
+    else:
+        relayed = np.zeros(len(sender), dtype=int)
+    stored = np.bincount(structure.estimator, minlength=n)
+    return CommunicationLoad(
+        dim=int(dim),
+        sender=sender.astype(np.intp),
+        receiver=receiver.astype(np.intp),
+        relayed=relayed.astype(int),
+        shared_estimates=shared.astype(int),
+        estimates_stored=stored.astype(int),
+    )
+
+
+def _centralised_links(result: SimulationResult) -> tuple[np.ndarray, np.ndarray]:
+    """Directed task links ``j -> i``: the reference reads every task neighbour's state."""
+    edges = result.system.controller.task_edges
+    return np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]]
+
+
+# --------------------------------------------------------------- helpers
+def _label(v):
+    return int(v) if isinstance(v, (int, np.integer)) and not isinstance(v, bool) else v
+
+
+def _num(v) -> float | None:
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _gap(x: np.ndarray, reference: np.ndarray, objective: str) -> dict:
+    """How far one final configuration lies from the reference's.
+
+    Parameters
+    ----------
+    x, reference : ndarray, shape (n, N)
+        Final states.
+    """
+    dist = np.linalg.norm(x - reference, axis=1)
+    out = {
+        "max_agent_distance": float(dist.max()),
+        "agent_distance": [float(d) for d in dist],
+        "mean_distance": float(np.linalg.norm(x.mean(axis=0) - reference.mean(axis=0))),
+    }
+    if objective == "consensus":
+        # Both runs agree on a point; the gap between the two is the shift.
+        out["agreement_shift"] = out["mean_distance"]
+    return out
+
+
+# --------------------------------------------------------------- comparison
+@dataclass(frozen=True, slots=True, eq=False)
+class Comparison:
+    """Three runs of one scenario from the same initial conditions.
+
+    Attributes
+    ----------
+    scenario : Scenario
+    khop, predecessor : SimulationResult
+        The observer-fed runs with each scheme.
+    centralised : SimulationResult
+        The reference: the controller fed true states everywhere.
+    """
+
+    scenario: Scenario
+    khop: SimulationResult
+    predecessor: SimulationResult
+    centralised: SimulationResult
+
+    @property
+    def results(self) -> dict[str, SimulationResult]:
+        """``{"khop", "predecessor", "centralised"}`` -> result, in report order."""
+        return {name: getattr(self, name) for name in SCHEME_NAMES}
+
+    def communication(self, scheme: str) -> CommunicationLoad:
+        """The communication load of ``"khop"`` or ``"predecessor"``."""
+        if scheme not in ("khop", "predecessor"):
+            raise KhopInputError(f"no observer communication for {scheme!r}")
+        result = getattr(self, scheme)
+        return communication_load(result.system.structure, result.system.model.dim)
+
+    def final_gap(self) -> dict:
+        """Final configurations of the observer-fed runs against the centralised one.
+
+        Returns
+        -------
+        dict
+            ``{"reference": "centralised", "khop": {...}, "predecessor": {...}}``,
+            each with ``max_agent_distance`` (``max_i ||x_i(T) - x_i^c(T)||``
+            over the full state), ``agent_distance`` (per agent),
+            ``mean_distance`` (between the two final means) and, for
+            consensus, ``agreement_shift`` (the same number: how far the
+            agreement point moved).
+        """
+        ref = self.centralised.trajectory.x[-1]
+        kind = self.scenario.controller["type"]
+        return {
+            "reference": "centralised",
+            "khop": _gap(self.khop.trajectory.x[-1], ref, kind),
+            "predecessor": _gap(self.predecessor.trajectory.x[-1], ref, kind),
+        }
+
+    def to_dict(self) -> dict:
+        """The comparison as JSON-ready data (``compare.json``).
+
+        Returns
+        -------
+        dict
+            ``{"scenario", "objective", ..., "communication_rule", "schemes":
+            {"khop": {...}, "predecessor": {...}, "centralised": {...}},
+            "final_configuration_gap": {...}}``; each scheme has
+            ``estimates_total``, ``floats_per_step_total``,
+            ``objective_error_final`` and ``agents``, one entry per agent
+            with ``label``, ``M_eigmin``, ``M_eigmax``, the gains beside their
+            bounds, ``Tx_bound``, ``state_converged_at``, ``Tu_bound``,
+            ``input_converged_at``, ``estimates_stored``, ``floats_per_step``
+            and ``sends`` (per neighbour: ``to``, ``floats``, ``own``,
+            ``relayed``, ``estimates``, the last three in floats).
+        """
+        sc = self.scenario
+        schemes = {
+            "khop": self._observer_scheme("khop"),
+            "predecessor": self._observer_scheme("predecessor"),
+            "centralised": self._centralised_scheme(),
+        }
+        gap = self.final_gap()
+        for name in ("khop", "predecessor"):
+            for agent, d in zip(schemes[name]["agents"], gap[name]["agent_distance"], strict=True):
+                agent["final_distance_to_centralised"] = d
+        return {
+            "scenario": sc.name,
+            "objective": sc.controller["type"],
+            "n": sc.network.n,
+            "k": sc.k,
+            "dim": sc.model.dim,
+            "model": sc.model.name,
+            "method": sc.simulation.method,
+            "dt": sc.simulation.dt,
+            "T": sc.simulation.T,
+            "tolerance": sc.simulation.tolerance,
+            "communication_rule": COMMUNICATION_RULE,
+            "schemes": schemes,
+            "final_configuration_gap": gap,
+            "khop_version": __version__,
+        }
+
+    def _observer_scheme(self, name: str) -> dict:
+        result = getattr(self, name)
+        summary = result.summary()
+        des = design(self.scenario, result.system)
+        load = self.communication(name)
+        labels = result.system.structure.network.labels
+        sent = load.floats_sent()
+        N = load.dim
+        agents = []
+        for i, (s, d) in enumerate(zip(summary["agents"], des["agents"], strict=True)):
+            links = np.flatnonzero(load.sender == i)
+            agents.append(
+                {
+                    "label": s["label"],
+                    "estimators": d["estimators"],
+                    "M_eigmin": d["M_eigmin"],
+                    "M_eigmax": d["M_eigmax"],
+                    "omega": d["omega"],
+                    "omega_min": d["omega_min"],
+                    "theta": d["theta"],
+                    "theta_min": d["theta_min"],
+                    "pi": d["pi"],
+                    "pi_min": d["pi_min"],
+                    "Tx_bound": s["Tx_bound"],
+                    "state_converged_at": s["state_converged_at"],
+                    "state_within_bound": s["state_within_bound"],
+                    "Tu_bound": s["Tu_bound"],
+                    "input_converged_at": s["input_converged_at"],
+                    "input_within_bound": s["input_within_bound"],
+                    "state_error_final": s["state_error_final"],
+                    "estimates_stored": int(load.estimates_stored[i]),
+                    "floats_per_step": int(sent[i]),
+                    "sends": [
+                        {
+                            "to": _label(labels[load.receiver[e]]),
+                            "floats": int(load.floats[e]),
+                            "own": 2 * N,
+                            "relayed": 2 * N * int(load.relayed[e]),
+                            "estimates": 2 * N * int(load.shared_estimates[e]),
+                        }
+                        for e in links
+                    ],
+                }
+            )
+        converged = [a["state_converged_at"] for a in agents if a["estimators"]]
+        return {
+            "scheme": name,
+            "controller_feed": "observers",
+            "pairs": result.system.structure.n_pairs,
+            "estimates_total": load.estimates_total,
+            "floats_per_step_total": load.floats_total,
+            "objective_error_initial": summary["objective_error_initial"],
+            "objective_error_final": summary["objective_error_final"],
+            "objective_converged_at": summary["objective_converged_at"],
+            # Null if some agent's estimates never settle below tolerance.
+            "state_converged_max": (
+                None if None in converged else (max(converged) if converged else 0.0)
+            ),
+            "euler_dt_max": des["euler_dt_max"],
+            "warnings": des["warnings"],
+            "agents": agents,
+        }
+
+    def _centralised_scheme(self) -> dict:
+        result = self.centralised
+        summary = result.summary()
+        labels = result.system.structure.network.labels
+        N = result.system.model.dim
+        src, dst = _centralised_links(result)
+        agents = []
+        for i, s in enumerate(summary["agents"]):
+            to = np.sort(dst[src == i])
+            agents.append(
+                {
+                    "label": s["label"],
+                    "estimators": 0,
+                    "M_eigmin": None,
+                    "M_eigmax": None,
+                    "Tx_bound": None,
+                    "state_converged_at": None,
+                    "estimates_stored": 0,
+                    "floats_per_step": int(N * len(to)),
+                    "sends": [
+                        {
+                            "to": _label(labels[j]),
+                            "floats": N,
+                            "own": N,
+                            "relayed": 0,
+                            "estimates": 0,
+                        }
+                        for j in to
+                    ],
+                }
+            )
+        return {
+            "scheme": "centralised",
+            "controller_feed": "true states (centralised)",
+            "links": "task edges, direct (not the communication graph)",
+            "pairs": 0,
+            "estimates_total": 0,
+            "floats_per_step_total": int(N * len(src)),
+            "objective_error_initial": summary["objective_error_initial"],
+            "objective_error_final": summary["objective_error_final"],
+            "objective_converged_at": summary["objective_converged_at"],
+            "agents": agents,
+        }
+
+    # ----------------------------------------------------------- figures, files
+    def plot(self) -> dict:
+        """Figures: ``{"objective", "spectra", "communication", "convergence"}`` -> Figure.
+
+        ``objective``: the objective error of the three runs over time (log
+        axis); ``spectra``: ``lmin`` and ``lmax`` of each ``M_l`` per scheme;
+        ``communication``: estimates stored and floats sent per step, per
+        agent; ``convergence``: measured state convergence beside Theorem 1's
+        bound, per target (log axis).
+        """
+        data = self.to_dict()
+        return {
+            "objective": plot_objective(self),
+            "spectra": plot_spectra(data),
+            "communication": plot_communication(data),
+            "convergence": plot_convergence(data),
+        }
+
+    def save(self, folder: str | Path, *, figures: bool = True) -> dict[str, Path]:
+        """Write ``compare.json``, ``figures/*.png`` and ``report.html``, each atomically.
+
+        Returns
+        -------
+        dict
+            What was written: name -> path.
+        """
+        from khop.report import compare_report, write_report
+
+        folder = Path(folder)
+        check_writable(folder)
+        written: dict[str, Path] = {}
+        path = folder / "compare.json"
+        text = json.dumps(self.to_dict(), indent=2) + "\n"
+        atomic_write(path, lambda p: p.write_text(text, encoding="utf-8"))
+        written["compare"] = path
+        pngs: dict[str, bytes] = {}
+        if figures:
+            from khop.report import figure_png
+
+            for name, fig in self.plot().items():
+                png = pngs[name] = figure_png(fig)
+                target = folder / "figures" / f"{name}.png"
+                atomic_write(target, lambda p, png=png: p.write_bytes(png))
+                written[f"figures/{name}"] = target
+        written["report"] = write_report(
+            compare_report(self, figures=pngs if figures else {}), folder / "report.html"
+        )
+        return written
+
+
+def compare(scenario: Scenario, progress: Callable[[int, int], None] | None = None) -> Comparison:
+    """Run a scenario with both observer schemes and the centralised reference.
+
+    All three runs start from the scenario's ``x0`` and estimate starting
+    values; each observer scheme gets its own gains from the same design
+    formulas (``"auto"`` gains follow each scheme's ``M_l``).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    progress : callable, optional
+        ``progress(done, total)`` over the three runs together.
+
+    Returns
+    -------
+    Comparison
+
+    Raises
+    ------
+    KhopInputError
+        If a run is refused (e.g. the step is above one scheme's Euler bound);
+        the message names the scheme.
+    """
+    runs = {}
+    for k, name in enumerate(SCHEME_NAMES):
+        step = None
+        if progress is not None:
+
+            def step(done, total, k=k):
+                progress(k * total + done, len(SCHEME_NAMES) * total)
+
+        try:
+            if name == "centralised":
+                # The reference keeps the scenario's own scheme for its idle observers.
+                runs[name] = simulate(scenario, centralised=True, progress=step)
+            else:
+                runs[name] = simulate(scenario, scheme=name, progress=step)
+        except KhopInputError as exc:
+            raise KhopInputError(f"compare, {name} run: {exc}") from None
+    return Comparison(scenario, **runs)
+
+
+# --------------------------------------------------------------- plotting
+def _bar_figure(nrows: int, height: float = 2.6):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7.5, height * nrows), layout="constrained")
+    return fig, fig.subplots(nrows, 1, squeeze=False)[:, 0]
+
+
+#: One colour per run, the same in every comparison figure.
+_COLORS = {"khop": "tab:blue", "predecessor": "tab:orange", "centralised": "tab:green"}
+
+
+def _bars(ax, labels, series: dict, *, log: bool = False, hatch: dict | None = None):
+    """Grouped bars: one group per agent, one bar per series; None draws nothing."""
+    x = np.arange(len(labels))
+    width = 0.8 / max(1, len(series))
+    for k, (name, values) in enumerate(series.items()):
+        vals = np.array([np.nan if v is None else v for v in values], dtype=float)
+        scheme = name.split()[0]
+        ax.bar(
+            x + (k - (len(series) - 1) / 2) * width,
+            vals,
+            width,
+            label=name,
+            color=_COLORS.get(scheme, f"C{k}"),
+            hatch=(hatch or {}).get(name),
+            edgecolor="white" if not (hatch or {}).get(name) else "0.2",
+            alpha=0.9,
+        )
+    ax.set_xticks(x, [str(v) for v in labels])
+    if log:
+        ax.set_yscale("log")
+    ax.grid(alpha=0.3, axis="y", which="both")
+    # Outside the axes: inside, the legend would hide the tallest bars.
+    ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+
+
+def plot_objective(comparison: Comparison):
+    """Objective error of the three runs over time, on a log axis."""
+    fig, axes = _bar_figure(1, height=3.2)
+    ax = axes[0]
+    for name, result in comparison.results.items():
+        # Exact zeros cannot show on a log axis: floor them.
+        err = np.maximum(result.objective_errors(), 1e-16)
+        ax.semilogy(result.t, err, lw=1.4, color=_COLORS[name], label=name)
+    tol = comparison.scenario.simulation.tolerance
+    ax.axhline(tol, color="0.4", ls=":", lw=1, label="tolerance")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel(f"{comparison.scenario.controller['type']} error")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize="small")
+    fig.suptitle(f"Objective error ({comparison.scenario.name})")
+    return fig
+
+
+def plot_spectra(data: dict):
+    """``lmin`` and ``lmax`` of each target's ``M_l``, k-hop beside predecessor."""
+    fig, axes = _bar_figure(2)
+    schemes = data["schemes"]
+    labels = [a["label"] for a in schemes["khop"]["agents"]]
+    for ax, key, title in (
+        (axes[0], "M_eigmin", r"$\lambda_{\min}(M_l)$ (larger is better)"),
+        (axes[1], "M_eigmax", r"$\lambda_{\max}(M_l)$ (smaller is better)"),
+    ):
+        _bars(
+            ax,
+            labels,
+            {s: [a[key] for a in schemes[s]["agents"]] for s in ("khop", "predecessor")},
+        )
+        ax.set_ylabel(title)
+    axes[-1].set_xlabel("target agent $l$")
+    fig.suptitle("Spectra of the observers' pinned Laplacians")
+    return fig
+
+
+def plot_communication(data: dict):
+    """Estimates stored and floats sent per step, per agent and scheme."""
+    fig, axes = _bar_figure(2)
+    schemes = data["schemes"]
+    labels = [a["label"] for a in schemes["khop"]["agents"]]
+    _bars(
+        axes[0],
+        labels,
+        {
+            f"{s} ({schemes[s]['estimates_total']} in all)": [
+                a["estimates_stored"] for a in schemes[s]["agents"]
+            ]
+            for s in ("khop", "predecessor")
+        },
+    )
+    axes[0].set_ylabel("estimates stored")
+    _bars(
+        axes[1],
+        labels,
+        {
+            f"{s} ({schemes[s]['floats_per_step_total']} in all)": [
+                a["floats_per_step"] for a in schemes[s]["agents"]
+            ]
+            for s in SCHEME_NAMES
+        },
+    )
+    axes[1].set_ylabel("floats sent per step")
+    axes[1].set_xlabel("agent")
+    fig.suptitle("Memory and communication per agent")
+    return fig
+
+
+def plot_convergence(data: dict):
+    """Measured state convergence time beside Theorem 1's bound, per target (log axis)."""
+    fig, axes = _bar_figure(1, height=3.2)
+    schemes = data["schemes"]
+    labels = [a["label"] for a in schemes["khop"]["agents"]]
+    series, hatch = {}, {}
+    for s in ("khop", "predecessor"):
+        series[f"{s} measured"] = [a["state_converged_at"] for a in schemes[s]["agents"]]
+        series[f"{s} bound"] = [a["Tx_bound"] for a in schemes[s]["agents"]]
+        hatch[f"{s} bound"] = "//"
+    _bars(axes[0], labels, series, log=True, hatch=hatch)
+    axes[0].set_ylabel("time [s]")
+    axes[0].set_xlabel("target agent $l$ (missing bar: not converged or no bound)")
+    fig.suptitle(
+        f"State observer: convergence time and bound $T_{{x,l}}$ (tolerance {data['tolerance']:g})"
+    )
+    return fig
