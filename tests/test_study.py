@@ -64,3 +64,35 @@ def test_recommended_steps_respect_the_bounds():
     assert report["plant_dt_max"] == pytest.approx(2 / np.linalg.eigvalsh(lap)[-1])
     design = sc.build().design
     assert recommended_steps(design, np.inf, 1e-2)["implicit"] is None
+
+
+def test_cli_study_dt(tmp_path, capsys):
+    from khop.cli import main
+
+    out = tmp_path / "study"
+    rc = main(["study", "dt", "--dt", "1e-3", "2e-3", "--T", "1.0", "--out", str(out), "--json"])
+    assert rc == 0
+    data = json.loads(capsys.readouterr().out)
+    assert {(r["method"], r["dt"]) for r in data["runs"]} == {
+        ("euler", 1e-3),
+        ("euler", 2e-3),
+        ("implicit", 1e-3),
+        ("implicit", 2e-3),
+    }
+    assert (out / "study_dt.png").is_file()
+
+
+def test_cli_study_refuses_bad_steps(tmp_path, capsys):
+    from khop.cli import main
+
+    rc = main(["study", "dt", "--dt", "-0.001", "--out", str(tmp_path / "s")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "positive" in err[0]
+    assert not (tmp_path / "s" / "study_dt.json").exists()
+
+
+def test_cli_takes_a_builtin_example_by_name(capsys):
+    from khop.cli import main
+
+    assert main(["analyze", "formation", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["scenario"] == "formation"

@@ -36,7 +36,9 @@ def _parser() -> argparse.ArgumentParser:
 
     def scenario_arg(sp):
         sp.add_argument(
-            "scenario", nargs="?", help="scenario TOML file (default: the paper's scenario)"
+            "scenario",
+            nargs="?",
+            help="scenario TOML file, or a built-in example's name (default: the paper's scenario)",
         )
 
     run = sub.add_parser("run", help="simulate a scenario and write results, summary and figures")
@@ -72,6 +74,24 @@ def _parser() -> argparse.ArgumentParser:
     plot.add_argument("results", type=Path, help="a results.nc written by 'khop run'")
     plot.add_argument("--out", type=Path, help="figure folder (default: figures/ beside the file)")
 
+    study = sub.add_parser("study", help="convergence studies (khop study dt)")
+    study_sub = study.add_subparsers(dest="study", required=True, metavar="STUDY")
+    sdt = study_sub.add_parser(
+        "dt", help="error floor and wall time against the step size, for both methods"
+    )
+    scenario_arg(sdt)
+    sdt.add_argument(
+        "--dt",
+        type=float,
+        nargs="+",
+        metavar="DT",
+        help="steps to try (default: 1e-4 2e-4 5e-4 1e-3 2e-3 5e-3 1e-2)",
+    )
+    sdt.add_argument("--T", type=float, help="horizon for every run (default: the scenario's)")
+    sdt.add_argument("--out", type=Path, help="output folder (default: results/<name>/study)")
+    sdt.add_argument("--json", action="store_true", help="print study_dt.json to stdout")
+    sdt.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no table")
+
     ex = sub.add_parser("example", help="print a built-in scenario's TOML, to copy and edit")
     ex.add_argument("name", nargs="?", help="example name ('paper' is the paper's scenario)")
     ex.add_argument("--list", action="store_true", help="list the built-in examples")
@@ -80,9 +100,14 @@ def _parser() -> argparse.ArgumentParser:
 
 # ----------------------------------------------------------------- commands
 def _load(path: str | None):
-    from khop.scenario import builtin_scenario, load_scenario
+    """A scenario file; a built-in example's name when no such file exists; else the paper's."""
+    from khop.scenario import builtin_scenario, example_names, load_scenario
 
-    return builtin_scenario("paper") if path is None else load_scenario(path)
+    if path is None:
+        return builtin_scenario("paper")
+    if not Path(path).exists() and path in example_names():
+        return builtin_scenario(path)
+    return load_scenario(path)
 
 
 def _cmd_run(args) -> int:
@@ -170,9 +195,12 @@ def _cmd_design(args) -> int:
         f"{report['G_condition']:.4g} (< 0 required)"
     )
     print(
-        f"explicit Euler stable for dt < {_fmt(report['euler_dt_max'])} (scenario dt = "
-        f"{report['dt']:g}, method {report['method']})"
+        f"explicit Euler stable for dt < {_fmt(report['euler_dt_max'])} (observers) and dt < "
+        f"{_fmt(report['plant_dt_max'])} (plant); scenario dt = {report['dt']:g}, "
+        f"method {report['method']}"
     )
+    rec = report["recommended_dt"]
+    print(f"recommended dt: euler {_fmt(rec['euler'])}, implicit {_fmt(rec['implicit'])}")
     return 0
 
 
@@ -242,12 +270,65 @@ def _cmd_example(args) -> int:
     return 0
 
 
+def _cmd_study(args) -> int:
+    from khop.fileio import check_writable
+    from khop.study import DEFAULT_DTS, study_dt
+
+    scenario = _load(args.scenario)
+    out = args.out if args.out is not None else Path("results") / scenario.name / "study"
+    check_writable(out)
+    show_progress = not args.quiet and not args.json and sys.stderr.isatty()
+    with _Progress(enabled=show_progress, label=f"{scenario.name} (dt study)") as progress:
+        result = study_dt(scenario, args.dt or DEFAULT_DTS, T=args.T, progress=progress)
+    written = result.save(out)
+    if args.json:
+        print(json.dumps(result.to_dict(), indent=2))
+    elif not args.quiet:
+        rows = [
+            [
+                r["method"],
+                r["dt"],
+                r["steps"],
+                r["floor"],
+                r["floor_relative"],
+                r["input_floor"],
+                r["wall_time"],
+                r["objective_error_final"],
+                r["status"] if r["status"] != "ok" else "",
+            ]
+            for r in result.rows
+        ]
+        _table(
+            f"Step-size study ({scenario.name}, T = {result.T:g} s; floor = largest state error "
+            "over the last 20% of the run)",
+            [
+                "method",
+                "dt",
+                "steps",
+                "floor",
+                "floor/max|x|",
+                "input floor",
+                "wall [s]",
+                "objective",
+                "note",
+            ],
+            rows,
+        )
+        for method in ("euler", "implicit"):
+            slope = result.slope(method)
+            if slope is not None:
+                print(f"{method}: floor grows as dt^{slope:.2f}")
+        print(f"wrote {', '.join(str(p) for p in written.values())}")
+    return 0
+
+
 COMMANDS = {
     "run": _cmd_run,
     "compare": _cmd_compare,
     "design": _cmd_design,
     "analyze": _cmd_analyze,
     "plot": _cmd_plot,
+    "study": _cmd_study,
     "example": _cmd_example,
 }
 

@@ -99,7 +99,12 @@ class DtStudy:
             ax_time.loglog(dts, [r["wall_time"] for r in ok], marker=marker, label=method)
         ax_floor.axhline(zero_at, color="0.5", ls=":", lw=1)
         ax_floor.text(
-            1e-4, zero_at * 2, "exact zero (drawn at 1e-16)", fontsize="small", color="0.4"
+            0.02,
+            zero_at * 2,
+            "exact zero (drawn at 1e-16)",
+            transform=ax_floor.get_yaxis_transform(),  # x in axes units, y in data units
+            fontsize="small",
+            color="0.4",
         )
         ax_floor.set_xlabel("dt [s]")
         ax_floor.set_ylabel("state-error floor / max |x|")
