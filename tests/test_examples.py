@@ -45,6 +45,26 @@ def test_example_reaches_its_objective(run):
     assert np.all(errors[after] < tol)
 
 
+@pytest.mark.parametrize("name", NAMES)
+def test_centralised_reference_reaches_the_objective(name):
+    """The reference controller (true states everywhere) reaches the same objective."""
+    result = khop.simulate(khop.builtin_scenario(name), centralised=True)
+    assert result.summary()["objective_error_final"] < 1e-2
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_implicit_method_reaches_exact_zero_on_every_example(name):
+    """With the implicit method every state error is exactly zero by the end."""
+    scenario = khop.builtin_scenario(name)
+    short = scenario.replace(
+        simulation={"method": "implicit", "T": min(4.0, scenario.simulation.T)}
+    )
+    summary = khop.simulate(short).summary()
+    for agent in summary["agents"]:
+        assert agent["state_error_final"] == 0.0, (name, agent["label"])
+        assert agent["state_exact_within_bound"] is True, (name, agent["label"])
+
+
 def _distance(structure, a, b) -> int:
     net = structure.network
     return int(structure.distances[net.index(a), net.index(b)])
