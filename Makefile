@@ -19,6 +19,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/observer_step.py
+	$(PY) benchmarks/implicit_step.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
