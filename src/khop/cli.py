@@ -110,8 +110,25 @@ def _load(path: str | None):
     return load_scenario(path)
 
 
-def _cmd_run(args) -> int:
+def _output_folder(args, scenario, sub: str | None = None) -> Path:
+    """``--out`` or ``results/<scenario name>[/sub]``, checked writable before any work."""
     from khop.fileio import check_writable
+
+    out = args.out
+    if out is None:
+        out = Path("results") / scenario.name
+        out = out / sub if sub else out
+    check_writable(out)
+    return out
+
+
+def _progress_for(args, label: str) -> _Progress:
+    """A progress bar on a terminal, unless ``--quiet`` or ``--json``."""
+    enabled = not args.quiet and not args.json and sys.stderr.isatty()
+    return _Progress(enabled=enabled, label=label)
+
+
+def _cmd_run(args) -> int:
     from khop.report import run_report, write_report
     from khop.results import simulate
 
@@ -120,10 +137,8 @@ def _cmd_run(args) -> int:
         from khop.animation import position_components
 
         position_components(scenario.model)  # refuse before any work
-    out = args.out if args.out is not None else Path("results") / scenario.name
-    check_writable(out)
-    show_progress = not args.quiet and not args.json and sys.stderr.isatty()
-    with _Progress(enabled=show_progress, label=scenario.name) as progress:
+    out = _output_folder(args, scenario)
+    with _progress_for(args, scenario.name) as progress:
         result = simulate(scenario, progress=progress)
     written = result.save(out, figures=not args.no_figures)
     # The report embeds the PNGs just written rather than drawing them again.
@@ -144,13 +159,10 @@ def _cmd_run(args) -> int:
 
 def _cmd_compare(args) -> int:
     from khop.compare import compare
-    from khop.fileio import check_writable
 
     scenario = _load(args.scenario)
-    out = args.out if args.out is not None else Path("results") / scenario.name / "compare"
-    check_writable(out)
-    show_progress = not args.quiet and not args.json and sys.stderr.isatty()
-    with _Progress(enabled=show_progress, label=f"{scenario.name} (3 runs)") as progress:
+    out = _output_folder(args, scenario, "compare")
+    with _progress_for(args, f"{scenario.name} (3 runs)") as progress:
         comparison = compare(scenario, progress=progress)
     written = comparison.save(out)
     report = comparison.to_dict()
@@ -271,14 +283,11 @@ def _cmd_example(args) -> int:
 
 
 def _cmd_study(args) -> int:
-    from khop.fileio import check_writable
     from khop.study import DEFAULT_DTS, study_dt
 
     scenario = _load(args.scenario)
-    out = args.out if args.out is not None else Path("results") / scenario.name / "study"
-    check_writable(out)
-    show_progress = not args.quiet and not args.json and sys.stderr.isatty()
-    with _Progress(enabled=show_progress, label=f"{scenario.name} (dt study)") as progress:
+    out = _output_folder(args, scenario, "study")
+    with _progress_for(args, f"{scenario.name} (dt study)") as progress:
         result = study_dt(scenario, args.dt or DEFAULT_DTS, T=args.T, progress=progress)
     written = result.save(out)
     if args.json:

@@ -34,7 +34,6 @@ communication graph.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -44,7 +43,7 @@ import numpy as np
 
 from khop import __version__
 from khop.errors import KhopInputError
-from khop.fileio import atomic_write, check_writable
+from khop.fileio import atomic_write, check_writable, write_json
 from khop.graph import PairStructure
 from khop.results import SimulationResult, design, simulate
 from khop.scenario import Scenario
@@ -427,10 +426,7 @@ class Comparison:
         folder = Path(folder)
         check_writable(folder)
         written: dict[str, Path] = {}
-        path = folder / "compare.json"
-        text = json.dumps(self.to_dict(), indent=2) + "\n"
-        atomic_write(path, lambda p: p.write_text(text, encoding="utf-8"))
-        written["compare"] = path
+        written["compare"] = write_json(folder / "compare.json", self.to_dict())
         pngs: dict[str, bytes] = {}
         if figures:
             from khop.report import figure_png

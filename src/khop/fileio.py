@@ -6,6 +6,7 @@ place (``os.replace``, atomic on POSIX) only once it is complete.
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 from collections.abc import Callable
@@ -13,7 +14,7 @@ from pathlib import Path
 
 from khop.errors import KhopInputError
 
-__all__ = ["atomic_write", "check_writable"]
+__all__ = ["atomic_write", "check_writable", "write_json"]
 
 
 def check_writable(folder: Path) -> None:
@@ -43,3 +44,10 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def write_json(path: Path, data) -> Path:
+    """Write ``data`` as indented JSON, atomically; returns ``path``."""
+    text = json.dumps(data, indent=2) + "\n"
+    atomic_write(path, lambda p: p.write_text(text, encoding="utf-8"))
+    return path

@@ -10,7 +10,6 @@ interrupted run never leaves a half-written file under the final name.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -19,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from khop import __version__
-from khop.fileio import atomic_write, check_writable
+from khop.fileio import atomic_write, check_writable, write_json
 from khop.integrate import Trajectory, integrate, plant_dt_max
 from khop.scenario import Scenario, System
 
@@ -421,10 +420,7 @@ class SimulationResult:
         ds = self.to_xarray()
         atomic_write(nc, lambda p: ds.to_netcdf(p, engine="netcdf4"))
         written["results"] = nc
-        summary = folder / "summary.json"
-        text = json.dumps(self.summary(), indent=2) + "\n"
-        atomic_write(summary, lambda p: p.write_text(text, encoding="utf-8"))
-        written["summary"] = summary
+        written["summary"] = write_json(folder / "summary.json", self.summary())
         if figures:
             from khop.plotting import save_figures
 

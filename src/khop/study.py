@@ -10,7 +10,6 @@ floor is exactly zero.
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -19,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from khop.errors import KhopInputError
-from khop.fileio import atomic_write, check_writable
+from khop.fileio import atomic_write, check_writable, write_json
 from khop.results import simulate
 from khop.scenario import Scenario
 
@@ -122,9 +121,7 @@ class DtStudy:
         """Write ``study_dt.json`` and ``study_dt.png`` atomically."""
         folder = Path(folder)
         check_writable(folder)
-        text = json.dumps(self.to_dict(), indent=2) + "\n"
-        json_path = folder / "study_dt.json"
-        atomic_write(json_path, lambda p: p.write_text(text, encoding="utf-8"))
+        json_path = write_json(folder / "study_dt.json", self.to_dict())
         fig = self.plot()
         png = folder / "study_dt.png"
         atomic_write(png, lambda p: fig.savefig(p, format="png", dpi=120))
