@@ -29,12 +29,21 @@ __all__ = [
     "innovation",
     "observer_rates",
     "sign",
+    "signed",
 ]
 
 
 def sign(v: np.ndarray) -> np.ndarray:
     """The paper's sign: ``+1`` where ``v >= 0``, ``-1`` elsewhere (so ``sign(0) = +1``)."""
     return np.where(v >= 0, 1.0, -1.0)
+
+
+def signed(gain: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``gain * sign(v)`` with the paper's ``sign(0) = +1``, in one pass.
+
+    ``v + 0.0`` turns ``-0.0`` into ``+0.0``, so ``copysign`` gives ``+gain`` at zero.
+    """
+    return np.copysign(gain, v + 0.0)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -108,10 +117,15 @@ def observer_rates(
     -------
     xhat_dot, uhat_dot : ndarray, shape (n_pairs, N)
     """
+    dim = x.shape[1]
+    # One sparse product serves both observers: M @ [xhat | uhat].
+    both = innovation(
+        structure, np.concatenate([x, u], axis=1), np.concatenate([xhat, uhat], axis=1)
+    )
     # G is symmetric, so G xi_p for every row p is xi @ G.
-    g_xi = innovation(structure, x, xhat) @ gains.G
-    xhat_dot = gains.omega * g_xi + gains.theta * sign(g_xi) + uhat
+    g_xi = both[:, :dim] @ gains.G
+    xhat_dot = gains.omega * g_xi + signed(gains.theta, g_xi) + uhat
     if not model.is_zero:
         xhat_dot += model.drift(xhat)
-    uhat_dot = gains.pi * sign(innovation(structure, u, uhat))
+    uhat_dot = signed(gains.pi, both[:, dim:])
     return xhat_dot, uhat_dot
