@@ -192,6 +192,7 @@ def test_core_modules_do_not_import_upper_layers():
         "dynamics",
         "design",
         "observer",
+        "agent",
         "implicit",
         "controllers",
         "integrate",
