@@ -339,7 +339,7 @@ def test_dt_above_euler_bound(tmp_path, capsys):
 
     # ... and the suggested step does work.
     data["simulation"]["dt"] = suggested
-    data["simulation"]["T"] = 0.2
+    data["simulation"]["T"] = 20 * suggested  # a whole number of steps
     fixed = write_scenario(tmp_path / "fixed.toml", data)
     out = tmp_path / "ok"
     rc, _, err = call(["run", str(fixed), "--out", str(out), "--quiet", "--no-figures"], capsys)

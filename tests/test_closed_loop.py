@@ -180,3 +180,26 @@ def test_consensus_point_is_near_the_initial_mean(demo):
     x = demo.trajectory.x
     shift = np.linalg.norm(x[-1].mean(axis=0) - x[0].mean(axis=0))
     assert shift < 0.5
+
+
+def test_disconnected_task_graph_warns_naming_components():
+    st = pair_structure(PATH, 3)
+    with pytest.warns(
+        KhopWarning, match=r"task graph is disconnected \(2 components: \{1, 3\}; \{2, 4\}\)"
+    ):
+        make_controller(st, "consensus", [[1, 3], [2, 4]], dim=2)
+
+
+def test_run_that_diverges_is_refused_with_the_time():
+    sc = khop.builtin_scenario("paper").replace(
+        agents={"model": "linear", "A": [[12.0, 0.0], [0.0, 12.0]]},
+        observer={"G": 30.0},
+        simulation={"T": 80.0, "record_every": 500},
+    )
+    with pytest.raises(KhopInputError, match=r"diverged \(non-finite state by t = "):
+        khop.simulate(sc)
+
+
+def test_T_must_be_a_whole_number_of_steps():
+    with pytest.raises(KhopInputError, match=r"not a whole number of steps.*use T = 0.8 or 1.2"):
+        khop.builtin_scenario("paper").replace(simulation={"T": 1.0, "dt": 0.4})

@@ -188,6 +188,6 @@ def test_implicit_works_for_matrix_G_linear_A_and_nonlinear_drift():
 def test_implicit_is_stable_far_above_the_euler_bound():
     sc = khop.builtin_scenario("paper")
     bound = khop.design(sc)["euler_dt_max"]
-    fast = sc.replace(simulation={"method": "implicit", "dt": 3 * bound, "T": 6.0})
+    fast = sc.replace(simulation={"method": "implicit", "dt": 3 * bound, "T": 150 * 3 * bound})
     s = khop.simulate(fast).summary()
     assert all(a["state_error_final"] == 0.0 for a in s["agents"])

@@ -247,7 +247,7 @@ def _cmd_plot(args) -> int:
     import xarray as xr
 
     from khop.fileio import check_writable
-    from khop.plotting import plot_run, save_figures
+    from khop.plotting import REQUIRED, plot_run, save_figures
 
     path: Path = args.results
     if path.is_dir():
@@ -259,7 +259,7 @@ def _cmd_plot(args) -> int:
     except Exception as exc:  # netCDF4/xarray raise many types for a bad file
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise KhopInputError(f"{path}: not a readable NetCDF results file ({first})") from None
-    missing = {"x", "u", "xhat", "uhat", "state_error"} - set(ds.data_vars)
+    missing = set(REQUIRED) - set(ds.variables)
     if missing:
         raise KhopInputError(
             f"{path}: not a khop results file (missing {', '.join(sorted(missing))})"

@@ -34,7 +34,6 @@ communication graph.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +44,7 @@ from khop import __version__
 from khop.errors import KhopInputError
 from khop.fileio import atomic_write, check_writable, write_json
 from khop.graph import PairStructure
-from khop.results import SimulationResult, design, simulate
+from khop.results import SimulationResult, _label, design, simulate
 from khop.scenario import Scenario
 
 __all__ = ["SCHEME_NAMES", "Comparison", "CommunicationLoad", "communication_load", "compare"]
@@ -161,17 +160,6 @@ def _centralised_links(result: SimulationResult) -> tuple[np.ndarray, np.ndarray
 
 
 # --------------------------------------------------------------- helpers
-def _label(v):
-    return int(v) if isinstance(v, (int, np.integer)) and not isinstance(v, bool) else v
-
-
-def _num(v) -> float | None:
-    if v is None:
-        return None
-    v = float(v)
-    return v if math.isfinite(v) else None
-
-
 def _gap(x: np.ndarray, reference: np.ndarray, objective: str) -> dict:
     """How far one final configuration lies from the reference's.
 

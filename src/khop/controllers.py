@@ -18,12 +18,15 @@ over true states and one over estimates, so a step has no Python loop.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 
+from khop.design import KhopWarning
 from khop.errors import KhopInputError, closest
 from khop.graph import PairStructure
 
@@ -129,11 +132,6 @@ class TaskController:
         scalar = np.array_equal(K, K[0, 0] * np.eye(K.shape[0]))
         object.__setattr__(self, "_scale", float(K[0, 0]) if scalar else None)
         object.__setattr__(self, "_damped", bool(np.any(self.damping)))
-
-    @property
-    def gain(self) -> float:
-        """The scalar gain ``k`` of ``K = k I``; for flocking, ``k_p``."""
-        return self._scale if self._scale is not None else float(self.feedback[-1, 0])
 
     def input(self, x: np.ndarray, xhat: np.ndarray) -> np.ndarray:
         """Control inputs of all agents.
@@ -331,6 +329,7 @@ def make_controller(
         (np.ones(far.sum()), (rows[far], pair_idx)), shape=(n, structure.n_pairs)
     )
     degree = np.bincount(rows, minlength=n).astype(float)[:, None]
+    _warn_if_disconnected(structure, edges)
     c = _offsets(kind, offsets, n, dim)
     adjacency = sp.csr_array((np.ones(len(rows)), (rows, cols)), shape=(n, n))
     bias = degree * c - adjacency @ c  # L_T c
@@ -378,9 +377,36 @@ def _task_edges(structure: PairStructure, task_edges) -> np.ndarray:
     return np.array(sorted(pairs), dtype=np.intp)
 
 
+def _warn_if_disconnected(structure: PairStructure, edges: np.ndarray) -> None:
+    """The set-ISS arguments need a connected task graph; say so when it is not."""
+    n = structure.network.n
+    task = sp.csr_array((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    count, label = connected_components(task, directed=False)
+    if count > 1:
+        labels = structure.network.labels
+        groups = [[labels[i] for i in np.flatnonzero(label == c)] for c in range(min(count, 4))]
+        shown = "; ".join(
+            "{" + ", ".join(repr(v) for v in g[:6]) + (", ..." if len(g) > 6 else "") + "}"
+            for g in groups
+        )
+        warnings.warn(
+            f"the task graph is disconnected ({count} components: {shown}"
+            f"{'; ...' if count > 4 else ''}); the objective is reached within each component "
+            "only",
+            KhopWarning,
+            stacklevel=3,
+        )
+
+
 def _offsets(kind: str, offsets, n: int, dim: int) -> np.ndarray:
     """Offsets in state coordinates, shape (n, dim): zero, as given, or positions padded."""
-    if kind == "consensus" or (kind == "flocking" and offsets is None):
+    if kind == "consensus":
+        if offsets is not None:
+            raise KhopInputError(
+                "controller.offsets is set for consensus; offsets are for a formation or flocking"
+            )
+        return np.zeros((n, dim))
+    if kind == "flocking" and offsets is None:
         return np.zeros((n, dim))
     if offsets is None:
         raise KhopInputError("controller.offsets is required for a formation")

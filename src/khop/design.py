@@ -300,21 +300,17 @@ def _gain(name, spec, lower, margin, labels, empty, found, *, strict) -> np.ndar
                     f"observer.{name} names unknown agent {key!r}; agents are {list(labels)!r}"
                 )
             values[i] = _number(f"{name} for agent {labels[i]!r}", val)
-    else:
-        arr = np.asarray(spec, dtype=float)
-        if arr.ndim == 0:
-            values = np.full(n, _number(name, float(arr)))
-        elif arr.shape == (n,):
-            values = np.array(
-                [
-                    _number(f"{name} for agent {lab!r}", v)
-                    for lab, v in zip(labels, arr, strict=True)
-                ]
-            )
-        else:
+    elif isinstance(spec, (list, tuple, np.ndarray)):
+        if len(spec) != n:
             raise KhopInputError(
-                f"observer.{name} has shape {arr.shape}, expected a number or ({n},)"
+                f"observer.{name} lists {len(spec)} values for {n} agents; give one per agent, "
+                "a number, 'auto' or a table {label = value}"
             )
+        values = np.array(
+            [_number(f"{name} for agent {lab!r}", v) for lab, v in zip(labels, spec, strict=True)]
+        )
+    else:
+        values = np.full(n, _number(name, spec))
     values = np.where(empty, 0.0, values)
     live = ~empty
     below = live & ((values <= lower) if strict else (values < lower))
@@ -333,10 +329,10 @@ def _gain(name, spec, lower, margin, labels, empty, found, *, strict) -> np.ndar
 
 
 def _number(name: str, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise KhopInputError(f"observer.{name} value {value!r} is not a number") from None
+    # bool is an int in Python; a gain of `true` is a typo, not 1.0.
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+        raise KhopInputError(f"observer.{name} value {value!r} is not a number")
+    v = float(value)
     if not np.isfinite(v):
         raise KhopInputError(f"observer.{name} is NaN or infinity")
     if v < 0:

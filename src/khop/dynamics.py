@@ -109,6 +109,11 @@ def make_model(name: str, dim: int, A=None, amplitude: float | None = None) -> A
         if not np.all(np.isfinite(A)):
             raise KhopInputError("agents.A contains NaN or infinity")
     zero = np.zeros((dim, dim))
+    if amplitude is not None and name not in ("sinusoidal", "saturated"):
+        raise KhopInputError(
+            f"agents.amplitude is set for model {name!r}; it is the drift amplitude of "
+            "'sinusoidal' and 'saturated'"
+        )
     if name == "single_integrator":
         if A is not None and np.any(A):
             raise KhopInputError("agents.A is set for a single_integrator; use model = 'linear'")
@@ -121,6 +126,10 @@ def make_model(name: str, dim: int, A=None, amplitude: float | None = None) -> A
         half = dim // 2
         a = zero.copy()
         a[:half, half:] = np.eye(half)
+        if A is not None and not np.array_equal(A, a):
+            raise KhopInputError(
+                "agents.A is set for a double_integrator, whose A is fixed; use model = 'linear'"
+            )
         return AgentModel(name, a)
     if name == "linear":
         if A is None:

@@ -48,6 +48,7 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
 
 def write_json(path: Path, data) -> Path:
     """Write ``data`` as indented JSON, atomically; returns ``path``."""
-    text = json.dumps(data, indent=2) + "\n"
+    # Strict JSON: a NaN or infinity here is a bug upstream, not something to write.
+    text = json.dumps(data, indent=2, allow_nan=False) + "\n"
     atomic_write(path, lambda p: p.write_text(text, encoding="utf-8"))
     return path

@@ -45,9 +45,6 @@ __all__ = [
 
 SCHEMES = ("khop", "predecessor")
 
-#: Distance reported for agents that lie farther apart than the cutoff.
-UNREACHED = -1
-
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Network:
@@ -115,6 +112,10 @@ class Network:
                 raise KhopInputError("agent labels are not unique")
         if len(labels) < 1:
             raise KhopInputError("the network has no agents; give at least one edge")
+        if len({str(v) for v in labels}) != len(labels):
+            raise KhopInputError(
+                "agent labels collide when written as text (e.g. 1 and '1'); use one type"
+            )
         index = {v: i for i, v in enumerate(labels)}
         pairs = set()
         for a, b in edge_list:

@@ -45,6 +45,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse.csgraph import connected_components
 
 from khop.graph import PairStructure
 
@@ -237,6 +238,23 @@ def solve_lasso(Q, r, lam, active=None, sign=None):
 
 
 # ------------------------------------------------------------- many blocks
+def _target_blocks(M, pairs, dim, G, isotropic, linear_gain, lam):
+    """The problems of one connected piece of one target: ``(flat indices, Q, R, lam)``.
+
+    ``R = (M ⊗ G)^{-1}`` maps ``w`` back to the error; ``Q = R + h omega I``.
+    With ``G = g I`` the piece splits further into one problem per component.
+    """
+    Minv = np.linalg.inv(M)
+    if isotropic:
+        R = Minv / G[0, 0]
+        Q = R + linear_gain * np.eye(len(M))
+        return [(pairs * dim + c, Q, R, lam) for c in range(dim)]
+    R = np.kron(Minv, np.linalg.inv(G))
+    Q = R + linear_gain * np.eye(len(R))
+    flat = (pairs[:, None] * dim + np.arange(dim)[None, :]).ravel()
+    return [(flat, Q, R, lam)]
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class ActiveSets:
     """Warm start for a :class:`BlockLasso`: per block, the active set, signs and ``Q_AA^{-1}``.
@@ -308,21 +326,27 @@ class BlockLasso:
         G = np.eye(dim) if G is None else G
         isotropic = np.allclose(G, G[0, 0] * np.eye(dim), rtol=0, atol=1e-14 * abs(G[0, 0]))
         blocks = []  # (flat indices, Q, R, lam)
-        for l, M in enumerate(structure.blocks):
-            if M.size == 0:
+        for l, M_full in enumerate(structure.blocks):
+            if M_full.size == 0:
                 continue
-            pairs = np.arange(structure.target_ptr[l], structure.target_ptr[l + 1])
-            Minv = np.linalg.inv(M)
-            if isotropic:
-                R = Minv / G[0, 0]
-                Q = R + linear_gain[l] * np.eye(len(M))
-                for c in range(dim):
-                    blocks.append((pairs * dim + c, Q, R, lam[l]))
-            else:
-                R = np.kron(Minv, np.linalg.inv(G))
-                Q = R + linear_gain[l] * np.eye(len(R))
-                flat = (pairs[:, None] * dim + np.arange(dim)[None, :]).ravel()
-                blocks.append((flat, Q, R, lam[l]))
+            first = structure.target_ptr[l]
+            # M_l is block-diagonal over the connected components of the subgraph
+            # induced by K_l (no Laplacian entries between them), and so is Q:
+            # one problem per component (a star's leaves give 1x1 problems).
+            count, label = connected_components(M_full != 0, directed=False)
+            for c in range(count):
+                members = np.flatnonzero(label == c)
+                blocks.extend(
+                    _target_blocks(
+                        M_full[np.ix_(members, members)],
+                        first + members,
+                        dim,
+                        G,
+                        isotropic,
+                        linear_gain[l],
+                        lam[l],
+                    )
+                )
         B = len(blocks)
         m = max((len(b[0]) for b in blocks), default=1)
         index = np.zeros((B, m), dtype=np.intp)
@@ -348,7 +372,10 @@ class BlockLasso:
         active = (np.abs(r) > self.lam[:, None]) & self.mask
         sign = np.where(active, np.sign(r), 0.0)
         inverse = np.zeros_like(self.Q)
-        for b in np.flatnonzero(active.any(axis=1)):
+        busy = active.any(axis=1)
+        scalar = busy & (self.size == 1)
+        inverse[scalar, 0, 0] = 1.0 / self.Q[scalar, 0, 0]
+        for b in np.flatnonzero(busy & ~scalar):
             idx = np.flatnonzero(active[b])
             inverse[b][np.ix_(idx, idx)] = np.linalg.inv(self.Q[b][np.ix_(idx, idx)])
         return ActiveSets(active, sign, inverse)
@@ -390,7 +417,17 @@ class BlockLasso:
         bad = np.flatnonzero(~ok)
         if bad.size:
             active, sign, inverse = warm.active.copy(), warm.sign.copy(), warm.inverse.copy()
-            for b in bad:
+            # One-entry problems have a closed form, soft thresholding: all at once.
+            scalar = bad[self.size[bad] == 1]
+            if scalar.size:
+                q, rr = self.Q[scalar, 0, 0], r[scalar, 0]
+                ws = np.sign(rr) * np.maximum(np.abs(rr) - self.lam[scalar], 0.0) / q
+                w[scalar] = 0.0
+                w[scalar, 0] = ws
+                active[scalar, 0] = ws != 0
+                sign[scalar, 0] = np.sign(ws)
+                inverse[scalar, 0, 0] = np.where(ws != 0, 1.0 / q, 0.0)
+            for b in bad[self.size[bad] > 1]:
                 k = self.size[b]
                 Q = self.Q[b, :k, :k]
                 wb, ab, sb = solve_lasso(Q, r[b, :k], self.lam[b], active[b, :k], sign[b, :k])

@@ -302,17 +302,29 @@ def integrate(
     next_rec = 0
     report_every = max(1, total // 200)
     start = time.perf_counter()
-    for k in range(total + 1):
-        u = loop.input(state.x, state.xhat)
-        if k == record_at[next_rec]:
-            xs[next_rec], us[next_rec] = state.x, u
-            xh[next_rec], uh[next_rec] = state.xhat, state.uhat
-            next_rec += 1
-        if k == total:
-            break
-        state = chosen.step(loop, aux, state, dt, u)
-        if progress is not None and (k + 1) % report_every == 0:
-            progress(k + 1, total)
+    # Overflow is caught below, at each recorded sample, with a clear message.
+    with np.errstate(over="ignore", invalid="ignore"):
+        for k in range(total + 1):
+            u = loop.input(state.x, state.xhat)
+            if k == record_at[next_rec]:
+                if not (
+                    np.all(np.isfinite(state.x))
+                    and np.all(np.isfinite(state.xhat))
+                    and np.all(np.isfinite(u))
+                    and np.all(np.isfinite(state.uhat))
+                ):
+                    raise KhopInputError(
+                        f"the run diverged (non-finite state by t = {k * dt:g}); the closed "
+                        "loop is unstable for this model, controller, gains or dt"
+                    )
+                xs[next_rec], us[next_rec] = state.x, u
+                xh[next_rec], uh[next_rec] = state.xhat, state.uhat
+                next_rec += 1
+            if k == total:
+                break
+            state = chosen.step(loop, aux, state, dt, u)
+            if progress is not None and (k + 1) % report_every == 0:
+                progress(k + 1, total)
     wall = time.perf_counter() - start
     if progress is not None:
         progress(total, total)

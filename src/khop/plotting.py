@@ -20,7 +20,24 @@ __all__ = [
     "plot_run",
     "plot_states",
     "save_figures",
+    "REQUIRED",
 ]
+
+#: What the figures read from a run's Dataset (variables and coordinates).
+REQUIRED = (
+    "x",
+    "u",
+    "xhat",
+    "uhat",
+    "state_error",
+    "input_error",
+    "objective_error",
+    "omega",
+    "time",
+    "agent",
+    "target",
+    "estimator",
+)
 
 #: Above this many agents, per-agent legends are dropped and lines thinned.
 _LEGEND_LIMIT = 12

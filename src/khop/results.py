@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from khop import __version__
+from khop.errors import KhopInputError
 from khop.fileio import atomic_write, check_writable, write_json
 from khop.integrate import Trajectory, integrate, plant_dt_max
 from khop.scenario import Scenario, System
@@ -41,7 +42,9 @@ def _label(v):
 
 
 def _num(v) -> float | None:
-    """A float for JSON, ``None`` for NaN or infinity."""
+    """A float for JSON, ``None`` for None, NaN or infinity."""
+    if v is None:
+        return None
     v = float(v)
     return v if math.isfinite(v) else None
 
@@ -207,17 +210,21 @@ def recommended_steps(design, plant_bound: float, tolerance: float) -> dict[str,
     """The step each method is recommended to run with.
 
     * ``euler``: half of the smaller stability bound (observers, plant), and
-      small enough that the chattering floor, measured at about
-      ``1.1 theta_max dt`` on the paper's scenario, stays below half the
-      tolerance: ``dt <= tolerance / (2.2 theta_max)``.
+      small enough that the chattering floors stay below half the tolerance:
+      the state error's, measured at about ``1.1 theta_max dt`` on the paper's
+      scenario (``dt <= tolerance / (2.2 theta_max)``), and the input
+      error's, measured at about ``4 pi_max dt`` (``dt <= tolerance / (8
+      pi_max)``).
     * ``implicit``: the observers impose no bound; a tenth of the plant's
       bound keeps the plant's explicit step accurate.
 
     Each is rounded down to two significant digits.
     """
     theta_max = float(np.max(design.theta, initial=0.0))
+    pi_max = float(np.max(design.pi, initial=0.0))
     floor_dt = tolerance / (2.2 * theta_max) if theta_max > 0 else np.inf
-    euler = min(0.5 * design.euler_dt_max, 0.5 * plant_bound, floor_dt)
+    input_floor_dt = tolerance / (8.0 * pi_max) if pi_max > 0 else np.inf
+    euler = min(0.5 * design.euler_dt_max, 0.5 * plant_bound, floor_dt, input_floor_dt)
     implicit = 0.1 * plant_bound
     return {"euler": _round_sig(euler), "implicit": _round_sig(implicit)}
 
@@ -400,7 +407,7 @@ class SimulationResult:
         return ds
 
     def plot(self) -> dict:
-        """Figures in the manner of the paper's: ``{"states", "errors", "inputs"}`` -> Figure."""
+        """Figures in the manner of the paper's: ``{"states", "errors", "inputs", "objective"}``."""
         from khop.plotting import plot_run
 
         return plot_run(self.to_xarray())
@@ -466,20 +473,25 @@ def simulate(
     Raises
     ------
     KhopInputError
-        If ``dt`` is above the explicit-Euler bound.
+        If ``dt`` is above a stability bound that applies (the observers'
+        explicit-Euler bound, the plant's), if the recorded samples would not
+        fit in memory, or if the run diverges.
     """
     system = scenario.build(scheme)
     scenario.check_step(system)
     scenario.check_recording(system.structure)
     sim = scenario.simulation
     loop = dataclasses.replace(system.loop, centralised=True) if centralised else system.loop
-    trajectory = integrate(
-        loop,
-        scenario.initial_state(system.structure),
-        sim.T,
-        sim.dt,
-        record_every=sim.record_every,
-        method=sim.method,
-        progress=progress,
-    )
+    try:
+        trajectory = integrate(
+            loop,
+            scenario.initial_state(system.structure),
+            sim.T,
+            sim.dt,
+            record_every=sim.record_every,
+            method=sim.method,
+            progress=progress,
+        )
+    except KhopInputError as exc:  # a diverging run: say which scenario
+        raise KhopInputError(f"{scenario.source}: {exc}") from None
     return SimulationResult(scenario, system, trajectory, centralised=centralised)

@@ -450,10 +450,13 @@ def _edge_list(value, where: str) -> list[tuple[Hashable, Hashable]]:
     for e in value:
         if len(e) != 2:
             raise KhopInputError(f"{where} entry {e!r} is not a pair of labels")
-        for v in e:
-            if isinstance(v, bool) or not isinstance(v, (int, str)):
-                raise KhopInputError(f"{where} entry {e!r}: labels are integers or strings")
+        if not all(_is_label(v) for v in e):
+            raise KhopInputError(f"{where} entry {e!r}: labels are integers or strings")
     return [tuple(e) for e in value]
+
+
+def _is_label(v) -> bool:
+    return isinstance(v, (int, str)) and not isinstance(v, bool)
 
 
 def _matrix(value, shape: tuple[int, int], where: str, what: str) -> np.ndarray:
@@ -509,8 +512,9 @@ def _build(data: dict, text: str | None, source: str = "<scenario>") -> Scenario
         raise KhopInputError("[network] edges is missing; give the communication edges")
     edges = _edge_list(net_t["edges"], "[network] edges")
     nodes = net_t.get("nodes")
-    if nodes is not None and not isinstance(nodes, list):
-        raise KhopInputError("[network] nodes must be a list of labels")
+    if nodes is not None:
+        if not isinstance(nodes, list) or not all(_is_label(v) for v in nodes):
+            raise KhopInputError("[network] nodes must be a list of labels (integers or strings)")
     if "k" not in net_t:
         raise KhopInputError("[network] k is missing; give the hop radius k >= 2")
     k = net_t["k"]
@@ -628,6 +632,13 @@ def _build(data: dict, text: str | None, source: str = "<scenario>") -> Scenario
             f"[simulation] dt = {simulation.dt:g} is longer than T = {simulation.T:g}"
         )
     steps = simulation.T / simulation.dt
+    if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+        below, above = max(1, math.floor(steps)), math.ceil(steps)
+        raise KhopInputError(
+            f"[simulation] T = {simulation.T:g} is not a whole number of steps dt = "
+            f"{simulation.dt:g} ({steps:.4g} steps); use T = {below * simulation.dt:g} or "
+            f"{above * simulation.dt:g}, or a dt that divides T"
+        )
     if steps > MAX_STEPS:
         raise KhopInputError(
             f"[simulation] T = {simulation.T:g} with dt = {simulation.dt:g} is {steps:.3g} steps, "
