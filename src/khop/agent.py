@@ -38,7 +38,7 @@ import numpy as np
 from khop.design import ObserverDesign
 from khop.dynamics import AgentModel
 from khop.graph import PairStructure
-from khop.observer import signed
+from khop.observer import rates_from_innovations
 
 __all__ = ["AgentObserver", "Message", "agent_observers", "messages_from"]
 
@@ -136,11 +136,9 @@ class AgentObserver:
     def rates(self, state, input, xhat, uhat, received) -> tuple[np.ndarray, np.ndarray]:
         """The paper's observer right-hand sides for this agent alone, shapes (eta, N)."""
         xi, rho = self.innovations(state, input, xhat, uhat, received)
-        g_xi = xi @ self.G
-        xhat_dot = self.omega * g_xi + signed(self.theta, g_xi) + uhat
-        if not self.model.is_zero:
-            xhat_dot += self.model.drift(xhat)
-        return xhat_dot, signed(self.pi, rho)
+        return rates_from_innovations(
+            xi, rho, self.omega, self.theta, self.pi, self.G, self.model, xhat, uhat
+        )
 
 
 def agent_observers(

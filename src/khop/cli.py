@@ -518,10 +518,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"khop: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        print("khop: interrupted; no partial results were written", file=sys.stderr)
+        print(
+            "khop: interrupted; files already finished are complete, none is half-written",
+            file=sys.stderr,
+        )
         return 130
     except BrokenPipeError:
         return 0
+    except Exception as exc:  # a bug in khop, not bad input: one line, unless debugging
+        if os.environ.get("KHOP_DEBUG"):
+            raise
+        print(
+            f"khop: internal error: {type(exc).__name__}: {exc} (please report it; "
+            "KHOP_DEBUG=1 shows the traceback)",
+            file=sys.stderr,
+        )
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -28,6 +28,7 @@ __all__ = [
     "ObserverGains",
     "innovation",
     "observer_rates",
+    "rates_from_innovations",
     "sign",
     "signed",
 ]
@@ -122,10 +123,33 @@ def observer_rates(
     both = innovation(
         structure, np.concatenate([x, u], axis=1), np.concatenate([xhat, uhat], axis=1)
     )
+    return rates_from_innovations(
+        both[:, :dim], both[:, dim:], gains.omega, gains.theta, gains.pi, gains.G, model, xhat, uhat
+    )
+
+
+def rates_from_innovations(xi, rho, omega, theta, pi, G, model, xhat, uhat):
+    """Both observers' right-hand sides from their innovations, for any set of rows.
+
+    ``xhat' = f(xhat) + A xhat + omega G xi + theta sign(G xi) + uhat`` and
+    ``uhat' = pi sign(rho)``: the one formula that the vectorised observer and
+    the per-agent view (:mod:`khop.agent`) share.
+
+    Parameters
+    ----------
+    xi, rho, xhat, uhat : ndarray, shape (m, N)
+    omega, theta, pi : ndarray, shape (m, 1)
+        Each row's gains (those of its target).
+    G : ndarray, shape (N, N)
+    model : AgentModel
+
+    Returns
+    -------
+    xhat_dot, uhat_dot : ndarray, shape (m, N)
+    """
     # G is symmetric, so G xi_p for every row p is xi @ G.
-    g_xi = both[:, :dim] @ gains.G
-    xhat_dot = gains.omega * g_xi + signed(gains.theta, g_xi) + uhat
+    g_xi = xi @ G
+    xhat_dot = omega * g_xi + signed(theta, g_xi) + uhat
     if not model.is_zero:
         xhat_dot += model.drift(xhat)
-    uhat_dot = signed(gains.pi, both[:, dim:])
-    return xhat_dot, uhat_dot
+    return xhat_dot, signed(pi, rho)

@@ -161,7 +161,10 @@ class Scenario:
         controller: str = "consensus",
         model: str = "single_integrator",
         A=None,
+        dim: int | None = None,
+        amplitude: float | None = None,
         offsets=None,
+        gain=None,
         observer: Mapping[str, Any] | None = None,
         simulation: Mapping[str, Any] | None = None,
         seed: int = 0,
@@ -175,10 +178,17 @@ class Scenario:
         k : int
         task_edges : iterable of (label, label)
         x0 : array_like, shape (n, N), or {"uniform": [lo, hi]}
-        controller : {"consensus", "formation"}
+        controller : {"consensus", "formation", "flocking"}
         model : str
             A name from :data:`khop.dynamics.MODELS`.
         A, offsets : array_like, optional
+        dim : int, optional
+            ``N``; read from ``x0`` when it is an array, else 2 (4 for a
+            double integrator).
+        amplitude : float, optional
+            Drift amplitude of the nonlinear models.
+        gain : float or mapping, optional
+            ``[controller] gain`` (a table ``{position, velocity, damping}`` for flocking).
         observer, simulation : mapping, optional
             Keys of the ``[observer]`` and ``[simulation]`` tables.
 
@@ -190,14 +200,22 @@ class Scenario:
         >>> sc.network.n
         4
         """
-        x0_value = x0 if isinstance(x0, Mapping) else np.asarray(x0, dtype=float).tolist()
-        x_dim = 2 if isinstance(x0, Mapping) else np.asarray(x0).shape[-1]
+        if isinstance(x0, Mapping):
+            x0_value = dict(x0)
+            x_dim = dim if dim is not None else (4 if model == "double_integrator" else 2)
+        else:
+            x0_value = np.asarray(x0, dtype=float).tolist()
+            x_dim = np.asarray(x0).shape[-1] if dim is None else dim
         agents: dict[str, Any] = {"dim": int(x_dim), "model": model, "x0": x0_value}
         if A is not None:
             agents["A"] = np.asarray(A, dtype=float).tolist()
+        if amplitude is not None:
+            agents["amplitude"] = float(amplitude)
         ctrl: dict[str, Any] = {"type": controller, "task_edges": [list(e) for e in task_edges]}
         if offsets is not None:
             ctrl["offsets"] = np.asarray(offsets, dtype=float).tolist()
+        if gain is not None:
+            ctrl["gain"] = dict(gain) if isinstance(gain, Mapping) else float(gain)
         data = {
             "name": name,
             "seed": seed,
@@ -224,7 +242,7 @@ class Scenario:
                 data.setdefault(table, {}).update(_plain(dict(values)))
             else:
                 data[table] = _plain(values)
-        return _build(data, None)
+        return _build(data, None, self.source)
 
     # ----------------------------------------------------------------- build
     def build(self, scheme: str | None = None) -> System:
@@ -280,11 +298,17 @@ class Scenario:
         """
         sim = self.simulation
         design = system.design
+        if sim.method == "euler" and design.euler_dt_max == 0:
+            raise KhopInputError(
+                f"{self.source}: no explicit-Euler step is stable: some block "
+                "A - omega_l lambda_j(M_l) G of the observers' linear part is not Hurwitz "
+                "(omega too small for this A); raise omega or use method = 'implicit'"
+            )
         if sim.method == "euler" and sim.dt >= design.euler_dt_max:
             raise KhopInputError(
                 f"{self.source}: [simulation] dt = {sim.dt:g} is above the explicit-Euler "
                 f"stability bound {design.euler_dt_max:.4g} for these gains "
-                "(dt * omega_l * lambda_max(M_l) * lambda_max(G) < 2); "
+                "(for A = 0 and G = g I: dt * omega_l * lambda_max(M_l) * g < 2); "
                 f"use dt <= {_round_down(0.9 * design.euler_dt_max)}, or method = 'implicit', "
                 "which has no such bound"
             )
@@ -499,7 +523,12 @@ def _build(data: dict, text: str | None, source: str = "<scenario>") -> Scenario
     _check_finite(data, "")
     _check_keys(data, _TOP, "")
     name = data.get("name", "scenario")
-    if not isinstance(name, str) or not name or any(c in name for c in "/\\\0"):
+    if (
+        not isinstance(name, str)
+        or not name
+        or any(c in name for c in "/\\\0")
+        or name in (".", "..")
+    ):
         raise KhopInputError(f"name = {name!r} is not a usable name (non-empty, no slashes)")
     description = data.get("description", "")
     seed = data.get("seed", 0)

@@ -113,7 +113,8 @@ class DtStudy:
         ax_time.set_title("cost of the run")
         for ax in (ax_floor, ax_time):
             ax.grid(alpha=0.3, which="both")
-            ax.legend(fontsize="small")
+            if ax.get_legend_handles_labels()[0]:  # every run may have been skipped
+                ax.legend(fontsize="small")
         fig.suptitle(f"Step-size study: {self.scenario.name}, T = {self.T:g} s")
         return fig
 
