@@ -52,6 +52,7 @@ from khop.graph import PairStructure
 __all__ = [
     "ActiveSets",
     "BlockLasso",
+    "BlockLassoSet",
     "kkt_residual",
     "lasso_homotopy",
     "lasso_pdas",
@@ -60,6 +61,8 @@ __all__ = [
 
 #: Relative slack in the optimality check, for round-off only.
 _RTOL = 1e-12
+#: A batch of problems may pad to at most this many times its unknowns.
+WASTE = 4.0
 
 
 # ------------------------------------------------------------- one small problem
@@ -255,6 +258,37 @@ def _target_blocks(M, pairs, dim, G, isotropic, linear_gain, lam):
     return [(flat, Q, R, lam)]
 
 
+def _problems(structure: PairStructure, dim: int, G, linear_gain, lam) -> list:
+    """Every problem of one observer: ``(flat indices, Q, R, lam)``, per connected piece.
+
+    ``M_l`` is block-diagonal over the connected components of the subgraph
+    induced by ``K_l`` (no Laplacian entries between them), and so is ``Q``:
+    one problem per component (a star's leaves give 1x1 problems).
+    """
+    G = np.eye(dim) if G is None else G
+    isotropic = np.allclose(G, G[0, 0] * np.eye(dim), rtol=0, atol=1e-14 * abs(G[0, 0]))
+    problems = []
+    for l, M in enumerate(structure.blocks):
+        if M.size == 0:
+            continue
+        first = structure.target_ptr[l]
+        count, label = connected_components(M != 0, directed=False)
+        for c in range(count):
+            members = np.flatnonzero(label == c)
+            problems.extend(
+                _target_blocks(
+                    M[np.ix_(members, members)],
+                    first + members,
+                    dim,
+                    G,
+                    isotropic,
+                    linear_gain[l],
+                    lam[l],
+                )
+            )
+    return problems
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class ActiveSets:
     """Warm start for a :class:`BlockLasso`: per block, the active set, signs and ``Q_AA^{-1}``.
@@ -323,30 +357,11 @@ class BlockLasso:
         lam : ndarray, shape (n,)
             ``h theta_l`` or ``h pi_l`` per target.
         """
-        G = np.eye(dim) if G is None else G
-        isotropic = np.allclose(G, G[0, 0] * np.eye(dim), rtol=0, atol=1e-14 * abs(G[0, 0]))
-        blocks = []  # (flat indices, Q, R, lam)
-        for l, M_full in enumerate(structure.blocks):
-            if M_full.size == 0:
-                continue
-            first = structure.target_ptr[l]
-            # M_l is block-diagonal over the connected components of the subgraph
-            # induced by K_l (no Laplacian entries between them), and so is Q:
-            # one problem per component (a star's leaves give 1x1 problems).
-            count, label = connected_components(M_full != 0, directed=False)
-            for c in range(count):
-                members = np.flatnonzero(label == c)
-                blocks.extend(
-                    _target_blocks(
-                        M_full[np.ix_(members, members)],
-                        first + members,
-                        dim,
-                        G,
-                        isotropic,
-                        linear_gain[l],
-                        lam[l],
-                    )
-                )
+        return cls.from_problems(_problems(structure, dim, G, linear_gain, lam))
+
+    @classmethod
+    def from_problems(cls, blocks: list) -> BlockLasso:
+        """One padded batch from a list of ``(flat indices, Q, R, lam)``."""
         B = len(blocks)
         m = max((len(b[0]) for b in blocks), default=1)
         index = np.zeros((B, m), dtype=np.intp)
@@ -360,6 +375,10 @@ class BlockLasso:
             index[b, :k], mask[b, :k], size[b] = flat, True, k
             Qs[b, :k, :k], Rs[b, :k, :k], lams[b] = Q, R, lb
         return cls(index, mask, size, Qs, Rs, lams)
+
+    @staticmethod
+    def _any_active(warm: ActiveSets) -> bool:
+        return bool(warm.active.any())
 
     @property
     def n_blocks(self) -> int:
@@ -398,10 +417,14 @@ class BlockLasso:
         """
         r = np.where(self.mask, r_flat[self.index], 0.0)
         lam = self.lam[:, None]
+        abs_r = np.abs(r)
+        scale = _RTOL * (abs_r.max(axis=1) + self.lam + 1e-300)
+        if not self._any_active(warm) and np.all(abs_r <= lam + scale[:, None]):
+            # Every error of this batch slides at zero: the guess w = 0 holds.
+            return np.zeros_like(r_flat), warm, 0
         w = np.zeros_like(r)
         busy = np.flatnonzero(warm.active.any(axis=1))
         ok = np.ones(self.n_blocks, dtype=bool)
-        scale = _RTOL * (np.abs(r).max(axis=1) + self.lam + 1e-300)
         if busy.size:
             rb = r[busy] - lam[busy] * warm.sign[busy]
             w[busy] = np.einsum("bij,bj->bi", warm.inverse[busy], rb)
@@ -449,3 +472,49 @@ class BlockLasso:
             m = self.mask[nonzero]
             error[self.index[nonzero][m]] = e[m]
         return error, warm, int(bad.size)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class BlockLassoSet:
+    """An observer's problems in batches of similar size.
+
+    Padding every problem to the largest one would make the vectorised check
+    cost ``n_blocks x max size`` (a star's 1x1 leaves beside one big block);
+    each batch here pads at most ``WASTE`` times its unknowns, and few
+    batches keep the per-call overhead low on small networks.
+    """
+
+    batches: tuple[BlockLasso, ...]
+
+    @classmethod
+    def build(cls, structure, dim, G, linear_gain, lam) -> BlockLassoSet:
+        """Like :meth:`BlockLasso.build`, bucketed by problem size."""
+        problems = sorted(_problems(structure, dim, G, linear_gain, lam), key=lambda p: -len(p[0]))
+        batches, current, total = [], [], 0
+        for problem in problems:
+            size = len(problem[0])
+            # Largest first: the batch's padded size is its first problem's.
+            if current and (len(current) + 1) * len(current[0][0]) > WASTE * (total + size):
+                batches.append(BlockLasso.from_problems(current))
+                current, total = [], 0
+            current.append(problem)
+            total += size
+        if current or not batches:
+            batches.append(BlockLasso.from_problems(current))
+        return cls(tuple(batches))
+
+    def cold_start(self, r_flat: np.ndarray) -> tuple[ActiveSets, ...]:
+        """Each batch's first guess."""
+        return tuple(batch.cold_start(r_flat) for batch in self.batches)
+
+    def solve(self, r_flat: np.ndarray, warm: tuple[ActiveSets, ...]):
+        """Solve every batch: the flat error, the new warm starts, blocks re-solved."""
+        error = np.zeros_like(r_flat)
+        new_warm = []
+        resolved = 0
+        for batch, guess in zip(self.batches, warm, strict=True):
+            part, guess, bad = batch.solve(r_flat, guess)
+            error += part  # batches own disjoint entries
+            new_warm.append(guess)
+            resolved += bad
+        return error, tuple(new_warm), resolved

@@ -28,7 +28,7 @@ from khop.controllers import TaskController
 from khop.dynamics import AgentModel
 from khop.errors import KhopInputError
 from khop.graph import PairStructure
-from khop.implicit import ActiveSets, BlockLasso
+from khop.implicit import ActiveSets, BlockLassoSet
 from khop.observer import ObserverGains, observer_rates
 
 __all__ = [
@@ -87,7 +87,7 @@ class LoopState:
     x: np.ndarray
     xhat: np.ndarray
     uhat: np.ndarray
-    warm: tuple[ActiveSets, ActiveSets] | None = None
+    warm: tuple[tuple[ActiveSets, ...], tuple[ActiveSets, ...]] | None = None
     resolved: int = 0
 
 
@@ -108,10 +108,10 @@ def euler_step(
 
 @dataclass(frozen=True, slots=True, eq=False)
 class ImplicitBlocks:
-    """The implicit method's per-run constants: one :class:`BlockLasso` per observer."""
+    """The implicit method's per-run constants: one :class:`BlockLassoSet` per observer."""
 
-    state: BlockLasso
-    input: BlockLasso
+    state: BlockLassoSet
+    input: BlockLassoSet
 
 
 def implicit_init(loop: ClosedLoop, dt: float) -> ImplicitBlocks:
@@ -127,8 +127,8 @@ def implicit_init(loop: ClosedLoop, dt: float) -> ImplicitBlocks:
     omega[has], theta[has], pi[has] = g.omega[first, 0], g.theta[first, 0], g.pi[first, 0]
     dim = loop.model.dim
     return ImplicitBlocks(
-        state=BlockLasso.build(st, dim, g.G, dt * omega, dt * theta),
-        input=BlockLasso.build(st, dim, None, np.zeros(n), dt * pi),
+        state=BlockLassoSet.build(st, dim, g.G, dt * omega, dt * theta),
+        input=BlockLassoSet.build(st, dim, None, np.zeros(n), dt * pi),
     )
 
 
