@@ -191,3 +191,27 @@ def test_implicit_is_stable_far_above_the_euler_bound():
     fast = sc.replace(simulation={"method": "implicit", "dt": 3 * bound, "T": 150 * 3 * bound})
     s = khop.simulate(fast).summary()
     assert all(a["state_error_final"] == 0.0 for a in s["agents"])
+
+
+def test_size_batches_equal_one_padded_batch():
+    """Batching problems by size changes the work, not the answer."""
+    from khop.implicit import BlockLassoSet
+
+    # A star's leaves (1x1 problems) beside a clique (large ones).
+    g = nx.union(nx.star_graph(30), nx.complete_graph(range(31, 40)))
+    g.add_edge(0, 31)
+    st = pair_structure(Network.from_networkx(g), 3)
+    rng = np.random.default_rng(9)
+    n, dim = st.network.n, 2
+    gain, lam = rng.uniform(0, 0.05, n), rng.uniform(0, 0.5, n)
+    batched = BlockLassoSet.build(st, dim, 2.0 * np.eye(dim), gain, lam)
+    single = BlockLasso.build(st, dim, 2.0 * np.eye(dim), gain, lam)
+    assert len(batched.batches) > 1
+    assert sum(b.n_blocks for b in batched.batches) == single.n_blocks
+    warm_b, warm_s = batched.cold_start(np.zeros(st.n_pairs * dim)), None
+    for _ in range(4):
+        r = rng.normal(size=st.n_pairs * dim)
+        warm_s = single.cold_start(r) if warm_s is None else warm_s
+        err_b, warm_b, _ = batched.solve(r, warm_b)
+        err_s, warm_s, _ = single.solve(r, warm_s)
+        np.testing.assert_allclose(err_b, err_s, atol=1e-12)
