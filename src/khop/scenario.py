@@ -17,6 +17,7 @@ from collections.abc import Hashable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -118,7 +119,7 @@ class Scenario:
     network : Network
     k : int
     model : AgentModel
-    controller : dict
+    controller : mapping (read-only)
         ``type``, ``task_edges`` (labels), ``offsets``, ``gain``.
     observer : ObserverSpec
     simulation : SimulationSpec
@@ -136,7 +137,7 @@ class Scenario:
     network: Network
     k: int
     model: AgentModel
-    controller: dict
+    controller: Mapping[str, Any]
     observer: ObserverSpec
     simulation: SimulationSpec
     x0: np.ndarray
@@ -682,7 +683,7 @@ def _build(data: dict, text: str | None, source: str = "<scenario>") -> Scenario
         network=network,
         k=k,
         model=model,
-        controller=controller,
+        controller=MappingProxyType(controller),  # read-only: the dataclass is frozen
         observer=observer,
         simulation=simulation,
         x0=x0,
