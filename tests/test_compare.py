@@ -250,3 +250,18 @@ def test_comparison_is_frozen(paper_short):
     with pytest.raises(AttributeError):
         paper_short.khop = None  # type: ignore[misc]
     assert isinstance(paper_short, Comparison)
+
+
+def test_same_gains_runs_the_predecessor_with_the_khop_design():
+    """The paper's Remark compares the schemes at fixed gains: there the predecessor's
+    smaller lmin and larger lmax leave its time bounds inapplicable."""
+    sc = khop.builtin_scenario("paper").replace(simulation={"T": 2.0})
+    with pytest.warns(khop.KhopWarning, match="below its bound"):
+        cmp = compare(sc, same_gains=True)
+    d = cmp.to_dict()
+    assert d["gains"].startswith("the k-hop design's")
+    kh, pre = cmp.khop.system.design, cmp.predecessor.system.design
+    np.testing.assert_allclose(pre.theta, kh.theta)
+    np.testing.assert_allclose(pre.pi, kh.pi)
+    assert all(a["Tx_bound"] is None for a in d["schemes"]["predecessor"]["agents"])
+    assert all(a["Tx_bound"] is not None for a in d["schemes"]["khop"]["agents"])

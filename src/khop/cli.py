@@ -61,6 +61,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     cmp.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no table")
     cmp.add_argument("--json", action="store_true", help="print compare.json to stdout")
+    cmp.add_argument(
+        "--same-gains",
+        action="store_true",
+        help="run the predecessor with the k-hop design's gains (the paper's fixed-gain remark)",
+    )
 
     des = sub.add_parser("design", help="observer gains, their bounds and the step-size bound")
     scenario_arg(des)
@@ -163,7 +168,7 @@ def _cmd_compare(args) -> int:
     scenario = _load(args.scenario)
     out = _output_folder(args, scenario, "compare")
     with _progress_for(args, f"{scenario.name} (3 runs)") as progress:
-        comparison = compare(scenario, progress=progress)
+        comparison = compare(scenario, progress=progress, same_gains=args.same_gains)
     written = comparison.save(out)
     report = comparison.to_dict()
     if args.json:

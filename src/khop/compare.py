@@ -192,12 +192,16 @@ class Comparison:
         The observer-fed runs with each scheme.
     centralised : SimulationResult
         The reference: the controller fed true states everywhere.
+    same_gains : bool
+        Whether the predecessor ran with the k-hop design's gains (the
+        paper's Remark compares the schemes at fixed gains) instead of its own.
     """
 
     scenario: Scenario
     khop: SimulationResult
     predecessor: SimulationResult
     centralised: SimulationResult
+    same_gains: bool = False
 
     @property
     def results(self) -> dict[str, SimulationResult]:
@@ -271,6 +275,9 @@ class Comparison:
             "T": sc.simulation.T,
             "tolerance": sc.simulation.tolerance,
             "communication_rule": COMMUNICATION_RULE,
+            "gains": "the k-hop design's, for both observer schemes"
+            if self.same_gains
+            else "each scheme's own design",
             "schemes": schemes,
             "final_configuration_gap": gap,
             "khop_version": __version__,
@@ -430,18 +437,29 @@ class Comparison:
         return written
 
 
-def compare(scenario: Scenario, progress: Callable[[int, int], None] | None = None) -> Comparison:
+def compare(
+    scenario: Scenario,
+    progress: Callable[[int, int], None] | None = None,
+    *,
+    same_gains: bool = False,
+) -> Comparison:
     """Run a scenario with both observer schemes and the centralised reference.
 
     All three runs start from the scenario's ``x0`` and estimate starting
-    values; each observer scheme gets its own gains from the same design
-    formulas (``"auto"`` gains follow each scheme's ``M_l``).
+    values.  By default each observer scheme gets its own gains from the same
+    design formulas (``"auto"`` gains follow each scheme's ``M_l``), so the
+    predecessor's smaller ``lmin`` buys it larger gains.  With
+    ``same_gains=True`` the predecessor runs with the k-hop design's gains
+    (agents nobody estimates under the k-hop scheme keep the predecessor's
+    own), the setting of the paper's Remark on fixed gains; gains below the
+    predecessor's bounds then warn, and its bounds may not apply.
 
     Parameters
     ----------
     scenario : Scenario
     progress : callable, optional
         ``progress(done, total)`` over the three runs together.
+    same_gains : bool
 
     Returns
     -------
@@ -465,11 +483,26 @@ def compare(scenario: Scenario, progress: Callable[[int, int], None] | None = No
             if name == "centralised":
                 # The reference keeps the scenario's own scheme for its idle observers.
                 runs[name] = simulate(scenario, centralised=True, progress=step)
+            elif name == "predecessor" and same_gains:
+                fixed = _with_gains_of(scenario, runs["khop"].system)
+                runs[name] = simulate(fixed, scheme=name, progress=step)
             else:
                 runs[name] = simulate(scenario, scheme=name, progress=step)
         except KhopInputError as exc:
             raise KhopInputError(f"compare, {name} run: {exc}") from None
-    return Comparison(scenario, **runs)
+    return Comparison(scenario, **runs, same_gains=same_gains)
+
+
+def _with_gains_of(scenario: Scenario, system) -> Scenario:
+    """``scenario`` with the gains of ``system``'s design as explicit tables."""
+    design, structure = system.design, system.structure
+    labels = structure.network.labels
+    estimated = np.flatnonzero(structure.block_sizes() > 0)
+    tables = {
+        name: {str(labels[i]): float(getattr(design, name)[i]) for i in estimated}
+        for name in ("omega", "theta", "pi")
+    }
+    return scenario.replace(observer=tables)
 
 
 # --------------------------------------------------------------- plotting
