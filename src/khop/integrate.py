@@ -82,6 +82,9 @@ class LoopState:
         solver bookkeeping, not part of the dynamics.
     resolved : int
         Blocks the implicit step had to re-solve (0 once every error slides).
+    u : ndarray, shape (n, N), optional
+        The control input at this state, when the step that made it had to
+        compute it anyway (the implicit input observer needs ``u(t+h)``).
     """
 
     x: np.ndarray
@@ -89,6 +92,7 @@ class LoopState:
     uhat: np.ndarray
     warm: tuple[tuple[ActiveSets, ...], tuple[ActiveSets, ...]] | None = None
     resolved: int = 0
+    u: np.ndarray | None = None
 
 
 def euler_step(
@@ -164,7 +168,7 @@ def implicit_step(
     warm_u = blocks.input.cold_start(r_u) if state.warm is None else state.warm[1]
     err_u, warm_u, bad_u = blocks.input.solve(r_u, warm_u)
     uhat_next = u_true - err_u.reshape(u_true.shape)
-    return LoopState(x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u)
+    return LoopState(x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u, u_next)
 
 
 def plant_dt_max(loop: ClosedLoop) -> float:
@@ -305,7 +309,7 @@ def integrate(
     # Overflow is caught below, at each recorded sample, with a clear message.
     with np.errstate(over="ignore", invalid="ignore"):
         for k in range(total + 1):
-            u = loop.input(state.x, state.xhat)
+            u = loop.input(state.x, state.xhat) if state.u is None else state.u
             if k == record_at[next_rec]:
                 if not (
                     np.all(np.isfinite(state.x))
