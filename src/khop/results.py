@@ -21,7 +21,7 @@ from khop import __version__
 from khop.errors import KhopInputError
 from khop.fileio import atomic_write, check_writable, write_json
 from khop.integrate import Trajectory, integrate, plant_dt_max
-from khop.scenario import Scenario, System
+from khop.scenario import Scenario, System, round_down
 
 __all__ = [
     "SimulationResult",
@@ -226,14 +226,7 @@ def recommended_steps(design, plant_bound: float, tolerance: float) -> dict[str,
     input_floor_dt = tolerance / (8.0 * pi_max) if pi_max > 0 else np.inf
     euler = min(0.5 * design.euler_dt_max, 0.5 * plant_bound, floor_dt, input_floor_dt)
     implicit = 0.1 * plant_bound
-    return {"euler": _round_sig(euler), "implicit": _round_sig(implicit)}
-
-
-def _round_sig(value: float) -> float | None:
-    if not math.isfinite(value) or value <= 0:
-        return None
-    exp = math.floor(math.log10(value)) - 1
-    return round(math.floor(value / 10**exp) * 10**exp, max(0, -exp))
+    return {"euler": round_down(euler), "implicit": round_down(implicit)}
 
 
 # ------------------------------------------------------------------ results

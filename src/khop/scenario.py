@@ -338,12 +338,18 @@ class Scenario:
         return self.text
 
 
-def _round_down(value: float) -> str:
-    """A short number not above ``value``, for messages (1.25e-2 -> '0.012')."""
-    if not np.isfinite(value) or value <= 0:
-        return f"{value:g}"
+def round_down(value: float) -> float | None:
+    """``value`` rounded down to two significant digits (0.0125 -> 0.012); None if not > 0."""
+    if not math.isfinite(value) or value <= 0:
+        return None
     exp = math.floor(math.log10(value)) - 1
-    return f"{math.floor(value / 10**exp) * 10**exp:.{max(0, -exp)}f}"
+    return round(math.floor(value / 10**exp) * 10**exp, max(0, -exp))
+
+
+def _round_down(value: float) -> str:
+    """:func:`round_down` for messages."""
+    rounded = round_down(value)
+    return f"{value:g}" if rounded is None else f"{rounded:g}"
 
 
 def _plain(obj):
