@@ -193,11 +193,29 @@ def _design_table(design: dict, summary: dict) -> str:
         f"tolerance {_fmt(summary['tolerance'])}; &ndash; means not converged by the end "
         "(or no bound).</p>"
     )
+    floor_note = ""
+    unreached = [
+        a["label"]
+        for a in summary["agents"]
+        if a["Tu_bound"] is not None and a["input_converged_at"] is None
+    ] + [
+        a["label"]
+        for a in summary["agents"]
+        if a["Tx_bound"] is not None and a["state_converged_at"] is None
+    ]
+    if unreached and design["method"] == "euler":
+        floor_note = (
+            "<p>Forward Euler on the sign terms leaves a chattering floor of order "
+            "&theta; dt (state) and &pi; dt (input): an error that stays above the tolerance "
+            "here may be that floor rather than a failed theorem. The implicit method "
+            "(method = \"implicit\") removes it; the recommended Euler step is "
+            f"{_fmt(design['recommended_dt']['euler'])}.</p>"
+        )
     warnings = ""
     if design.get("warnings"):
         items = "".join(f"<li>{_esc(w)}</li>" for w in design["warnings"])
         warnings = f'<ul class="warn">{items}</ul>'
-    return _table(header, rows) + notes + warnings
+    return _table(header, rows) + notes + floor_note + warnings
 
 
 def _is_scalar_identity(g) -> bool:
