@@ -215,3 +215,23 @@ def test_size_batches_equal_one_padded_batch():
         err_b, warm_b, _ = batched.solve(r, warm_b)
         err_s, warm_s, _ = single.solve(r, warm_s)
         np.testing.assert_allclose(err_b, err_s, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_step_problem_from_random_spd_M_and_G(seed):
+    """The implicit step's own problem, Q = (M ⊗ G)^{-1} + h omega I (state) and
+    Q = (M ⊗ I)^{-1} (input), from random SPD M and G: optimal to 1e-12."""
+    rng = np.random.default_rng(500 + seed)
+    m, dim = int(rng.integers(1, 8)), int(rng.integers(1, 4))
+    B = rng.normal(size=(m, m))
+    M = B @ B.T + 0.1 * np.eye(m)
+    C = rng.normal(size=(dim, dim))
+    G = C @ C.T + 0.1 * np.eye(dim)
+    h, omega, theta, pi = 1e-3, rng.uniform(0.5, 5), rng.uniform(0.1, 5), rng.uniform(0.1, 10)
+    r = rng.normal(size=m * dim) * h * rng.uniform(1, 100)
+    for Q, lam in (
+        (np.linalg.inv(np.kron(M, G)) + h * omega * np.eye(m * dim), h * theta),
+        (np.linalg.inv(np.kron(M, np.eye(dim))), h * pi),
+    ):
+        w, _, _ = solve_lasso(Q, r, lam)
+        assert kkt_residual(Q, r, lam, w) <= 1e-12 * (np.abs(r).max() + lam)
