@@ -34,8 +34,9 @@ communication graph.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -202,6 +203,8 @@ class Comparison:
     predecessor: SimulationResult
     centralised: SimulationResult
     same_gains: bool = False
+    # to_dict() is read by save(), plot(), the report and the CLI: build it once.
+    _cache: dict = field(default_factory=dict, init=False, repr=False)
 
     @property
     def results(self) -> dict[str, SimulationResult]:
@@ -253,6 +256,11 @@ class Comparison:
             and ``sends`` (per neighbour: ``to``, ``floats``, ``own``,
             ``relayed``, ``estimates``, the last three in floats).
         """
+        if "dict" not in self._cache:
+            self._cache["dict"] = self._to_dict()
+        return copy.deepcopy(self._cache["dict"])
+
+    def _to_dict(self) -> dict:
         sc = self.scenario
         schemes = {
             "khop": self._observer_scheme("khop"),

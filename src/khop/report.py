@@ -208,7 +208,7 @@ def _design_table(design: dict, summary: dict) -> str:
             "<p>Forward Euler on the sign terms leaves a chattering floor of order "
             "&theta; dt (state) and &pi; dt (input): an error that stays above the tolerance "
             "here may be that floor rather than a failed theorem. The implicit method "
-            "(method = \"implicit\") removes it; the recommended Euler step is "
+            '(method = "implicit") removes it; the recommended Euler step is '
             f"{_fmt(design['recommended_dt']['euler'])}.</p>"
         )
     warnings = ""

@@ -9,10 +9,11 @@ interrupted run never leaves a half-written file under the final name.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,7 @@ import numpy as np
 from khop import __version__
 from khop.errors import KhopInputError
 from khop.fileio import atomic_write, check_writable, write_json
-from khop.integrate import Trajectory, integrate, plant_dt_max
+from khop.integrate import Trajectory, integrate
 from khop.scenario import Scenario, System, round_down
 
 __all__ = [
@@ -165,7 +166,7 @@ def design(scenario: Scenario, system: System | None = None) -> dict:
     ex0 = error_norms(st, init.x[None], init.xhat[None])[0]
     eu0 = error_norms(st, u0[None], init.uhat[None])[0]
     tx, tu = d.state_time_bound(ex0), d.input_time_bound(eu0)
-    plant = plant_dt_max(system.loop)
+    plant = system.plant_dt_max()
     recommended = recommended_steps(d, plant, scenario.simulation.tolerance)
     labels = st.network.labels
     agents = []
@@ -243,6 +244,8 @@ class SimulationResult:
     system: System
     trajectory: Trajectory
     centralised: bool = False
+    # The summary is read by save(), the CLI and the report: compute it once.
+    _cache: dict = field(default_factory=dict, init=False, repr=False)
 
     @property
     def t(self) -> np.ndarray:
@@ -280,6 +283,11 @@ class SimulationResult:
             time after which the error stays below ``EXACT_RTOL`` times the
             largest state or input magnitude: exact zero to round-off).
         """
+        if "summary" not in self._cache:
+            self._cache["summary"] = self._summary()
+        return copy.deepcopy(self._cache["summary"])
+
+    def _summary(self) -> dict:
         sc, d = self.scenario, self.system.design
         tol = sc.simulation.tolerance
         ex, eu = self.state_errors(), self.input_errors()
@@ -422,9 +430,9 @@ class SimulationResult:
         written["results"] = nc
         written["summary"] = write_json(folder / "summary.json", self.summary())
         if figures:
-            from khop.plotting import save_figures
+            from khop.plotting import plot_run, save_figures
 
-            written.update(save_figures(self.plot(), folder / "figures"))
+            written.update(save_figures(plot_run(ds), folder / "figures"))
         return written
 
 

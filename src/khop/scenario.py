@@ -106,6 +106,14 @@ class System:
     controller: TaskController
     design: ObserverDesign
     loop: ClosedLoop
+    # Derived values computed on first use (the parts above are frozen, so they stay valid).
+    _cache: dict = field(default_factory=dict, init=False, repr=False)
+
+    def plant_dt_max(self) -> float:
+        """:func:`khop.integrate.plant_dt_max` of this closed loop, computed once."""
+        if "plant_dt_max" not in self._cache:
+            self._cache["plant_dt_max"] = plant_dt_max(self.loop)
+        return self._cache["plant_dt_max"]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -313,7 +321,7 @@ class Scenario:
                 f"use dt <= {_round_down(0.9 * design.euler_dt_max)}, or method = 'implicit', "
                 "which has no such bound"
             )
-        plant = plant_dt_max(system.loop)
+        plant = system.plant_dt_max()
         if sim.dt >= plant:
             raise KhopInputError(
                 f"{self.source}: [simulation] dt = {sim.dt:g} is above the stability bound "
