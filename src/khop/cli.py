@@ -153,13 +153,7 @@ def _cmd_run(args) -> int:
         from khop.animation import animate
 
         written["animation"] = animate(result, out / "animation.gif")
-    summary = result.summary()
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    elif not args.quiet:
-        _print_run_table(summary)
-        print(f"wrote {', '.join(str(p) for p in written.values())}")
-    return 0
+    return _finish(args, result.summary(), _print_run_table, written)
 
 
 def _cmd_compare(args) -> int:
@@ -170,13 +164,7 @@ def _cmd_compare(args) -> int:
     with _progress_for(args, f"{scenario.name} (3 runs)") as progress:
         comparison = compare(scenario, progress=progress, same_gains=args.same_gains)
     written = comparison.save(out)
-    report = comparison.to_dict()
-    if args.json:
-        print(json.dumps(report, indent=2))
-    elif not args.quiet:
-        _print_compare_tables(report)
-        print(f"wrote {', '.join(str(p) for p in written.values())}")
-    return 0
+    return _finish(args, comparison.to_dict(), _print_compare_tables, written)
 
 
 def _cmd_design(args) -> int:
@@ -295,45 +283,58 @@ def _cmd_study(args) -> int:
     with _progress_for(args, f"{scenario.name} (dt study)") as progress:
         result = study_dt(scenario, args.dt or DEFAULT_DTS, T=args.T, progress=progress)
     written = result.save(out)
+    return _finish(args, result, _print_study_table, written, json_data=result.to_dict())
+
+
+def _finish(args, report, print_table, written: dict, *, json_data=None) -> int:
+    """The end of a command that writes files: JSON on --json, else a table and the paths.
+
+    ``print_table(report)`` draws the table; the JSON is ``json_data`` when
+    given, else ``report`` itself.
+    """
     if args.json:
-        print(json.dumps(result.to_dict(), indent=2))
+        print(json.dumps(report if json_data is None else json_data, indent=2))
     elif not args.quiet:
-        rows = [
-            [
-                r["method"],
-                r["dt"],
-                r["steps"],
-                r["floor"],
-                r["floor_relative"],
-                r["input_floor"],
-                r["wall_time"],
-                r["objective_error_final"],
-                r["status"] if r["status"] != "ok" else "",
-            ]
-            for r in result.rows
-        ]
-        _table(
-            f"Step-size study ({scenario.name}, T = {result.T:g} s; floor = largest state error "
-            "over the last 20% of the run)",
-            [
-                "method",
-                "dt",
-                "steps",
-                "floor",
-                "floor/max|x|",
-                "input floor",
-                "wall [s]",
-                "objective",
-                "note",
-            ],
-            rows,
-        )
-        for method in ("euler", "implicit"):
-            slope = result.slope(method)
-            if slope is not None:
-                print(f"{method}: floor grows as dt^{slope:.2f}")
+        print_table(report)
         print(f"wrote {', '.join(str(p) for p in written.values())}")
     return 0
+
+
+def _print_study_table(result) -> None:
+    rows = [
+        [
+            r["method"],
+            r["dt"],
+            r["steps"],
+            r["floor"],
+            r["floor_relative"],
+            r["input_floor"],
+            r["wall_time"],
+            r["objective_error_final"],
+            r["status"] if r["status"] != "ok" else "",
+        ]
+        for r in result.rows
+    ]
+    _table(
+        f"Step-size study ({result.scenario.name}, T = {result.T:g} s; floor = largest state error "
+        "over the last 20% of the run)",
+        [
+            "method",
+            "dt",
+            "steps",
+            "floor",
+            "floor/max|x|",
+            "input floor",
+            "wall [s]",
+            "objective",
+            "note",
+        ],
+        rows,
+    )
+    for method in ("euler", "implicit"):
+        slope = result.slope(method)
+        if slope is not None:
+            print(f"{method}: floor grows as dt^{slope:.2f}")
 
 
 COMMANDS = {
