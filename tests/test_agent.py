@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from khop.agent import agent_observers, messages_from
-from khop.compare import communication_load
+from khop.agent import communication_load
 from khop.design import design_observer
 from khop.dynamics import make_model
 from khop.graph import Network, pair_structure

@@ -10,7 +10,8 @@ import scipy.linalg as sla
 
 import khop
 from khop.controllers import make_controller, objective_error
-from khop.design import KhopWarning, design_observer
+from khop.design import design_observer
+from khop.errors import KhopWarning
 from khop.dynamics import make_model
 from khop.errors import KhopInputError
 from khop.graph import Network, pair_structure

@@ -18,7 +18,8 @@ from hypothesis import strategies as st
 
 import khop
 from khop.cli import main
-from khop.compare import Comparison, communication_load, compare
+from khop.agent import communication_load
+from khop.compare import Comparison, compare
 from khop.errors import KhopInputError
 from khop.graph import Network, pair_structure
 
@@ -152,7 +153,7 @@ def _literal_load(structure, dim):
     net = structure.network
     n = net.n
     nbrs = {i: set(net.neighbors(i).tolist()) for i in range(n)}
-    est = {i: set(structure.estimated_by(i).tolist()) for i in range(n)}
+    est = {i: set(structure.targets_of(i).tolist()) for i in range(n)}
     out = {}
     for i in range(n):
         for j in nbrs[i]:

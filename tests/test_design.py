@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 
-from khop.design import KhopWarning, design_observer, euler_dt_max, g_condition, make_G
+from khop.design import design_observer, euler_dt_max, g_condition, make_G
+from khop.errors import KhopWarning
 from khop.dynamics import make_model
 from khop.errors import KhopInputError
 from khop.graph import Network, pair_structure

@@ -112,7 +112,7 @@ def test_paper_path_example():
     """The paper's Example 1 and Remark 2: path 1-2-3-4, k = 3."""
     net = Network.from_edges([[1, 2], [2, 3], [3, 4]])
     ps = pair_structure(net, 3)
-    assert [list(map(int, ps.estimated_by(i))) for i in range(4)] == [[2, 3], [3], [0], [0, 1]]
+    assert [list(map(int, ps.targets_of(i))) for i in range(4)] == [[2, 3], [3], [0], [0, 1]]
     np.testing.assert_allclose([ps.eig_min[0], ps.eig_max[0]], [0.381966, 2.618034], atol=1e-6)
     np.testing.assert_array_equal(ps.blocks[1], [[1.0]])  # M_2^kc = 1
     pre = pair_structure(net, 3, scheme="predecessor")
@@ -138,7 +138,7 @@ def test_string_labels_keep_their_order():
     net = Network.from_networkx(g)
     assert net.labels == ("c", "a", "b", "d")
     ps = pair_structure(net, 2)
-    assert {net.labels[j] for j in ps.estimated_by(net.index("a"))} == {"c"}
+    assert {net.labels[j] for j in ps.targets_of(net.index("a"))} == {"c"}
 
 
 def test_disconnected_graph_names_its_components():

@@ -8,7 +8,8 @@ import pytest
 
 import khop
 from khop.controllers import make_controller
-from khop.design import KhopWarning, design_observer
+from khop.design import design_observer
+from khop.errors import KhopWarning
 from khop.dynamics import make_model
 from khop.graph import Network, pair_structure
 from khop.implicit import (

@@ -141,7 +141,7 @@ def test_khop_sets_match(name, graph, k, N, model):
     net, st, lit = _setup(graph, k, N)
     ref = dict(nx.all_pairs_shortest_path_length(graph))
     for i in range(lit.n):
-        assert np.array_equal(st.estimated_by(i), lit.khop[i])
+        assert np.array_equal(st.targets_of(i), lit.khop[i])
         assert list(lit.khop[i]) == sorted(j for j, d in ref[i].items() if 2 <= d <= k)
         assert list(lit.neighbours[i]) == sorted(graph.neighbors(i))
     assert st.n_pairs == int(lit.eta.sum())
@@ -249,7 +249,7 @@ def test_paper_example_1():
     # The same with khop: agent 1 estimates 3 and 4, pairs grouped by target.
     net = Network.from_edges([(0, 1), (1, 2), (2, 3)], nodes=[0, 1, 2, 3])
     st = pair_structure(net, 3)
-    assert list(st.estimated_by(0)) == [2, 3]
+    assert list(st.targets_of(0)) == [2, 3]
     assert st.pair_index(0, 2) >= 0 and st.pair_index(0, 3) >= 0 and st.pair_index(0, 1) == -1
 
 

@@ -16,7 +16,8 @@ Examples
 
 __version__ = "0.1.0"
 
-from khop.design import KhopWarning, ObserverDesign, design_observer
+from khop.design import ObserverDesign, design_observer
+from khop.errors import KhopWarning
 from khop.dynamics import AgentModel, make_model
 from khop.errors import KhopInputError
 from khop.graph import Network, PairStructure, khop_sets, pair_structure

@@ -17,7 +17,7 @@ import warnings
 from pathlib import Path
 
 from khop import __version__
-from khop.design import KhopWarning
+from khop.errors import KhopWarning
 from khop.errors import KhopInputError
 
 EXIT_BAD_INPUT = 2

@@ -10,26 +10,8 @@ the controller fed true states everywhere (the centralised reference).  The
 times, how many estimates each agent stores and how many floats it sends per
 step, and how far the observer-fed runs end from the reference.
 
-Communication accounting
-------------------------
-Per step, agent ``i`` sends to each communication neighbour ``j``:
-
-* its own state and input: ``2N`` floats;
-* (k-hop scheme only) the true state and input of each of its neighbours
-  ``m != j`` that ``j`` estimates: ``2N`` each.  This is the relay of the
-  paper's Assumption 3: ``i`` is a common neighbour of ``j`` and ``m``, one of
-  the ``h_j[m] = |N_j ∩ N_m|`` that pin ``j``'s estimate of ``m``;
-* its own state and input estimates of every target ``l`` that ``j`` also
-  estimates: ``2N`` each (the off-diagonal couplings of ``M_l``).
-
-The predecessor follows the same rule on its own estimator sets (balls of
-radius k).  Only the target is pinned, by itself, so nothing is relayed.
-Its ball contains the target, so the target keeps an estimate of itself,
-and its neighbours' observers couple to that estimate through ``M_l^pre``.
-The target therefore sends that estimate as well as its true state.  The
-centralised reference has no observer: each agent receives the true state
-(``N`` floats) of each task neighbour over a direct link, not over the
-communication graph.
+The communication accounting (what each scheme stores and sends) is in
+:mod:`khop.agent`, next to the messages it counts.
 """
 
 from __future__ import annotations
@@ -44,115 +26,14 @@ import numpy as np
 from khop import __version__
 from khop.errors import KhopInputError
 from khop.fileio import atomic_write, check_writable, write_json
-from khop.graph import PairStructure
+from khop.agent import COMMUNICATION_RULE, CommunicationLoad, communication_load
 from khop.results import SimulationResult, _label, design, simulate
 from khop.scenario import Scenario
 
-__all__ = ["SCHEME_NAMES", "Comparison", "CommunicationLoad", "communication_load", "compare"]
+__all__ = ["SCHEME_NAMES", "Comparison", "compare"]
 
 #: The three runs of a comparison, in report order.
 SCHEME_NAMES = ("khop", "predecessor", "centralised")
-
-#: One sentence per accounting rule, stored in ``compare.json`` beside the counts.
-COMMUNICATION_RULE = (
-    "per step, agent i sends to each neighbour j: its own state and input (2N floats); "
-    "(khop only) the true state and input of each neighbour m != j of i that j estimates "
-    "(2N each, the relay of Assumption 3); its state and input estimates of every target "
-    "that j also estimates (2N each). Predecessor: the same rule on its ball-shaped "
-    "estimator sets, so no relays, and each target also sends its estimate of itself. "
-    "Centralised: each agent receives the true state (N floats) of each task neighbour "
-    "over a direct link."
-)
-
-
-# --------------------------------------------------------------- accounting
-@dataclass(frozen=True, slots=True, eq=False)
-class CommunicationLoad:
-    """What the agents store and send per step under one observer scheme.
-
-    Directed links ``i -> j`` are listed once per direction.
-
-    Attributes
-    ----------
-    dim : int
-        State dimension ``N``.
-    sender, receiver : ndarray of int, shape (n_links,)
-        Agent indices of each directed link.
-    relayed : ndarray of int, shape (n_links,)
-        Neighbour states (and inputs) ``i`` relays to ``j``.
-    shared_estimates : ndarray of int, shape (n_links,)
-        Targets whose estimates ``i`` sends to ``j``.
-    estimates_stored : ndarray of int, shape (n,)
-        State estimates each agent keeps (its pairs as estimator).
-    """
-
-    dim: int
-    sender: np.ndarray
-    receiver: np.ndarray
-    relayed: np.ndarray
-    shared_estimates: np.ndarray
-    estimates_stored: np.ndarray
-
-    @property
-    def floats(self) -> np.ndarray:
-        """Floats sent per step on each directed link, shape (n_links,)."""
-        return 2 * self.dim * (1 + self.relayed + self.shared_estimates)
-
-    def floats_sent(self) -> np.ndarray:
-        """Floats each agent sends per step to all its neighbours, shape (n,)."""
-        n = len(self.estimates_stored)
-        return np.bincount(self.sender, weights=self.floats, minlength=n).astype(int)
-
-    @property
-    def floats_total(self) -> int:
-        """Floats all agents send per step."""
-        return int(self.floats.sum())
-
-    @property
-    def estimates_total(self) -> int:
-        """State estimates stored by all agents (the number of pairs)."""
-        return int(self.estimates_stored.sum())
-
-
-def communication_load(structure: PairStructure, dim: int) -> CommunicationLoad:
-    """Count stored estimates and per-step floats for a pair structure.
-
-    Parameters
-    ----------
-    structure : PairStructure
-        The ``"khop"`` or ``"predecessor"`` pair structure.
-    dim : int
-        State dimension ``N`` (inputs have the same dimension).
-
-    Returns
-    -------
-    CommunicationLoad
-        Under the rule in this module's docstring.
-    """
-    n = structure.network.n
-    adj = structure.network.adjacency.toarray() > 0
-    est = np.zeros((n, n), dtype=bool)  # est[i, l]: i estimates l
-    est[structure.estimator, structure.target] = True
-    sender, receiver = np.nonzero(adj)
-    # Targets both ends estimate: exactly the couplings of M_l between neighbours.
-    shared = (est[sender] & est[receiver]).sum(axis=1)
-    if structure.scheme == "khop":
-        # i relays x_m to j for m in N_i \ {j} with j estimating m (then d(j, m) = 2).
-        relay = adj[sender] & est[receiver]
-        relay[np.arange(len(sender)), receiver] = False
-        relayed = relay.sum(axis=1)
-    else:
-        relayed = np.zeros(len(sender), dtype=int)
-    stored = np.bincount(structure.estimator, minlength=n)
-    return CommunicationLoad(
-        dim=int(dim),
-        sender=sender.astype(np.intp),
-        receiver=receiver.astype(np.intp),
-        relayed=relayed.astype(int),
-        shared_estimates=shared.astype(int),
-        estimates_stored=stored.astype(int),
-    )
-
 
 def _centralised_links(result: SimulationResult) -> tuple[np.ndarray, np.ndarray]:
     """Directed task links ``j -> i``: the reference reads every task neighbour's state."""

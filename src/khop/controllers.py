@@ -26,7 +26,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from khop.design import KhopWarning
+from khop.errors import KhopWarning
 from khop.errors import KhopInputError, closest
 from khop.graph import PairStructure
 

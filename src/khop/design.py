@@ -27,21 +27,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from khop.dynamics import AgentModel
-from khop.errors import KhopInputError
+from khop.errors import KhopInputError, KhopWarning
 from khop.graph import PairStructure
 
 __all__ = [
-    "KhopWarning",
     "ObserverDesign",
     "design_observer",
     "euler_dt_max",
     "g_condition",
     "make_G",
 ]
-
-
-class KhopWarning(UserWarning):
-    """A setting khop accepts but the paper's guarantees do not cover."""
 
 
 def make_G(G, A: np.ndarray) -> np.ndarray:

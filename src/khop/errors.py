@@ -12,11 +12,15 @@ from __future__ import annotations
 import difflib
 from collections.abc import Iterable
 
-__all__ = ["KhopInputError", "closest"]
+__all__ = ["KhopInputError", "KhopWarning", "closest"]
 
 
 class KhopInputError(ValueError):
     """Bad input: a one-line message that says what is wrong and what is valid."""
+
+
+class KhopWarning(UserWarning):
+    """A setting khop accepts but the paper's guarantees do not cover."""
 
 
 def closest(word: str, choices: Iterable[str]) -> str:

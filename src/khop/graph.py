@@ -285,7 +285,7 @@ class PairStructure:
         """``|K_l|`` for every target, shape (n,)."""
         return np.diff(self.target_ptr)
 
-    def estimated_by(self, i: int) -> np.ndarray:
+    def targets_of(self, i: int) -> np.ndarray:
         """Targets that agent ``i`` estimates (its ``K_i`` for the khop scheme), ascending."""
         return np.sort(self.target[self.estimator == i])
 

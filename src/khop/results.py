@@ -128,7 +128,7 @@ def analyze(scenario: Scenario, system: System | None = None) -> dict:
             {
                 "label": _label(labels[i]),
                 "neighbors": [_label(labels[j]) for j in st.network.neighbors(i)],
-                "khop": [_label(labels[j]) for j in st.estimated_by(i)],
+                "khop": [_label(labels[j]) for j in st.targets_of(i)],
                 "estimated_by": [_label(labels[j]) for j in st.estimator[st.block(i)]],
                 "M_eigmin": _num(st.eig_min[i]),
                 "M_eigmax": _num(st.eig_max[i]),

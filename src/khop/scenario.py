@@ -24,7 +24,8 @@ import numpy as np
 import tomli_w
 
 from khop.controllers import CONTROLLERS, TaskController, make_controller
-from khop.design import KhopWarning, ObserverDesign, design_observer
+from khop.design import ObserverDesign, design_observer
+from khop.errors import KhopWarning
 from khop.dynamics import MODELS, AgentModel, make_model
 from khop.errors import KhopInputError, closest
 from khop.graph import SCHEMES, Network, PairStructure, pair_structure
