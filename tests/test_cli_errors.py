@@ -2,7 +2,7 @@
 
 Every case edits the built-in paper scenario (``khop example paper``) in one
 place, writes it to ``tmp_path`` and runs ``khop run`` in-process.  The
-contract checked for each bad input (DESIGN.md section 3, ``khop.cli``):
+contract checked for each bad input (README, "Bad input"; ``khop.cli``):
 
 * exit status 2 and no traceback;
 * exactly one line on stderr, ``khop: error: ...``, naming the scenario file,
@@ -241,9 +241,11 @@ CASES = {
     "dt-negative": Case(("dt = -0.001", "> 0"), setter("simulation", "dt", -1e-3)),
     "T-zero": Case(("T = 0", "> 0"), setter("simulation", "T", 0.0)),
     "T-negative": Case(("T = -1", "> 0"), setter("simulation", "T", -1.0)),
-    "record_every-zero": Case(("record_every = 0", "> 0"), setter("simulation", "record_every", 0)),
+    "record_every-zero": Case(
+        ("record_every = 0", ">= 1", "positive integer"), setter("simulation", "record_every", 0)
+    ),
     "record_every-negative": Case(
-        ("record_every = -5", "> 0"), setter("simulation", "record_every", -5)
+        ("record_every = -5", ">= 1", "positive integer"), setter("simulation", "record_every", -5)
     ),
     "record_every-2.5": Case(
         ("record_every = 2.5", "positive integer"), setter("simulation", "record_every", 2.5)
@@ -290,7 +292,7 @@ CASES = {
         ("G",), setter("observer", "G", [[20.0, 0.0], [20.0]]), one_of=("(2, 2)", "2 x 2")
     ),
     "G-strings": Case(
-        ("G",), setter("observer", "G", [["a", "b"], ["c", "d"]]), one_of=("(2, 2)", "2 x 2")
+        ("G[0][0] = 'a'", "not a number"), setter("observer", "G", [["a", "b"], ["c", "d"]])
     ),
     "G-boolean": Case(("G", "true", "number"), setter("observer", "G", True)),
     # --- a horizon no step count can hold
@@ -322,8 +324,8 @@ def test_bad_scenario(case_id, tmp_path, capsys):
 
 # ----------------------------------------------------------------- the step-size bound
 def test_dt_above_euler_bound(tmp_path, capsys):
-    from khop.results import design
-    from khop.scenario import builtin_scenario
+    from khop.config import builtin_scenario
+    from khop.summaries import design_report as design
 
     bound = design(builtin_scenario("paper"))["euler_dt_max"]
     assert 0.001 < bound < 0.05

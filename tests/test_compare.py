@@ -17,9 +17,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import khop
-from khop.cli import main
 from khop.agent import communication_load
-from khop.compare import Comparison, compare
+from khop.cli import main
+from khop.comparison import Comparison, compare
 from khop.errors import KhopInputError
 from khop.graph import Network, pair_structure
 
@@ -96,11 +96,11 @@ def test_must_show_final_configuration_gap(paper_short, paper_dict):
     # Estimation errors during the transient move the agreement point, a little.
     assert 1e-3 < gap["khop"]["agreement_shift"] < 1.0
     # The centralised consensus keeps the mean of x0 (L_T is symmetric).
-    np.testing.assert_allclose(xc.mean(axis=0), paper_short.scenario.x0.mean(axis=0), atol=1e-9)
+    np.testing.assert_allclose(xc.mean(axis=0), paper_short.khop.system.x0.mean(axis=0), atol=1e-9)
 
 
 def test_same_initial_conditions_and_schema(paper_short, paper_dict):
-    x0 = paper_short.scenario.x0
+    x0 = paper_short.khop.system.x0
     for result in paper_short.results.values():
         np.testing.assert_array_equal(result.trajectory.x[0], x0)
     assert paper_short.khop.system.structure.scheme == "khop"
@@ -215,7 +215,7 @@ def test_refused_run_names_the_scheme():
 
 def _short_file(tmp_path, T="0.5"):
     path = tmp_path / "short.toml"
-    path.write_text(khop.scenario.example_text("paper").replace("T = 15.0", f"T = {T}"))
+    path.write_text(khop.config.example_text("paper").replace("T = 15.0", f"T = {T}"))
     return path
 
 
@@ -238,7 +238,7 @@ def test_cli_compare_table_and_default_folder(tmp_path, capsys, monkeypatch):
 
 def test_cli_compare_bad_step_exits_2(tmp_path, capsys):
     path = tmp_path / "fast.toml"
-    text = khop.scenario.example_text("paper").replace("T = 15.0", "T = 0.05")
+    text = khop.config.example_text("paper").replace("T = 15.0", "T = 0.05")
     path.write_text(text.replace("dt = 1e-3", "dt = 5e-3"))
     out = tmp_path / "cmp"
     assert main(["compare", str(path), "--out", str(out), "--quiet"]) == 2

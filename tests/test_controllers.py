@@ -231,7 +231,7 @@ def test_scenario_flocking_keys():
             "gain = { position = 2.0, velocity = 3.0, damping = 0.5 }"
         )
     )
-    K = sc.build().controller
+    K = khop.build_system(sc).controller
     np.testing.assert_array_equal(K.feedback[2:, :2], 2.0 * np.eye(2))
     np.testing.assert_array_equal(K.feedback[2:, 2:], 3.0 * np.eye(2))
     np.testing.assert_array_equal(K.feedback[:2], 0.0)

@@ -1,5 +1,5 @@
 """Every built-in example reaches its objective, and every agent's state estimate
-converges within Theorem 1's bound on the run (DESIGN.md section 2, issue 3)."""
+converges within Theorem 1's bound on the run (docs/design-notes.md, the built-in examples)."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ def test_the_issue_examples_are_built_in():
 
 @pytest.mark.parametrize("name", NAMES)
 def test_example_has_a_name_description_and_seed(name):
-    text = khop.scenario.example_text(name)
+    text = khop.config.example_text(name)
     for key in ("name = ", "description = ", "seed = "):
         assert key in text, f"example {name!r} has no {key.strip(' =')}"
     assert khop.example_names()[name] and "\n" not in khop.example_names()[name]
@@ -72,13 +72,14 @@ def _distance(structure, a, b) -> int:
 
 def test_formation_example_uses_three_hop_neighbours():
     sc = khop.builtin_scenario("formation")
-    st = sc.build().structure
+    system = khop.build_system(sc)
+    st = system.structure
     assert sc.network.n >= 6 and sc.k == 3
-    assert sc.model.name == "single_integrator" and sc.model.dim == 2
-    assert sc.controller["type"] == "formation"
-    assert 3 in {_distance(st, a, b) for a, b in sc.controller["task_edges"]}
+    assert system.model.name == "single_integrator" and system.model.dim == 2
+    assert sc.controller.type == "formation"
+    assert 3 in {_distance(st, a, b) for a, b in sc.controller.task_edges}
     # The offsets are a regular polygon: equal radii about their centre, equal sides.
-    c = np.asarray(sc.controller["offsets"])
+    c = np.asarray(sc.controller.offsets)
     radii = np.linalg.norm(c - c.mean(axis=0), axis=1)
     sides = np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)
     np.testing.assert_allclose(radii, radii[0], rtol=1e-4)
@@ -87,17 +88,18 @@ def test_formation_example_uses_three_hop_neighbours():
 
 def test_flocking_example_is_a_flock_of_double_integrators():
     sc = khop.builtin_scenario("flocking")
-    st = sc.build().structure
+    system = khop.build_system(sc)
+    st = system.structure
     assert sc.network.n >= 10
-    assert sc.model.name == "double_integrator" and sc.model.dim == 4
-    assert sc.controller["type"] == "flocking"
-    assert min(_distance(st, a, b) for a, b in sc.controller["task_edges"]) >= 2
+    assert system.model.name == "double_integrator" and system.model.dim == 4
+    assert sc.controller.type == "flocking"
+    assert min(_distance(st, a, b) for a, b in sc.controller.task_edges) >= 2
 
 
 def test_nonlinear_example_feeds_the_omega_bound():
-    sc = khop.builtin_scenario("nonlinear-consensus")
-    assert sc.model.name in ("sinusoidal", "saturated") and sc.model.lipschitz > 0
-    d = sc.build().design
+    system = khop.build_system(khop.builtin_scenario("nonlinear-consensus"))
+    assert system.model.name in ("sinusoidal", "saturated") and system.model.lipschitz > 0
+    d = system.design
     live = d.block_size > 0
     # l_f > 0 lifts omega's bound above the linear value 1 / lambda_min(M_l).
     assert np.all(d.omega_min[live] > 1.0 / d.eig_min[live])

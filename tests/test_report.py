@@ -14,7 +14,7 @@ import pytest
 import khop
 from khop.animation import animate, frame_indices, position_components
 from khop.cli import main
-from khop.compare import compare
+from khop.comparison import compare
 from khop.dynamics import make_model
 from khop.errors import KhopInputError
 from khop.report import compare_report, run_report
@@ -85,6 +85,24 @@ def test_compare_report_is_self_contained(short_compare):
     assert text.count("&omega;<sub>l</sub>") == 2  # a design table per observer scheme
 
 
+def test_report_figures_come_from_the_plotting_layer_at_its_dpi(short_run):
+    import io
+
+    from PIL import Image
+
+    from khop import plotting, report
+
+    # One renderer: the report's figure_png is the plotting layer's.
+    assert report.figure_png is plotting.figure_png
+    assert not hasattr(report, "DPI")
+    figures = short_run.plot()
+    refs = assert_self_contained(run_report(short_run, figures=figures))
+    for (_, _, value), fig in zip(refs.refs, figures.values(), strict=True):
+        with Image.open(io.BytesIO(base64.b64decode(value.split(",", 1)[1]))) as im:
+            w, h = fig.get_size_inches()
+            assert im.size == (round(w * plotting.DPI), round(h * plotting.DPI))
+
+
 def test_a_url_in_the_scenario_is_not_a_reference(short_run):
     sc = khop.builtin_scenario("paper").replace(simulation={"T": 0.1})
     text = sc.text.replace('description = "', 'description = "see https://example.org/x?a=1&b=<2> ')
@@ -101,7 +119,7 @@ def test_report_without_figures(short_run):
 
 def test_cli_run_writes_report(tmp_path, capsys):
     path = tmp_path / "short.toml"
-    path.write_text(khop.scenario.example_text("paper").replace("T = 15.0", "T = 0.5"))
+    path.write_text(khop.config.example_text("paper").replace("T = 15.0", "T = 0.5"))
     out = tmp_path / "out"
     assert main(["run", str(path), "--out", str(out), "--quiet"]) == 0
     text = (out / "report.html").read_text()
@@ -118,7 +136,7 @@ def test_cli_run_animate_writes_a_gif(tmp_path, capsys):
     from PIL import Image
 
     path = tmp_path / "short.toml"
-    path.write_text(khop.scenario.example_text("paper").replace("T = 15.0", "T = 0.3"))
+    path.write_text(khop.config.example_text("paper").replace("T = 15.0", "T = 0.3"))
     out = tmp_path / "out"
     assert main(["run", str(path), "--out", str(out), "--quiet", "--animate"]) == 0
     gif = out / "animation.gif"
@@ -131,7 +149,7 @@ def test_cli_run_animate_writes_a_gif(tmp_path, capsys):
 
 def test_animate_refuses_1d_positions(tmp_path, capsys):
     path = tmp_path / "line.toml"
-    text = khop.scenario.example_text("paper").replace("T = 15.0", "T = 0.1")
+    text = khop.config.example_text("paper").replace("T = 15.0", "T = 0.1")
     path.write_text(text.replace("dim = 2", "dim = 1"))
     out = tmp_path / "out"
     rc = main(["run", str(path), "--out", str(out), "--animate"])
@@ -179,6 +197,6 @@ def test_animate_mp4_needs_ffmpeg(short_run, tmp_path):
 def test_report_modules_import_without_matplotlib():
     code = (
         "import sys; sys.modules['matplotlib'] = None; "
-        "import khop, khop.compare, khop.report, khop.animation, khop.cli"
+        "import khop, khop.comparison, khop.report, khop.animation, khop.cli"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

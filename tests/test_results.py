@@ -15,7 +15,7 @@ import xarray as xr
 import khop
 from khop.cli import main
 from khop.fileio import atomic_write
-from khop.results import converged_at
+from khop.metrics import converged_at
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -46,7 +46,7 @@ def test_netcdf_round_trip(short_run, tmp_path):
     assert ds.attrs["scenario"] == ref.attrs["scenario"]
     # The stored scenario text is a scenario again.
     again = khop.parse_scenario(ds.attrs["scenario"])
-    np.testing.assert_array_equal(again.x0, short_run.scenario.x0)
+    np.testing.assert_array_equal(khop.build_system(again).x0, short_run.system.x0)
 
 
 def test_summary_schema(short_run):
@@ -99,7 +99,7 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path):
 
 def test_cli_run_writes_results(tmp_path, capsys):
     scenario = tmp_path / "short.toml"
-    text = khop.scenario.example_text("paper").replace("T = 15.0", "T = 1.0")
+    text = khop.config.example_text("paper").replace("T = 15.0", "T = 1.0")
     scenario.write_text(text)
     out = tmp_path / "out"
     assert main(["run", str(scenario), "--out", str(out)]) == 0
@@ -179,38 +179,66 @@ def test_readme_python_example_runs():
 
 
 def test_import_khop_without_matplotlib():
-    code = "import sys; sys.modules['matplotlib'] = None; import khop; khop.builtin_scenario()"
+    code = (
+        "import sys; sys.modules['matplotlib'] = None; import khop; "
+        "khop.simulate(khop.builtin_scenario().replace(simulation={'T': 0.1})).summary()"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_core_modules_do_not_import_upper_layers():
-    """One-way layers (STYLE.md): nothing below imports anything above."""
+    """One-way layers (docs/design-notes.md): nothing below imports anything above."""
     order = [
         "errors",
+        "schema",
+        "config",
         "fileio",
         "graph",
         "dynamics",
         "design",
         "observer",
         "agent",
+        "lasso",
         "implicit",
         "controllers",
         "integrate",
-        "scenario",
+        "system",
+        "metrics",
+        "summaries",
         "results",
         "study",
+        "comparison",
         "plotting",
         "report",
-        "compare",
         "animation",
+        "terminal",
         "cli",
     ]
-    modules = {p.stem for p in (ROOT / "src" / "khop").glob("*.py")} - {"__init__"}
+    package = ROOT / "src" / "khop"
+
+    def sources(name: str) -> list[Path]:  # a module, or every file of a subpackage
+        return (
+            sorted((package / name).glob("*.py"))
+            if (package / name).is_dir()
+            else [package / f"{name}.py"]
+        )
+
+    order = [
+        name for name in order if (package / name).is_dir() or (package / f"{name}.py").exists()
+    ]
+    modules = {p.stem for p in package.glob("*.py")} - {"__init__"}
+    modules |= {p.parent.name for p in package.glob("*/__init__.py")}
     assert modules == set(order), "place every module in a layer"
     rank = {name: i for i, name in enumerate(order)}
-    # A result's .plot() delegates to the plotting layer, importing it lazily.
-    same_layer = {("results", "plotting")}
+    # .plot() and .save() of results, comparisons and studies delegate to the
+    # drawing layer, importing it lazily inside the method.
+    same_layer = {
+        ("results", "plotting"),
+        ("study", "plotting"),
+        ("comparison", "plotting"),
+        ("comparison", "report"),
+    }
     for name in order:
-        src = (ROOT / "src" / "khop" / f"{name}.py").read_text()
+        src = "\n".join(path.read_text() for path in sources(name))
         for dep in re.findall(r"^\s*(?:from|import) khop\.(\w+)", src, re.M):
             assert rank[dep] <= rank[name] or (name, dep) in same_layer, f"{name} imports {dep}"

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import khop
-from khop.results import recommended_steps
 from khop.study import study_dt
+from khop.summaries import recommended_steps
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +52,7 @@ def test_study_files(study, tmp_path):
 
 def test_recommended_steps_respect_the_bounds():
     sc = khop.builtin_scenario("paper")
-    report = khop.design(sc)
+    report = khop.design_report(sc)
     rec = report["recommended_dt"]
     assert rec["euler"] <= 0.5 * report["euler_dt_max"]
     assert rec["euler"] <= sc.simulation.tolerance / (
@@ -62,7 +62,7 @@ def test_recommended_steps_respect_the_bounds():
     # The plant bound of consensus on the task graph: 2 / lambda_max(L_T).
     lap = np.array([[2, 0, -1, -1], [0, 1, 0, -1], [-1, 0, 1, 0], [-1, -1, 0, 2]])
     assert report["plant_dt_max"] == pytest.approx(2 / np.linalg.eigvalsh(lap)[-1])
-    design = sc.build().design
+    design = khop.build_system(sc).design
     assert recommended_steps(design, np.inf, 1e-2)["implicit"] is None
 
 

@@ -6,48 +6,85 @@ neighbours share, and feeds the estimates to its controller (Zaccherini, Liu,
 Dimarogonas, "Communication-aware Multi-agent Systems Control Based on k-hop
 Distributed Observers", ECC 2025).
 
+The names below are loaded on first use, so that ``import khop`` and the
+config layer (:mod:`khop.config`) start without numpy.
+
 Examples
 --------
 >>> import khop
 >>> scenario = khop.builtin_scenario("paper")
->>> khop.analyze(scenario)["agents"][0]["khop"]
+>>> khop.analyze_report(scenario)["agents"][0]["khop"]
 [3, 4]
 """
 
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
 __version__ = "0.1.0"
 
-from khop.design import ObserverDesign, design_observer
-from khop.errors import KhopWarning
-from khop.dynamics import AgentModel, make_model
-from khop.errors import KhopInputError
-from khop.graph import Network, PairStructure, khop_sets, pair_structure
-from khop.results import SimulationResult, analyze, design, simulate
-from khop.scenario import (
-    Scenario,
-    builtin_scenario,
-    example_names,
-    load_scenario,
-    parse_scenario,
-)
+# Public name -> the module that defines it.
+_EXPORTS = {
+    "AgentModel": "khop.dynamics",
+    "Comparison": "khop.comparison",
+    "DtStudy": "khop.study",
+    "KhopInputError": "khop.errors",
+    "KhopWarning": "khop.errors",
+    "Network": "khop.graph",
+    "ObserverDesign": "khop.design",
+    "PairStructure": "khop.graph",
+    "Scenario": "khop.config",
+    "SimulationResult": "khop.results",
+    "System": "khop.system",
+    "analyze_report": "khop.summaries",
+    "build_system": "khop.system",
+    "builtin_scenario": "khop.config",
+    "compare": "khop.comparison",
+    "design_observer": "khop.design",
+    "design_report": "khop.summaries",
+    "example_names": "khop.config",
+    "json_schema": "khop.schema",
+    "khop_sets": "khop.graph",
+    "load_scenario": "khop.config",
+    "make_model": "khop.dynamics",
+    "pair_structure": "khop.graph",
+    "parse_scenario": "khop.config",
+    "simulate": "khop.results",
+    "study_dt": "khop.study",
+}
 
-__all__ = [
-    "AgentModel",
-    "KhopInputError",
-    "KhopWarning",
-    "Network",
-    "ObserverDesign",
-    "PairStructure",
-    "Scenario",
-    "SimulationResult",
-    "analyze",
-    "builtin_scenario",
-    "design",
-    "design_observer",
-    "example_names",
-    "khop_sets",
-    "load_scenario",
-    "make_model",
-    "pair_structure",
-    "parse_scenario",
-    "simulate",
-]
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'khop' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # later look-ups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
+
+
+if TYPE_CHECKING:  # for type checkers and editors: the eager imports
+    from khop.comparison import Comparison, compare
+    from khop.config import (
+        Scenario,
+        builtin_scenario,
+        example_names,
+        load_scenario,
+        parse_scenario,
+    )
+    from khop.design import ObserverDesign, design_observer
+    from khop.dynamics import AgentModel, make_model
+    from khop.errors import KhopInputError, KhopWarning
+    from khop.graph import Network, PairStructure, khop_sets, pair_structure
+    from khop.results import SimulationResult, simulate
+    from khop.schema import json_schema
+    from khop.study import DtStudy, study_dt
+    from khop.summaries import analyze_report, design_report
+    from khop.system import System, build_system

@@ -1,8 +1,9 @@
 """The ``khop`` command: a thin layer over the public API.
 
-Parses arguments, calls :mod:`khop.results`, :mod:`khop.scenario`,
-:mod:`khop.compare`, :mod:`khop.report` and :mod:`khop.animation`, prints
-tables or JSON and writes files.  No maths lives here.  Bad input of any kind
+Parses arguments, calls the public API (:mod:`khop.config`,
+:mod:`khop.system`, :mod:`khop.results`, :mod:`khop.summaries`,
+:mod:`khop.comparison`, :mod:`khop.study`, :mod:`khop.report`), prints tables
+(:mod:`khop.terminal`) or JSON and writes files.  No maths lives here.  Bad input of any kind
 ends in one line on stderr, ``khop: error: ...``, and exit status 2.
 """
 
@@ -12,17 +13,13 @@ import argparse
 import json
 import os
 import sys
-import time
 import warnings
 from pathlib import Path
 
 from khop import __version__
-from khop.errors import KhopWarning
-from khop.errors import KhopInputError
+from khop.errors import KhopInputError, KhopWarning
 
 EXIT_BAD_INPUT = 2
-#: Show a progress bar only for runs that take longer than this.
-PROGRESS_AFTER_S = 2.0
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -97,6 +94,8 @@ def _parser() -> argparse.ArgumentParser:
     sdt.add_argument("--json", action="store_true", help="print study_dt.json to stdout")
     sdt.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no table")
 
+    sub.add_parser("schema", help="print the scenario format as a JSON Schema (for editors)")
+
     ex = sub.add_parser("example", help="print a built-in scenario's TOML, to copy and edit")
     ex.add_argument("name", nargs="?", help="example name ('paper' is the paper's scenario)")
     ex.add_argument("--list", action="store_true", help="list the built-in examples")
@@ -106,13 +105,23 @@ def _parser() -> argparse.ArgumentParser:
 # ----------------------------------------------------------------- commands
 def _load(path: str | None):
     """A scenario file; a built-in example's name when no such file exists; else the paper's."""
-    from khop.scenario import builtin_scenario, example_names, load_scenario
+    from khop.config import builtin_scenario, example_names, load_scenario
 
     if path is None:
         return builtin_scenario("paper")
     if not Path(path).exists() and path in example_names():
         return builtin_scenario(path)
     return load_scenario(path)
+
+
+def _build(scenario):
+    """The scenario's system, with its step and recording checked: refused before any file."""
+    from khop.system import build_system
+
+    system = build_system(scenario)
+    system.check_step()
+    system.check_recording()
+    return system
 
 
 def _output_folder(args, scenario, sub: str | None = None) -> Path:
@@ -127,24 +136,28 @@ def _output_folder(args, scenario, sub: str | None = None) -> Path:
     return out
 
 
-def _progress_for(args, label: str) -> _Progress:
+def _progress_for(args, label: str):
     """A progress bar on a terminal, unless ``--quiet`` or ``--json``."""
+    from khop.terminal import Progress
+
     enabled = not args.quiet and not args.json and sys.stderr.isatty()
-    return _Progress(enabled=enabled, label=label)
+    return Progress(enabled=enabled, label=label)
 
 
 def _cmd_run(args) -> int:
     from khop.report import run_report, write_report
     from khop.results import simulate
+    from khop.terminal import print_run_table
 
     scenario = _load(args.scenario)
+    system = _build(scenario)
     if args.animate:
         from khop.animation import position_components
 
-        position_components(scenario.model)  # refuse before any work
+        position_components(system.model)  # refuse before any work
     out = _output_folder(args, scenario)
     with _progress_for(args, scenario.name) as progress:
-        result = simulate(scenario, progress=progress)
+        result = simulate(system, progress=progress)
     written = result.save(out, figures=not args.no_figures)
     # The report embeds the PNGs just written rather than drawing them again.
     figures = {k: p for k, p in written.items() if k.startswith("figures/")}
@@ -153,86 +166,49 @@ def _cmd_run(args) -> int:
         from khop.animation import animate
 
         written["animation"] = animate(result, out / "animation.gif")
-    return _finish(args, result.summary(), _print_run_table, written)
+    return _finish(args, result.summary(), print_run_table, written)
 
 
 def _cmd_compare(args) -> int:
-    from khop.compare import compare
+    from khop.comparison import compare
+    from khop.terminal import print_compare_tables
 
     scenario = _load(args.scenario)
     out = _output_folder(args, scenario, "compare")
     with _progress_for(args, f"{scenario.name} (3 runs)") as progress:
         comparison = compare(scenario, progress=progress, same_gains=args.same_gains)
     written = comparison.save(out)
-    return _finish(args, comparison.to_dict(), _print_compare_tables, written)
+    return _finish(args, comparison.to_dict(), print_compare_tables, written)
 
 
 def _cmd_design(args) -> int:
-    from khop.results import design
+    from khop.summaries import design_report
+    from khop.terminal import print_design_table
 
-    report = design(_load(args.scenario))
+    report = design_report(_build(_load(args.scenario)))
     if args.json:
         print(json.dumps(report, indent=2))
-        return 0
-    rows = [
-        [
-            a["label"],
-            a["estimators"],
-            a["omega"],
-            a["omega_min"],
-            a["theta"],
-            a["theta_min"],
-            a["pi"],
-            a["pi_min"],
-            a["Tx_bound"],
-            a["Tu_bound"],
-        ]
-        for a in report["agents"]
-    ]
-    _table(
-        f"Observer design ({report['scenario']}, scheme {report['scheme']})",
-        ["agent", "|K|", "omega", ">=", "theta", ">", "pi", ">", "Tx bound", "Tu bound"],
-        rows,
-    )
-    g = report["G"]
-    print(
-        f"G = {g if len(g) > 1 else g[0]}; G^T A + A^T G - 2 G^T G: largest eigenvalue "
-        f"{report['G_condition']:.4g} (< 0 required)"
-    )
-    print(
-        f"explicit Euler stable for dt < {_fmt(report['euler_dt_max'])} (observers) and dt < "
-        f"{_fmt(report['plant_dt_max'])} (plant); scenario dt = {report['dt']:g}, "
-        f"method {report['method']}"
-    )
-    rec = report["recommended_dt"]
-    print(f"recommended dt: euler {_fmt(rec['euler'])}, implicit {_fmt(rec['implicit'])}")
+    else:
+        print_design_table(report)
     return 0
 
 
 def _cmd_analyze(args) -> int:
-    from khop.results import analyze
+    from khop.summaries import analyze_report
+    from khop.terminal import print_analyze_table
 
-    report = analyze(_load(args.scenario))
+    report = analyze_report(_build(_load(args.scenario)))
     if args.json:
         print(json.dumps(report, indent=2))
-        return 0
-    rows = [
-        [
-            a["label"],
-            _short(a["neighbors"]),
-            _short(a["khop"]),
-            _short(a["estimated_by"]),
-            a["M_eigmin"],
-            a["M_eigmax"],
-        ]
-        for a in report["agents"]
-    ]
-    _table(
-        f"k-hop structure ({report['scenario']}: n = {report['n']}, k = {report['k']}, "
-        f"{report['pairs']} pairs)",
-        ["agent", "neighbours", "estimates (K_i)", "estimated by", "lmin(M)", "lmax(M)"],
-        rows,
-    )
+    else:
+        print_analyze_table(report)
+    return 0
+
+
+def _cmd_schema(args) -> int:
+    from khop.schema import json_schema
+
+    print(json.dumps(json_schema(), indent=2))
     return 0
 
 
@@ -265,7 +241,7 @@ def _cmd_plot(args) -> int:
 
 
 def _cmd_example(args) -> int:
-    from khop.scenario import example_names, example_text
+    from khop.config import example_names, example_text
 
     if args.list or args.name is None:
         for name, description in example_names().items():
@@ -277,13 +253,14 @@ def _cmd_example(args) -> int:
 
 def _cmd_study(args) -> int:
     from khop.study import DEFAULT_DTS, study_dt
+    from khop.terminal import print_study_table
 
     scenario = _load(args.scenario)
     out = _output_folder(args, scenario, "study")
     with _progress_for(args, f"{scenario.name} (dt study)") as progress:
         result = study_dt(scenario, args.dt or DEFAULT_DTS, T=args.T, progress=progress)
     written = result.save(out)
-    return _finish(args, result, _print_study_table, written, json_data=result.to_dict())
+    return _finish(args, result, print_study_table, written, json_data=result.to_dict())
 
 
 def _finish(args, report, print_table, written: dict, *, json_data=None) -> int:
@@ -300,43 +277,6 @@ def _finish(args, report, print_table, written: dict, *, json_data=None) -> int:
     return 0
 
 
-def _print_study_table(result) -> None:
-    rows = [
-        [
-            r["method"],
-            r["dt"],
-            r["steps"],
-            r["floor"],
-            r["floor_relative"],
-            r["input_floor"],
-            r["wall_time"],
-            r["objective_error_final"],
-            r["status"] if r["status"] != "ok" else "",
-        ]
-        for r in result.rows
-    ]
-    _table(
-        f"Step-size study ({result.scenario.name}, T = {result.T:g} s; floor = largest state error "
-        "over the last 20% of the run)",
-        [
-            "method",
-            "dt",
-            "steps",
-            "floor",
-            "floor/max|x|",
-            "input floor",
-            "wall [s]",
-            "objective",
-            "note",
-        ],
-        rows,
-    )
-    for method in ("euler", "implicit"):
-        slope = result.slope(method)
-        if slope is not None:
-            print(f"{method}: floor grows as dt^{slope:.2f}")
-
-
 COMMANDS = {
     "run": _cmd_run,
     "compare": _cmd_compare,
@@ -345,166 +285,8 @@ COMMANDS = {
     "plot": _cmd_plot,
     "study": _cmd_study,
     "example": _cmd_example,
+    "schema": _cmd_schema,
 }
-
-
-# ----------------------------------------------------------------- output
-def _fmt(v) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    return str(v)
-
-
-def _short(items: list, limit: int = 10) -> str:
-    text = ", ".join(str(v) for v in items[:limit])
-    return text + (f", ... (+{len(items) - limit})" if len(items) > limit else "")
-
-
-def _table(title: str, header: list[str], rows: list[list]) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    table = Table(title=title, title_justify="left")
-    for h in header:
-        table.add_column(h, justify="right")
-    for r in rows:
-        table.add_row(*(_fmt(v) for v in r))
-    # Off a terminal rich would wrap at 80 columns; scripts and logs read better wide.
-    Console(width=None if sys.stdout.isatty() else 140).print(table)
-
-
-def _print_run_table(summary: dict) -> None:
-    rows = [
-        [
-            a["label"],
-            a["state_error_initial"],
-            a["state_error_final"],
-            a["state_converged_at"],
-            a["Tx_bound"],
-            a["input_error_final"],
-            a["input_converged_at"],
-            a["Tu_bound"],
-        ]
-        for a in summary["agents"]
-    ]
-    _table(
-        f"{summary['scenario']}: {summary['method']} dt = {summary['dt']:g}, T = {summary['T']:g}, "
-        f"tolerance {summary['tolerance']:g}",
-        [
-            "agent",
-            "|x~(0)|",
-            "|x~(T)|",
-            "x conv. at",
-            "Tx bound",
-            "|u~(T)|",
-            "u conv. at",
-            "Tu bound",
-        ],
-        rows,
-    )
-    print(
-        f"{summary['objective']} error: {summary['objective_error_initial']:.4g} -> "
-        f"{summary['objective_error_final']:.4g} ({summary['steps']} steps in "
-        f"{summary['wall_time']:.2f} s)"
-    )
-
-
-def _print_compare_tables(report: dict) -> None:
-    schemes = report["schemes"]
-    _table(
-        f"{report['scenario']}: {report['objective']}, {report['method']} dt = {report['dt']:g}, "
-        f"T = {report['T']:g}",
-        ["run", "estimates", "floats/step", "objective error (T)", "slowest x~ conv. at"],
-        [
-            [
-                name,
-                s["estimates_total"],
-                s["floats_per_step_total"],
-                s["objective_error_final"],
-                s.get("state_converged_max"),
-            ]
-            for name, s in schemes.items()
-        ],
-    )
-    rows = []
-    for a, b in zip(schemes["khop"]["agents"], schemes["predecessor"]["agents"], strict=True):
-        rows.append(
-            [
-                a["label"],
-                a["M_eigmin"],
-                a["M_eigmax"],
-                b["M_eigmin"],
-                b["M_eigmax"],
-                a["state_converged_at"],
-                a["Tx_bound"],
-                b["state_converged_at"],
-                b["Tx_bound"],
-            ]
-        )
-    _table(
-        "Per target: k-hop | predecessor",
-        [
-            "agent",
-            "lmin",
-            "lmax",
-            "pre lmin",
-            "pre lmax",
-            "x conv. at",
-            "Tx bound",
-            "pre x conv. at",
-            "pre Tx bound",
-        ],
-        rows,
-    )
-    for name in ("khop", "predecessor"):
-        g = report["final_configuration_gap"][name]
-        shift = (
-            f", agreement point shifted by {g['agreement_shift']:.4g}"
-            if "agreement_shift" in g
-            else f", means {g['mean_distance']:.4g} apart"
-        )
-        print(
-            f"final configuration, {name} vs centralised: largest agent distance "
-            f"{g['max_agent_distance']:.4g}{shift}"
-        )
-
-
-class _Progress:
-    """A rich progress bar that appears only once a run has taken a couple of seconds."""
-
-    def __init__(self, *, enabled: bool, label: str):
-        self.enabled = enabled
-        self.label = label
-        self.start = time.perf_counter()
-        self.bar = None
-        self.task = None
-
-    def __enter__(self):
-        self.start = time.perf_counter()
-        return self if self.enabled else None
-
-    def __call__(self, done: int, total: int) -> None:
-        if self.bar is None:
-            if time.perf_counter() - self.start < PROGRESS_AFTER_S or done >= total:
-                return
-            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-            self.bar = Progress(
-                TextColumn("{task.description}"),
-                BarColumn(),
-                TextColumn("{task.percentage:>3.0f}%"),
-                TimeRemainingColumn(),
-                transient=True,
-            )
-            self.bar.start()
-            self.task = self.bar.add_task(f"simulating {self.label}", total=total)
-        self.bar.update(self.task, completed=done)
-
-    def __exit__(self, *exc) -> None:
-        if self.bar is not None:
-            self.bar.stop()
 
 
 # ----------------------------------------------------------------- entry point

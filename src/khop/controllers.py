@@ -26,8 +26,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from khop.errors import KhopWarning
-from khop.errors import KhopInputError, closest
+from khop.errors import KhopInputError, KhopWarning, closest
 from khop.graph import PairStructure
 
 __all__ = [
@@ -162,7 +161,7 @@ class TaskController:
         return u - x @ self.damping.T if self._damped else u
 
     def objective_error(self, x: np.ndarray) -> np.ndarray:
-        """The objective error of DESIGN.md section 3, shape ``(...,)`` for ``x`` of shape
+        """The objective error (docs/design-notes.md), shape ``(...,)`` for ``x`` of shape
         ``(..., n, N)``.
 
         Consensus and formation: :func:`objective_error` (after the offsets);

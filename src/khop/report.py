@@ -11,24 +11,21 @@ reference, so "no external URL" can be checked on the raw HTML.
 summary, the design table (each gain beside its bound and whether it holds,
 each measured convergence time beside its bound ``T_x`` / ``T_u``), figures
 and the scenario TOML.  :func:`compare_report` does the same for a
-:class:`~khop.compare.Comparison`.
+:class:`~khop.comparison.Comparison`.
 """
 
 from __future__ import annotations
 
 import base64
 import html
-import io
 from collections.abc import Mapping
 from pathlib import Path
 
 from khop import __version__
 from khop.fileio import atomic_write
+from khop.plotting import figure_png  # re-exported: the one renderer of figures
 
 __all__ = ["compare_report", "figure_png", "run_report", "write_report"]
-
-#: Figures are rendered at this resolution for embedding.
-DPI = 110
 
 _CSS = """
 body { font-family: system-ui, -apple-system, "Segoe UI", Roboto, sans-serif;
@@ -95,13 +92,6 @@ def _table(header: list[str], rows: list[list[str]], left: int = 1) -> str:
     # Wide tables scroll inside their box rather than widening the page.
     table = f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
     return f'<div class="wide">{table}</div>'
-
-
-def figure_png(fig, dpi: int = DPI) -> bytes:
-    """A matplotlib figure as PNG bytes."""
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
-    return buf.getvalue()
 
 
 def _png_bytes(item) -> bytes:
@@ -255,11 +245,11 @@ def run_report(result, figures: Mapping | None = None) -> str:
     str
         A complete HTML document that references nothing outside itself.
     """
-    from khop.results import design
+    from khop.summaries import design_report
 
     sc = result.scenario
     summary = result.summary()
-    des = design(sc, result.system)
+    des = design_report(result.system)
     if figures is None:
         figures = result.plot()
     agents = summary["agents"]
@@ -297,7 +287,8 @@ def run_report(result, figures: Mapping | None = None) -> str:
     meta = (
         f"{_esc(sc.description)}<br>scheme {_esc(summary['scheme'])}, controller fed by "
         f"{_esc(summary['controller_feed'])}; n = {sc.network.n}, k = {sc.k}, "
-        f"model {_esc(sc.model.name)} (N = {sc.model.dim}), {_esc(summary['method'])} "
+        f"model {_esc(result.system.model.name)} (N = {result.system.model.dim}), "
+        f"{_esc(summary['method'])} "
         f"dt = {_fmt(summary['dt'])}, T = {_fmt(summary['T'])}"
     )
     body = "\n".join(
@@ -332,9 +323,10 @@ def compare_report(comparison, figures: Mapping | None = None) -> str:
     -------
     str
     """
-    from khop.results import design
+    from khop.summaries import design_report
 
     sc = comparison.scenario
+    model = comparison.khop.system.model
     data = comparison.to_dict()
     if figures is None:
         figures = comparison.plot()
@@ -377,7 +369,7 @@ def compare_report(comparison, figures: Mapping | None = None) -> str:
             "run",
             "max<sub>i</sub> &#8214;x<sub>i</sub>(T) &minus; x<sub>i</sub><sup>c</sup>(T)&#8214;",
             "distance between final means"
-            + (" (agreement-point shift)" if sc.controller["type"] == "consensus" else ""),
+            + (" (agreement-point shift)" if sc.controller.type == "consensus" else ""),
         ],
         gap_rows,
     )
@@ -402,10 +394,10 @@ def compare_report(comparison, figures: Mapping | None = None) -> str:
     for name in ("khop", "predecessor"):
         result = getattr(comparison, name)
         designs.append(f"<h3>{_esc(name)}</h3>")
-        designs.append(_design_table(design(sc, result.system), result.summary()))
+        designs.append(_design_table(design_report(result.system), result.summary()))
     meta = (
         f"{_esc(sc.description)}<br>n = {sc.network.n}, k = {sc.k}, model "
-        f"{_esc(sc.model.name)} (N = {sc.model.dim}), {_esc(sc.controller['type'])}, "
+        f"{_esc(model.name)} (N = {model.dim}), {_esc(sc.controller.type)}, "
         f"{_esc(sc.simulation.method)} dt = {_fmt(sc.simulation.dt)}, "
         f"T = {_fmt(sc.simulation.T)}; all three runs start from the same initial conditions"
     )

@@ -17,10 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
+from khop.config import Scenario
 from khop.errors import KhopInputError
 from khop.fileio import atomic_write, check_writable, write_json
 from khop.results import simulate
-from khop.scenario import Scenario
+from khop.system import build_system
 
 __all__ = ["DEFAULT_DTS", "DtStudy", "study_dt"]
 
@@ -72,60 +73,20 @@ class DtStudy:
 
     def plot(self):
         """Log-log figure: floor against dt (left) and wall time against dt (right)."""
-        from matplotlib.figure import Figure
+        from khop.plotting import plot_study_dt
 
-        fig = Figure(figsize=(10, 4), layout="constrained")
-        ax_floor, ax_time = fig.subplots(1, 2)
-        # A floor of exactly zero cannot sit on a log axis; draw it at round-off.
-        zero_at = 1e-16
-        for method, marker in (("euler", "o"), ("implicit", "s")):
-            ok = [r for r in self.rows if r["method"] == method and r["status"] == "ok"]
-            if not ok:
-                continue
-            dts = [r["dt"] for r in ok]
-            floors = [max(r["floor_relative"], zero_at) for r in ok]
-            label = method
-            slope = self.slope(method)
-            if slope is not None:
-                label += f" (slope {slope:.2f})"
-            elif all(r["floor"] == 0 for r in ok):
-                label += " (exactly 0)"
-            ax_floor.loglog(dts, floors, marker=marker, label=label)
-            if method == "euler" and len(ok) > 1:
-                # A slope-1 guide through the smallest step: floor proportional to dt.
-                guide = floors[0] * np.array(dts) / dts[0]
-                ax_floor.loglog(dts, guide, color="0.5", ls="--", lw=1, label="proportional to dt")
-            ax_time.loglog(dts, [r["wall_time"] for r in ok], marker=marker, label=method)
-        ax_floor.axhline(zero_at, color="0.5", ls=":", lw=1)
-        ax_floor.text(
-            0.02,
-            zero_at * 2,
-            "exact zero (drawn at 1e-16)",
-            transform=ax_floor.get_yaxis_transform(),  # x in axes units, y in data units
-            fontsize="small",
-            color="0.4",
-        )
-        ax_floor.set_xlabel("dt [s]")
-        ax_floor.set_ylabel("state-error floor / max |x|")
-        ax_floor.set_title("error floor after the transient")
-        ax_time.set_xlabel("dt [s]")
-        ax_time.set_ylabel("wall time [s]")
-        ax_time.set_title("cost of the run")
-        for ax in (ax_floor, ax_time):
-            ax.grid(alpha=0.3, which="both")
-            if ax.get_legend_handles_labels()[0]:  # every run may have been skipped
-                ax.legend(fontsize="small")
-        fig.suptitle(f"Step-size study: {self.scenario.name}, T = {self.T:g} s")
-        return fig
+        return plot_study_dt(self)
 
     def save(self, folder: str | Path) -> dict[str, Path]:
         """Write ``study_dt.json`` and ``study_dt.png`` atomically."""
         folder = Path(folder)
         check_writable(folder)
         json_path = write_json(folder / "study_dt.json", self.to_dict())
-        fig = self.plot()
+        from khop.plotting import figure_png
+
+        png_bytes = figure_png(self.plot())
         png = folder / "study_dt.png"
-        atomic_write(png, lambda p: fig.savefig(p, format="png", dpi=120))
+        atomic_write(png, lambda p: p.write_bytes(png_bytes))
         return {"json": json_path, "figure": png}
 
 
@@ -162,6 +123,7 @@ def study_dt(
     horizon = scenario.simulation.T if T is None else float(T)
     if not np.isfinite(horizon) or horizon <= 0:
         raise KhopInputError(f"study horizon T = {T!r} is not a positive number")
+    system = build_system(scenario)  # nothing built depends on the method or the step
     rows = []
     total = len(dts) * len(methods)
     for method in methods:
@@ -169,11 +131,9 @@ def study_dt(
             # About 1,000 recorded samples a run, whatever the step.
             every = max(1, int(round(horizon / dt / 1000)))
             try:
-                sc = scenario.replace(
-                    simulation={"method": method, "dt": dt, "T": horizon, "record_every": every}
-                )
+                run = system.with_simulation(method=method, dt=dt, T=horizon, record_every=every)
                 start = time.perf_counter()
-                result = simulate(sc)
+                result = simulate(run)
                 wall = time.perf_counter() - start
             except KhopInputError as exc:
                 rows.append(_skipped(method, dt, str(exc).split(": ", 1)[-1]))

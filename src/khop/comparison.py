@@ -24,16 +24,19 @@ from pathlib import Path
 import numpy as np
 
 from khop import __version__
+from khop.agent import COMMUNICATION_RULE, CommunicationLoad, communication_load
+from khop.config import Scenario
 from khop.errors import KhopInputError
 from khop.fileio import atomic_write, check_writable, write_json
-from khop.agent import COMMUNICATION_RULE, CommunicationLoad, communication_load
-from khop.results import SimulationResult, _label, design, simulate
-from khop.scenario import Scenario
+from khop.results import SimulationResult, simulate
+from khop.summaries import design_report, label
+from khop.system import System, build_system
 
 __all__ = ["SCHEME_NAMES", "Comparison", "compare"]
 
 #: The three runs of a comparison, in report order.
 SCHEME_NAMES = ("khop", "predecessor", "centralised")
+
 
 def _centralised_links(result: SimulationResult) -> tuple[np.ndarray, np.ndarray]:
     """Directed task links ``j -> i``: the reference reads every task neighbour's state."""
@@ -113,7 +116,7 @@ class Comparison:
             agreement point moved).
         """
         ref = self.centralised.trajectory.x[-1]
-        kind = self.scenario.controller["type"]
+        kind = self.scenario.controller.type
         return {
             "reference": "centralised",
             "khop": _gap(self.khop.trajectory.x[-1], ref, kind),
@@ -154,11 +157,11 @@ class Comparison:
                 agent["final_distance_to_centralised"] = d
         return {
             "scenario": sc.name,
-            "objective": sc.controller["type"],
+            "objective": sc.controller.type,
             "n": sc.network.n,
             "k": sc.k,
-            "dim": sc.model.dim,
-            "model": sc.model.name,
+            "dim": self.khop.system.model.dim,
+            "model": self.khop.system.model.name,
             "method": sc.simulation.method,
             "dt": sc.simulation.dt,
             "T": sc.simulation.T,
@@ -175,7 +178,7 @@ class Comparison:
     def _observer_scheme(self, name: str) -> dict:
         result = getattr(self, name)
         summary = result.summary()
-        des = design(self.scenario, result.system)
+        des = design_report(result.system)
         load = self.communication(name)
         labels = result.system.structure.network.labels
         sent = load.floats_sent()
@@ -206,7 +209,7 @@ class Comparison:
                     "floats_per_step": int(sent[i]),
                     "sends": [
                         {
-                            "to": _label(labels[load.receiver[e]]),
+                            "to": label(labels[load.receiver[e]]),
                             "floats": int(load.floats[e]),
                             "own": 2 * N,
                             "relayed": 2 * N * int(load.relayed[e]),
@@ -256,7 +259,7 @@ class Comparison:
                     "floats_per_step": int(N * len(to)),
                     "sends": [
                         {
-                            "to": _label(labels[j]),
+                            "to": label(labels[j]),
                             "floats": N,
                             "own": N,
                             "relayed": 0,
@@ -289,13 +292,9 @@ class Comparison:
         agent; ``convergence``: measured state convergence beside Theorem 1's
         bound, per target (log axis).
         """
-        data = self.to_dict()
-        return {
-            "objective": plot_objective(self),
-            "spectra": plot_spectra(data),
-            "communication": plot_communication(data),
-            "convergence": plot_convergence(data),
-        }
+        from khop.plotting import plot_compare
+
+        return plot_compare(self)
 
     def save(self, folder: str | Path, *, figures: bool = True) -> dict[str, Path]:
         """Write ``compare.json``, ``figures/*.png`` and ``report.html``, each atomically.
@@ -313,7 +312,7 @@ class Comparison:
         written["compare"] = write_json(folder / "compare.json", self.to_dict())
         pngs: dict[str, bytes] = {}
         if figures:
-            from khop.report import figure_png
+            from khop.plotting import figure_png
 
             for name, fig in self.plot().items():
                 png = pngs[name] = figure_png(fig)
@@ -360,6 +359,15 @@ def compare(
         If a run is refused (e.g. the step is above one scheme's Euler bound);
         the message names the scheme.
     """
+    # One system per observer scheme; the reference reuses the one of the
+    # scenario's own scheme for its idle observers.
+    try:
+        systems = {"khop": build_system(scenario, scheme="khop")}
+        own = _with_gains_of(scenario, systems["khop"]) if same_gains else scenario
+        systems["predecessor"] = build_system(own, scheme="predecessor")
+    except KhopInputError as exc:
+        raise KhopInputError(f"compare: {exc}") from None
+    systems["centralised"] = systems[scenario.observer.scheme]
     runs = {}
     for k, name in enumerate(SCHEME_NAMES):
         step = None
@@ -369,20 +377,13 @@ def compare(
                 progress(k * total + done, len(SCHEME_NAMES) * total)
 
         try:
-            if name == "centralised":
-                # The reference keeps the scenario's own scheme for its idle observers.
-                runs[name] = simulate(scenario, centralised=True, progress=step)
-            elif name == "predecessor" and same_gains:
-                fixed = _with_gains_of(scenario, runs["khop"].system)
-                runs[name] = simulate(fixed, scheme=name, progress=step)
-            else:
-                runs[name] = simulate(scenario, scheme=name, progress=step)
+            runs[name] = simulate(systems[name], centralised=name == "centralised", progress=step)
         except KhopInputError as exc:
             raise KhopInputError(f"compare, {name} run: {exc}") from None
     return Comparison(scenario, **runs, same_gains=same_gains)
 
 
-def _with_gains_of(scenario: Scenario, system) -> Scenario:
+def _with_gains_of(scenario: Scenario, system: System) -> Scenario:
     """``scenario`` with the gains of ``system``'s design as explicit tables."""
     design, structure = system.design, system.structure
     labels = structure.network.labels
@@ -392,129 +393,3 @@ def _with_gains_of(scenario: Scenario, system) -> Scenario:
         for name in ("omega", "theta", "pi")
     }
     return scenario.replace(observer=tables)
-
-
-# --------------------------------------------------------------- plotting
-def _bar_figure(nrows: int, height: float = 2.6):
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(7.5, height * nrows), layout="constrained")
-    return fig, fig.subplots(nrows, 1, squeeze=False)[:, 0]
-
-
-#: One colour per run, the same in every comparison figure.
-_COLORS = {"khop": "tab:blue", "predecessor": "tab:orange", "centralised": "tab:green"}
-
-
-def _bars(ax, labels, series: dict, *, log: bool = False, hatch: dict | None = None):
-    """Grouped bars: one group per agent, one bar per series; None draws nothing."""
-    x = np.arange(len(labels))
-    width = 0.8 / max(1, len(series))
-    for k, (name, values) in enumerate(series.items()):
-        vals = np.array([np.nan if v is None else v for v in values], dtype=float)
-        scheme = name.split()[0]
-        ax.bar(
-            x + (k - (len(series) - 1) / 2) * width,
-            vals,
-            width,
-            label=name,
-            color=_COLORS.get(scheme, f"C{k}"),
-            hatch=(hatch or {}).get(name),
-            edgecolor="white" if not (hatch or {}).get(name) else "0.2",
-            alpha=0.9,
-        )
-    ax.set_xticks(x, [str(v) for v in labels])
-    if log:
-        ax.set_yscale("log")
-    ax.grid(alpha=0.3, axis="y", which="both")
-    # Outside the axes: inside, the legend would hide the tallest bars.
-    ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
-
-
-def plot_objective(comparison: Comparison):
-    """Objective error of the three runs over time, on a log axis."""
-    fig, axes = _bar_figure(1, height=3.2)
-    ax = axes[0]
-    for name, result in comparison.results.items():
-        # Exact zeros cannot show on a log axis: floor them.
-        err = np.maximum(result.objective_errors(), 1e-16)
-        ax.semilogy(result.t, err, lw=1.4, color=_COLORS[name], label=name)
-    tol = comparison.scenario.simulation.tolerance
-    ax.axhline(tol, color="0.4", ls=":", lw=1, label="tolerance")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel(f"{comparison.scenario.controller['type']} error")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize="small")
-    fig.suptitle(f"Objective error ({comparison.scenario.name})")
-    return fig
-
-
-def plot_spectra(data: dict):
-    """``lmin`` and ``lmax`` of each target's ``M_l``, k-hop beside predecessor."""
-    fig, axes = _bar_figure(2)
-    schemes = data["schemes"]
-    labels = [a["label"] for a in schemes["khop"]["agents"]]
-    for ax, key, title in (
-        (axes[0], "M_eigmin", r"$\lambda_{\min}(M_l)$ (larger is better)"),
-        (axes[1], "M_eigmax", r"$\lambda_{\max}(M_l)$ (smaller is better)"),
-    ):
-        _bars(
-            ax,
-            labels,
-            {s: [a[key] for a in schemes[s]["agents"]] for s in ("khop", "predecessor")},
-        )
-        ax.set_ylabel(title)
-    axes[-1].set_xlabel("target agent $l$")
-    fig.suptitle("Spectra of the observers' pinned Laplacians")
-    return fig
-
-
-def plot_communication(data: dict):
-    """Estimates stored and floats sent per step, per agent and scheme."""
-    fig, axes = _bar_figure(2)
-    schemes = data["schemes"]
-    labels = [a["label"] for a in schemes["khop"]["agents"]]
-    _bars(
-        axes[0],
-        labels,
-        {
-            f"{s} ({schemes[s]['estimates_total']} in all)": [
-                a["estimates_stored"] for a in schemes[s]["agents"]
-            ]
-            for s in ("khop", "predecessor")
-        },
-    )
-    axes[0].set_ylabel("estimates stored")
-    _bars(
-        axes[1],
-        labels,
-        {
-            f"{s} ({schemes[s]['floats_per_step_total']} in all)": [
-                a["floats_per_step"] for a in schemes[s]["agents"]
-            ]
-            for s in SCHEME_NAMES
-        },
-    )
-    axes[1].set_ylabel("floats sent per step")
-    axes[1].set_xlabel("agent")
-    fig.suptitle("Memory and communication per agent")
-    return fig
-
-
-def plot_convergence(data: dict):
-    """Measured state convergence time beside Theorem 1's bound, per target (log axis)."""
-    fig, axes = _bar_figure(1, height=3.2)
-    schemes = data["schemes"]
-    labels = [a["label"] for a in schemes["khop"]["agents"]]
-    series, hatch = {}, {}
-    for s in ("khop", "predecessor"):
-        series[f"{s} measured"] = [a["state_converged_at"] for a in schemes[s]["agents"]]
-        series[f"{s} bound"] = [a["Tx_bound"] for a in schemes[s]["agents"]]
-        hatch[f"{s} bound"] = "//"
-    _bars(axes[0], labels, series, log=True, hatch=hatch)
-    axes[0].set_ylabel("time [s]")
-    axes[0].set_xlabel("target agent $l$ (missing bar: not converged or no bound)")
-    fig.suptitle(
-        f"State observer: convergence time and bound $T_{{x,l}}$ (tolerance {data['tolerance']:g})"
-    )
-    return fig

@@ -1,0 +1,407 @@
+"""Scenario files: TOML or dicts in, frozen typed specs out, with no numerics.
+
+A scenario comes from a TOML file (:func:`load_scenario`), from TOML text
+(:func:`parse_scenario`), from a plain dict (:meth:`Scenario.from_dict`), from
+a ``networkx.Graph`` and arrays (:meth:`Scenario.from_graph`), or from the
+built-in examples (:func:`builtin_scenario`).  Every path goes through the
+same checks, so a bad value gets the same one-line message, naming its table
+and key, whichever way it came in.
+
+This layer checks what can be checked without numerics: keys, types, names,
+ranges and shapes.  What needs the maths (a connected graph, ``G`` against
+the paper's condition, a task edge within k hops, a stable step) is checked
+once, where it is computed, when :func:`khop.system.build_system` builds the
+run.  It imports neither numpy, scipy nor networkx, so ``khop schema`` and
+``khop example`` start fast and an editor's schema check costs nothing.
+
+The schema is the :class:`ScenarioSpec` tree of ``msgspec`` structs: each
+field carries its description, which both the JSON Schema (``khop schema``)
+and the error messages use.  The format is documented in ``docs/scenario.md``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import tomli_w
+
+from khop.errors import KhopInputError, closest
+from khop.schema import (
+    CONTROLLER_NAMES,
+    METHOD_NAMES,
+    MODEL_NAMES,
+    SCHEME_NAMES,
+    AgentsSpec,
+    ControllerSpec,
+    FlockingGain,
+    NetworkSpec,
+    ObserverSpec,
+    ScenarioSpec,
+    SimulationSpec,
+    Uniform,
+    check_finite,
+    check_keys,
+    json_schema,
+    validation_message,
+)
+
+__all__ = [
+    "MAX_STEPS",
+    "Scenario",
+    "builtin_scenario",
+    "example_names",
+    "example_text",
+    "json_schema",
+    "load_scenario",
+    "parse_scenario",
+]
+
+#: The most steps one run may take (T / dt): beyond this a run is almost surely a typo.
+MAX_STEPS = 1e9
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Scenario:
+    """One run, checked: the specs of each table plus where it came from.
+
+    Attributes
+    ----------
+    name, description : str
+    seed : int
+    network : NetworkSpec
+    agents : AgentsSpec
+    controller : ControllerSpec
+    observer : ObserverSpec
+    simulation : SimulationSpec
+    text : str
+        The scenario as TOML (the file's own text when it came from one).
+    source : str
+        Where it came from (a file name), for messages.
+    """
+
+    name: str
+    description: str
+    seed: int
+    network: NetworkSpec
+    agents: AgentsSpec
+    controller: ControllerSpec
+    observer: ObserverSpec
+    simulation: SimulationSpec
+    text: str = field(repr=False)
+    source: str = field(default="<scenario>", repr=False)
+
+    @property
+    def k(self) -> int:
+        """The hop radius."""
+        return self.network.k
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], *, text: str | None = None) -> Scenario:
+        """Check a scenario given as nested dicts (the TOML's structure)."""
+        return _build(_plain(dict(data)), text)
+
+    @classmethod
+    def from_graph(
+        cls,
+        graph,
+        *,
+        k: int,
+        task_edges,
+        x0,
+        name: str = "scenario",
+        controller: str = "consensus",
+        model: str = "single_integrator",
+        A=None,
+        dim: int | None = None,
+        amplitude: float | None = None,
+        offsets=None,
+        gain=None,
+        observer: Mapping[str, Any] | None = None,
+        simulation: Mapping[str, Any] | None = None,
+        seed: int = 0,
+    ) -> Scenario:
+        """Build a scenario in code from a ``networkx.Graph`` and arrays.
+
+        Parameters
+        ----------
+        graph : networkx.Graph
+            Communication graph; node order is the agent order.
+        k : int
+        task_edges : iterable of (label, label)
+        x0 : array_like, shape (n, N), or {"uniform": [lo, hi]}
+        controller : {"consensus", "formation", "flocking"}
+        model : str
+            A name from :data:`MODEL_NAMES`.
+        A, offsets : array_like, optional
+        dim : int, optional
+            ``N``; read from ``x0`` when it is an array, else 2 (4 for a
+            double integrator).
+        amplitude : float, optional
+            Drift amplitude of the nonlinear models.
+        gain : float or mapping, optional
+            ``[controller] gain`` (a table ``{position, velocity, damping}`` for flocking).
+        observer, simulation : mapping, optional
+            Keys of the ``[observer]`` and ``[simulation]`` tables.
+
+        Examples
+        --------
+        >>> import networkx as nx, numpy as np
+        >>> sc = Scenario.from_graph(nx.path_graph(4), k=3, task_edges=[(0, 2), (0, 3), (1, 3)],
+        ...                          x0=np.arange(8.0).reshape(4, 2))
+        >>> sc.network.n
+        4
+        """
+        if isinstance(x0, Mapping):
+            x0_value: Any = dict(x0)
+            x_dim = dim if dim is not None else (4 if model == "double_integrator" else 2)
+        else:
+            x0_value = _plain(x0)
+            rows = x0_value if isinstance(x0_value, list) else []
+            first = rows[0] if rows and isinstance(rows[0], list) else []
+            x_dim = dim if dim is not None else len(first)
+        agents: dict[str, Any] = {"dim": x_dim, "model": model, "x0": x0_value}
+        if A is not None:
+            agents["A"] = A
+        if amplitude is not None:
+            agents["amplitude"] = amplitude
+        ctrl: dict[str, Any] = {"type": controller, "task_edges": [list(e) for e in task_edges]}
+        if offsets is not None:
+            ctrl["offsets"] = offsets
+        if gain is not None:
+            ctrl["gain"] = dict(gain) if isinstance(gain, Mapping) else gain
+        data = {
+            "name": name,
+            "seed": seed,
+            "network": {
+                "edges": [list(e) for e in graph.edges()],
+                "nodes": list(graph.nodes()),
+                "k": k,
+            },
+            "agents": agents,
+            "controller": ctrl,
+            "observer": dict(observer or {}),
+            "simulation": dict(simulation or {}),
+        }
+        return _build(_plain(data), None)
+
+    def replace(self, **tables: Mapping[str, Any]) -> Scenario:
+        """A copy with some keys changed, e.g. ``sc.replace(simulation={"dt": 1e-4})``.
+
+        Goes through the same checks as a file.
+        """
+        data = tomllib.loads(self.text)
+        for table, values in tables.items():
+            if isinstance(values, Mapping):
+                data.setdefault(table, {}).update(_plain(dict(values)))
+            else:
+                data[table] = _plain(values)
+        try:
+            return _build(data, None, self.source)
+        except KhopInputError as exc:
+            raise KhopInputError(f"{self.source}: {exc}") from None
+
+    def to_toml(self) -> str:
+        """The scenario as TOML text."""
+        return self.text
+
+
+# --------------------------------------------------------------------- reading
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and check a scenario file.
+
+    Raises
+    ------
+    KhopInputError
+        For a missing or unreadable file, malformed TOML (with the line), or
+        any invalid value; the message starts with the file name.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")  # tolerate a byte-order mark
+    except FileNotFoundError:
+        raise KhopInputError(f"{path}: scenario file not found") from None
+    except IsADirectoryError:
+        raise KhopInputError(f"{path}: is a folder, not a scenario file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise KhopInputError(f"{path}: cannot read scenario file ({exc})") from None
+    return parse_scenario(text, source=str(path))
+
+
+def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
+    """Parse and check scenario TOML text; messages are prefixed with ``source``."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise KhopInputError(f"{source}: malformed TOML: {exc}") from None
+    try:
+        return _build(data, text, source)
+    except KhopInputError as exc:
+        raise KhopInputError(f"{source}: {exc}") from None
+
+
+def example_names() -> dict[str, str]:
+    """Built-in scenarios: name -> one-line description, the paper's first."""
+    names = {}
+    for item in sorted(resources.files("khop.examples").iterdir(), key=lambda p: p.name):
+        if item.name.endswith(".toml"):
+            data = tomllib.loads(item.read_text(encoding="utf-8"))
+            names[item.name[:-5]] = data.get("description", "")
+    return dict(sorted(names.items(), key=lambda kv: (kv[0] != "paper", kv[0])))
+
+
+def example_text(name: str) -> str:
+    """The TOML text of a built-in scenario."""
+    names = example_names()
+    if name not in names:
+        raise KhopInputError(
+            f"no built-in example {name!r}{closest(name, names)}; "
+            f"'khop example --list' lists: {', '.join(names)}"
+        )
+    return resources.files("khop.examples").joinpath(f"{name}.toml").read_text(encoding="utf-8")
+
+
+def builtin_scenario(name: str = "paper") -> Scenario:
+    """A built-in scenario; ``"paper"`` is the paper's simulation."""
+    return parse_scenario(example_text(name), source=f"example '{name}'")
+
+
+# --------------------------------------------------------------------- checks
+def _plain(obj):
+    """Arrays, numpy scalars and tuples to plain TOML-serialisable Python values.
+
+    Duck-typed on ``tolist`` so that this layer needs no numpy.
+    """
+    if isinstance(obj, Mapping):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if hasattr(obj, "tolist") and not isinstance(obj, (str, bytes)):
+        return _plain(obj.tolist())
+    return obj
+
+
+def _check_name(value: str, names: tuple[str, ...], where: str) -> None:
+    if value not in names:
+        raise KhopInputError(
+            f"{where} = {value!r}{closest(value, names)}; valid: {', '.join(names)}"
+        )
+
+
+def _check_shape(rows, shape: tuple[int, int], where: str, what: str) -> None:
+    """A matrix given as rows: ``shape`` (rows, columns), or one line saying what was meant."""
+    got_rows = len(rows)
+    widths = {len(r) for r in rows}
+    if len(widths) > 1:
+        raise KhopInputError(f"{where} is ragged (rows of {sorted(widths)} numbers): {what}")
+    got = (got_rows, widths.pop() if widths else 0)
+    if got != shape:
+        raise KhopInputError(f"{where} has shape {got}, expected {shape}: {what}")
+
+
+def _check_values(spec: ScenarioSpec) -> None:
+    """What the types alone cannot say: names, shapes against dim and n, whole steps."""
+    name = spec.name
+    if not name or any(c in name for c in "/\\\0") or name in (".", ".."):
+        raise KhopInputError(f"name = {name!r} is not a usable name (non-empty, no slashes)")
+    n, agents, ctrl, obs, sim = (
+        spec.network.n,
+        spec.agents,
+        spec.controller,
+        spec.observer,
+        spec.simulation,
+    )
+    dim = agents.dim
+    _check_name(agents.model, MODEL_NAMES, "[agents] model")
+    _check_name(ctrl.type, CONTROLLER_NAMES, "[controller] type")
+    _check_name(obs.scheme, SCHEME_NAMES, "[observer] scheme")
+    _check_name(sim.method, METHOD_NAMES, "[simulation] method")
+    if agents.A is not None:
+        _check_shape(agents.A, (dim, dim), "[agents] A", f"a {dim} x {dim} matrix for dim = {dim}")
+    elif agents.model == "linear":
+        raise KhopInputError("[agents] A is required for model = 'linear'; give an N x N matrix")
+    if isinstance(agents.x0, Uniform):
+        lo, hi = agents.x0.uniform
+        if not lo < hi:
+            raise KhopInputError(
+                f"[agents] x0.uniform must be [lo, hi] with lo < hi, got {[lo, hi]}"
+            )
+    else:
+        _check_shape(
+            agents.x0, (n, dim), "[agents] x0", f"one row of {dim} numbers per agent ({n} agents)"
+        )
+    if ctrl.type == "flocking" and agents.model != "double_integrator":
+        raise KhopInputError(
+            "[controller] type = 'flocking' needs [agents] model = 'double_integrator' "
+            f"(x = [position, velocity]), got {agents.model!r}"
+        )
+    if isinstance(ctrl.gain, FlockingGain) and ctrl.type != "flocking":
+        raise KhopInputError(
+            "[controller] gain is a table, which only flocking takes; give one number > 0"
+        )
+    if isinstance(ctrl.gain, float) and not ctrl.gain > 0:
+        raise KhopInputError(
+            f"[controller] gain = {ctrl.gain!r} is not a positive number; it must be > 0"
+        )
+    if ctrl.offsets is not None:
+        # A flock's offsets are positions only: the first half of the state.
+        width = dim // 2 if ctrl.type == "flocking" else dim
+        positions = "positions " if ctrl.type == "flocking" else ""
+        _check_shape(
+            ctrl.offsets,
+            (n, width),
+            "[controller] offsets",
+            f"one row of {width} {positions}per agent",
+        )
+    if isinstance(obs.G, tuple):
+        _check_shape(obs.G, (dim, dim), "[observer] G", f"a symmetric {dim} x {dim} matrix")
+    _check_steps(sim)
+
+
+def _check_steps(sim: SimulationSpec) -> None:
+    if sim.dt > sim.T:
+        raise KhopInputError(f"[simulation] dt = {sim.dt:g} is longer than T = {sim.T:g}")
+    steps = sim.T / sim.dt
+    if steps > MAX_STEPS:
+        raise KhopInputError(
+            f"[simulation] T = {sim.T:g} with dt = {sim.dt:g} is {steps:.3g} steps, "
+            f"more than khop runs ({MAX_STEPS:.0e}); shorten T or lengthen dt"
+        )
+    if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+        below, above = max(1, math.floor(steps)), math.ceil(steps)
+        raise KhopInputError(
+            f"[simulation] T = {sim.T:g} is not a whole number of steps dt = "
+            f"{sim.dt:g} ({steps:.4g} steps); use T = {below * sim.dt:g} or "
+            f"{above * sim.dt:g}, or a dt that divides T"
+        )
+
+
+def _build(data: dict, text: str | None, source: str = "<scenario>") -> Scenario:
+    for table in ("network", "agents", "controller", "observer", "simulation"):
+        if table in data and not isinstance(data[table], Mapping):
+            raise KhopInputError(f"[{table}] must be a table, got {type(data[table]).__name__}")
+    check_keys(data, ScenarioSpec, [])
+    check_finite(data, [])
+    try:
+        spec = msgspec.convert(data, ScenarioSpec)
+    except msgspec.ValidationError as exc:
+        raise KhopInputError(validation_message(exc, data)) from None
+    _check_values(spec)
+    return Scenario(
+        name=spec.name,
+        description=spec.description,
+        seed=spec.seed,
+        network=spec.network,
+        agents=spec.agents,
+        controller=spec.controller,
+        observer=spec.observer,
+        simulation=spec.simulation,
+        text=text if text is not None else tomli_w.dumps(data),
+        source=source,
+    )

@@ -1,0 +1,68 @@
+"""The plotting layer: every figure khop draws, and the one way figures are saved.
+
+Three families, each named after what it draws:
+
+- a run (:func:`plot_run` and its parts ``plot_run_*``), from the
+  ``xarray.Dataset`` of :meth:`khop.results.SimulationResult.to_xarray` or
+  one read back from ``results.nc``, in the manner of the paper's Fig. 3;
+- a comparison (:func:`plot_compare` and its parts ``plot_compare_*``), from
+  a :class:`~khop.comparison.Comparison` or its ``to_dict()``;
+- a step-size study (:func:`plot_study_dt`), from a
+  :class:`~khop.study.DtStudy`.
+
+Every function returns a ``matplotlib.figure.Figure`` (``plot_run`` and
+``plot_compare`` a dict of them); nothing here calls ``show()`` or touches
+pyplot's global state, and matplotlib is imported only inside functions, so
+``import khop`` works without it.  Figures are rendered only by
+:func:`figure_png`, at :data:`DPI`; error values on log axes are clipped at
+:data:`LOG_FLOOR`, and where some value is exactly zero a dotted line at the
+floor is labelled :data:`EXACT_ZERO`.
+
+Axes are placed by fixed margins in inches, with no layout engine: a
+constrained layout measures every text again on each save, which cost more
+than the drawing itself.
+"""
+
+from khop.plotting.common import (
+    DPI,
+    EXACT_ZERO,
+    LOG_FLOOR,
+    REQUIRED,
+    figure_png,
+    save_figures,
+)
+from khop.plotting.compare import (
+    plot_compare,
+    plot_compare_communication,
+    plot_compare_convergence,
+    plot_compare_objective,
+    plot_compare_spectra,
+)
+from khop.plotting.run import (
+    plot_run,
+    plot_run_errors,
+    plot_run_inputs,
+    plot_run_objective,
+    plot_run_states,
+)
+from khop.plotting.study import plot_study_dt
+
+__all__ = [
+    "DPI",
+    "EXACT_ZERO",
+    "LOG_FLOOR",
+    "REQUIRED",
+    "figure_png",
+    "plot_compare",
+    "plot_compare_communication",
+    "plot_compare_convergence",
+    "plot_compare_objective",
+    "plot_compare_spectra",
+    "plot_run",
+    "plot_run_errors",
+    "plot_run_inputs",
+    "plot_run_objective",
+    "plot_run_states",
+    "plot_study_dt",
+    "save_figures",
+]

@@ -1,0 +1,323 @@
+"""The scenario schema: the frozen typed specs of every table, and its messages.
+
+Each table of a scenario file is a frozen ``msgspec`` struct whose fields
+carry their description; the same tree gives the JSON Schema that editors
+use (``khop schema``), the type checks of :mod:`khop.config`, and the words of
+its messages (``[network] k = 2.5 is not an integer (the hop radius, an
+integer >= 2)``).  Like :mod:`khop.config`, it imports no numerics.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import types
+import typing
+from collections.abc import Mapping
+from typing import Annotated, Any
+
+import msgspec
+from msgspec import Meta, Struct
+
+from khop.errors import KhopInputError, closest
+
+__all__ = [
+    "CONTROLLER_NAMES",
+    "METHOD_NAMES",
+    "MODEL_NAMES",
+    "SCHEME_NAMES",
+    "AgentsSpec",
+    "ControllerSpec",
+    "FlockingGain",
+    "NetworkSpec",
+    "ObserverSpec",
+    "ScenarioSpec",
+    "SimulationSpec",
+    "Uniform",
+    "check_finite",
+    "check_keys",
+    "json_schema",
+    "validation_message",
+]
+
+# Names the numeric layers implement; tests check that each list equals its
+# registry (khop.dynamics.MODELS, ...), which this layer cannot import.
+MODEL_NAMES = ("single_integrator", "double_integrator", "linear", "sinusoidal", "saturated")
+CONTROLLER_NAMES = ("consensus", "formation", "flocking")
+SCHEME_NAMES = ("khop", "predecessor")
+METHOD_NAMES = ("euler", "implicit")
+
+Label = int | str
+Edge = tuple[Label, Label]
+Matrix = tuple[tuple[float, ...], ...]
+
+
+def _described(kind, text: str, **constraints):
+    return Annotated[kind, Meta(description=text, **constraints)]
+
+
+def _named(text: str, names: tuple[str, ...]):
+    # khop.config checks the name with a "did you mean"; the schema lists the names.
+    return Annotated[
+        str,
+        Meta(
+            description=f"{text}: one of {', '.join(names)}",
+            extra_json_schema={"enum": list(names)},
+        ),
+    ]
+
+
+class _Spec(Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    """Base of the specs: frozen, keyword-only, unknown keys refused."""
+
+
+class Uniform(_Spec, kw_only=True):
+    """``x0 = { uniform = [lo, hi] }``: initial states drawn uniformly, seeded."""
+
+    uniform: _described(tuple[float, float], "[lo, hi] with lo < hi")
+
+
+class FlockingGain(_Spec, kw_only=True):
+    """A flocking controller's gains ``k_p, k_v, k_d``."""
+
+    position: _described(float, "k_p, > 0", gt=0) = 1.0
+    velocity: _described(float, "k_v, > 0", gt=0) = 1.0
+    damping: _described(float, "k_d, >= 0", ge=0) = 0.0
+
+
+class NetworkSpec(_Spec, kw_only=True):
+    """``[network]``: the communication graph and the hop radius."""
+
+    edges: _described(tuple[Edge, ...], "undirected communication edges [label, label]")
+    k: _described(int, "the hop radius, an integer >= 2", ge=2)
+    nodes: _described(tuple[Label, ...] | None, "agent order (default: order in edges)") = None
+
+    @property
+    def labels(self) -> tuple[Label, ...]:
+        """Agent labels in agent order: ``nodes``, else first appearance in ``edges``."""
+        if self.nodes is not None:
+            return self.nodes
+        return tuple(dict.fromkeys(v for edge in self.edges for v in edge))
+
+    @property
+    def n(self) -> int:
+        """Number of agents."""
+        return len(self.labels)
+
+
+class AgentsSpec(_Spec, kw_only=True):
+    """``[agents]``: the agents' model and initial states."""
+
+    dim: _described(int, "N, the state dimension, a positive integer", gt=0) = 2
+    model: _named("the agent model", MODEL_NAMES) = "single_integrator"
+    A: _described(Matrix | None, "N x N matrix of x' = f(x) + A x + u") = None
+    amplitude: Annotated[
+        Annotated[float, Meta(ge=0)] | None,
+        Meta(description="drift amplitude a of the nonlinear models (l_f = |a|), >= 0"),
+    ] = None
+    x0: _described(Matrix | Uniform, "one row of N numbers per agent, or {uniform = [lo, hi]}") = (
+        msgspec.field(default_factory=lambda: Uniform(uniform=(-5.0, 5.0)))
+    )
+
+
+class ControllerSpec(_Spec, kw_only=True):
+    """``[controller]``: the task-graph law."""
+
+    type: _named("the objective", CONTROLLER_NAMES) = "consensus"
+    task_edges: _described(tuple[Edge, ...], "the task graph's edges, each at most k hops")
+    offsets: _described(Matrix | None, "formation or flocking offsets, one row per agent") = None
+    gain: _described(float | FlockingGain | None, "controller gain, > 0") = None
+
+
+Gain = _described(
+    str | float | tuple[float, ...] | dict[str, float],
+    "'auto', a number, one number per agent, or a table {label = value}",
+)
+
+
+class ObserverSpec(_Spec, kw_only=True):
+    """``[observer]``: the scheme, ``G`` and the gains (as given: "auto", number or table)."""
+
+    scheme: _named("the observer scheme", SCHEME_NAMES) = "khop"
+    G: _described(float | str | Matrix, "g (G = g I), an N x N SPD matrix, or 'auto'") = 20.0
+    omega: Gain = "auto"
+    theta: Gain = "auto"
+    pi: Gain = "auto"
+    margin: _described(float, "auto gain = margin x its strict lower bound, >= 1", ge=1) = 1.05
+    input_bound: _described(float, "d_utilde in theta's bound, >= 0", ge=0) = 0.5
+    input_rate_bound: _described(float, "d_udot in pi's bound, >= 0", ge=0) = 1.0
+    xhat0: _described(float, "starting value of every state estimate") = 0.0
+    uhat0: _described(float, "starting value of every input estimate") = 0.0
+
+
+class SimulationSpec(_Spec, kw_only=True):
+    """``[simulation]``: horizon, step, method, recording, tolerance."""
+
+    T: _described(float, "horizon in seconds, > 0, a whole number of steps", gt=0) = 15.0
+    dt: _described(float, "step in seconds, > 0", gt=0) = 1e-3
+    method: _named("the time-stepping method", METHOD_NAMES) = "euler"
+    record_every: _described(int, "record every m-th step, a positive integer", gt=0) = 10
+    tolerance: _described(float, "error below which an observer counts as converged", gt=0) = 1e-2
+
+
+class ScenarioSpec(_Spec, kw_only=True):
+    """A khop scenario: one run, as a TOML file describes it."""
+
+    name: _described(str, "names the default output folder results/<name>") = "scenario"
+    description: _described(str, "one line for 'khop example --list'") = ""
+    seed: _described(int, "seeds x0 = {uniform = ...}, a non-negative integer", ge=0) = 0
+    network: NetworkSpec
+    agents: AgentsSpec = msgspec.field(default_factory=AgentsSpec)
+    controller: ControllerSpec
+    observer: ObserverSpec = msgspec.field(default_factory=ObserverSpec)
+    simulation: SimulationSpec = msgspec.field(default_factory=SimulationSpec)
+
+
+def json_schema() -> dict:
+    """The scenario format as a JSON Schema, for editors that validate and complete TOML."""
+    schema = msgspec.json.schema(ScenarioSpec)
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    schema["title"] = "khop scenario"
+    return schema
+
+
+def _where(tokens: list) -> str:
+    """Where a value sits, as messages name it: ``seed``, ``[network] k``, ``[agents] x0[0][1]``.
+
+    ``None`` tokens stand for "some value of a table" (msgspec's ``[...]``).
+    """
+    if not tokens:
+        return "the scenario"
+    head, rest = tokens[0], tokens[1:]
+    where = f"[{head}]" if head in _TABLES else str(head)
+    for i, token in enumerate(rest):
+        if isinstance(token, str):
+            where += f" {token}" if i == 0 and head in _TABLES else f".{token}"
+        else:
+            where += f"[{'...' if token is None else token}]"
+    return where
+
+
+_TABLES = ("network", "agents", "controller", "observer", "simulation")
+
+
+def check_finite(obj, tokens: list) -> None:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        raise KhopInputError(f"{_where(tokens)} is {obj}; NaN and infinity are not allowed")
+    if isinstance(obj, Mapping):
+        for k, v in obj.items():
+            check_finite(v, tokens + [k])
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            check_finite(v, tokens + [i])
+
+
+def _options(kind) -> tuple:
+    """The alternatives of a field's type, through ``Annotated`` and unions."""
+    origin = typing.get_origin(kind)
+    if origin is Annotated:
+        return _options(typing.get_args(kind)[0])
+    if origin in (typing.Union, types.UnionType):
+        return tuple(o for arg in typing.get_args(kind) for o in _options(arg))
+    return (kind,)
+
+
+def _struct_fields(kind) -> dict[str, Any] | None:
+    """Field name -> annotation of the struct among ``kind``'s alternatives, if any."""
+    for option in _options(kind):
+        if isinstance(option, type) and issubclass(option, Struct):
+            return {f.name: f.type for f in msgspec.structs.fields(option)}
+    return None
+
+
+def check_keys(data: Mapping, kind, tokens: list) -> None:
+    """Refuse unknown keys with the closest valid name, table by table."""
+    fields = _struct_fields(kind)
+    if fields is None:
+        return
+    for key, value in data.items():
+        if key not in fields:
+            table = f"{_where(tokens)} " if tokens else ""
+            raise KhopInputError(
+                f"unknown key {table}{key!r}{closest(key, fields)}; valid keys: "
+                f"{', '.join(sorted(fields))}"
+            )
+        if isinstance(value, Mapping):
+            check_keys(value, fields[key], tokens + [key])
+
+
+_TYPE_WORDS = {
+    "int": "an integer",
+    "float": "a number",
+    "str": "a string",
+    "bool": "true or false",
+    "array": "a list",
+    "object": "a table",
+    "null": "nothing",
+}
+# msgspec's messages (``Expected `int`, got `str` - at `$.network.k```) have a
+# fixed form; anything else is passed on as it is.
+_EXPECTED = re.compile(r"^Expected `(?P<want>[^`]+)`(?P<rest>[^,]*)(?:, got `(?P<got>[^`]+)`)?$")
+_LENGTH = re.compile(r"^Expected `array` of length (?P<n>\d+), got (?P<got>\d+)$")
+_MISSING = re.compile(r"^Object missing required field `(?P<field>[^`]+)`$")
+
+
+def _words(types: str) -> str:
+    parts = list(dict.fromkeys(_TYPE_WORDS.get(t.strip(), t.strip()) for t in types.split("|")))
+    return parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + " or " + parts[-1]
+
+
+def _path_tokens(path: str) -> list:
+    """``$.agents.x0[0][1]`` -> ``["agents", "x0", 0, 1]``; ``[...]`` -> ``None``."""
+    return [
+        name if name else (int(index) if index.isdigit() else None)
+        for name, index in re.findall(r"\.([^.\[]+)|\[([^\]]*)\]", path)
+    ]
+
+
+def _at(data, tokens: list):
+    for token in tokens:
+        try:
+            data = data[token]
+        except (KeyError, IndexError, TypeError):
+            return None
+    return data
+
+
+def _description(tokens: list) -> str | None:
+    """The schema's description of the field at ``tokens`` (None inside lists)."""
+    kind: Any = ScenarioSpec
+    for token in tokens:
+        fields = _struct_fields(kind)
+        if not isinstance(token, str) or fields is None or token not in fields:
+            return None
+        kind = fields[token]
+    for meta in typing.get_args(kind)[1:] if typing.get_origin(kind) is Annotated else ():
+        if isinstance(meta, Meta) and meta.description:
+            return meta.description
+    return None
+
+
+def validation_message(exc: msgspec.ValidationError, data: Mapping) -> str:
+    """msgspec's message in khop's words: the table and key, the value, what is valid."""
+    text, _, path = str(exc).partition(" - at `")
+    tokens = _path_tokens(path.rstrip("`").removeprefix("$"))
+    where, value = _where(tokens), _at(data, tokens)
+    if None in tokens:  # a value somewhere in a {label = value} table
+        tokens = tokens[: tokens.index(None)]
+        m = _EXPECTED.match(text)
+        want = _words(m["want"]) if m else "valid"
+        message = f"{_where(tokens)} has an entry that is not {want}"
+    elif m := _MISSING.match(text):
+        tokens = tokens + [m["field"]]
+        message = f"{_where(tokens)} is missing"
+    elif m := _LENGTH.match(text):
+        message = f"{where} = {value!r} has {m['got']} entries, expected {m['n']}"
+    elif (m := _EXPECTED.match(text)) and m["got"] is None and m["rest"].strip():
+        message = f"{where} = {value!r} must be {m['rest'].strip()}"
+    elif m:
+        message = f"{where} = {value!r} is not {_words(m['want'])}"
+    else:
+        message = f"{where}: {text}"
+    about = _description(tokens)
+    return f"{message} ({about})" if about else message

@@ -1,0 +1,224 @@
+"""The JSON contracts: the analyze and design reports and a run's summary.
+
+Each function returns plain dicts (labels as stored, floats, ``None`` for
+NaN or infinity) that the CLI prints as tables or JSON and that the report
+renders.  They read a built :class:`~khop.system.System`; given a
+:class:`~khop.config.Scenario` they build one.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from khop import __version__
+from khop.config import Scenario
+from khop.metrics import EXACT_RTOL, converged_at, error_norms, reached_at, within_bound
+from khop.system import System, build_system, round_down
+
+__all__ = ["analyze_report", "design_report", "recommended_steps", "run_summary"]
+
+
+def label(v):
+    """A label as JSON/NetCDF can store it (numpy ints to int)."""
+    return int(v) if isinstance(v, (int, np.integer)) and not isinstance(v, bool) else v
+
+
+def number(v) -> float | None:
+    """A float for JSON, ``None`` for None, NaN or infinity."""
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _system(target: Scenario | System) -> System:
+    return target if isinstance(target, System) else build_system(target)
+
+
+def analyze_report(target: Scenario | System) -> dict:
+    """The k-hop structure: neighbourhoods, pairs and the spectrum of each ``M_l``.
+
+    Returns
+    -------
+    dict
+        ``{"n", "k", "scheme", "pairs", "agents": [{"label", "neighbors", "khop",
+        "estimated_by", "M_eigmin", "M_eigmax"}]}``; ``khop`` lists the agents
+        that ``label`` estimates, ``estimated_by`` those that estimate it, and
+        the eigenvalues are those of ``M_label`` (null when nobody does).
+    """
+    system = _system(target)
+    st = system.structure
+    labels = st.network.labels
+    agents = []
+    for i in range(st.network.n):
+        agents.append(
+            {
+                "label": label(labels[i]),
+                "neighbors": [label(labels[j]) for j in st.network.neighbors(i)],
+                "khop": [label(labels[j]) for j in st.targets_of(i)],
+                "estimated_by": [label(labels[j]) for j in st.estimator[st.block(i)]],
+                "M_eigmin": number(st.eig_min[i]),
+                "M_eigmax": number(st.eig_max[i]),
+            }
+        )
+    return {
+        "scenario": system.scenario.name,
+        "n": st.network.n,
+        "k": st.k,
+        "scheme": st.scheme,
+        "edges": len(st.network.edges),
+        "pairs": st.n_pairs,
+        "agents": agents,
+    }
+
+
+def design_report(target: Scenario | System) -> dict:
+    """The observer design: ``G``, each gain beside its bound, time bounds, step bound.
+
+    Time bounds use the scenario's initial conditions (``x0`` and the
+    estimates' starting values, and the controller's initial input).
+
+    Returns
+    -------
+    dict
+        ``{"G", "G_condition", "euler_dt_max", "plant_dt_max",
+        "recommended_dt": {"euler", "implicit"}, "dt", "agents": [{"label",
+        "omega", "omega_min", "theta", "theta_min", "pi", "pi_min",
+        "Tx_bound", "Tu_bound", ...}]}``
+    """
+    system = _system(target)
+    scenario = system.scenario
+    d, st = system.design, system.structure
+    init = system.initial_state()
+    u0 = system.loop.input(init.x, init.xhat)
+    ex0 = error_norms(st, init.x[None], init.xhat[None])[0]
+    eu0 = error_norms(st, u0[None], init.uhat[None])[0]
+    tx, tu = d.state_time_bound(ex0), d.input_time_bound(eu0)
+    plant = system.plant_dt_max()
+    recommended = recommended_steps(d, plant, scenario.simulation.tolerance)
+    labels = st.network.labels
+    agents = []
+    for i in range(st.network.n):
+        agents.append(
+            {
+                "label": label(labels[i]),
+                "estimators": int(d.block_size[i]),
+                "M_eigmin": number(d.eig_min[i]),
+                "M_eigmax": number(d.eig_max[i]),
+                "omega": float(d.omega[i]),
+                "omega_min": number(d.omega_min[i]),
+                "theta": float(d.theta[i]),
+                "theta_min": number(d.theta_min[i]),
+                "pi": float(d.pi[i]),
+                "pi_min": number(d.pi_min[i]),
+                "phi": number(d.phi[i]),
+                "psi": number(d.psi[i]),
+                "Tx_bound": number(tx[i]),
+                "Tu_bound": number(tu[i]),
+            }
+        )
+    return {
+        "scenario": scenario.name,
+        "scheme": st.scheme,
+        "G": d.G.tolist(),
+        "G_condition": d.g_condition,
+        "lipschitz": d.lipschitz,
+        "input_bound": d.input_bound,
+        "input_rate_bound": d.input_rate_bound,
+        "euler_dt_max": number(d.euler_dt_max),
+        "plant_dt_max": number(plant),
+        "recommended_dt": recommended,
+        "dt": scenario.simulation.dt,
+        "method": scenario.simulation.method,
+        "warnings": list(d.warnings),
+        "agents": agents,
+    }
+
+
+def recommended_steps(design, plant_bound: float, tolerance: float) -> dict[str, float]:
+    """The step each method is recommended to run with.
+
+    * ``euler``: half of the smaller stability bound (observers, plant), and
+      small enough that the chattering floors stay below half the tolerance:
+      the state error's, measured at about ``1.1 theta_max dt`` on the paper's
+      scenario (``dt <= tolerance / (2.2 theta_max)``), and the input
+      error's, measured at about ``4 pi_max dt`` (``dt <= tolerance / (8
+      pi_max)``).
+    * ``implicit``: the observers impose no bound; a tenth of the plant's
+      bound keeps the plant's explicit step accurate.
+
+    Each is rounded down to two significant digits.
+    """
+    theta_max = float(np.max(design.theta, initial=0.0))
+    pi_max = float(np.max(design.pi, initial=0.0))
+    floor_dt = tolerance / (2.2 * theta_max) if theta_max > 0 else np.inf
+    input_floor_dt = tolerance / (8.0 * pi_max) if pi_max > 0 else np.inf
+    euler = min(0.5 * design.euler_dt_max, 0.5 * plant_bound, floor_dt, input_floor_dt)
+    implicit = 0.1 * plant_bound
+    return {"euler": round_down(euler), "implicit": round_down(implicit)}
+
+
+def run_summary(result) -> dict:
+    """Measured convergence per agent beside Theorem 1 and 2's bounds.
+
+    See :meth:`khop.results.SimulationResult.summary` for the keys.
+    """
+    system, tr = result.system, result.trajectory
+    sc, d = system.scenario, system.design
+    tol = sc.simulation.tolerance
+    t = tr.t
+    ex, eu = result.state_errors(), result.input_errors()
+    tx, tu = d.state_time_bound(ex[0]), d.input_time_bound(eu[0])
+    cx, cu = converged_at(t, ex, tol), converged_at(t, eu, tol)
+    rx, ru = reached_at(t, ex, tol), reached_at(t, eu, tol)
+    zx = converged_at(t, ex, EXACT_RTOL * max(np.abs(tr.x).max(), 1e-300))
+    zu = converged_at(t, eu, EXACT_RTOL * max(np.abs(tr.u).max(), 1e-300))
+    labels = system.structure.network.labels
+    agents = []
+    for i in range(len(labels)):
+        agents.append(
+            {
+                "label": label(labels[i]),
+                "estimators": int(d.block_size[i]),
+                "state_error_initial": float(ex[0, i]),
+                "state_error_max": float(ex[:, i].max()),
+                "state_error_final": float(ex[-1, i]),
+                "state_converged_at": number(cx[i]),
+                "Tx_bound": number(tx[i]),
+                "state_within_bound": within_bound(cx[i], tx[i]),
+                "state_reached_at": number(rx[i]),
+                "state_stays_below": bool(rx[i] == cx[i]),
+                "state_exact_at": number(zx[i]),
+                "state_exact_within_bound": within_bound(zx[i], tx[i]),
+                "input_error_initial": float(eu[0, i]),
+                "input_error_max": float(eu[:, i].max()),
+                "input_error_final": float(eu[-1, i]),
+                "input_converged_at": number(cu[i]),
+                "Tu_bound": number(tu[i]),
+                "input_within_bound": within_bound(cu[i], tu[i]),
+                "input_reached_at": number(ru[i]),
+                "input_stays_below": bool(ru[i] == cu[i]),
+                "input_exact_at": number(zu[i]),
+                "input_exact_within_bound": within_bound(zu[i], tu[i]),
+            }
+        )
+    obj = result.objective_errors()
+    return {
+        "scenario": sc.name,
+        "scheme": system.structure.scheme,
+        "controller_feed": "true states (centralised)" if result.centralised else "observers",
+        "method": sc.simulation.method,
+        "dt": sc.simulation.dt,
+        "T": sc.simulation.T,
+        "steps": tr.steps,
+        "wall_time": tr.wall_time,
+        "tolerance": tol,
+        "objective": sc.controller.type,
+        "objective_error_initial": float(obj[0]),
+        "objective_error_final": float(obj[-1]),
+        "objective_converged_at": number(converged_at(t, obj[:, None], tol)[0]),
+        "khop_version": __version__,
+        "agents": agents,
+    }

@@ -1,0 +1,268 @@
+"""A scenario's specs built into the objects a run needs, once.
+
+:func:`build_system` turns a checked :class:`~khop.config.Scenario` into a
+:class:`System`: the network, the pair structure, the agent model, the
+controller, the observer design and the closed loop, plus the initial states.
+Everything that needs numerics to check (a connected graph, ``G`` against the
+paper's condition, a task edge within k hops) is checked here, where it is
+computed, and its message names the scenario and the table.
+
+Nothing in a system depends on the ``[simulation]`` table, so
+:func:`khop.simulate`, :func:`khop.compare` and
+:func:`khop.study.study_dt` build one system per observer scheme and reuse it
+across methods and steps (:meth:`System.with_simulation`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from khop.config import Scenario
+from khop.controllers import TaskController, make_controller
+from khop.design import ObserverDesign, design_observer
+from khop.dynamics import AgentModel, make_model
+from khop.errors import KhopInputError
+from khop.graph import Network, PairStructure, pair_structure
+from khop.integrate import ClosedLoop, LoopState, plant_dt_max
+from khop.observer import ObserverGains
+from khop.schema import FlockingGain, Uniform
+
+__all__ = ["MAX_RECORD_BYTES", "System", "build_system", "round_down"]
+
+#: The most memory the recorded samples of one run may take.
+MAX_RECORD_BYTES = 4 * 2**30
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class System:
+    """A scenario's built parts.
+
+    Attributes
+    ----------
+    scenario : Scenario
+        The scenario it was built from (its ``[simulation]`` table may be
+        swapped with :meth:`with_simulation`; nothing here depends on it).
+    structure : PairStructure
+        The pair structure of the scheme it was built for; ``structure.network``
+        is the communication graph.
+    model : AgentModel
+    controller : TaskController
+    design : ObserverDesign
+    loop : ClosedLoop
+    x0 : ndarray, shape (n, N)
+        Initial states in agent order (drawn once from the scenario's seed).
+    """
+
+    scenario: Scenario
+    structure: PairStructure
+    model: AgentModel
+    controller: TaskController
+    design: ObserverDesign
+    loop: ClosedLoop
+    x0: np.ndarray
+    # Derived values computed on first use (the parts above are frozen, so they stay valid).
+    _cache: dict = field(default_factory=dict, init=False, repr=False)
+
+    @property
+    def network(self) -> Network:
+        """The communication graph."""
+        return self.structure.network
+
+    def plant_dt_max(self) -> float:
+        """:func:`khop.integrate.plant_dt_max` of this closed loop, computed once."""
+        if "plant_dt_max" not in self._cache:
+            self._cache["plant_dt_max"] = plant_dt_max(self.loop)
+        return self._cache["plant_dt_max"]
+
+    def with_simulation(self, **changes: Any) -> System:
+        """The same built system with some ``[simulation]`` keys changed (checked as in a file).
+
+        Examples
+        --------
+        >>> import khop
+        >>> system = khop.build_system(khop.builtin_scenario("paper"))
+        >>> system.with_simulation(method="implicit", T=1.0).scenario.simulation.method
+        'implicit'
+        """
+        scenario = self.scenario.replace(simulation=changes)
+        built = dataclasses.replace(self, scenario=scenario)
+        built._cache.update(self._cache)  # the plant bound does not depend on [simulation]
+        return built
+
+    def initial_state(self) -> LoopState:
+        """The run's initial state: ``x0`` and the estimates' starting values."""
+        shape = (self.structure.n_pairs, self.model.dim)
+        spec = self.scenario.observer
+        return LoopState(
+            x=self.x0.copy(),
+            xhat=np.full(shape, float(spec.xhat0)),
+            uhat=np.full(shape, float(spec.uhat0)),
+        )
+
+    def check_step(self) -> None:
+        """Refuse a step that the chosen method cannot take stably, saying what would work.
+
+        Forward Euler must stay below the observers' bound
+        (:func:`khop.design.euler_dt_max`); both methods step the plant
+        explicitly, so both must stay below the nominal closed loop's bound
+        (:func:`khop.integrate.plant_dt_max`).
+        """
+        sim, source, design = self.scenario.simulation, self.scenario.source, self.design
+        if sim.method == "euler" and design.euler_dt_max == 0:
+            raise KhopInputError(
+                f"{source}: no explicit-Euler step is stable: some block "
+                "A - omega_l lambda_j(M_l) G of the observers' linear part is not Hurwitz "
+                "(omega too small for this A); raise omega or use method = 'implicit'"
+            )
+        if sim.method == "euler" and sim.dt >= design.euler_dt_max:
+            raise KhopInputError(
+                f"{source}: [simulation] dt = {sim.dt:g} is above the explicit-Euler "
+                f"stability bound {design.euler_dt_max:.4g} for these gains "
+                "(for A = 0 and G = g I: dt * omega_l * lambda_max(M_l) * g < 2); "
+                f"use dt <= {_rounded(0.9 * design.euler_dt_max)}, or method = 'implicit', "
+                "which has no such bound"
+            )
+        plant = self.plant_dt_max()
+        if sim.dt >= plant:
+            raise KhopInputError(
+                f"{source}: [simulation] dt = {sim.dt:g} is above the stability bound "
+                f"{plant:.4g} of the plant's explicit step under its controller; "
+                f"use dt <= {_rounded(0.9 * plant)}"
+            )
+
+    def check_recording(self) -> None:
+        """Refuse a run whose recorded samples would not fit in memory."""
+        sim = self.scenario.simulation
+        samples = round(sim.T / sim.dt) // sim.record_every + 2
+        size = samples * 2 * (self.network.n + self.structure.n_pairs) * self.model.dim * 8
+        if size > MAX_RECORD_BYTES:
+            raise KhopInputError(
+                f"{self.scenario.source}: recording {samples} samples of "
+                f"{self.structure.n_pairs} pairs needs {size / 2**30:.1f} GiB; raise "
+                "[simulation] record_every to at least "
+                f"{math.ceil(sim.record_every * size / MAX_RECORD_BYTES)}"
+            )
+
+
+def build_system(scenario: Scenario, *, scheme: str | None = None) -> System:
+    """Build the network, pair structure, model, controller, design and closed loop.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    scheme : {"khop", "predecessor"}, optional
+        Override ``[observer] scheme``.
+
+    Raises
+    ------
+    KhopInputError
+        What the specs alone could not rule out: a disconnected graph, a task
+        edge beyond k hops, ``G`` failing the paper's condition, a gain below
+        zero.  The message starts with the scenario's source.
+    """
+    try:
+        return _build(scenario, scheme)
+    except KhopInputError as exc:
+        raise KhopInputError(f"{scenario.source}: {exc}") from None
+
+
+def _build(scenario: Scenario, scheme: str | None) -> System:
+    net, agents, ctrl, obs = (
+        scenario.network,
+        scenario.agents,
+        scenario.controller,
+        scenario.observer,
+    )
+    try:
+        network = Network.from_edges(list(net.edges), nodes=net.nodes)
+    except KhopInputError as exc:
+        raise KhopInputError(f"[network] {exc}") from None
+    model = make_model(
+        agents.model,
+        agents.dim,
+        A=None if agents.A is None else np.asarray(agents.A, dtype=float),
+        amplitude=agents.amplitude,
+    )
+    structure = pair_structure(network, net.k, scheme or obs.scheme)
+    design = design_observer(
+        structure,
+        model,
+        _array_or_value(obs.G),
+        omega=_gain(obs.omega),
+        theta=_gain(obs.theta),
+        pi=_gain(obs.pi),
+        margin=obs.margin,
+        input_bound=obs.input_bound,
+        input_rate_bound=obs.input_rate_bound,
+    )
+    try:
+        controller = make_controller(
+            structure,
+            ctrl.type,
+            [list(e) for e in ctrl.task_edges],
+            model.dim,
+            offsets=None if ctrl.offsets is None else np.asarray(ctrl.offsets, dtype=float),
+            gain=_controller_gain(ctrl.gain),
+        )
+    except KhopInputError as exc:
+        message = str(exc)
+        raise KhopInputError(
+            f"[controller] {message}" if message.startswith("task edge") else message
+        ) from None
+    loop = ClosedLoop(structure, model, controller, ObserverGains.from_design(structure, design))
+    return System(
+        scenario=scenario,
+        structure=structure,
+        model=model,
+        controller=controller,
+        design=design,
+        loop=loop,
+        x0=_initial_states(scenario, network.n),
+    )
+
+
+def _initial_states(scenario: Scenario, n: int) -> np.ndarray:
+    """``x0``: drawn from ``seed`` for ``{uniform = [lo, hi]}``, else the rows given."""
+    x0, dim = scenario.agents.x0, scenario.agents.dim
+    if isinstance(x0, Uniform):
+        lo, hi = x0.uniform
+        return np.random.default_rng(scenario.seed).uniform(lo, hi, size=(n, dim))
+    return np.asarray(x0, dtype=float).reshape(n, dim)
+
+
+def _array_or_value(value):
+    return np.asarray(value, dtype=float) if isinstance(value, tuple) else value
+
+
+def _gain(value):
+    """A gain spec as :func:`khop.design.design_observer` takes it."""
+    if isinstance(value, tuple):
+        return list(value)
+    return dict(value) if isinstance(value, Mapping) else value
+
+
+def _controller_gain(gain):
+    if gain is None:
+        return 1.0
+    return msgspec.structs.asdict(gain) if isinstance(gain, FlockingGain) else gain
+
+
+def round_down(value: float) -> float | None:
+    """``value`` rounded down to two significant digits (0.0125 -> 0.012); None if not > 0."""
+    if not math.isfinite(value) or value <= 0:
+        return None
+    exp = math.floor(math.log10(value)) - 1
+    return round(math.floor(value / 10**exp) * 10**exp, max(0, -exp))
+
+
+def _rounded(value: float) -> str:
+    """:func:`round_down` for messages."""
+    rounded = round_down(value)
+    return f"{value:g}" if rounded is None else f"{rounded:g}"

@@ -1,0 +1,276 @@
+"""What the CLI prints on a terminal: tables of the reports, and a progress bar.
+
+Every function takes the plain dicts of :mod:`khop.summaries`,
+:mod:`khop.comparison` or :mod:`khop.study` and prints them with rich; none
+computes anything.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+__all__ = [
+    "Progress",
+    "print_analyze_table",
+    "print_compare_tables",
+    "print_design_table",
+    "print_run_table",
+    "print_study_table",
+    "table",
+]
+
+#: Show a progress bar only for runs that take longer than this.
+PROGRESS_AFTER_S = 2.0
+
+
+def print_design_table(report: dict) -> None:
+    """The design report: gains beside their bounds, time bounds, step bounds."""
+    rows = [
+        [
+            a["label"],
+            a["estimators"],
+            a["omega"],
+            a["omega_min"],
+            a["theta"],
+            a["theta_min"],
+            a["pi"],
+            a["pi_min"],
+            a["Tx_bound"],
+            a["Tu_bound"],
+        ]
+        for a in report["agents"]
+    ]
+    table(
+        f"Observer design ({report['scenario']}, scheme {report['scheme']})",
+        ["agent", "|K|", "omega", ">=", "theta", ">", "pi", ">", "Tx bound", "Tu bound"],
+        rows,
+    )
+    g = report["G"]
+    print(
+        f"G = {g if len(g) > 1 else g[0]}; G^T A + A^T G - 2 G^T G: largest eigenvalue "
+        f"{report['G_condition']:.4g} (< 0 required)"
+    )
+    print(
+        f"explicit Euler stable for dt < {fmt(report['euler_dt_max'])} (observers) and dt < "
+        f"{fmt(report['plant_dt_max'])} (plant); scenario dt = {report['dt']:g}, "
+        f"method {report['method']}"
+    )
+    rec = report["recommended_dt"]
+    print(f"recommended dt: euler {fmt(rec['euler'])}, implicit {fmt(rec['implicit'])}")
+
+
+def print_analyze_table(report: dict) -> None:
+    """The analyze report: neighbourhoods, pairs and the spectra of ``M_l``."""
+    rows = [
+        [
+            a["label"],
+            short(a["neighbors"]),
+            short(a["khop"]),
+            short(a["estimated_by"]),
+            a["M_eigmin"],
+            a["M_eigmax"],
+        ]
+        for a in report["agents"]
+    ]
+    table(
+        f"k-hop structure ({report['scenario']}: n = {report['n']}, k = {report['k']}, "
+        f"{report['pairs']} pairs)",
+        ["agent", "neighbours", "estimates (K_i)", "estimated by", "lmin(M)", "lmax(M)"],
+        rows,
+    )
+
+
+def print_study_table(result) -> None:
+    rows = [
+        [
+            r["method"],
+            r["dt"],
+            r["steps"],
+            r["floor"],
+            r["floor_relative"],
+            r["input_floor"],
+            r["wall_time"],
+            r["objective_error_final"],
+            r["status"] if r["status"] != "ok" else "",
+        ]
+        for r in result.rows
+    ]
+    table(
+        f"Step-size study ({result.scenario.name}, T = {result.T:g} s; floor = largest state error "
+        "over the last 20% of the run)",
+        [
+            "method",
+            "dt",
+            "steps",
+            "floor",
+            "floor/max|x|",
+            "input floor",
+            "wall [s]",
+            "objective",
+            "note",
+        ],
+        rows,
+    )
+    for method in ("euler", "implicit"):
+        slope = result.slope(method)
+        if slope is not None:
+            print(f"{method}: floor grows as dt^{slope:.2f}")
+
+
+def fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def short(items: list, limit: int = 10) -> str:
+    text = ", ".join(str(v) for v in items[:limit])
+    return text + (f", ... (+{len(items) - limit})" if len(items) > limit else "")
+
+
+def table(title: str, header: list[str], rows: list[list]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    grid = Table(title=title, title_justify="left")
+    for h in header:
+        grid.add_column(h, justify="right")
+    for r in rows:
+        grid.add_row(*(fmt(v) for v in r))
+    # Off a terminal rich would wrap at 80 columns; scripts and logs read better wide.
+    Console(width=None if sys.stdout.isatty() else 140).print(grid)
+
+
+def print_run_table(summary: dict) -> None:
+    rows = [
+        [
+            a["label"],
+            a["state_error_initial"],
+            a["state_error_final"],
+            a["state_converged_at"],
+            a["Tx_bound"],
+            a["input_error_final"],
+            a["input_converged_at"],
+            a["Tu_bound"],
+        ]
+        for a in summary["agents"]
+    ]
+    table(
+        f"{summary['scenario']}: {summary['method']} dt = {summary['dt']:g}, T = {summary['T']:g}, "
+        f"tolerance {summary['tolerance']:g}",
+        [
+            "agent",
+            "|x~(0)|",
+            "|x~(T)|",
+            "x conv. at",
+            "Tx bound",
+            "|u~(T)|",
+            "u conv. at",
+            "Tu bound",
+        ],
+        rows,
+    )
+    print(
+        f"{summary['objective']} error: {summary['objective_error_initial']:.4g} -> "
+        f"{summary['objective_error_final']:.4g} ({summary['steps']} steps in "
+        f"{summary['wall_time']:.2f} s)"
+    )
+
+
+def print_compare_tables(report: dict) -> None:
+    schemes = report["schemes"]
+    table(
+        f"{report['scenario']}: {report['objective']}, {report['method']} dt = {report['dt']:g}, "
+        f"T = {report['T']:g}",
+        ["run", "estimates", "floats/step", "objective error (T)", "slowest x~ conv. at"],
+        [
+            [
+                name,
+                s["estimates_total"],
+                s["floats_per_step_total"],
+                s["objective_error_final"],
+                s.get("state_converged_max"),
+            ]
+            for name, s in schemes.items()
+        ],
+    )
+    rows = []
+    for a, b in zip(schemes["khop"]["agents"], schemes["predecessor"]["agents"], strict=True):
+        rows.append(
+            [
+                a["label"],
+                a["M_eigmin"],
+                a["M_eigmax"],
+                b["M_eigmin"],
+                b["M_eigmax"],
+                a["state_converged_at"],
+                a["Tx_bound"],
+                b["state_converged_at"],
+                b["Tx_bound"],
+            ]
+        )
+    table(
+        "Per target: k-hop | predecessor",
+        [
+            "agent",
+            "lmin",
+            "lmax",
+            "pre lmin",
+            "pre lmax",
+            "x conv. at",
+            "Tx bound",
+            "pre x conv. at",
+            "pre Tx bound",
+        ],
+        rows,
+    )
+    for name in ("khop", "predecessor"):
+        g = report["final_configuration_gap"][name]
+        shift = (
+            f", agreement point shifted by {g['agreement_shift']:.4g}"
+            if "agreement_shift" in g
+            else f", means {g['mean_distance']:.4g} apart"
+        )
+        print(
+            f"final configuration, {name} vs centralised: largest agent distance "
+            f"{g['max_agent_distance']:.4g}{shift}"
+        )
+
+
+class Progress:
+    """A rich progress bar that appears only once a run has taken a couple of seconds."""
+
+    def __init__(self, *, enabled: bool, label: str):
+        self.enabled = enabled
+        self.label = label
+        self.start = time.perf_counter()
+        self.bar = None
+        self.task = None
+
+    def __enter__(self):
+        self.start = time.perf_counter()
+        return self if self.enabled else None
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.bar is None:
+            if time.perf_counter() - self.start < PROGRESS_AFTER_S or done >= total:
+                return
+            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.bar = Progress(
+                TextColumn("{task.description}"),
+                BarColumn(),
+                TextColumn("{task.percentage:>3.0f}%"),
+                TimeRemainingColumn(),
+                transient=True,
+            )
+            self.bar.start()
+            self.task = self.bar.add_task(f"simulating {self.label}", total=total)
+        self.bar.update(self.task, completed=done)
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.stop()
