@@ -12,7 +12,7 @@ from html.parser import HTMLParser
 import pytest
 
 import khop
-from khop.animation import animate, frame_indices, position_components
+from khop.plotting.animation import animate, frame_indices, position_components
 from khop.cli import main
 from khop.comparison import compare
 from khop.dynamics import make_model
@@ -197,6 +197,6 @@ def test_animate_mp4_needs_ffmpeg(short_run, tmp_path):
 def test_report_modules_import_without_matplotlib():
     code = (
         "import sys; sys.modules['matplotlib'] = None; "
-        "import khop, khop.comparison, khop.report, khop.animation, khop.cli"
+        "import khop, khop.comparison, khop.report, khop.plotting.animation, khop.cli"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -210,7 +210,6 @@ def test_core_modules_do_not_import_upper_layers():
         "comparison",
         "plotting",
         "report",
-        "animation",
         "terminal",
         "cli",
     ]
@@ -242,3 +241,17 @@ def test_core_modules_do_not_import_upper_layers():
         src = "\n".join(path.read_text() for path in sources(name))
         for dep in re.findall(r"^\s*(?:from|import) khop\.(\w+)", src, re.M):
             assert rank[dep] <= rank[name] or (name, dep) in same_layer, f"{name} imports {dep}"
+
+
+#: The longest a module may grow before it is split along a seam.
+MAX_MODULE_LINES = 450
+
+
+def test_no_module_is_over_the_line_limit():
+    package = ROOT / "src" / "khop"
+    long = {
+        str(p.relative_to(package)): n
+        for p in package.rglob("*.py")
+        if (n := len(p.read_text().splitlines())) > MAX_MODULE_LINES
+    }
+    assert not long, f"split these modules (over {MAX_MODULE_LINES} lines): {long}"

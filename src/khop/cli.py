@@ -152,7 +152,7 @@ def _cmd_run(args) -> int:
     scenario = _load(args.scenario)
     system = _build(scenario)
     if args.animate:
-        from khop.animation import position_components
+        from khop.plotting.animation import position_components
 
         position_components(system.model)  # refuse before any work
     out = _output_folder(args, scenario)
@@ -163,7 +163,7 @@ def _cmd_run(args) -> int:
     figures = {k: p for k, p in written.items() if k.startswith("figures/")}
     written["report"] = write_report(run_report(result, figures=figures), out / "report.html")
     if args.animate:
-        from khop.animation import animate
+        from khop.plotting.animation import animate
 
         written["animation"] = animate(result, out / "animation.gif")
     return _finish(args, result.summary(), print_run_table, written)

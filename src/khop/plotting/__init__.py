@@ -8,7 +8,9 @@ Three families, each named after what it draws:
 - a comparison (:func:`plot_compare` and its parts ``plot_compare_*``), from
   a :class:`~khop.comparison.Comparison` or its ``to_dict()``;
 - a step-size study (:func:`plot_study_dt`), from a
-  :class:`~khop.study.DtStudy`.
+  :class:`~khop.study.DtStudy`;
+- an animation of a run (:func:`khop.plotting.animation.animate`), written
+  as a GIF or MP4 whose pixel size, not a print resolution, sets its DPI.
 
 Every function returns a ``matplotlib.figure.Figure`` (``plot_run`` and
 ``plot_compare`` a dict of them); nothing here calls ``show()`` or touches
