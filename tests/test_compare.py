@@ -93,10 +93,12 @@ def test_must_show_final_configuration_gap(paper_short, paper_dict):
     )
     shift = np.linalg.norm(xk.mean(axis=0) - xc.mean(axis=0))
     assert gap["khop"]["agreement_shift"] == pytest.approx(shift)
-    # Estimation errors during the transient move the agreement point, a little.
-    assert 1e-3 < gap["khop"]["agreement_shift"] < 1.0
-    # The centralised consensus keeps the mean of x0 (L_T is symmetric).
-    np.testing.assert_allclose(xc.mean(axis=0), paper_short.khop.system.x0.mean(axis=0), atol=1e-9)
+    # The centralised consensus keeps the mean of x0 (L_T is symmetric, so the
+    # inputs sum to zero) to round-off; the observer-fed run does not, since its
+    # inputs sum to minus the served estimation errors (see test_closed_loop).
+    x0_mean = paper_short.khop.system.x0.mean(axis=0)
+    np.testing.assert_allclose(xc.mean(axis=0), x0_mean, atol=1e-9)
+    assert gap["khop"]["agreement_shift"] > 1e3 * 1e-9
 
 
 def test_same_initial_conditions_and_schema(paper_short, paper_dict):

@@ -233,6 +233,7 @@ def test_core_modules_do_not_import_upper_layers():
     # drawing layer, importing it lazily inside the method.
     same_layer = {
         ("results", "plotting"),
+        ("results", "report"),
         ("study", "plotting"),
         ("comparison", "plotting"),
         ("comparison", "report"),

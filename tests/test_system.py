@@ -41,6 +41,7 @@ def test_simulate_reuses_a_built_system(count_builds):
     np.testing.assert_array_equal(implicit.trajectory.x[0], euler.trajectory.x[0])
 
 
+@pytest.mark.filterwarnings("ignore::khop.errors.KhopWarning")  # same gains: below the bounds
 @pytest.mark.parametrize("same_gains", [False, True])
 def test_compare_builds_once_per_scheme(count_builds, same_gains):
     khop.compare(khop.builtin_scenario("paper").replace(simulation=SHORT), same_gains=same_gains)

@@ -12,7 +12,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
+import threading
 import warnings
 from pathlib import Path
 
@@ -106,11 +108,19 @@ def _parser() -> argparse.ArgumentParser:
 def _load(path: str | None):
     """A scenario file; a built-in example's name when no such file exists; else the paper's."""
     from khop.config import builtin_scenario, example_names, load_scenario
+    from khop.errors import closest
 
     if path is None:
         return builtin_scenario("paper")
-    if not Path(path).exists() and path in example_names():
-        return builtin_scenario(path)
+    names = example_names()
+    if not Path(path).exists():
+        if path in names:
+            return builtin_scenario(path)
+        if Path(path).suffix == "" and "/" not in path:  # meant as an example's name
+            raise KhopInputError(
+                f"{path}: no scenario file or built-in example of that name"
+                f"{closest(path, names)}; 'khop example --list' lists: {', '.join(names)}"
+            )
     return load_scenario(path)
 
 
@@ -125,14 +135,17 @@ def _build(scenario):
 
 
 def _output_folder(args, scenario, sub: str | None = None) -> Path:
-    """``--out`` or ``results/<scenario name>[/sub]``, checked writable before any work."""
-    from khop.fileio import check_writable
+    """``--out`` or ``results/<scenario name>[/sub]``, checked before any work.
+
+    Nothing is created here: the folder appears, complete, when the results do.
+    """
+    from khop.fileio import check_output_folder
 
     out = args.out
     if out is None:
         out = Path("results") / scenario.name
         out = out / sub if sub else out
-    check_writable(out)
+    check_output_folder(out)
     return out
 
 
@@ -145,7 +158,6 @@ def _progress_for(args, label: str):
 
 
 def _cmd_run(args) -> int:
-    from khop.report import run_report, write_report
     from khop.results import simulate
     from khop.terminal import print_run_table
 
@@ -158,14 +170,7 @@ def _cmd_run(args) -> int:
     out = _output_folder(args, scenario)
     with _progress_for(args, scenario.name) as progress:
         result = simulate(system, progress=progress)
-    written = result.save(out, figures=not args.no_figures)
-    # The report embeds the PNGs just written rather than drawing them again.
-    figures = {k: p for k, p in written.items() if k.startswith("figures/")}
-    written["report"] = write_report(run_report(result, figures=figures), out / "report.html")
-    if args.animate:
-        from khop.plotting.animation import animate
-
-        written["animation"] = animate(result, out / "animation.gif")
+    written = result.save(out, figures=not args.no_figures, animation=args.animate)
     return _finish(args, result.summary(), print_run_table, written)
 
 
@@ -215,7 +220,7 @@ def _cmd_schema(args) -> int:
 def _cmd_plot(args) -> int:
     import xarray as xr
 
-    from khop.fileio import check_writable
+    from khop.fileio import write_folder
     from khop.plotting import REQUIRED, plot_run, save_figures
 
     path: Path = args.results
@@ -223,6 +228,11 @@ def _cmd_plot(args) -> int:
         raise KhopInputError(f"{path}: is a folder; give the results.nc file inside it")
     if not path.is_file():
         raise KhopInputError(f"{path}: results file not found")
+    if path.suffix.lower() == ".toml":
+        raise KhopInputError(
+            f"{path}: is a scenario file (TOML), not results; 'khop plot' redraws the figures "
+            f"of a results.nc that 'khop run' wrote: run 'khop run {path}' first"
+        )
     try:
         ds = xr.load_dataset(path)
     except Exception as exc:  # netCDF4/xarray raise many types for a bad file
@@ -234,8 +244,10 @@ def _cmd_plot(args) -> int:
             f"{path}: not a khop results file (missing {', '.join(sorted(missing))})"
         )
     out = args.out if args.out is not None else path.parent / "figures"
-    check_writable(out)
-    written = save_figures(plot_run(ds), out)
+    figures = plot_run(ds)
+    written = write_folder(
+        out, lambda tmp: save_figures(figures, tmp), owns=lambda name: name.endswith(".png")
+    )
     print(f"wrote {', '.join(str(p) for p in written.values())}")
     return 0
 
@@ -267,13 +279,16 @@ def _finish(args, report, print_table, written: dict, *, json_data=None) -> int:
     """The end of a command that writes files: JSON on --json, else a table and the paths.
 
     ``print_table(report)`` draws the table; the JSON is ``json_data`` when
-    given, else ``report`` itself.
+    given, else ``report`` itself, with the files written under ``"written"``.
     """
+    files = {name: str(path) for name, path in written.items()}
     if args.json:
-        print(json.dumps(report if json_data is None else json_data, indent=2))
+        data = dict(report if json_data is None else json_data)
+        data["written"] = files
+        print(json.dumps(data, indent=2))
     elif not args.quiet:
         print_table(report)
-        print(f"wrote {', '.join(str(p) for p in written.values())}")
+        print(f"wrote {', '.join(files.values())}")
     return 0
 
 
@@ -300,17 +315,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"khop: {prefix}: {message}", file=sys.stderr)
 
     warnings.showwarning = show_warning
+    # SIGTERM unwinds like Ctrl-C, so that every partial file and folder is removed.
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main else None
     try:
         return COMMANDS[args.command](args)
     except KhopInputError as exc:
         print(f"khop: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Terminated) as exc:
         print(
-            "khop: interrupted; files already finished are complete, none is half-written",
+            "khop: interrupted; the output folder is as it was before this run",
             file=sys.stderr,
         )
-        return 130
+        return 143 if isinstance(exc, Terminated) else 130
     except BrokenPipeError:
         return 0
     except Exception as exc:  # a bug in khop, not bad input: one line, unless debugging
@@ -322,6 +340,17 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 1
+    finally:
+        if in_main:
+            signal.signal(signal.SIGTERM, previous)
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised where the process is so that clean-up code runs."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated
 
 
 if __name__ == "__main__":  # pragma: no cover

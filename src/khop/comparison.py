@@ -27,7 +27,7 @@ from khop import __version__
 from khop.agent import COMMUNICATION_RULE, CommunicationLoad, communication_load
 from khop.config import Scenario
 from khop.errors import KhopInputError
-from khop.fileio import atomic_write, check_writable, write_json
+from khop.fileio import atomic_write, write_folder, write_json
 from khop.results import SimulationResult, simulate
 from khop.summaries import design_report, label
 from khop.system import System, build_system
@@ -297,7 +297,7 @@ class Comparison:
         return plot_compare(self)
 
     def save(self, folder: str | Path, *, figures: bool = True) -> dict[str, Path]:
-        """Write ``compare.json``, ``figures/*.png`` and ``report.html``, each atomically.
+        """Write ``compare.json``, ``figures/*.png`` and ``report.html``, swapped in whole.
 
         Returns
         -------
@@ -306,23 +306,24 @@ class Comparison:
         """
         from khop.report import compare_report, write_report
 
-        folder = Path(folder)
-        check_writable(folder)
-        written: dict[str, Path] = {}
-        written["compare"] = write_json(folder / "compare.json", self.to_dict())
-        pngs: dict[str, bytes] = {}
-        if figures:
-            from khop.plotting import figure_png
+        def write(out: Path) -> dict[str, Path]:
+            written: dict[str, Path] = {}
+            written["compare"] = write_json(out / "compare.json", self.to_dict())
+            pngs: dict[str, bytes] = {}
+            if figures:
+                from khop.plotting import figure_png
 
-            for name, fig in self.plot().items():
-                png = pngs[name] = figure_png(fig)
-                target = folder / "figures" / f"{name}.png"
-                atomic_write(target, lambda p, png=png: p.write_bytes(png))
-                written[f"figures/{name}"] = target
-        written["report"] = write_report(
-            compare_report(self, figures=pngs if figures else {}), folder / "report.html"
-        )
-        return written
+                for name, fig in self.plot().items():
+                    png = pngs[name] = figure_png(fig)
+                    target = out / "figures" / f"{name}.png"
+                    atomic_write(target, lambda p, png=png: p.write_bytes(png))
+                    written[f"figures/{name}"] = target
+            written["report"] = write_report(
+                compare_report(self, figures=pngs if figures else {}), out / "report.html"
+            )
+            return written
+
+        return write_folder(folder, write)
 
 
 def compare(

@@ -1,31 +1,59 @@
-"""Writing files so that a failed or interrupted write never leaves a partial result.
+"""Writing results so that a folder always holds exactly one complete run.
 
-Each file goes to a temporary name in its final folder and is renamed into
-place (``os.replace``, atomic on POSIX) only once it is complete.
+Two levels:
+
+* :func:`atomic_write`: one file goes to a temporary name in its final folder
+  and is renamed into place (``os.replace``, atomic on POSIX) once complete.
+* :func:`write_folder`: a whole output (``results.nc``, ``summary.json``,
+  figures, report) is written into a fresh temporary folder beside the
+  target, and swapped in only when every file is complete.  A previous run in
+  that folder is replaced as a whole, never mixed with the new one; an error,
+  Ctrl-C or SIGTERM part-way leaves the previous folder as it was and no
+  temporary folder behind.
+
+The swap is two renames (old folder aside, new folder in) followed by
+removing the old one; only a crash of the machine between the two renames
+could leave the target missing, with both folders still beside it.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from khop.errors import KhopInputError
 
-__all__ = ["atomic_write", "check_writable", "write_json"]
+__all__ = ["OUTPUT_NAMES", "atomic_write", "check_output_folder", "write_folder", "write_json"]
+
+#: What khop writes into an output folder, by any command.  A folder holding
+#: anything else is not khop's to replace.
+OUTPUT_NAMES = frozenset(
+    {
+        "results.nc",
+        "summary.json",
+        "report.html",
+        "figures",
+        "animation.gif",
+        "animation.mp4",
+        "compare.json",
+        "study_dt.json",
+        "study_dt.png",
+        # The default folders of compare and study, inside a run's folder.
+        "compare",
+        "study",
+    }
+)
 
 
-def check_writable(folder: Path) -> None:
-    """Create ``folder`` and make sure a file can be written there, before any work."""
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=folder, prefix=".khop-probe-"):
-            pass
-    except OSError as exc:
-        reason = exc.strerror or str(exc)
-        raise KhopInputError(f"cannot write to output folder {folder}: {reason}") from None
+def _ordinary_permissions(path: Path, *, folder: bool = False) -> None:
+    # mkstemp and mkdtemp create private entries (0600, 0700); results are ordinary ones.
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, (0o777 if folder else 0o666) & ~umask)
 
 
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
@@ -33,10 +61,7 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
     os.close(fd)
-    # mkstemp creates the file private (0600); results are ordinary files.
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
+    _ordinary_permissions(Path(tmp))
     tmp_path = Path(tmp)
     try:
         write(tmp_path)
@@ -52,3 +77,113 @@ def write_json(path: Path, data) -> Path:
     text = json.dumps(data, indent=2, allow_nan=False) + "\n"
     atomic_write(path, lambda p: p.write_text(text, encoding="utf-8"))
     return path
+
+
+def _existing_ancestor(path: Path) -> Path:
+    path = path.absolute()
+    while not path.exists():
+        path = path.parent
+    return path
+
+
+def _owned(name: str) -> bool:
+    return name in OUTPUT_NAMES
+
+
+def check_output_folder(folder: Path, *, owns: Callable[[str], bool] = _owned) -> None:
+    """Refuse, before any work, an output folder khop could not write or must not replace.
+
+    Creates nothing: the folder (and its parents) appear only when a run's
+    files are complete.  ``owns(name)`` says whether an entry of an existing
+    folder is one khop writes (by default, the names in :data:`OUTPUT_NAMES`).
+
+    Raises
+    ------
+    KhopInputError
+        If ``folder`` is a file, holds files khop does not write, or cannot
+        be created for lack of permission.
+    """
+    folder = Path(folder)
+    if folder.exists():
+        if not folder.is_dir():
+            raise KhopInputError(f"output folder {folder} is a file; give a folder")
+        foreign = sorted(
+            p.name for p in folder.iterdir() if not owns(p.name) and p.name[0] != "."
+        )
+        if foreign:
+            shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
+            raise KhopInputError(
+                f"output folder {folder} holds files khop did not write ({shown}); "
+                "khop replaces its output folder as a whole: give another --out"
+            )
+    base = _existing_ancestor(folder.parent if not folder.exists() else folder)
+    if not base.is_dir() or not os.access(base, os.W_OK | os.X_OK):
+        raise KhopInputError(f"cannot write to output folder {folder}: permission denied in {base}")
+
+
+def write_folder(
+    folder: str | Path,
+    write: Callable[[Path], dict[str, Path]],
+    *,
+    keep: Iterable[str] = (),
+    owns: Callable[[str], bool] = _owned,
+) -> dict[str, Path]:
+    """Write an output into a fresh folder beside ``folder``, then swap it in.
+
+    Parameters
+    ----------
+    folder : path
+        The output folder; replaced as a whole if it exists.
+    write : callable
+        ``write(tmp) -> {name: path under tmp}`` writes every file of the output.
+    keep : iterable of str
+        Entries of an existing ``folder`` that belong to other outputs (a
+        run's ``compare/`` and ``study/`` folders) and move over to the new one.
+    owns : callable
+        As in :func:`check_output_folder`.
+
+    Returns
+    -------
+    dict
+        ``write``'s names, with the paths they have after the swap.
+    """
+    folder = Path(folder)
+    check_output_folder(folder, owns=owns)
+    created = []  # parents made for the temporary folder, removed again on failure
+    parent = folder.absolute().parent
+    for p in reversed([parent, *parent.parents]):
+        if not p.exists():
+            p.mkdir()
+            created.append(p)
+    tmp = Path(tempfile.mkdtemp(dir=parent, prefix=f".{folder.name}.", suffix=".part"))
+    aside = None  # where the previous output waits while the new one moves in
+    moved: list[str] = []
+    try:
+        _ordinary_permissions(tmp, folder=True)
+        written = write(tmp)
+        if folder.exists():
+            for name in keep:
+                if (folder / name).exists() and not (tmp / name).exists():
+                    os.replace(folder / name, tmp / name)
+                    moved.append(name)
+            aside = Path(tempfile.mkdtemp(dir=parent, prefix=f".{folder.name}.", suffix=".old"))
+            os.replace(folder, aside / folder.name)
+        os.replace(tmp, folder)
+    except BaseException:
+        if aside is not None and (aside / folder.name).exists():
+            os.replace(aside / folder.name, folder)  # put the previous output back
+        for name in moved:
+            if (tmp / name).exists():
+                os.replace(tmp / name, folder / name)
+        for leftover in (tmp, aside):
+            if leftover is not None:
+                shutil.rmtree(leftover, ignore_errors=True)
+        for p in reversed(created):
+            try:
+                p.rmdir()
+            except OSError:
+                break
+        raise
+    if aside is not None:
+        shutil.rmtree(aside, ignore_errors=True)
+    return {name: folder / path.relative_to(tmp) for name, path in written.items()}

@@ -21,7 +21,7 @@ import numpy as np
 from khop import __version__
 from khop.config import Scenario
 from khop.errors import KhopInputError
-from khop.fileio import atomic_write, check_writable, write_json
+from khop.fileio import atomic_write, write_folder, write_json
 from khop.integrate import Trajectory, integrate
 from khop.metrics import error_norms
 from khop.system import System, build_system
@@ -160,27 +160,55 @@ class SimulationResult:
 
         return plot_run(self.to_xarray())
 
-    def save(self, folder: str | Path, *, figures: bool = True) -> dict[str, Path]:
-        """Write ``results.nc``, ``summary.json`` and ``figures/*.png`` atomically.
+    def save(
+        self, folder: str | Path, *, figures: bool = True, animation: bool = False
+    ) -> dict[str, Path]:
+        """Write the run's folder: ``results.nc``, ``summary.json``, ``figures/``, ``report.html``.
+
+        The folder is written fresh beside ``folder`` and swapped in whole
+        (:func:`khop.fileio.write_folder`): it never mixes two runs, and an
+        error or interruption leaves the previous contents as they were.  A
+        previous run's ``compare/`` and ``study/`` folders inside it are kept.
+
+        Parameters
+        ----------
+        folder : path
+        figures : bool
+            Draw ``figures/*.png`` (the report then embeds them).
+        animation : bool
+            Also write ``animation.gif`` (2-D positions only).
 
         Returns
         -------
         dict
             What was written: name -> path.
         """
-        folder = Path(folder)
-        check_writable(folder)
-        written: dict[str, Path] = {}
-        nc = folder / "results.nc"
-        ds = self.to_xarray()
-        atomic_write(nc, lambda p: ds.to_netcdf(p, engine="netcdf4"))
-        written["results"] = nc
-        written["summary"] = write_json(folder / "summary.json", self.summary())
-        if figures:
-            from khop.plotting import plot_run, save_figures
+        from khop.report import run_report, write_report
 
-            written.update(save_figures(plot_run(ds), folder / "figures"))
-        return written
+        ds = self.to_xarray()
+
+        def write(out: Path) -> dict[str, Path]:
+            written: dict[str, Path] = {}
+            nc = out / "results.nc"
+            atomic_write(nc, lambda p: ds.to_netcdf(p, engine="netcdf4"))
+            written["results"] = nc
+            written["summary"] = write_json(out / "summary.json", self.summary())
+            pngs: dict[str, Path] = {}
+            if figures:
+                from khop.plotting import plot_run, save_figures
+
+                pngs = save_figures(plot_run(ds), out / "figures")
+                written.update(pngs)
+            # The report embeds the PNGs just written rather than drawing them again.
+            report = run_report(self, figures=pngs)
+            written["report"] = write_report(report, out / "report.html")
+            if animation:
+                from khop.plotting.animation import animate
+
+                written["animation"] = animate(self, out / "animation.gif")
+            return written
+
+        return write_folder(folder, write, keep=("compare", "study"))
 
 
 def _coord_labels(labels) -> np.ndarray:

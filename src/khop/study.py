@@ -19,7 +19,7 @@ import numpy as np
 
 from khop.config import Scenario
 from khop.errors import KhopInputError
-from khop.fileio import atomic_write, check_writable, write_json
+from khop.fileio import atomic_write, write_folder, write_json
 from khop.results import simulate
 from khop.system import build_system
 
@@ -78,16 +78,17 @@ class DtStudy:
         return plot_study_dt(self)
 
     def save(self, folder: str | Path) -> dict[str, Path]:
-        """Write ``study_dt.json`` and ``study_dt.png`` atomically."""
-        folder = Path(folder)
-        check_writable(folder)
-        json_path = write_json(folder / "study_dt.json", self.to_dict())
+        """Write ``study_dt.json`` and ``study_dt.png`` into ``folder``, swapped in whole."""
         from khop.plotting import figure_png
 
         png_bytes = figure_png(self.plot())
-        png = folder / "study_dt.png"
-        atomic_write(png, lambda p: p.write_bytes(png_bytes))
-        return {"json": json_path, "figure": png}
+
+        def write(out: Path) -> dict[str, Path]:
+            png = out / "study_dt.png"
+            atomic_write(png, lambda p: p.write_bytes(png_bytes))
+            return {"json": write_json(out / "study_dt.json", self.to_dict()), "figure": png}
+
+        return write_folder(folder, write)
 
 
 def study_dt(
