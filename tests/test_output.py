@@ -1,0 +1,140 @@
+"""Output folders hold exactly one complete run: written fresh, swapped in whole."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+
+import pytest
+
+import khop
+from khop.cli import main
+from khop.errors import KhopInputError
+from khop.fileio import write_folder
+
+
+def leftovers(root):
+    """Temporary files and folders khop would leave if it failed to clean up."""
+    return sorted(str(p) for p in root.rglob("*") if p.name.endswith((".part", ".old")))
+
+
+@pytest.fixture(scope="module")
+def short_paper(tmp_path_factory):
+    path = tmp_path_factory.mktemp("sc") / "paper.toml"
+    path.write_text(khop.config.example_text("paper").replace("T = 15.0", "T = 0.2"))
+    return path
+
+
+@pytest.fixture(scope="module")
+def short_ring(tmp_path_factory):
+    path = tmp_path_factory.mktemp("sc") / "ring.toml"
+    text = khop.config.example_text("formation").replace("T = 10.0", "T = 0.2")
+    path.write_text(text)
+    return path
+
+
+def test_a_second_run_replaces_the_first_whole(short_paper, short_ring, tmp_path):
+    out = tmp_path / "out"
+    assert main(["run", str(short_paper), "--out", str(out), "--quiet"]) == 0
+    assert (out / "figures" / "states.png").exists()
+    assert main(["run", str(short_ring), "--out", str(out), "--quiet", "--no-figures"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scenario"] == khop.builtin_scenario("formation").name
+    # --no-figures on a reused folder leaves no figure of the previous run behind.
+    assert not (out / "figures").exists()
+    assert "formation" in (out / "report.html").read_text()
+    assert leftovers(tmp_path) == []
+
+
+def test_an_interrupted_run_leaves_the_previous_folder_as_it_was(
+    short_paper, short_ring, tmp_path, monkeypatch
+):
+    out = tmp_path / "out"
+    assert main(["run", str(short_paper), "--out", str(out), "--quiet"]) == 0
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("khop.plotting.save_figures", interrupt)
+    assert main(["run", str(short_ring), "--out", str(out), "--quiet"]) == 130
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before
+    assert leftovers(tmp_path) == []
+
+
+def test_sigterm_while_writing_cleans_up(short_paper, tmp_path, monkeypatch):
+    out = tmp_path / "deep" / "out"
+
+    def terminate(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        raise AssertionError("SIGTERM did not unwind")
+
+    monkeypatch.setattr("khop.plotting.save_figures", terminate)
+    assert main(["run", str(short_paper), "--out", str(out), "--quiet"]) == 143
+    assert not (tmp_path / "deep").exists()  # parents made for the run are gone too
+    assert list(tmp_path.iterdir()) == []
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        ("dt = 1e-3", "dt = 0.02"),  # above the Euler bound: refused after the folder check
+        ("k = 3", "k = 2"),  # a task edge beyond k hops: refused while building
+    ],
+)
+def test_a_refused_run_leaves_no_folder(short_paper, tmp_path, edit, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(short_paper.read_text().replace(*edit))
+    out = tmp_path / "a" / "b"
+    assert main(["run", str(bad), "--out", str(out), "--quiet"]) == 2
+    assert "error" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+
+
+def test_a_folder_with_other_files_is_not_replaced(short_paper, tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "thesis.tex").write_text("precious")
+    assert main(["run", str(short_paper), "--out", str(out), "--quiet"]) == 2
+    assert "thesis.tex" in capsys.readouterr().err
+    assert (out / "thesis.tex").read_text() == "precious"
+    assert sorted(p.name for p in out.iterdir()) == ["thesis.tex"]
+
+
+def test_a_runs_compare_and_study_folders_survive_a_new_run(short_paper, tmp_path):
+    out = tmp_path / "run"
+    assert main(["run", str(short_paper), "--out", str(out), "--quiet", "--no-figures"]) == 0
+    (out / "compare").mkdir()
+    (out / "compare" / "compare.json").write_text("{}")
+    assert main(["run", str(short_paper), "--out", str(out), "--quiet", "--no-figures"]) == 0
+    assert (out / "compare" / "compare.json").read_text() == "{}"
+
+
+def test_write_folder_returns_final_paths_and_restores_on_error(tmp_path):
+    target = tmp_path / "t"
+    written = write_folder(target, lambda d: {"a": _touch(d / "a.json")}, owns=lambda n: True)
+    assert written == {"a": target / "a.json"} and written["a"].exists()
+
+    def fail(d):
+        _touch(d / "b.json")
+        raise KhopInputError("refused half-way")
+
+    with pytest.raises(KhopInputError):
+        write_folder(target, fail, owns=lambda n: True)
+    assert sorted(p.name for p in target.iterdir()) == ["a.json"]
+    assert leftovers(tmp_path) == []
+
+
+def _touch(path):
+    path.write_text("{}")
+    return path
+
+
+def test_save_writes_the_report_like_the_cli(tmp_path):
+    result = khop.simulate(khop.builtin_scenario("paper").replace(simulation={"T": 0.1}))
+    written = result.save(tmp_path / "api", figures=False)
+    assert written["report"] == tmp_path / "api" / "report.html"
+    assert "<html" in written["report"].read_text().lower()
