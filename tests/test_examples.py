@@ -36,13 +36,34 @@ def test_example_reaches_its_objective(run):
     assert summary["objective_error_final"] < 1e-2, scenario.name
     for agent in summary["agents"]:
         assert agent["state_converged_at"] is not None, (scenario.name, agent["label"])
-        assert agent["state_within_bound"] is True, (scenario.name, agent["label"])
+        assert agent["state_verdict"] == "holds", (scenario.name, agent["label"])
     # Converged means below the tolerance at every recorded time after that.
     tol = scenario.simulation.tolerance
     errors = result.state_errors()
     at = np.array([a["state_converged_at"] for a in summary["agents"]])
     after = result.t[:, None] >= at[None, :] - 1e-12
     assert np.all(errors[after] < tol)
+
+
+def test_every_observer_converges_except_the_papers_euler_inputs(run):
+    """Every example but the paper's runs where all its observers converge within their bounds.
+
+    The paper's run is the paper's own (Euler, dt = 1e-3): its input observers
+    with the largest pi chatter on Euler's floor, and the verdict says so.
+    """
+    scenario, result = run
+    observed = [a for a in result.summary()["agents"] if a["estimators"]]
+    if scenario.name != "paper-consensus":
+        for agent in observed:
+            assert agent["state_verdict"] == "holds", (scenario.name, agent["label"])
+            assert agent["input_verdict"] == "holds", (scenario.name, agent["label"])
+        return
+    stuck = [a for a in observed if a["input_verdict"] != "holds"]
+    assert stuck, "the paper's Euler run has input observers on the floor"
+    for agent in stuck:
+        assert agent["input_verdict"] == "open"
+        assert agent["input_floor_estimate"] >= scenario.simulation.tolerance
+        assert agent["input_verdict_reason"].startswith("Euler floor")
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -62,7 +83,7 @@ def test_implicit_method_reaches_exact_zero_on_every_example(name):
     summary = khop.simulate(short).summary()
     for agent in summary["agents"]:
         assert agent["state_error_final"] == 0.0, (name, agent["label"])
-        assert agent["state_exact_within_bound"] is True, (name, agent["label"])
+        assert agent["state_exact_verdict"] == "holds", (name, agent["label"])
 
 
 def _distance(structure, a, b) -> int:

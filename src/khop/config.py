@@ -132,7 +132,11 @@ class Scenario:
         Parameters
         ----------
         graph : networkx.Graph
-            Communication graph; node order is the agent order.
+            Communication graph, undirected; node order is the agent order.
+            Labels other than integers and strings (the tuples of
+            ``nx.grid_2d_graph``, say) become their ``str()``, ``(0, 1)`` ->
+            ``"(0, 1)"``, everywhere: in ``task_edges`` and gain tables given
+            with the original labels too, and in the results.
         k : int
         task_edges : iterable of (label, label)
         x0 : array_like, shape (n, N), or {"uniform": [lo, hi]}
@@ -158,6 +162,19 @@ class Scenario:
         >>> sc.network.n
         4
         """
+        if getattr(graph, "is_directed", lambda: False)():
+            raise KhopInputError(
+                "Scenario.from_graph: the graph is directed; khop's communication graph is "
+                "undirected (neighbours talk both ways): pass graph.to_undirected()"
+            )
+        key = _label_keys(list(graph.nodes()))
+        task_edges = [[key.get(a, a), key.get(b, b)] for a, b in task_edges]
+        observer = {
+            name: {str(key.get(lab, lab)): v for lab, v in value.items()}
+            if isinstance(value, Mapping)
+            else value
+            for name, value in (observer or {}).items()
+        }
         if isinstance(x0, Mapping):
             x0_value: Any = dict(x0)
             x_dim = dim if dim is not None else (4 if model == "double_integrator" else 2)
@@ -171,7 +188,7 @@ class Scenario:
             agents["A"] = A
         if amplitude is not None:
             agents["amplitude"] = amplitude
-        ctrl: dict[str, Any] = {"type": controller, "task_edges": [list(e) for e in task_edges]}
+        ctrl: dict[str, Any] = {"type": controller, "task_edges": task_edges}
         if offsets is not None:
             ctrl["offsets"] = offsets
         if gain is not None:
@@ -180,13 +197,13 @@ class Scenario:
             "name": name,
             "seed": seed,
             "network": {
-                "edges": [list(e) for e in graph.edges()],
-                "nodes": list(graph.nodes()),
+                "edges": [[key[a], key[b]] for a, b in graph.edges()],
+                "nodes": [key[v] for v in graph.nodes()],
                 "k": k,
             },
             "agents": agents,
             "controller": ctrl,
-            "observer": dict(observer or {}),
+            "observer": observer,
             "simulation": dict(simulation or {}),
         }
         return _build(_plain(data), None)
@@ -210,6 +227,22 @@ class Scenario:
     def to_toml(self) -> str:
         """The scenario as TOML text."""
         return self.text
+
+
+def _label_keys(nodes: list) -> dict:
+    """Each node label -> the label a scenario stores: itself if an int or str, else str()."""
+    key = {}
+    for v in nodes:
+        plain = v.item() if hasattr(v, "item") else v  # numpy integers
+        storable = isinstance(plain, (int, str)) and not isinstance(plain, bool)
+        key[v] = plain if storable else str(v)
+    if len(set(key.values())) < len(key):
+        clash = [v for v in nodes if list(key.values()).count(key[v]) > 1][:2]
+        raise KhopInputError(
+            f"Scenario.from_graph: labels {clash[0]!r} and {clash[1]!r} are the same once "
+            "written as text; relabel the graph (nx.convert_node_labels_to_integers)"
+        )
+    return key
 
 
 # --------------------------------------------------------------------- reading

@@ -10,7 +10,21 @@ import math
 
 import numpy as np
 
-__all__ = ["EXACT_RTOL", "converged_at", "error_norms", "reached_at", "within_bound"]
+__all__ = [
+    "EXACT_RTOL",
+    "VERDICTS",
+    "converged_at",
+    "error_norms",
+    "euler_floor",
+    "reached_at",
+    "time_verdict",
+]
+
+#: What a run says of a convergence-time bound (Theorems 1 and 2):
+#: ``holds``, converged before the bound; ``violated``, converged after it, or
+#: not converged although the run lasted past it; ``open``, not converged,
+#: but the run ended before the bound, so it cannot say.
+VERDICTS = ("holds", "violated", "open")
 
 #: "Exactly zero", relative to the largest magnitude of the estimated quantity:
 #: what the implicit method reaches and forward Euler never does.
@@ -69,10 +83,63 @@ def converged_at(t: np.ndarray, error: np.ndarray, tolerance: float) -> np.ndarr
     return out
 
 
-def within_bound(measured: float, bound: float) -> bool | None:
-    """Whether a measured convergence time is within its bound (None: no bound)."""
-    if math.isnan(bound):
-        return None
-    if math.isnan(measured):
-        return False
-    return bool(measured <= bound)
+def euler_floor(gain: float, dt: float, estimators: int, dim: int) -> float:
+    """The chattering floor forward Euler leaves on one target's estimation error.
+
+    Once an error slides, each step's sign term moves each of its
+    ``estimators * dim`` components by ``gain * dt`` (``theta`` for the
+    state, ``pi`` for the input), so the error's norm settles at about
+    ``gain * dt * sqrt(estimators * dim)``: an order of magnitude, not a
+    bound (measured floors on the built-in examples sit at 0.3 to 1 times it).
+    """
+    return float(gain * dt * math.sqrt(estimators * dim))
+
+
+def time_verdict(
+    measured: float,
+    bound: float,
+    T: float,
+    *,
+    floor: float | None = None,
+    tolerance: float | None = None,
+    gain: str = "gain",
+) -> tuple[str | None, str | None]:
+    """What a run says of one convergence-time bound, and why.
+
+    Parameters
+    ----------
+    measured : float
+        When the error came below the tolerance for good; NaN if it did not.
+    bound : float
+        The theorem's time bound; NaN for an agent nobody estimates, infinity
+        where the theorem gives none (a gain at or below its bound).
+    T : float
+        The run's horizon.
+    floor, tolerance : float, optional
+        Forward Euler's floor estimate (:func:`euler_floor`) and the
+        tolerance: an open verdict whose floor reaches the tolerance says so.
+    gain : str
+        The gain's name in that reason (``"theta"`` or ``"pi"``).
+
+    Returns
+    -------
+    verdict : {"holds", "violated", "open"} or None
+        None where there is no finite bound to judge.
+    reason : str or None
+        Why, for ``violated`` and ``open``.
+    """
+    if math.isnan(bound) or math.isinf(bound):
+        return None, None if math.isnan(bound) else "no finite bound (a rate is not positive)"
+    if not math.isnan(measured):
+        if measured <= bound:
+            return "holds", None
+        return "violated", f"converged at {measured:g} s, after the bound {bound:.4g} s"
+    if T >= bound:
+        return "violated", f"not converged by T = {T:g} s, past the bound {bound:.4g} s"
+    if floor is not None and tolerance is not None and floor >= tolerance:
+        return "open", (
+            f"Euler floor ≈ {gain}·dt·√(N|K|) = {floor:.2g} above the tolerance "
+            f"{tolerance:g}: the error chatters there; method = 'implicit' or a smaller dt "
+            "reaches it"
+        )
+    return "open", f"not converged by T = {T:g} s, before the bound {bound:.4g} s"

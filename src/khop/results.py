@@ -76,11 +76,18 @@ class SimulationResult:
         -------
         dict
             ``{"scenario", "method", "dt", "T", "tolerance", "objective",
-            "objective_error_final", "agents": [{"label",
+            "objective_error_final", "warnings", "agents": [{"label",
             "state_error_initial", "state_error_final", "state_converged_at",
-            "Tx_bound", "input_error_final", "input_converged_at",
-            "Tu_bound", ...}]}``; ``*_converged_at`` is null if the error is
-            not below tolerance at the end.  The events per agent:
+            "Tx_bound", "state_verdict", "state_verdict_reason",
+            "input_error_final", "input_converged_at", "Tu_bound",
+            "input_verdict", ...}]}``; ``*_converged_at`` is null if the error
+            is not below tolerance at the end.  A verdict is ``"holds"``
+            (converged before the bound), ``"violated"`` (after it, or not
+            converged although ``T`` passed it) or ``"open"`` (not converged,
+            ``T`` before the bound), with its reason
+            (:func:`khop.metrics.time_verdict`); null for an agent nobody
+            estimates.  Under Euler, ``*_floor_estimate`` is the chattering
+            floor (:func:`khop.metrics.euler_floor`).  The events per agent:
             ``*_reached_at`` (first time below tolerance), ``*_stays_below``
             (whether it never rises above again), and ``*_exact_at`` (first
             time after which the error stays below ``EXACT_RTOL`` times the

@@ -14,7 +14,14 @@ import numpy as np
 
 from khop import __version__
 from khop.config import Scenario
-from khop.metrics import EXACT_RTOL, converged_at, error_norms, reached_at, within_bound
+from khop.metrics import (
+    EXACT_RTOL,
+    converged_at,
+    error_norms,
+    euler_floor,
+    reached_at,
+    time_verdict,
+)
 from khop.system import System, build_system, round_down
 
 __all__ = ["analyze_report", "design_report", "recommended_steps", "run_summary"]
@@ -132,7 +139,7 @@ def design_report(target: Scenario | System) -> dict:
         "recommended_dt": recommended,
         "dt": scenario.simulation.dt,
         "method": scenario.simulation.method,
-        "warnings": list(d.warnings),
+        "warnings": list(system.warnings),
         "agents": agents,
     }
 
@@ -176,32 +183,45 @@ def run_summary(result) -> dict:
     zx = converged_at(t, ex, EXACT_RTOL * max(np.abs(tr.x).max(), 1e-300))
     zu = converged_at(t, eu, EXACT_RTOL * max(np.abs(tr.u).max(), 1e-300))
     labels = system.structure.network.labels
+    T, dt, dim, euler = sc.simulation.T, sc.simulation.dt, system.model.dim, sc.simulation.method
     agents = []
     for i in range(len(labels)):
+        size = int(d.block_size[i])
+        floors = (
+            (euler_floor(d.theta[i], dt, size, dim), euler_floor(d.pi[i], dt, size, dim))
+            if euler == "euler"
+            else (None, None)
+        )
+        state = time_verdict(cx[i], tx[i], T, floor=floors[0], tolerance=tol, gain="θ")
+        inputs = time_verdict(cu[i], tu[i], T, floor=floors[1], tolerance=tol, gain="π")
         agents.append(
             {
                 "label": label(labels[i]),
-                "estimators": int(d.block_size[i]),
+                "estimators": size,
                 "state_error_initial": float(ex[0, i]),
                 "state_error_max": float(ex[:, i].max()),
                 "state_error_final": float(ex[-1, i]),
                 "state_converged_at": number(cx[i]),
                 "Tx_bound": number(tx[i]),
-                "state_within_bound": within_bound(cx[i], tx[i]),
+                "state_verdict": state[0],
+                "state_verdict_reason": state[1],
+                "state_floor_estimate": floors[0],
                 "state_reached_at": number(rx[i]),
                 "state_stays_below": bool(rx[i] == cx[i]),
                 "state_exact_at": number(zx[i]),
-                "state_exact_within_bound": within_bound(zx[i], tx[i]),
+                "state_exact_verdict": time_verdict(zx[i], tx[i], T)[0],
                 "input_error_initial": float(eu[0, i]),
                 "input_error_max": float(eu[:, i].max()),
                 "input_error_final": float(eu[-1, i]),
                 "input_converged_at": number(cu[i]),
                 "Tu_bound": number(tu[i]),
-                "input_within_bound": within_bound(cu[i], tu[i]),
+                "input_verdict": inputs[0],
+                "input_verdict_reason": inputs[1],
+                "input_floor_estimate": floors[1],
                 "input_reached_at": number(ru[i]),
                 "input_stays_below": bool(ru[i] == cu[i]),
                 "input_exact_at": number(zu[i]),
-                "input_exact_within_bound": within_bound(zu[i], tu[i]),
+                "input_exact_verdict": time_verdict(zu[i], tu[i], T)[0],
             }
         )
     obj = result.objective_errors()
@@ -219,6 +239,7 @@ def run_summary(result) -> dict:
         "objective_error_initial": float(obj[0]),
         "objective_error_final": float(obj[-1]),
         "objective_converged_at": number(converged_at(t, obj[:, None], tol)[0]),
+        "warnings": list(system.warnings),
         "khop_version": __version__,
         "agents": agents,
     }

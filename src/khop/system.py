@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -28,7 +29,7 @@ from khop.config import Scenario
 from khop.controllers import TaskController, make_controller
 from khop.design import ObserverDesign, design_observer
 from khop.dynamics import AgentModel, make_model
-from khop.errors import KhopInputError
+from khop.errors import KhopInputError, KhopWarning
 from khop.graph import Network, PairStructure, pair_structure
 from khop.integrate import ClosedLoop, LoopState, plant_dt_max
 from khop.observer import ObserverGains
@@ -58,6 +59,9 @@ class System:
     loop : ClosedLoop
     x0 : ndarray, shape (n, N)
         Initial states in agent order (drawn once from the scenario's seed).
+    warnings : tuple of str
+        The :class:`~khop.errors.KhopWarning` messages of the build (a gain
+        below its bound, a disconnected task graph, ...), for the summary.
     """
 
     scenario: Scenario
@@ -67,6 +71,7 @@ class System:
     design: ObserverDesign
     loop: ClosedLoop
     x0: np.ndarray
+    warnings: tuple[str, ...] = ()
     # Derived values computed on first use (the parts above are frozen, so they stay valid).
     _cache: dict = field(default_factory=dict, init=False, repr=False)
 
@@ -168,9 +173,17 @@ def build_system(scenario: Scenario, *, scheme: str | None = None) -> System:
         zero.  The message starts with the scenario's source.
     """
     try:
-        return _build(scenario, scheme)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", KhopWarning)
+            system = _build(scenario, scheme)
     except KhopInputError as exc:
         raise KhopInputError(f"{scenario.source}: {exc}") from None
+    messages = []
+    for w in caught:  # pass each on, and keep the build's own for the summary
+        if issubclass(w.category, KhopWarning):
+            messages.append(str(w.message))
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return dataclasses.replace(system, warnings=tuple(messages))
 
 
 def _build(scenario: Scenario, scheme: str | None) -> System:
