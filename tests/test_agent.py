@@ -1,4 +1,4 @@
-"""The per-agent update, from messages alone, equals the vectorised observer."""
+"""The per-agent update, from messages alone, equals the vectorised observer bit for bit."""
 
 from __future__ import annotations
 
@@ -6,34 +6,50 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from khop.agent import agent_observers, messages_from
-from khop.agent import communication_load
+from khop.agent import agent_observers, communication_load, messages_from
 from khop.design import design_observer
-from khop.dynamics import make_model
+from khop.dynamics import apply_rows, make_model
 from khop.graph import Network, pair_structure
-from khop.observer import ObserverGains, observer_rates
+from khop.observer import (
+    ObserverGains,
+    observer_rates,
+    rates_from_innovations,
+)
 
 
 def cases():
+    """(case, graph, k, N, scheme, model): both schemes, N = 1..3, three models, and two
+    graphs big enough (>= 256 pairs) for the vectorised code's many-rows branch."""
     rng = np.random.default_rng(11)
-    for c in range(12):
-        n = int(rng.integers(4, 18))
+    models = ("single_integrator", "linear", "sinusoidal")
+    for c in range(18):
+        n = int(rng.integers(4, 18)) if c < 16 else 60
         g = nx.connected_watts_strogatz_graph(n, 4, 0.4, seed=int(rng.integers(1 << 30)))
-        yield c, g, int(rng.integers(2, 5)), int(rng.integers(1, 4)), ("khop", "predecessor")[c % 2]
+        k = int(rng.integers(2, 5))
+        yield c, g, k, 1 + c % 3, ("khop", "predecessor")[(c // 3) % 2], models[(c // 6) % 3]
 
 
-@pytest.mark.parametrize(("case", "graph", "k", "dim", "scheme"), list(cases()))
-def test_per_agent_rates_equal_vectorised(case, graph, k, dim, scheme):
-    rng = np.random.default_rng(case)
-    st = pair_structure(Network.from_networkx(graph), k, scheme)
-    A = rng.normal(size=(dim, dim)) * 0.3
-    model = make_model("sinusoidal", dim, A=A, amplitude=0.7)
-    B = rng.normal(size=(dim, dim))
-    G = B @ B.T + (2 + np.abs(A).sum()) * np.eye(dim)
-    design = design_observer(st, model, G)
+def _inputs(rng, st, dim, agree):
     n = st.network.n
     x, u = rng.normal(size=(n, dim)), rng.normal(size=(n, dim))
-    xhat, uhat = rng.normal(size=(st.n_pairs, dim)), rng.normal(size=(st.n_pairs, dim))
+    if agree:
+        return x, u, x[st.target], u[st.target]
+    return x, u, rng.normal(size=(st.n_pairs, dim)), rng.normal(size=(st.n_pairs, dim))
+
+
+@pytest.mark.parametrize("agree", [False, True], ids=["random", "agreement"])
+@pytest.mark.parametrize(("case", "graph", "k", "dim", "scheme", "kind"), list(cases()))
+def test_per_agent_rates_equal_vectorised_bit_for_bit(case, graph, k, dim, scheme, kind, agree):
+    rng = np.random.default_rng([case, agree])
+    st = pair_structure(Network.from_networkx(graph), k, scheme)
+    A = None if kind == "single_integrator" else rng.normal(size=(dim, dim)) * 0.3
+    model = make_model(kind, dim, A=A, **({"amplitude": 0.7} if kind == "sinusoidal" else {}))
+    B = rng.normal(size=(dim, dim))
+    # Non-diagonal SPD (for dim > 1), passing (26) for this A.
+    G = B @ B.T + (2 + (0 if A is None else np.abs(A).sum())) * np.eye(dim)
+    design = design_observer(st, model, G)
+    n = st.network.n
+    x, u, xhat, uhat = _inputs(rng, st, dim, agree)
     want_x, want_u = observer_rates(
         st, model, ObserverGains.from_design(st, design), x, u, xhat, uhat
     )
@@ -47,11 +63,53 @@ def test_per_agent_rates_equal_vectorised(case, graph, k, dim, scheme):
 
     for agent in agent_observers(st, design, model):
         rows = [st.pair_index(agent.index, l) for l in agent.targets]
-        got_x, got_u = agent.rates(
-            x[agent.index], u[agent.index], xhat[rows], uhat[rows], inbox[agent.index]
+        box = inbox[agent.index]
+        rng.shuffle(box)  # arrival order must not matter
+        got_x, got_u = agent.rates(x[agent.index], u[agent.index], xhat[rows], uhat[rows], box)
+        np.testing.assert_array_equal(got_x, want_x[rows])
+        np.testing.assert_array_equal(got_u, want_u[rows])
+        if agree:
+            xi, rho = agent.innovations(x[agent.index], u[agent.index], xhat[rows], uhat[rows], box)
+            assert np.all(xi == 0) and not np.any(np.signbit(xi))
+            assert np.all(rho == 0) and not np.any(np.signbit(rho))
+
+
+@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("kind", ["linear", "sinusoidal", "saturated", "double_integrator"])
+def test_a_row_does_not_depend_on_the_rows_computed_with_it(kind, dim):
+    """The shared formula, one row at a time, in slices and all at once: the same floats.
+    (BLAS's ``v @ G`` fails this: its rounding depends on the number of rows.)"""
+    if kind == "double_integrator" and dim % 2:
+        dim += 1
+    rng = np.random.default_rng([dim, len(kind)])
+    A = None if kind == "double_integrator" else rng.normal(size=(dim, dim))
+    model = make_model(kind, dim, A=A)
+    m = 700  # above and below the vectorised code's many-rows threshold
+    xi, rho, xhat, uhat = (rng.normal(size=(m, dim)) for _ in range(4))
+    omega, theta, pi = (rng.uniform(0.5, 3, size=(m, 1)) for _ in range(3))
+    B = rng.normal(size=(dim, dim))
+    G = B @ B.T + np.eye(dim)
+    full = rates_from_innovations(xi, rho, omega, theta, pi, G, model, xhat, uhat)
+    for start, stop in [(0, 1), (5, 6), (3, 40), (100, 400), (0, 300), (699, 700)]:
+        rows = slice(start, stop)
+        part = rates_from_innovations(
+            xi[rows],
+            rho[rows],
+            omega[rows],
+            theta[rows],
+            pi[rows],
+            G,
+            model,
+            xhat[rows],
+            uhat[rows],
         )
-        np.testing.assert_allclose(got_x, want_x[rows], rtol=1e-13, atol=1e-12)
-        np.testing.assert_allclose(got_u, want_u[rows], rtol=1e-13, atol=1e-12)
+        for a, b in zip(part, full, strict=True):
+            np.testing.assert_array_equal(a, b[rows])
+    # ... and it is the model's drift and G xi, to rounding.
+    f = {None: np.zeros_like, "sin": np.sin, "tanh": np.tanh}[model.nonlinearity]
+    literal = xhat @ model.A.T + (model.amplitude or 0.0) * f(xhat)
+    np.testing.assert_allclose(model.drift(xhat), literal, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(apply_rows(G, xi), xi @ G.T, rtol=1e-14, atol=1e-13)
 
 
 def test_paper_path_messages_by_hand():

@@ -3,6 +3,8 @@ forms, and the paper's guarantees along the demo run."""
 
 from __future__ import annotations
 
+import warnings
+
 import networkx as nx
 import numpy as np
 import pytest
@@ -11,11 +13,10 @@ import scipy.linalg as sla
 import khop
 from khop.controllers import make_controller, objective_error
 from khop.design import design_observer
-from khop.errors import KhopWarning
 from khop.dynamics import make_model
-from khop.errors import KhopInputError
+from khop.errors import KhopInputError, KhopWarning
 from khop.graph import Network, pair_structure
-from khop.integrate import ClosedLoop, LoopState, integrate
+from khop.integrate import ClosedLoop, LoopState, integrate, plant_dt_max
 from khop.observer import ObserverGains, innovation, observer_rates, sign
 
 PATH = Network.from_edges([[1, 2], [2, 3], [3, 4]])
@@ -140,8 +141,9 @@ def test_observer_rates_zero_at_exact_estimates():
     x = np.arange(4.0)[:, None]
     u = np.array([[1.0], [-1.0], [0.5], [2.0]])
     xdot, udot = observer_rates(st, model, gains, x, u, x[st.target], u[st.target])
-    np.testing.assert_allclose(xdot, u[st.target] + gains.theta)
-    np.testing.assert_allclose(udot, gains.pi)
+    # Exactly, not to round-off: a -1e-16 innovation would give -theta, 2 theta off.
+    np.testing.assert_array_equal(xdot, u[st.target] + gains.theta)
+    np.testing.assert_array_equal(udot, np.broadcast_to(gains.pi, udot.shape))
 
 
 def test_demo_meets_the_must_show(demo):
@@ -149,7 +151,7 @@ def test_demo_meets_the_must_show(demo):
     for a in s["agents"]:
         assert a["state_converged_at"] is not None, a
         assert a["state_error_final"] < 1e-2
-        assert a["state_within_bound"] is True
+        assert a["state_verdict"] == "holds"
     assert s["objective_error_final"] < 1e-2
 
 
@@ -167,20 +169,122 @@ def test_corollary_1_along_the_demo(demo):
     assert np.all(by_estimator <= by_estimator[0] + theta.max() * dt)
 
 
-def test_euler_floor_is_of_order_theta_dt(demo):
-    """Forward Euler on the sign terms chatters: the error settles near theta * dt."""
-    ex = demo.state_errors()
-    floor = ex[-1000:].max(axis=0)
-    theta, dt = demo.system.design.theta, demo.scenario.simulation.dt
-    assert np.all(floor > 0)
-    assert np.all(floor < 10 * theta * dt * np.sqrt(demo.system.design.block_size * 2))
+def _chattering_band(structure, design, tr, dt, window):
+    """Per target: the measured floor ``F_l = max ||x~_l||`` over the last ``window``
+    steps, and the band ``[low_l, high_l]`` it must lie in, for single integrators
+    with ``G = g I`` under forward Euler.
+
+    One step moves the error by ``x~+ - x~ = dt (u~ - omega g (M ⊗ I) x~ - theta s)``,
+    ``s = sign(g xi)`` with every entry +-1, so ``||theta s|| = theta sqrt(|K_l| N)``.
+
+    * ``low``: by the triangle inequality ``2 F >= ||x~+ - x~|| >= dt (theta
+      sqrt(|K_l| N) - D - omega g lmax F)``, ``D = max ||u~_l||``: rigorous, at any time.
+    * ``high``: the sign term's chattering, one step ``dt theta sqrt(|K_l| N)`` (for
+      ``|K_l| = 1`` the interval ``|x~| <= dt (theta + |u~|)`` is invariant), plus
+      the linear part's worst steady response to the input error,
+      ``sum_j (1 - dt omega g lmin)^j dt D = D / (omega g lmin)``, as if the sign
+      term did not compensate it at all.  A superposition, not a proof; measured
+      at 0.5-0.9 of it on the paper's scenario and four others.
+    """
+    N = tr.x.shape[-1]
+    err = tr.x[-window:, structure.target] - tr.xhat[-window:]
+    uerr = tr.u[-window:, structure.target] - tr.uhat[-window:]
+    g = design.G[0, 0]
+    np.testing.assert_array_equal(design.G, g * np.eye(N))
+    out = []
+    for l in range(structure.network.n):
+        b = structure.block(l)
+        m = b.stop - b.start
+        if m == 0:
+            continue
+        omega, lmin, lmax = design.omega[l], design.eig_min[l], design.eig_max[l]
+        # The geometric series needs ||I - dt omega g M_l|| = 1 - dt omega g lmin.
+        assert dt * omega * g * (lmin + lmax) <= 2
+        floor = np.sqrt((err[:, b] ** 2).sum(axis=(1, 2))).max()
+        D = np.sqrt((uerr[:, b] ** 2).sum(axis=(1, 2))).max()
+        step = dt * design.theta[l] * np.sqrt(m * N)
+        low = (step - dt * D) / (2 + dt * omega * g * lmax)
+        high = step + D / (omega * g * lmin)
+        out.append((floor, low, high))
+    return np.array(out).T
 
 
-def test_consensus_point_is_near_the_initial_mean(demo):
-    """Estimation errors during the transient move the agreement point, but only a little."""
-    x = demo.trajectory.x
-    shift = np.linalg.norm(x[-1].mean(axis=0) - x[0].mean(axis=0))
-    assert shift < 0.5
+def test_euler_floor_lies_in_its_chattering_band(demo):
+    """Forward Euler on the sign terms chatters: each target's error settles between half
+    a sign step and one sign step plus the input error's linear response."""
+    floor, low, high = _chattering_band(
+        demo.system.structure, demo.system.design, demo.trajectory, 1e-3, 1000
+    )
+    assert demo.scenario.simulation.dt == 1e-3
+    assert np.all(low <= floor) and np.all(floor <= high)
+    assert np.all(high < 3 * low)  # the band is tight: within a factor 3 (measured 2.2)
+
+
+@pytest.mark.parametrize(
+    ("seed", "g", "dt", "scheme"),
+    [
+        (2, 8.0, 1e-3, "khop"),
+        (2, 8.0, 2e-3, "khop"),
+        (5, 20.0, 1e-3, "khop"),
+        (3, 5.0, 1e-3, "predecessor"),
+    ],
+)
+def test_euler_floor_band_on_other_graphs(seed, g, dt, scheme):
+    """The same band on Watts-Strogatz graphs of 12 agents, other G, dt and the
+    predecessor scheme (blocks of 6-12 pairs, condition numbers up to 10)."""
+    graph = nx.connected_watts_strogatz_graph(12, 4, 0.3, seed=seed)
+    st = pair_structure(Network.from_networkx(graph), 3, scheme)
+    task = [
+        (i, j)
+        for i in range(12)
+        for j in range(i + 1, 12)
+        if st.distances[i, j] <= 3 and (i + j) % 3 == 0
+    ]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", KhopWarning)  # a disconnected task graph is fine here
+        c = make_controller(st, "consensus", task, dim=2)
+    model = make_model("single_integrator", 2)
+    d = design_observer(st, model, g, input_bound=0.5, input_rate_bound=2.0)
+    loop = ClosedLoop(st, model, c, ObserverGains.from_design(st, d))
+    x0 = np.random.default_rng(seed).uniform(-1, 1, (12, 2))
+    zero = np.zeros((st.n_pairs, 2))
+    T = 8.0
+    tr = integrate(loop, LoopState(x0, zero, zero), T, dt, record_every=1)
+    floor, low, high = _chattering_band(st, d, tr, dt, round(0.2 * T / dt))
+    assert np.all(low <= floor) and np.all(floor <= high)
+
+
+def test_consensus_point_moves_by_the_integrated_estimation_error(demo):
+    """Sum_i u_i = -sum over estimated task pairs of x~^i_j (the true-state part is
+    -1^T L_T x = 0), so under Euler the mean moves by exactly
+    -(dt / n) sum_k sum_pairs x~(t_k).  In the paper's scenario every pair is a task
+    pair.  The shift is then bounded by the measured error integral."""
+    st, tr = demo.system.structure, demo.trajectory
+    dt, n = demo.scenario.simulation.dt, st.network.n
+    task = {tuple(sorted(map(st.network.index, e))) for e in [[1, 3], [1, 4], [2, 4]]}
+    pairs = {tuple(sorted(p)) for p in zip(st.estimator, st.target, strict=True)}
+    assert pairs == task  # every estimate is used by the controller, each once
+    err = tr.x[:-1, st.target] - tr.xhat[:-1]  # x~ at t_0 .. t_{K-1}
+    shift = tr.x[-1].mean(axis=0) - tr.x[0].mean(axis=0)
+    np.testing.assert_allclose(shift, -dt / n * err.sum(axis=(0, 1)), rtol=0, atol=1e-10)
+    bound = dt / n * np.linalg.norm(err, axis=-1).sum()
+    assert np.linalg.norm(shift) <= bound
+    assert np.linalg.norm(shift) > 1e-3  # not vacuous: the shift is visible
+
+
+@pytest.mark.parametrize("gain", [1e-12, 1.0, 1e6])
+def test_plant_bound_is_relative_to_the_loops_scale(gain):
+    """Consensus x' = -k (L_T ⊗ I) x: the bound is 2 / (k lmax(L_T)) at every scale k,
+    the zero (consensus) modes set none.  An absolute tolerance would call every mode
+    marginal at k = 1e-12."""
+    graph = nx.connected_watts_strogatz_graph(9, 4, 0.3, seed=1)
+    st = pair_structure(Network.from_networkx(graph), 3)
+    task = [(i, j) for i in range(9) for j in range(i + 1, 9) if st.distances[i, j] <= 2]
+    c = make_controller(st, "consensus", task, dim=2, gain=gain)
+    model = make_model("single_integrator", 2)
+    loop = ClosedLoop(st, model, c, ObserverGains.from_design(st, design_observer(st, model)))
+    lmax = nx.laplacian_spectrum(nx.Graph(task)).max()
+    assert plant_dt_max(loop) == pytest.approx(2 / (gain * lmax), rel=1e-9)
 
 
 def test_disconnected_task_graph_warns_naming_components():

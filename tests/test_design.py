@@ -7,12 +7,10 @@ import warnings
 import networkx as nx
 import numpy as np
 import pytest
-import scipy.linalg as sla
 
 from khop.design import design_observer, euler_dt_max, g_condition, make_G
-from khop.errors import KhopWarning
 from khop.dynamics import make_model
-from khop.errors import KhopInputError
+from khop.errors import KhopInputError, KhopWarning
 from khop.graph import Network, pair_structure
 
 PATH = Network.from_edges([[1, 2], [2, 3], [3, 4]])
@@ -174,14 +172,109 @@ def test_time_bounds_infinite_when_rate_not_positive():
     assert np.isinf(bound[0]) and np.isfinite(bound[1])
 
 
-def test_expm_oracle_for_linear_error_part():
-    """A check of the literal algebra: the block split used by the step bound."""
+def _euler_crossing(st, A, G, omega) -> float:
+    """Where the spectral radius of the Euler map I + dt J crosses 1, by bisection.
+
+    ``J = I ⊗ A - omega_l (M_l ⊗ G)`` per target, built literally with np.kron.
+    ``rho(dt)^2 - 1`` is convex in ``dt`` (a max of ``2 dt Re mu + dt^2 |mu|^2``)
+    and negative just after 0, so it crosses zero once.
+    """
+    Js = [
+        np.kron(np.eye(len(M)), A) - omega[l] * np.kron(M, G)
+        for l, M in enumerate(st.blocks)
+        if M.size
+    ]
+
+    def radius(dt):
+        return max(np.abs(np.linalg.eigvals(np.eye(len(J)) + dt * J)).max() for J in Js)
+
+    lo, hi = 0.0, 1e-3
+    while radius(hi) < 1:
+        lo, hi = hi, 2 * hi
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if radius(mid) < 1 else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def test_euler_bound_is_where_the_euler_map_stops_contracting():
+    """euler_dt_max against the literal Kronecker error dynamics, non-normal A and G."""
+    for rng, st in random_structures(6, seed=5):
+        if st.n_pairs == 0:
+            continue
+        N = int(rng.integers(1, 4))
+        A = rng.normal(size=(N, N))
+        B = rng.normal(size=(N, N))
+        G = B @ B.T + (1 + abs(np.linalg.eigvalsh((A + A.T) / 2)).max()) * np.eye(N)
+        omega = rng.uniform(0.5, 3, st.network.n)
+        bound = euler_dt_max(st, A, G, omega)
+        assert bound == pytest.approx(_euler_crossing(st, A, G, omega), rel=1e-7)
+
+
+def test_euler_bound_ignores_marginal_modes_whatever_their_rounding():
+    """omega_l = 0 for some targets and A a rotation seen in a rotated basis: those
+    modes are +-i to round-off (Re mu = +-1e-16), marginal, and set no bound; a
+    growing mode (Re mu > 0) gives 0.  Scaling J scales the bound, down to 1e-8."""
+    st = pair_structure(Network.from_networkx(nx.cycle_graph(9)), 3)
+    rng = np.random.default_rng(8)
+    Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    A = Q @ np.array([[0.0, 2.0, 0.0], [-2.0, 0.0, 0.0], [0.0, 0.0, 0.0]]) @ Q.T
+    mu = np.linalg.eigvals(A)
+    assert np.all(np.abs(mu.real) < 1e-14) and np.any(mu.real != 0)  # round-off, both ways
+    G = 3.0 * np.eye(3)
+    assert euler_dt_max(st, A, G, np.zeros(9)) == float("inf")
+    omega = np.where(np.arange(9) % 2 == 0, 0.0, rng.uniform(1, 2, 9))
+    for scale in (1e-8, 1.0, 1e6):
+        got = euler_dt_max(st, scale * A, scale * G, omega)
+        live = omega > 0
+        st_live = [(M, omega[l]) for l, M in enumerate(st.blocks) if live[l]]
+        # The live blocks alone: A - c G with c = omega lambda_j, eigenvalues -3c +- 2i, -3c.
+        want = min(
+            float(np.min(-2 * m.real / np.abs(m) ** 2))
+            for M, w in st_live
+            for lam in np.linalg.eigvalsh(M)
+            for m in [np.linalg.eigvals(A - w * lam * G)]
+        )
+        assert got * scale == pytest.approx(want, rel=1e-9)
+    growing = A + 0.01 * np.eye(3)
+    assert euler_dt_max(st, growing, G, np.zeros(9)) == 0.0
+
+
+def test_margin_one_lands_strictly_above_the_strict_bounds():
+    """margin = 1: omega at its (non-strict) bound; theta and pi (1 + sqrt(eps)) above theirs,
+    no warning, and phi, psi positive and resolved: sqrt(eps) times the subtracted term."""
     st = pair_structure(PATH, 3)
-    M = st.blocks[0]
-    A = np.array([[0.0, 1.0], [0.0, 0.0]])
-    G = 2.0 * np.eye(2)
-    J = np.kron(np.eye(2), A) - 2.0 * np.kron(M, G)
-    w, T = np.linalg.eigh(M)
-    split = sla.block_diag(*[A - 2.0 * lam * G for lam in w])
-    TT = np.kron(T, np.eye(2))
-    np.testing.assert_allclose(sla.expm(J), TT @ sla.expm(split) @ TT.T, atol=1e-12)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        d = design_observer(st, make_model("single_integrator", 2), 20.0, margin=1.0)
+    np.testing.assert_array_equal(d.omega, d.omega_min)
+    assert np.all(d.theta > d.theta_min) and np.all(d.pi > d.pi_min)
+    step = np.sqrt(np.finfo(float).eps)
+    subtracted_x = d.eig_max * 20.0 * d.input_bound  # ||M_l ⊗ G|| d_utilde
+    subtracted_u = d.eig_max * np.sqrt(d.block_size) * d.input_rate_bound
+    np.testing.assert_allclose(d.phi, step * subtracted_x, rtol=1e-6)
+    np.testing.assert_allclose(d.psi, step * subtracted_u, rtol=1e-6)
+    # Finite, and 1 / (margin - 1) times larger than a unit-margin rate would give.
+    t_u = d.input_time_bound(np.ones(4))
+    np.testing.assert_allclose(t_u, d.eig_max / (step * subtracted_u), rtol=1e-6)
+
+
+def test_a_gain_at_its_strict_bound_warns_and_has_no_time_bound():
+    """theta given exactly at (or within round-off of) its bound: not strictly above it,
+    so it warns and phi is not a round-off positive number (no T_x of 1e16)."""
+    st = pair_structure(PATH, 3)
+    model = make_model("single_integrator", 2)
+    bound = design_observer(st, model, 20.0).theta_min
+    for theta in (bound, bound * (1 + 4e-16)):
+        with pytest.warns(KhopWarning, match="theta is below its bound"):
+            d = design_observer(st, model, 20.0, theta=theta)
+        assert np.all(d.phi <= 0)
+        assert np.all(np.isinf(d.state_time_bound(np.ones(4))))
+
+
+def test_accepted_G_is_exactly_symmetric():
+    """An asymmetry within the 1e-12 acceptance is removed: G == G.T exactly."""
+    G = np.array([[3.0, 0.5 + 1e-13], [0.5, 2.0]])
+    got = make_G(G, np.zeros((2, 2)))
+    np.testing.assert_array_equal(got, got.T)
+    np.testing.assert_allclose(got, G, rtol=0, atol=1e-13)

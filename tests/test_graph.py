@@ -54,6 +54,14 @@ def test_khop_sets_symmetric_and_monotone_in_k(g, k):
         assert sets[i] <= bigger[i]
 
 
+def _positive_definite(a: np.ndarray) -> bool:
+    try:
+        np.linalg.cholesky(a)
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
 @settings(max_examples=60, deadline=None)
 @given(connected_graphs(), st.integers(2, 4))
 def test_pair_structure_matches_literal_M_and_lemma_2(g, k):
@@ -77,10 +85,17 @@ def test_pair_structure_matches_literal_M_and_lemma_2(g, k):
         expected = lap + np.diag(common)
         np.testing.assert_array_equal(ps.blocks[l], expected)
         np.testing.assert_array_equal(ps.M[block, block].toarray(), expected)
-        ev = np.linalg.eigvalsh(expected)
-        assert ev[0] > 0  # Lemma 2: connected graph => M_l positive definite
-        assert ps.eig_min[l] == pytest.approx(ev[0], abs=1e-12)
-        assert ps.eig_max[l] == pytest.approx(ev[-1], abs=1e-12)
+        # Lemma 2 (connected graph => M_l positive definite), by Cholesky, not eigvalsh.
+        assert _positive_definite(expected)
+        # The extreme eigenvalues by their defining inertia: M - mu I is positive
+        # definite for mu below lmin and not above it; lmax likewise for mu I - M.
+        lo, hi = ps.eig_min[l], ps.eig_max[l]
+        step = 1e-9 * hi
+        eye = np.eye(len(K))
+        assert _positive_definite(expected - (lo - step) * eye)
+        assert not _positive_definite(expected - (lo + step) * eye)
+        assert _positive_definite((hi + step) * eye - expected)
+        assert not _positive_definite((hi - step) * eye - expected)
         for p, i in zip(range(block.start, block.stop), K, strict=True):
             assert ps.pair_index(i, l) == p
 
@@ -166,3 +181,28 @@ def test_self_loop_refused():
 def test_duplicate_edges_merge():
     net = Network.from_edges([[1, 2], [2, 1], [2, 3]])
     assert len(net.edges) == 2
+
+
+@settings(max_examples=60, deadline=None)
+@given(connected_graphs(), st.integers(2, 4), st.sampled_from(["khop", "predecessor"]))
+def test_innovation_terms_are_the_messages_in_sender_order(g, k, scheme):
+    """Each pair's terms, literally: per neighbour j of the estimator, ascending, its
+    estimate of the target or (khop) its relay of the true target; then the self
+    term (predecessor, i == l).  Their number is M's diagonal, deg + h."""
+    net = Network.from_networkx(g)
+    ps = pair_structure(net, k, scheme)
+    terms = ps.terms
+    assert np.all(np.diff(terms.counts) <= 0)
+    assert np.array_equal(np.sort(terms.order), np.arange(ps.n_pairs))
+    assert np.array_equal(terms.order[terms.position], np.arange(ps.n_pairs))
+    for p, (i, l) in enumerate(zip(ps.estimator, ps.target, strict=True)):
+        want = []
+        for j in sorted(net.neighbors(i)):
+            if ps.pair_index(j, l) >= 0:
+                want.append(ps.pair_index(j, l))
+            elif scheme == "khop" and l in net.neighbors(j):
+                want.append(ps.n_pairs + l)
+        if scheme == "predecessor" and i == l:
+            want.append(ps.n_pairs + l)
+        assert list(terms.sources_of(p)) == want
+        assert len(want) == ps.M[p, p]

@@ -9,8 +9,8 @@ import pytest
 import khop
 from khop.controllers import make_controller
 from khop.design import design_observer
-from khop.errors import KhopWarning
 from khop.dynamics import make_model
+from khop.errors import KhopWarning
 from khop.graph import Network, pair_structure
 from khop.implicit import (
     BlockLasso,
@@ -154,8 +154,8 @@ def test_paper_implicit_reaches_exact_zero_within_the_bounds(paper_implicit):
     uscale = np.abs(r.trajectory.u).max()
     for i, a in enumerate(s["agents"]):
         tx, tu = a["state_exact_at"], a["input_exact_at"]
-        assert tx is not None and tx <= a["Tx_bound"] and a["state_exact_within_bound"]
-        assert tu is not None and tu <= a["Tu_bound"] and a["input_exact_within_bound"]
+        assert tx is not None and tx <= a["Tx_bound"] and a["state_exact_verdict"] == "holds"
+        assert tu is not None and tu <= a["Tu_bound"] and a["input_exact_verdict"] == "holds"
         assert np.all(ex[r.t >= tx, i] <= 1e-12 * scale)
         assert np.all(eu[r.t >= tu, i] <= 1e-12 * uscale)
         assert ex[-1, i] == 0.0 and eu[-1, i] == 0.0  # exactly zero, not just small
@@ -188,7 +188,7 @@ def test_implicit_works_for_matrix_G_linear_A_and_nonlinear_drift():
 
 def test_implicit_is_stable_far_above_the_euler_bound():
     sc = khop.builtin_scenario("paper")
-    bound = khop.design(sc)["euler_dt_max"]
+    bound = khop.design_report(sc)["euler_dt_max"]
     fast = sc.replace(simulation={"method": "implicit", "dt": 3 * bound, "T": 150 * 3 * bound})
     s = khop.simulate(fast).summary()
     assert all(a["state_error_final"] == 0.0 for a in s["agents"])
@@ -236,3 +236,12 @@ def test_step_problem_from_random_spd_M_and_G(seed):
     ):
         w, _, _ = solve_lasso(Q, r, lam)
         assert kkt_residual(Q, r, lam, w) <= 1e-12 * (np.abs(r).max() + lam)
+
+
+def test_lasso_solvers_live_in_khop_lasso_and_stay_importable_from_implicit():
+    import khop.implicit
+    import khop.lasso
+
+    for name in ("kkt_residual", "lasso_homotopy", "lasso_pdas", "solve_lasso"):
+        assert getattr(khop.implicit, name) is getattr(khop.lasso, name)
+        assert name in khop.implicit.__all__

@@ -18,7 +18,8 @@ import pytest
 
 from khop.dynamics import make_model
 from khop.graph import Network, pair_structure
-from khop.observer import ObserverGains, innovation, observer_rates
+from khop.observer import ObserverGains, innovation, observer_rates, signed
+from khop.observer import sign as khop_sign
 
 _ROOT = str(Path(__file__).resolve().parents[1])
 if _ROOT not in sys.path:
@@ -166,16 +167,23 @@ def test_innovations_match(name, graph, k, N, model):
     assert np.max(np.abs(xi_khop - _to_pairs(pairs, xi_lit, st.n_pairs, N)), initial=0) < TOL
     assert np.max(np.abs(rho_khop - _to_pairs(pairs, rho_lit, st.n_pairs, N)), initial=0) < TOL
 
-    # Exact estimates: the literal innovation is exactly zero, khop's is round-off.
+    # Exact estimates: both innovations are exactly +0.0 (sign(0) = +1 needs the sign bit).
     exact = x[st.target]
     zero = lit.xi(x.reshape(-1), _to_literal(pairs, exact))
     assert all(np.all(z == 0.0) for z in zero)
-    assert np.max(np.abs(innovation(st, x, exact)), initial=0) < TOL
+    khop_zero = innovation(st, x, exact)
+    assert np.all(khop_zero == 0.0) and not np.any(np.signbit(khop_zero))
 
 
+@pytest.mark.parametrize("agreement", ["none", "some", "all"])
 @pytest.mark.parametrize(("name", "graph", "k", "N", "model"), CASES, ids=[c[0] for c in CASES])
-def test_observer_rates_match(name, graph, k, N, model):
-    """Full right-hand sides of both observers, with per-agent gains indexed by the target."""
+def test_observer_rates_match(name, graph, k, N, model, agreement):
+    """Full right-hand sides of both observers, with per-agent gains indexed by the target.
+
+    With ``agreement`` "some" or "all", the estimates of a random half (or all) of
+    the targets equal the truth: there every sign argument is exactly zero and
+    both the oracle and khop must give ``+theta`` and ``+pi`` (sign(0) = +1).
+    """
     rng = np.random.default_rng([SEED, 7, len(name), graph.number_of_nodes(), k, N])
     net, st, lit = _setup(graph, k, N)
     pairs = _pair_map(st, lit)
@@ -202,6 +210,9 @@ def test_observer_rates_match(name, graph, k, N, model):
     u = rng.normal(size=(n, N))
     xhat = rng.normal(size=(st.n_pairs, N))
     uhat = rng.normal(size=(st.n_pairs, N))
+    agree = {"none": np.zeros(n, bool), "some": rng.random(n) < 0.5, "all": np.ones(n, bool)}
+    exact = agree[agreement][st.target]
+    xhat[exact], uhat[exact] = x[st.target[exact]], u[st.target[exact]]
     gains = ObserverGains(
         G=G,
         omega=omega[st.target][:, None],
@@ -214,11 +225,23 @@ def test_observer_rates_match(name, graph, k, N, model):
     xd_lit, ud_lit = lit.rates(
         x.reshape(-1), u.reshape(-1), xhat_l, uhat_l, omega, theta, pi, G, A=A, f=f
     )
-    # The sign terms are discontinuous; make sure no argument sits at round-off from zero.
+    # Sign arguments are exactly +0.0 where the estimates agree; elsewhere the two
+    # codes round differently, so random data must keep them off zero (it does).
     g_xi = innovation(st, x, xhat) @ G
     rho = innovation(st, u, uhat)
-    if st.n_pairs:
-        assert np.min(np.abs(g_xi)) > 1e-9 and np.min(np.abs(rho)) > 1e-9
+    assert np.all(g_xi[exact] == 0) and np.all(rho[exact] == 0)
+    assert np.all(np.abs(g_xi[~exact]) > 1e-9) and np.all(np.abs(rho[~exact]) > 1e-9)
+    xd_ref = _to_pairs(pairs, xd_lit, st.n_pairs, N)
+    ud_ref = _to_pairs(pairs, ud_lit, st.n_pairs, N)
+    # At agreement the sign terms are +theta and +pi in both (not -theta: a 2 theta gap).
+    base = uhat[exact] + (0.0 if A is None else xhat[exact] @ A.T)
+    if f is not None:
+        base = base + f(xhat[exact])
+    np.testing.assert_allclose(xd_ref[exact], base + gains.theta[exact], rtol=0, atol=TOL)
+    np.testing.assert_array_equal(
+        ud_ref[exact], np.broadcast_to(gains.pi[exact], ud_ref[exact].shape)
+    )
+    np.testing.assert_array_equal(ud_khop[exact], ud_ref[exact])
     assert np.max(np.abs(xd_khop - _to_pairs(pairs, xd_lit, st.n_pairs, N)), initial=0) < TOL
     assert np.max(np.abs(ud_khop - _to_pairs(pairs, ud_lit, st.n_pairs, N)), initial=0) < TOL
 
@@ -283,6 +306,17 @@ def test_paper_path_M_kc():
             np.testing.assert_array_equal(M, [[1.0]])
 
 
-def test_sign_convention():
-    """sign(0) = +1, as the paper's Notation defines it."""
-    np.testing.assert_array_equal(sign(np.array([-2.0, -0.0, 0.0, 3.0])), [-1.0, 1.0, 1.0, 1.0])
+def test_khop_sign_follows_the_papers_convention():
+    """khop's sign and signed against the paper's Notation (sign(v) = +1 iff v >= 0),
+    including -0.0 (which compares >= 0), the smallest subnormals and infinities."""
+    v = np.array([-np.inf, -3.0, -1e-300, -5e-324, -0.0, 0.0, 5e-324, 1e-300, 2.0, np.inf])
+    paper = np.array([-1.0, -1, -1, -1, 1, 1, 1, 1, 1, 1])
+    np.testing.assert_array_equal(sign(v), paper)  # the oracle's transcription
+    np.testing.assert_array_equal(khop_sign(v), paper)
+    gain = np.linspace(0.5, 5.0, len(v))[:, None]
+    got = signed(gain, v[:, None])
+    np.testing.assert_array_equal(got, gain * paper[:, None])
+    assert not np.any(np.signbit(got[4:])), "signed(gain, -0.0) must be +gain"
+    # Broadcasting as the observers use it: (m, 1) gains over (m, N) arguments.
+    arg = np.array([[-0.0, 1.0], [0.0, -2.0]])
+    np.testing.assert_array_equal(signed(np.array([[2.0], [3.0]]), arg), [[2.0, 2.0], [3.0, -3.0]])

@@ -47,6 +47,11 @@ Then agent ``i``'s innovation for target ``l`` is the paper's
 
 which is row ``(i, l)`` of ``h ∘ x[target] - M E``.  The floats in the
 messages are exactly what :func:`communication_load` counts.
+
+The agent adds one difference per message, messages in ascending sender
+order, its own term last: the order of :class:`khop.graph.InnovationTerms`,
+which the vectorised observer follows, so the two agree bit for bit (and each
+difference is exactly ``+0.0`` when the estimates agree with the truth).
 """
 
 from __future__ import annotations
@@ -161,7 +166,10 @@ class AgentObserver:
         row = {int(l): r for r, l in enumerate(self.targets)}
         xi = np.zeros_like(xhat)
         rho = np.zeros_like(uhat)
-        for message in received:
+        # Sender order, then the own term: the summation order of the vectorised
+        # observer, so that the floats agree exactly (a neighbour sends each
+        # target at most once, as an estimate or as a relay).
+        for message in sorted(received, key=lambda m: m.sender):
             for source in (message.estimates, message.relayed):
                 for l, (x_l, u_l) in source.items():
                     r = row[l]

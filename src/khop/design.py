@@ -16,6 +16,23 @@ Equation numbers are those of the paper's source as it compiles.
 
 An ``"auto"`` gain is ``margin`` times its lower bound.  Agents that nobody
 estimates (``K_l`` empty) get gain 0 and NaN bounds.
+
+Round-off and the strict bounds
+-------------------------------
+``theta`` and ``pi`` must lie *strictly* above their bounds, and ``phi``,
+``psi`` are differences of two nearly equal terms there, so both decisions
+are made with an explicit round-off slack:
+
+* a strict gain counts as above its bound only if ``gain > bound (1 +
+  16 eps)`` (the bound and the rate's two terms each carry a few roundings);
+  otherwise it warns and its rate is clamped to ``<= 0``, so that its time
+  bound is infinite rather than ``scale / round-off``;
+* an ``"auto"`` strict gain is ``max(margin, 1 + sqrt(eps)) x bound``: at
+  ``margin = 1`` it sits ``1.5e-8`` relative above the bound, the gain
+  passes, and ``phi = sqrt(eps) ||M_l ⊗ G|| d_utilde`` is positive and
+  resolved (to ``~1e-7``).  As ``phi = (margin - 1) ||M_l ⊗ G|| d_utilde``,
+  its time bound is then finite but ``3e6`` times that at ``margin = 1.05``:
+  at equality a strict bound guarantees convergence, not a useful time.
 """
 
 from __future__ import annotations
@@ -31,12 +48,27 @@ from khop.errors import KhopInputError, KhopWarning
 from khop.graph import PairStructure
 
 __all__ = [
+    "AUTO_STEP",
+    "MARGINAL_RTOL",
+    "STRICT_SLACK",
     "ObserverDesign",
     "design_observer",
     "euler_dt_max",
     "g_condition",
     "make_G",
 ]
+
+_EPS = float(np.finfo(float).eps)
+#: A strict gain must exceed its bound by this relative round-off slack.
+STRICT_SLACK = 16 * _EPS
+#: ``"auto"`` strict gains are at least ``(1 + AUTO_STEP) x bound``.
+AUTO_STEP = float(np.sqrt(_EPS))
+#: A mode ``mu`` of a matrix ``J`` is marginal (neither decays nor grows) when
+#: ``|Re mu| <= MARGINAL_RTOL ||J||_F``.  Computed eigenvalues carry errors of
+#: ``eps ||J||`` (``eps^(1/m) ||J||`` in a defective m-block, whose spurious
+#: step bounds ``2 |Re mu| / |mu|^2`` stay above ``2 / ||J||`` once ``|Re mu|``
+#: exceeds ``eps^(2/m) ||J||``): 1e-9 covers blocks up to m = 3.
+MARGINAL_RTOL = 1e-9
 
 
 def make_G(G, A: np.ndarray) -> np.ndarray:
@@ -90,6 +122,9 @@ def make_G(G, A: np.ndarray) -> np.ndarray:
             raise KhopInputError(
                 "observer.G is not symmetric; G must be symmetric positive definite"
             )
+        # Exactly symmetric from here on: the observers compute G xi_p from G's
+        # columns, and the design and the implicit step assume G = G^T.
+        matrix = (matrix + matrix.T) / 2
         if np.linalg.eigvalsh(matrix)[0] <= 0:
             raise KhopInputError(
                 "observer.G is not positive definite (smallest eigenvalue "
@@ -124,7 +159,9 @@ class ObserverDesign:
     omega_min, theta_min, pi_min : ndarray
         Lower bounds from (25), (34) and Theorem 2 (NaN where ``K_l`` is empty).
     phi, psi : ndarray
-        The decrease rates of Theorems 1 and 2 (positive when the bounds hold).
+        The decrease rates of Theorems 1 and 2 (positive when the bounds hold;
+        clamped to ``<= 0`` where the gain is not above its bound by more than
+        round-off, :data:`STRICT_SLACK`).
     eig_min, eig_max : ndarray
         Extreme eigenvalues of ``M_l``.
     block_size : ndarray of int
@@ -249,8 +286,12 @@ def design_observer(
     omega_v = _gain("omega", omega, omega_min, margin, network.labels, empty, found, strict=False)
     theta_v = _gain("theta", theta, theta_min, margin, network.labels, empty, found, strict=True)
     pi_v = _gain("pi", pi, pi_min, margin, network.labels, empty, found, strict=True)
-    phi = theta_v * lmin * g_min - norm_MG * input_bound
-    psi = pi_v * lmin - lmax * np.sqrt(size) * input_rate_bound
+    with np.errstate(invalid="ignore"):
+        phi = theta_v * lmin * g_min - norm_MG * input_bound
+        psi = pi_v * lmin - lmax * np.sqrt(size) * input_rate_bound
+        # Not strictly above its bound (to round-off): no positive rate, no finite time.
+        phi = np.where(_strictly_above(theta_v, theta_min), phi, np.minimum(phi, 0.0))
+        psi = np.where(_strictly_above(pi_v, pi_min), psi, np.minimum(psi, 0.0))
     for message in found:
         warnings.warn(message, KhopWarning, stacklevel=2)
     return ObserverDesign(
@@ -278,7 +319,9 @@ def design_observer(
 def _gain(name, spec, lower, margin, labels, empty, found, *, strict) -> np.ndarray:
     """Resolve one gain spec to an array over targets, collecting bound warnings."""
     n = len(labels)
-    auto = np.where(empty, 0.0, margin * np.nan_to_num(lower))
+    # A strict bound cannot be met with equality: margin 1 still lands above it.
+    factor = max(margin, 1.0 + AUTO_STEP) if strict else margin
+    auto = np.where(empty, 0.0, factor * np.nan_to_num(lower))
     if isinstance(spec, str):
         if spec != "auto":
             raise KhopInputError(
@@ -308,7 +351,7 @@ def _gain(name, spec, lower, margin, labels, empty, found, *, strict) -> np.ndar
         values = np.full(n, _number(name, spec))
     values = np.where(empty, 0.0, values)
     live = ~empty
-    below = live & ((values <= lower) if strict else (values < lower))
+    below = live & (~_strictly_above(values, lower) if strict else (values < lower))
     if np.any(below):
         relation = ">" if strict else ">="
         listed = ", ".join(
@@ -321,6 +364,12 @@ def _gain(name, spec, lower, margin, labels, empty, found, *, strict) -> np.ndar
             "the paper's convergence guarantee does not apply there"
         )
     return values
+
+
+def _strictly_above(values: np.ndarray, lower: np.ndarray) -> np.ndarray:
+    """``values > lower`` by more than round-off (:data:`STRICT_SLACK`), shape (n,)."""
+    with np.errstate(invalid="ignore"):
+        return values > lower * (1.0 + STRICT_SLACK)
 
 
 def _number(name: str, value) -> float:
@@ -346,11 +395,18 @@ def euler_dt_max(
     stable iff ``|1 + dt mu| < 1`` for every eigenvalue ``mu`` of every block,
     i.e. ``dt < -2 Re(mu) / |mu|^2``.
 
+    Modes with ``|Re mu| <= MARGINAL_RTOL ||block||_F`` are marginal: zero
+    modes (``omega_l = 0`` with a singular ``A``) and rotations, along which
+    the continuous error does not decay either and no step size helps; they
+    set no bound.  Exact ``>= 0`` tests would let round-off (``Re mu =
+    +-1e-17``) decide between ``0``, a spurious tiny bound and ``inf``.
+
     Returns
     -------
     float
-        The bound (``inf`` when there are no pairs or the part is zero; 0 if
-        some block is not Hurwitz, so that no step is stable).
+        The bound (``inf`` when there are no pairs or no decaying mode; 0 if
+        some mode grows, ``Re mu > MARGINAL_RTOL ||block||_F``, so that no
+        step is stable).
     """
     lams = np.concatenate([np.linalg.eigvalsh(b) for b in structure.blocks if b.size] or [[]])
     gains = np.repeat(omega, structure.block_sizes())
@@ -358,13 +414,12 @@ def euler_dt_max(
     if c.size == 0:
         return float("inf")
     blocks = A[None, :, :] - c[:, None, None] * G[None, :, :]
-    mu = np.linalg.eigvals(blocks).ravel()
-    if np.any(mu.real >= 0):
-        nonzero = np.abs(mu) > 0
-        if np.all(mu[nonzero].real < 0):
-            mu = mu[nonzero]
-        else:
-            return 0.0
-    if mu.size == 0:
+    mu = np.linalg.eigvals(blocks)
+    # Each block's round-off scale: its own norm (see MARGINAL_RTOL).
+    tol = MARGINAL_RTOL * np.linalg.norm(blocks, axis=(1, 2))[:, None]
+    if np.any(mu.real > tol):
+        return 0.0
+    decaying = mu[mu.real < -tol]
+    if decaying.size == 0:
         return float("inf")
-    return float(np.min(-2.0 * mu.real / np.abs(mu) ** 2))
+    return float(np.min(-2.0 * decaying.real / np.abs(decaying) ** 2))

@@ -13,7 +13,11 @@ import numpy as np
 
 from khop.errors import KhopInputError, closest
 
-__all__ = ["MODELS", "AgentModel", "make_model"]
+__all__ = ["FEW_ROWS", "MODELS", "AgentModel", "apply_rows", "make_model"]
+
+#: Below this many rows numpy's per-call overhead dominates (measured crossover,
+#: ``benchmarks/observer_step.py``); the branches it selects compute the same floats.
+FEW_ROWS = 256
 
 #: Named models and a one-line description each.
 MODELS = {
@@ -72,7 +76,9 @@ class AgentModel:
         -------
         ndarray, shape (m, dim)
         """
-        out = x @ self.A.T
+        # Not x @ A.T: BLAS rounds a row differently with the number of rows,
+        # and the per-agent and vectorised observers must agree bit for bit.
+        out = apply_rows(self.A, x)
         if self.nonlinearity == "sin":
             out += self.amplitude * np.sin(x)
         elif self.nonlinearity == "tanh":
@@ -140,3 +146,38 @@ def make_model(name: str, dim: int, A=None, amplitude: float | None = None) -> A
         raise KhopInputError("agents.amplitude is NaN or infinity")
     kind = "sin" if name == "sinusoidal" else "tanh"
     return AgentModel(name, zero if A is None else A, kind, amp)
+
+
+def apply_rows(B: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``B v_p`` for every row ``v_p`` of ``v``, summed over ``k`` in ascending order.
+
+    The same floats as ``v @ B.T`` up to rounding, but each row's rounding
+    is fixed, whatever the number of rows.
+
+    Parameters
+    ----------
+    B : ndarray, shape (N, N)
+    v : ndarray, shape (m, N)
+
+    Returns
+    -------
+    ndarray, shape (m, N)
+    """
+    m, dim = v.shape
+    if m < FEW_ROWS:
+        out = v[:, :1] * B[:, 0]
+        for k in range(1, dim):
+            out += v[:, k : k + 1] * B[:, k]
+        return out
+    # Many rows: column by column, long 1-d loops; broadcasting (m, 1) * (N,)
+    # runs an inner loop of length N and is three times slower there.  Each
+    # entry is v[p, 0] B[c, 0] + v[p, 1] B[c, 1] + ... in both branches.
+    out = np.empty((m, B.shape[0]))
+    term = np.empty(m)
+    for c in range(B.shape[0]):
+        col = out[:, c]
+        np.multiply(v[:, 0], B[c, 0], out=col)
+        for k in range(1, dim):
+            np.multiply(v[:, k], B[c, k], out=term)
+            col += term
+    return out

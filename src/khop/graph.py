@@ -10,8 +10,11 @@ with ``E_l`` the block of estimates of ``x_l`` (one row per estimator),
 ``L_l`` the Laplacian of the subgraph induced by the estimators and
 ``H_l = diag(h_l)`` the pinning weights (see ``docs/design-notes.md``).
 :class:`PairStructure` holds that index and the block-diagonal operator
-``M = blockdiag(M_l)``, built once; the per-step cost is then one sparse
-product.
+``M = blockdiag(M_l)``, built once, for the spectra the design needs.
+
+The observers sum the differences each agent receives instead (layout:
+:class:`InnovationTerms`): at agreement each is ``fl(a - a) = +0``, where
+the product's ``(deg + h) x_l`` rounds and ``sign`` would see ``+-1e-16``.
 
 Two schemes share the code:
 
@@ -36,6 +39,7 @@ from khop.errors import KhopInputError
 
 __all__ = [
     "SCHEMES",
+    "InnovationTerms",
     "Network",
     "PairStructure",
     "hop_distances",
@@ -44,6 +48,9 @@ __all__ = [
 ]
 
 SCHEMES = ("khop", "predecessor")
+
+#: ``M_l`` is positive definite to round-off when ``lmin > _PD_SLACK |K_l| lmax``.
+_PD_SLACK = 16.0 * float(np.finfo(float).eps)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -228,6 +235,73 @@ def _check_k(k) -> None:
 
 
 @dataclass(frozen=True, slots=True, eq=False)
+class InnovationTerms:
+    """Each pair's innovation as a sum of differences, in the order agent ``i`` adds them.
+
+    Row ``p = (i, l)`` is ``sum_r (S[source_r] - E_p)`` with ``S = [E; v]``,
+    the estimates (``n_pairs`` rows) on the true values (``n`` rows): per
+    neighbour ``j`` of ``i``, ascending, ``E_(j, l)`` if ``j`` estimates ``l``
+    or (khop scheme) ``v_l`` if ``j`` relays it; then (predecessor) ``v_l``
+    when ``i == l``.  Pairs are permuted by descending term count (``order``),
+    so the ``r``-th terms of all pairs that have one are a contiguous slice,
+    for the first ``counts[r]`` pairs of ``order``.
+
+    Attributes
+    ----------
+    order, position : ndarray of int, shape (n_pairs,)
+        The permutation (ties by pair index) and its inverse.
+    counts : ndarray of int, shape (max_terms,)
+        Pairs with an ``r``-th term, non-increasing.
+    source : ndarray of int, shape (n_terms,)
+        Indices into ``S``, rank ``r`` at ``offsets[r]:offsets[r + 1]``.
+    offsets : ndarray of int, shape (max_terms + 1,)
+    """
+
+    order: np.ndarray
+    position: np.ndarray
+    counts: np.ndarray
+    source: np.ndarray
+    offsets: np.ndarray
+
+    def sources_of(self, pair: int) -> np.ndarray:
+        """The ``S`` indices of one pair's terms, in summation order."""
+        c = int(self.position[pair])
+        return self.source[self.offsets[np.flatnonzero(self.counts > c)] + c]
+
+
+def _innovation_terms(estimator, target, adjacency, distances, scheme) -> InnovationTerms:
+    """Lay out every pair's terms (:class:`InnovationTerms`), vectorised over pairs."""
+    n, n_pairs = adjacency.shape[0], len(estimator)
+    adj = adjacency if adjacency.has_sorted_indices else adjacency.sorted_indices()
+    # One candidate per (pair, neighbour j of its estimator), j ascending within a pair.
+    length = np.diff(adj.indptr)[estimator]
+    row = np.repeat(np.arange(n_pairs), length)
+    start = np.repeat(adj.indptr[estimator] - np.cumsum(length) + length, length)
+    j = adj.indices[start + np.arange(len(row))]
+    l = target[row]
+    # Pairs are sorted by (target, estimator): target * n + estimator is a sorted key.
+    keys, wanted = target * n + estimator, l * n + j
+    q = np.minimum(np.searchsorted(keys, wanted), max(n_pairs - 1, 0))
+    estimates = keys[q] == wanted if n_pairs else np.zeros(0, dtype=bool)
+    relays = distances[j, l] == 1 if scheme == "khop" else np.zeros_like(estimates)
+    row, src = row[estimates | relays], np.where(estimates, q, n_pairs + l)[estimates | relays]
+    if scheme == "predecessor":  # the target's own value, after the messages
+        own = np.flatnonzero(estimator == target)
+        sort = np.argsort(np.concatenate([row, own]), kind="stable")
+        row = np.concatenate([row, own])[sort]
+        src = np.concatenate([src, n_pairs + target[own]])[sort]
+    count = np.bincount(row, minlength=n_pairs)
+    rank = np.arange(len(row)) - (np.cumsum(count) - count)[row]
+    order = np.argsort(-count, kind="stable").astype(np.intp)
+    position = np.empty(n_pairs, dtype=np.intp)
+    position[order] = np.arange(n_pairs)
+    counts = np.bincount(rank).astype(np.intp) if len(rank) else np.zeros(0, dtype=np.intp)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.intp)
+    source = src[np.lexsort((position[row], rank))].astype(np.intp)
+    return InnovationTerms(order, position, counts, source, offsets)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
 class PairStructure:
     """The observer's pair index and operators for one scheme.
 
@@ -256,6 +330,8 @@ class PairStructure:
     pair_of : scipy.sparse.csr_array of int, shape (n, n)
         ``pair_of[i, l] - 1`` is the pair index of ``(i, l)``; 0 where ``i``
         does not estimate ``l``.
+    terms : InnovationTerms
+        The innovation as a sum of received differences (what the observers use).
     """
 
     network: Network
@@ -271,6 +347,7 @@ class PairStructure:
     eig_min: np.ndarray
     eig_max: np.ndarray
     pair_of: sp.csr_array
+    terms: InnovationTerms
 
     @property
     def n_pairs(self) -> int:
@@ -326,15 +403,14 @@ def pair_structure(network: Network, k: int, scheme: str = "khop") -> PairStruct
         member = dist <= k
         common = np.eye(n)
     # member[i, l]: i estimates l.  Group by target: column-major order.
-    targets, estimators = np.nonzero(member.T)
+    targets, estimators = (a.astype(np.intp) for a in np.nonzero(member.T))
     target_ptr = np.zeros(n + 1, dtype=np.intp)
     np.cumsum(np.bincount(targets, minlength=n), out=target_ptr[1:])
     pin = common[estimators, targets].astype(float)
 
     adj_dense = adj.toarray()
     blocks = []
-    eig_min = np.full(n, np.nan)
-    eig_max = np.full(n, np.nan)
+    eig_min, eig_max = np.full(n, np.nan), np.full(n, np.nan)
     for l in range(n):
         idx = estimators[target_ptr[l] : target_ptr[l + 1]]
         sub = adj_dense[np.ix_(idx, idx)]
@@ -343,14 +419,14 @@ def pair_structure(network: Network, k: int, scheme: str = "khop") -> PairStruct
         if len(idx):
             ev = np.linalg.eigvalsh(block)
             eig_min[l], eig_max[l] = ev[0], ev[-1]
-            if ev[0] <= 1e-12:
+            # Backward stable: each eigenvalue is within ~|K_l| eps ||M_l|| of an exact one.
+            if ev[0] <= _PD_SLACK * len(idx) * ev[-1]:
                 raise KhopInputError(
                     f"M for agent {network.labels[l]!r} is not positive definite "
                     f"(smallest eigenvalue {ev[0]:.3g}); "
                     "the paper's Lemma 2 needs a connected graph"
                 )
-    M = sp.block_diag(blocks, format="csr") if len(targets) else sp.csr_array((0, 0))
-    M = sp.csr_array(M)
+    M = sp.csr_array(sp.block_diag(blocks, format="csr") if len(targets) else (0, 0))
     M.eliminate_zeros()
     pair_of = sp.csr_array(
         (np.arange(1, len(targets) + 1), (estimators, targets)), shape=(n, n), dtype=np.intp
@@ -360,8 +436,8 @@ def pair_structure(network: Network, k: int, scheme: str = "khop") -> PairStruct
         k=int(k),
         scheme=scheme,
         distances=dist,
-        estimator=estimators.astype(np.intp),
-        target=targets.astype(np.intp),
+        estimator=estimators,
+        target=targets,
         target_ptr=target_ptr,
         pin=pin,
         blocks=tuple(blocks),
@@ -369,4 +445,5 @@ def pair_structure(network: Network, k: int, scheme: str = "khop") -> PairStruct
         eig_min=eig_min,
         eig_max=eig_max,
         pair_of=pair_of,
+        terms=_innovation_terms(estimators, targets, adj, dist, scheme),
     )

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from khop.controllers import TaskController
+from khop.design import MARGINAL_RTOL
 from khop.dynamics import AgentModel
 from khop.errors import KhopInputError
 from khop.graph import PairStructure
@@ -44,6 +45,7 @@ __all__ = [
     "integrate",
     "plant_dt_max",
     "recorded_steps",
+    "step_times",
 ]
 
 
@@ -177,9 +179,10 @@ def plant_dt_max(loop: ClosedLoop) -> float:
     The nominal closed loop ``x' = A x + q(x)`` is affine for khop's
     controllers; its Jacobian is read off column by column and the Euler
     condition ``dt < -2 Re(mu) / |mu|^2`` applied to its decaying
-    eigenvalues (the zero ones are the objective's invariant directions, e.g.
-    the consensus value; imaginary ones come from ``A``).  The Lipschitz
-    drift ``f`` is not included.
+    eigenvalues, ``Re mu < -MARGINAL_RTOL ||J||_F`` (the marginal ones are
+    the objective's invariant directions, e.g. the consensus value, and
+    rotations from ``A``; see :data:`khop.design.MARGINAL_RTOL`).  The
+    Lipschitz drift ``f`` is not included.
 
     Returns
     -------
@@ -198,8 +201,10 @@ def plant_dt_max(loop: ClosedLoop) -> float:
         unit.flat[col] = 0.0
     mu = np.linalg.eigvals(jac)
     # Zero and purely imaginary modes (invariant directions, rotations in A)
-    # carry no stability bound; round-off moves them a little off the axis.
-    decaying = mu[mu.real < -1e-9 * max(1.0, np.abs(mu).max())]
+    # carry no stability bound; round-off moves them off the axis by about
+    # eps ||J|| (more in a defective block), so "decaying" is judged relative
+    # to ||J||, the same rule as the observers' bound (MARGINAL_RTOL).
+    decaying = mu[mu.real < -MARGINAL_RTOL * np.linalg.norm(jac)]
     if decaying.size == 0:
         return float("inf")
     return float(np.min(-2.0 * decaying.real / np.abs(decaying) ** 2))
@@ -230,6 +235,16 @@ METHODS: dict[str, Method] = {
         "backward Euler on the sign terms: exact finite-time convergence",
     ),
 }
+
+
+def step_times(steps: np.ndarray, dt: float) -> np.ndarray:
+    """Times ``k dt`` of steps ``k``, rounded to the step's precision.
+
+    ``41 * 0.01`` is ``0.41000000000000003`` in floating point; six digits
+    below the step's own keep every time exact as written (``0.41``).
+    """
+    decimals = max(0, int(np.ceil(-np.log10(dt)))) + 6
+    return np.round(np.asarray(steps, dtype=float) * dt, decimals)
 
 
 def recorded_steps(total: int, record_every: int) -> np.ndarray:
@@ -333,7 +348,7 @@ def integrate(
     if progress is not None:
         progress(total, total)
     return Trajectory(
-        t=np.asarray(record_at, dtype=float) * dt,
+        t=step_times(record_at, dt),
         x=xs,
         u=us,
         xhat=xh,

@@ -12,6 +12,18 @@ defines it.  ``M`` couples only pairs with the same target whose estimators
 are 1-hop neighbours, so each row of ``xi`` uses only what estimator ``i``
 holds and what its neighbours send: the relayed true ``x_l`` (``h_p`` of
 them) and their own estimates of ``x_l``.
+
+Exact arithmetic at agreement
+-----------------------------
+``xi_p`` is evaluated as the paper writes it, a sum of differences
+``(xhat_q - xhat_p)`` and ``(x_l - xhat_p)``, one per message, added in the
+order of :class:`khop.graph.InnovationTerms`.  When every estimate equals the
+truth each difference is exactly ``+0.0``, so ``sign(G xi) = +1`` as in
+continuous time; the product form ``h x - M E`` leaves ``+-1e-16`` there,
+which ``sign`` would turn into ``+-theta``.  Every later operation is
+elementwise with a fixed order (``G xi_p`` included, no BLAS), so a row's
+result does not depend on which other rows are computed with it, and the
+per-agent update (:mod:`khop.agent`) equals this one bit for bit.
 """
 
 from __future__ import annotations
@@ -21,8 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from khop.design import ObserverDesign
-from khop.dynamics import AgentModel
-from khop.graph import PairStructure
+from khop.dynamics import FEW_ROWS, AgentModel, apply_rows
+from khop.graph import InnovationTerms, PairStructure
 
 __all__ = [
     "ObserverGains",
@@ -78,6 +90,10 @@ class ObserverGains:
 def innovation(structure: PairStructure, true: np.ndarray, estimate: np.ndarray) -> np.ndarray:
     """``h_p v_l - (M E)_p`` for every pair: ``xi`` for states, ``rho`` for inputs.
 
+    Evaluated as the sum of received differences (see the module docstring),
+    so entries are exactly ``+0.0`` where all of a row's sources equal its
+    estimate.
+
     Parameters
     ----------
     structure : PairStructure
@@ -90,10 +106,28 @@ def innovation(structure: PairStructure, true: np.ndarray, estimate: np.ndarray)
     -------
     ndarray, shape (n_pairs, N)
     """
-    # np.take is several times faster than fancy indexing for this row gather.
-    relayed = np.take(true, structure.target, axis=0)
-    relayed *= structure.pin[:, None]
-    return relayed - structure.M @ estimate
+    return _summed_differences(structure.terms, np.concatenate([estimate, true]))
+
+
+def _summed_differences(terms: InnovationTerms, stacked: np.ndarray) -> np.ndarray:
+    """``sum_r (stacked[src_r] - E_p)`` per pair, shape (n_pairs, C).
+
+    ``stacked = [E; true]``, shape (n_pairs + n, C); rows ``0..n_pairs-1`` are ``E``.
+    """
+    # np.take is several times faster than fancy indexing for these row gathers.
+    diffs = np.take(stacked, terms.source, axis=0)
+    own = np.take(stacked, terms.order, axis=0)  # order indexes pairs, the first rows
+    acc = np.zeros_like(own)
+    # Rank by rank, never a reduction: numpy's pairwise sum reorders 8+ terms,
+    # and the per-agent update adds its messages one at a time.  Python ints
+    # for the bounds: slicing with numpy integers costs more than the arithmetic.
+    bounds = terms.offsets.tolist()
+    for start, stop in zip(bounds[:-1], bounds[1:], strict=True):
+        part = diffs[start:stop]
+        head = acc[: stop - start]
+        np.subtract(part, own[: stop - start], out=part)
+        np.add(head, part, out=head)
+    return np.take(acc, terms.position, axis=0)
 
 
 def observer_rates(
@@ -118,13 +152,22 @@ def observer_rates(
     -------
     xhat_dot, uhat_dot : ndarray, shape (n_pairs, N)
     """
-    dim = x.shape[1]
-    # One sparse product serves both observers: M @ [xhat | uhat].
-    both = innovation(
-        structure, np.concatenate([x, u], axis=1), np.concatenate([xhat, uhat], axis=1)
-    )
+    n_pairs, dim = xhat.shape
+    if n_pairs >= FEW_ROWS:
+        # Two passes over contiguous (rows, N) arrays: interleaving states and
+        # inputs into (rows, 2N) costs more in strided copies than it saves.
+        xi = innovation(structure, x, xhat)
+        rho = innovation(structure, u, uhat)
+    else:
+        # Few rows: per-call overhead dominates, so one pass over [states | inputs].
+        # Columns are independent, so both branches give the same floats.
+        stacked = np.empty((n_pairs + len(x), 2 * dim))
+        stacked[:n_pairs, :dim], stacked[:n_pairs, dim:] = xhat, uhat
+        stacked[n_pairs:, :dim], stacked[n_pairs:, dim:] = x, u
+        both = _summed_differences(structure.terms, stacked)
+        xi, rho = both[:, :dim], both[:, dim:]
     return rates_from_innovations(
-        both[:, :dim], both[:, dim:], gains.omega, gains.theta, gains.pi, gains.G, model, xhat, uhat
+        xi, rho, gains.omega, gains.theta, gains.pi, gains.G, model, xhat, uhat
     )
 
 
@@ -133,7 +176,9 @@ def rates_from_innovations(xi, rho, omega, theta, pi, G, model, xhat, uhat):
 
     ``xhat' = f(xhat) + A xhat + omega G xi + theta sign(G xi) + uhat`` and
     ``uhat' = pi sign(rho)``: the one formula that the vectorised observer and
-    the per-agent view (:mod:`khop.agent`) share.
+    the per-agent view (:mod:`khop.agent`) share.  Each row's result depends
+    on that row alone, bit for bit (no BLAS, whose rounding depends on how
+    many rows it is given).
 
     Parameters
     ----------
@@ -147,9 +192,10 @@ def rates_from_innovations(xi, rho, omega, theta, pi, G, model, xhat, uhat):
     -------
     xhat_dot, uhat_dot : ndarray, shape (m, N)
     """
-    # G is symmetric, so G xi_p for every row p is xi @ G.
-    g_xi = xi @ G
-    xhat_dot = omega * g_xi + signed(theta, g_xi) + uhat
+    g_xi = apply_rows(G, xi)
+    xhat_dot = omega * g_xi
+    xhat_dot += signed(theta, g_xi)
+    xhat_dot += uhat
     if not model.is_zero:
         xhat_dot += model.drift(xhat)
     return xhat_dot, signed(pi, rho)
