@@ -12,6 +12,7 @@ import numpy as np
 
 __all__ = [
     "EXACT_RTOL",
+    "FLOOR_FACTOR",
     "VERDICTS",
     "converged_at",
     "error_norms",
@@ -83,14 +84,23 @@ def converged_at(t: np.ndarray, error: np.ndarray, tolerance: float) -> np.ndarr
     return out
 
 
+#: Measured tail floors (largest error over the last 20% of a run) relative to
+#: :func:`euler_floor`, the largest ratio seen on the four built-in examples and
+#: four connected Watts-Strogatz graphs (n = 16, k = 3, dt 1e-4 to 1e-3): state
+#: 0.4 to 1.3, input 0.7 to 3.9.  The input's is larger because the input
+#: being estimated chatters too (it is fed by chattering state estimates).
+#: ``tests/test_study.py`` checks the step they recommend on other graphs.
+FLOOR_FACTOR = {"state": 1.5, "input": 4.0}
+
+
 def euler_floor(gain: float, dt: float, estimators: int, dim: int) -> float:
     """The chattering floor forward Euler leaves on one target's estimation error.
 
     Once an error slides, each step's sign term moves each of its
     ``estimators * dim`` components by ``gain * dt`` (``theta`` for the
-    state, ``pi`` for the input), so the error's norm settles at about
-    ``gain * dt * sqrt(estimators * dim)``: an order of magnitude, not a
-    bound (measured floors on the built-in examples sit at 0.3 to 1 times it).
+    state, ``pi`` for the input), so the error's norm settles at about one
+    such step, ``gain * dt * sqrt(estimators * dim)``: an order of magnitude,
+    not a bound (:data:`FLOOR_FACTOR` gives the measured spread).
     """
     return float(gain * dt * math.sqrt(estimators * dim))
 

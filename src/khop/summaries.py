@@ -16,6 +16,7 @@ from khop import __version__
 from khop.config import Scenario
 from khop.metrics import (
     EXACT_RTOL,
+    FLOOR_FACTOR,
     converged_at,
     error_norms,
     euler_floor,
@@ -149,22 +150,23 @@ def recommended_steps(design, plant_bound: float, tolerance: float) -> dict[str,
 
     * ``euler``: half of the smaller stability bound (observers, plant), and
       small enough that the chattering floors stay below half the tolerance:
-      the state error's, measured at about ``1.1 theta_max dt`` on the paper's
-      scenario (``dt <= tolerance / (2.2 theta_max)``), and the input
-      error's, measured at about ``4 pi_max dt`` (``dt <= tolerance / (8
-      pi_max)``).
+      ``FLOOR_FACTOR[side] * euler_floor(gain_l, dt, |K_l|, N) <= tolerance / 2``
+      for every target, with ``theta_l`` for the state and ``pi_l`` for the
+      input (:func:`khop.metrics.euler_floor`).
     * ``implicit``: the observers impose no bound; a tenth of the plant's
       bound keeps the plant's explicit step accurate.
 
     Each is rounded down to two significant digits.
     """
-    theta_max = float(np.max(design.theta, initial=0.0))
-    pi_max = float(np.max(design.pi, initial=0.0))
-    floor_dt = tolerance / (2.2 * theta_max) if theta_max > 0 else np.inf
-    input_floor_dt = tolerance / (8.0 * pi_max) if pi_max > 0 else np.inf
-    euler = min(0.5 * design.euler_dt_max, 0.5 * plant_bound, floor_dt, input_floor_dt)
-    implicit = 0.1 * plant_bound
-    return {"euler": round_down(euler), "implicit": round_down(implicit)}
+    live = design.block_size > 0
+    spread = np.sqrt(design.block_size[live] * design.G.shape[0])
+    euler = min(0.5 * design.euler_dt_max, 0.5 * plant_bound)
+    for side, gain in (("state", design.theta), ("input", design.pi)):
+        # euler_floor is linear in dt: the dt at which the worst target's floor is tol / 2.
+        per_dt = FLOOR_FACTOR[side] * float(np.max(gain[live] * spread, initial=0.0))
+        if per_dt > 0:
+            euler = min(euler, tolerance / (2.0 * per_dt))
+    return {"euler": round_down(euler), "implicit": round_down(0.1 * plant_bound)}
 
 
 def run_summary(result) -> dict:
