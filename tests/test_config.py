@@ -142,3 +142,40 @@ def test_lazy_package_exports_resolve():
         assert getattr(khop, name) is not None
     with pytest.raises(AttributeError):
         khop.no_such_name  # noqa: B018
+
+
+def _refused(call) -> bool:
+    try:
+        call()
+    except KhopInputError:
+        return True
+    return False
+
+
+def test_the_config_and_the_numeric_layer_apply_one_rule():
+    """Where a numeric function also guards a value for direct API use, its rule is the
+    config's: both refuse and both accept on each side of the boundary."""
+    from khop.design import design_observer
+    from khop.dynamics import make_model
+    from khop.graph import Network, pair_structure
+
+    path = Network.from_edges([[1, 2], [2, 3], [3, 4]])
+    model = make_model("single_integrator", 2)
+    structure = pair_structure(path, 3)
+    cases = [
+        ("network", "k", 1, lambda: pair_structure(path, 1)),
+        ("network", "k", 2, lambda: pair_structure(path, 2)),
+        ("observer", "margin", 0.999, lambda: design_observer(structure, model, 20.0, margin=0.999)),
+        ("observer", "margin", 1.0, lambda: design_observer(structure, model, 20.0, margin=1.0)),
+        ("agents", "dim", 0, lambda: make_model("single_integrator", 0)),
+        ("agents", "dim", 1, lambda: make_model("single_integrator", 1)),
+    ]
+    for table, key, value, numeric in cases:
+        data = edited(table, key, value)
+        if key == "dim":
+            data["agents"]["x0"] = {"uniform": [-1.0, 1.0]}
+
+        def config(data=data):
+            return Scenario.from_dict(data)
+
+        assert _refused(config) == _refused(numeric), (table, key, value)
