@@ -212,7 +212,8 @@ def test_refused_run_names_the_scheme():
     sc = khop.builtin_scenario("paper").replace(simulation={"T": 0.05, "dt": 5e-3})
     khop.simulate(sc)  # the k-hop run alone is fine
     with pytest.raises(KhopInputError, match="predecessor"):
-        compare(sc)
+        compare(sc, method="euler")
+    compare(sc)  # the implicit method has no observer step bound
 
 
 def _short_file(tmp_path, T="0.5"):
@@ -243,7 +244,7 @@ def test_cli_compare_bad_step_exits_2(tmp_path, capsys):
     text = khop.config.example_text("paper").replace("T = 15.0", "T = 0.05")
     path.write_text(text.replace("dt = 1e-3", "dt = 5e-3"))
     out = tmp_path / "cmp"
-    assert main(["compare", str(path), "--out", str(out), "--quiet"]) == 2
+    assert main(["compare", str(path), "--out", str(out), "--quiet", "--method", "euler"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("khop: error: ") and "predecessor" in err[0]
     assert not (out / "compare.json").exists()
@@ -268,3 +269,24 @@ def test_same_gains_runs_the_predecessor_with_the_khop_design():
     np.testing.assert_allclose(pre.pi, kh.pi)
     assert all(a["Tx_bound"] is None for a in d["schemes"]["predecessor"]["agents"])
     assert all(a["Tx_bound"] is not None for a in d["schemes"]["khop"]["agents"])
+
+
+def test_compare_flocking_converges_for_both_schemes_under_the_default_method():
+    """Under Euler the predecessor's larger gains chattered above the tolerance; the
+    implicit default judges the schemes, not the discretisation, and shows the price."""
+    sc = khop.builtin_scenario("flocking").replace(simulation={"T": 2.0, "method": "euler"})
+    comparison = compare(sc)  # method="implicit" by default, whatever the scenario says
+    data = comparison.to_dict()
+    assert data["method"] == "implicit"
+    khop_s, pre = data["schemes"]["khop"], data["schemes"]["predecessor"]
+    for s in (khop_s, pre):
+        assert s["state_converged_max"] is not None and s["input_converged_max"] is not None
+    # Faster, but with larger gains, more estimates and more floats.
+    assert pre["state_converged_max"] < khop_s["state_converged_max"]
+    assert all(pre["gain_max"][g] > khop_s["gain_max"][g] for g in ("omega", "theta", "pi"))
+    assert pre["estimates_total"] > khop_s["estimates_total"]
+    assert pre["floats_per_step_total"] > khop_s["floats_per_step_total"]
+    from khop.report import compare_report
+
+    html = compare_report(comparison, figures={})
+    assert "max &omega; / &theta; / &pi;" in html and "slowest input observer" in html

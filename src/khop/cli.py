@@ -61,6 +61,13 @@ def _parser() -> argparse.ArgumentParser:
     cmp.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no table")
     cmp.add_argument("--json", action="store_true", help="print compare.json to stdout")
     cmp.add_argument(
+        "--method",
+        choices=("implicit", "euler"),
+        default="implicit",
+        help="time-stepping method of all three runs (default: implicit, which does not "
+        "chatter; euler is the paper's)",
+    )
+    cmp.add_argument(
         "--same-gains",
         action="store_true",
         help="run the predecessor with the k-hop design's gains (the paper's fixed-gain remark)",
@@ -181,7 +188,9 @@ def _cmd_compare(args) -> int:
     scenario = _load(args.scenario)
     out = _output_folder(args, scenario, "compare")
     with _progress_for(args, f"{scenario.name} (3 runs)") as progress:
-        comparison = compare(scenario, progress=progress, same_gains=args.same_gains)
+        comparison = compare(
+            scenario, progress=progress, same_gains=args.same_gains, method=args.method
+        )
     written = comparison.save(out)
     return _finish(args, comparison.to_dict(), print_compare_tables, written)
 

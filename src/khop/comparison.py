@@ -78,6 +78,12 @@ class Comparison:
     centralised : SimulationResult
         The reference: the controller fed true states everywhere.
     same_gains : bool
+    method : {"implicit", "euler"} or None
+        The time-stepping method of all three runs; None keeps the
+        scenario's.  Implicit by default: forward Euler's chattering floor
+        grows with the gains, so under Euler the scheme with the larger gains
+        (the predecessor) may never reach the tolerance, a verdict on the
+        discretisation rather than on the scheme.
         Whether the predecessor ran with the k-hop design's gains (the
         paper's Remark compares the schemes at fixed gains) instead of its own.
     """
@@ -221,7 +227,13 @@ class Comparison:
                     ],
                 }
             )
-        converged = [a["state_converged_at"] for a in agents if a["estimators"]]
+
+        def slowest(key: str):
+            # Null if some agent's estimates never settle below tolerance.
+            times = [a[key] for a in agents if a["estimators"]]
+            return None if None in times else (max(times) if times else 0.0)
+
+        live = [a for a in agents if a["estimators"]]
         return {
             "scheme": name,
             "controller_feed": "observers",
@@ -231,10 +243,12 @@ class Comparison:
             "objective_error_initial": summary["objective_error_initial"],
             "objective_error_final": summary["objective_error_final"],
             "objective_converged_at": summary["objective_converged_at"],
-            # Null if some agent's estimates never settle below tolerance.
-            "state_converged_max": (
-                None if None in converged else (max(converged) if converged else 0.0)
-            ),
+            "state_converged_max": slowest("state_converged_at"),
+            "input_converged_max": slowest("input_converged_at"),
+            # The price of speed: the largest gain of each kind over the targets.
+            "gain_max": {
+                g: max((a[g] for a in live), default=0.0) for g in ("omega", "theta", "pi")
+            },
             "euler_dt_max": des["euler_dt_max"],
             "warnings": des["warnings"],
             "agents": agents,
@@ -333,6 +347,7 @@ def compare(
     progress: Callable[[int, int], None] | None = None,
     *,
     same_gains: bool = False,
+    method: str | None = "implicit",
 ) -> Comparison:
     """Run a scenario with both observer schemes and the centralised reference.
 
@@ -351,6 +366,12 @@ def compare(
     progress : callable, optional
         ``progress(done, total)`` over the three runs together.
     same_gains : bool
+    method : {"implicit", "euler"} or None
+        The time-stepping method of all three runs; None keeps the
+        scenario's.  Implicit by default: forward Euler's chattering floor
+        grows with the gains, so under Euler the scheme with the larger gains
+        (the predecessor) may never reach the tolerance, a verdict on the
+        discretisation rather than on the scheme.
 
     Returns
     -------
@@ -371,6 +392,12 @@ def compare(
     except KhopInputError as exc:
         raise KhopInputError(f"compare: {exc}") from None
     systems["centralised"] = systems[scenario.observer.scheme]
+    if method is not None and method != scenario.simulation.method:
+        try:
+            systems = {name: sys.with_simulation(method=method) for name, sys in systems.items()}
+        except KhopInputError as exc:
+            raise KhopInputError(f"compare: {exc}") from None
+        scenario = systems["khop"].scenario
     runs = {}
     for k, name in enumerate(SCHEME_NAMES):
         step = None

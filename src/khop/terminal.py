@@ -185,14 +185,26 @@ def print_compare_tables(report: dict) -> None:
     table(
         f"{report['scenario']}: {report['objective']}, {report['method']} dt = {report['dt']:g}, "
         f"T = {report['T']:g}",
-        ["run", "estimates", "floats/step", "objective error (T)", "slowest x~ conv. at"],
+        [
+            "run",
+            "estimates",
+            "floats/step",
+            "max omega",
+            "max theta",
+            "max pi",
+            "slowest x~ conv.",
+            "slowest u~ conv.",
+            "objective error (T)",
+        ],
         [
             [
                 name,
                 s["estimates_total"],
                 s["floats_per_step_total"],
-                s["objective_error_final"],
+                *(s.get("gain_max", {}).get(g) for g in ("omega", "theta", "pi")),
                 s.get("state_converged_max"),
+                s.get("input_converged_max"),
+                s["objective_error_final"],
             ]
             for name, s in schemes.items()
         ],
