@@ -3,6 +3,7 @@ forms, and the paper's guarantees along the demo run."""
 
 from __future__ import annotations
 
+import re
 import warnings
 
 import networkx as nx
@@ -296,13 +297,18 @@ def test_disconnected_task_graph_warns_naming_components():
 
 
 def test_run_that_diverges_is_refused_with_the_time():
+    """The first overflow is caught in the step where it happens, not at a recorded sample."""
     sc = khop.builtin_scenario("paper").replace(
         agents={"model": "linear", "A": [[12.0, 0.0], [0.0, 12.0]]},
         observer={"G": 30.0},
         simulation={"T": 80.0, "record_every": 500},
     )
-    with pytest.raises(KhopInputError, match=r"diverged \(non-finite state by t = "):
-        khop.simulate(sc)
+    with pytest.warns(KhopWarning, match="nominal closed loop .* is unstable"):
+        system = khop.build_system(sc)
+    with pytest.raises(KhopInputError, match=r"diverged \(overflow .* in step (\d+), t = ") as err:
+        khop.simulate(system)
+    step = int(re.search(r"in step (\d+)", str(err.value)).group(1))
+    assert step % 500 != 0  # between two recorded samples
 
 
 def test_T_must_be_a_whole_number_of_steps():

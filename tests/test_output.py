@@ -138,3 +138,45 @@ def test_save_writes_the_report_like_the_cli(tmp_path):
     written = result.save(tmp_path / "api", figures=False)
     assert written["report"] == tmp_path / "api" / "report.html"
     assert "<html" in written["report"].read_text().lower()
+
+
+@pytest.mark.parametrize(
+    ("edit", "says"),
+    [
+        (("G = 20.0", "G = 1e200"), "design's arithmetic leaves floating point"),
+        (("x0 = { uniform = [-5.0, 5.0] }", "x0 = { uniform = [-1e300, 1e300] }"), "too large"),
+        (('theta = "auto"', "theta = 1e308"), "design's arithmetic leaves floating point"),
+    ],
+)
+def test_non_finite_intermediates_are_refused_with_nothing_written(
+    short_paper, tmp_path, capsys, edit, says
+):
+    text = short_paper.read_text()
+    assert edit[0] in text
+    bad = tmp_path / "huge.toml"
+    bad.write_text(text.replace(*edit))
+    out = tmp_path / "out"
+    assert main(["run", str(bad), "--out", str(out), "--quiet"]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if "error" in line]
+    assert len(err) == 1 and says in err[0], err
+    assert not out.exists()
+
+
+def test_an_unstable_nominal_loop_is_named_in_design_run_and_summary(short_paper, tmp_path, capsys):
+    bad = tmp_path / "unstable.toml"
+    bad.write_text(
+        short_paper.read_text().replace(
+            'model = "single_integrator"', 'model = "linear"\nA = [[2.0, 0.0], [0.0, 2.0]]'
+        )
+    )
+    assert main(["design", str(bad)]) == 0
+    assert "nominal closed loop (the controller on true states) is unstable" in (
+        capsys.readouterr().err
+    )
+    out = tmp_path / "out"
+    assert main(["run", str(bad), "--out", str(out), "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert any("nominal closed loop" in w and "largest 2" in w for w in summary["warnings"])
+    capsys.readouterr()
+    assert main(["design", str(short_paper)]) == 0
+    assert "nominal" not in capsys.readouterr().err

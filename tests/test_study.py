@@ -136,9 +136,8 @@ def test_recommended_euler_step_keeps_the_floors_under_the_tolerance(scenario):
     """
     system = khop.build_system(scenario)
     exact = khop.simulate(system.with_simulation(method="implicit", T=4.0)).summary()
-    settled = max(
-        a[f"{side}_exact_at"] for a in exact["agents"] if a["estimators"] for side in ("state", "input")
-    )
+    observed = [a for a in exact["agents"] if a["estimators"]]
+    settled = max(a[f"{side}_exact_at"] for a in observed for side in ("state", "input"))
     dt = khop.design_report(system)["recommended_dt"]["euler"]
     T = round((settled + 0.6) / dt) * dt
     result = khop.simulate(system.with_simulation(dt=dt, T=T, record_every=20))

@@ -42,7 +42,9 @@ __all__ = [
     "euler_step",
     "implicit_init",
     "implicit_step",
+    "NominalSpectrum",
     "integrate",
+    "nominal_spectrum",
     "plant_dt_max",
     "recorded_steps",
     "step_times",
@@ -173,21 +175,38 @@ def implicit_step(
     return LoopState(x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u, u_next)
 
 
-def plant_dt_max(loop: ClosedLoop) -> float:
-    """Largest stable forward-Euler step of the plant under its nominal (centralised) controller.
+@dataclass(frozen=True, slots=True, eq=False)
+class NominalSpectrum:
+    """The eigenvalues of the nominal closed loop ``x' = A x + q(x)`` (true states).
+
+    Attributes
+    ----------
+    eigenvalues : ndarray of complex, shape (n N,)
+    scale : float
+        ``||J||_F``: a mode with ``|Re mu| <= MARGINAL_RTOL scale`` is marginal
+        (the objective's invariant directions, e.g. the consensus value, and
+        rotations from ``A``; see :data:`khop.design.MARGINAL_RTOL`).
+    """
+
+    eigenvalues: np.ndarray
+    scale: float
+
+    def growing(self) -> np.ndarray:
+        """The modes that grow, ``Re mu > MARGINAL_RTOL ||J||``, largest real part first."""
+        mu = self.eigenvalues[self.eigenvalues.real > MARGINAL_RTOL * self.scale]
+        return mu[np.argsort(-mu.real)]
+
+    def decaying(self) -> np.ndarray:
+        """The modes that decay, ``Re mu < -MARGINAL_RTOL ||J||``."""
+        return self.eigenvalues[self.eigenvalues.real < -MARGINAL_RTOL * self.scale]
+
+
+def nominal_spectrum(loop: ClosedLoop) -> NominalSpectrum:
+    """Eigenvalues of the plant under its nominal (centralised) controller.
 
     The nominal closed loop ``x' = A x + q(x)`` is affine for khop's
-    controllers; its Jacobian is read off column by column and the Euler
-    condition ``dt < -2 Re(mu) / |mu|^2`` applied to its decaying
-    eigenvalues, ``Re mu < -MARGINAL_RTOL ||J||_F`` (the marginal ones are
-    the objective's invariant directions, e.g. the consensus value, and
-    rotations from ``A``; see :data:`khop.design.MARGINAL_RTOL`).  The
-    Lipschitz drift ``f`` is not included.
-
-    Returns
-    -------
-    float
-        ``inf`` when the nominal loop has no decaying mode.
+    controllers; its Jacobian is read off column by column (dense: the
+    Lipschitz drift ``f`` is not included).
     """
     n, dim = loop.structure.network.n, loop.model.dim
     base = loop.controller.centralised_input(np.zeros((n, dim)))
@@ -199,12 +218,24 @@ def plant_dt_max(loop: ClosedLoop) -> float:
         du = loop.controller.centralised_input(unit) - base
         jac[:, col] = (unit @ loop.model.A.T + du).ravel()
         unit.flat[col] = 0.0
-    mu = np.linalg.eigvals(jac)
-    # Zero and purely imaginary modes (invariant directions, rotations in A)
-    # carry no stability bound; round-off moves them off the axis by about
-    # eps ||J|| (more in a defective block), so "decaying" is judged relative
-    # to ||J||, the same rule as the observers' bound (MARGINAL_RTOL).
-    decaying = mu[mu.real < -MARGINAL_RTOL * np.linalg.norm(jac)]
+    return NominalSpectrum(np.linalg.eigvals(jac), float(np.linalg.norm(jac)))
+
+
+def plant_dt_max(loop: ClosedLoop, spectrum: NominalSpectrum | None = None) -> float:
+    """Largest stable forward-Euler step of the plant under its nominal (centralised) controller.
+
+    The Euler condition ``dt < -2 Re(mu) / |mu|^2`` applied to the decaying
+    eigenvalues of :func:`nominal_spectrum`.  Zero and purely imaginary modes
+    carry no stability bound; round-off moves them off the axis by about
+    ``eps ||J||`` (more in a defective block), so "decaying" is judged
+    relative to ``||J||``, the same rule as the observers' bound.
+
+    Returns
+    -------
+    float
+        ``inf`` when the nominal loop has no decaying mode.
+    """
+    decaying = (spectrum or nominal_spectrum(loop)).decaying()
     if decaying.size == 0:
         return float("inf")
     return float(np.min(-2.0 * decaying.real / np.abs(decaying) ** 2))
@@ -321,29 +352,30 @@ def integrate(
     next_rec = 0
     report_every = max(1, total // 200)
     start = time.perf_counter()
-    # Overflow is caught below, at each recorded sample, with a clear message.
-    with np.errstate(over="ignore", invalid="ignore"):
-        for k in range(total + 1):
-            u = loop.input(state.x, state.xhat) if state.u is None else state.u
-            if k == record_at[next_rec]:
-                if not (
-                    np.all(np.isfinite(state.x))
-                    and np.all(np.isfinite(state.xhat))
-                    and np.all(np.isfinite(u))
-                    and np.all(np.isfinite(state.uhat))
-                ):
-                    raise KhopInputError(
-                        f"the run diverged (non-finite state by t = {k * dt:g}); the closed "
-                        "loop is unstable for this model, controller, gains or dt"
-                    )
-                xs[next_rec], us[next_rec] = state.x, u
-                xh[next_rec], uh[next_rec] = state.xhat, state.uhat
-                next_rec += 1
-            if k == total:
-                break
-            state = chosen.step(loop, aux, state, dt, u)
-            if progress is not None and (k + 1) % report_every == 0:
-                progress(k + 1, total)
+    k = 0
+    # Every step: the first overflow or invalid operation (inf - inf, 0 * inf)
+    # raises where it happens, so a run never carries a non-finite value on.
+    # Code that means to meet infinities (the lasso's step lengths) says so
+    # with its own np.errstate.
+    try:
+        with np.errstate(over="raise", invalid="raise", divide="raise"):
+            for k in range(total + 1):
+                u = loop.input(state.x, state.xhat) if state.u is None else state.u
+                if k == record_at[next_rec]:
+                    xs[next_rec], us[next_rec] = state.x, u
+                    xh[next_rec], uh[next_rec] = state.xhat, state.uhat
+                    next_rec += 1
+                if k == total:
+                    break
+                state = chosen.step(loop, aux, state, dt, u)
+                if progress is not None and (k + 1) % report_every == 0:
+                    progress(k + 1, total)
+    except FloatingPointError as exc:
+        raise KhopInputError(
+            f"the run diverged ({exc} in step {k}, t = {step_times([k], dt)[0]:g}); the closed "
+            "loop is unstable for this model, controller, gains or dt, or its values are "
+            "too large for floating point"
+        ) from None
     wall = time.perf_counter() - start
     if progress is not None:
         progress(total, total)

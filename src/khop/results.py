@@ -280,4 +280,15 @@ def simulate(
         )
     except KhopInputError as exc:  # a diverging run: say which scenario
         raise KhopInputError(f"{scenario.source}: {exc}") from None
-    return SimulationResult(system, trajectory, centralised=centralised)
+    result = SimulationResult(system, trajectory, centralised=centralised)
+    # Measure now, so that a run whose errors cannot be measured in floating
+    # point (states near 1e300: their squares overflow) is refused, not saved.
+    with np.errstate(over="raise", invalid="raise"):
+        try:
+            result.summary()
+        except FloatingPointError as exc:
+            raise KhopInputError(
+                f"{scenario.source}: the run's values are too large to measure ({exc} in its "
+                "error norms); scale the scenario (x0, G, the gains) to moderate magnitudes"
+            ) from None
+    return result

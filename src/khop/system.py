@@ -31,7 +31,13 @@ from khop.design import ObserverDesign, design_observer
 from khop.dynamics import AgentModel, make_model
 from khop.errors import KhopInputError, KhopWarning
 from khop.graph import Network, PairStructure, pair_structure
-from khop.integrate import ClosedLoop, LoopState, plant_dt_max
+from khop.integrate import (
+    ClosedLoop,
+    LoopState,
+    NominalSpectrum,
+    nominal_spectrum,
+    plant_dt_max,
+)
 from khop.observer import ObserverGains
 from khop.schema import FlockingGain, Uniform
 
@@ -80,10 +86,16 @@ class System:
         """The communication graph."""
         return self.structure.network
 
+    def nominal_spectrum(self) -> NominalSpectrum:
+        """:func:`khop.integrate.nominal_spectrum` of this closed loop, computed once."""
+        if "spectrum" not in self._cache:
+            self._cache["spectrum"] = nominal_spectrum(self.loop)
+        return self._cache["spectrum"]
+
     def plant_dt_max(self) -> float:
         """:func:`khop.integrate.plant_dt_max` of this closed loop, computed once."""
         if "plant_dt_max" not in self._cache:
-            self._cache["plant_dt_max"] = plant_dt_max(self.loop)
+            self._cache["plant_dt_max"] = plant_dt_max(self.loop, self.nominal_spectrum())
         return self._cache["plant_dt_max"]
 
     def with_simulation(self, **changes: Any) -> System:
@@ -204,17 +216,15 @@ def _build(scenario: Scenario, scheme: str | None) -> System:
         amplitude=agents.amplitude,
     )
     structure = pair_structure(network, net.k, scheme or obs.scheme)
-    design = design_observer(
-        structure,
-        model,
-        _array_or_value(obs.G),
-        omega=_gain(obs.omega),
-        theta=_gain(obs.theta),
-        pi=_gain(obs.pi),
-        margin=obs.margin,
-        input_bound=obs.input_bound,
-        input_rate_bound=obs.input_rate_bound,
-    )
+    with np.errstate(over="raise", invalid="raise", divide="raise"):
+        try:
+            design = _design(structure, model, obs)
+        except FloatingPointError as exc:
+            raise KhopInputError(
+                f"[observer] the design's arithmetic leaves floating point ({exc}): G or a "
+                "gain is too large (or too small) to compute the bounds with; "
+                f"G = {obs.G!r}, omega = {obs.omega!r}, theta = {obs.theta!r}, pi = {obs.pi!r}"
+            ) from None
     try:
         controller = make_controller(
             structure,
@@ -230,7 +240,7 @@ def _build(scenario: Scenario, scheme: str | None) -> System:
             f"[controller] {message}" if message.startswith("task edge") else message
         ) from None
     loop = ClosedLoop(structure, model, controller, ObserverGains.from_design(structure, design))
-    return System(
+    system = System(
         scenario=scenario,
         structure=structure,
         model=model,
@@ -238,6 +248,36 @@ def _build(scenario: Scenario, scheme: str | None) -> System:
         design=design,
         loop=loop,
         x0=_initial_states(scenario, network.n),
+    )
+    growing = system.nominal_spectrum().growing()
+    if growing.size:
+        # The observers cannot help: even true states everywhere diverge.
+        warnings.warn(
+            f"the nominal closed loop (the controller on true states) is unstable: "
+            f"{growing.size} eigenvalue(s) with positive real part, the largest "
+            f"{_complex(growing[0])}; the objective cannot be reached (raise the task "
+            "graph's connectivity or the controller gain above A's growth)",
+            KhopWarning,
+            stacklevel=3,
+        )
+    return system
+
+
+def _complex(mu: complex) -> str:
+    return f"{mu.real:.4g}" if abs(mu.imag) <= 1e-12 * abs(mu) else f"{mu.real:.4g}{mu.imag:+.4g}j"
+
+
+def _design(structure: PairStructure, model: AgentModel, obs) -> ObserverDesign:
+    return design_observer(
+        structure,
+        model,
+        _array_or_value(obs.G),
+        omega=_gain(obs.omega),
+        theta=_gain(obs.theta),
+        pi=_gain(obs.pi),
+        margin=obs.margin,
+        input_bound=obs.input_bound,
+        input_rate_bound=obs.input_rate_bound,
     )
 
 
