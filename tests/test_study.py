@@ -147,3 +147,20 @@ def test_recommended_euler_step_keeps_the_floors_under_the_tolerance(scenario):
     assert result.state_errors()[tail][:, live].max() < tol / 2
     # Within the measured spread of the input floor model, not under tol / 2.
     assert result.input_errors()[tail][:, live].max() < 5 * tol / 2
+
+
+def test_a_study_in_which_no_run_succeeds_is_an_error_and_writes_nothing(tmp_path, capsys):
+    from khop.cli import main
+
+    out = tmp_path / "study"
+    # 1 / 3e-4 is not a whole number of steps: every row would be refused.
+    assert main(["study", "dt", "--dt", "3e-4", "--T", "1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "none of the 2 runs could be made" in err and "whole number of steps" in err
+    assert not out.exists()
+
+
+def test_skipped_rows_give_the_reason_without_its_context(study):
+    """The reason is the error's own detail, not a message split at ': '."""
+    skipped = [r for r in study.rows if r["status"] != "ok"]
+    assert skipped and all(r["status"].startswith("[simulation] dt = ") for r in skipped)

@@ -390,13 +390,13 @@ def compare(
         own = _with_gains_of(scenario, systems["khop"]) if same_gains else scenario
         systems["predecessor"] = build_system(own, scheme="predecessor")
     except KhopInputError as exc:
-        raise KhopInputError(f"compare: {exc}") from None
+        raise exc.within("compare") from None
     systems["centralised"] = systems[scenario.observer.scheme]
     if method is not None and method != scenario.simulation.method:
         try:
             systems = {name: sys.with_simulation(method=method) for name, sys in systems.items()}
         except KhopInputError as exc:
-            raise KhopInputError(f"compare: {exc}") from None
+            raise exc.within("compare") from None
         scenario = systems["khop"].scenario
     runs = {}
     for k, name in enumerate(SCHEME_NAMES):
@@ -409,7 +409,7 @@ def compare(
         try:
             runs[name] = simulate(systems[name], centralised=name == "centralised", progress=step)
         except KhopInputError as exc:
-            raise KhopInputError(f"compare, {name} run: {exc}") from None
+            raise exc.within(f"compare, {name} run") from None
     return Comparison(scenario, **runs, same_gains=same_gains)
 
 

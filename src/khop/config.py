@@ -222,7 +222,7 @@ class Scenario:
         try:
             return _build(data, None, self.source)
         except KhopInputError as exc:
-            raise KhopInputError(f"{self.source}: {exc}") from None
+            raise exc.within(self.source) from None
 
     def to_toml(self) -> str:
         """The scenario as TOML text."""
@@ -276,7 +276,7 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
     try:
         return _build(data, text, source)
     except KhopInputError as exc:
-        raise KhopInputError(f"{source}: {exc}") from None
+        raise exc.within(source) from None
 
 
 def example_names() -> dict[str, str]:

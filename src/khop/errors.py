@@ -16,7 +16,23 @@ __all__ = ["KhopInputError", "KhopWarning", "closest"]
 
 
 class KhopInputError(ValueError):
-    """Bad input: a one-line message that says what is wrong and what is valid."""
+    """Bad input: a one-line message that says what is wrong and what is valid.
+
+    Attributes
+    ----------
+    detail : str
+        The message without the context it was raised in (the scenario's
+        file, the comparison's run): what a study lists as the reason a run
+        was refused, so nobody has to split messages apart.
+    """
+
+    def __init__(self, message: str, *, detail: str | None = None):
+        super().__init__(message)
+        self.detail = message if detail is None else detail
+
+    def within(self, context: str) -> KhopInputError:
+        """The same error, its message prefixed with where it happened (``context: ...``)."""
+        return KhopInputError(f"{context}: {self}", detail=self.detail)
 
 
 class KhopWarning(UserWarning):

@@ -279,7 +279,7 @@ def simulate(
             progress=progress,
         )
     except KhopInputError as exc:  # a diverging run: say which scenario
-        raise KhopInputError(f"{scenario.source}: {exc}") from None
+        raise exc.within(scenario.source) from None
     result = SimulationResult(system, trajectory, centralised=centralised)
     # Measure now, so that a run whose errors cannot be measured in floating
     # point (states near 1e300: their squares overflow) is refused, not saved.

@@ -137,11 +137,17 @@ def study_dt(
                 result = simulate(run)
                 wall = time.perf_counter() - start
             except KhopInputError as exc:
-                rows.append(_skipped(method, dt, str(exc).split(": ", 1)[-1]))
+                rows.append(_skipped(method, dt, exc.detail))
             else:
                 rows.append(_measure(result, method, dt, wall))
             if progress is not None:
                 progress(len(rows), total)
+    if all(r["status"] != "ok" for r in rows):
+        reasons = sorted({r["status"] for r in rows})
+        raise KhopInputError(
+            f"study dt: none of the {len(rows)} runs could be made "
+            f"({len(reasons)} reason{'s' if len(reasons) > 1 else ''}; first: {reasons[0]})"
+        ).within(scenario.source)
     return DtStudy(scenario, horizon, tuple(rows))
 
 

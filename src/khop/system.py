@@ -131,16 +131,22 @@ class System:
         explicitly, so both must stay below the nominal closed loop's bound
         (:func:`khop.integrate.plant_dt_max`).
         """
-        sim, source, design = self.scenario.simulation, self.scenario.source, self.design
+        try:
+            self._check_step()
+        except KhopInputError as exc:
+            raise exc.within(self.scenario.source) from None
+
+    def _check_step(self) -> None:
+        sim, design = self.scenario.simulation, self.design
         if sim.method == "euler" and design.euler_dt_max == 0:
             raise KhopInputError(
-                f"{source}: no explicit-Euler step is stable: some block "
+                "no explicit-Euler step is stable: some block "
                 "A - omega_l lambda_j(M_l) G of the observers' linear part is not Hurwitz "
                 "(omega too small for this A); raise omega or use method = 'implicit'"
             )
         if sim.method == "euler" and sim.dt >= design.euler_dt_max:
             raise KhopInputError(
-                f"{source}: [simulation] dt = {sim.dt:g} is above the explicit-Euler "
+                f"[simulation] dt = {sim.dt:g} is above the explicit-Euler "
                 f"stability bound {design.euler_dt_max:.4g} for these gains "
                 "(for A = 0 and G = g I: dt * omega_l * lambda_max(M_l) * g < 2); "
                 f"use dt <= {_rounded(0.9 * design.euler_dt_max)}, or method = 'implicit', "
@@ -149,7 +155,7 @@ class System:
         plant = self.plant_dt_max()
         if sim.dt >= plant:
             raise KhopInputError(
-                f"{source}: [simulation] dt = {sim.dt:g} is above the stability bound "
+                f"[simulation] dt = {sim.dt:g} is above the stability bound "
                 f"{plant:.4g} of the plant's explicit step under its controller; "
                 f"use dt <= {_rounded(0.9 * plant)}"
             )
@@ -189,7 +195,7 @@ def build_system(scenario: Scenario, *, scheme: str | None = None) -> System:
             warnings.simplefilter("always", KhopWarning)
             system = _build(scenario, scheme)
     except KhopInputError as exc:
-        raise KhopInputError(f"{scenario.source}: {exc}") from None
+        raise exc.within(scenario.source) from None
     messages = []
     for w in caught:  # pass each on, and keep the build's own for the summary
         if issubclass(w.category, KhopWarning):
