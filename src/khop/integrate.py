@@ -218,7 +218,11 @@ def nominal_spectrum(loop: ClosedLoop) -> NominalSpectrum:
         du = loop.controller.centralised_input(unit) - base
         jac[:, col] = (unit @ loop.model.A.T + du).ravel()
         unit.flat[col] = 0.0
-    return NominalSpectrum(np.linalg.eigvals(jac), float(np.linalg.norm(jac)))
+    # ||J||_F scaled by its largest entry first: the plain sum of squares
+    # overflows for entries near 1e154 and beyond.
+    peak = float(np.abs(jac).max(initial=0.0))
+    scale = peak * float(np.linalg.norm(jac / peak)) if peak > 0 else 0.0
+    return NominalSpectrum(np.linalg.eigvals(jac), scale)
 
 
 def plant_dt_max(loop: ClosedLoop, spectrum: NominalSpectrum | None = None) -> float:
@@ -238,7 +242,9 @@ def plant_dt_max(loop: ClosedLoop, spectrum: NominalSpectrum | None = None) -> f
     decaying = (spectrum or nominal_spectrum(loop)).decaying()
     if decaying.size == 0:
         return float("inf")
-    return float(np.min(-2.0 * decaying.real / np.abs(decaying) ** 2))
+    size = np.abs(decaying)
+    # -2 Re(mu) / |mu|^2 as (-2 Re(mu) / |mu|) / |mu|: |mu|^2 underflows to 0 for |mu| < 1e-154.
+    return float(np.min((-2.0 * decaying.real / size) / size))
 
 
 @dataclass(frozen=True, slots=True)

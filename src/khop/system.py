@@ -255,7 +255,16 @@ def _build(scenario: Scenario, scheme: str | None) -> System:
         loop=loop,
         x0=_initial_states(scenario, network.n),
     )
-    growing = system.nominal_spectrum().growing()
+    with np.errstate(over="raise", invalid="raise", divide="raise"):
+        try:
+            growing = system.nominal_spectrum().growing()
+            system.plant_dt_max()
+        except FloatingPointError as exc:
+            raise KhopInputError(
+                f"[controller] the nominal closed loop's arithmetic leaves floating point "
+                f"({exc}): the controller gain or A is too large (or too small); "
+                f"gain = {ctrl.gain!r}"
+            ) from None
     if growing.size:
         # The observers cannot help: even true states everywhere diverge.
         warnings.warn(
