@@ -359,9 +359,14 @@ def _gain(name, spec, lower, margin, labels, empty, found, *, strict) -> np.ndar
             for i in np.flatnonzero(below)[:6]
         )
         more = f", and {below.sum() - 6} more" if below.sum() > 6 else ""
+        # A strict bound met with equality (to round-off) is "at", not "below".
+        with np.errstate(invalid="ignore"):
+            at = below & (np.abs(values - lower) <= STRICT_SLACK * np.abs(lower))
+        where = "at" if np.all(at[below]) else ("at or below" if np.any(at) else "below")
         found.append(
-            f"{name} is below its bound for {listed}{more}; "
+            f"{name} is {where} its bound for {listed}{more}; "
             "the paper's convergence guarantee does not apply there"
+            + (" (the bound is strict)" if strict and np.any(at) else "")
         )
     return values
 
