@@ -266,10 +266,12 @@ def test_a_gain_at_its_strict_bound_warns_and_has_no_time_bound():
     model = make_model("single_integrator", 2)
     bound = design_observer(st, model, 20.0).theta_min
     for theta in (bound, bound * (1 + 4e-16)):
-        with pytest.warns(KhopWarning, match="theta is below its bound"):
+        with pytest.warns(KhopWarning, match=r"theta is at its bound .*\(the bound is strict\)"):
             d = design_observer(st, model, 20.0, theta=theta)
         assert np.all(d.phi <= 0)
         assert np.all(np.isinf(d.state_time_bound(np.ones(4))))
+    with pytest.warns(KhopWarning, match=r"theta is below its bound"):
+        design_observer(st, model, 20.0, theta=0.9 * bound)
 
 
 def test_accepted_G_is_exactly_symmetric():
@@ -278,16 +280,3 @@ def test_accepted_G_is_exactly_symmetric():
     got = make_G(G, np.zeros((2, 2)))
     np.testing.assert_array_equal(got, got.T)
     np.testing.assert_allclose(got, G, rtol=0, atol=1e-13)
-
-
-def test_a_gain_equal_to_its_strict_bound_is_at_not_below():
-    """margin = 1's bounds given explicitly: the warning says "at", and no finite time."""
-    st = pair_structure(PATH, 3)
-    model = make_model("single_integrator", 2)
-    bounds = design_observer(st, model, 20.0).theta_min
-    table = {lab: float(b) for lab, b in zip(PATH.labels, bounds, strict=True)}
-    with pytest.warns(KhopWarning, match=r"theta is at its bound .*\(the bound is strict\)"):
-        d = design_observer(st, model, 20.0, theta=table)
-    assert np.all(np.isinf(d.state_time_bound(np.ones(4))))
-    with pytest.warns(KhopWarning, match=r"theta is below its bound"):
-        design_observer(st, model, 20.0, theta={lab: 0.9 * v for lab, v in table.items()})
