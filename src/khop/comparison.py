@@ -78,12 +78,6 @@ class Comparison:
     centralised : SimulationResult
         The reference: the controller fed true states everywhere.
     same_gains : bool
-    method : {"implicit", "euler"} or None
-        The time-stepping method of all three runs; None keeps the
-        scenario's.  Implicit by default: forward Euler's chattering floor
-        grows with the gains, so under Euler the scheme with the larger gains
-        (the predecessor) may never reach the tolerance, a verdict on the
-        discretisation rather than on the scheme.
         Whether the predecessor ran with the k-hop design's gains (the
         paper's Remark compares the schemes at fixed gains) instead of its own.
     """
