@@ -236,13 +236,7 @@ def _label_keys(nodes: list) -> dict:
         plain = v.item() if hasattr(v, "item") else v  # numpy integers
         storable = isinstance(plain, (int, str)) and not isinstance(plain, bool)
         key[v] = plain if storable else str(v)
-    if len(set(key.values())) < len(key):
-        clash = [v for v in nodes if list(key.values()).count(key[v]) > 1][:2]
-        raise KhopInputError(
-            f"Scenario.from_graph: labels {clash[0]!r} and {clash[1]!r} are the same once "
-            "written as text; relabel the graph (nx.convert_node_labels_to_integers)"
-        )
-    return key
+    return key  # labels that collide as text are refused with the rest of the checks
 
 
 # --------------------------------------------------------------------- reading
@@ -351,6 +345,14 @@ def _check_values(spec: ScenarioSpec) -> None:
         spec.simulation,
     )
     dim = agents.dim
+    seen: dict[str, Any] = {}
+    for lab in spec.network.labels:  # results store labels as text (NetCDF, JSON keys)
+        if str(lab) in seen and seen[str(lab)] != lab:
+            raise KhopInputError(
+                f"[network] labels {seen[str(lab)]!r} and {lab!r} are the same once written "
+                "as text; relabel the agents (e.g. nx.convert_node_labels_to_integers)"
+            )
+        seen[str(lab)] = lab
     _check_name(agents.model, MODEL_NAMES, "[agents] model")
     _check_name(ctrl.type, CONTROLLER_NAMES, "[controller] type")
     _check_name(obs.scheme, SCHEME_NAMES, "[observer] scheme")
