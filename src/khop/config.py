@@ -236,7 +236,13 @@ def _label_keys(nodes: list) -> dict:
         plain = v.item() if hasattr(v, "item") else v  # numpy integers
         storable = isinstance(plain, (int, str)) and not isinstance(plain, bool)
         key[v] = plain if storable else str(v)
-    return key  # labels that collide as text are refused with the rest of the checks
+    if len(set(key.values())) < len(key):
+        clash = [v for v in nodes if list(key.values()).count(key[v]) > 1][:2]
+        raise KhopInputError(
+            f"Scenario.from_graph: labels {clash[0]!r} and {clash[1]!r} are the same once "
+            "written as text; relabel the graph (nx.convert_node_labels_to_integers)"
+        )
+    return key
 
 
 # --------------------------------------------------------------------- reading
