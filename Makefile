@@ -20,6 +20,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/observer_step.py
 	$(PY) benchmarks/implicit_step.py
+	$(PY) benchmarks/cli_run.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks

@@ -101,7 +101,7 @@ def test_linear_observer_part_against_expm():
     net = Network.from_networkx(nx.cycle_graph(7))
     st = pair_structure(net, 3)
     model = make_model("single_integrator", 2)
-    with pytest.warns(KhopWarning, match="below its bound"):  # theta = 0: no finite time
+    with pytest.warns(KhopWarning, match="at its bound"):  # theta = 0 = its bound: no finite time
         d = design_observer(
             st,
             model,

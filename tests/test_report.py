@@ -12,11 +12,11 @@ from html.parser import HTMLParser
 import pytest
 
 import khop
-from khop.plotting.animation import animate, frame_indices, position_components
 from khop.cli import main
 from khop.comparison import compare
 from khop.dynamics import make_model
 from khop.errors import KhopInputError
+from khop.plotting.animation import animate, frame_indices, position_components
 from khop.report import compare_report, run_report
 
 
@@ -65,7 +65,7 @@ def assert_self_contained(text: str) -> _Refs:
 def test_run_report_is_self_contained(short_run):
     text = run_report(short_run)
     refs = assert_self_contained(text)
-    assert len(refs.refs) == 4  # states, errors, inputs, objective
+    assert len(refs.refs) == 5  # states, errors, inputs, estimates, objective
     assert text.startswith("<!DOCTYPE html>")
     # The design table: each gain beside its bound and whether it holds.
     assert "<table" in text and "&omega;<sub>l</sub>" in text and "T<sub>x,l</sub>" in text

@@ -115,6 +115,7 @@ def test_cli_run_writes_results(tmp_path, capsys):
         "states.png",
         "errors.png",
         "inputs.png",
+        "estimates.png",
         "objective.png",
     }
     summary = json.loads((out / "summary.json").read_text())
@@ -209,6 +210,7 @@ def test_core_modules_do_not_import_upper_layers():
         "study",
         "comparison",
         "plotting",
+        "report_html",
         "report",
         "terminal",
         "cli",

@@ -162,7 +162,11 @@ class SimulationResult:
         return ds
 
     def plot(self) -> dict:
-        """Figures in the manner of the paper's: ``{"states", "errors", "inputs", "objective"}``."""
+        """Figures: ``{"states", "errors", "inputs", "estimates", "objective"}`` -> Figure.
+
+        In the manner of the paper's Fig. 3, plus each state beside its
+        estimates (:func:`khop.plotting.plot_run_estimates`).
+        """
         from khop.plotting import plot_run
 
         return plot_run(self.to_xarray())

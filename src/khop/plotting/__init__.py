@@ -18,7 +18,10 @@ pyplot's global state, and matplotlib is imported only inside functions, so
 ``import khop`` works without it.  Figures are rendered only by
 :func:`figure_png`, at :data:`DPI`; error values on log axes are clipped at
 :data:`LOG_FLOOR`, and where some value is exactly zero a dotted line at the
-floor is labelled :data:`EXACT_ZERO`.
+floor is labelled :data:`EXACT_ZERO`.  Lines are drawn through at most
+:data:`MAX_POINTS` samples (:func:`decimate` keeps each bucket's min and max,
+so no spike is hidden); above a dozen agents, a run figure draws the
+distribution over agents (median, 10-90 % band, range) and names the worst.
 
 Axes are placed by fixed margins in inches, with no layout engine: a
 constrained layout measures every text again on each save, which cost more
@@ -29,7 +32,10 @@ from khop.plotting.common import (
     DPI,
     EXACT_ZERO,
     LOG_FLOOR,
+    MAX_POINTS,
     REQUIRED,
+    TARGET_PANELS,
+    decimate,
     figure_png,
     save_figures,
 )
@@ -43,6 +49,7 @@ from khop.plotting.compare import (
 from khop.plotting.run import (
     plot_run,
     plot_run_errors,
+    plot_run_estimates,
     plot_run_inputs,
     plot_run_objective,
     plot_run_states,
@@ -53,7 +60,10 @@ __all__ = [
     "DPI",
     "EXACT_ZERO",
     "LOG_FLOOR",
+    "MAX_POINTS",
     "REQUIRED",
+    "TARGET_PANELS",
+    "decimate",
     "figure_png",
     "plot_compare",
     "plot_compare_communication",
@@ -62,6 +72,7 @@ __all__ = [
     "plot_compare_spectra",
     "plot_run",
     "plot_run_errors",
+    "plot_run_estimates",
     "plot_run_inputs",
     "plot_run_objective",
     "plot_run_states",

@@ -6,7 +6,17 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["DPI", "EXACT_ZERO", "LOG_FLOOR", "REQUIRED", "figure_png", "save_figures"]
+__all__ = [
+    "DPI",
+    "EXACT_ZERO",
+    "LOG_FLOOR",
+    "MAX_POINTS",
+    "REQUIRED",
+    "TARGET_PANELS",
+    "decimate",
+    "figure_png",
+    "save_figures",
+]
 
 #: Every figure is rendered at this resolution, for files and reports alike.
 DPI = 110
@@ -31,10 +41,25 @@ REQUIRED = (
     "estimator",
 )
 
-#: Above this many agents, per-agent legends are dropped and lines thinned.
+#: A line is drawn through at most this many samples: about 2.5 per pixel of
+#: the ~800 px wide axes, more than the eye or the antialiasing can tell apart.
+MAX_POINTS = 2000
+
+#: Above this many agents (or estimators of one target), one line each is
+#: unreadable: the figure draws their distribution and names the worst few.
 _LEGEND_LIMIT = 12
-#: Input-estimate panels show at most this many targets.
-_INPUT_TARGETS = 4
+#: Run figures with one panel per target (inputs, estimates) show at most this many.
+TARGET_PANELS = 4
+#: How many of the worst agents a distribution names, and their colours.
+_WORST = 3
+_WORST_COLORS = ("tab:red", "tab:orange", "tab:purple")
+#: The inner band of a distribution: these quantiles over agents.
+_BAND = (0.1, 0.9)
+#: Inches right of the axes for a legend that must hide nothing (bars, bands).
+_LEGEND_MARGIN = 2.0
+#: zlib level of the PNGs: 3 compresses these flat-coloured figures within
+#: 5 % of the default 6, in two thirds of the time.
+_PNG_LEVEL = 3
 #: One colour per run of a comparison, the same in every comparison figure.
 _SCHEME_COLORS = {"khop": "tab:blue", "predecessor": "tab:orange", "centralised": "tab:green"}
 
@@ -49,12 +74,30 @@ def figure_png(fig) -> bytes:
     Returns
     -------
     bytes
-        A PNG of ``fig.get_size_inches() * DPI`` pixels.
+        A PNG of ``fig.get_size_inches() * DPI`` pixels: RGB where the
+        figure is opaque (all of khop's), RGBA otherwise.
     """
     import io
 
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from PIL import Image
+
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI)
+    if not isinstance(fig.canvas, FigureCanvasAgg):
+        # Not one of ours (pyplot's, a GUI's): let savefig swap canvases.
+        fig.savefig(buf, format="png", dpi=DPI, pil_kwargs={"compress_level": _PNG_LEVEL})
+        return buf.getvalue()
+    dpi = fig.dpi
+    try:
+        fig.dpi = DPI  # a no-op for the figures of _figure, made at DPI
+        fig.canvas.draw()
+        image = Image.frombuffer("RGBA", fig.canvas.get_width_height(), fig.canvas.buffer_rgba())
+    finally:
+        fig.dpi = dpi
+    # A white figure needs no alpha channel: a quarter fewer bytes to compress.
+    if fig.patch.get_facecolor()[3] == 1.0:
+        image = image.convert("RGB")
+    image.save(buf, format="png", compress_level=_PNG_LEVEL)
     return buf.getvalue()
 
 
@@ -82,6 +125,118 @@ def save_figures(figures: dict, folder: str | Path) -> dict[str, Path]:
         atomic_write(path, lambda p, png=png: p.write_bytes(png))
         written[f"figures/{name}"] = path
     return written
+
+
+def decimate(t, *ys, max_points: int = MAX_POINTS) -> tuple[np.ndarray, ...]:
+    """Curves thinned to at most ``max_points`` samples that keep every bucket's min and max.
+
+    The samples are cut into equal buckets of consecutive times; in each, the
+    sample where each curve is largest and the one where it is smallest are
+    kept.  So a spike of one sample survives (an error plot must not hide
+    one), as do the first and last samples.
+
+    Parameters
+    ----------
+    t : ndarray, shape (n,)
+    *ys : ndarray, shape (n,)
+        One or more curves sampled at ``t``, all thinned at the same indices
+        (the two edges of a band stay paired).
+    max_points : int
+        At least 4.
+
+    Returns
+    -------
+    tuple of ndarray, each shape (m,)
+        ``(t[idx], ys[0][idx], ...)`` with ``idx`` increasing, ``m <= max_points``
+        and ``m == n`` when ``n <= max_points``.
+    """
+    t = np.asarray(t)
+    ys = tuple(np.asarray(y) for y in ys)
+    n = t.shape[0]
+    if n <= max_points:
+        return (t, *ys)
+    # Two samples per curve and bucket, two more for the ends.
+    buckets = max(1, (max_points - 2) // (2 * max(1, len(ys))))
+    size = -(-n // buckets)
+    count = -(-n // size)
+    pad = count * size - n
+    start = np.arange(count) * size
+    picks = [np.array([0, n - 1])]
+    for y in ys:
+        v = y.astype(float)
+        high = np.pad(v, (0, pad), constant_values=-np.inf).reshape(count, size)
+        low = np.pad(v, (0, pad), constant_values=np.inf).reshape(count, size)
+        picks += [start + np.argmax(high, axis=1), start + np.argmin(low, axis=1)]
+    idx = np.unique(np.concatenate(picks))
+    return (t[idx], *(y[idx] for y in ys))
+
+
+def _worst(scores, k: int = _WORST, *, at: int = -1) -> np.ndarray:
+    """The ``k`` columns of ``scores`` highest at row ``at``: at the end, the slowest.
+
+    Parameters
+    ----------
+    scores : ndarray, shape (n_time, m)
+        Nonnegative (errors, distances).
+    k : int
+    at : int
+        The row ranked: -1 (the final values) or 0 (the initial ones).
+
+    Returns
+    -------
+    ndarray of int, shape (min(k, m),)
+        Worst first: largest value at row ``at``; ties (exact zeros all)
+        broken by the larger mean of ``log10`` over the run, the slower
+        convergence.
+    """
+    v = np.maximum(np.asarray(scores, dtype=float), LOG_FLOOR)
+    order = np.lexsort((-np.log10(v).mean(axis=0), -v[at]))
+    return order[:k]
+
+
+def _distribution(
+    ax, t, values, labels, worst, *, what: str = "agents", log: bool = False, color="tab:blue"
+) -> bool:
+    """Draw many curves as their distribution: median, bands, and a few named curves.
+
+    Parameters
+    ----------
+    ax : Axes
+    t : ndarray, shape (n_time,)
+    values : ndarray, shape (n_time, m)
+        One column per agent (or estimator).
+    labels : sequence, length m
+        Legend labels of the columns.
+    worst : sequence of int
+        Columns drawn as lines of their own, labelled, in :data:`_WORST_COLORS`.
+    what : str
+        What a column is, for the legend ("agents", "estimates").
+    log : bool
+        Floor the values at :data:`LOG_FLOOR` and use a log y axis.
+    color : color
+        Of the median and the bands.
+
+    Returns
+    -------
+    bool
+        Whether some value is exactly 0 (always False unless ``log``).
+    """
+    v = np.asarray(values, dtype=float)
+    zeros = False
+    if log:
+        v, zeros = _floored(v)
+    lo, q_lo, med, q_hi, hi = np.quantile(v, (0.0, _BAND[0], 0.5, _BAND[1], 1.0), axis=1)
+    m = v.shape[1]
+    # A polygon each, not m lines: the cost and the ink no longer grow with m.
+    ax.fill_between(*decimate(t, lo, hi), color=color, alpha=0.13, lw=0, label=f"all {m} {what}")
+    band = f"{100 * _BAND[0]:.0f}\u2013{100 * _BAND[1]:.0f} % of {what}"
+    ax.fill_between(*decimate(t, q_lo, q_hi), color=color, alpha=0.3, lw=0, label=band)
+    ax.plot(*decimate(t, med), color=color, lw=1.6, label="median")
+    for k, j in enumerate(worst):
+        ax.plot(*decimate(t, v[:, j]), color=_WORST_COLORS[k], lw=1.0, label=str(labels[j]))
+    if log:
+        ax.set_yscale("log")
+    return zeros
 
 
 def _figure(
@@ -123,7 +278,9 @@ def _figure(
     h = height * nrows
     # "none", not None: a matplotlibrc asking for a layout engine must not
     # bring back the cost this fixed layout avoids.
-    fig = Figure(figsize=(width, h), layout="none")
+    # Made at DPI, so that rendering needs no change of resolution, which
+    # would invalidate every cached text extent.
+    fig = Figure(figsize=(width, h), dpi=DPI, layout="none")
     FigureCanvasAgg(fig)
     ax_h = (h - top - bottom - hgap * (nrows - 1)) / nrows
     ax_w = (width - left - right - wgap * (ncols - 1)) / ncols
@@ -139,6 +296,28 @@ def _figure(
     return fig, axes
 
 
+def _legend(ax, *, outside: bool = False, ncols: int = 1) -> None:
+    """A small legend: inside the upper right corner, or right of the axes.
+
+    Outside (in the :data:`_LEGEND_MARGIN` a figure keeps for it) when the
+    axes are full, as bands over many agents are, so that no spike is hidden.
+    """
+    if outside:
+        ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    else:
+        ax.legend(fontsize="small", loc="upper right", ncols=ncols)
+
+
+def _panel_title(ax, text: str) -> None:
+    """A small title over ``ax`` at a fixed height.
+
+    A fixed ``y`` turns off matplotlib's search for tick labels above the
+    axes (there are none here), which measured every tick label of the
+    figure again on each draw: a third of the cost of a four-panel figure.
+    """
+    ax.set_title(text, fontsize="small", y=1.0)
+
+
 def _colors(n: int):
     from matplotlib import colormaps
 
@@ -146,18 +325,40 @@ def _colors(n: int):
     return [cmap(i if n <= 10 else i / max(1, n - 1)) for i in range(n)]
 
 
+#: Exponents written as superscript characters: "10" + "\u207b\u2074" is 10^-4.
+_SUPERSCRIPT = str.maketrans(
+    "-0123456789", "\u207b\u2070\u00b9\u00b2\u00b3\u2074\u2075\u2076\u2077\u2078\u2079"
+)
+
+
+def _decade_label(value: float, pos=None) -> str:
+    """A major log tick's label, ``10`` and its exponent in superscript characters.
+
+    Plain text, not mathtext: each renderer parses every mathtext label
+    afresh, and the decade labels of the log axes were the most of them.
+    """
+    if not value > 0:
+        return ""
+    exponent = np.log10(value)
+    if abs(exponent - round(exponent)) > 1e-9:
+        return f"{value:g}"
+    return "10" + str(int(round(exponent))).translate(_SUPERSCRIPT)
+
+
 def _thin_log_ticks(ax) -> None:
     """Minor ticks at 2 and 5 of each decade on ``ax``'s log axes, not at all eight.
 
     Each tick is an artist to build and draw: with eight a decade and their
-    grid lines, ticks were a quarter of the cost of saving a figure.  Call it
-    after the last ``semilogy``/``loglog``, which reset the locators.
+    grid lines, ticks were a quarter of the cost of saving a figure.  The
+    decades are labelled by :func:`_decade_label`.  Call it after the last
+    ``semilogy``/``loglog``, which reset the locators.
     """
-    from matplotlib.ticker import LogLocator
+    from matplotlib.ticker import FuncFormatter, LogLocator
 
     for axis in (ax.xaxis, ax.yaxis):
         if axis.get_scale() == "log":
             axis.set_minor_locator(LogLocator(subs=(2.0, 5.0)))
+            axis.set_major_formatter(FuncFormatter(_decade_label))
 
 
 def _floored(values) -> tuple[np.ndarray, bool]:

@@ -5,15 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from khop.plotting.common import (
+    _LEGEND_MARGIN,
     _SCHEME_COLORS,
     _figure,
     _floored,
     _mark_exact_zero,
     _thin_log_ticks,
 )
-
-#: Bar figures keep their legends right of the axes, where no bar is hidden.
-_LEGEND_MARGIN = 2.0
 
 
 def _bars(ax, labels, series: dict, *, log: bool = False, hatch: dict | None = None) -> None:

@@ -5,18 +5,66 @@ from __future__ import annotations
 import numpy as np
 
 from khop.plotting.common import (
-    _INPUT_TARGETS,
     _LEGEND_LIMIT,
+    _LEGEND_MARGIN,
+    TARGET_PANELS,
     _colors,
+    _distribution,
     _figure,
     _floored,
+    _legend,
     _mark_exact_zero,
+    _panel_title,
     _thin_log_ticks,
+    _worst,
+    decimate,
 )
+
+
+def _many(ds) -> bool:
+    """Whether the run has too many agents for one line each."""
+    return ds.sizes["agent"] > _LEGEND_LIMIT
+
+
+def _estimated(ds) -> np.ndarray:
+    """Indices of the agents some other agent estimates (the targets), shape (m,)."""
+    targets = set(ds["target"].values.tolist())
+    return np.array([i for i, a in enumerate(ds["agent"].values) if a in targets], dtype=int)
+
+
+def _shown_targets(ds, score, what: str, *, at: int = -1) -> tuple[list[int], str]:
+    """At most :data:`TARGET_PANELS` targets, the largest ``score`` first, and what they are.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+    score : ndarray, shape (n_time, n_agents)
+        Ranked by :func:`_worst`, on its row ``at``.
+    what : str
+        The ranking in words, for the title ("largest final input error").
+    at : int
+        The row ranked: -1 the final errors, 0 the initial ones.
+
+    Returns
+    -------
+    rows : list of int
+        Agent indices, in agent order when every target is shown, else worst first.
+    words : str
+        "all 4 targets", or "4 of 10 targets (<what>)".
+    """
+    targets = _estimated(ds)
+    if len(targets) <= TARGET_PANELS:
+        return list(targets), f"all {len(targets)} targets"
+    rows = targets[_worst(score[:, targets], TARGET_PANELS, at=at)]
+    return list(rows), f"{len(rows)} of {len(targets)} targets ({what})"
 
 
 def plot_run_states(ds):
     """Agent states over time, one panel per component.
+
+    Up to :data:`_LEGEND_LIMIT` agents, one line each; above, the
+    distribution over agents (median, 10-90 % band, range) and the lines of
+    the three agents farthest from the median at the end, labelled.
 
     Parameters
     ----------
@@ -30,23 +78,40 @@ def plot_run_states(ds):
     t = ds["time"].values
     x = ds["x"].values
     agents = ds["agent"].values
-    fig, axes = _figure(x.shape[-1], sharex=True)
+    many = _many(ds)
+    fig, axes = _figure(x.shape[-1], sharex=True, right=_LEGEND_MARGIN if many else 0.2)
     colors = _colors(len(agents))
     for c in range(x.shape[-1]):
         ax = axes[c, 0]
-        for i, label in enumerate(agents):
-            ax.plot(t, x[:, i, c], color=colors[i], lw=1.2, label=f"agent {label}")
+        if many:
+            # Farthest from the median at the end: the agents still off consensus.
+            dev = np.abs(x[:, :, c] - np.median(x[:, :, c], axis=1, keepdims=True))
+            labels = [f"agent {a}" for a in agents]
+            _distribution(ax, t, x[:, :, c], labels, _worst(dev))
+            _legend(ax, outside=True)
+        else:
+            for i, label in enumerate(agents):
+                ax.plot(*decimate(t, x[:, i, c]), color=colors[i], lw=1.2, label=f"agent {label}")
         ax.set_ylabel(f"$x_{{i,{c + 1}}}$")
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("time [s]")
-    if len(agents) <= _LEGEND_LIMIT:
-        axes[0, 0].legend(ncols=min(4, len(agents)), fontsize="small", loc="upper right")
-    fig.suptitle(f"States ({ds.attrs.get('scenario_name', '')})")
+    name = ds.attrs.get("scenario_name", "")
+    if many:
+        fig.suptitle(
+            f"States of {len(agents)} agents ({name}); lines: farthest from the median at the end"
+        )
+    else:
+        _legend(axes[0, 0], ncols=min(4, len(agents)))
+        fig.suptitle(f"States ({name})")
     return fig
 
 
 def plot_run_errors(ds):
-    """Norms of the state and input estimation errors of each agent, on log axes.
+    """Norms of the state and input estimation errors of each target, on log axes.
+
+    Up to :data:`_LEGEND_LIMIT` agents, one line each; above, the
+    distribution over targets and the lines of the three with the largest
+    final error, labelled.  Exact zeros sit on the labelled floor either way.
 
     Parameters
     ----------
@@ -60,22 +125,32 @@ def plot_run_errors(ds):
     """
     t = ds["time"].values
     agents = ds["agent"].values
-    fig, axes = _figure(2, sharex=True)
+    many = _many(ds)
+    fig, axes = _figure(2, sharex=True, right=_LEGEND_MARGIN if many else 0.2)
     colors = _colors(len(agents))
     tol = ds.attrs.get("tolerance")
+    omega = ds["omega"].values
     for ax, name, sym in (
         (axes[0, 0], "state_error", r"$\|\tilde{\mathbf{x}}_l\|$"),
         (axes[1, 0], "input_error", r"$\|\tilde{\mathbf{u}}_l\|$"),
     ):
         err = ds[name].values
-        zeros = False
-        for i, label in enumerate(agents):
-            if np.all(err[:, i] == 0) and ds["omega"].values[i] == 0:
-                continue  # nobody estimates this agent
-            # The implicit method reaches exact zeros, which a log axis cannot show.
-            values, zero = _floored(err[:, i])
-            zeros |= zero
-            ax.semilogy(t, values, color=colors[i], lw=1.2, label=f"agent {label}")
+        # An agent nobody estimates has a zero error by construction, not by convergence.
+        kept = [i for i in range(len(agents)) if not (np.all(err[:, i] == 0) and omega[i] == 0)]
+        if many:
+            labels = [f"agent {agents[i]}" for i in kept]
+            zeros = _distribution(
+                ax, t, err[:, kept], labels, _worst(err[:, kept]), what="targets", log=True
+            )
+        else:
+            zeros = False
+            for i in kept:
+                # The implicit method reaches exact zeros, which a log axis cannot show.
+                values, zero = _floored(err[:, i])
+                zeros |= zero
+                ax.semilogy(
+                    *decimate(t, values), color=colors[i], lw=1.2, label=f"agent {agents[i]}"
+                )
         if zeros:
             _mark_exact_zero(ax)
         if tol:
@@ -83,15 +158,59 @@ def plot_run_errors(ds):
         ax.set_ylabel(sym)
         ax.grid(alpha=0.3, which="both")
         _thin_log_ticks(ax)
+        if many:
+            _legend(ax, outside=True)
     axes[-1, 0].set_xlabel("time [s]")
-    if len(agents) <= _LEGEND_LIMIT:
-        axes[0, 0].legend(ncols=min(4, len(agents) + 1), fontsize="small", loc="upper right")
-    fig.suptitle("Estimation errors")
+    if many:
+        fig.suptitle("Estimation errors; lines: the targets with the largest final error")
+    else:
+        _legend(axes[0, 0], ncols=min(4, len(agents) + 1))
+        fig.suptitle("Estimation errors")
     return fig
 
 
+def _estimator_lines(ax, t, truth, estimates, names, *, ls, lw) -> str:
+    """Each estimate of one target as a line or, when there are many, as their distribution.
+
+    Parameters
+    ----------
+    ax : Axes
+    t : ndarray, shape (n_time,)
+    truth : ndarray, shape (n_time,)
+    estimates : ndarray, shape (n_time, m)
+        One column per estimator.
+    names : sequence, length m
+        The estimators' labels.
+    ls, lw : str, float
+        Line style and width of an estimate.
+
+    Returns
+    -------
+    str
+        How the estimates are drawn, for the panel's title.
+    """
+    m = estimates.shape[1]
+    if m <= _LEGEND_LIMIT:
+        for k in range(m):
+            ax.plot(
+                *decimate(t, estimates[:, k]),
+                color=f"C{k + 1}",
+                ls=ls,
+                lw=lw,
+                label=f"by {names[k]}",
+            )
+        return "estimates by " + ", ".join(str(n) for n in names)
+    worst = _worst(np.abs(estimates - truth[:, None]))
+    labels = [f"by {n}" for n in names]
+    _distribution(ax, t, estimates, labels, worst, what="estimates", color="0.45")
+    return f"{m} estimates; lines: the {len(worst)} farthest from the truth at the end"
+
+
 def plot_run_inputs(ds):
-    """True inputs (solid) beside their estimates (dashed), for a few targets.
+    """True inputs (solid) beside their estimates (dashed), for at most four targets.
+
+    With more than four targets, those shown are the four with the largest
+    final input error, and the title says so ("4 of 10 targets, ...").
 
     Parameters
     ----------
@@ -101,31 +220,137 @@ def plot_run_inputs(ds):
     Returns
     -------
     Figure
-        One panel per target, at most four.
+        One panel per target shown.
     """
     t = ds["time"].values
     u, uhat = ds["u"].values, ds["uhat"].values
-    agents = list(ds["agent"].values)
+    agents = ds["agent"].values
     target = ds["target"].values
     estimator = ds["estimator"].values
-    shown = [a for a in agents if np.any(target == a)][:_INPUT_TARGETS]
+    rows, which = _shown_targets(ds, ds["input_error"].values, "largest final input error")
+    wide = _many_estimators(ds, rows)
     # Room above each panel for its title.
-    fig, axes = _figure(max(1, len(shown)), sharex=True, top=0.75, hgap=0.4)
+    fig, axes = _figure(
+        max(1, len(rows)), sharex=True, top=0.75, hgap=0.4, right=_LEGEND_MARGIN if wide else 0.2
+    )
     colors = _colors(u.shape[-1])
-    for row, label in enumerate(shown):
+    for row, i in enumerate(rows):
         ax = axes[row, 0]
-        i = agents.index(label)
+        label = agents[i]
+        pairs = np.flatnonzero(target == label)
         for c in range(u.shape[-1]):
-            ax.plot(t, u[:, i, c], color=colors[c], lw=1.4, label=f"$u_{{{label},{c + 1}}}$")
-            for p in np.flatnonzero(target == label):
-                ax.plot(t, uhat[:, p, c], color=colors[c], lw=0.9, ls="--", alpha=0.8)
+            ax.plot(*decimate(t, u[:, i, c]), color=colors[c], lw=1.4, label=f"$u_{{l,{c + 1}}}$")
+        if len(pairs) <= _LEGEND_LIMIT:
+            for c in range(u.shape[-1]):
+                for p in pairs:
+                    ax.plot(
+                        *decimate(t, uhat[:, p, c]), color=colors[c], lw=0.9, ls="--", alpha=0.8
+                    )
+            how = "dashed: estimates by " + ", ".join(str(e) for e in estimator[pairs])
+        else:
+            # Many estimators: the first component's estimates as a distribution.
+            how = _estimator_lines(
+                ax, t, u[:, i, 0], uhat[:, pairs, 0], estimator[pairs], ls="--", lw=0.9
+            )
+            how += " (component 1)"
         ax.set_ylabel(f"agent {label}")
         ax.grid(alpha=0.3)
-        ests = ", ".join(str(e) for e in estimator[target == label])
-        ax.set_title(f"input of {label}; dashed: estimates by {ests}", fontsize="small")
-        ax.legend(fontsize="small", loc="upper right")
+        # The legend says $u_{l,c}$ in every panel, the title which l.
+        _panel_title(ax, f"input of l = {label}; {how}")
+        _legend(ax, outside=wide, ncols=2)
     axes[-1, 0].set_xlabel("time [s]")
-    fig.suptitle("Input estimates")
+    fig.suptitle(f"Input estimates of {which}")
+    return fig
+
+
+def _many_estimators(ds, rows) -> bool:
+    """Whether some target of ``rows`` has too many estimators for one line each."""
+    target = ds["target"].values
+    labels = ds["agent"].values
+    return any(np.count_nonzero(target == labels[i]) > _LEGEND_LIMIT for i in rows)
+
+
+def _window(ds, rows) -> tuple[float, float]:
+    """Where :func:`plot_run_estimates` cuts its time axis, and why.
+
+    Returns
+    -------
+    end : float
+        1.5 times ``converged``, at least 5 % of the run, at most all of it.
+    converged : float
+        The time after which the state errors of ``rows`` all stay below the
+        run's tolerance; NaN if one never does or no tolerance is known (then
+        ``end`` is the end of the run).
+    """
+    from khop.metrics import converged_at
+
+    t = ds["time"].values
+    tol = ds.attrs.get("tolerance")
+    if not tol or len(rows) == 0:
+        return float(t[-1]), float("nan")
+    conv = converged_at(t, ds["state_error"].values[:, rows], tol)
+    if np.any(np.isnan(conv)):
+        return float(t[-1]), float("nan")
+    converged = float(np.max(conv))
+    end = max(1.5 * converged, t[0] + 0.05 * (t[-1] - t[0]))
+    return float(min(t[-1], end)), converged
+
+
+def plot_run_estimates(ds):
+    """The first state component of a few targets beside every estimate of it.
+
+    What the observers do: for each target ``l`` shown, the true
+    ``x_{l,1}(t)`` (thick, black) and each estimator's ``xhat^i_{l,1}(t)``
+    (thin, labelled by the estimator ``i``) from where the estimates start
+    until they have converged onto the truth.  The targets shown are the
+    four (at most) with the largest initial state error; the time axis is
+    linear, cut at 1.5 times the time the shown errors stay below tolerance.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A run's Dataset (:data:`REQUIRED`).
+
+    Returns
+    -------
+    Figure
+        One panel per target shown; the title says which and the time shown.
+    """
+    t = ds["time"].values
+    x, xhat = ds["x"].values, ds["xhat"].values
+    agents = ds["agent"].values
+    target = ds["target"].values
+    estimator = ds["estimator"].values
+    rows, which = _shown_targets(ds, ds["state_error"].values, "largest initial state error", at=0)
+    end, converged = _window(ds, rows)
+    # Cut before drawing: samples past the axis would be clipped anyway.
+    cut = int(np.searchsorted(t, end, side="right"))
+    t = t[:cut]
+    wide = _many_estimators(ds, rows)
+    # Room for a two-line title, and above each panel for its own.
+    fig, axes = _figure(
+        max(1, len(rows)), sharex=True, top=1.0, hgap=0.4, right=_LEGEND_MARGIN if wide else 0.2
+    )
+    for row, i in enumerate(rows):
+        ax = axes[row, 0]
+        label = agents[i]
+        pairs = np.flatnonzero(target == label)
+        truth = x[:cut, i, 0]
+        ax.plot(*decimate(t, truth), color="k", lw=2.6, label="true", zorder=3)
+        how = _estimator_lines(ax, t, truth, xhat[:cut, pairs, 0], estimator[pairs], ls="-", lw=1.1)
+        # One mathtext string for every panel (the title names l): each new
+        # string costs a parse on every render.
+        ax.set_ylabel("$x_{l,1}$")
+        ax.grid(alpha=0.3)
+        _panel_title(ax, f"target l = {label}: truth (thick) and {how}")
+        _legend(ax, outside=wide, ncols=min(4, len(pairs) + 1))
+    axes[-1, 0].set_xlabel("time [s]")
+    axes[-1, 0].set_xlim(float(t[0]), end)
+    total = float(ds["time"].values[-1])
+    span = f"the first {end:.3g} s of {total:.3g} s" if end < total else f"all {total:.3g} s"
+    if np.isfinite(converged):
+        span += f"; all shown within tolerance {ds.attrs['tolerance']:g} from {converged:.3g} s"
+    fig.suptitle(f"State estimates of {which}\n{span}")
     return fig
 
 
@@ -144,7 +369,7 @@ def plot_run_objective(ds):
     fig, axes = _figure(1, height=3.0)
     ax = axes[0, 0]
     values, zeros = _floored(ds["objective_error"].values)
-    ax.semilogy(ds["time"].values, values, lw=1.4)
+    ax.semilogy(*decimate(ds["time"].values, values), lw=1.4)
     if zeros:
         _mark_exact_zero(ax)
     if ds.attrs.get("tolerance"):
@@ -169,10 +394,11 @@ def plot_run(ds) -> dict:
     Returns
     -------
     dict
-        ``{"states", "errors", "inputs", "objective"}`` -> Figure.
+        ``{"states", "estimates", "errors", "inputs", "objective"}`` -> Figure.
     """
     return {
         "states": plot_run_states(ds),
+        "estimates": plot_run_estimates(ds),
         "errors": plot_run_errors(ds),
         "inputs": plot_run_inputs(ds),
         "objective": plot_run_objective(ds),
