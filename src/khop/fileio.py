@@ -107,9 +107,7 @@ def check_output_folder(folder: Path, *, owns: Callable[[str], bool] = _owned) -
     if folder.exists():
         if not folder.is_dir():
             raise KhopInputError(f"output folder {folder} is a file; give a folder")
-        foreign = sorted(
-            p.name for p in folder.iterdir() if not owns(p.name) and p.name[0] != "."
-        )
+        foreign = sorted(p.name for p in folder.iterdir() if not owns(p.name) and p.name[0] != ".")
         if foreign:
             shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
             raise KhopInputError(
