@@ -165,7 +165,12 @@ def test_the_config_and_the_numeric_layer_apply_one_rule():
     cases = [
         ("network", "k", 1, lambda: pair_structure(path, 1)),
         ("network", "k", 2, lambda: pair_structure(path, 2)),
-        ("observer", "margin", 0.999, lambda: design_observer(structure, model, 20.0, margin=0.999)),  # noqa: E501
+        (
+            "observer",
+            "margin",
+            0.999,
+            lambda: design_observer(structure, model, 20.0, margin=0.999),
+        ),  # noqa: E501
         ("observer", "margin", 1.0, lambda: design_observer(structure, model, 20.0, margin=1.0)),
         ("agents", "dim", 0, lambda: make_model("single_integrator", 0)),
         ("agents", "dim", 1, lambda: make_model("single_integrator", 1)),

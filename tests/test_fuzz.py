@@ -23,11 +23,15 @@ PAPER = tomllib.loads(khop.config.example_text("paper"))
 PAPER["simulation"]["T"] = 0.02
 
 DELETE = object()
-KEYS = [(None, key) for key in _struct_fields(ScenarioSpec)] + [
-    (table, key)
-    for table in ("network", "agents", "controller", "observer", "simulation")
-    for key in _struct_fields(_struct_fields(ScenarioSpec)[table])
-] + [(None, "simulaton"), ("observer", "omgea")]
+KEYS = (
+    [(None, key) for key in _struct_fields(ScenarioSpec)]
+    + [
+        (table, key)
+        for table in ("network", "agents", "controller", "observer", "simulation")
+        for key in _struct_fields(_struct_fields(ScenarioSpec)[table])
+    ]
+    + [(None, "simulaton"), ("observer", "omgea")]
+)
 
 NUMBERS = st.sampled_from(
     [0.0, -1.0, 0.5, 1.0, 2.5, 20.0, 1e-300, 1e300, 1e308, -1e308, math.nan, math.inf, -math.inf]
