@@ -145,6 +145,7 @@ def table(title: str, header: list[str], rows: list[list]) -> None:
 
 
 def print_run_table(summary: dict) -> None:
+    """A run's summary: each agent's errors and convergence against its bounds, with verdicts."""
     rows = [
         [
             a["label"],
@@ -152,9 +153,11 @@ def print_run_table(summary: dict) -> None:
             a["state_error_final"],
             a["state_converged_at"],
             a["Tx_bound"],
+            a["state_verdict"],
             a["input_error_final"],
             a["input_converged_at"],
             a["Tu_bound"],
+            a["input_verdict"],
         ]
         for a in summary["agents"]
     ]
@@ -167,12 +170,23 @@ def print_run_table(summary: dict) -> None:
             "|x~(T)|",
             "x conv. at",
             "Tx bound",
+            "Tx",
             "|u~(T)|",
             "u conv. at",
             "Tu bound",
+            "Tu",
         ],
         rows,
     )
+    # Why a bound is open or violated, once per distinct reason.
+    reasons: dict[str, list] = {}
+    for a in summary["agents"]:
+        for side, bound in (("state", "Tx"), ("input", "Tu")):
+            why = a[f"{side}_verdict_reason"]
+            if why:
+                reasons.setdefault(f"{bound} {a[f'{side}_verdict']}: {why}", []).append(a["label"])
+    for why, labels in reasons.items():
+        print(f"agents {short(labels)}: {why}")
     print(
         f"{summary['objective']} error: {summary['objective_error_initial']:.4g} -> "
         f"{summary['objective_error_final']:.4g} ({summary['steps']} steps in "
