@@ -52,12 +52,12 @@ def geometric_scenario(n: int = 200, seed: int = 3) -> khop.Scenario:
 
 def per_step_times(scenario: khop.Scenario, method: str, steps: int):
     """Time each step; return (seconds per step, whether all errors were exactly zero)."""
-    system = scenario.build()
+    system = khop.build_system(scenario)
     loop = system.loop
     chosen = METHODS[method]
     dt = scenario.simulation.dt
     aux = chosen.init(loop, dt)
-    state = scenario.initial_state(system.structure)
+    state = system.initial_state()
     st = system.structure
     times = np.empty(steps)
     settled = np.empty(steps, dtype=bool)
@@ -82,7 +82,7 @@ def report(name: str, scenario: khop.Scenario, steps: int) -> None:
     reaching = implicit[:first]
     after = implicit[first:][settled[first:]]
     e_med = np.median(explicit)
-    st = scenario.build().structure
+    st = khop.build_system(scenario).structure
     print(
         f"{name:<14} n={st.network.n:<4} pairs={st.n_pairs:<6} explicit {e_med * 1e3:8.4f} ms"
         f" | reaching ({len(reaching)} steps) {np.median(reaching) * 1e3:8.4f} ms"

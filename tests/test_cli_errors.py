@@ -250,7 +250,9 @@ CASES = {
     "record_every-2.5": Case(
         ("record_every = 2.5", "positive integer"), setter("simulation", "record_every", 2.5)
     ),
-    "tolerance-negative": Case(("tolerance", "> 0"), setter("simulation", "tolerance", -0.01)),
+    "tolerance-negative": Case(
+        ("tolerance = -0.01", ">= 1e-300"), setter("simulation", "tolerance", -0.01)
+    ),
     "dt-longer-than-T": Case(
         ("dt = 2", "T = 1"), both(setter("simulation", "T", 1.0), setter("simulation", "dt", 2.0))
     ),
@@ -406,7 +408,7 @@ def test_output_folder_not_writable(tmp_path, capsys):
     out = blocker / "sub"
     rc, _, err = call(["run", str(scenario), "--out", str(out), "--quiet"], capsys)
     line = error_line(rc, err)
-    assert_mentions(line, ("cannot write", "output folder", str(out)))
+    assert_mentions(line, ("output folder", str(out), "is a file, not a folder"))
     assert blocker.read_text(encoding="utf-8") == "a regular file, not a folder\n"
     assert not list(tmp_path.rglob("results.nc"))
     assert not list(tmp_path.rglob("summary.json"))

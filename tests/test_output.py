@@ -180,3 +180,36 @@ def test_an_unstable_nominal_loop_is_named_in_design_run_and_summary(short_paper
     capsys.readouterr()
     assert main(["design", str(short_paper)]) == 0
     assert "nominal" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("case", ["cwd", "parent-of-cwd", "hidden", "symlink", "dangling", "file"])
+def test_folders_khop_must_not_replace_are_refused(
+    short_paper, tmp_path, monkeypatch, capsys, case
+):
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    out = {"cwd": ".", "parent-of-cwd": ".."}.get(case, str(tmp_path / "out"))
+    if case == "hidden":
+        (tmp_path / "out" / ".git").mkdir(parents=True)
+    elif case == "symlink":
+        (tmp_path / "real").mkdir()
+        (tmp_path / "out").symlink_to(tmp_path / "real")
+    elif case == "dangling":
+        (tmp_path / "out").symlink_to(tmp_path / "nowhere")
+    elif case == "file":
+        (tmp_path / "afile").write_text("x")
+        out = str(tmp_path / "afile" / "out")
+    before = sorted(str(p) for p in tmp_path.rglob("*"))
+    assert main(["run", str(short_paper), "--out", out, "--quiet", "--no-figures"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("khop: error: output folder") and err.count("\n") == 1, err
+    assert sorted(str(p) for p in tmp_path.rglob("*")) == before  # nothing made, nothing lost
+
+
+def test_main_restores_the_warning_printer(short_paper, tmp_path):
+    import warnings
+
+    before = warnings.showwarning
+    assert main(["design", str(short_paper)]) == 0
+    assert warnings.showwarning is before

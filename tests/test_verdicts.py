@@ -75,3 +75,21 @@ def test_compare_verdicts_have_reasons():
                 assert agent[f"{side}_verdict"] in ("holds", "violated", "open", None)
                 if agent[f"{side}_verdict"] in ("open", "violated"):
                     assert agent[f"{side}_verdict_reason"]
+
+
+def test_euler_floor_keeps_a_bound_open_however_long_the_run():
+    """Lengthening the paper's Euler run past T_u does not turn its floor into "violated"."""
+    verdict, reason = time_verdict(NAN, 166.6, 240.0, floor=0.02, tolerance=1e-2, gain="π")
+    assert verdict == "open" and reason.startswith("Euler floor")
+    # Below the floor's reach, not converging past the bound is a violation.
+    assert time_verdict(NAN, 166.6, 240.0, floor=1e-3, tolerance=1e-2)[0] == "violated"
+
+
+def test_a_time_within_one_recording_interval_of_the_bound_holds():
+    assert time_verdict(10.05, 10.0, 15.0, resolution=0.1)[0] == "holds"
+    assert time_verdict(10.2, 10.0, 15.0, resolution=0.1)[0] == "violated"
+
+
+def test_a_subnormal_tolerance_is_refused_by_the_parser():
+    with pytest.raises(khop.KhopInputError, match=r"\[simulation\] tolerance = 1e-320"):
+        khop.builtin_scenario("paper").replace(simulation={"tolerance": 1e-320})

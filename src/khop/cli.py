@@ -59,7 +59,7 @@ def _parser() -> argparse.ArgumentParser:
         "--out", type=Path, help="output folder (default: results/<scenario name>/compare)"
     )
     cmp.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no table")
-    cmp.add_argument("--json", action="store_true", help="print compare.json to stdout")
+    cmp.add_argument("--json", action="store_true", help="print compare.json and the files written")
     cmp.add_argument(
         "--method",
         choices=("implicit", "euler"),
@@ -100,7 +100,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     sdt.add_argument("--T", type=float, help="horizon for every run (default: the scenario's)")
     sdt.add_argument("--out", type=Path, help="output folder (default: results/<name>/study)")
-    sdt.add_argument("--json", action="store_true", help="print study_dt.json to stdout")
+    sdt.add_argument(
+        "--json", action="store_true", help="print study_dt.json and the files written"
+    )
     sdt.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no table")
 
     sub.add_parser("schema", help="print the scenario format as a JSON Schema (for editors)")
@@ -323,6 +325,7 @@ def main(argv: list[str] | None = None) -> int:
         prefix = "warning" if issubclass(category, KhopWarning) else category.__name__
         print(f"khop: {prefix}: {message}", file=sys.stderr)
 
+    shown_before = warnings.showwarning
     warnings.showwarning = show_warning
     # SIGTERM unwinds like Ctrl-C, so that every partial file and folder is removed.
     in_main = threading.current_thread() is threading.main_thread()
@@ -340,6 +343,13 @@ def main(argv: list[str] | None = None) -> int:
         return 143 if isinstance(exc, Terminated) else 130
     except BrokenPipeError:
         return 0
+    except MemoryError:
+        print(
+            "khop: error: not enough memory for this scenario (fewer agents, a smaller dim, "
+            "or a larger [simulation] record_every)",
+            file=sys.stderr,
+        )
+        return EXIT_BAD_INPUT
     except Exception as exc:  # a bug in khop, not bad input: one line, unless debugging
         if os.environ.get("KHOP_DEBUG"):
             raise
@@ -350,7 +360,8 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 1
     finally:
-        if in_main:
+        warnings.showwarning = shown_before
+        if in_main and previous is not None:  # None: a handler set outside Python
             signal.signal(signal.SIGTERM, previous)
 
 

@@ -80,8 +80,7 @@ def write_json(path: Path, data) -> Path:
 
 
 def _existing_ancestor(path: Path) -> Path:
-    path = path.absolute()
-    while not path.exists():
+    while not os.path.lexists(path):
         path = path.parent
     return path
 
@@ -90,33 +89,62 @@ def _owned(name: str) -> bool:
     return name in OUTPUT_NAMES
 
 
-def check_output_folder(folder: Path, *, owns: Callable[[str], bool] = _owned) -> None:
+def _temporary(name: str) -> bool:
+    """khop's own leftovers (``.name.xxxx.part`` / ``.old``), not a user's hidden files."""
+    return name.startswith(".") and name.endswith((".part", ".old"))
+
+
+def check_output_folder(folder: Path, *, owns: Callable[[str], bool] = _owned) -> Path:
     """Refuse, before any work, an output folder khop could not write or must not replace.
 
     Creates nothing: the folder (and its parents) appear only when a run's
     files are complete.  ``owns(name)`` says whether an entry of an existing
     folder is one khop writes (by default, the names in :data:`OUTPUT_NAMES`).
 
+    Returns
+    -------
+    Path
+        The folder as an absolute path without ``.`` or ``..``.
+
     Raises
     ------
     KhopInputError
-        If ``folder`` is a file, holds files khop does not write, or cannot
-        be created for lack of permission.
+        If ``folder`` is a file or a symbolic link, is (or contains) the
+        current folder, holds files khop does not write (hidden ones too),
+        or its parent cannot be written.
     """
-    folder = Path(folder)
+    given = folder
+    folder = Path(os.path.abspath(folder))
+    if folder.is_symlink():
+        raise KhopInputError(
+            f"output folder {given} is a symbolic link; give the folder it points to, "
+            f"{os.path.realpath(folder)}"
+        )
+    cwd = Path.cwd()
+    if folder == cwd or folder in cwd.parents:
+        raise KhopInputError(
+            f"output folder {given} is the current folder or contains it; khop replaces its "
+            "output folder as a whole: give a new subfolder, e.g. --out results/run"
+        )
     if folder.exists():
         if not folder.is_dir():
-            raise KhopInputError(f"output folder {folder} is a file; give a folder")
-        foreign = sorted(p.name for p in folder.iterdir() if not owns(p.name) and p.name[0] != ".")
+            raise KhopInputError(f"output folder {given} is a file; give a folder")
+        foreign = sorted(
+            p.name for p in folder.iterdir() if not owns(p.name) and not _temporary(p.name)
+        )
         if foreign:
             shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
             raise KhopInputError(
-                f"output folder {folder} holds files khop did not write ({shown}); "
+                f"output folder {given} holds files khop did not write ({shown}); "
                 "khop replaces its output folder as a whole: give another --out"
             )
-    base = _existing_ancestor(folder.parent if not folder.exists() else folder)
-    if not base.is_dir() or not os.access(base, os.W_OK | os.X_OK):
-        raise KhopInputError(f"cannot write to output folder {folder}: permission denied in {base}")
+    # The new folder is made, and the old one moved aside, in the parent.
+    base = _existing_ancestor(folder.parent)
+    if not base.is_dir():
+        raise KhopInputError(f"output folder {given}: {base} is a file, not a folder")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise KhopInputError(f"cannot write to output folder {given}: permission denied in {base}")
+    return folder
 
 
 def write_folder(
@@ -145,8 +173,7 @@ def write_folder(
     dict
         ``write``'s names, with the paths they have after the swap.
     """
-    folder = Path(folder)
-    check_output_folder(folder, owns=owns)
+    folder = check_output_folder(Path(folder), owns=owns)
     created = []  # parents made for the temporary folder, removed again on failure
     parent = folder.absolute().parent
     for p in reversed([parent, *parent.parents]):
@@ -168,20 +195,31 @@ def write_folder(
             os.replace(folder, aside / folder.name)
         os.replace(tmp, folder)
     except BaseException:
-        if aside is not None and (aside / folder.name).exists():
-            os.replace(aside / folder.name, folder)  # put the previous output back
-        for name in moved:
-            if (tmp / name).exists():
-                os.replace(tmp / name, folder / name)
-        for leftover in (tmp, aside):
-            if leftover is not None:
-                shutil.rmtree(leftover, ignore_errors=True)
-        for p in reversed(created):
-            try:
-                p.rmdir()
-            except OSError:
-                break
+        _roll_back(folder, tmp, aside, moved, created)
         raise
     if aside is not None:
         shutil.rmtree(aside, ignore_errors=True)
     return {name: folder / path.relative_to(tmp) for name, path in written.items()}
+
+
+def _roll_back(folder: Path, tmp: Path, aside: Path | None, moved: list, created: list) -> None:
+    """Undo a failed :func:`write_folder`: each step on its own, so that one failing
+    step does not leave the temporary folders behind."""
+    steps = []
+    if aside is not None and (aside / folder.name).exists() and not folder.exists():
+        steps.append(lambda: os.replace(aside / folder.name, folder))  # the previous output back
+    for name in moved:
+        steps.append(lambda name=name: os.replace(tmp / name, folder / name))
+    for leftover in (tmp, aside):
+        if leftover is not None:
+            steps.append(lambda leftover=leftover: shutil.rmtree(leftover, ignore_errors=True))
+    for step in steps:
+        try:
+            step()
+        except OSError:
+            pass
+    for p in reversed(created):
+        try:
+            p.rmdir()
+        except OSError:
+            break

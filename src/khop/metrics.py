@@ -113,6 +113,7 @@ def time_verdict(
     floor: float | None = None,
     tolerance: float | None = None,
     gain: str = "gain",
+    resolution: float = 0.0,
 ) -> tuple[str | None, str | None]:
     """What a run says of one convergence-time bound, and why.
 
@@ -130,6 +131,9 @@ def time_verdict(
         tolerance: an open verdict whose floor reaches the tolerance says so.
     gain : str
         The gain's name in that reason (``"theta"`` or ``"pi"``).
+    resolution : float
+        The interval between recorded samples: ``measured`` is known only to
+        within it, so a time up to one interval past the bound still holds.
 
     Returns
     -------
@@ -141,15 +145,17 @@ def time_verdict(
     if math.isnan(bound) or math.isinf(bound):
         return None, None if math.isnan(bound) else "no finite bound (a rate is not positive)"
     if not math.isnan(measured):
-        if measured <= bound:
+        if measured <= bound + resolution:
             return "holds", None
         return "violated", f"converged at {measured:g} s, after the bound {bound:.4g} s"
-    if T >= bound:
-        return "violated", f"not converged by T = {T:g} s, past the bound {bound:.4g} s"
+    # Euler's floor above the tolerance: the discretisation, not the theorem,
+    # keeps the error up, however long the run; the run cannot judge the bound.
     if floor is not None and tolerance is not None and floor >= tolerance:
         return "open", (
             f"Euler floor ≈ {gain}·dt·√(N|K|) = {floor:.2g} above the tolerance "
             f"{tolerance:g}: the error chatters there; method = 'implicit' or a smaller dt "
             "reaches it"
         )
+    if T >= bound:
+        return "violated", f"not converged by T = {T:g} s, past the bound {bound:.4g} s"
     return "open", f"not converged by T = {T:g} s, before the bound {bound:.4g} s"

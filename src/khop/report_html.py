@@ -73,7 +73,7 @@ VERDICT_CLASS = {"holds": "ok", "violated": "bad", "open": "na", "at": "na", "be
 
 
 def verdict_tag(verdict: str | bool | None, reason: str | None = None) -> str:
-    """A verdict word (``holds``, ``violated``, ``open``, ...), its reason on hover and below."""
+    """A verdict word (``holds``, ``violated``, ``open``, ...), with its reason on hover."""
     if isinstance(verdict, bool):
         verdict = "holds" if verdict else "violated"
     if verdict is None:

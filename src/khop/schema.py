@@ -108,7 +108,7 @@ class NetworkSpec(_Spec, kw_only=True):
 class AgentsSpec(_Spec, kw_only=True):
     """``[agents]``: the agents' model and initial states."""
 
-    dim: _described(int, "N, the state dimension, a positive integer", gt=0) = 2
+    dim: _described(int, "N, the state dimension, an integer 1..1000", gt=0, le=1000) = 2
     model: _named("the agent model", MODEL_NAMES) = "single_integrator"
     A: _described(Matrix | None, "N x N matrix of x' = f(x) + A x + u") = None
     amplitude: Annotated[
@@ -157,7 +157,9 @@ class SimulationSpec(_Spec, kw_only=True):
     dt: _described(float, "step in seconds, > 0", gt=0) = 1e-3
     method: _named("the time-stepping method", METHOD_NAMES) = "euler"
     record_every: _described(int, "record every m-th step, a positive integer", gt=0) = 10
-    tolerance: _described(float, "error below which an observer counts as converged", gt=0) = 1e-2
+    tolerance: _described(
+        float, "error below which an observer counts as converged, >= 1e-300", ge=1e-300
+    ) = 1e-2
 
 
 class ScenarioSpec(_Spec, kw_only=True):

@@ -100,10 +100,13 @@ def design_report(target: Scenario | System) -> dict:
     scenario = system.scenario
     d, st = system.design, system.structure
     init = system.initial_state()
-    u0 = system.loop.input(init.x, init.xhat)
-    ex0 = error_norms(st, init.x[None], init.xhat[None])[0]
-    eu0 = error_norms(st, u0[None], init.uhat[None])[0]
-    tx, tu = d.state_time_bound(ex0), d.input_time_bound(eu0)
+    # Initial errors too large for floating point give no finite bound (null),
+    # not warnings: the run itself refuses such a scenario.
+    with np.errstate(over="ignore", invalid="ignore"):
+        u0 = system.loop.input(init.x, init.xhat)
+        ex0 = error_norms(st, init.x[None], init.xhat[None])[0]
+        eu0 = error_norms(st, u0[None], init.uhat[None])[0]
+        tx, tu = d.state_time_bound(ex0), d.input_time_bound(eu0)
     plant = system.plant_dt_max()
     recommended = recommended_steps(d, plant, scenario.simulation.tolerance)
     labels = st.network.labels
@@ -186,6 +189,7 @@ def run_summary(result) -> dict:
     zu = converged_at(t, eu, EXACT_RTOL * max(np.abs(tr.u).max(), 1e-300))
     labels = system.structure.network.labels
     T, dt, dim, euler = sc.simulation.T, sc.simulation.dt, system.model.dim, sc.simulation.method
+    interval = sc.simulation.record_every * dt  # how finely a convergence time is known
     agents = []
     for i in range(len(labels)):
         size = int(d.block_size[i])
@@ -194,8 +198,12 @@ def run_summary(result) -> dict:
             if euler == "euler"
             else (None, None)
         )
-        state = time_verdict(cx[i], tx[i], T, floor=floors[0], tolerance=tol, gain="θ")
-        inputs = time_verdict(cu[i], tu[i], T, floor=floors[1], tolerance=tol, gain="π")
+        state = time_verdict(
+            cx[i], tx[i], T, floor=floors[0], tolerance=tol, gain="θ", resolution=interval
+        )
+        inputs = time_verdict(
+            cu[i], tu[i], T, floor=floors[1], tolerance=tol, gain="π", resolution=interval
+        )
         agents.append(
             {
                 "label": label(labels[i]),
@@ -211,7 +219,7 @@ def run_summary(result) -> dict:
                 "state_reached_at": number(rx[i]),
                 "state_stays_below": bool(rx[i] == cx[i]),
                 "state_exact_at": number(zx[i]),
-                "state_exact_verdict": time_verdict(zx[i], tx[i], T)[0],
+                "state_exact_verdict": time_verdict(zx[i], tx[i], T, resolution=interval)[0],
                 "input_error_initial": float(eu[0, i]),
                 "input_error_max": float(eu[:, i].max()),
                 "input_error_final": float(eu[-1, i]),
@@ -223,7 +231,7 @@ def run_summary(result) -> dict:
                 "input_reached_at": number(ru[i]),
                 "input_stays_below": bool(ru[i] == cu[i]),
                 "input_exact_at": number(zu[i]),
-                "input_exact_verdict": time_verdict(zu[i], tu[i], T)[0],
+                "input_exact_verdict": time_verdict(zu[i], tu[i], T, resolution=interval)[0],
             }
         )
     obj = result.objective_errors()

@@ -324,7 +324,7 @@ def _controller_gain(gain):
 
 def round_down(value: float) -> float | None:
     """``value`` rounded down to two significant digits (0.0125 -> 0.012); None if not > 0."""
-    if not math.isfinite(value) or value <= 0:
+    if not math.isfinite(value) or value < 1e-300:  # 10**exp would underflow below
         return None
     exp = math.floor(math.log10(value)) - 1
     return round(math.floor(value / 10**exp) * 10**exp, max(0, -exp))
