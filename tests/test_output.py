@@ -213,3 +213,21 @@ def test_main_restores_the_warning_printer(short_paper, tmp_path):
     before = warnings.showwarning
     assert main(["design", str(short_paper)]) == 0
     assert warnings.showwarning is before
+
+
+def test_a_failure_during_the_swap_puts_the_previous_output_back(tmp_path, monkeypatch):
+    target = tmp_path / "t"
+    write_folder(target, lambda d: {"a": _touch(d / "a.json")}, owns=lambda n: True)
+    real_replace = os.replace
+
+    def failing(src, dst):
+        if str(dst) == str(target) and str(src).endswith(".part"):  # the new one moving in
+            raise OSError("disk went away")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", failing)
+    with pytest.raises(OSError, match="disk went away"):
+        write_folder(target, lambda d: {"b": _touch(d / "b.json")}, owns=lambda n: True)
+    monkeypatch.setattr(os, "replace", real_replace)
+    assert sorted(p.name for p in target.iterdir()) == ["a.json"]
+    assert leftovers(tmp_path) == []
