@@ -192,9 +192,12 @@ def test_core_modules_do_not_import_upper_layers():
     order = [
         "errors",
         "schema",
+        "edgefile",
+        "validate",
         "config",
         "fileio",
         "graph",
+        "generators",
         "dynamics",
         "design",
         "observer",

@@ -29,6 +29,8 @@ __all__ = [
     "AgentsSpec",
     "ControllerSpec",
     "FlockingGain",
+    "GENERATOR_NAMES",
+    "GeneratorSpec",
     "NetworkSpec",
     "ObserverSpec",
     "ScenarioSpec",
@@ -54,6 +56,11 @@ Matrix = tuple[tuple[float, ...], ...]
 
 def _described(kind, text: str, **constraints):
     return Annotated[kind, Meta(description=text, **constraints)]
+
+
+def _optional(kind, text: str, **constraints):
+    """An optional field with constraints on its value (msgspec puts them inside the union)."""
+    return Annotated[Annotated[kind, Meta(**constraints)] | None, Meta(description=text)]
 
 
 def _named(text: str, names: tuple[str, ...]):
@@ -85,19 +92,54 @@ class FlockingGain(_Spec, kw_only=True):
     damping: _described(float, "k_d, >= 0", ge=0) = 0.0
 
 
-class NetworkSpec(_Spec, kw_only=True):
-    """``[network]``: the communication graph and the hop radius."""
+GENERATOR_NAMES = ("random_geometric", "grid", "ring", "erdos_renyi", "small_world", "path", "star")
 
-    edges: _described(tuple[Edge, ...], "undirected communication edges [label, label]")
+
+class GeneratorSpec(_Spec, kw_only=True):
+    """``[network] generator = {...}``: a generated communication graph, agents ``0..n-1``."""
+
+    type: _named("the graph family", GENERATOR_NAMES)
+    n: _described(int, "the number of agents, >= 2", ge=2)
+    seed: _described(int, "seeds the random families, a non-negative integer", ge=0) = 0
+    radius: _optional(float, "random_geometric: connection radius in the unit square", gt=0) = None
+    mean_degree: _optional(float, "random_geometric: the radius giving this mean degree", gt=0) = (
+        None
+    )
+    p: _optional(
+        float, "erdos_renyi: edge probability; small_world: rewiring probability", ge=0, le=1
+    ) = None
+    degree: _optional(int, "small_world: each agent's neighbours on the ring, even, >= 2", ge=2) = (
+        None
+    )
+    rows: _optional(int, "grid: rows (columns = n / rows)", ge=1) = None
+
+
+class NetworkSpec(_Spec, kw_only=True):
+    """``[network]``: the communication graph (one of three ways) and the hop radius."""
+
     k: _described(int, "the hop radius, an integer >= 2", ge=2)
+    edges: _described(tuple[Edge, ...] | None, "undirected communication edges [label, label]") = (
+        None
+    )
+    generator: _described(
+        GeneratorSpec | None, "a generated graph, { type = ..., n = ..., seed = ... }"
+    ) = None
+    edges_file: _described(
+        str | None,
+        "a file of edges, one 'label label' per line (whitespace or CSV, # comments, "
+        "networkx edgelist), relative to the scenario file",
+    ) = None
     nodes: _described(tuple[Label, ...] | None, "agent order (default: order in edges)") = None
 
     @property
     def labels(self) -> tuple[Label, ...]:
-        """Agent labels in agent order: ``nodes``, else first appearance in ``edges``."""
+        """Agent labels in agent order: ``nodes``, ``0..n-1`` for a generator, else first
+        appearance in ``edges``."""
         if self.nodes is not None:
             return self.nodes
-        return tuple(dict.fromkeys(v for edge in self.edges for v in edge))
+        if self.generator is not None:
+            return tuple(range(self.generator.n))
+        return tuple(dict.fromkeys(v for edge in self.edges or () for v in edge))
 
     @property
     def n(self) -> int:

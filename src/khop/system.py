@@ -30,6 +30,7 @@ from khop.controllers import TaskController, make_controller
 from khop.design import ObserverDesign, design_observer
 from khop.dynamics import AgentModel, make_model
 from khop.errors import KhopInputError, KhopWarning
+from khop.generators import generated_network
 from khop.graph import Network, PairStructure, pair_structure
 from khop.integrate import (
     ClosedLoop,
@@ -211,10 +212,13 @@ def _build(scenario: Scenario, scheme: str | None) -> System:
         scenario.controller,
         scenario.observer,
     )
-    try:
-        network = Network.from_edges(list(net.edges), nodes=net.nodes)
-    except KhopInputError as exc:
-        raise KhopInputError(f"[network] {exc}") from None
+    if net.generator is not None:
+        network = generated_network(net.generator)
+    else:
+        try:
+            network = Network.from_edges(list(net.edges), nodes=net.nodes)
+        except KhopInputError as exc:
+            raise KhopInputError(f"[network] {exc}") from None
     model = make_model(
         agents.model,
         agents.dim,

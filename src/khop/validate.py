@@ -1,0 +1,158 @@
+"""The checks of a scenario that its types alone cannot say, without numerics.
+
+:mod:`khop.schema`'s types check each value on its own; these check values
+against each other: names against the registries, matrices against ``dim``
+and the number of agents, ``T`` against ``dt``, the graph given one way, and
+labels that would collide once written as text.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import msgspec
+
+from khop.edgefile import read_edges
+from khop.errors import KhopInputError, closest
+from khop.schema import (
+    CONTROLLER_NAMES,
+    METHOD_NAMES,
+    MODEL_NAMES,
+    SCHEME_NAMES,
+    FlockingGain,
+    NetworkSpec,
+    ScenarioSpec,
+    SimulationSpec,
+    Uniform,
+)
+
+__all__ = ["MAX_STEPS", "check_values", "network_source"]
+
+#: The most steps one run may take (T / dt): beyond this a run is almost surely a typo.
+MAX_STEPS = 1e9
+
+
+def _check_name(value: str, names: tuple[str, ...], where: str) -> None:
+    if value not in names:
+        raise KhopInputError(
+            f"{where} = {value!r}{closest(value, names)}; valid: {', '.join(names)}"
+        )
+
+
+def _check_shape(rows, shape: tuple[int, int], where: str, what: str) -> None:
+    """A matrix given as rows: ``shape`` (rows, columns), or one line saying what was meant."""
+    got_rows = len(rows)
+    widths = {len(r) for r in rows}
+    if len(widths) > 1:
+        raise KhopInputError(f"{where} is ragged (rows of {sorted(widths)} numbers): {what}")
+    got = (got_rows, widths.pop() if widths else 0)
+    if got != shape:
+        raise KhopInputError(f"{where} has shape {got}, expected {shape}: {what}")
+
+
+def check_values(spec: ScenarioSpec) -> None:
+    """What the types alone cannot say: names, shapes against dim and n, whole steps."""
+    name = spec.name
+    if not name or any(c in name for c in "/\\\0") or name in (".", ".."):
+        raise KhopInputError(f"name = {name!r} is not a usable name (non-empty, no slashes)")
+    n, agents, ctrl, obs, sim = (
+        spec.network.n,
+        spec.agents,
+        spec.controller,
+        spec.observer,
+        spec.simulation,
+    )
+    dim = agents.dim
+    seen: dict[str, Any] = {}
+    for lab in spec.network.labels:  # results store labels as text (NetCDF, JSON keys)
+        if str(lab) in seen and seen[str(lab)] != lab:
+            raise KhopInputError(
+                f"[network] labels {seen[str(lab)]!r} and {lab!r} are the same once written "
+                "as text; relabel the agents (e.g. nx.convert_node_labels_to_integers)"
+            )
+        seen[str(lab)] = lab
+    _check_name(agents.model, MODEL_NAMES, "[agents] model")
+    _check_name(ctrl.type, CONTROLLER_NAMES, "[controller] type")
+    _check_name(obs.scheme, SCHEME_NAMES, "[observer] scheme")
+    _check_name(sim.method, METHOD_NAMES, "[simulation] method")
+    if agents.A is not None:
+        _check_shape(agents.A, (dim, dim), "[agents] A", f"a {dim} x {dim} matrix for dim = {dim}")
+    elif agents.model == "linear":
+        raise KhopInputError("[agents] A is required for model = 'linear'; give an N x N matrix")
+    if isinstance(agents.x0, Uniform):
+        lo, hi = agents.x0.uniform
+        if not lo < hi:
+            raise KhopInputError(
+                f"[agents] x0.uniform must be [lo, hi] with lo < hi, got {[lo, hi]}"
+            )
+    else:
+        _check_shape(
+            agents.x0, (n, dim), "[agents] x0", f"one row of {dim} numbers per agent ({n} agents)"
+        )
+    if ctrl.type == "flocking" and agents.model != "double_integrator":
+        raise KhopInputError(
+            "[controller] type = 'flocking' needs [agents] model = 'double_integrator' "
+            f"(x = [position, velocity]), got {agents.model!r}"
+        )
+    if isinstance(ctrl.gain, FlockingGain) and ctrl.type != "flocking":
+        raise KhopInputError(
+            "[controller] gain is a table, which only flocking takes; give one number > 0"
+        )
+    if isinstance(ctrl.gain, float) and not ctrl.gain > 0:
+        raise KhopInputError(
+            f"[controller] gain = {ctrl.gain!r} is not a positive number; it must be > 0"
+        )
+    if ctrl.offsets is not None:
+        # A flock's offsets are positions only: the first half of the state.
+        width = dim // 2 if ctrl.type == "flocking" else dim
+        positions = "positions " if ctrl.type == "flocking" else ""
+        _check_shape(
+            ctrl.offsets,
+            (n, width),
+            "[controller] offsets",
+            f"one row of {width} {positions}per agent",
+        )
+    if isinstance(obs.G, tuple):
+        _check_shape(obs.G, (dim, dim), "[observer] G", f"a symmetric {dim} x {dim} matrix")
+    _check_steps(sim)
+
+
+def network_source(net: NetworkSpec, source: str) -> NetworkSpec:
+    """Check that the graph is given one way, and read ``edges_file`` into ``edges``."""
+    given = [
+        name for name in ("edges", "generator", "edges_file") if getattr(net, name) is not None
+    ]
+    if len(given) != 1:
+        raise KhopInputError(
+            "[network] give the graph one way: edges = [[a, b], ...], "
+            "generator = { type = ..., n = ... } or edges_file = 'path'"
+            + (f"; got {' and '.join(given)}" if given else "")
+        )
+    if net.generator is not None and net.nodes is not None:
+        raise KhopInputError("[network] nodes cannot be given with a generator (agents are 0..n-1)")
+    if net.edges_file is None:
+        return net
+    path = Path(net.edges_file)
+    if not path.is_absolute() and Path(source).is_file():
+        path = Path(source).parent / path  # relative to the scenario file
+    return msgspec.structs.replace(net, edges=read_edges(path))
+
+
+def _check_steps(sim: SimulationSpec) -> None:
+    if sim.dt > sim.T:
+        raise KhopInputError(f"[simulation] dt = {sim.dt:g} is longer than T = {sim.T:g}")
+    steps = sim.T / sim.dt
+    if steps > MAX_STEPS:
+        raise KhopInputError(
+            f"[simulation] T = {sim.T:g} with dt = {sim.dt:g} is {steps:.3g} steps, "
+            f"more than khop runs ({MAX_STEPS:.0e}); shorten T or lengthen dt"
+        )
+    if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+        below, above = max(1, math.floor(steps)), math.ceil(steps)
+        raise KhopInputError(
+            f"[simulation] T = {sim.T:g} is not a whole number of steps dt = "
+            f"{sim.dt:g} ({steps:.4g} steps); use T = {below * sim.dt:g} or "
+            f"{above * sim.dt:g}, or a dt that divides T"
+        )
