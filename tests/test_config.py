@@ -95,8 +95,12 @@ def test_margin_below_one_is_refused_by_the_parser_not_the_design():
 
 def test_missing_required_key_names_it():
     data = copy.deepcopy(PAPER)
+    del data["network"]["k"]
+    with pytest.raises(KhopInputError, match=r"^\[network\] k is missing"):
+        Scenario.from_dict(data)
+    data = copy.deepcopy(PAPER)
     del data["controller"]["task_edges"]
-    with pytest.raises(KhopInputError, match=r"^\[controller\] task_edges is missing"):
+    with pytest.raises(KhopInputError, match=r"^\[controller\] give the task graph one way"):
         Scenario.from_dict(data)
 
 

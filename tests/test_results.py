@@ -205,6 +205,7 @@ def test_core_modules_do_not_import_upper_layers():
         "lasso",
         "implicit",
         "controllers",
+        "tasks",
         "integrate",
         "system",
         "metrics",

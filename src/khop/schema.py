@@ -32,6 +32,8 @@ __all__ = [
     "GENERATOR_NAMES",
     "GeneratorSpec",
     "NetworkSpec",
+    "OffsetsSpec",
+    "TaskSpec",
     "ObserverSpec",
     "ScenarioSpec",
     "SimulationSpec",
@@ -162,12 +164,37 @@ class AgentsSpec(_Spec, kw_only=True):
     )
 
 
+class TaskSpec(_Spec, kw_only=True):
+    """``[controller] task = {...}``: a generated task graph, for networks too large to list."""
+
+    type: _named("how partners are chosen", ("hops",))
+    hops: _described(tuple[int, ...], "hop distances a partner may be at, each 1..k")
+    per_agent: _described(int, "partners each agent picks (it may get more from others)", ge=1)
+    seed: _described(int, "seeds the choice, a non-negative integer", ge=0) = 0
+
+
+class OffsetsSpec(_Spec, kw_only=True):
+    """``[controller] offsets = {...}``: generated formation offsets, agent i at place i."""
+
+    shape: _named("the formation", ("lattice", "circle", "random"))
+    spacing: _described(
+        float, "lattice spacing; circle: neighbour distance; random: box side", gt=0
+    ) = 1.0
+    seed: _described(int, "seeds 'random', a non-negative integer", ge=0) = 0
+
+
 class ControllerSpec(_Spec, kw_only=True):
     """``[controller]``: the task-graph law."""
 
     type: _named("the objective", CONTROLLER_NAMES) = "consensus"
-    task_edges: _described(tuple[Edge, ...], "the task graph's edges, each at most k hops")
-    offsets: _described(Matrix | None, "formation or flocking offsets, one row per agent") = None
+    task_edges: _described(
+        tuple[Edge, ...] | None, "the task graph's edges, each at most k hops"
+    ) = None
+    task: _described(TaskSpec | None, "a generated task graph, instead of task_edges") = None
+    offsets: _described(
+        Matrix | OffsetsSpec | None,
+        "formation or flocking offsets: one row per agent, or {shape = ...}",
+    ) = None
     gain: _described(float | FlockingGain | None, "controller gain, > 0") = None
 
 

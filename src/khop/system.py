@@ -40,7 +40,8 @@ from khop.integrate import (
     plant_dt_max,
 )
 from khop.observer import ObserverGains
-from khop.schema import FlockingGain, Uniform
+from khop.schema import FlockingGain, OffsetsSpec, Uniform
+from khop.tasks import offsets_of, task_edges_of
 
 __all__ = ["MAX_RECORD_BYTES", "System", "build_system", "round_down"]
 
@@ -239,9 +240,9 @@ def _build(scenario: Scenario, scheme: str | None) -> System:
         controller = make_controller(
             structure,
             ctrl.type,
-            [list(e) for e in ctrl.task_edges],
+            _task_edges(ctrl, network),
             model.dim,
-            offsets=None if ctrl.offsets is None else np.asarray(ctrl.offsets, dtype=float),
+            offsets=_offsets(ctrl, network.n, model),
             gain=_controller_gain(ctrl.gain),
         )
     except KhopInputError as exc:
@@ -298,6 +299,22 @@ def _design(structure: PairStructure, model: AgentModel, obs) -> ObserverDesign:
         input_bound=obs.input_bound,
         input_rate_bound=obs.input_rate_bound,
     )
+
+
+def _task_edges(ctrl, network: Network) -> list:
+    if ctrl.task is not None:
+        return task_edges_of(network, ctrl.task)
+    return [list(e) for e in ctrl.task_edges]
+
+
+def _offsets(ctrl, n: int, model: AgentModel) -> np.ndarray | None:
+    if ctrl.offsets is None:
+        return None
+    if isinstance(ctrl.offsets, OffsetsSpec):
+        # A flock's offsets are positions only: the first half of the state.
+        width = model.dim // 2 if ctrl.type == "flocking" else model.dim
+        return offsets_of(ctrl.offsets, n, width)
+    return np.asarray(ctrl.offsets, dtype=float)
 
 
 def _initial_states(scenario: Scenario, n: int) -> np.ndarray:

@@ -104,7 +104,19 @@ def check_values(spec: ScenarioSpec) -> None:
         raise KhopInputError(
             f"[controller] gain = {ctrl.gain!r} is not a positive number; it must be > 0"
         )
-    if ctrl.offsets is not None:
+    if (ctrl.task_edges is None) == (ctrl.task is None):
+        raise KhopInputError(
+            "[controller] give the task graph one way: task_edges = [[a, b], ...] or "
+            "task = { type = 'hops', hops = [...], per_agent = m }"
+        )
+    if ctrl.task is not None:
+        bad = [h for h in ctrl.task.hops if not 1 <= h <= spec.network.k]
+        if bad or not ctrl.task.hops:
+            raise KhopInputError(
+                f"[controller] task.hops = {list(ctrl.task.hops)}: each must be 1..k = "
+                f"{spec.network.k} (a partner farther than k hops cannot be estimated)"
+            )
+    if isinstance(ctrl.offsets, tuple):
         # A flock's offsets are positions only: the first half of the state.
         width = dim // 2 if ctrl.type == "flocking" else dim
         positions = "positions " if ctrl.type == "flocking" else ""

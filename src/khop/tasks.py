@@ -1,0 +1,102 @@
+"""Generated task graphs and formation offsets, for networks too large to list.
+
+``[controller] task = { type = "hops", hops = [2, 3], per_agent = m, seed = s }``
+lets each agent pick ``m`` partners, at random among the agents exactly
+``h`` hops away for ``h`` in ``hops`` (each at most k, so the observers can
+serve it); the task graph is the union of those picks, undirected.
+``offsets = { shape = "lattice" | "circle" | "random", spacing = ... }``
+places agent ``i`` at the ``i``-th point of the shape.  Both are built with
+sparse and vectorised operations, linear in the pairs they touch.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.sparse as sp
+
+from khop.errors import KhopInputError
+from khop.graph import Network
+
+__all__ = ["hop_levels", "offsets_of", "task_edges_of"]
+
+
+def hop_levels(adjacency, max_hops: int) -> list[sp.csr_array]:
+    """Who is exactly ``h`` hops from whom, for ``h = 1..max_hops``.
+
+    A breadth-first search from every agent at once, by sparse products
+    bounded at ``max_hops``: memory follows the pairs within that distance,
+    never ``n x n``.
+
+    Returns
+    -------
+    list of scipy.sparse.csr_array of bool, shape (n, n)
+        ``levels[h - 1][i, j]`` is true iff ``d(i, j) == h``.
+    """
+    step = sp.csr_array(adjacency, dtype=np.int8)
+    step.data[:] = 1
+    n = step.shape[0]
+    reached = sp.eye_array(n, dtype=np.int8, format="csr") + step
+    frontier = step
+    levels = [step.astype(bool)]
+    for _ in range(2, max_hops + 1):
+        grown = frontier @ step
+        grown.data[:] = 1
+        # New at this level: reached now but not before (grown - grown * reached).
+        fresh = (grown - grown.multiply(reached)).tocsr()
+        fresh.eliminate_zeros()
+        fresh.data[:] = 1
+        levels.append(fresh.astype(bool))
+        reached = reached + fresh
+        reached.data[:] = 1
+        frontier = fresh
+    return levels
+
+
+def task_edges_of(network: Network, spec) -> list[tuple]:
+    """The task edges a :class:`~khop.schema.TaskSpec` picks, as label pairs.
+
+    Raises
+    ------
+    KhopInputError
+        If some agent has no partner at any of the given hop distances.
+    """
+    levels = hop_levels(network.adjacency, max(spec.hops))
+    candidates = sum(levels[h - 1].astype(np.int8) for h in sorted(set(spec.hops))).tocoo()
+    rows, cols = candidates.row, candidates.col
+    lonely = np.setdiff1d(np.arange(network.n), rows)
+    if lonely.size:
+        shown = ", ".join(repr(network.labels[i]) for i in lonely[:5])
+        raise KhopInputError(
+            f"[controller] task: {lonely.size} agent(s) have no partner at hops "
+            f"{list(spec.hops)} (e.g. {shown}); add hop distances or use task_edges"
+        )
+    rng = np.random.default_rng(spec.seed)
+    order = np.lexsort((rng.random(len(rows)), rows))  # random order within each row
+    rows, cols = rows[order], cols[order]
+    start = np.searchsorted(rows, np.arange(network.n))
+    keep = np.arange(len(rows)) - start[rows] < spec.per_agent
+    picked = np.unique(np.sort(np.stack([rows[keep], cols[keep]], axis=1), axis=1), axis=0)
+    labels = network.labels
+    return [(labels[i], labels[j]) for i, j in picked]
+
+
+def offsets_of(spec, n: int, width: int) -> np.ndarray:
+    """Formation offsets of an :class:`~khop.schema.OffsetsSpec`, shape (n, width)."""
+    if spec.shape == "lattice":
+        side = math.ceil(n ** (1.0 / width) - 1e-9)
+        digits = np.arange(n)[:, None] // side ** np.arange(width)[None, :] % side
+        points = digits * spec.spacing
+    elif spec.shape == "circle":
+        if width < 2:
+            raise KhopInputError("[controller] offsets.shape = 'circle' needs 2 or more positions")
+        # Neighbours on the circle `spacing` apart: radius spacing / (2 sin(pi / n)).
+        radius = spec.spacing / (2 * math.sin(math.pi / n))
+        angle = 2 * math.pi * np.arange(n) / n
+        points = np.zeros((n, width))
+        points[:, 0], points[:, 1] = radius * np.cos(angle), radius * np.sin(angle)
+    else:  # random: a box whose side keeps one agent per spacing^width
+        side = spec.spacing * n ** (1.0 / width)
+        points = np.random.default_rng(spec.seed).uniform(0, side, size=(n, width))
+    return points - points.mean(axis=0)
