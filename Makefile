@@ -3,7 +3,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench lint clean
+.PHONY: demo test bench bench-scale lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -21,6 +21,9 @@ bench: $(STAMP)
 	$(PY) benchmarks/observer_step.py
 	$(PY) benchmarks/implicit_step.py
 	$(PY) benchmarks/cli_run.py
+
+bench-scale: $(STAMP)
+	$(PY) benchmarks/scale.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
