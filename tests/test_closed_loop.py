@@ -239,7 +239,7 @@ def test_euler_floor_band_on_other_graphs(seed, g, dt, scheme):
         (i, j)
         for i in range(12)
         for j in range(i + 1, 12)
-        if st.distances[i, j] <= 3 and (i + j) % 3 == 0
+        if 0 < st.distance(i, j) <= 3 and (i + j) % 3 == 0
     ]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", KhopWarning)  # a disconnected task graph is fine here
@@ -280,7 +280,7 @@ def test_plant_bound_is_relative_to_the_loops_scale(gain):
     marginal at k = 1e-12."""
     graph = nx.connected_watts_strogatz_graph(9, 4, 0.3, seed=1)
     st = pair_structure(Network.from_networkx(graph), 3)
-    task = [(i, j) for i in range(9) for j in range(i + 1, 9) if st.distances[i, j] <= 2]
+    task = [(i, j) for i in range(9) for j in range(i + 1, 9) if st.distance(i, j) <= 2]
     c = make_controller(st, "consensus", task, dim=2, gain=gain)
     model = make_model("single_integrator", 2)
     loop = ClosedLoop(st, model, c, ObserverGains.from_design(st, design_observer(st, model)))

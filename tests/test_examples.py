@@ -88,7 +88,7 @@ def test_implicit_method_reaches_exact_zero_on_every_example(name):
 
 def _distance(structure, a, b) -> int:
     net = structure.network
-    return int(structure.distances[net.index(a), net.index(b)])
+    return structure.distance(net.index(a), net.index(b))
 
 
 def test_formation_example_uses_three_hop_neighbours():

@@ -196,6 +196,7 @@ def test_core_modules_do_not_import_upper_layers():
         "validate",
         "config",
         "fileio",
+        "pairs",
         "graph",
         "generators",
         "dynamics",

@@ -28,6 +28,7 @@ from scipy.sparse.csgraph import connected_components
 
 from khop.errors import KhopInputError, KhopWarning, closest
 from khop.graph import PairStructure
+from khop.pairs import entries
 
 __all__ = [
     "CONTROLLERS",
@@ -313,7 +314,7 @@ def make_controller(
     edges = _task_edges(structure, task_edges)
     directed = np.r_[edges, edges[:, ::-1]]
     rows, cols = directed[:, 0], directed[:, 1]
-    adjacent = structure.distances[rows, cols] == 1
+    adjacent = entries(structure.hops, rows, cols) == 1
     true_part = sp.csr_array(
         (np.ones(adjacent.sum()), (rows[adjacent], cols[adjacent])), shape=(n, n)
     )
@@ -349,31 +350,36 @@ def make_controller(
 def _task_edges(structure: PairStructure, task_edges) -> np.ndarray:
     """Task edges as sorted index pairs, each checked against the network and ``k``."""
     network = structure.network
-    pairs = set()
+    index = {v: i for i, v in enumerate(network.labels)}
+    ends = []
     for edge in task_edges:
         edge = tuple(edge)
         if len(edge) != 2:
             raise KhopInputError(f"task edge {list(edge)!r} is not a pair of agent labels")
         a, b = edge
         for v in (a, b):
-            if v not in network.labels:
+            if v not in index:
                 raise KhopInputError(
                     f"task edge {[a, b]!r} names unknown agent {v!r}; "
                     f"agents are {list(network.labels)!r}"
                 )
-        i, j = network.index(a), network.index(b)
-        if i == j:
+        if index[a] == index[b]:
             raise KhopInputError(f"task edge {[a, b]!r} is a self-loop")
-        d = int(structure.distances[i, j])
-        if d > structure.k:
-            raise KhopInputError(
-                f"task edge {[a, b]!r} joins agents {d} hops apart, beyond k = {structure.k}; "
-                f"raise k to at least {d} or drop the edge"
-            )
-        pairs.add((min(i, j), max(i, j)))
-    if not pairs:
+        ends.append((index[a], index[b]))
+    if not ends:
         raise KhopInputError("controller.task_edges is empty; give at least one task edge")
-    return np.array(sorted(pairs), dtype=np.intp)
+    ends = np.array(ends, dtype=np.intp)
+    # Within k hops is what the sparse hop matrix holds; the first edge beyond is named.
+    beyond = np.flatnonzero(entries(structure.hops, ends[:, 0], ends[:, 1]) == 0)
+    if beyond.size:
+        i, j = ends[beyond[0]]
+        d = structure.distance(int(i), int(j))
+        a, b = network.labels[i], network.labels[j]
+        raise KhopInputError(
+            f"task edge {[a, b]!r} joins agents {d} hops apart, beyond k = {structure.k}; "
+            f"raise k to at least {d} or drop the edge"
+        )
+    return np.unique(np.sort(ends, axis=1), axis=0)
 
 
 def _warn_if_disconnected(structure: PairStructure, edges: np.ndarray) -> None:

@@ -29,13 +29,21 @@ Two schemes share the code:
 from __future__ import annotations
 
 from collections.abc import Hashable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import csgraph
 
 from khop.errors import KhopInputError
+from khop.pairs import (
+    InnovationTerms,
+    block_spectra,
+    dense_blocks,
+    entries,
+    hop_levels,
+    innovation_terms,
+)
 
 __all__ = [
     "SCHEMES",
@@ -235,94 +243,27 @@ def _check_k(k) -> None:
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class InnovationTerms:
-    """Each pair's innovation as a sum of differences, in the order agent ``i`` adds them.
-
-    Row ``p = (i, l)`` is ``sum_r (S[source_r] - E_p)`` with ``S = [E; v]``,
-    the estimates (``n_pairs`` rows) on the true values (``n`` rows): per
-    neighbour ``j`` of ``i``, ascending, ``E_(j, l)`` if ``j`` estimates ``l``
-    or (khop scheme) ``v_l`` if ``j`` relays it; then (predecessor) ``v_l``
-    when ``i == l``.  Pairs are permuted by descending term count (``order``),
-    so the ``r``-th terms of all pairs that have one are a contiguous slice,
-    for the first ``counts[r]`` pairs of ``order``.
-
-    Attributes
-    ----------
-    order, position : ndarray of int, shape (n_pairs,)
-        The permutation (ties by pair index) and its inverse.
-    counts : ndarray of int, shape (max_terms,)
-        Pairs with an ``r``-th term, non-increasing.
-    source : ndarray of int, shape (n_terms,)
-        Indices into ``S``, rank ``r`` at ``offsets[r]:offsets[r + 1]``.
-    offsets : ndarray of int, shape (max_terms + 1,)
-    """
-
-    order: np.ndarray
-    position: np.ndarray
-    counts: np.ndarray
-    source: np.ndarray
-    offsets: np.ndarray
-
-    def sources_of(self, pair: int) -> np.ndarray:
-        """The ``S`` indices of one pair's terms, in summation order."""
-        c = int(self.position[pair])
-        return self.source[self.offsets[np.flatnonzero(self.counts > c)] + c]
-
-
-def _innovation_terms(estimator, target, adjacency, distances, scheme) -> InnovationTerms:
-    """Lay out every pair's terms (:class:`InnovationTerms`), vectorised over pairs."""
-    n, n_pairs = adjacency.shape[0], len(estimator)
-    adj = adjacency if adjacency.has_sorted_indices else adjacency.sorted_indices()
-    # One candidate per (pair, neighbour j of its estimator), j ascending within a pair.
-    length = np.diff(adj.indptr)[estimator]
-    row = np.repeat(np.arange(n_pairs), length)
-    start = np.repeat(adj.indptr[estimator] - np.cumsum(length) + length, length)
-    j = adj.indices[start + np.arange(len(row))]
-    l = target[row]
-    # Pairs are sorted by (target, estimator): target * n + estimator is a sorted key.
-    keys, wanted = target * n + estimator, l * n + j
-    q = np.minimum(np.searchsorted(keys, wanted), max(n_pairs - 1, 0))
-    estimates = keys[q] == wanted if n_pairs else np.zeros(0, dtype=bool)
-    relays = distances[j, l] == 1 if scheme == "khop" else np.zeros_like(estimates)
-    row, src = row[estimates | relays], np.where(estimates, q, n_pairs + l)[estimates | relays]
-    if scheme == "predecessor":  # the target's own value, after the messages
-        own = np.flatnonzero(estimator == target)
-        sort = np.argsort(np.concatenate([row, own]), kind="stable")
-        row = np.concatenate([row, own])[sort]
-        src = np.concatenate([src, n_pairs + target[own]])[sort]
-    count = np.bincount(row, minlength=n_pairs)
-    rank = np.arange(len(row)) - (np.cumsum(count) - count)[row]
-    order = np.argsort(-count, kind="stable").astype(np.intp)
-    position = np.empty(n_pairs, dtype=np.intp)
-    position[order] = np.arange(n_pairs)
-    counts = np.bincount(rank).astype(np.intp) if len(rank) else np.zeros(0, dtype=np.intp)
-    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.intp)
-    source = src[np.lexsort((position[row], rank))].astype(np.intp)
-    return InnovationTerms(order, position, counts, source, offsets)
-
-
-@dataclass(frozen=True, slots=True, eq=False)
 class PairStructure:
     """The observer's pair index and operators for one scheme.
 
     Pairs are grouped by target: the pairs estimating agent ``l`` are
-    ``target_ptr[l]:target_ptr[l + 1]``, ordered by estimator index.
+    ``target_ptr[l]:target_ptr[l + 1]``, ordered by estimator index.  Built
+    from sparse operations (:mod:`khop.pairs`): nothing here is ``n x n`` dense.
 
     Attributes
     ----------
     network : Network
     k : int
     scheme : {"khop", "predecessor"}
-    distances : ndarray of int, shape (n, n)
-        Hop distances.
+    hops : scipy.sparse.csr_array of int8, shape (n, n)
+        ``d(i, j)`` for agents ``1..k`` hops apart, absent beyond
+        (:meth:`distance` finds the rest).
     estimator, target : ndarray of int, shape (n_pairs,)
         Who estimates whom, for each pair.
     target_ptr : ndarray of int, shape (n + 1,)
         Block boundaries, as in CSR.
     pin : ndarray of float, shape (n_pairs,)
         ``h``: how many relays of the true target state reach each pair.
-    blocks : tuple of ndarray, length n
-        ``M_l``, dense, shape ``(|K_l|, |K_l|)`` (empty when ``K_l`` is).
     M : scipy.sparse.csr_array, shape (n_pairs, n_pairs)
         ``blockdiag(M_l)``.
     eig_min, eig_max : ndarray of float, shape (n,)
@@ -337,22 +278,38 @@ class PairStructure:
     network: Network
     k: int
     scheme: str
-    distances: np.ndarray
+    hops: sp.csr_array
     estimator: np.ndarray
     target: np.ndarray
     target_ptr: np.ndarray
     pin: np.ndarray
-    blocks: tuple[np.ndarray, ...]
     M: sp.csr_array
     eig_min: np.ndarray
     eig_max: np.ndarray
     pair_of: sp.csr_array
     terms: InnovationTerms
+    _cache: dict = field(default_factory=dict, init=False, repr=False)
 
     @property
     def n_pairs(self) -> int:
         """Number of (estimator, target) pairs."""
         return len(self.estimator)
+
+    @property
+    def blocks(self) -> tuple[np.ndarray, ...]:
+        """``M_l`` for every target, dense, shape ``(|K_l|, |K_l|)``; built on first use."""
+        if "blocks" not in self._cache:
+            self._cache["blocks"] = dense_blocks(self.M, self.target_ptr)
+        return self._cache["blocks"]
+
+    def distance(self, i: int, j: int) -> int:
+        """The hop distance ``d(i, j)`` (a breadth-first search when beyond ``k``)."""
+        if i == j:
+            return 0
+        d = int(entries(self.hops, [i], [j])[0])
+        if d:
+            return d
+        return int(csgraph.shortest_path(self.network.adjacency, unweighted=True, indices=i)[j])
 
     def block(self, target: int) -> slice:
         """The slice of pairs whose target is ``target``."""
@@ -372,7 +329,7 @@ class PairStructure:
 
 
 def pair_structure(network: Network, k: int, scheme: str = "khop") -> PairStructure:
-    """Build the pair index and ``M = blockdiag(M_l)`` for a scheme.
+    """Build the pair index and ``M = blockdiag(M_l)`` for a scheme, in sparse operations.
 
     Parameters
     ----------
@@ -393,41 +350,38 @@ def pair_structure(network: Network, k: int, scheme: str = "khop") -> PairStruct
     if scheme not in SCHEMES:
         raise KhopInputError(f"unknown observer scheme {scheme!r}; valid: {', '.join(SCHEMES)}")
     n = network.n
-    dist = hop_distances(network)
-    adj = network.adjacency
+    adj = sp.csr_array(network.adjacency)
+    adj.sort_indices()
+    levels = hop_levels(adj, k)
+    hops = sum(h * level.astype(np.int8) for h, level in enumerate(levels, start=1)).tocsr()
+    first = 2 if scheme == "khop" else 1
+    member = sum(level.astype(np.int8) for level in levels[first - 1 :])
+    if scheme == "predecessor":  # the closed ball: the target estimates itself
+        member = member + sp.eye_array(n, dtype=np.int8, format="csr")
+    # member[i, l]: i estimates l.  Target-major, estimators ascending: CSR of the transpose.
+    by_target = sp.csr_array(member.T)
+    by_target.sort_indices()
+    target_ptr = by_target.indptr.astype(np.intp)
+    estimators = by_target.indices.astype(np.intp)
+    targets = np.repeat(np.arange(n), np.diff(target_ptr)).astype(np.intp)
     if scheme == "khop":
-        member = (dist >= 2) & (dist <= k)
-        # Common neighbours relay the true target state: h_l[i] = |N_i ∩ N_l|.
-        common = (adj @ adj).toarray()
+        # Common neighbours relay the true target state: h[(i, l)] = |N_i ∩ N_l|.
+        pin = entries(adj @ adj, estimators, targets).astype(float)
     else:
-        member = dist <= k
-        common = np.eye(n)
-    # member[i, l]: i estimates l.  Group by target: column-major order.
-    targets, estimators = (a.astype(np.intp) for a in np.nonzero(member.T))
-    target_ptr = np.zeros(n + 1, dtype=np.intp)
-    np.cumsum(np.bincount(targets, minlength=n), out=target_ptr[1:])
-    pin = common[estimators, targets].astype(float)
-
-    adj_dense = adj.toarray()
-    blocks = []
-    eig_min, eig_max = np.full(n, np.nan), np.full(n, np.nan)
-    for l in range(n):
-        idx = estimators[target_ptr[l] : target_ptr[l + 1]]
-        sub = adj_dense[np.ix_(idx, idx)]
-        block = np.diag(sub.sum(axis=1) + pin[target_ptr[l] : target_ptr[l + 1]]) - sub
-        blocks.append(block)
-        if len(idx):
-            ev = np.linalg.eigvalsh(block)
-            eig_min[l], eig_max[l] = ev[0], ev[-1]
-            # Backward stable: each eigenvalue is within ~|K_l| eps ||M_l|| of an exact one.
-            if ev[0] <= _PD_SLACK * len(idx) * ev[-1]:
-                raise KhopInputError(
-                    f"M for agent {network.labels[l]!r} is not positive definite "
-                    f"(smallest eigenvalue {ev[0]:.3g}); "
-                    "the paper's Lemma 2 needs a connected graph"
-                )
-    M = sp.csr_array(sp.block_diag(blocks, format="csr") if len(targets) else (0, 0))
-    M.eliminate_zeros()
+        pin = (estimators == targets).astype(float)
+    terms = innovation_terms(estimators, targets, adj, scheme)
+    M = _pinned_laplacians(terms, pin, len(targets))
+    eig_min, eig_max = block_spectra(M, target_ptr)
+    live = ~np.isnan(eig_min)
+    # Backward stable: each eigenvalue is within ~|K_l| eps ||M_l|| of an exact one.
+    bad = np.flatnonzero(live & (eig_min <= _PD_SLACK * np.diff(target_ptr) * eig_max))
+    if bad.size:
+        l = bad[0]
+        raise KhopInputError(
+            f"M for agent {network.labels[l]!r} is not positive definite "
+            f"(smallest eigenvalue {eig_min[l]:.3g}); "
+            "the paper's Lemma 2 needs a connected graph"
+        )
     pair_of = sp.csr_array(
         (np.arange(1, len(targets) + 1), (estimators, targets)), shape=(n, n), dtype=np.intp
     )
@@ -435,15 +389,32 @@ def pair_structure(network: Network, k: int, scheme: str = "khop") -> PairStruct
         network=network,
         k=int(k),
         scheme=scheme,
-        distances=dist,
+        hops=hops,
         estimator=estimators,
         target=targets,
         target_ptr=target_ptr,
         pin=pin,
-        blocks=tuple(blocks),
         M=M,
         eig_min=eig_min,
         eig_max=eig_max,
         pair_of=pair_of,
-        terms=_innovation_terms(estimators, targets, adj, dist, scheme),
+        terms=terms,
     )
+
+
+def _pinned_laplacians(terms: InnovationTerms, pin: np.ndarray, n_pairs: int) -> sp.csr_array:
+    """``M = blockdiag(L_l + H_l)`` from the terms: ``-1`` per estimate a pair receives,
+    and on the diagonal its number of terms (neighbours in the block plus pins)."""
+    rank_of = np.repeat(np.arange(len(terms.counts)), terms.counts)
+    row = terms.order[np.arange(len(terms.source)) - terms.offsets[rank_of]]
+    src = terms.source
+    coupled = src < n_pairs  # the sources that are other pairs' estimates
+    degree = np.bincount(row, minlength=n_pairs).astype(float)
+    rows = np.concatenate([row[coupled], np.arange(n_pairs)])
+    cols = np.concatenate([src[coupled], np.arange(n_pairs)])
+    vals = np.concatenate([-np.ones(int(coupled.sum())), degree])
+    M = sp.csr_array((vals, (rows, cols)), shape=(n_pairs, n_pairs))
+    M.sum_duplicates()
+    M.sort_indices()
+    M.eliminate_zeros()
+    return M

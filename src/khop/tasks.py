@@ -14,44 +14,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.sparse as sp
 
 from khop.errors import KhopInputError
 from khop.graph import Network
+from khop.pairs import hop_levels
 
-__all__ = ["hop_levels", "offsets_of", "task_edges_of"]
-
-
-def hop_levels(adjacency, max_hops: int) -> list[sp.csr_array]:
-    """Who is exactly ``h`` hops from whom, for ``h = 1..max_hops``.
-
-    A breadth-first search from every agent at once, by sparse products
-    bounded at ``max_hops``: memory follows the pairs within that distance,
-    never ``n x n``.
-
-    Returns
-    -------
-    list of scipy.sparse.csr_array of bool, shape (n, n)
-        ``levels[h - 1][i, j]`` is true iff ``d(i, j) == h``.
-    """
-    step = sp.csr_array(adjacency, dtype=np.int8)
-    step.data[:] = 1
-    n = step.shape[0]
-    reached = sp.eye_array(n, dtype=np.int8, format="csr") + step
-    frontier = step
-    levels = [step.astype(bool)]
-    for _ in range(2, max_hops + 1):
-        grown = frontier @ step
-        grown.data[:] = 1
-        # New at this level: reached now but not before (grown - grown * reached).
-        fresh = (grown - grown.multiply(reached)).tocsr()
-        fresh.eliminate_zeros()
-        fresh.data[:] = 1
-        levels.append(fresh.astype(bool))
-        reached = reached + fresh
-        reached.data[:] = 1
-        frontier = fresh
-    return levels
+__all__ = ["offsets_of", "task_edges_of"]
 
 
 def task_edges_of(network: Network, spec) -> list[tuple]:

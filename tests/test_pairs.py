@@ -1,0 +1,69 @@
+"""The sparse pair structure equals the dense construction it replaced, bit for bit."""
+
+from __future__ import annotations
+
+import networkx as nx
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import khop
+from khop.graph import Network, pair_structure
+from khop.pairs import entries
+from tests.reference.dense_pairs import dense_pair_parts
+
+
+def assert_same(structure, dense) -> None:
+    for name in ("estimator", "target", "target_ptr", "pin"):
+        np.testing.assert_array_equal(getattr(structure, name), dense[name], err_msg=name)
+    difference = sp.csr_array(structure.M - dense["M"])
+    assert difference.count_nonzero() == 0 and structure.M.shape == dense["M"].shape
+    for mine, theirs in zip(structure.blocks, dense["blocks"], strict=True):
+        np.testing.assert_array_equal(mine, theirs)
+    # The same LAPACK routine on the same matrices: the same eigenvalues.
+    np.testing.assert_array_equal(structure.eig_min, dense["eig_min"])
+    np.testing.assert_array_equal(structure.eig_max, dense["eig_max"])
+    dist = dense["distances"]
+    within = (dist >= 1) & (dist <= structure.k)
+    i, j = np.nonzero(np.ones_like(dist, dtype=bool))
+    got = entries(structure.hops, i, j).reshape(dist.shape)
+    np.testing.assert_array_equal(got, np.where(within, dist, 0))
+
+
+@pytest.mark.parametrize("name", list(khop.example_names()))
+@pytest.mark.parametrize("scheme", ["khop", "predecessor"])
+def test_every_example_builds_the_same_structure(name, scheme):
+    system = khop.build_system(khop.builtin_scenario(name), scheme=scheme)
+    st_ = system.structure
+    assert_same(st_, dense_pair_parts(st_.network, st_.k, scheme))
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.integers(3, 28),
+    st.floats(0.08, 0.6),
+    st.integers(0, 10_000),
+    st.integers(2, 4),
+    st.sampled_from(["khop", "predecessor"]),
+)
+def test_random_graphs_build_the_same_structure(n, p, seed, k, scheme):
+    g = nx.gnp_random_graph(n, p, seed=seed)
+    if not nx.is_connected(g):
+        g = nx.compose(g, nx.path_graph(n))
+    net = Network.from_networkx(g)
+    assert_same(pair_structure(net, k, scheme), dense_pair_parts(net, k, scheme))
+
+
+def test_distance_beyond_k_is_found_by_search():
+    net = Network.from_networkx(nx.path_graph(8))
+    structure = pair_structure(net, 2)
+    assert structure.distance(0, 1) == 1 and structure.distance(0, 2) == 2
+    assert structure.distance(0, 7) == 7 and structure.distance(3, 3) == 0
+
+
+def test_entries_is_a_sparse_lookup():
+    m = sp.csr_array(np.array([[0, 2, 0], [3, 0, 0], [0, 0, 5]]))
+    got = entries(m, np.array([0, 0, 1, 2, 2]), np.array([1, 0, 0, 2, 1]))
+    np.testing.assert_array_equal(got, [2, 0, 3, 5, 0])
