@@ -1,6 +1,8 @@
 """How khop scales today: set-up, step times, memory and bandwidth against n.
 
-On a connected random geometric graph in the unit square (mean degree 8),
+On a connected random geometric graph in the unit square (mean degree
+``max(8, 2.5 ln n)``: a random geometric graph is connected only above about
+``ln n``, so a fixed degree of 8 stops being connected near n = 3,000),
 k = 3, N = 2, consensus on task partners 2 and 3 hops away (one each), it
 prints per n:
 
@@ -18,13 +20,12 @@ something): the estimates read and written, ``2 x 2N x 8`` bytes per pair
 its index, ``2N x 8 + 8`` bytes.  Everything else (the controller, the plant)
 is O(n) and left out.
 
-This is the baseline of the scale work (issue 9): today's set-up is dense
-(all-pairs distances, a dense Jacobian for the plant's bound), so the default
-sizes stop at a few thousand agents.
+The scale work is under way (issue 9): the pair structure and the plant's
+bound are built from sparse operations; the step is not yet a fused kernel.
 
 Usage::
 
-    python benchmarks/scale.py [--sizes 500 1000 2000] [--steps 30]
+    python benchmarks/scale.py [--sizes 1000 3000 10000] [--steps 30]
 """
 
 from __future__ import annotations
@@ -47,12 +48,16 @@ import khop  # noqa: E402
 from khop.integrate import METHODS  # noqa: E402
 
 
+def mean_degree(n: int) -> float:
+    return max(8.0, 2.5 * float(np.log(n)))
+
+
 def scenario(n: int):
     return khop.parse_scenario(
         f"""
 name = "scale-{n}"
 [network]
-generator = {{ type = "random_geometric", n = {n}, mean_degree = 8, seed = 1 }}
+generator = {{ type = "random_geometric", n = {n}, mean_degree = {mean_degree(n)}, seed = 1 }}
 k = 3
 [controller]
 task = {{ type = "hops", hops = [2, 3], per_agent = 1, seed = 1 }}
@@ -68,7 +73,12 @@ def connected_scenario(n: int):
     for seed in range(1, 50):
         sc = scenario(n).replace(
             network={
-                "generator": {"type": "random_geometric", "n": n, "mean_degree": 8, "seed": seed}
+                "generator": {
+                    "type": "random_geometric",
+                    "n": n,
+                    "mean_degree": mean_degree(n),
+                    "seed": seed,
+                }
             }
         )
         try:
@@ -110,7 +120,7 @@ def triad_bandwidth(total_bytes: int, repeats: int = 5) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[500, 1000, 2000])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 3000, 10000])
     parser.add_argument("--steps", type=int, default=30)
     args = parser.parse_args()
     warnings.simplefilter("ignore", khop.KhopWarning)

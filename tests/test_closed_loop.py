@@ -17,8 +17,9 @@ from khop.design import design_observer
 from khop.dynamics import make_model
 from khop.errors import KhopInputError, KhopWarning
 from khop.graph import Network, pair_structure
-from khop.integrate import ClosedLoop, LoopState, integrate, plant_dt_max
+from khop.integrate import ClosedLoop, LoopState, integrate
 from khop.observer import ObserverGains, innovation, observer_rates, sign
+from khop.plant import plant_dt_max
 
 PATH = Network.from_edges([[1, 2], [2, 3], [3, 4]])
 

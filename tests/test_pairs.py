@@ -67,3 +67,19 @@ def test_entries_is_a_sparse_lookup():
     m = sp.csr_array(np.array([[0, 2, 0], [3, 0, 0], [0, 0, 5]]))
     got = entries(m, np.array([0, 0, 1, 2, 2]), np.array([1, 0, 0, 2, 1]))
     np.testing.assert_array_equal(got, [2, 0, 3, 5, 0])
+
+
+@pytest.mark.parametrize("name", ["paper", "formation", "flocking", "nonlinear-consensus"])
+def test_the_large_system_plant_bound_agrees_with_the_dense_one(name, monkeypatch):
+    """Above DENSE_LIMIT the bound comes from the blocks A - λ K - K_d over [0, λ_max(L_T)];
+    forced on the examples, it matches the dense Jacobian's to the grid's resolution."""
+    import khop.plant as plant
+
+    system = khop.build_system(khop.builtin_scenario(name))
+    dense = plant.plant_dt_max(system.loop)
+    monkeypatch.setattr(plant, "DENSE_LIMIT", 0)
+    sampled = plant.plant_dt_max(system.loop)
+    assert sampled <= dense * (1 + 1e-9)  # the grid holds the spectrum's hull: never larger
+    assert sampled >= dense * (1 - 1e-3)
+    spectrum = plant.nominal_spectrum(system.loop)
+    assert spectrum.growing().size == 0

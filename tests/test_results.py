@@ -208,6 +208,7 @@ def test_core_modules_do_not_import_upper_layers():
         "controllers",
         "tasks",
         "integrate",
+        "plant",
         "system",
         "metrics",
         "summaries",

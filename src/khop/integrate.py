@@ -25,7 +25,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from khop.controllers import TaskController
-from khop.design import MARGINAL_RTOL
 from khop.dynamics import AgentModel
 from khop.errors import KhopInputError
 from khop.graph import PairStructure
@@ -42,10 +41,7 @@ __all__ = [
     "euler_step",
     "implicit_init",
     "implicit_step",
-    "NominalSpectrum",
     "integrate",
-    "nominal_spectrum",
-    "plant_dt_max",
     "recorded_steps",
     "step_times",
 ]
@@ -173,78 +169,6 @@ def implicit_step(
     err_u, warm_u, bad_u = blocks.input.solve(r_u, warm_u)
     uhat_next = u_true - err_u.reshape(u_true.shape)
     return LoopState(x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u, u_next)
-
-
-@dataclass(frozen=True, slots=True, eq=False)
-class NominalSpectrum:
-    """The eigenvalues of the nominal closed loop ``x' = A x + q(x)`` (true states).
-
-    Attributes
-    ----------
-    eigenvalues : ndarray of complex, shape (n N,)
-    scale : float
-        ``||J||_F``: a mode with ``|Re mu| <= MARGINAL_RTOL scale`` is marginal
-        (the objective's invariant directions, e.g. the consensus value, and
-        rotations from ``A``; see :data:`khop.design.MARGINAL_RTOL`).
-    """
-
-    eigenvalues: np.ndarray
-    scale: float
-
-    def growing(self) -> np.ndarray:
-        """The modes that grow, ``Re mu > MARGINAL_RTOL ||J||``, largest real part first."""
-        mu = self.eigenvalues[self.eigenvalues.real > MARGINAL_RTOL * self.scale]
-        return mu[np.argsort(-mu.real)]
-
-    def decaying(self) -> np.ndarray:
-        """The modes that decay, ``Re mu < -MARGINAL_RTOL ||J||``."""
-        return self.eigenvalues[self.eigenvalues.real < -MARGINAL_RTOL * self.scale]
-
-
-def nominal_spectrum(loop: ClosedLoop) -> NominalSpectrum:
-    """Eigenvalues of the plant under its nominal (centralised) controller.
-
-    The nominal closed loop ``x' = A x + q(x)`` is affine for khop's
-    controllers; its Jacobian is read off column by column (dense: the
-    Lipschitz drift ``f`` is not included).
-    """
-    n, dim = loop.structure.network.n, loop.model.dim
-    base = loop.controller.centralised_input(np.zeros((n, dim)))
-    size = n * dim
-    jac = np.empty((size, size))
-    unit = np.zeros((n, dim))
-    for col in range(size):
-        unit.flat[col] = 1.0
-        du = loop.controller.centralised_input(unit) - base
-        jac[:, col] = (unit @ loop.model.A.T + du).ravel()
-        unit.flat[col] = 0.0
-    # ||J||_F scaled by its largest entry first: the plain sum of squares
-    # overflows for entries near 1e154 and beyond.
-    peak = float(np.abs(jac).max(initial=0.0))
-    scale = peak * float(np.linalg.norm(jac / peak)) if peak > 0 else 0.0
-    return NominalSpectrum(np.linalg.eigvals(jac), scale)
-
-
-def plant_dt_max(loop: ClosedLoop, spectrum: NominalSpectrum | None = None) -> float:
-    """Largest stable forward-Euler step of the plant under its nominal (centralised) controller.
-
-    The Euler condition ``dt < -2 Re(mu) / |mu|^2`` applied to the decaying
-    eigenvalues of :func:`nominal_spectrum`.  Zero and purely imaginary modes
-    carry no stability bound; round-off moves them off the axis by about
-    ``eps ||J||`` (more in a defective block), so "decaying" is judged
-    relative to ``||J||``, the same rule as the observers' bound.
-
-    Returns
-    -------
-    float
-        ``inf`` when the nominal loop has no decaying mode.
-    """
-    decaying = (spectrum or nominal_spectrum(loop)).decaying()
-    if decaying.size == 0:
-        return float("inf")
-    size = np.abs(decaying)
-    # -2 Re(mu) / |mu|^2 as (-2 Re(mu) / |mu|) / |mu|: |mu|^2 underflows to 0 for |mu| < 1e-154.
-    return float(np.min((-2.0 * decaying.real / size) / size))
 
 
 @dataclass(frozen=True, slots=True)

@@ -32,14 +32,9 @@ from khop.dynamics import AgentModel, make_model
 from khop.errors import KhopInputError, KhopWarning
 from khop.generators import generated_network
 from khop.graph import Network, PairStructure, pair_structure
-from khop.integrate import (
-    ClosedLoop,
-    LoopState,
-    NominalSpectrum,
-    nominal_spectrum,
-    plant_dt_max,
-)
+from khop.integrate import ClosedLoop, LoopState
 from khop.observer import ObserverGains
+from khop.plant import NominalSpectrum, nominal_spectrum, plant_dt_max
 from khop.schema import FlockingGain, OffsetsSpec, Uniform
 from khop.tasks import offsets_of, task_edges_of
 
@@ -89,13 +84,13 @@ class System:
         return self.structure.network
 
     def nominal_spectrum(self) -> NominalSpectrum:
-        """:func:`khop.integrate.nominal_spectrum` of this closed loop, computed once."""
+        """:func:`khop.plant.nominal_spectrum` of this closed loop, computed once."""
         if "spectrum" not in self._cache:
             self._cache["spectrum"] = nominal_spectrum(self.loop)
         return self._cache["spectrum"]
 
     def plant_dt_max(self) -> float:
-        """:func:`khop.integrate.plant_dt_max` of this closed loop, computed once."""
+        """:func:`khop.plant.plant_dt_max` of this closed loop, computed once."""
         if "plant_dt_max" not in self._cache:
             self._cache["plant_dt_max"] = plant_dt_max(self.loop, self.nominal_spectrum())
         return self._cache["plant_dt_max"]
@@ -131,7 +126,7 @@ class System:
         Forward Euler must stay below the observers' bound
         (:func:`khop.design.euler_dt_max`); both methods step the plant
         explicitly, so both must stay below the nominal closed loop's bound
-        (:func:`khop.integrate.plant_dt_max`).
+        (:func:`khop.plant.plant_dt_max`).
         """
         try:
             self._check_step()
