@@ -25,7 +25,8 @@ def random_structures(count: int, seed: int = 0):
 
 
 def test_paper_parameters_are_reproduced():
-    """DESIGN.md section 2: omega = 1/lmin(M_l) with l_f = 0, pi with d_udot = 1."""
+    """The paper's Section VI (docs/design-notes.md, "Signs and gains"): omega = 1/lmin(M_l)
+    with l_f = 0, pi with d_udot = 1, on the path 1-2-3-4 with k = 3."""
     st = pair_structure(PATH, 3)
     d = design_observer(st, make_model("single_integrator", 2), 20.0, input_rate_bound=1.0)
     np.testing.assert_allclose(d.omega_min, [2.618034, 1.0, 1.0, 2.618034], atol=1e-6)
