@@ -235,7 +235,7 @@ def _build(scenario: Scenario, scheme: str | None) -> System:
         controller = make_controller(
             structure,
             ctrl.type,
-            _task_edges(ctrl, network),
+            _task_edges(ctrl, structure),
             model.dim,
             offsets=_offsets(ctrl, network.n, model),
             gain=_controller_gain(ctrl.gain),
@@ -296,9 +296,9 @@ def _design(structure: PairStructure, model: AgentModel, obs) -> ObserverDesign:
     )
 
 
-def _task_edges(ctrl, network: Network) -> list:
-    if ctrl.task is not None:
-        return task_edges_of(network, ctrl.task)
+def _task_edges(ctrl, structure: PairStructure) -> list:
+    if ctrl.task is not None:  # hops <= k (checked), so the structure's hop matrix has them
+        return task_edges_of(structure.network, ctrl.task, structure.hops)
     return [list(e) for e in ctrl.task_edges]
 
 

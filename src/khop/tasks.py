@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import scipy.sparse as sp
 
 from khop.errors import KhopInputError
 from khop.graph import Network
@@ -22,17 +23,31 @@ from khop.pairs import hop_levels
 __all__ = ["offsets_of", "task_edges_of"]
 
 
-def task_edges_of(network: Network, spec) -> list[tuple]:
+def task_edges_of(network: Network, spec, hops=None) -> list[tuple]:
     """The task edges a :class:`~khop.schema.TaskSpec` picks, as label pairs.
+
+    Parameters
+    ----------
+    network : Network
+    spec : TaskSpec
+    hops : scipy.sparse.csr_array, optional
+        ``d(i, j)`` for agents up to some radius at least ``max(spec.hops)``
+        apart (:attr:`khop.graph.PairStructure.hops`, already built for the
+        run); found by :func:`khop.pairs.hop_levels` when not given.
 
     Raises
     ------
     KhopInputError
         If some agent has no partner at any of the given hop distances.
     """
-    levels = hop_levels(network.adjacency, max(spec.hops))
-    candidates = sum(levels[h - 1].astype(np.int8) for h in sorted(set(spec.hops))).tocoo()
-    rows, cols = candidates.row, candidates.col
+    if hops is None:
+        levels = hop_levels(network.adjacency, max(spec.hops))
+        hops = sum(h * level.astype(np.int8) for h, level in enumerate(levels, start=1))
+    found = sp.coo_array(hops)
+    wanted = np.isin(found.data, list(spec.hops))
+    # Row-major order, as the per-row pick below needs.
+    order = np.lexsort((found.col[wanted], found.row[wanted]))
+    rows, cols = found.row[wanted][order], found.col[wanted][order]
     lonely = np.setdiff1d(np.arange(network.n), rows)
     if lonely.size:
         shown = ", ".join(repr(network.labels[i]) for i in lonely[:5])
