@@ -223,14 +223,23 @@ def khop_sets(network: Network, k: int, distances: np.ndarray | None = None) -> 
     intent ("2-hop distant or more") and its example fix shortest-path
     distance, which is what this returns.
 
+    By the sparse breadth-first search of :func:`khop.pairs.hop_levels`,
+    as the pair structure finds them, unless ``distances`` (all-pairs, shape
+    ``(n, n)``) are given.
+
     Returns
     -------
     list of ndarray of int, length n
         ``sets[i]`` holds the indices ``j`` with ``2 <= d(i, j) <= k``, ascending.
     """
     _check_k(k)
-    d = hop_distances(network) if distances is None else distances
-    return [np.flatnonzero((row >= 2) & (row <= k)) for row in d]
+    if distances is not None:
+        return [np.flatnonzero((row >= 2) & (row <= k)) for row in distances]
+    within = sp.csr_array(
+        sum(level.astype(np.int8) for level in hop_levels(network.adjacency, k)[1:])
+    )
+    within.sort_indices()
+    return np.split(within.indices.astype(np.intp), within.indptr[1:-1])
 
 
 def _check_k(k) -> None:
