@@ -385,13 +385,13 @@ def compare(
         systems["predecessor"] = build_system(own, scheme="predecessor")
     except KhopInputError as exc:
         raise exc.within("compare") from None
-    systems["centralised"] = systems[scenario.observer.scheme]
     if method is not None and method != scenario.simulation.method:
         try:
             systems = {name: sys.with_simulation(method=method) for name, sys in systems.items()}
         except KhopInputError as exc:
             raise exc.within("compare") from None
         scenario = systems["khop"].scenario
+    systems["centralised"] = systems[scenario.observer.scheme]
     runs = {}
     for k, name in enumerate(SCHEME_NAMES):
         step = None
