@@ -134,3 +134,41 @@ def test_bad_network_sources_are_refused_in_one_line(tmp_path, content, network,
     err = capsys.readouterr().err
     assert says in err and err.count("\n") == 1, err
     assert not (tmp_path / "out").exists()
+
+
+def test_largest_component_is_the_giant_component_of_an_oracle():
+    """component = 'largest': networkx's largest component, renumbered 0..m-1 in order."""
+    spec = GeneratorSpec(
+        type="random_geometric", n=3000, mean_degree=6.0, seed=2, component="largest"
+    )
+    n, edges = generate(spec)
+    full = nx.Graph()
+    full.add_nodes_from(range(n))
+    full.add_edges_from(edges.tolist())
+    assert nx.number_connected_components(full) > 1  # the case this option is for
+    giant = sorted(max(nx.connected_components(full), key=len))
+    with pytest.warns(khop.KhopWarning, match=f"kept the largest component, {len(giant):,}"):
+        network = generated_network(spec)
+    assert network.labels == tuple(range(len(giant)))
+    renumber = {old: new for new, old in enumerate(giant)}
+    expected = sorted(
+        tuple(sorted((renumber[a], renumber[b]))) for a, b in full.subgraph(giant).edges
+    )
+    assert sorted(map(tuple, network.edges.tolist())) == expected
+    assert (network.adjacency != network.adjacency.T).nnz == 0
+    assert network.adjacency.sum() == 2 * len(expected)
+
+
+def test_largest_component_refuses_per_agent_arrays():
+    text = """
+name = "lc"
+[network]
+generator = { type = "random_geometric", n = 50, mean_degree = 3, seed = 1, component = "largest" }
+k = 2
+[agents]
+x0 = [[0.0, 0.0]]
+[controller]
+task = { type = "hops", hops = [2], per_agent = 1 }
+"""
+    with pytest.raises(KhopInputError, match="known only once the graph is generated"):
+        khop.parse_scenario(text)

@@ -11,13 +11,15 @@ Lemma 2 needs a connected graph).
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import csgraph
 
-from khop.errors import KhopInputError
+from khop.errors import KhopInputError, KhopWarning
 from khop.graph import Network
+from khop.schema import COMPONENT_NAMES
 
 __all__ = ["generate", "generated_network"]
 
@@ -36,13 +38,43 @@ def generated_network(spec) -> Network:
     rows = np.concatenate([edges[:, 0], edges[:, 1]])
     cols = np.concatenate([edges[:, 1], edges[:, 0]])
     adjacency = sp.csr_array((data, (rows, cols)), shape=(n, n))
-    count, _ = csgraph.connected_components(adjacency, directed=False)
+    count, component = csgraph.connected_components(adjacency, directed=False)
+    if count > 1 and spec.component == "largest":
+        return _largest_component(spec, edges, adjacency, count, component)
     if count > 1:
         raise KhopInputError(
             f"[network] generator {spec.type!r} with n = {n} gave a disconnected graph "
-            f"({count} components); {_connect_hint(spec)}"
+            f"({count} components); {_connect_hint(spec)}, or keep the largest component "
+            "with component = 'largest'"
         )
     return Network(tuple(range(n)), edges, adjacency)
+
+
+def _largest_component(spec, edges, adjacency, count: int, component: np.ndarray) -> Network:
+    """The largest connected component, its agents renumbered ``0..m-1`` in generated order.
+
+    A random geometric graph of fixed mean degree is connected only below a few
+    thousand agents (connectivity needs a mean degree near ``ln n``), but
+    almost all of it is one giant component: this keeps that component, and
+    says how many agents it dropped.
+    """
+    sizes = np.bincount(component)
+    kept = component == int(np.argmax(sizes))
+    m = int(kept.sum())
+    if m < 2:
+        raise KhopInputError(
+            f"[network] generator {spec.type!r} with n = {spec.n}: the largest component has "
+            f"one agent; {_connect_hint(spec)}"
+        )
+    new_index = np.cumsum(kept) - 1
+    edges = new_index[edges[kept[edges[:, 0]]]]  # both ends share a component
+    warnings.warn(
+        f"[network] generator {spec.type!r}: kept the largest component, {m:,} of "
+        f"{spec.n:,} agents ({spec.n - m:,} dropped in {count - 1:,} other components)",
+        KhopWarning,
+        stacklevel=3,
+    )
+    return Network(tuple(range(m)), edges, adjacency[kept][:, kept])
 
 
 def generate(spec) -> tuple[int, np.ndarray]:
@@ -56,6 +88,11 @@ def generate(spec) -> tuple[int, np.ndarray]:
     """
     n, kind = spec.n, spec.type
     _allowed(spec)
+    if spec.component not in COMPONENT_NAMES:
+        raise KhopInputError(
+            f"[network] generator component = {spec.component!r}: one of "
+            f"{', '.join(COMPONENT_NAMES)}"
+        )
     rng = np.random.default_rng(spec.seed)
     if kind == "path":
         i = np.arange(n - 1)

@@ -29,6 +29,7 @@ __all__ = [
     "AgentsSpec",
     "ControllerSpec",
     "FlockingGain",
+    "COMPONENT_NAMES",
     "GENERATOR_NAMES",
     "GeneratorSpec",
     "NetworkSpec",
@@ -94,6 +95,7 @@ class FlockingGain(_Spec, kw_only=True):
     damping: _described(float, "k_d, >= 0", ge=0) = 0.0
 
 
+COMPONENT_NAMES = ("all", "largest")
 GENERATOR_NAMES = ("random_geometric", "grid", "ring", "erdos_renyi", "small_world", "path", "star")
 
 
@@ -114,6 +116,11 @@ class GeneratorSpec(_Spec, kw_only=True):
         None
     )
     rows: _optional(int, "grid: rows (columns = n / rows)", ge=1) = None
+    component: _named(
+        "'all' refuses a disconnected graph; 'largest' keeps its largest connected "
+        "component, renumbered 0..m-1",
+        COMPONENT_NAMES,
+    ) = "all"
 
 
 class NetworkSpec(_Spec, kw_only=True):

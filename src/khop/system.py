@@ -32,7 +32,7 @@ from khop.dynamics import AgentModel, make_model
 from khop.errors import KhopInputError, KhopWarning
 from khop.generators import generated_network
 from khop.graph import Network, PairStructure, pair_structure
-from khop.integrate import ClosedLoop, LoopState
+from khop.methods import ClosedLoop, LoopState
 from khop.observer import ObserverGains
 from khop.plant import NominalSpectrum, nominal_spectrum, plant_dt_max
 from khop.schema import FlockingGain, OffsetsSpec, Uniform

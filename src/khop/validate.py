@@ -81,6 +81,19 @@ def check_values(spec: ScenarioSpec) -> None:
         _check_shape(agents.A, (dim, dim), "[agents] A", f"a {dim} x {dim} matrix for dim = {dim}")
     elif agents.model == "linear":
         raise KhopInputError("[agents] A is required for model = 'linear'; give an N x N matrix")
+    gen = spec.network.generator
+    if gen is not None and gen.component == "largest":
+        per_agent = [
+            name
+            for name, value in (("[agents] x0", agents.x0), ("[controller] offsets", ctrl.offsets))
+            if isinstance(value, tuple)
+        ]
+        if per_agent:
+            raise KhopInputError(
+                f"{per_agent[0]} is given per agent, but with generator component = 'largest' "
+                "the number of agents is known only once the graph is generated; give "
+                "x0 = { uniform = [lo, hi] } and offsets = { shape = ... }"
+            )
     if isinstance(agents.x0, Uniform):
         lo, hi = agents.x0.uniform
         if not lo < hi:
