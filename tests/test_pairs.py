@@ -16,6 +16,7 @@ from tests.reference.dense_pairs import dense_pair_parts
 
 
 def assert_same(structure, dense) -> None:
+    dist = dense["distances"]
     for name in ("estimator", "target", "target_ptr", "pin"):
         np.testing.assert_array_equal(getattr(structure, name), dense[name], err_msg=name)
     difference = sp.csr_array(structure.M - dense["M"])
@@ -25,7 +26,28 @@ def assert_same(structure, dense) -> None:
     # The same LAPACK routine on the same matrices: the same eigenvalues.
     np.testing.assert_array_equal(structure.eig_min, dense["eig_min"])
     np.testing.assert_array_equal(structure.eig_max, dense["eig_max"])
-    dist = dense["distances"]
+    for l, block in enumerate(dense["blocks"]):  # the full spectra, batched, are each block's own
+        np.testing.assert_array_equal(
+            structure.eigenvalues[structure.block(l)], np.linalg.eigvalsh(block)
+        )
+    # Each pair's terms, in summation order: a neighbour's estimate or relayed truth.
+    n_pairs = structure.n_pairs
+    for p in range(n_pairs):
+        i, l = structure.estimator[p], structure.target[p]
+        want = []
+        for j in sorted(
+            structure.network.adjacency.indices[
+                structure.network.adjacency.indptr[i] : structure.network.adjacency.indptr[i + 1]
+            ]
+        ):
+            q = structure.pair_index(int(j), int(l))
+            if q >= 0:
+                want.append(q)
+            elif structure.scheme == "khop" and dist[j, l] == 1:
+                want.append(n_pairs + l)
+        if structure.scheme == "predecessor" and i == l:
+            want.append(n_pairs + l)
+        np.testing.assert_array_equal(structure.terms.sources_of(p), want)
     within = (dist >= 1) & (dist <= structure.k)
     i, j = np.nonzero(np.ones_like(dist, dtype=bool))
     got = entries(structure.hops, i, j).reshape(dist.shape)

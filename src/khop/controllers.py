@@ -319,10 +319,7 @@ def make_controller(
         (np.ones(adjacent.sum()), (rows[adjacent], cols[adjacent])), shape=(n, n)
     )
     far = ~adjacent
-    pair_idx = np.array(
-        [structure.pair_index(i, j) for i, j in zip(rows[far], cols[far], strict=True)],
-        dtype=np.intp,
-    )
+    pair_idx = entries(structure.pair_of, rows[far], cols[far]).astype(np.intp) - 1
     if np.any(pair_idx < 0):  # cannot happen for distance 2..k, kept as a guard
         raise KhopInputError("a task edge has no estimate to serve it")
     estimate_part = sp.csr_array(

@@ -413,9 +413,7 @@ def euler_dt_max(
         some mode grows, ``Re mu > MARGINAL_RTOL ||block||_F``, so that no
         step is stable).
     """
-    lams = np.concatenate([np.linalg.eigvalsh(b) for b in structure.blocks if b.size] or [[]])
-    gains = np.repeat(omega, structure.block_sizes())
-    c = gains * lams
+    c = np.repeat(omega, structure.block_sizes()) * structure.eigenvalues
     if c.size == 0:
         return float("inf")
     blocks = A[None, :, :] - c[:, None, None] * G[None, :, :]

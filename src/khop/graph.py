@@ -38,6 +38,7 @@ from scipy.sparse import csgraph
 from khop.errors import KhopInputError
 from khop.pairs import (
     InnovationTerms,
+    block_extremes,
     block_spectra,
     dense_blocks,
     entries,
@@ -277,6 +278,9 @@ class PairStructure:
         ``blockdiag(M_l)``.
     eig_min, eig_max : ndarray of float, shape (n,)
         Extreme eigenvalues of each ``M_l``; NaN where ``K_l`` is empty.
+    eigenvalues : ndarray of float, shape (n_pairs,)
+        Every eigenvalue of every ``M_l``: target ``l``'s, ascending, at
+        :meth:`block` ``(l)``.
     pair_of : scipy.sparse.csr_array of int, shape (n, n)
         ``pair_of[i, l] - 1`` is the pair index of ``(i, l)``; 0 where ``i``
         does not estimate ``l``.
@@ -295,6 +299,7 @@ class PairStructure:
     M: sp.csr_array
     eig_min: np.ndarray
     eig_max: np.ndarray
+    eigenvalues: np.ndarray
     pair_of: sp.csr_array
     terms: InnovationTerms
     _cache: dict = field(default_factory=dict, init=False, repr=False)
@@ -380,7 +385,8 @@ def pair_structure(network: Network, k: int, scheme: str = "khop") -> PairStruct
         pin = (estimators == targets).astype(float)
     terms = innovation_terms(estimators, targets, adj, scheme)
     M = _pinned_laplacians(terms, pin, len(targets))
-    eig_min, eig_max = block_spectra(M, target_ptr)
+    eigenvalues = block_spectra(M, target_ptr)
+    eig_min, eig_max = block_extremes(eigenvalues, target_ptr)
     live = ~np.isnan(eig_min)
     # Backward stable: each eigenvalue is within ~|K_l| eps ||M_l|| of an exact one.
     bad = np.flatnonzero(live & (eig_min <= _PD_SLACK * np.diff(target_ptr) * eig_max))
@@ -391,9 +397,11 @@ def pair_structure(network: Network, k: int, scheme: str = "khop") -> PairStruct
             f"(smallest eigenvalue {eig_min[l]:.3g}); "
             "the paper's Lemma 2 needs a connected graph"
         )
+    # by_target holds the pairs in pair order: its transpose is "pair + 1 at [i, l]".
     pair_of = sp.csr_array(
-        (np.arange(1, len(targets) + 1), (estimators, targets)), shape=(n, n), dtype=np.intp
-    )
+        (np.arange(1, len(targets) + 1, dtype=np.intp), estimators, target_ptr), shape=(n, n)
+    ).T.tocsr()
+    pair_of.sort_indices()
     return PairStructure(
         network=network,
         k=int(k),
@@ -406,6 +414,7 @@ def pair_structure(network: Network, k: int, scheme: str = "khop") -> PairStruct
         M=M,
         eig_min=eig_min,
         eig_max=eig_max,
+        eigenvalues=eigenvalues,
         pair_of=pair_of,
         terms=terms,
     )

@@ -17,6 +17,7 @@ import scipy.sparse as sp
 
 __all__ = [
     "InnovationTerms",
+    "block_extremes",
     "block_spectra",
     "dense_blocks",
     "entries",
@@ -63,18 +64,16 @@ def hop_levels(adjacency, max_hops: int) -> list[sp.csr_array]:
 def entries(matrix: sp.csr_array, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     """``matrix[rows[m], cols[m]]`` for every ``m``, 0 where absent; vectorised, shape (len(rows),).
 
-    The sorted keys ``row * n + col`` of the nonzeros are searched, so the
-    cost is ``O((nnz + m) log nnz)`` and nothing ``n x n`` is formed.
+    scipy's element lookup searches each row's own (sorted) indices, so the
+    cost is ``O(m log(row length))`` with the row in cache for runs of the
+    same row, and nothing ``n x n`` is formed.
     """
     matrix = sp.csr_array(matrix)
     matrix.sum_duplicates()  # sorted, unique indices within each row
-    n_cols = matrix.shape[1]
-    keys = np.repeat(np.arange(matrix.shape[0]), np.diff(matrix.indptr)) * n_cols + matrix.indices
-    wanted = np.asarray(rows, dtype=np.int64) * n_cols + np.asarray(cols, dtype=np.int64)
-    if not len(keys):
-        return np.zeros(len(wanted), dtype=matrix.dtype)
-    at = np.minimum(np.searchsorted(keys, wanted), len(keys) - 1)
-    return np.where(keys[at] == wanted, matrix.data[at], 0).astype(matrix.dtype)
+    rows = np.asarray(rows, dtype=np.intp)
+    if not len(rows):
+        return np.zeros(0, dtype=matrix.dtype)
+    return np.asarray(matrix[rows, np.asarray(cols, dtype=np.intp)]).ravel()
 
 
 def _is_edge(adj: sp.csr_array, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -127,10 +126,12 @@ def innovation_terms(estimator, target, adjacency, scheme) -> InnovationTerms:
     start = np.repeat(adj.indptr[estimator] - np.cumsum(length) + length, length)
     j = adj.indices[start + np.arange(len(row))]
     l = target[row]
-    # Pairs are sorted by (target, estimator): target * n + estimator is a sorted key.
-    keys, wanted = target * n + estimator, l * n + j
-    q = np.minimum(np.searchsorted(keys, wanted), max(n_pairs - 1, 0))
-    estimates = keys[q] == wanted if n_pairs else np.zeros(0, dtype=bool)
+    # Pairs are sorted by (target, estimator), so they are the CSR of "pair + 1
+    # at [target, estimator]" as they stand: look each (l, j) up there.
+    target_ptr = np.searchsorted(target, np.arange(n + 1)).astype(np.intp)
+    pair_at = sp.csr_array((np.arange(1, n_pairs + 1), estimator, target_ptr), shape=(n, n))
+    q = entries(pair_at, l, j) - 1
+    estimates = q >= 0
     # j relays x_l when j ~ l: look (j, l) up among the sorted adjacency keys.
     relays = _is_edge(adj, j, l) if scheme == "khop" else np.zeros_like(estimates)
     row, src = row[estimates | relays], np.where(estimates, q, n_pairs + l)[estimates | relays]
@@ -146,7 +147,10 @@ def innovation_terms(estimator, target, adjacency, scheme) -> InnovationTerms:
     position[order] = np.arange(n_pairs)
     counts = np.bincount(rank).astype(np.intp) if len(rank) else np.zeros(0, dtype=np.intp)
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.intp)
-    source = src[np.lexsort((position[row], rank))].astype(np.intp)
+    # The pairs with an r-th term are the first counts[r] of `order` (it sorts by
+    # descending count), so a term's slot is offsets[r] + position: a scatter, no sort.
+    source = np.empty(len(src), dtype=np.intp)
+    source[offsets[rank] + position[row]] = src
     return InnovationTerms(order, position, counts, source, offsets)
 
 
@@ -175,8 +179,27 @@ def _stacks(M: sp.csr_array, target_ptr: np.ndarray):
             yield targets, stack
 
 
-def block_spectra(M: sp.csr_array, target_ptr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Smallest and largest eigenvalue of every block ``M_l``, batched by block size.
+def block_spectra(M: sp.csr_array, target_ptr: np.ndarray) -> np.ndarray:
+    """Every eigenvalue of every block ``M_l``, batched by block size.
+
+    One LAPACK call per stack of equal-sized blocks; each block's values are
+    the ones ``np.linalg.eigvalsh`` gives for it alone (the same routine).
+
+    Returns
+    -------
+    ndarray, shape (n_pairs,)
+        Block ``l``'s eigenvalues, ascending, at ``target_ptr[l]:target_ptr[l + 1]``.
+    """
+    values = np.empty(M.shape[0])
+    for targets, stack in _stacks(M, target_ptr):
+        size = stack.shape[1]
+        at = target_ptr[targets][:, None] + np.arange(size)
+        values[at] = np.linalg.eigvalsh(stack)
+    return values
+
+
+def block_extremes(values: np.ndarray, target_ptr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest and largest of each block's ascending eigenvalues (:func:`block_spectra`).
 
     Returns
     -------
@@ -185,9 +208,9 @@ def block_spectra(M: sp.csr_array, target_ptr: np.ndarray) -> tuple[np.ndarray, 
     """
     n = len(target_ptr) - 1
     eig_min, eig_max = np.full(n, np.nan), np.full(n, np.nan)
-    for targets, stack in _stacks(M, target_ptr):
-        ev = np.linalg.eigvalsh(stack)
-        eig_min[targets], eig_max[targets] = ev[:, 0], ev[:, -1]
+    live = np.diff(target_ptr) > 0
+    eig_min[live] = values[target_ptr[:-1][live]]
+    eig_max[live] = values[target_ptr[1:][live] - 1]
     return eig_min, eig_max
 
 
