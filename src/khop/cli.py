@@ -33,6 +33,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"khop {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
+    def agents_arg(parser) -> None:
+        parser.add_argument(
+            "--agents",
+            metavar="LABELS",
+            help=f"comma-separated agent labels for the per-agent rows (above {TABLE_AGENTS} "
+            "agents the table shows only the distributions over agents unless given; --json "
+            "lists every agent)",
+        )
+
     def scenario_arg(sp):
         sp.add_argument(
             "scenario",
@@ -76,10 +85,12 @@ def _parser() -> argparse.ArgumentParser:
     des = sub.add_parser("design", help="observer gains, their bounds and the step-size bound")
     scenario_arg(des)
     des.add_argument("--json", action="store_true", help="print JSON")
+    agents_arg(des)
 
     ana = sub.add_parser("analyze", help="k-hop neighbourhoods, pairs and the spectra of M_l")
     scenario_arg(ana)
     ana.add_argument("--json", action="store_true", help="print JSON")
+    agents_arg(ana)
 
     plot = sub.add_parser("plot", help="draw the figures of a results.nc file")
     plot.add_argument("results", type=Path, help="a results.nc written by 'khop run'")
@@ -201,7 +212,8 @@ def _cmd_design(args) -> int:
     from khop.summaries import design_report
     from khop.terminal import print_design_table
 
-    report = design_report(_build(_load(args.scenario)))
+    system = _build(_load(args.scenario))
+    report = design_report(system, agents=_listed_agents(args, system))
     if args.json:
         print(json.dumps(report, indent=2))
     else:
@@ -213,12 +225,26 @@ def _cmd_analyze(args) -> int:
     from khop.summaries import analyze_report
     from khop.terminal import print_analyze_table
 
-    report = analyze_report(_build(_load(args.scenario)))
+    system = _build(_load(args.scenario))
+    report = analyze_report(system, agents=_listed_agents(args, system))
     if args.json:
         print(json.dumps(report, indent=2))
     else:
         print_analyze_table(report)
     return 0
+
+
+#: Above this many agents a table lists only the agents named with --agents.
+TABLE_AGENTS = 100
+
+
+def _listed_agents(args, system) -> list | None:
+    """The per-agent rows to report: ``--agents``; else all, but none in a large network's table."""
+    if args.agents is not None:
+        return [name.strip() for name in args.agents.split(",") if name.strip()]
+    if not args.json and system.structure.network.n > TABLE_AGENTS:
+        return []
+    return None
 
 
 def _cmd_schema(args) -> int:

@@ -70,7 +70,8 @@ def _largest_component(spec, edges, adjacency, count: int, component: np.ndarray
     edges = new_index[edges[kept[edges[:, 0]]]]  # both ends share a component
     warnings.warn(
         f"[network] generator {spec.type!r}: kept the largest component, {m:,} of "
-        f"{spec.n:,} agents ({spec.n - m:,} dropped in {count - 1:,} other components)",
+        f"{spec.n:,} agents ({spec.n - m:,} dropped in {count - 1:,} other "
+        f"component{'s' if count > 2 else ''})",
         KhopWarning,
         stacklevel=3,
     )

@@ -14,6 +14,7 @@ import numpy as np
 
 from khop import __version__
 from khop.config import Scenario
+from khop.errors import KhopInputError
 from khop.metrics import (
     EXACT_RTOL,
     FLOOR_FACTOR,
@@ -25,7 +26,14 @@ from khop.metrics import (
 )
 from khop.system import System, build_system, round_down
 
-__all__ = ["analyze_report", "design_report", "recommended_steps", "run_summary"]
+__all__ = [
+    "analyze_report",
+    "design_report",
+    "distribution",
+    "recommended_steps",
+    "run_summary",
+    "select_agents",
+]
 
 
 def label(v):
@@ -45,56 +53,126 @@ def _system(target: Scenario | System) -> System:
     return target if isinstance(target, System) else build_system(target)
 
 
-def analyze_report(target: Scenario | System) -> dict:
+def select_agents(system: System, wanted) -> np.ndarray:
+    """Indices of the agents named in ``wanted`` (labels, or their text as typed), in order.
+
+    ``None`` selects every agent.
+
+    Raises
+    ------
+    KhopInputError
+        For a label that names no agent.
+    """
+    n = system.structure.network.n
+    if wanted is None:
+        return np.arange(n)
+    by_text = {str(lab): i for i, lab in enumerate(system.structure.network.labels)}
+    picked = []
+    for name in wanted:
+        if str(name) not in by_text:
+            raise KhopInputError(
+                f"--agents: no agent is labelled {str(name)!r} (labels such as "
+                f"{', '.join(list(by_text)[:5])})"
+            )
+        picked.append(by_text[str(name)])
+    return np.asarray(picked, dtype=np.intp)
+
+
+def distribution(values) -> dict:
+    """``{"min", "median", "max"}`` of the finite values (all ``None`` when there are none)."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if not v.size:
+        return {"min": None, "median": None, "max": None}
+    return {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max())}
+
+
+def analyze_report(target: Scenario | System, agents=None) -> dict:
     """The k-hop structure: neighbourhoods, pairs and the spectrum of each ``M_l``.
+
+    Parameters
+    ----------
+    target : Scenario or System
+    agents : sequence of labels, optional
+        The agents of the per-agent list (default: all of them).
 
     Returns
     -------
     dict
-        ``{"n", "k", "scheme", "pairs", "agents": [{"label", "neighbors", "khop",
-        "estimated_by", "M_eigmin", "M_eigmax"}]}``; ``khop`` lists the agents
-        that ``label`` estimates, ``estimated_by`` those that estimate it, and
-        the eigenvalues are those of ``M_label`` (null when nobody does).
+        ``{"n", "k", "scheme", "pairs", "aggregates", "agents": [{"label",
+        "neighbors", "khop", "estimated_by", "M_eigmin", "M_eigmax"}]}``;
+        ``khop`` lists the agents that ``label`` estimates, ``estimated_by``
+        those that estimate it, and the eigenvalues are those of ``M_label``
+        (null when nobody does).  ``aggregates`` holds the distributions
+        (min, median, max) over agents of the degree, ``|K_i|`` (targets
+        estimated), ``|K_l|`` (estimators of each target) and the extreme
+        eigenvalues of ``M_l``.
     """
     system = _system(target)
     st = system.structure
-    labels = st.network.labels
-    agents = []
-    for i in range(st.network.n):
-        agents.append(
+    net = st.network
+    labels = [label(v) for v in net.labels]
+    # Pairs are grouped by target; a stable sort by estimator groups them by
+    # estimator with targets ascending: each agent's K_i without a search per agent.
+    by_estimator = np.argsort(st.estimator, kind="stable")
+    estimator_ptr = np.searchsorted(st.estimator[by_estimator], np.arange(net.n + 1))
+    adj = net.adjacency
+    rows = []
+    for i in select_agents(system, agents).tolist():
+        rows.append(
             {
-                "label": label(labels[i]),
-                "neighbors": [label(labels[j]) for j in st.network.neighbors(i)],
-                "khop": [label(labels[j]) for j in st.targets_of(i)],
-                "estimated_by": [label(labels[j]) for j in st.estimator[st.block(i)]],
+                "label": labels[i],
+                "neighbors": [
+                    labels[j] for j in np.sort(adj.indices[adj.indptr[i] : adj.indptr[i + 1]])
+                ],
+                "khop": [
+                    labels[j]
+                    for j in st.target[by_estimator[estimator_ptr[i] : estimator_ptr[i + 1]]]
+                ],
+                "estimated_by": [labels[j] for j in st.estimator[st.block(i)]],
                 "M_eigmin": number(st.eig_min[i]),
                 "M_eigmax": number(st.eig_max[i]),
             }
         )
     return {
         "scenario": system.scenario.name,
-        "n": st.network.n,
+        "n": net.n,
         "k": st.k,
         "scheme": st.scheme,
-        "edges": len(st.network.edges),
+        "edges": len(net.edges),
         "pairs": st.n_pairs,
-        "agents": agents,
+        "aggregates": {
+            "degree": distribution(np.diff(adj.indptr)),
+            "targets_per_agent": distribution(np.diff(estimator_ptr)),
+            "estimators_per_target": distribution(st.block_sizes()),
+            "M_eigmin": distribution(st.eig_min),
+            "M_eigmax": distribution(st.eig_max),
+        },
+        "agents": rows,
     }
 
 
-def design_report(target: Scenario | System) -> dict:
+def design_report(target: Scenario | System, agents=None) -> dict:
     """The observer design: ``G``, each gain beside its bound, time bounds, step bound.
 
     Time bounds use the scenario's initial conditions (``x0`` and the
     estimates' starting values, and the controller's initial input).
 
+    Parameters
+    ----------
+    target : Scenario or System
+    agents : sequence of labels, optional
+        The agents of the per-agent list (default: all of them).
+
     Returns
     -------
     dict
         ``{"G", "G_condition", "euler_dt_max", "plant_dt_max",
-        "recommended_dt": {"euler", "implicit"}, "dt", "agents": [{"label",
-        "omega", "omega_min", "theta", "theta_min", "pi", "pi_min",
-        "Tx_bound", "Tu_bound", ...}]}``
+        "recommended_dt": {"euler", "implicit"}, "dt", "aggregates",
+        "agents": [{"label", "omega", "omega_min", "theta", "theta_min", "pi",
+        "pi_min", "Tx_bound", "Tu_bound", ...}]}``; ``aggregates`` holds the
+        distributions (min, median, max) over agents of ``|K_l|``, the gains,
+        their bounds and the time bounds.
     """
     system = _system(target)
     scenario = system.scenario
@@ -110,29 +188,33 @@ def design_report(target: Scenario | System) -> dict:
     plant = system.plant_dt_max()
     recommended = recommended_steps(d, plant, scenario.simulation.tolerance)
     labels = st.network.labels
-    agents = []
-    for i in range(st.network.n):
-        agents.append(
-            {
-                "label": label(labels[i]),
-                "estimators": int(d.block_size[i]),
-                "M_eigmin": number(d.eig_min[i]),
-                "M_eigmax": number(d.eig_max[i]),
-                "omega": float(d.omega[i]),
-                "omega_min": number(d.omega_min[i]),
-                "theta": float(d.theta[i]),
-                "theta_min": number(d.theta_min[i]),
-                "pi": float(d.pi[i]),
-                "pi_min": number(d.pi_min[i]),
-                "phi": number(d.phi[i]),
-                "psi": number(d.psi[i]),
-                "Tx_bound": number(tx[i]),
-                "Tu_bound": number(tu[i]),
-            }
-        )
+    columns = {
+        "estimators": d.block_size,
+        "M_eigmin": d.eig_min,
+        "M_eigmax": d.eig_max,
+        "omega": d.omega,
+        "omega_min": d.omega_min,
+        "theta": d.theta,
+        "theta_min": d.theta_min,
+        "pi": d.pi,
+        "pi_min": d.pi_min,
+        "phi": d.phi,
+        "psi": d.psi,
+        "Tx_bound": tx,
+        "Tu_bound": tu,
+    }
+    always_finite = {"omega", "theta", "pi"}
+    rows = []
+    for i in select_agents(system, agents).tolist():
+        row = {"label": label(labels[i]), "estimators": int(d.block_size[i])}
+        for key, values in columns.items():
+            if key != "estimators":
+                row[key] = float(values[i]) if key in always_finite else number(values[i])
+        rows.append(row)
     return {
         "scenario": scenario.name,
         "scheme": st.scheme,
+        "n": st.network.n,
         "G": d.G.tolist(),
         "G_condition": d.g_condition,
         "lipschitz": d.lipschitz,
@@ -144,7 +226,8 @@ def design_report(target: Scenario | System) -> dict:
         "dt": scenario.simulation.dt,
         "method": scenario.simulation.method,
         "warnings": list(system.warnings),
-        "agents": agents,
+        "aggregates": {key: distribution(values) for key, values in columns.items()},
+        "agents": rows,
     }
 
 

@@ -12,6 +12,7 @@ import time
 
 __all__ = [
     "Progress",
+    "aggregates",
     "print_analyze_table",
     "print_compare_tables",
     "print_design_table",
@@ -25,7 +26,29 @@ PROGRESS_AFTER_S = 2.0
 
 
 def print_design_table(report: dict) -> None:
-    """The design report: gains beside their bounds, time bounds, step bounds."""
+    """The design report: gains beside their bounds, time bounds, step bounds.
+
+    The per-agent table lists the report's ``agents`` (all of them for a small
+    network, only those asked for with ``--agents`` for a large one); the
+    distributions over all agents are printed above it when the list is not complete.
+    """
+    aggregates(
+        f"Observer design ({report['scenario']}): distributions over agents",
+        report["aggregates"],
+        {
+            "estimators": "|K_l|",
+            "omega": "omega",
+            "omega_min": "omega bound",
+            "theta": "theta",
+            "theta_min": "theta bound",
+            "pi": "pi",
+            "pi_min": "pi bound",
+            "Tx_bound": "Tx bound",
+            "Tu_bound": "Tu bound",
+        },
+        shown=len(report["agents"]),
+        total=report["n"],
+    )
     rows = [
         [
             a["label"],
@@ -41,11 +64,12 @@ def print_design_table(report: dict) -> None:
         ]
         for a in report["agents"]
     ]
-    table(
-        f"Observer design ({report['scenario']}, scheme {report['scheme']})",
-        ["agent", "|K|", "omega", ">=", "theta", ">", "pi", ">", "Tx bound", "Tu bound"],
-        rows,
-    )
+    if rows:
+        table(
+            f"Observer design ({report['scenario']}, scheme {report['scheme']})",
+            ["agent", "|K|", "omega", ">=", "theta", ">", "pi", ">", "Tx bound", "Tu bound"],
+            rows,
+        )
     g = report["G"]
     print(
         f"G = {g if len(g) > 1 else g[0]}; G^T A + A^T G - 2 G^T G: largest eigenvalue "
@@ -61,7 +85,25 @@ def print_design_table(report: dict) -> None:
 
 
 def print_analyze_table(report: dict) -> None:
-    """The analyze report: neighbourhoods, pairs and the spectra of ``M_l``."""
+    """The analyze report: neighbourhoods, pairs and the spectra of ``M_l``.
+
+    As :func:`print_design_table`: distributions first when the per-agent
+    list is not complete.
+    """
+    aggregates(
+        f"k-hop structure ({report['scenario']}: n = {report['n']}, k = {report['k']}, "
+        f"{report['pairs']:,} pairs): distributions over agents",
+        report["aggregates"],
+        {
+            "degree": "neighbours",
+            "targets_per_agent": "estimates (|K_i|)",
+            "estimators_per_target": "estimated by (|K_l|)",
+            "M_eigmin": "lmin(M_l)",
+            "M_eigmax": "lmax(M_l)",
+        },
+        shown=len(report["agents"]),
+        total=report["n"],
+    )
     rows = [
         [
             a["label"],
@@ -73,12 +115,24 @@ def print_analyze_table(report: dict) -> None:
         ]
         for a in report["agents"]
     ]
-    table(
-        f"k-hop structure ({report['scenario']}: n = {report['n']}, k = {report['k']}, "
-        f"{report['pairs']} pairs)",
-        ["agent", "neighbours", "estimates (K_i)", "estimated by", "lmin(M)", "lmax(M)"],
-        rows,
-    )
+    if rows:
+        table(
+            f"k-hop structure ({report['scenario']}: n = {report['n']}, k = {report['k']}, "
+            f"{report['pairs']} pairs)",
+            ["agent", "neighbours", "estimates (K_i)", "estimated by", "lmin(M)", "lmax(M)"],
+            rows,
+        )
+
+
+def aggregates(title: str, values: dict, names: dict, *, shown: int, total: int) -> None:
+    """A min / median / max table of a report's ``aggregates``, when not every agent is listed."""
+    if shown >= total:
+        return
+    rows = [
+        [label, values[key]["min"], values[key]["median"], values[key]["max"]]
+        for key, label in names.items()
+    ]
+    table(title, ["over agents", "min", "median", "max"], rows)
 
 
 def print_study_table(result) -> None:
