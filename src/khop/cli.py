@@ -144,11 +144,17 @@ def _load(path: str | None):
     return load_scenario(path)
 
 
-def _build(scenario):
-    """The scenario's system, with its step and recording checked: refused before any file."""
-    from khop.system import build_system
+def _build(scenario, args):
+    """The scenario's system, with its step and recording checked: refused before any file.
 
-    system = build_system(scenario)
+    On a terminal the set-up phase in progress is shown once set-up takes a
+    moment (10^5 agents take some seconds), unless ``--quiet`` or ``--json``.
+    """
+    from khop.system import build_system
+    from khop.terminal import SetupProgress
+
+    with SetupProgress(enabled=_shows_progress(args), label=scenario.name) as phase:
+        system = build_system(scenario, phase=phase)
     system.check_step()
     system.check_recording()
     return system
@@ -173,8 +179,11 @@ def _progress_for(args, label: str):
     """A progress bar on a terminal, unless ``--quiet`` or ``--json``."""
     from khop.terminal import Progress
 
-    enabled = not args.quiet and not args.json and sys.stderr.isatty()
-    return Progress(enabled=enabled, label=label)
+    return Progress(enabled=_shows_progress(args), label=label)
+
+
+def _shows_progress(args) -> bool:
+    return not getattr(args, "quiet", False) and not args.json and sys.stderr.isatty()
 
 
 def _cmd_run(args) -> int:
@@ -182,7 +191,7 @@ def _cmd_run(args) -> int:
     from khop.terminal import print_run_table
 
     scenario = _load(args.scenario)
-    system = _build(scenario)
+    system = _build(scenario, args)
     if args.animate:
         from khop.plotting.animation import position_components
 
@@ -212,7 +221,7 @@ def _cmd_design(args) -> int:
     from khop.summaries import design_report
     from khop.terminal import print_design_table
 
-    system = _build(_load(args.scenario))
+    system = _build(_load(args.scenario), args)
     report = design_report(system, agents=_listed_agents(args, system))
     if args.json:
         print(json.dumps(report, indent=2))
@@ -225,7 +234,7 @@ def _cmd_analyze(args) -> int:
     from khop.summaries import analyze_report
     from khop.terminal import print_analyze_table
 
-    system = _build(_load(args.scenario))
+    system = _build(_load(args.scenario), args)
     report = analyze_report(system, agents=_listed_agents(args, system))
     if args.json:
         print(json.dumps(report, indent=2))

@@ -28,7 +28,7 @@ Two schemes share the code:
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Iterable, Sequence
+from collections.abc import Callable, Hashable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -342,7 +342,9 @@ class PairStructure:
         return int(self.pair_of[estimator, target]) - 1
 
 
-def pair_structure(network: Network, k: int, scheme: str = "khop") -> PairStructure:
+def pair_structure(
+    network: Network, k: int, scheme: str = "khop", *, phase: Callable[[str], None] | None = None
+) -> PairStructure:
     """Build the pair index and ``M = blockdiag(M_l)`` for a scheme, in sparse operations.
 
     Parameters
@@ -353,6 +355,9 @@ def pair_structure(network: Network, k: int, scheme: str = "khop") -> PairStruct
     scheme : {"khop", "predecessor"}
         ``"khop"``: estimators of ``l`` at distance 2..k, ``h = |N_i ∩ N_l|``.
         ``"predecessor"``: the closed k-hop ball of ``l``, only ``l`` pinned.
+    phase : callable, optional
+        Called as ``phase(name)`` as each step starts (k-hop sets, innovation
+        terms, spectra of ``M_l``), for progress displays.
 
     Raises
     ------
@@ -363,9 +368,11 @@ def pair_structure(network: Network, k: int, scheme: str = "khop") -> PairStruct
     _check_k(k)
     if scheme not in SCHEMES:
         raise KhopInputError(f"unknown observer scheme {scheme!r}; valid: {', '.join(SCHEMES)}")
+    phase = phase or (lambda name: None)
     n = network.n
     adj = sp.csr_array(network.adjacency)
     adj.sort_indices()
+    phase("k-hop sets")
     levels = hop_levels(adj, k)
     hops = sum(h * level.astype(np.int8) for h, level in enumerate(levels, start=1)).tocsr()
     first = 2 if scheme == "khop" else 1
@@ -383,8 +390,10 @@ def pair_structure(network: Network, k: int, scheme: str = "khop") -> PairStruct
         pin = entries(adj @ adj, estimators, targets).astype(float)
     else:
         pin = (estimators == targets).astype(float)
+    phase("innovation terms")
     terms = innovation_terms(estimators, targets, adj, scheme)
     M = _pinned_laplacians(terms, pin, len(targets))
+    phase("spectra of M_l")
     eigenvalues = block_spectra(M, target_ptr)
     eig_min, eig_max = block_extremes(eigenvalues, target_ptr)
     live = ~np.isnan(eig_min)

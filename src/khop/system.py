@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -62,6 +63,8 @@ class System:
     loop : ClosedLoop
     x0 : ndarray, shape (n, N)
         Initial states in agent order (drawn once from the scenario's seed).
+    setup_seconds : tuple of (str, float)
+        Wall time of each set-up phase of :func:`build_system`, in order.
     warnings : tuple of str
         The :class:`~khop.errors.KhopWarning` messages of the build (a gain
         below its bound, a disconnected task graph, ...), for the summary.
@@ -75,6 +78,7 @@ class System:
     loop: ClosedLoop
     x0: np.ndarray
     warnings: tuple[str, ...] = ()
+    setup_seconds: tuple[tuple[str, float], ...] = ()
     # Derived values computed on first use (the parts above are frozen, so they stay valid).
     _cache: dict = field(default_factory=dict, init=False, repr=False)
 
@@ -171,7 +175,12 @@ class System:
             )
 
 
-def build_system(scenario: Scenario, *, scheme: str | None = None) -> System:
+def build_system(
+    scenario: Scenario,
+    *,
+    scheme: str | None = None,
+    phase: Callable[[str], None] | None = None,
+) -> System:
     """Build the network, pair structure, model, controller, design and closed loop.
 
     Parameters
@@ -179,6 +188,11 @@ def build_system(scenario: Scenario, *, scheme: str | None = None) -> System:
     scenario : Scenario
     scheme : {"khop", "predecessor"}, optional
         Override ``[observer] scheme``.
+    phase : callable, optional
+        Called as ``phase(name)`` when each set-up phase starts (the network,
+        the k-hop sets, the innovation terms, the spectra of ``M_l``, the
+        design, the controller, the plant's step bound), for progress
+        displays; the phases' wall times are kept in ``System.setup_seconds``.
 
     Raises
     ------
@@ -187,10 +201,11 @@ def build_system(scenario: Scenario, *, scheme: str | None = None) -> System:
         edge beyond k hops, ``G`` failing the paper's condition, a gain below
         zero.  The message starts with the scenario's source.
     """
+    clock = _PhaseClock(phase)
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", KhopWarning)
-            system = _build(scenario, scheme)
+            system = _build(scenario, scheme, clock)
     except KhopInputError as exc:
         raise exc.within(scenario.source) from None
     messages = []
@@ -198,16 +213,42 @@ def build_system(scenario: Scenario, *, scheme: str | None = None) -> System:
         if issubclass(w.category, KhopWarning):
             messages.append(str(w.message))
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-    return dataclasses.replace(system, warnings=tuple(messages))
+    return dataclasses.replace(system, warnings=tuple(messages), setup_seconds=clock.finish())
 
 
-def _build(scenario: Scenario, scheme: str | None) -> System:
+class _PhaseClock:
+    """Names the current set-up phase to a callback and times each phase."""
+
+    def __init__(self, callback: Callable[[str], None] | None):
+        self.callback = callback
+        self.times: list[tuple[str, float]] = []
+        self.name: str | None = None
+        self.started = time.perf_counter()
+
+    def __call__(self, name: str) -> None:
+        self._close()
+        self.name, self.started = name, time.perf_counter()
+        if self.callback is not None:
+            self.callback(name)
+
+    def _close(self) -> None:
+        if self.name is not None:
+            self.times.append((self.name, time.perf_counter() - self.started))
+            self.name = None
+
+    def finish(self) -> tuple[tuple[str, float], ...]:
+        self._close()
+        return tuple(self.times)
+
+
+def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None]) -> System:
     net, agents, ctrl, obs = (
         scenario.network,
         scenario.agents,
         scenario.controller,
         scenario.observer,
     )
+    phase("network")
     if net.generator is not None:
         network = generated_network(net.generator)
     else:
@@ -221,7 +262,8 @@ def _build(scenario: Scenario, scheme: str | None) -> System:
         A=None if agents.A is None else np.asarray(agents.A, dtype=float),
         amplitude=agents.amplitude,
     )
-    structure = pair_structure(network, net.k, scheme or obs.scheme)
+    structure = pair_structure(network, net.k, scheme or obs.scheme, phase=phase)
+    phase("observer design")
     with np.errstate(over="raise", invalid="raise", divide="raise"):
         try:
             design = _design(structure, model, obs)
@@ -231,6 +273,7 @@ def _build(scenario: Scenario, scheme: str | None) -> System:
                 "gain is too large (or too small) to compute the bounds with; "
                 f"G = {obs.G!r}, omega = {obs.omega!r}, theta = {obs.theta!r}, pi = {obs.pi!r}"
             ) from None
+    phase("controller")
     try:
         controller = make_controller(
             structure,
@@ -255,6 +298,7 @@ def _build(scenario: Scenario, scheme: str | None) -> System:
         loop=loop,
         x0=_initial_states(scenario, network.n),
     )
+    phase("plant step bound")
     with np.errstate(over="raise", invalid="raise", divide="raise"):
         try:
             growing = system.nominal_spectrum().growing()

@@ -12,6 +12,7 @@ import time
 
 __all__ = [
     "Progress",
+    "SetupProgress",
     "aggregates",
     "print_analyze_table",
     "print_compare_tables",
@@ -354,3 +355,53 @@ class Progress:
     def __exit__(self, *exc) -> None:
         if self.bar is not None:
             self.bar.stop()
+
+
+class SetupProgress:
+    """The set-up phase being worked on, on stderr, once set-up has taken a moment.
+
+    Use as a context manager around :func:`khop.build_system` and pass the
+    instance as its ``phase`` callback.  A timer shows a rich status line
+    after :data:`PROGRESS_AFTER_S` seconds (so a small scenario's set-up,
+    a few milliseconds, prints nothing); each phase then replaces the text.
+    """
+
+    def __init__(self, *, enabled: bool, label: str):
+        import threading
+
+        self.enabled = enabled
+        self.label = label
+        self.phase = "starting"
+        self.status = None
+        self.lock = threading.Lock()
+        self.timer = threading.Timer(PROGRESS_AFTER_S, self._show)
+        self.timer.daemon = True
+
+    def _text(self) -> str:
+        return f"setting up {self.label}: {self.phase}"
+
+    def _show(self) -> None:
+        from rich.console import Console
+
+        with self.lock:
+            if self.status is None and self.enabled:
+                self.status = Console(stderr=True).status(self._text())
+                self.status.start()
+
+    def __enter__(self):
+        if self.enabled:
+            self.timer.start()
+        return self
+
+    def __call__(self, phase: str) -> None:
+        with self.lock:
+            self.phase = phase
+            if self.status is not None:
+                self.status.update(self._text())
+
+    def __exit__(self, *exc) -> None:
+        self.timer.cancel()
+        with self.lock:
+            self.enabled = False
+            if self.status is not None:
+                self.status.stop()
