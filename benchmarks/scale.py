@@ -1,38 +1,44 @@
-"""How khop scales today: set-up, step times, memory and bandwidth against n.
+"""How khop scales: set-up, step times, memory and bandwidth against n.
 
-On a connected random geometric graph in the unit square (mean degree
-``max(8, 2.5 ln n)``: a random geometric graph is connected only above about
-``ln n``, so a fixed degree of 8 stops being connected near n = 3,000),
-k = 3, N = 2, consensus on task partners 2 and 3 hops away (one each), it
-prints per n:
+On a random geometric graph in the unit square with mean degree 8 (its
+largest component: at a fixed mean degree a random geometric graph is
+connected only up to a few thousand agents, but over 99.8% of the agents
+form one giant component), k = 3, N = 2, consensus on generated task
+partners 2 and 3 hops away (one each), it prints per n:
 
 * the number of (estimator, target) pairs;
-* the set-up time (``khop.build_system`` plus the plant's step bound);
-* the median time of a forward-Euler step and of an implicit step once the
-  errors are exactly zero (after a short run from the scenario's x0);
-* the peak resident memory of this process so far;
+* the set-up time (``khop.build_system``, the plant's step bound included);
+* the median time of a forward-Euler step, and of an implicit step once every
+  error is exactly zero (started from the settled state: every estimate equal
+  to the truth, which the implicit method keeps exactly);
+* the peak resident memory of the process that did it (each n runs in its
+  own process, so the peaks are per size);
 * the Euler step's effective bandwidth as a fraction of a numpy triad
-  ``a = b + s * c`` on arrays of the same total size, measured in this run.
+  ``a = b + s * c`` on arrays of the same total size, measured in that process.
 
-Bytes an Euler step must move, at the least (stated so the fraction means
-something): the estimates read and written, ``2 x 2N x 8`` bytes per pair
-(states and inputs), plus per innovation term one gathered source row and
-its index, ``2N x 8 + 8`` bytes.  Everything else (the controller, the plant)
-is O(n) and left out.
+Bytes an Euler step must move, at the least (stated so that the fraction
+means something): the estimates read and written, ``2 x 2N x 8`` bytes per
+pair (states and inputs), plus per innovation term one gathered source row
+and its index, ``2N x 8 + 8`` bytes.  Everything else (the controller, the
+plant) is O(n) and left out.
 
-The scale work is under way (issue 9): the pair structure and the plant's
-bound are built from sparse operations; the step is not yet a fused kernel.
+Then the log-log slopes of set-up and step times against pairs (linear is 1).
 
 Usage::
 
-    python benchmarks/scale.py [--sizes 1000 3000 10000] [--steps 30]
+    python benchmarks/scale.py                  # n = 10^3, 10^4, 10^5
+    python benchmarks/scale.py --big            # and 10^6 (about 20 minutes, 16 GB)
+    python benchmarks/scale.py --sizes 1000 3000 --steps 20
+    python benchmarks/scale.py --ranks 2        # and the MPI step speed-up at 10^5
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import resource
 import statistics
+import subprocess
 import sys
 import time
 import warnings
@@ -45,112 +51,158 @@ if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 
 import khop  # noqa: E402
-from khop.integrate import METHODS  # noqa: E402
+from khop.methods import METHODS, LoopState  # noqa: E402
+
+MEAN_DEGREE = 8
 
 
-def mean_degree(n: int) -> float:
-    return max(8.0, 2.5 * float(np.log(n)))
-
-
-def scenario(n: int):
-    return khop.parse_scenario(
-        f"""
+def scenario_text(n: int, T: float = 1.0, dt: float = 1e-4, method: str = "euler") -> str:
+    """The benchmark's scenario: ten lines of TOML."""
+    generator = (
+        f'type = "random_geometric", n = {n}, mean_degree = {MEAN_DEGREE}, seed = 1, '
+        'component = "largest"'
+    )
+    return f"""
 name = "scale-{n}"
 [network]
-generator = {{ type = "random_geometric", n = {n}, mean_degree = {mean_degree(n)}, seed = 1 }}
+generator = {{ {generator} }}
 k = 3
 [controller]
 task = {{ type = "hops", hops = [2, 3], per_agent = 1, seed = 1 }}
 [simulation]
-T = 1.0
-dt = 1e-3
+T = {T}
+dt = {dt}
+method = "{method}"
 """
-    )
 
 
-def connected_scenario(n: int):
-    """The first seed whose random geometric graph is connected."""
-    for seed in range(1, 50):
-        sc = scenario(n).replace(
-            network={
-                "generator": {
-                    "type": "random_geometric",
-                    "n": n,
-                    "mean_degree": mean_degree(n),
-                    "seed": seed,
-                }
-            }
-        )
-        try:
-            return khop.build_system(sc), sc
-        except khop.KhopInputError:
-            continue
-    raise SystemExit(f"no connected random geometric graph with n = {n} in 50 seeds")
+def build(n: int):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", khop.KhopWarning)
+        return khop.build_system(khop.parse_scenario(scenario_text(n)))
 
 
-def step_times(system, method: str, steps: int, warm: int) -> float:
+def median_step(system, method: str, state: LoopState, steps: int, warm: int):
+    """Median seconds of one step of ``method`` from ``state``, after ``warm`` steps."""
     loop, dt = system.loop, system.scenario.simulation.dt
     chosen = METHODS[method]
     aux = chosen.init(loop, dt)
-    state = system.initial_state()
-    for _ in range(warm):  # past the transient (the implicit errors reach exact zero)
-        u = loop.input(state.x, state.xhat) if state.u is None else state.u
-        state = chosen.step(loop, aux, state, dt, u)
     times = []
-    for _ in range(steps):
+    for k in range(warm + steps):
         u = loop.input(state.x, state.xhat) if state.u is None else state.u
         start = time.perf_counter()
         state = chosen.step(loop, aux, state, dt, u)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        if k >= warm:
+            times.append(time.perf_counter() - start)
+    return statistics.median(times), state
 
 
-def triad_bandwidth(total_bytes: int, repeats: int = 5) -> float:
+def settled_state(system) -> LoopState:
+    """Every estimate equal to the truth: the state the implicit method reaches and keeps."""
+    x = system.x0
+    target = system.structure.target
+    u = system.loop.input(x, np.take(x, target, axis=0))
+    return LoopState(x=x, xhat=np.take(x, target, axis=0), uhat=np.take(u, target, axis=0))
+
+
+def triad_bandwidth(total_bytes: int, repeats: int = 7) -> float:
     """Bytes per second of ``a = b + s * c`` over three arrays of ``total_bytes`` together."""
     m = max(1, total_bytes // 24)
     b, c, a = np.random.rand(m), np.random.rand(m), np.empty(m)
-    best = []
+    times = []
     for _ in range(repeats):
         start = time.perf_counter()
         np.multiply(c, 3.0, out=a)
         a += b
-        best.append(time.perf_counter() - start)
-    return 24 * m / statistics.median(best)
+        times.append(time.perf_counter() - start)
+    # numpy's two passes move 5 arrays' worth (c read, a written, a and b read, a
+    # written); the triad's bandwidth is quoted, as STREAM does, for 3 arrays.
+    return 24 * m / statistics.median(times)
+
+
+def measure_one(n: int, steps: int) -> dict:
+    """Everything for one n, in this process."""
+    start = time.perf_counter()
+    system = build(n)
+    setup = time.perf_counter() - start
+    st, dim = system.structure, system.model.dim
+    euler, _ = median_step(system, "euler", system.initial_state(), steps, warm=3)
+    implicit, after = median_step(system, "implicit", settled_state(system), steps, warm=3)
+    settled = bool(
+        np.array_equal(after.xhat, np.take(after.x, st.target, axis=0)) and after.resolved == 0
+    )
+    terms = len(st.terms.source)
+    moved = 8 * 2 * dim * 2 * st.n_pairs + terms * (8 * 2 * dim + 8)
+    triad = triad_bandwidth(moved)
+    return {
+        "n": st.network.n,
+        "pairs": st.n_pairs,
+        "setup_s": setup,
+        "setup_phases": dict(system.setup_seconds),
+        "euler_ms": euler * 1e3,
+        "implicit_ms": implicit * 1e3,
+        "implicit_settled": settled,
+        "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "moved_bytes": moved,
+        "triad_gb_s": triad / 1e9,
+        "bandwidth_fraction": moved / euler / triad,
+    }
+
+
+def slope(xs, ys) -> float:
+    return float(np.polyfit(np.log(xs), np.log(ys), 1)[0])
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 3000, 10000])
-    parser.add_argument("--steps", type=int, default=30)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 10_000, 100_000])
+    parser.add_argument("--big", action="store_true", help="add n = 10^6")
+    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--ranks", type=int, help="also the MPI step speed-up on R ranks")
+    parser.add_argument("--one", type=int, help=argparse.SUPPRESS)  # a child's size
     args = parser.parse_args()
-    warnings.simplefilter("ignore", khop.KhopWarning)
+    if args.one is not None:
+        print(json.dumps(measure_one(args.one, args.steps)))
+        return
+    sizes = args.sizes + ([1_000_000] if args.big else [])
     print(
-        f"{'n':>7} {'pairs':>9} {'set-up s':>9} {'euler ms':>9} {'implicit ms':>11}"
-        f" {'peak MiB':>9} {'bandwidth':>10}"
+        f"{'n':>9} {'pairs':>11} {'set-up s':>9} {'euler ms':>9} {'implicit ms':>11}"
+        f" {'peak MiB':>9} {'triad GB/s':>10} {'bandwidth':>10}"
     )
     rows = []
-    for n in args.sizes:
-        start = time.perf_counter()
-        system, _ = connected_scenario(n)
-        system.plant_dt_max()
-        setup = time.perf_counter() - start
-        st, dim = system.structure, system.model.dim
-        euler = step_times(system, "euler", args.steps, warm=5)
-        implicit = step_times(system, "implicit", args.steps, warm=1000)
-        terms = len(st.terms.source)
-        moved = 8 * 2 * dim * 2 * st.n_pairs + terms * (8 * 2 * dim + 8)
-        fraction = moved / euler / triad_bandwidth(moved)
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        rows.append((n, st.n_pairs, setup, euler))
+    for n in sizes:
+        child = subprocess.run(
+            [sys.executable, __file__, "--one", str(n), "--steps", str(args.steps)],
+            capture_output=True,
+            text=True,
+        )
+        if child.returncode:
+            print(f"{n:>9} failed: {child.stderr.strip().splitlines()[-1:]}")
+            continue
+        r = json.loads(child.stdout.strip().splitlines()[-1])
+        rows.append(r)
+        settled = "" if r["implicit_settled"] else " (not settled!)"
         print(
-            f"{n:>7} {st.n_pairs:>9} {setup:>9.2f} {euler * 1e3:>9.3f} {implicit * 1e3:>11.3f}"
-            f" {peak:>9.0f} {fraction:>9.0%}"
+            f"{r['n']:>9,} {r['pairs']:>11,} {r['setup_s']:>9.1f} {r['euler_ms']:>9.2f}"
+            f" {r['implicit_ms']:>11.2f}{settled} {r['peak_mib']:>9,.0f}"
+            f" {r['triad_gb_s']:>10.1f} {r['bandwidth_fraction']:>10.0%}"
         )
     if len(rows) > 1:
-        pairs = np.log([r[1] for r in rows])
-        for name, column in (("set-up", 2), ("euler step", 3)):
-            slope = np.polyfit(pairs, np.log([r[column] for r in rows]), 1)[0]
-            print(f"{name} time grows as pairs^{slope:.2f}")
+        pairs = [r["pairs"] for r in rows]
+        for name, key in (
+            ("set-up", "setup_s"),
+            ("euler step", "euler_ms"),
+            ("implicit step", "implicit_ms"),
+        ):
+            print(f"{name} time grows as pairs^{slope(pairs, [r[key] for r in rows]):.2f}")
+    for r in rows:
+        phases = ", ".join(f"{k} {v:.1f}" for k, v in r["setup_phases"].items())
+        print(f"set-up at n = {r['n']:,} [s]: {phases}")
+    if args.ranks:
+        sys.path.insert(0, str(ROOT / "benchmarks"))
+        from mpi_step import report_speedup
+
+        report_speedup(scenario_text(100_000), args.ranks, steps=args.steps)
 
 
 if __name__ == "__main__":
