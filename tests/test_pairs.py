@@ -105,3 +105,19 @@ def test_the_large_system_plant_bound_agrees_with_the_dense_one(name, monkeypatc
     assert sampled >= dense * (1 - 1e-3)
     spectrum = plant.nominal_spectrum(system.loop)
     assert spectrum.growing().size == 0
+
+
+@pytest.mark.parametrize("chunk", [1, 5, 64])
+@pytest.mark.parametrize("scheme", ["khop", "predecessor"])
+def test_terms_and_M_do_not_depend_on_the_chunking(chunk, scheme, monkeypatch):
+    """The set-up works on chunks of pairs to bound its memory; any chunking gives the same."""
+    import khop.pairs
+
+    network = Network.from_networkx(nx.connected_watts_strogatz_graph(40, 4, 0.3, seed=3))
+    whole = pair_structure(network, 3, scheme)
+    monkeypatch.setattr(khop.pairs, "_CHUNK_CANDIDATES", chunk)
+    pieces = pair_structure(network, 3, scheme)
+    for name in ("order", "position", "counts", "source", "offsets"):
+        np.testing.assert_array_equal(getattr(pieces.terms, name), getattr(whole.terms, name))
+    assert (pieces.M != whole.M).nnz == 0
+    assert_same(pieces, dense_pair_parts(network, 3, scheme))

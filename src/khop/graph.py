@@ -391,8 +391,7 @@ def pair_structure(
     else:
         pin = (estimators == targets).astype(float)
     phase("innovation terms")
-    terms = innovation_terms(estimators, targets, adj, scheme)
-    M = _pinned_laplacians(terms, pin, len(targets))
+    terms, M = innovation_terms(estimators, targets, adj, scheme)
     phase("spectra of M_l")
     eigenvalues = block_spectra(M, target_ptr)
     eig_min, eig_max = block_extremes(eigenvalues, target_ptr)
@@ -427,21 +426,3 @@ def pair_structure(
         pair_of=pair_of,
         terms=terms,
     )
-
-
-def _pinned_laplacians(terms: InnovationTerms, pin: np.ndarray, n_pairs: int) -> sp.csr_array:
-    """``M = blockdiag(L_l + H_l)`` from the terms: ``-1`` per estimate a pair receives,
-    and on the diagonal its number of terms (neighbours in the block plus pins)."""
-    rank_of = np.repeat(np.arange(len(terms.counts)), terms.counts)
-    row = terms.order[np.arange(len(terms.source)) - terms.offsets[rank_of]]
-    src = terms.source
-    coupled = src < n_pairs  # the sources that are other pairs' estimates
-    degree = np.bincount(row, minlength=n_pairs).astype(float)
-    rows = np.concatenate([row[coupled], np.arange(n_pairs)])
-    cols = np.concatenate([src[coupled], np.arange(n_pairs)])
-    vals = np.concatenate([-np.ones(int(coupled.sum())), degree])
-    M = sp.csr_array((vals, (rows, cols)), shape=(n_pairs, n_pairs))
-    M.sum_duplicates()
-    M.sort_indices()
-    M.eliminate_zeros()
-    return M

@@ -116,66 +116,145 @@ class InnovationTerms:
         return self.source[self.offsets[np.flatnonzero(self.counts > c)] + c]
 
 
-def innovation_terms(estimator, target, adjacency, scheme) -> InnovationTerms:
-    """Lay out every pair's terms (:class:`InnovationTerms`), vectorised over pairs."""
+#: Candidate terms examined at once: bounds the set-up's working memory
+#: (about 40 bytes a candidate) whatever the number of pairs.
+_CHUNK_CANDIDATES = 2**22
+
+
+def innovation_terms(estimator, target, adjacency, scheme) -> tuple[InnovationTerms, sp.csr_array]:
+    """Lay out every pair's terms (:class:`InnovationTerms`) and ``M = blockdiag(L_l + H_l)``.
+
+    Vectorised over pairs, in chunks of consecutive pairs so that the working
+    memory stays bounded (:data:`_CHUNK_CANDIDATES`): a candidate is a
+    (pair, neighbour of its estimator) and becomes a term when the neighbour
+    estimates the target or relays it.  ``M`` has, per pair, ``-1`` for each
+    estimate the pair receives and its number of terms on the diagonal.
+
+    Returns
+    -------
+    terms : InnovationTerms
+    M : scipy.sparse.csr_array, shape (n_pairs, n_pairs)
+    """
     n, n_pairs = adjacency.shape[0], len(estimator)
     adj = adjacency if adjacency.has_sorted_indices else adjacency.sorted_indices()
-    # One candidate per (pair, neighbour j of its estimator), j ascending within a pair.
-    length = np.diff(adj.indptr)[estimator]
-    row = np.repeat(np.arange(n_pairs), length)
-    start = np.repeat(adj.indptr[estimator] - np.cumsum(length) + length, length)
-    j = adj.indices[start + np.arange(len(row))]
-    l = target[row]
     # Pairs are sorted by (target, estimator), so they are the CSR of "pair + 1
     # at [target, estimator]" as they stand: look each (l, j) up there.
     target_ptr = np.searchsorted(target, np.arange(n + 1)).astype(np.intp)
     pair_at = sp.csr_array((np.arange(1, n_pairs + 1), estimator, target_ptr), shape=(n, n))
-    q = entries(pair_at, l, j) - 1
-    estimates = q >= 0
-    # j relays x_l when j ~ l: look (j, l) up among the sorted adjacency keys.
-    relays = _is_edge(adj, j, l) if scheme == "khop" else np.zeros_like(estimates)
-    row, src = row[estimates | relays], np.where(estimates, q, n_pairs + l)[estimates | relays]
-    if scheme == "predecessor":  # the target's own value, after the messages
-        own = np.flatnonzero(estimator == target)
-        sort = np.argsort(np.concatenate([row, own]), kind="stable")
-        row = np.concatenate([row, own])[sort]
-        src = np.concatenate([src, n_pairs + target[own]])[sort]
-    count = np.bincount(row, minlength=n_pairs)
-    rank = np.arange(len(row)) - (np.cumsum(count) - count)[row]
+    length = np.diff(adj.indptr)[estimator]
+    ends = np.cumsum(length)
+    cuts = np.searchsorted(
+        ends, np.arange(_CHUNK_CANDIDATES, int(ends[-1:].sum()), _CHUNK_CANDIDATES)
+    )
+    bounds = np.unique(np.concatenate([[0], cuts, [n_pairs]])).tolist()
+    chunks = [
+        _chunk_terms(a, b, estimator, target, length, adj, pair_at, scheme)
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+    ]
+    count = np.zeros(n_pairs, dtype=np.intp)  # terms per pair
+    coupled = np.zeros(n_pairs, dtype=np.intp)  # of them, other pairs' estimates
+    for a, b, here, src in chunks:
+        count[a:b], coupled[a:b] = (
+            here,
+            np.bincount(np.repeat(np.arange(b - a), here)[src < n_pairs], minlength=b - a),
+        )
     order = np.argsort(-count, kind="stable").astype(np.intp)
     position = np.empty(n_pairs, dtype=np.intp)
     position[order] = np.arange(n_pairs)
-    counts = np.bincount(rank).astype(np.intp) if len(rank) else np.zeros(0, dtype=np.intp)
+    max_terms = int(count.max(initial=0))
+    counts = np.bincount(count, minlength=max_terms + 1)[::-1].cumsum()[::-1][1:].astype(np.intp)
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.intp)
-    # The pairs with an r-th term are the first counts[r] of `order` (it sorts by
-    # descending count), so a term's slot is offsets[r] + position: a scatter, no sort.
-    source = np.empty(len(src), dtype=np.intp)
-    source[offsets[rank] + position[row]] = src
-    return InnovationTerms(order, position, counts, source, offsets)
+    source = np.empty(int(offsets[-1]), dtype=np.intp)
+    # M row by row: each pair's coupled sources and its diagonal.
+    indptr = np.concatenate([[0], np.cumsum(coupled + 1)])
+    index_type = np.int32 if indptr[-1] < 2**31 and n_pairs < 2**31 else np.int64
+    indices, data = np.empty(int(indptr[-1]), dtype=index_type), np.empty(int(indptr[-1]))
+    while chunks:  # each chunk's terms are freed once placed
+        a, b, here, src = chunks.pop(0)
+        row = np.repeat(np.arange(b - a), here)
+        rank = np.arange(len(row)) - (np.cumsum(here) - here)[row]
+        # The pairs with an r-th term are the first counts[r] of `order` (it sorts by
+        # descending count), so a term's slot is offsets[r] + position: a scatter, no sort.
+        source[offsets[rank] + position[a + row]] = src
+        _laplacian_rows(a, row, src, here, n_pairs, indptr, indices, data)
+    M = sp.csr_array((data, indices, indptr.astype(index_type)), shape=(n_pairs, n_pairs))
+    M.eliminate_zeros()  # a pair without terms (none in a connected graph) keeps no diagonal
+    return InnovationTerms(order, position, counts, source, offsets), M
+
+
+def _chunk_terms(a, b, estimator, target, length, adj, pair_at, scheme):
+    """Terms of pairs ``a..b-1``: ``(a, b, terms per pair, sources)``, pair-major, in
+    summation order."""
+    n_pairs = len(estimator)
+    est, ln = estimator[a:b], length[a:b]
+    row = np.repeat(np.arange(b - a, dtype=np.intp), ln)
+    # One candidate per (pair, neighbour j of its estimator), j ascending within a pair.
+    start = np.repeat(adj.indptr[est] - np.cumsum(ln) + ln, ln)
+    j = adj.indices[start + np.arange(len(row))]
+    l = target[a + row]
+    q = entries(pair_at, l, j) - 1
+    estimates = q >= 0
+    # j relays x_l when j ~ l.
+    relays = _is_edge(adj, j, l) if scheme == "khop" else np.zeros_like(estimates)
+    keep = estimates | relays
+    row, src = row[keep], np.where(estimates, q, n_pairs + l)[keep]
+    if scheme == "predecessor":  # the target's own value, after the messages
+        own = np.flatnonzero(est == target[a:b])
+        sort = np.argsort(np.concatenate([row, own]), kind="stable")
+        row = np.concatenate([row, own])[sort]
+        src = np.concatenate([src, n_pairs + target[a + own]])[sort]
+    # Rows are ascending: their counts say them.  Sources fit 32 bits below 2^31 rows.
+    small = n_pairs + adj.shape[0] < 2**31
+    return a, b, np.bincount(row, minlength=b - a), src.astype(np.int32 if small else np.intp)
+
+
+def _laplacian_rows(a, row, src, count, n_pairs, indptr, indices, data) -> None:
+    """Write rows ``a..`` of ``M`` (CSR ``indptr, indices, data``), columns ascending.
+
+    ``row`` is each term's pair less ``a``.  A pair's coupled sources (other
+    pairs' estimates) are ascending already (neighbours ascending, and within
+    a target pairs follow their estimators), so the diagonal, the pair's
+    number of terms, only has to be slotted in among them.
+    """
+    coupled = src < n_pairs
+    c_row, c_src = row[coupled], src[coupled]
+    size = len(count)
+    per_row = np.bincount(c_row, minlength=size)
+    k = np.arange(len(c_row)) - (np.cumsum(per_row) - per_row)[c_row]
+    own = a + c_row
+    below = np.bincount(c_row[c_src < own], minlength=size)
+    ptr = indptr[a : a + size]
+    at = ptr[c_row] + k + (c_src > own)
+    indices[at], data[at] = c_src, -1.0
+    at = ptr + below
+    indices[at], data[at] = a + np.arange(size), count
 
 
 def _stacks(M: sp.csr_array, target_ptr: np.ndarray):
     """Dense blocks of ``M``, stacked by size: yields ``(targets, stack)``,
     ``stack[b]`` the block of ``targets[b]``, shape (len(targets), s, s).
 
-    Pairs are grouped by target, so block ``l``'s entries are the contiguous
-    run ``M.indptr[target_ptr[l]] : M.indptr[target_ptr[l + 1]]``: each
-    stack gathers only its own entries.
+    Pairs are grouped by target, so block ``l``'s rows are the pairs
+    ``target_ptr[l] : target_ptr[l + 1]``: each stack gathers only its own
+    entries, in memory bounded by :data:`_STACK_FLOATS`.
     """
     sizes = np.diff(target_ptr)
-    rows = np.repeat(np.arange(M.shape[0]), np.diff(M.indptr))
+    row_length = np.diff(M.indptr)
     for size in np.unique(sizes[sizes > 0]):
         group = np.flatnonzero(sizes == size)
         chunk = max(1, _STACK_FLOATS // (size * size))
         for start in range(0, len(group), chunk):
             targets = group[start : start + chunk]
-            begin, end = M.indptr[target_ptr[targets]], M.indptr[target_ptr[targets + 1]]
-            length = end - begin
-            entry = np.repeat(begin - np.cumsum(length) + length, length) + np.arange(length.sum())
-            which = np.repeat(np.arange(len(targets)), length)
-            first = target_ptr[targets][which]
+            first = target_ptr[targets]
+            pairs = (first[:, None] + np.arange(size)).ravel()
+            length = row_length[pairs]
+            entry = np.repeat(M.indptr[pairs] - np.cumsum(length) + length, length)
+            entry += np.arange(len(entry))
+            rows = np.repeat(pairs, length)
+            which = np.repeat(np.repeat(np.arange(len(targets)), size), length)
+            offset = first[which]
             stack = np.zeros((len(targets), size, size))
-            stack[which, rows[entry] - first, M.indices[entry] - first] = M.data[entry]
+            stack[which, rows - offset, M.indices[entry] - offset] = M.data[entry]
             yield targets, stack
 
 
