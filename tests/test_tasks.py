@@ -34,9 +34,12 @@ def test_task_picks_partners_at_the_given_hops_seeded():
     g = nx.connected_watts_strogatz_graph(40, 4, 0.2, seed=1)
     net = Network.from_networkx(g)
     spec = TaskSpec(type="hops", hops=(2, 3), per_agent=2, seed=5)
-    edges = task_edges_of(net, spec)
-    assert edges == task_edges_of(net, spec)
-    assert edges != task_edges_of(net, TaskSpec(type="hops", hops=(2, 3), per_agent=2, seed=6))
+    picked = task_edges_of(net, spec)
+    assert picked.dtype.kind == "i" and picked.shape[1] == 2
+    np.testing.assert_array_equal(picked, task_edges_of(net, spec))
+    other = task_edges_of(net, TaskSpec(type="hops", hops=(2, 3), per_agent=2, seed=6))
+    assert picked.shape != other.shape or np.any(picked != other)
+    edges = [(net.labels[i], net.labels[j]) for i, j in picked]
     dist = dict(nx.all_pairs_shortest_path_length(g))
     assert all(dist[a][b] in (2, 3) for a, b in edges)
     partners = {v: 0 for v in g}

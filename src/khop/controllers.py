@@ -257,6 +257,7 @@ def make_controller(
     *,
     offsets=None,
     gain=1.0,
+    task_index: np.ndarray | None = None,
 ) -> TaskController:
     """Build a task-graph controller served by the observer of ``structure``.
 
@@ -264,7 +265,8 @@ def make_controller(
     ----------
     structure : PairStructure
     kind : {"consensus", "formation", "flocking"}
-    task_edges : iterable of (label, label)
+    task_edges : iterable of (label, label), or None
+        Pairs of labels (None when ``task_index`` is given).
     dim : int
         State dimension ``N`` (even for flocking: positions, then velocities).
     offsets : array_like, optional
@@ -275,6 +277,10 @@ def make_controller(
         ``k`` of ``K = k I``.  For flocking a number sets ``k_p = k_v``, or a
         mapping ``{"position": k_p, "velocity": k_v, "damping": k_d}`` (keys
         optional, defaults :data:`FLOCKING_GAINS`).
+
+    task_index : ndarray of int, shape (m, 2), optional
+        The task edges as agent index pairs instead of labels (what
+        :func:`khop.tasks.task_edges_of` generates): no lookup per edge.
 
     Raises
     ------
@@ -311,7 +317,13 @@ def make_controller(
             )
         feedback = _gain_value("controller.gain", gain, positive=True) * np.eye(dim)
         damping = np.zeros((dim, dim))
-    edges = _task_edges(structure, task_edges)
+    if task_index is not None:
+        ends = np.asarray(task_index, dtype=np.intp).reshape(-1, 2)
+        if np.any((ends < 0) | (ends >= n)) or np.any(ends[:, 0] == ends[:, 1]):
+            raise KhopInputError("task edge index pairs must name two different agents 0..n-1")
+        edges = _within_k(structure, ends)
+    else:
+        edges = _task_edges(structure, task_edges)
     directed = np.r_[edges, edges[:, ::-1]]
     rows, cols = directed[:, 0], directed[:, 1]
     adjacent = entries(structure.hops, rows, cols) == 1
@@ -363,9 +375,14 @@ def _task_edges(structure: PairStructure, task_edges) -> np.ndarray:
         if index[a] == index[b]:
             raise KhopInputError(f"task edge {[a, b]!r} is a self-loop")
         ends.append((index[a], index[b]))
-    if not ends:
+    return _within_k(structure, np.array(ends, dtype=np.intp).reshape(-1, 2))
+
+
+def _within_k(structure: PairStructure, ends: np.ndarray) -> np.ndarray:
+    """``ends``, shape (m, 2), sorted and unique, once every edge is checked to be within k."""
+    network = structure.network
+    if not len(ends):
         raise KhopInputError("controller.task_edges is empty; give at least one task edge")
-    ends = np.array(ends, dtype=np.intp)
     # Within k hops is what the sparse hop matrix holds; the first edge beyond is named.
     beyond = np.flatnonzero(entries(structure.hops, ends[:, 0], ends[:, 1]) == 0)
     if beyond.size:

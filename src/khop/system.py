@@ -278,10 +278,10 @@ def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None])
         controller = make_controller(
             structure,
             ctrl.type,
-            _task_edges(ctrl, structure),
-            model.dim,
+            dim=model.dim,
             offsets=_offsets(ctrl, network.n, model),
             gain=_controller_gain(ctrl.gain),
+            **_task_edges(ctrl, structure),
         )
     except KhopInputError as exc:
         message = str(exc)
@@ -340,10 +340,12 @@ def _design(structure: PairStructure, model: AgentModel, obs) -> ObserverDesign:
     )
 
 
-def _task_edges(ctrl, structure: PairStructure) -> list:
+def _task_edges(ctrl, structure: PairStructure) -> dict:
+    """``make_controller``'s task keywords: generated index pairs, or the labels given."""
     if ctrl.task is not None:  # hops <= k (checked), so the structure's hop matrix has them
-        return task_edges_of(structure.network, ctrl.task, structure.hops)
-    return [list(e) for e in ctrl.task_edges]
+        picked = task_edges_of(structure.network, ctrl.task, structure.hops)
+        return {"task_edges": None, "task_index": picked}
+    return {"task_edges": [list(e) for e in ctrl.task_edges]}
 
 
 def _offsets(ctrl, n: int, model: AgentModel) -> np.ndarray | None:

@@ -23,8 +23,8 @@ from khop.pairs import hop_levels
 __all__ = ["offsets_of", "task_edges_of"]
 
 
-def task_edges_of(network: Network, spec, hops=None) -> list[tuple]:
-    """The task edges a :class:`~khop.schema.TaskSpec` picks, as label pairs.
+def task_edges_of(network: Network, spec, hops=None) -> np.ndarray:
+    """The task edges a :class:`~khop.schema.TaskSpec` picks, as agent index pairs.
 
     Parameters
     ----------
@@ -34,6 +34,11 @@ def task_edges_of(network: Network, spec, hops=None) -> list[tuple]:
         ``d(i, j)`` for agents up to some radius at least ``max(spec.hops)``
         apart (:attr:`khop.graph.PairStructure.hops`, already built for the
         run); found by :func:`khop.pairs.hop_levels` when not given.
+
+    Returns
+    -------
+    ndarray of int, shape (m, 2)
+        Index pairs ``i < j``, sorted and unique (``network.labels`` names them).
 
     Raises
     ------
@@ -60,9 +65,7 @@ def task_edges_of(network: Network, spec, hops=None) -> list[tuple]:
     rows, cols = rows[order], cols[order]
     start = np.searchsorted(rows, np.arange(network.n))
     keep = np.arange(len(rows)) - start[rows] < spec.per_agent
-    picked = np.unique(np.sort(np.stack([rows[keep], cols[keep]], axis=1), axis=1), axis=0)
-    labels = network.labels
-    return [(labels[i], labels[j]) for i, j in picked]
+    return np.unique(np.sort(np.stack([rows[keep], cols[keep]], axis=1), axis=1), axis=0)
 
 
 def offsets_of(spec, n: int, width: int) -> np.ndarray:
