@@ -237,7 +237,7 @@ def test_core_modules_do_not_import_upper_layers():
     order = [
         name for name in order if (package / name).is_dir() or (package / f"{name}.py").exists()
     ]
-    modules = {p.stem for p in package.glob("*.py")} - {"__init__"}
+    modules = {p.stem for p in package.glob("*.py")} - {"__init__", "__main__"}
     modules |= {p.parent.name for p in package.glob("*/__init__.py")}
     assert modules == set(order), "place every module in a layer"
     rank = {name: i for i, name in enumerate(order)}

@@ -58,6 +58,18 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--animate", action="store_true", help="also write animation.gif (2-D positions only)"
     )
+    run.add_argument(
+        "--engine",
+        choices=("local", "mpi"),
+        default="local",
+        help="local: this process; mpi: this process is one rank under mpiexec (docs/mpi.md)",
+    )
+    run.add_argument(
+        "--ranks",
+        type=int,
+        metavar="R",
+        help="run on R MPI processes (launches mpiexec -n R; needs khop[mpi])",
+    )
 
     cmp = sub.add_parser(
         "compare",
@@ -187,9 +199,20 @@ def _shows_progress(args) -> bool:
 
 
 def _cmd_run(args) -> int:
-    from khop.results import simulate
+    from khop.results import run_to_folder
     from khop.terminal import print_run_table
 
+    if args.engine == "mpi" or args.ranks is not None:  # on several processes: khop.mpi
+        from khop.mpi import CliHooks, run_command
+
+        hooks = CliHooks(
+            load=_load,
+            build=lambda scenario: _build(scenario, args),
+            output_folder=lambda scenario: _output_folder(args, scenario),
+            progress=lambda label: _progress_for(args, label),
+            finish=lambda summary, written: _finish(args, summary, print_run_table, written),
+        )
+        return run_command(args, hooks)
     scenario = _load(args.scenario)
     system = _build(scenario, args)
     if args.animate:
@@ -198,8 +221,10 @@ def _cmd_run(args) -> int:
         position_components(system.model)  # refuse before any work
     out = _output_folder(args, scenario)
     with _progress_for(args, scenario.name) as progress:
-        result = simulate(system, progress=progress)
-    written = result.save(out, figures=not args.no_figures, animation=args.animate)
+        # Streamed into the new folder as the run goes; swapped in at the end.
+        result, written = run_to_folder(
+            system, out, progress=progress, figures=not args.no_figures, animation=args.animate
+        )
     return _finish(args, result.summary(), print_run_table, written)
 
 
@@ -280,7 +305,7 @@ def _cmd_plot(args) -> int:
             f"of a results.nc that 'khop run' wrote: run 'khop run {path}' first"
         )
     try:
-        ds = xr.load_dataset(path)
+        ds = xr.open_dataset(path)  # lazily: a large run's file is read as figures need it
     except Exception as exc:  # netCDF4/xarray raise many types for a bad file
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise KhopInputError(f"{path}: not a readable NetCDF results file ({first})") from None
@@ -290,7 +315,8 @@ def _cmd_plot(args) -> int:
             f"{path}: not a khop results file (missing {', '.join(sorted(missing))})"
         )
     out = args.out if args.out is not None else path.parent / "figures"
-    figures = plot_run(ds)
+    with ds:
+        figures = plot_run(ds)
     written = write_folder(
         out, lambda tmp: save_figures(figures, tmp), owns=lambda name: name.endswith(".png")
     )
@@ -371,10 +397,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"khop: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except (KeyboardInterrupt, Terminated) as exc:
-        print(
-            "khop: interrupted; the output folder is as it was before this run",
-            file=sys.stderr,
-        )
+        # A run interrupted part-way keeps its samples so far, and says where (a note).
+        notes = getattr(exc, "__notes__", None)
+        kept = notes[-1] if notes else "the output folder is as it was before this run"
+        print(f"khop: interrupted; {kept}", file=sys.stderr)
         return 143 if isinstance(exc, Terminated) else 130
     except BrokenPipeError:
         return 0

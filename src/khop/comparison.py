@@ -115,6 +115,17 @@ class Comparison:
             consensus, ``agreement_shift`` (the same number: how far the
             agreement point moved).
         """
+        partial = [
+            name
+            for name, run in (("khop", self.khop), ("predecessor", self.predecessor))
+            if not run.trajectory.full
+        ] + ([] if self.centralised.trajectory.full else ["centralised"])
+        if partial:
+            raise KhopInputError(
+                f"{self.scenario.source}: the {', '.join(partial)} run recorded full states for "
+                "some agents only ([output] max_bytes); the final gap needs every agent's: raise "
+                "[output] max_bytes or [simulation] record_every"
+            )
         ref = self.centralised.trajectory.x[-1]
         kind = self.scenario.controller.type
         return {

@@ -37,6 +37,7 @@ from khop.schema import (
     ControllerSpec,
     NetworkSpec,
     ObserverSpec,
+    OutputSpec,
     ScenarioSpec,
     SimulationSpec,
     check_finite,
@@ -71,6 +72,8 @@ class Scenario:
     controller : ControllerSpec
     observer : ObserverSpec
     simulation : SimulationSpec
+    output : OutputSpec
+        What a run records (``[output]``).
     text : str
         The scenario as TOML (the file's own text when it came from one).
     source : str
@@ -87,6 +90,7 @@ class Scenario:
     simulation: SimulationSpec
     text: str = field(repr=False)
     source: str = field(default="<scenario>", repr=False)
+    output: OutputSpec = field(default_factory=OutputSpec)
 
     @property
     def k(self) -> int:
@@ -312,7 +316,7 @@ def _plain(obj):
 
 
 def _build(data: dict, text: str | None, source: str = "<scenario>") -> Scenario:
-    for table in ("network", "agents", "controller", "observer", "simulation"):
+    for table in ("network", "agents", "controller", "observer", "simulation", "output"):
         if table in data and not isinstance(data[table], Mapping):
             raise KhopInputError(f"[{table}] must be a table, got {type(data[table]).__name__}")
     check_keys(data, ScenarioSpec, [])
@@ -332,6 +336,7 @@ def _build(data: dict, text: str | None, source: str = "<scenario>") -> Scenario
         controller=spec.controller,
         observer=spec.observer,
         simulation=spec.simulation,
+        output=spec.output,
         text=text if text is not None else tomli_w.dumps(data),
         source=source,
     )

@@ -14,6 +14,11 @@ Two levels:
 The swap is two renames (old folder aside, new folder in) followed by
 removing the old one; only a crash of the machine between the two renames
 could leave the target missing, with both folders still beside it.
+
+A streamed run's ``results.nc`` is made by :func:`create_netcdf` (an
+unlimited ``time`` dimension that :class:`khop.recording.SampleRecorder`
+appends to) and read back, one variable slice at a time, through
+:class:`StoredArray`.  numpy and netCDF4 are imported only there.
 """
 
 from __future__ import annotations
@@ -27,7 +32,17 @@ from pathlib import Path
 
 from khop.errors import KhopInputError
 
-__all__ = ["OUTPUT_NAMES", "atomic_write", "check_output_folder", "write_folder", "write_json"]
+__all__ = [
+    "OUTPUT_NAMES",
+    "StoredArray",
+    "atomic_write",
+    "available_memory",
+    "check_output_folder",
+    "copy_json",
+    "create_netcdf",
+    "write_folder",
+    "write_json",
+]
 
 #: What khop writes into an output folder, by any command.  A folder holding
 #: anything else is not khop's to replace.
@@ -47,6 +62,26 @@ OUTPUT_NAMES = frozenset(
         "study",
     }
 )
+
+
+def available_memory() -> int | None:
+    """Bytes of memory the machine can give a new allocation now, or None if unknown.
+
+    Linux's ``MemAvailable`` (free memory plus the caches it can drop); where
+    there is no ``/proc/meminfo``, the free physical pages (an underestimate
+    on systems that cache much).
+    """
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
 
 
 def _ordinary_permissions(path: Path, *, folder: bool = False) -> None:
@@ -71,12 +106,50 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
             tmp_path.unlink()
 
 
+def copy_json(value):
+    """A copy of JSON-like data (dicts, lists, scalars): ``copy.deepcopy`` without its
+    memo, which took seconds on the summary of 10^4 agents."""
+    if isinstance(value, dict):
+        return {k: copy_json(v) if isinstance(v, (dict, list)) else v for k, v in value.items()}
+    if isinstance(value, list):
+        return [copy_json(v) if isinstance(v, (dict, list)) else v for v in value]
+    return value
+
+
+#: Above this many characters, JSON lists of objects are written one object a line.
+_JSON_INDENT_LIMIT = 2**20
+
+
 def write_json(path: Path, data) -> Path:
-    """Write ``data`` as indented JSON, atomically; returns ``path``."""
+    """Write ``data`` as indented JSON, atomically; returns ``path``.
+
+    Indented throughout up to about a megabyte; above, as a large run's
+    summary is, the top level stays indented and each object of a list is
+    one line: ten times faster to write (the compact encoder is C, the
+    indenting one Python), and still one agent a line to read or grep.
+    """
     # Strict JSON: a NaN or infinity here is a bug upstream, not something to write.
-    text = json.dumps(data, indent=2, allow_nan=False) + "\n"
+    text = json.dumps(data, allow_nan=False)
+    if len(text) <= _JSON_INDENT_LIMIT or not isinstance(data, dict):
+        text = json.dumps(data, indent=2, allow_nan=False)
+    else:
+        text = _lines(data)
+    text += "\n"
     atomic_write(path, lambda p: p.write_text(text, encoding="utf-8"))
     return path
+
+
+def _lines(data: dict) -> str:
+    """``data`` with its keys indented and every object of a list on a line of its own."""
+
+    def value(v) -> str:
+        if isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            items = ",\n".join("    " + json.dumps(x, allow_nan=False) for x in v)
+            return "[\n" + items + "\n  ]"
+        return json.dumps(v, allow_nan=False)
+
+    body = ",\n".join(f"  {json.dumps(k)}: {value(v)}" for k, v in data.items())
+    return "{\n" + body + "\n}"
 
 
 def _existing_ancestor(path: Path) -> Path:
@@ -223,3 +296,144 @@ def _roll_back(folder: Path, tmp: Path, aside: Path | None, moved: list, created
             p.rmdir()
         except OSError:
             break
+
+
+# ------------------------------------------------------------------ NetCDF
+#: The largest HDF5 chunk of a variable of a results file (a read touches whole chunks).
+HDF5_CHUNK_BYTES = 4 * 2**20
+
+
+def create_netcdf(path: Path, layout, shapes: dict, rows: int):
+    """A NetCDF-4 file of ``layout`` with no samples yet, open for appending along ``time``.
+
+    Parameters
+    ----------
+    path : Path
+    layout : khop.recording.Layout
+        Dimensions, coordinates, per-agent values, the series and the attrs.
+    shapes : dict
+        Each series' shape of one sample, e.g. ``(n_pairs, N)``.
+    rows : int
+        Samples written at a time: the chunks along ``time``.
+
+    Returns
+    -------
+    netCDF4.Dataset
+        Open for writing; the caller closes it.
+
+    Notes
+    -----
+    Written as ``xarray.Dataset.to_netcdf`` writes the same Dataset
+    (``_FillValue`` NaN on floats, non-dimension coordinates named in each
+    variable's ``coordinates`` attribute), so that xarray reads both alike.
+    """
+    import netCDF4
+    import numpy as np
+
+    nc = netCDF4.Dataset(path, "w", format="NETCDF4")
+    try:
+        nc.createDimension("time", None)
+        for name, size in layout.dims.items():
+            nc.createDimension(name, size)
+        var = nc.createVariable(
+            "time", "f8", ("time",), fill_value=np.nan, chunksizes=(max(rows, 512),)
+        )
+        var.units = "s"
+        aux = {name: dims for name, (dims, _) in layout.coords.items() if dims != (name,)}
+
+        def coordinates(var, dims) -> None:
+            names = [c for c, c_dims in aux.items() if set(c_dims) <= set(dims)]
+            if names:
+                var.coordinates = " ".join(names)
+
+        def static(name, dims, values) -> None:
+            values = np.asarray(values)
+            kind = str if values.dtype == object else values.dtype
+            fill = np.nan if values.dtype.kind == "f" else None
+            var = nc.createVariable(name, kind, dims, fill_value=fill)
+            if name not in layout.coords:
+                coordinates(var, dims)
+            var[:] = values
+
+        # In xarray's order: coordinates, the series, the per-agent values.
+        for name, (dims, values) in layout.coords.items():
+            static(name, dims, values)
+        for name, dims in layout.series.items():
+            chunks = _chunks(rows, shapes[name])
+            var = nc.createVariable(
+                name, "f8", ("time", *dims), fill_value=np.nan, chunksizes=chunks
+            )
+            coordinates(var, ("time", *dims))
+        for name, (dims, values) in layout.static.items():
+            static(name, dims, values)
+        nc.setncatts(layout.attrs)
+    except BaseException:
+        nc.close()
+        raise
+    return nc
+
+
+def _chunks(rows: int, shape: tuple) -> tuple:
+    """HDF5 chunks of a series: ``rows`` samples, fewer, or a slice of one, within 4 MiB."""
+    import math
+
+    if not shape:
+        return (max(rows, 512),)
+    per = math.prod(shape) * 8
+    t = max(1, min(rows, HDF5_CHUNK_BYTES // max(per, 1)))
+    lead = shape[0]
+    if t == 1 and per > HDF5_CHUNK_BYTES:
+        # Equal slices: HDF5 stores an edge chunk whole, so a ragged last one wastes space.
+        pieces = math.ceil(per / HDF5_CHUNK_BYTES)
+        lead = math.ceil(shape[0] / pieces)
+    return tuple(max(1, int(c)) for c in (t, lead, *shape[1:]))
+
+
+class StoredArray:
+    """A float variable of a results file, read when indexed (``a[-1]``, ``np.asarray(a)``).
+
+    What a streamed run's :class:`~khop.integrate.Trajectory` holds instead
+    of arrays, so that the result of a long run takes no memory until read.
+    Each read opens the file, so a renamed folder is followed by
+    :meth:`moved`.
+    """
+
+    __slots__ = ("name", "path", "shape")
+
+    def __init__(self, path: Path, name: str, shape: tuple[int, ...]):
+        self.path, self.name, self.shape = Path(path), name, tuple(shape)
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    @property
+    def dtype(self):
+        import numpy as np
+
+        return np.dtype(float)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, key):
+        import netCDF4
+        import numpy as np
+
+        if isinstance(key, int) and key < 0:
+            key += self.shape[0]
+        with netCDF4.Dataset(self.path) as nc:
+            var = nc[self.name]
+            var.set_auto_mask(False)
+            return np.asarray(var[key])
+
+    def __array__(self, dtype=None, copy=None):
+        values = self[...]
+        return values if dtype is None else values.astype(dtype)
+
+    def moved(self, path: Path) -> StoredArray:
+        """The same variable in the file now at ``path``."""
+        return StoredArray(path, self.name, self.shape)
+
+    def __repr__(self) -> str:
+        return f"StoredArray({str(self.path)!r}, {self.name!r}, shape={self.shape})"

@@ -31,7 +31,11 @@ from khop.report_html import (
     verdict_tag,
 )
 
-__all__ = ["compare_report", "figure_png", "run_report", "write_report"]
+__all__ = ["REPORT_ROWS", "compare_report", "figure_png", "run_report", "write_report"]
+
+#: The design table lists every target up to this many; above, this many of
+#: them (violated bounds first, then open ones, then the slowest to converge).
+REPORT_ROWS = 30
 
 
 def _verdict_row(title: str, observed: list[dict], side: str) -> list[str]:
@@ -48,6 +52,25 @@ def _verdict_row(title: str, observed: list[dict], side: str) -> list[str]:
     return [title, f"{shown} (of {len(observed)})", verdict_tag(worst if observed else None) + why]
 
 
+def _rows_shown(summary: dict) -> tuple[list[int], str]:
+    """The agents the design table lists, and a sentence saying which, if not all.
+
+    Up to :data:`REPORT_ROWS` agents, all; above, the :data:`REPORT_ROWS`
+    most telling targets (:func:`khop.summaries.telling_agents`).
+    """
+    from khop.summaries import telling_agents
+
+    agents = summary["agents"]
+    shown = telling_agents(summary, REPORT_ROWS)
+    if len(shown) == len(agents):
+        return shown, ""
+    live = sum(1 for a in agents if a["estimators"])
+    return shown, (
+        f"<p>{len(shown)} of {live} targets ({len(agents)} agents): violated bounds "
+        "first, then open ones, then the slowest to converge; summary.json lists all.</p>"
+    )
+
+
 def _design_table(design: dict, summary: dict) -> str:
     """Per target: spectrum, each gain beside its bound, each time beside its bound."""
 
@@ -59,7 +82,9 @@ def _design_table(design: dict, summary: dict) -> str:
         return f"{number(measured)} &le; {number(bound)} {verdict_tag(verdict, reason)}"
 
     rows = []
-    for d, s in zip(design["agents"], summary["agents"], strict=True):
+    shown, which = _rows_shown(summary)
+    for k in shown:
+        d, s = design["agents"][k], summary["agents"][k]
         rows.append(
             [
                 number(d["label"]),
@@ -115,15 +140,11 @@ def _design_table(design: dict, summary: dict) -> str:
         "(or no bound).</p>"
     )
     floor_note = ""
-    unreached = [
-        a["label"]
+    unreached = any(
+        a[bound] is not None and a[f"{side}_converged_at"] is None
         for a in summary["agents"]
-        if a["Tu_bound"] is not None and a["input_converged_at"] is None
-    ] + [
-        a["label"]
-        for a in summary["agents"]
-        if a["Tx_bound"] is not None and a["state_converged_at"] is None
-    ]
+        for side, bound in (("input", "Tu_bound"), ("state", "Tx_bound"))
+    )
     if unreached and design["method"] == "euler":
         floor_note = (
             "<p>Forward Euler on the sign terms leaves a chattering floor of order "
@@ -136,7 +157,7 @@ def _design_table(design: dict, summary: dict) -> str:
     if design.get("warnings"):
         items = "".join(f"<li>{escape(w)}</li>" for w in design["warnings"])
         warnings = f'<ul class="warn">{items}</ul>'
-    return html_table(header, rows) + notes + floor_note + warnings
+    return which + html_table(header, rows) + notes + floor_note + warnings
 
 
 def _is_scalar_identity(g) -> bool:
@@ -177,7 +198,7 @@ def _run_captions(n: int) -> dict[str, str]:
     }
 
 
-def run_report(result, figures: Mapping | None = None) -> str:
+def run_report(result, figures: Mapping | None = None, *, summary: dict | None = None) -> str:
     """The HTML report of one run.
 
     Parameters
@@ -185,6 +206,9 @@ def run_report(result, figures: Mapping | None = None) -> str:
     result : SimulationResult
     figures : mapping of name to Figure, PNG bytes or PNG path, optional
         Figures to embed; by default ``result.plot()``.  Pass ``{}`` for none.
+    summary : dict, optional
+        ``result.summary()``, if the caller has it already (a copy of a
+        large run's summary takes a while).
 
     Returns
     -------
@@ -194,7 +218,7 @@ def run_report(result, figures: Mapping | None = None) -> str:
     from khop.summaries import design_report
 
     sc = result.scenario
-    summary = result.summary()
+    summary = result.summary() if summary is None else summary
     des = design_report(result.system)
     if figures is None:
         figures = result.plot()
@@ -218,6 +242,7 @@ def run_report(result, figures: Mapping | None = None) -> str:
             _verdict_row("state observers against T<sub>x</sub>", observed, "state"),
             _verdict_row("input observers against T<sub>u</sub>", observed, "input"),
             ["steps (wall time)", f"{summary['steps']} ({summary['wall_time']:.2f} s)", ""],
+            *_recorded_row(summary),
         ],
     )
     meta = (
@@ -231,6 +256,7 @@ def run_report(result, figures: Mapping | None = None) -> str:
         [
             f"<h1>khop run: {escape(sc.name)}</h1>",
             f'<p class="meta">{meta}</p>',
+            _incomplete_banner(summary),
             "<h2>Summary</h2>",
             facts,
             "<h2>Design and guarantees</h2>",
@@ -244,6 +270,33 @@ def run_report(result, figures: Mapping | None = None) -> str:
         ]
     )
     return html_page(f"khop run: {sc.name}", body)
+
+
+def _recorded_row(summary: dict) -> list[list[str]]:
+    """A summary row saying whose full arrays ``results.nc`` holds, when not everyone's."""
+    n, m = len(summary["agents"]), summary.get("recorded_agents", len(summary["agents"]))
+    if m >= n:
+        return []
+    return [
+        [
+            "recorded in full",
+            f"{m} of {n} agents",
+            "x, u and their estimates; every agent's error norms ([output] max_bytes)",
+        ]
+    ]
+
+
+def _incomplete_banner(summary: dict) -> str:
+    """What an interrupted run's report says first."""
+    if summary.get("complete", True):
+        return ""
+    return (
+        '<p class="warn"><strong>Incomplete run:</strong> interrupted after '
+        f"{summary['steps']} of {summary['steps_total']} steps, at t = {number(summary['T'])} s "
+        f"of {number(summary.get('T_scenario'))} s. The bounds are judged by the time reached; "
+        "results.nc holds the samples computed (complete = 0), and "
+        "<code>khop plot results.nc</code> draws their figures.</p>"
+    )
 
 
 def compare_report(comparison, figures: Mapping | None = None) -> str:

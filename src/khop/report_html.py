@@ -50,6 +50,7 @@ figcaption { color: #555; font-size: 0.9em; }
 pre { background: #f7f7f7; border: 1px solid #ddd; padding: 0.8em; overflow-x: auto;
       font-size: 0.85em; }
 ul.warn li { color: #8a5a00; }
+p.warn { background: #fff4e0; border: 1px solid #e0b060; padding: 0.5em 0.8em; }
 """
 
 

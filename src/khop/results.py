@@ -2,15 +2,20 @@
 
 :func:`simulate` runs a scenario (or a built system) and returns a
 :class:`SimulationResult`, whose :meth:`~SimulationResult.summary` is the
-JSON contract of :func:`khop.summaries.run_summary`.  Files are written
-atomically: each goes to a temporary name in the same folder and is renamed
-into place only when complete, so an interrupted run never leaves a
-half-written file under the final name.
+JSON contract of :func:`khop.summaries.run_summary`.  What a run records is
+planned by :func:`khop.recording.plan_recording` (``[output]``): every
+agent's error norms always, the full arrays of all agents or of some.
+
+:func:`run_to_folder` runs and writes a folder in one go, streaming the
+samples into ``results.nc`` as they come (memory stays flat); an interrupted
+run leaves the steps it computed, marked ``complete = 0``.  Files are
+written atomically: each goes to a temporary name in the same folder and is
+renamed into place only when complete, and the folder is swapped in whole
+(:func:`khop.fileio.write_folder`).
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -18,25 +23,38 @@ from pathlib import Path
 
 import numpy as np
 
-from khop import __version__
 from khop.config import Scenario
 from khop.errors import KhopInputError
-from khop.fileio import atomic_write, write_folder, write_json
+from khop.fileio import atomic_write, copy_json, write_folder, write_json
 from khop.integrate import Trajectory, integrate
-from khop.metrics import error_norms
+from khop.recording import (
+    MEASURES,
+    SampleRecorder,
+    dataset_layout,
+    measure,
+    plan_recording,
+    relocated,
+)
 from khop.system import System, build_system
 
-__all__ = ["SimulationResult", "simulate"]
+__all__ = ["SimulationResult", "run_to_folder", "simulate"]
+
+#: An interrupted run is kept only if it recorded at least this many samples
+#: (the initial state alone says nothing a new run would not).
+MIN_PARTIAL_SAMPLES = 2
 
 
 # ------------------------------------------------------------------ results
 @dataclass(frozen=True, slots=True, eq=False)
 class SimulationResult:
-    """A finished run: the scenario, its built system and the recorded trajectory.
+    """A run: the scenario, its built system and the recorded trajectory.
 
     Use :meth:`to_xarray` for the data, :meth:`summary` for the measured
     convergence against the theorems' bounds, :meth:`plot` for figures and
-    :meth:`save` to write them all.
+    :meth:`save` to write them all.  A run stopped part-way (Ctrl-C while
+    :func:`run_to_folder` streamed it) has ``complete`` False: its samples
+    end where it stopped, and its summary judges the bounds by the time it
+    reached.
     """
 
     system: System
@@ -55,19 +73,38 @@ class SimulationResult:
         """Recorded times, shape (n_samples,)."""
         return self.trajectory.t
 
+    @property
+    def complete(self) -> bool:
+        """Whether the run reached ``T``."""
+        return self.trajectory.complete
+
+    def _measures(self, name: str) -> np.ndarray:
+        tr = self.trajectory
+        if getattr(tr, name) is not None:
+            return np.asarray(getattr(tr, name))
+        if "measures" not in self._cache:  # a trajectory of full arrays only
+            self._cache["measures"] = measure(self.system, tr.x, tr.u, tr.xhat, tr.uhat)
+        return self._cache["measures"][name]
+
     def state_errors(self) -> np.ndarray:
         """``||x~_l(t)||`` for every agent ``l``, shape (n_samples, n)."""
-        tr = self.trajectory
-        return error_norms(self.system.structure, tr.x, tr.xhat)
+        return self._measures("state_error")
 
     def input_errors(self) -> np.ndarray:
         """``||u~_l(t)||`` for every agent ``l``, shape (n_samples, n)."""
-        tr = self.trajectory
-        return error_norms(self.system.structure, tr.u, tr.uhat)
+        return self._measures("input_error")
 
     def objective_errors(self) -> np.ndarray:
         """The objective error over time, shape (n_samples,) (docs/design-notes.md)."""
-        return self.system.controller.objective_error(self.trajectory.x)
+        return self._measures("objective_error")
+
+    def state_scale(self) -> float:
+        """The largest state magnitude ``max |x_{i,c}(t)|`` of the run, over every agent."""
+        return float(self._measures("state_scale").max(initial=0.0))
+
+    def input_scale(self) -> float:
+        """The largest input magnitude ``max |u_{i,c}(t)|`` of the run, over every agent."""
+        return float(self._measures("input_scale").max(initial=0.0))
 
     def summary(self) -> dict:
         """Measured convergence per agent beside Theorem 1 and 2's bounds.
@@ -76,7 +113,8 @@ class SimulationResult:
         -------
         dict
             ``{"scenario", "method", "dt", "T", "tolerance", "objective",
-            "objective_error_final", "warnings", "agents": [{"label",
+            "objective_error_final", "warnings", "complete", "steps",
+            "steps_total", "recorded_agents", "agents": [{"label",
             "state_error_initial", "state_error_final", "state_converged_at",
             "Tx_bound", "state_verdict", "state_verdict_reason",
             "input_error_final", "input_converged_at", "Tu_bound",
@@ -91,72 +129,59 @@ class SimulationResult:
             ``*_reached_at`` (first time below tolerance), ``*_stays_below``
             (whether it never rises above again), and ``*_exact_at`` (first
             time after which the error stays below ``EXACT_RTOL`` times the
-            largest state or input magnitude: exact zero to round-off).
+            largest state or input magnitude: exact zero to round-off).  For
+            an incomplete run ``T`` is the last recorded time, so the
+            verdicts judge what was computed; ``T_scenario`` is the planned one.
         """
         if "summary" not in self._cache:
             from khop.summaries import run_summary
 
-            self._cache["summary"] = run_summary(self)
-        return copy.deepcopy(self._cache["summary"])
+            judged = self
+            tr = self.trajectory
+            if not tr.complete and len(tr.t) >= MIN_PARTIAL_SAMPLES:
+                # Judge the bounds by the time reached, not the one planned.
+                system = self.system.with_simulation(T=float(tr.t[-1]))
+                judged = dataclasses.replace(self, system=system)
+                judged._cache.update(self._cache)
+            summary = run_summary(judged)
+            summary["complete"] = tr.complete
+            summary["steps_total"] = tr.steps_total if tr.steps_total is not None else tr.steps
+            summary["recorded_agents"] = (
+                self.system.network.n if tr.agents is None else len(tr.agents)
+            )
+            if not tr.complete:
+                summary["T_scenario"] = self.scenario.simulation.T
+            self._cache["summary"] = summary
+        return copy_json(self._cache["summary"])
 
     def to_xarray(self):
         """The run as an ``xarray.Dataset`` (dims ``time, agent, component, pair``).
 
         Variables ``x, u (time, agent, component)``, ``xhat, uhat (time, pair,
         component)`` with coords ``estimator(pair)`` and ``target(pair)``;
-        derived ``state_error, input_error (time, agent)`` and
-        ``objective_error (time)``; the scenario text and the gains in attrs.
+        the measures ``state_error, input_error (time, agent)``,
+        ``objective_error``, ``state_scale``, ``input_scale (time)``; the
+        scenario text, the gains, ``complete`` and ``steps`` in attrs; with
+        some agents recorded, ``x, u`` along ``recorded_agent`` and ``xhat,
+        uhat`` along ``recorded_pair`` (:func:`khop.recording.dataset_layout`).
+        A streamed run's Dataset is its file, opened lazily.
         """
         import xarray as xr
 
-        st, d, tr = self.system.structure, self.system.design, self.trajectory
-        labels = _coord_labels(st.network.labels)
-        coords = {
-            "time": tr.t,
-            "agent": labels,
-            "component": np.arange(tr.x.shape[-1]),
-            "pair": np.arange(st.n_pairs),
-            "estimator": ("pair", labels[st.estimator]),
-            "target": ("pair", labels[st.target]),
-        }
-        ds = xr.Dataset(
-            {
-                "x": (("time", "agent", "component"), tr.x),
-                "u": (("time", "agent", "component"), tr.u),
-                "xhat": (("time", "pair", "component"), tr.xhat),
-                "uhat": (("time", "pair", "component"), tr.uhat),
-                "state_error": (("time", "agent"), self.state_errors()),
-                "input_error": (("time", "agent"), self.input_errors()),
-                "objective_error": (("time",), self.objective_errors()),
-                "omega": (("agent",), d.omega),
-                "theta": (("agent",), d.theta),
-                "pi": (("agent",), d.pi),
-                "omega_min": (("agent",), d.omega_min),
-                "theta_min": (("agent",), d.theta_min),
-                "pi_min": (("agent",), d.pi_min),
-            },
-            coords=coords,
-        )
-        sc = self.scenario
+        tr = self.trajectory
+        if tr.source is not None:
+            return xr.open_dataset(tr.source, engine="netcdf4")
+        layout = dataset_layout(self.system, tr.agents, tr.pairs, centralised=self.centralised)
+        coords = {"time": tr.t, **layout.coords}
+        values = {"x": tr.x, "u": tr.u, "xhat": tr.xhat, "uhat": tr.uhat}
+        values.update({name: self._measures(name) for name in MEASURES})
+        data = {name: (("time", *dims), values[name]) for name, dims in layout.series.items()}
+        ds = xr.Dataset({**data, **layout.static}, coords=coords)
+        ds.attrs.update(layout.attrs)
         ds.attrs.update(
-            {
-                "title": f"khop run of scenario {sc.name}",
-                "scenario_name": sc.name,
-                "scenario": sc.text,
-                "scheme": st.scheme,
-                "method": sc.simulation.method,
-                "dt": sc.simulation.dt,
-                "T": sc.simulation.T,
-                "k": st.k,
-                "tolerance": sc.simulation.tolerance,
-                "objective": sc.controller.type,
-                "G": d.G.ravel(),
-                "G_shape": np.array(d.G.shape),
-                "input_bound": d.input_bound,
-                "input_rate_bound": d.input_rate_bound,
-                "euler_dt_max": d.euler_dt_max,
-                "khop_version": __version__,
-            }
+            complete=int(tr.complete),
+            steps=tr.steps,
+            steps_total=tr.steps_total if tr.steps_total is not None else tr.steps,
         )
         ds["time"].attrs["units"] = "s"
         return ds
@@ -194,39 +219,57 @@ class SimulationResult:
         dict
             What was written: name -> path.
         """
-        from khop.report import run_report, write_report
-
-        ds = self.to_xarray()
+        source = self.trajectory.source
 
         def write(out: Path) -> dict[str, Path]:
-            written: dict[str, Path] = {}
             nc = out / "results.nc"
-            atomic_write(nc, lambda p: ds.to_netcdf(p, engine="netcdf4"))
-            written["results"] = nc
-            written["summary"] = write_json(out / "summary.json", self.summary())
-            pngs: dict[str, Path] = {}
-            if figures:
-                from khop.plotting import plot_run, save_figures
+            if source is not None:
+                import shutil
 
-                pngs = save_figures(plot_run(ds), out / "figures")
-                written.update(pngs)
-            # The report embeds the PNGs just written rather than drawing them again.
-            report = run_report(self, figures=pngs)
-            written["report"] = write_report(report, out / "report.html")
-            if animation:
-                from khop.plotting.animation import animate
-
-                written["animation"] = animate(self, out / "animation.gif")
-            return written
+                atomic_write(nc, lambda p: shutil.copyfile(source, p))
+            else:
+                ds = self.to_xarray()
+                atomic_write(nc, lambda p: ds.to_netcdf(p, engine="netcdf4"))
+            return {"results": nc, **_write_outputs(self, out, figures, animation)}
 
         return write_folder(folder, write, keep=("compare", "study"))
 
 
-def _coord_labels(labels) -> np.ndarray:
-    """Labels as a homogeneous array: ints stay ints, anything else becomes str."""
-    if all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in labels):
-        return np.array(labels, dtype=np.int64)
-    return np.array([str(v) for v in labels], dtype=object)
+def _write_outputs(result: SimulationResult, out: Path, figures: bool, animation: bool) -> dict:
+    """``summary.json``, the figures, ``report.html`` (and the animation) of a run into ``out``."""
+    from khop.report import run_report, write_report
+
+    summary = result.summary()
+    written: dict[str, Path] = {"summary": write_json(out / "summary.json", summary)}
+    pngs: dict[str, Path] = {}
+    if figures and result.complete:
+        from khop.plotting import plot_run, save_figures
+
+        ds = result.to_xarray()
+        try:
+            pngs = save_figures(plot_run(ds), out / "figures")
+        finally:
+            ds.close()
+        written.update(pngs)
+    # The report embeds the PNGs just written rather than drawing them again.
+    report = run_report(result, figures=pngs, summary=summary)
+    written["report"] = write_report(report, out / "report.html")
+    if animation and result.complete:
+        from khop.plotting.animation import animate
+
+        written["animation"] = animate(result, out / "animation.gif")
+    return written
+
+
+def _system_of(target: Scenario | System, scheme: str | None) -> System:
+    if isinstance(target, System):
+        if scheme is not None and scheme != target.structure.scheme:
+            raise KhopInputError(
+                f"scheme = {scheme!r} given with a system built for {target.structure.scheme!r}; "
+                "build the system for that scheme"
+            )
+        return target
+    return build_system(target, scheme=scheme)
 
 
 def simulate(
@@ -237,6 +280,10 @@ def simulate(
     progress: Callable[[int, int], None] | None = None,
 ) -> SimulationResult:
     """Run a scenario: build it (unless given a built system), check the step, integrate.
+
+    The samples are kept in memory as :func:`khop.recording.plan_recording`
+    plans them: every array when they fit in ``[output] max_bytes``, else
+    every agent's error norms and the full arrays of some agents.
 
     Parameters
     ----------
@@ -256,43 +303,148 @@ def simulate(
     ------
     KhopInputError
         If ``dt`` is above a stability bound that applies (the observers'
-        explicit-Euler bound, the plant's), if the recorded samples would not
-        fit in memory, or if the run diverges.
+        explicit-Euler bound, the plant's), if the run would not fit in the
+        machine's memory, or if the run diverges.
     """
-    if isinstance(target, System):
-        if scheme is not None and scheme != target.structure.scheme:
-            raise KhopInputError(
-                f"scheme = {scheme!r} given with a system built for {target.structure.scheme!r}; "
-                "build the system for that scheme"
-            )
-        system = target
-    else:
-        system = build_system(target, scheme=scheme)
+    system = _system_of(target, scheme)
     system.check_step()
     system.check_recording()
-    scenario, sim = system.scenario, system.scenario.simulation
+    recorder = SampleRecorder(system, plan_recording(system), centralised=centralised)
+    result = _run(system, recorder, centralised, progress)
+    _measurable(result)
+    return result
+
+
+def _run(system: System, recorder, centralised: bool, progress, engine=None) -> SimulationResult:
+    sim = system.scenario.simulation
     loop = dataclasses.replace(system.loop, centralised=True) if centralised else system.loop
     try:
-        trajectory = integrate(
-            loop,
-            system.initial_state(),
-            sim.T,
-            sim.dt,
-            record_every=sim.record_every,
-            method=sim.method,
-            progress=progress,
-        )
+        if engine is not None:
+            trajectory = engine(system, recorder, progress)
+        else:
+            trajectory = integrate(
+                loop,
+                system.initial_state(),
+                sim.T,
+                sim.dt,
+                record_every=sim.record_every,
+                method=sim.method,
+                progress=progress,
+                recorder=recorder,
+            )
     except KhopInputError as exc:  # a diverging run: say which scenario
-        raise exc.within(scenario.source) from None
-    result = SimulationResult(system, trajectory, centralised=centralised)
-    # Measure now, so that a run whose errors cannot be measured in floating
-    # point (states near 1e300: their squares overflow) is refused, not saved.
+        message = str(exc)
+        source = system.scenario.source
+        raise (exc if message.startswith(source) else exc.within(source)) from None
+    return SimulationResult(system, trajectory, centralised=centralised)
+
+
+def _measurable(result: SimulationResult) -> None:
+    """Refuse, rather than save, a run whose summary leaves floating point."""
     with np.errstate(over="raise", invalid="raise"):
         try:
             result.summary()
         except FloatingPointError as exc:
             raise KhopInputError(
-                f"{scenario.source}: the run's values are too large to measure ({exc} in its "
-                "error norms); scale the scenario (x0, G, the gains) to moderate magnitudes"
+                f"{result.scenario.source}: the run's values are too large to measure ({exc} in "
+                "its error norms); scale the scenario (x0, G, the gains) to moderate magnitudes"
             ) from None
-    return result
+
+
+def run_to_folder(
+    target: Scenario | System,
+    folder: str | Path,
+    *,
+    scheme: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    figures: bool = True,
+    animation: bool = False,
+    engine: Callable | None = None,
+) -> tuple[SimulationResult, dict[str, Path]]:
+    """Run a scenario and write its folder, streaming the samples into ``results.nc``.
+
+    What ``khop run`` does.  The folder is written fresh beside ``folder``
+    and swapped in whole (:func:`khop.fileio.write_folder`), as by
+    :meth:`SimulationResult.save`; the samples go to its ``results.nc`` as
+    the run makes them (:class:`khop.recording.SampleRecorder`), so memory
+    stays flat however long the run.  A refused run (a bad step, too little
+    memory, a divergence) writes nothing.
+
+    If the run is interrupted (Ctrl-C, or SIGTERM raised as an exception)
+    after recording at least two samples, the samples so far are kept: the
+    file is closed with ``complete = 0``, ``summary.json`` says
+    ``"complete": false`` and judges the bounds by the time reached, the
+    report says so (figures are left to ``khop plot``), and this folder
+    replaces the previous one, as a complete run would have.  The
+    interruption then goes on, with a note naming the folder.  Interrupted
+    earlier, or while the figures are drawn, the previous folder stays as it was.
+
+    Parameters
+    ----------
+    target : Scenario or System
+    folder : path
+    scheme : {"khop", "predecessor"}, optional
+        Override the scenario's observer scheme (only with a scenario).
+    progress : callable, optional
+        ``progress(done, total)``, called now and then.
+    figures, animation : bool
+        As in :meth:`SimulationResult.save`.
+    engine : callable, optional
+        ``engine(system, recorder, progress) -> Trajectory`` steps the run
+        instead of :func:`khop.integrate.integrate` (the MPI engine's rank
+        0): it feeds ``recorder`` every sample (:class:`khop.integrate.Recorder`)
+        and returns what ``recorder.close`` returns, closing it with
+        ``complete=False`` if it stops early.
+
+    Returns
+    -------
+    result : SimulationResult
+        Reading its samples from the written ``results.nc``.
+    written : dict
+        What was written: name -> path.
+    """
+    system = _system_of(target, scheme)
+    system.check_step()
+    system.check_recording()
+    plan = plan_recording(system)
+    if animation and not plan.full:
+        raise KhopInputError(
+            f"{system.scenario.source}: --animate draws every agent, but this run records the "
+            f"states of {len(plan.agents)} of {system.network.n} agents (its samples exceed "
+            "[output] max_bytes); raise max_bytes or [simulation] record_every"
+        )
+    stopped: list[BaseException] = []
+    runs: list[SimulationResult] = []
+
+    def write(out: Path) -> dict[str, Path]:
+        nc = out / "results.nc"
+        recorder = SampleRecorder(system, plan, nc)
+        try:
+            result = _run(system, recorder, False, progress, engine)
+        except BaseException as exc:  # Ctrl-C, SIGTERM: keep what was computed
+            partial = recorder.result  # None if the recorder failed too
+            if isinstance(exc, Exception) or len(getattr(partial, "t", ())) < MIN_PARTIAL_SAMPLES:
+                raise
+            stopped.append(exc)
+            result = SimulationResult(system, partial)
+        _measurable(result)
+        runs.append(result)
+        return {"results": nc, **_write_outputs(result, out, figures, animation)}
+
+    written = write_folder(folder, write, keep=("compare", "study"))
+    result = _moved(runs[0], written["results"])
+    if stopped:
+        tr = result.trajectory
+        stopped[0].add_note(
+            f"kept {len(tr.t)} samples, to t = {tr.t[-1]:g} s ({tr.steps} of {tr.steps_total} "
+            f"steps computed), in {Path(folder)} (complete = 0); 'khop plot' draws their figures"
+        )
+        raise stopped[0]
+    return result, written
+
+
+def _moved(result: SimulationResult, path: Path) -> SimulationResult:
+    """The same result, reading its samples from the file's place after the swap."""
+    moved = dataclasses.replace(result, trajectory=relocated(result.trajectory, path))
+    moved._cache.update(result._cache)
+    return moved

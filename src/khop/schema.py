@@ -32,10 +32,12 @@ __all__ = [
     "COMPONENT_NAMES",
     "GENERATOR_NAMES",
     "GeneratorSpec",
+    "MAX_OUTPUT_BYTES",
     "NetworkSpec",
     "OffsetsSpec",
     "TaskSpec",
     "ObserverSpec",
+    "OutputSpec",
     "ScenarioSpec",
     "SimulationSpec",
     "Uniform",
@@ -238,6 +240,47 @@ class SimulationSpec(_Spec, kw_only=True):
     ) = 1e-2
 
 
+#: The default of ``[output] max_bytes``: 1 GiB, what a laptop keeps and reads back at ease.
+MAX_OUTPUT_BYTES = 2**30
+
+
+class OutputSpec(_Spec, kw_only=True):
+    """``[output]``: what a run records beyond the error norms, which it always records.
+
+    Every recorded sample keeps each agent's state and input estimation-error
+    norms and the objective error.  The full arrays (``x, u`` of an agent and
+    every estimate *of* it, ``xhat, uhat``) are kept for every agent when the
+    whole results file fits in ``max_bytes``; otherwise for the ``agents``
+    named here and then for as many others as still fit.
+    """
+
+    agents: _described(
+        tuple[Label, ...] | None,
+        "agents whose x, u and estimates are recorded in full, whatever max_bytes says",
+    ) = None
+    max_bytes: _described(
+        int,
+        "the results file's budget in bytes; above it, full arrays are kept only for the "
+        "named agents and as many more as fit (default 1 GiB)",
+        ge=0,
+    ) = MAX_OUTPUT_BYTES
+
+    @classmethod
+    def of(cls, scenario) -> OutputSpec:
+        """The ``[output]`` table of a :class:`~khop.config.Scenario`.
+
+        Read from ``scenario.output`` where the scenario carries it, else from
+        its TOML text (which :func:`khop.config.parse_scenario` has checked).
+        """
+        spec = getattr(scenario, "output", None)
+        if isinstance(spec, cls):
+            return spec
+        import tomllib
+
+        table = tomllib.loads(scenario.text).get("output", {})
+        return msgspec.convert(table, cls)
+
+
 class ScenarioSpec(_Spec, kw_only=True):
     """A khop scenario: one run, as a TOML file describes it."""
 
@@ -249,6 +292,7 @@ class ScenarioSpec(_Spec, kw_only=True):
     controller: ControllerSpec
     observer: ObserverSpec = msgspec.field(default_factory=ObserverSpec)
     simulation: SimulationSpec = msgspec.field(default_factory=SimulationSpec)
+    output: OutputSpec = msgspec.field(default_factory=OutputSpec)
 
 
 def json_schema() -> dict:
@@ -276,7 +320,7 @@ def _where(tokens: list) -> str:
     return where
 
 
-_TABLES = ("network", "agents", "controller", "observer", "simulation")
+_TABLES = ("network", "agents", "controller", "observer", "simulation", "output")
 
 
 def check_finite(obj, tokens: list) -> None:

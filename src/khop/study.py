@@ -169,7 +169,7 @@ def _measure(result, method: str, dt: float, wall: float) -> dict:
     t = result.t
     tail = t >= t[-1] * (1 - TAIL_FRACTION)
     floor = float(result.state_errors()[tail].max())
-    scale = float(np.abs(result.trajectory.x).max()) or 1.0
+    scale = result.state_scale() or 1.0
     return {
         "method": method,
         "dt": dt,

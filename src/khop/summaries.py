@@ -33,6 +33,7 @@ __all__ = [
     "recommended_steps",
     "run_summary",
     "select_agents",
+    "telling_agents",
 ]
 
 
@@ -231,6 +232,30 @@ def design_report(target: Scenario | System, agents=None) -> dict:
     }
 
 
+def telling_agents(summary: dict, limit: int) -> list[int]:
+    """Indices of the ``limit`` most telling agents of a run summary, ascending.
+
+    All of them up to ``limit``; above, the targets (agents that someone
+    estimates) with a violated bound first, then an open one, then the
+    latest convergence (an unconverged error last of all): what a table
+    of a large run should show.
+    """
+    agents = summary["agents"]
+    if len(agents) <= limit:
+        return list(range(len(agents)))
+    rank = {"violated": 0, "open": 1, "holds": 2, None: 3}
+
+    def key(i: int):
+        a = agents[i]
+        verdict = min(rank[a["state_verdict"]], rank[a["input_verdict"]])
+        times = [a["state_converged_at"], a["input_converged_at"]]
+        latest = max((t if t is not None else float("inf")) for t in times)
+        return (verdict, -latest, i)
+
+    live = [i for i, a in enumerate(agents) if a["estimators"]]
+    return sorted(sorted(live, key=key)[:limit])
+
+
 def recommended_steps(design, plant_bound: float, tolerance: float) -> dict[str, float]:
     """The step each method is recommended to run with.
 
@@ -268,8 +293,9 @@ def run_summary(result) -> dict:
     tx, tu = d.state_time_bound(ex[0]), d.input_time_bound(eu[0])
     cx, cu = converged_at(t, ex, tol), converged_at(t, eu, tol)
     rx, ru = reached_at(t, ex, tol), reached_at(t, eu, tol)
-    zx = converged_at(t, ex, EXACT_RTOL * max(np.abs(tr.x).max(), 1e-300))
-    zu = converged_at(t, eu, EXACT_RTOL * max(np.abs(tr.u).max(), 1e-300))
+    # Every agent's magnitudes (recorded always), not only those recorded in full.
+    zx = converged_at(t, ex, EXACT_RTOL * max(result.state_scale(), 1e-300))
+    zu = converged_at(t, eu, EXACT_RTOL * max(result.input_scale(), 1e-300))
     labels = system.structure.network.labels
     T, dt, dim, euler = sc.simulation.T, sc.simulation.dt, system.model.dim, sc.simulation.method
     interval = sc.simulation.record_every * dt  # how finely a convergence time is known

@@ -39,10 +39,7 @@ from khop.plant import NominalSpectrum, nominal_spectrum, plant_dt_max
 from khop.schema import FlockingGain, OffsetsSpec, Uniform
 from khop.tasks import offsets_of, task_edges_of
 
-__all__ = ["MAX_RECORD_BYTES", "System", "build_system", "round_down"]
-
-#: The most memory the recorded samples of one run may take.
-MAX_RECORD_BYTES = 4 * 2**30
+__all__ = ["System", "build_system", "round_down"]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -162,17 +159,56 @@ class System:
             )
 
     def check_recording(self) -> None:
-        """Refuse a run whose recorded samples would not fit in memory."""
-        sim = self.scenario.simulation
-        samples = round(sim.T / sim.dt) // sim.record_every + 2
-        size = samples * 2 * (self.network.n + self.structure.n_pairs) * self.model.dim * 8
-        if size > MAX_RECORD_BYTES:
-            raise KhopInputError(
-                f"{self.scenario.source}: recording {samples} samples of "
-                f"{self.structure.n_pairs} pairs needs {size / 2**30:.1f} GiB; raise "
-                "[simulation] record_every to at least "
-                f"{math.ceil(sim.record_every * size / MAX_RECORD_BYTES)}"
+        """Refuse, before anything is allocated, a run that would not fit in memory.
+
+        The estimate is what the run holds beyond the built system: the
+        loop's state and a step's temporaries (about 24 arrays of its size,
+        measured for forward Euler), and the recorded samples as
+        :func:`khop.recording.plan_recording` will choose them under
+        ``[output]`` (at most ``max_bytes``, or the named agents' arrays, beside
+        every agent's error norms), which a streamed run writes as it goes
+        and the summary and the figures read back.  It is compared with the
+        machine's available memory (:func:`khop.fileio.available_memory`);
+        where that is unknown, nothing is refused.
+        """
+        import khop.fileio as fileio
+        from khop.integrate import agent_sample_bytes, measures_sample_bytes, run_length
+        from khop.schema import OutputSpec
+
+        sim, st, dim = self.scenario.simulation, self.structure, self.model.dim
+        out = OutputSpec.of(self.scenario)
+        n = st.network.n
+        samples = len(run_length(sim.T, sim.dt, sim.record_every)[1])
+        per_agent = samples * agent_sample_bytes(st.block_sizes(), dim)
+        base = samples * measures_sample_bytes(n)
+        full = base + int(per_agent.sum())
+        index = {lab: i for i, lab in enumerate(st.network.labels)}
+        named = int(sum(per_agent[index[lab]] for lab in out.agents or () if lab in index))
+        recorded = full if full <= out.max_bytes else min(full, max(out.max_bytes, base + named))
+        working = 24 * (n + 2 * st.n_pairs) * dim * 8
+        available = fileio.available_memory()
+        if available is None or recorded + working <= available:
+            return
+
+        def size(count: int) -> str:  # 1.5 GiB, 230 MiB, 12 KiB
+            unit, scale = next((u, s) for u, s in (("GiB", 30), ("MiB", 20), ("KiB", 10))
+                               if count >= 2**s or u == "KiB")  # fmt: skip
+            return f"{count / 2**scale:.3g} {unit}"
+
+        if working >= available:
+            hint = "the network is too large for this machine: fewer agents or a smaller k"
+        else:
+            every = math.ceil(sim.record_every * recorded / (available - working))
+            hint = (
+                f"raise [simulation] record_every to at least {every}"
+                + (f", or lower [output] max_bytes ({size(out.max_bytes)})" if full > base else "")
+                + (", or name fewer [output] agents" if out.agents else "")
             )
+        raise KhopInputError(
+            f"{self.scenario.source}: the run needs about {size(recorded + working)} of memory "
+            f"({size(working)} for the loop, {size(recorded)} for {samples} recorded samples "
+            f"of {n} agents) but {size(available)} is available; {hint}"
+        )
 
 
 def build_system(

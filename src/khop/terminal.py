@@ -22,6 +22,9 @@ __all__ = [
     "table",
 ]
 
+#: A run table lists every agent up to this many, else the most telling ones.
+RUN_ROWS = 30
+
 #: Show a progress bar only for runs that take longer than this.
 PROGRESS_AFTER_S = 2.0
 
@@ -200,7 +203,15 @@ def table(title: str, header: list[str], rows: list[list]) -> None:
 
 
 def print_run_table(summary: dict) -> None:
-    """A run's summary: each agent's errors and convergence against its bounds, with verdicts."""
+    """A run's summary: each agent's errors and convergence against its bounds, with verdicts.
+
+    Above :data:`RUN_ROWS` agents, the most telling ones
+    (:func:`khop.summaries.telling_agents`) and the verdict counts over all.
+    """
+    from khop.summaries import telling_agents
+
+    everyone = summary["agents"]
+    shown = [everyone[i] for i in telling_agents(summary, RUN_ROWS)]
     rows = [
         [
             a["label"],
@@ -214,7 +225,7 @@ def print_run_table(summary: dict) -> None:
             a["Tu_bound"],
             a["input_verdict"],
         ]
-        for a in summary["agents"]
+        for a in shown
     ]
     table(
         f"{summary['scenario']}: {summary['method']} dt = {summary['dt']:g}, T = {summary['T']:g}, "
@@ -233,9 +244,20 @@ def print_run_table(summary: dict) -> None:
         ],
         rows,
     )
+    if len(shown) < len(everyone):
+        for side, bound in (("state", "Tx"), ("input", "Tu")):
+            counts = {}
+            for a in everyone:
+                counts[a[f"{side}_verdict"]] = counts.get(a[f"{side}_verdict"], 0) + 1
+            listed = ", ".join(f"{n:,} {v}" for v, n in counts.items() if v is not None)
+            print(f"{bound} bounds over all {len(everyone):,} agents: {listed}")
+        print(
+            f"(the table lists {len(shown)} of {len(everyone):,} agents: violated bounds first, "
+            "then open ones, then the slowest; summary.json lists all)"
+        )
     # Why a bound is open or violated, once per distinct reason.
     reasons: dict[str, list] = {}
-    for a in summary["agents"]:
+    for a in everyone:
         for side, bound in (("state", "Tx"), ("input", "Tu")):
             why = a[f"{side}_verdict_reason"]
             if why:

@@ -23,6 +23,7 @@ from khop.schema import (
     SCHEME_NAMES,
     FlockingGain,
     NetworkSpec,
+    OutputSpec,
     ScenarioSpec,
     SimulationSpec,
     Uniform,
@@ -142,6 +143,32 @@ def check_values(spec: ScenarioSpec) -> None:
     if isinstance(obs.G, tuple):
         _check_shape(obs.G, (dim, dim), "[observer] G", f"a symmetric {dim} x {dim} matrix")
     _check_steps(sim)
+    _check_output(spec.output, spec.network)
+
+
+def _check_output(out: OutputSpec, net: NetworkSpec) -> None:
+    """``[output] agents``: each an agent of the graph, once."""
+    seen = set()
+    named = out.agents or ()
+    for lab in named:
+        if lab in seen:
+            raise KhopInputError(f"[output] agents names {lab!r} twice")
+        seen.add(lab)
+    if net.generator is not None:
+        # Agents 0..n-1; 'largest' renumbers, so the build checks the exact range.
+        n = net.generator.n
+        bad = [lab for lab in named if not (isinstance(lab, int) and 0 <= lab < n)]
+        if bad:
+            raise KhopInputError(
+                f"[output] agents: {bad[0]!r} is not an agent of the generated graph "
+                f"(agents are 0..{n - 1})"
+            )
+    elif net.edges is not None:
+        labels = set(net.labels)
+        bad = [lab for lab in named if lab not in labels]
+        if bad:
+            near = closest(str(bad[0]), map(str, labels))
+            raise KhopInputError(f"[output] agents: {bad[0]!r} is not an agent of [network]{near}")
 
 
 def network_source(net: NetworkSpec, source: str) -> NetworkSpec:

@@ -96,8 +96,8 @@ def animate(
     Raises
     ------
     KhopInputError
-        For positions that are not at least 2-D, an unknown suffix, or
-        ``.mp4`` without ffmpeg.
+        For positions that are not at least 2-D, an unknown suffix,
+        ``.mp4`` without ffmpeg, or a run that recorded some agents only.
     """
     from matplotlib import animation
     from matplotlib.collections import LineCollection
@@ -116,8 +116,14 @@ def animate(
     if not (isinstance(fps, int) and fps > 0) or not duration > 0:
         raise KhopInputError(f"animation fps = {fps!r} and duration = {duration!r} must be > 0")
     a, b = position_components(result.system.model)
+    if result.trajectory.agents is not None:
+        raise KhopInputError(
+            f"an animation draws every agent, but this run recorded the states of "
+            f"{len(result.trajectory.agents)} of {result.system.network.n} agents "
+            "([output] max_bytes); raise max_bytes or [simulation] record_every"
+        )
     t = result.t
-    pos = result.trajectory.x[:, :, [a, b]]  # (n_samples, n, 2)
+    pos = np.asarray(result.trajectory.x)[:, :, [a, b]]  # (n_samples, n, 2)
     idx = frame_indices(len(t), max(2, int(round(fps * duration))))
     network = result.system.structure.network
     comm = network.edges

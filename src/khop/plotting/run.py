@@ -1,4 +1,13 @@
-"""Figures of one run, from its ``xarray.Dataset`` (the paper's Fig. 3 and more)."""
+"""Figures of one run, from its ``xarray.Dataset`` (the paper's Fig. 3 and more).
+
+The Dataset may hold every agent's arrays or some agents' only
+(:func:`khop.recording.dataset_layout`): ``x, u`` then lie along
+``recorded_agent`` and ``xhat, uhat`` along ``recorded_pair``, while the
+error norms stay over every agent.  Figures read only the columns they draw,
+so a Dataset opened lazily from a large file is read in part.  A file of an
+interrupted run (``complete = 0``) is drawn as far as it goes, and every
+title says so.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +16,6 @@ import numpy as np
 from khop.plotting.common import (
     _LEGEND_LIMIT,
     _LEGEND_MARGIN,
-    TARGET_PANELS,
     _colors,
     _distribution,
     _figure,
@@ -19,44 +27,20 @@ from khop.plotting.common import (
     _worst,
     decimate,
 )
+from khop.plotting.selection import (
+    _columns,
+    _many_estimators,
+    _pairs_of,
+    _recorded,
+    _shown_targets,
+    _window,
+    incomplete_note,
+)
 
 
 def _many(ds) -> bool:
     """Whether the run has too many agents for one line each."""
     return ds.sizes["agent"] > _LEGEND_LIMIT
-
-
-def _estimated(ds) -> np.ndarray:
-    """Indices of the agents some other agent estimates (the targets), shape (m,)."""
-    targets = set(ds["target"].values.tolist())
-    return np.array([i for i, a in enumerate(ds["agent"].values) if a in targets], dtype=int)
-
-
-def _shown_targets(ds, score, what: str, *, at: int = -1) -> tuple[list[int], str]:
-    """At most :data:`TARGET_PANELS` targets, the largest ``score`` first, and what they are.
-
-    Parameters
-    ----------
-    ds : xarray.Dataset
-    score : ndarray, shape (n_time, n_agents)
-        Ranked by :func:`_worst`, on its row ``at``.
-    what : str
-        The ranking in words, for the title ("largest final input error").
-    at : int
-        The row ranked: -1 the final errors, 0 the initial ones.
-
-    Returns
-    -------
-    rows : list of int
-        Agent indices, in agent order when every target is shown, else worst first.
-    words : str
-        "all 4 targets", or "4 of 10 targets (<what>)".
-    """
-    targets = _estimated(ds)
-    if len(targets) <= TARGET_PANELS:
-        return list(targets), f"all {len(targets)} targets"
-    rows = targets[_worst(score[:, targets], TARGET_PANELS, at=at)]
-    return list(rows), f"{len(rows)} of {len(targets)} targets ({what})"
 
 
 def plot_run_states(ds):
@@ -77,8 +61,8 @@ def plot_run_states(ds):
     """
     t = ds["time"].values
     x = ds["x"].values
-    agents = ds["agent"].values
-    many = _many(ds)
+    _, agents, _ = _recorded(ds)
+    many = len(agents) > _LEGEND_LIMIT
     fig, axes = _figure(x.shape[-1], sharex=True, right=_LEGEND_MARGIN if many else 0.2)
     colors = _colors(len(agents))
     for c in range(x.shape[-1]):
@@ -96,13 +80,17 @@ def plot_run_states(ds):
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("time [s]")
     name = ds.attrs.get("scenario_name", "")
+    # A partial recording: the states of a sample of the team (the errors figure has all).
+    count = f"{len(agents)} of {ds.sizes['agent']}" if len(agents) < ds.sizes["agent"] else ""
     if many:
+        at_end = "" if count else " at the end"  # a long title leaves it out
         fig.suptitle(
-            f"States of {len(agents)} agents ({name}); lines: farthest from the median at the end"
+            f"States of {count or len(agents)} agents ({name}); lines: farthest from the median"
+            + at_end
         )
     else:
         _legend(axes[0, 0], ncols=min(4, len(agents)))
-        fig.suptitle(f"States ({name})")
+        fig.suptitle(f"States of {count} agents ({name})" if count else f"States ({name})")
     return fig
 
 
@@ -223,9 +211,7 @@ def plot_run_inputs(ds):
         One panel per target shown.
     """
     t = ds["time"].values
-    u, uhat = ds["u"].values, ds["uhat"].values
-    agents = ds["agent"].values
-    target = ds["target"].values
+    _, agents, _ = _recorded(ds)
     estimator = ds["estimator"].values
     rows, which = _shown_targets(ds, ds["input_error"].values, "largest final input error")
     wide = _many_estimators(ds, rows)
@@ -233,25 +219,26 @@ def plot_run_inputs(ds):
     fig, axes = _figure(
         max(1, len(rows)), sharex=True, top=0.75, hgap=0.4, right=_LEGEND_MARGIN if wide else 0.2
     )
-    colors = _colors(u.shape[-1])
+    dim = ds.sizes["component"]
+    colors = _colors(dim)
     for row, i in enumerate(rows):
         ax = axes[row, 0]
         label = agents[i]
-        pairs = np.flatnonzero(target == label)
-        for c in range(u.shape[-1]):
-            ax.plot(*decimate(t, u[:, i, c]), color=colors[c], lw=1.4, label=f"$u_{{l,{c + 1}}}$")
+        pairs = _pairs_of(ds, label)
+        u = _columns(ds, "u", [i])[:, 0]
+        uhat = _columns(ds, "uhat", pairs)
+        for c in range(dim):
+            ax.plot(*decimate(t, u[:, c]), color=colors[c], lw=1.4, label=f"$u_{{l,{c + 1}}}$")
         if len(pairs) <= _LEGEND_LIMIT:
-            for c in range(u.shape[-1]):
-                for p in pairs:
+            for c in range(dim):
+                for k in range(len(pairs)):
                     ax.plot(
-                        *decimate(t, uhat[:, p, c]), color=colors[c], lw=0.9, ls="--", alpha=0.8
+                        *decimate(t, uhat[:, k, c]), color=colors[c], lw=0.9, ls="--", alpha=0.8
                     )
             how = "dashed: estimates by " + ", ".join(str(e) for e in estimator[pairs])
         else:
             # Many estimators: the first component's estimates as a distribution.
-            how = _estimator_lines(
-                ax, t, u[:, i, 0], uhat[:, pairs, 0], estimator[pairs], ls="--", lw=0.9
-            )
+            how = _estimator_lines(ax, t, u[:, 0], uhat[:, :, 0], estimator[pairs], ls="--", lw=0.9)
             how += " (component 1)"
         ax.set_ylabel(f"agent {label}")
         ax.grid(alpha=0.3)
@@ -261,39 +248,6 @@ def plot_run_inputs(ds):
     axes[-1, 0].set_xlabel("time [s]")
     fig.suptitle(f"Input estimates of {which}")
     return fig
-
-
-def _many_estimators(ds, rows) -> bool:
-    """Whether some target of ``rows`` has too many estimators for one line each."""
-    target = ds["target"].values
-    labels = ds["agent"].values
-    return any(np.count_nonzero(target == labels[i]) > _LEGEND_LIMIT for i in rows)
-
-
-def _window(ds, rows) -> tuple[float, float]:
-    """Where :func:`plot_run_estimates` cuts its time axis, and why.
-
-    Returns
-    -------
-    end : float
-        1.5 times ``converged``, at least 5 % of the run, at most all of it.
-    converged : float
-        The time after which the state errors of ``rows`` all stay below the
-        run's tolerance; NaN if one never does or no tolerance is known (then
-        ``end`` is the end of the run).
-    """
-    from khop.metrics import converged_at
-
-    t = ds["time"].values
-    tol = ds.attrs.get("tolerance")
-    if not tol or len(rows) == 0:
-        return float(t[-1]), float("nan")
-    conv = converged_at(t, ds["state_error"].values[:, rows], tol)
-    if np.any(np.isnan(conv)):
-        return float(t[-1]), float("nan")
-    converged = float(np.max(conv))
-    end = max(1.5 * converged, t[0] + 0.05 * (t[-1] - t[0]))
-    return float(min(t[-1], end)), converged
 
 
 def plot_run_estimates(ds):
@@ -317,9 +271,7 @@ def plot_run_estimates(ds):
         One panel per target shown; the title says which and the time shown.
     """
     t = ds["time"].values
-    x, xhat = ds["x"].values, ds["xhat"].values
-    agents = ds["agent"].values
-    target = ds["target"].values
+    _, agents, _ = _recorded(ds)
     estimator = ds["estimator"].values
     rows, which = _shown_targets(ds, ds["state_error"].values, "largest initial state error", at=0)
     end, converged = _window(ds, rows)
@@ -334,10 +286,11 @@ def plot_run_estimates(ds):
     for row, i in enumerate(rows):
         ax = axes[row, 0]
         label = agents[i]
-        pairs = np.flatnonzero(target == label)
-        truth = x[:cut, i, 0]
+        pairs = _pairs_of(ds, label)
+        truth = _columns(ds, "x", [i])[:cut, 0, 0]
         ax.plot(*decimate(t, truth), color="k", lw=2.6, label="true", zorder=3)
-        how = _estimator_lines(ax, t, truth, xhat[:cut, pairs, 0], estimator[pairs], ls="-", lw=1.1)
+        estimates = _columns(ds, "xhat", pairs)[:cut, :, 0]
+        how = _estimator_lines(ax, t, truth, estimates, estimator[pairs], ls="-", lw=1.1)
         # One mathtext string for every panel (the title names l): each new
         # string costs a parse on every render.
         ax.set_ylabel("$x_{l,1}$")
@@ -396,10 +349,25 @@ def plot_run(ds) -> dict:
     dict
         ``{"states", "estimates", "errors", "inputs", "objective"}`` -> Figure.
     """
-    return {
+    figures = {
         "states": plot_run_states(ds),
         "estimates": plot_run_estimates(ds),
         "errors": plot_run_errors(ds),
         "inputs": plot_run_inputs(ds),
         "objective": plot_run_objective(ds),
     }
+    note = incomplete_note(ds)
+    if note:
+        import warnings
+
+        from khop.errors import KhopWarning
+
+        for fig in figures.values():
+            fig.suptitle(fig.get_suptitle() + note)
+        warnings.warn(
+            f"the results are of an interrupted run ({note.strip(' []')}); the figures end "
+            "where it stopped",
+            KhopWarning,
+            stacklevel=2,
+        )
+    return figures
