@@ -29,7 +29,7 @@ Usage::
     python benchmarks/scale.py                  # n = 10^3, 10^4, 10^5
     python benchmarks/scale.py --big            # and 10^6 (about 20 minutes, 16 GB)
     python benchmarks/scale.py --sizes 1000 3000 --steps 20
-    python benchmarks/scale.py --ranks 2        # and the MPI step speed-up at 10^5
+    python benchmarks/scale.py --ranks 2        # and the MPI step speed-up at the largest n
 """
 
 from __future__ import annotations
@@ -200,9 +200,11 @@ def main() -> None:
         print(f"set-up at n = {r['n']:,} [s]: {phases}")
     if args.ranks:
         sys.path.insert(0, str(ROOT / "benchmarks"))
-        from mpi_step import report_speedup
+        from mpi_step import measure, report
 
-        report_speedup(scenario_text(100_000), args.ranks, steps=args.steps)
+        n = max(sizes)
+        print(f"\nThe Euler step on 1 and {args.ranks} MPI ranks, n = {n:,}, in one mpiexec job:")
+        report(measure(scenario_text(n), args.ranks, steps=args.steps))
 
 
 if __name__ == "__main__":

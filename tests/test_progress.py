@@ -61,3 +61,18 @@ def test_no_status_line_when_disabled_or_quick(monkeypatch, capsys):
     assert main(["design", "--json"]) == 0
     assert "setting up" not in sys.stderr.getvalue()
     assert "setting up" not in capsys.readouterr().err
+
+
+def test_the_plant_bound_is_computed_once_per_build(monkeypatch):
+    """build_system computes it (to refuse an unstable loop); the run's checks reuse it."""
+    import khop.system
+
+    calls = []
+    real = khop.system.plant_dt_max
+    monkeypatch.setattr(
+        khop.system, "plant_dt_max", lambda *a, **k: calls.append(1) or real(*a, **k)
+    )
+    system = khop.build_system(khop.builtin_scenario())
+    system.check_step()
+    system.plant_dt_max()
+    assert len(calls) == 1

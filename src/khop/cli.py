@@ -167,6 +167,10 @@ def _build(scenario, args):
 
     with SetupProgress(enabled=_shows_progress(args), label=scenario.name) as phase:
         system = build_system(scenario, phase=phase)
+    if getattr(args, "animate", False):
+        from khop.plotting.animation import position_components
+
+        position_components(system.model)  # refuse before any work, on every engine
     system.check_step()
     system.check_recording()
     return system
@@ -215,10 +219,6 @@ def _cmd_run(args) -> int:
         return run_command(args, hooks)
     scenario = _load(args.scenario)
     system = _build(scenario, args)
-    if args.animate:
-        from khop.plotting.animation import position_components
-
-        position_components(system.model)  # refuse before any work
     out = _output_folder(args, scenario)
     with _progress_for(args, scenario.name) as progress:
         # Streamed into the new folder as the run goes; swapped in at the end.

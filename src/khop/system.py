@@ -249,7 +249,9 @@ def build_system(
         if issubclass(w.category, KhopWarning):
             messages.append(str(w.message))
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-    return dataclasses.replace(system, warnings=tuple(messages), setup_seconds=clock.finish())
+    built = dataclasses.replace(system, warnings=tuple(messages), setup_seconds=clock.finish())
+    built._cache.update(system._cache)  # the plant's bound, computed once during the build
+    return built
 
 
 class _PhaseClock:

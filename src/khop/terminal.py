@@ -255,9 +255,9 @@ def print_run_table(summary: dict) -> None:
             f"(the table lists {len(shown)} of {len(everyone):,} agents: violated bounds first, "
             "then open ones, then the slowest; summary.json lists all)"
         )
-    # Why a bound is open or violated, once per distinct reason.
+    # Why a bound is open or violated, once per distinct reason, for the agents listed.
     reasons: dict[str, list] = {}
-    for a in everyone:
+    for a in shown:
         for side, bound in (("state", "Tx"), ("input", "Tu")):
             why = a[f"{side}_verdict_reason"]
             if why:
