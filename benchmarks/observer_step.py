@@ -1,28 +1,46 @@
-"""Time one observer step: khop's vectorised code against the literal P-hat transcription.
+"""Time one observer step: numpy against the literal P-hat form, and the fused kernel.
 
-One step = the right-hand sides of both observers (the state observer, eq. (12)
-of the paper's source, and the input observer, eq. (44)) plus the forward-Euler
-update of all estimates.  The literal side is ``tests/reference/phat.py``:
-dense selection matrices built once, every product evaluated right to left as
-matrix-vector products.  Both are timed in this one run, on this machine,
-as the median over ``--repeats`` repeats (each repeat runs enough steps to
-last a few milliseconds), after a warm-up.
+Part 1.  One step = the right-hand sides of both observers (the state
+observer, eq. (12) of the paper's source, and the input observer, eq. (44))
+plus the forward-Euler update of all estimates.  The literal side is
+``tests/reference/phat.py``: dense selection matrices built once, every
+product evaluated right to left as matrix-vector products.  Cases: the
+paper's path 1-2-3-4 (k = 3, N = 2) and a connected random geometric graph of
+200 agents with about 5,000 (estimator, target) pairs at k = 3, N = 2.
 
-Cases: the paper's path 1-2-3-4 (k = 3, N = 2) and a connected random
-geometric graph of 200 agents with about 5,000 (estimator, target) pairs at
-k = 3, N = 2.
+Part 2.  A whole forward-Euler step (``khop.methods.euler_step``, the
+controller's input held fixed) on the numpy path and with the fused numba
+kernel (:mod:`khop.kernels`), on random geometric graphs (mean degree 8, the
+largest component, k = 3, N = 2, task partners 2 and 3 hops away) of
+``--sizes`` agents, from perturbed estimates.  It prints both median step
+times, their ratio, whether the two steps are identical, and each path's
+effective bandwidth as a fraction of a numpy triad ``a = b + s * c`` on arrays
+of the same total size, timed interleaved with the steps.  Bytes a step must
+move, at the least (as in ``benchmarks/scale.py``): estimates read and
+written, ``2 x 2N x 8`` per pair, plus per innovation term one gathered
+source row and its index, ``2N x 8 + 8``.  It also prints what choosing numba
+costs once per process (``import numba`` and loading the cached kernel), the
+cost that ``khop.kernels.NUMBA_MIN_PAIRS`` weighs.
+
+Every number is a median over ``--repeats`` repeats in this one run, after a
+warm-up; the paths and the triad take turns within each repeat, so that load
+from other processes falls on all of them alike.
 
 Usage::
 
     python benchmarks/observer_step.py [--repeats 15] [--quick]
+        [--sizes 1000 10000 100000]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
+import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -30,11 +48,14 @@ import networkx as nx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+for path in (ROOT, ROOT / "src"):
+    if str(path) not in sys.path:
+        sys.path.insert(0, str(path))
 
+import khop  # noqa: E402
 from khop.dynamics import make_model  # noqa: E402
 from khop.graph import Network, pair_structure  # noqa: E402
+from khop.methods import LoopState, euler_init, euler_step  # noqa: E402
 from khop.observer import ObserverGains, observer_rates  # noqa: E402
 from tests.reference.phat import LiteralObserver  # noqa: E402
 
@@ -157,6 +178,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=15, help="timed repeats (median)")
     parser.add_argument("--quick", action="store_true", help="fast smoke run (3 repeats)")
+    parser.add_argument(
+        "--sizes", type=int, nargs="+", default=None, help="agents in part 2 (1000 10000 100000)"
+    )
     args = parser.parse_args(argv)
     repeats = 3 if args.quick else max(1, args.repeats)
     min_time = 0.002 if args.quick else 0.02
@@ -202,7 +226,130 @@ def main(argv: list[str] | None = None) -> int:
             f"{name:<12} {st.network.n:>5} {st.n_pairs:>7} {1e3 * t_khop:>13.4f} "
             f"{1e3 * t_lit:>16.3f} {t_lit / t_khop:>8.1f}x {diff:>11.1e}"
         )
+    sizes = args.sizes or ([1000] if args.quick else [1000, 10_000, 100_000])
+    fused_part(sizes, repeats)
     return 0
+
+
+def big_system(n: int):
+    """The random geometric benchmark scenario with ``n`` agents, built."""
+    sc = khop.parse_scenario(
+        f"""
+name = "big-{n}"
+[network]
+k = {K}
+generator = {{type = "random_geometric", n = {n}, mean_degree = 8, seed = 1, component = "largest"}}
+[controller]
+task = {{ type = "hops", hops = [2, 3], per_agent = 1, seed = 1 }}
+[simulation]
+T = 0.05
+dt = {DT}
+"""
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", khop.KhopWarning)
+        return khop.build_system(sc)
+
+
+def once_per_process() -> tuple[float, float]:
+    """Seconds for ``import numba`` and for the first fused step (cached kernel), in a fresh
+    process on the paper's scenario."""
+    code = (
+        "import os, time; os.environ['KHOP_KERNEL'] = 'numba'; import khop; "
+        "from khop.methods import euler_init, euler_step; "
+        "s = khop.build_system(khop.builtin_scenario()); lp, st = s.loop, s.initial_state(); "
+        "u = lp.input(st.x, st.xhat); t0 = time.perf_counter(); import numba; "
+        "t1 = time.perf_counter(); a = euler_init(lp, 1e-3); euler_step(lp, a, st, 1e-3, u); "
+        "print(t1 - t0, time.perf_counter() - t1)"
+    )
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
+    for _ in range(2):  # the first run may compile and fill the cache
+        out = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+        )
+    imp, first = (float(v) for v in out.stdout.split())
+    return imp, first
+
+
+def fused_part(sizes: list[int], repeats: int) -> None:
+    os.environ["KHOP_KERNEL"] = "numba"  # euler_init below: the fused path at every size
+    imp, first = once_per_process()
+    print(
+        f"\nfused Euler step (numba) against numpy; once per process: import numba "
+        f"{imp:.2f} s, first fused step {first:.2f} s (kernel from the cache)"
+    )
+    header = (
+        f"{'n':>7} {'pairs':>9} {'terms':>9} {'numpy ms':>9} {'numba ms':>9} {'ratio':>7}"
+        f" {'same':>5} {'bw numpy':>9} {'bw numba':>9}"
+    )
+    print(header)
+    print("-" * len(header))
+    for n in sizes:
+        print(fused_row(big_system(n), repeats))
+
+
+def fused_row(system, repeats: int) -> str:
+    """One table row of part 2 for a built system."""
+    loop, st = system.loop, system.structure
+    rng = np.random.default_rng(0)
+    s0 = system.initial_state()
+    s0 = LoopState(
+        s0.x,
+        s0.xhat + 0.1 * rng.standard_normal(s0.xhat.shape),
+        s0.uhat + 0.1 * rng.standard_normal(s0.uhat.shape),
+    )
+    u = loop.input(s0.x, s0.xhat)
+    aux = euler_init(loop, DT)
+    a, b = euler_step(loop, None, s0, DT, u), euler_step(loop, aux, s0, DT, u)
+    same = np.array_equal(a.xhat, b.xhat) and np.array_equal(a.uhat, b.uhat)
+    terms = len(st.terms.source)
+    moved = 8 * 2 * DIM * 2 * st.n_pairs + terms * (8 * 2 * DIM + 8)
+    m = max(1, moved // 24)
+    tb, tc, ta = rng.random(m), rng.random(m), np.empty(m)
+
+    def triad(_):
+        np.multiply(tc, 3.0, out=ta)
+        np.add(ta, tb, out=ta)
+
+    paths = {
+        "numpy": lambda s: euler_step(loop, None, s, DT, u),
+        "numba": lambda s: euler_step(loop, aux, s, DT, u),
+        "triad": triad,
+    }
+    times = interleaved(paths, s0, repeats, min_time=0.02)
+    t_np, t_nb, t_tri = times["numpy"], times["numba"], times["triad"]
+    return (
+        f"{st.network.n:>7} {st.n_pairs:>9} {terms:>9} {1e3 * t_np:>9.3f} {1e3 * t_nb:>9.3f}"
+        f" {t_np / t_nb:>6.1f}x {'yes' if same else 'NO':>5} {t_tri / t_np:>9.0%}"
+        f" {t_tri / t_nb:>9.0%}"
+    )
+
+
+def interleaved(steps: dict, state, repeats: int, min_time: float) -> dict[str, float]:
+    """Median seconds per call of each of ``steps``, taking turns within every repeat.
+
+    Each step is fed its own last output (a run's access pattern, the fused
+    path's buffers alternating); each repeat runs it ``inner`` times, chosen
+    in the warm-up so that a repeat lasts about ``min_time``.
+    """
+    inner, current = {}, {}
+    for name, step in steps.items():
+        s = step(state) or state
+        t0 = time.perf_counter()
+        s = step(s) or s
+        elapsed = time.perf_counter() - t0
+        inner[name] = max(1, int(min_time / max(elapsed, 1e-9)))
+        current[name] = s
+    samples = {name: [] for name in steps}
+    for _ in range(repeats):
+        for name, step in steps.items():
+            s, count = current[name], inner[name]
+            t0 = time.perf_counter()
+            for _ in range(count):
+                s = step(s) or s
+            samples[name].append((time.perf_counter() - t0) / count)
+            current[name] = s
+    return {name: statistics.median(v) for name, v in samples.items()}
 
 
 if __name__ == "__main__":

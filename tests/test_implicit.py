@@ -13,7 +13,7 @@ from khop.dynamics import make_model
 from khop.errors import KhopWarning
 from khop.graph import Network, pair_structure
 from khop.implicit import (
-    BlockLasso,
+    BlockLassoSet,
     kkt_residual,
     lasso_homotopy,
     lasso_pdas,
@@ -91,25 +91,33 @@ def test_diagonal_case_is_componentwise_soft_thresholding():
     np.testing.assert_allclose(w, np.sign(r) * np.maximum(np.abs(r) - lam, 0) / q, atol=1e-14)
 
 
+def _active_w(blocks, b, err, warm):
+    """Problem ``b``'s ``w = R^{-1} e`` on the solver's active set, exactly 0 elsewhere."""
+    flat, _, R, _ = blocks.problem(b)
+    active = warm.sign.ravel()[flat] != 0
+    return np.where(active, np.linalg.solve(R, err[flat]), 0.0)
+
+
 @pytest.mark.parametrize("G", [np.eye(2) * 3.0, np.array([[2.0, 0.4], [0.4, 1.0]])])
 def test_block_batch_equals_block_by_block(G):
-    """The batched solve, with any warm start, returns every block's exact solution."""
+    """The batched solve, with any warm start, returns every block's exact solution:
+    the one the per-block solver finds, and optimal by the set-valued condition."""
     rng = np.random.default_rng(7)
     st = pair_structure(
         Network.from_networkx(nx.connected_watts_strogatz_graph(14, 4, 0.3, seed=2)), 3
     )
     n, dim = st.network.n, 2
-    blocks = BlockLasso.build(st, dim, G, rng.uniform(0, 0.05, n), rng.uniform(0, 0.5, n))
+    blocks = BlockLassoSet.build(st, dim, G, rng.uniform(0, 0.05, n), rng.uniform(0, 0.5, n))
     warm = blocks.cold_start(rng.normal(size=st.n_pairs * dim))  # a guess from other data
     for _ in range(3):
         r = rng.normal(size=st.n_pairs * dim)
         err, warm, _ = blocks.solve(r, warm)
         for b in range(blocks.n_blocks):
-            k = blocks.size[b]
-            Q = blocks.Q[b, :k, :k]
-            idx = blocks.index[b, :k]
-            w, _, _ = solve_lasso(Q, r[idx], blocks.lam[b])
-            np.testing.assert_allclose(err[idx], blocks.R[b, :k, :k] @ w, atol=1e-12)
+            flat, Q, R, lam = blocks.problem(b)
+            w, _, _ = solve_lasso(Q, r[flat], lam)
+            np.testing.assert_allclose(err[flat], R @ w, atol=1e-12)
+            w_new = _active_w(blocks, b, err, warm)
+            assert kkt_residual(Q, r[flat], lam, w_new) <= 1e-12 * (np.abs(r[flat]).max() + lam)
     # Re-solving the same data from its own warm start needs no re-solve at all.
     _, _, resolved = blocks.solve(r, warm)
     assert resolved == 0
@@ -194,10 +202,9 @@ def test_implicit_is_stable_far_above_the_euler_bound():
     assert all(a["state_error_final"] == 0.0 for a in s["agents"])
 
 
-def test_size_batches_equal_one_padded_batch():
-    """Batching problems by size changes the work, not the answer."""
-    from khop.implicit import BlockLassoSet
-
+@pytest.mark.parametrize("G", [2.0 * np.eye(2), np.array([[2.0, 0.4], [0.4, 1.0]])])
+def test_stacking_changes_the_work_not_the_answer(G):
+    """Stacks kept or gathered per step, one piece or many per stack: the same answer."""
     # A star's leaves (1x1 problems) beside a clique (large ones).
     g = nx.union(nx.star_graph(30), nx.complete_graph(range(31, 40)))
     g.add_edge(0, 31)
@@ -205,17 +212,21 @@ def test_size_batches_equal_one_padded_batch():
     rng = np.random.default_rng(9)
     n, dim = st.network.n, 2
     gain, lam = rng.uniform(0, 0.05, n), rng.uniform(0, 0.5, n)
-    batched = BlockLassoSet.build(st, dim, 2.0 * np.eye(dim), gain, lam)
-    single = BlockLasso.build(st, dim, 2.0 * np.eye(dim), gain, lam)
-    assert len(batched.batches) > 1
-    assert sum(b.n_blocks for b in batched.batches) == single.n_blocks
-    warm_b, warm_s = batched.cold_start(np.zeros(st.n_pairs * dim)), None
+    kept = BlockLassoSet.build(st, dim, G, gain, lam)
+    gathered = BlockLassoSet.build(st, dim, G, gain, lam, cache_floats=0)
+    one_by_one = BlockLassoSet.build(st, dim, G, gain, lam, stack_floats=1, cache_floats=0)
+    assert len(np.unique(kept.pieces.sizes)) > 2
+    sets = (kept, gathered, one_by_one)
+    warm = [b.cold_start(np.zeros(st.n_pairs * dim)) for b in sets]
     for _ in range(4):
         r = rng.normal(size=st.n_pairs * dim)
-        warm_s = single.cold_start(r) if warm_s is None else warm_s
-        err_b, warm_b, _ = batched.solve(r, warm_b)
-        err_s, warm_s, _ = single.solve(r, warm_s)
-        np.testing.assert_allclose(err_b, err_s, atol=1e-12)
+        out = [b.solve(r, w) for b, w in zip(sets, warm, strict=True)]
+        warm = [o[1] for o in out]
+        for o in out[1:]:
+            np.testing.assert_allclose(o[0], out[0][0], rtol=0, atol=1e-13)
+            np.testing.assert_array_equal(o[1].sign, out[0][1].sign)
+            np.testing.assert_array_equal(o[1].busy, out[0][1].busy)
+            assert o[2] == out[0][2]
 
 
 @pytest.mark.parametrize("seed", range(20))

@@ -29,135 +29,229 @@ exactly zero while ``|u~|_inf <= theta`` (state) or ``|du/dt|_inf <= pi``
 
 Solving
 -------
-All blocks are held in padded batches.  Each step first tries, for every
-block at once, the previous step's active set and signs (with its cached
-inverse of ``Q_AA``): after reaching, the guess ``w = 0`` is exact and one
-vectorised optimality check settles every block.  Blocks whose guess fails
-are solved exactly, one by one, by a primal-dual active-set (semismooth
-Newton) iteration from the guess, and, should that cycle, by the lasso
-homotopy from ``lam = |r|_inf`` down to ``lam``, which terminates in finitely
-many breakpoints (both in :mod:`khop.lasso`, re-exported here).  Either way
-the answer is checked against the set-valued optimality condition.
+``M_l`` is block-diagonal over the connected pieces of the subgraph induced
+by ``K_l``, and so is ``Q``: one problem per piece (and component, for
+``G = g I``).  Nothing dense is kept between steps: ``Q`` is dense (it holds
+``M_l^{-1}``) and all of them would not fit at 10^5 agents, while ``M_l ⊗ G``
+is the sparse ``M`` the pair structure already holds.  The warm start is one
+sign per unknown (:class:`ActiveSets`).  Each step:
+
+1. one vectorised check over all unknowns: a problem with no active entry
+   whose ``|r| <= lam`` has ``w = 0`` (after reaching, that is every
+   problem, and the step ends there);
+2. the other pieces are solved, grouped by size into stacks (bounded in
+   memory) gathered from the sparse ``M``: the primal-dual active-set
+   iteration from the warm start, for the whole stack at once, in the error
+   variable (:func:`khop.lasso.lasso_pdas_batch`);
+3. the few that iteration leaves (it may cycle) get the dense ``Q`` on
+   demand and :func:`khop.lasso.solve_lasso` (with its homotopy fallback).
+
+Either way the answer is checked against the set-valued optimality condition.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from khop.graph import PairStructure
 from khop.lasso import RTOL as _RTOL
-from khop.lasso import kkt_residual, lasso_homotopy, lasso_pdas, solve_lasso
+from khop.lasso import (
+    LassoStack,
+    kkt_residual,
+    lasso_homotopy,
+    lasso_pdas,
+    solve_lasso,
+)
 
 __all__ = [
     "ActiveSets",
-    "BlockLasso",
     "BlockLassoSet",
+    "Pieces",
     "kkt_residual",
     "lasso_homotopy",
     "lasso_pdas",
     "solve_lasso",
 ]
 
-#: A batch of problems may pad to at most this many times its unknowns.
-WASTE = 4.0
+#: A stack of problems solved at once holds at most this many floats per array.
+STACK_FLOATS = 2**22
+
+#: Pieces of several sizes share a stack (padded) while it holds at most this many floats.
+SMALL_STACK = 2**15
+
+#: An observer whose dense stacks hold at most this many floats in all keeps them.
+CACHE_FLOATS = 2**20
 
 
-# ------------------------------------------------------------- many blocks
-def _target_blocks(M, pairs, dim, G, isotropic, linear_gain, lam):
-    """The problems of one connected piece of one target: ``(flat indices, Q, R, lam)``.
+@dataclass(frozen=True, slots=True, eq=False)
+class Pieces:
+    """The connected pieces of every ``M_l``, numbered by size: the unit of the solve.
 
-    ``R = (M ⊗ G)^{-1}`` maps ``w`` back to the error; ``Q = R + h omega I``.
-    With ``G = g I`` the piece splits further into one problem per component.
+    Piece ``p`` holds the pairs ``pairs[ptr[p]:ptr[p + 1]]`` (ascending), all
+    of one target; pieces of one size are consecutive, smallest first.  Size
+    classes (``classes[k]:classes[k + 1]``) are the pieces solved in one
+    stack, padded to its largest: one size each, except where several sizes
+    together are too few to pay for a call of their own (:data:`SMALL_STACK`).
+
+    Attributes
+    ----------
+    pairs : ndarray of int, shape (n_pairs,)
+    ptr : ndarray of int, shape (n_pieces + 1,)
+    piece_of, local : ndarray of int, shape (n_pairs,)
+        Each pair's piece, and its position in it.
+    target : ndarray of int, shape (n_pieces,)
+    classes : ndarray of int, shape (n_classes + 1,)
     """
-    Minv = np.linalg.inv(M)
-    if isotropic:
-        R = Minv / G[0, 0]
-        Q = R + linear_gain * np.eye(len(M))
-        return [(pairs * dim + c, Q, R, lam) for c in range(dim)]
-    R = np.kron(Minv, np.linalg.inv(G))
-    Q = R + linear_gain * np.eye(len(R))
-    flat = (pairs[:, None] * dim + np.arange(dim)[None, :]).ravel()
-    return [(flat, Q, R, lam)]
+
+    pairs: np.ndarray
+    ptr: np.ndarray
+    piece_of: np.ndarray
+    local: np.ndarray
+    target: np.ndarray
+    classes: np.ndarray
+
+    @classmethod
+    def of(cls, structure: PairStructure) -> Pieces:
+        """The pieces, from the connected components of ``M = blockdiag(M_l)`` (linear in pairs).
+
+        ``M`` has no entries between targets, so no component crosses one.
+        """
+        n_pairs = structure.n_pairs
+        if n_pairs == 0:
+            empty = np.zeros(0, dtype=np.intp)
+            return cls(empty, np.zeros(1, dtype=np.intp), empty, empty, empty, np.zeros(1, int))
+        _, label = connected_components(structure.M, directed=False)
+        size = np.bincount(label)
+        pairs = np.lexsort((np.arange(n_pairs), label, size[label])).astype(np.intp)
+        new = np.flatnonzero(np.diff(label[pairs])) + 1
+        ptr = np.concatenate([[0], new, [n_pairs]]).astype(np.intp)
+        piece_of = np.empty(n_pairs, dtype=np.intp)
+        piece_of[pairs] = np.repeat(np.arange(len(ptr) - 1), np.diff(ptr))
+        local = np.empty(n_pairs, dtype=np.intp)
+        local[pairs] = np.arange(n_pairs) - ptr[piece_of[pairs]]
+        target = structure.target[pairs[ptr[:-1]]]
+        return cls(pairs, ptr, piece_of, local, target, _size_classes(np.diff(ptr)))
+
+    @property
+    def n_pieces(self) -> int:
+        """Number of pieces."""
+        return len(self.ptr) - 1
+
+    @property
+    def sizes(self) -> np.ndarray:
+        """Pairs per piece, shape (n_pieces,), non-decreasing."""
+        return np.diff(self.ptr)
+
+    def concat(self, pieces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pairs of ``pieces``, one piece after the other, and where each piece begins.
+
+        Returns
+        -------
+        pairs : ndarray of int, shape (sum of the pieces' sizes,)
+        starts : ndarray of int, shape (len(pieces),)
+            Offsets into ``pairs`` (for ``reduceat``).
+        """
+        lengths = np.diff(self.ptr)[pieces]
+        starts = np.cumsum(lengths) - lengths
+        at = np.repeat(self.ptr[pieces] - starts, lengths) + np.arange(lengths.sum())
+        return self.pairs[at], starts
+
+    def members(self, pieces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pairs of ``pieces`` (ascending), padded to the largest: ``(index, mask)``, (c, m)."""
+        lengths = np.diff(self.ptr)[pieces]
+        mask = np.arange(lengths[-1]) < lengths[:, None]
+        return self.pairs[
+            np.where(mask, self.ptr[pieces][:, None] + np.arange(len(mask[0])), 0)
+        ], mask
+
+    def matrices(self, M: sp.csr_array, index: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Dense ``M`` of each piece from its rows, identity on the padding, shape (c, m, m)."""
+        c, m = index.shape
+        rows = index[mask]
+        begin, end = M.indptr[rows], M.indptr[rows + 1]
+        length = end - begin
+        entry = np.repeat(begin - np.cumsum(length) + length, length) + np.arange(length.sum())
+        stack = np.zeros(c * m * m)
+        row_of = np.repeat(np.flatnonzero(mask.ravel()) * m, length)  # flat row starts
+        stack[row_of + self.local[M.indices[entry]]] = M.data[entry]
+        pad = np.flatnonzero(~mask.ravel())
+        stack[pad * m + pad % m] = 1.0  # padding: inactive, e = 0, never joins
+        return stack.reshape(c, m, m)
 
 
-def _problems(structure: PairStructure, dim: int, G, linear_gain, lam) -> list:
-    """Every problem of one observer: ``(flat indices, Q, R, lam)``, per connected piece.
-
-    ``M_l`` is block-diagonal over the connected components of the subgraph
-    induced by ``K_l`` (no Laplacian entries between them), and so is ``Q``:
-    one problem per component (a star's leaves give 1x1 problems).
-    """
-    G = np.eye(dim) if G is None else G
-    isotropic = np.allclose(G, G[0, 0] * np.eye(dim), rtol=0, atol=1e-14 * abs(G[0, 0]))
-    problems = []
-    for l, M in enumerate(structure.blocks):
-        if M.size == 0:
-            continue
-        first = structure.target_ptr[l]
-        count, label = connected_components(M != 0, directed=False)
-        for c in range(count):
-            members = np.flatnonzero(label == c)
-            problems.extend(
-                _target_blocks(
-                    M[np.ix_(members, members)],
-                    first + members,
-                    dim,
-                    G,
-                    isotropic,
-                    linear_gain[l],
-                    lam[l],
-                )
-            )
-    return problems
+def _size_classes(sizes: np.ndarray) -> np.ndarray:
+    """Boundaries of the size classes of :class:`Pieces` (``sizes`` non-decreasing)."""
+    value, first, count = np.unique(sizes, return_index=True, return_counts=True)
+    bounds, members, actual = [0], 0, 0
+    for s, start, c in zip(value.tolist(), first.tolist(), count.tolist(), strict=True):
+        if members and (members + c) * s * s > max(SMALL_STACK, actual + c * s * s):
+            bounds.append(start)
+            members, actual = 0, 0
+        members, actual = members + c, actual + c * s * s
+    return np.array(bounds + [len(sizes)], dtype=np.intp)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class ActiveSets:
-    """Warm start for a :class:`BlockLasso`: per block, the active set, signs and ``Q_AA^{-1}``.
+    """Warm start for a :class:`BlockLassoSet`: the active entries and their signs.
 
     Attributes
     ----------
-    active : ndarray of bool, shape (B, m)
-    sign : ndarray, shape (B, m)
-        ``+1``/``-1`` on active entries, 0 elsewhere.
-    inverse : ndarray, shape (B, m, m)
-        ``Q_AA^{-1}`` embedded in the active rows and columns, 0 elsewhere.
+    sign : ndarray of int8, shape (n_pairs, N)
+        ``+1``/``-1`` on active entries of ``w``, 0 elsewhere.
+    busy : ndarray of int
+        The pieces with an active entry, ascending.
     """
 
-    active: np.ndarray
     sign: np.ndarray
-    inverse: np.ndarray
+    busy: np.ndarray
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class BlockLasso:
-    """A batch of independent small lasso problems, one per block, padded to a common size.
+class BlockLassoSet:
+    """One observer's problems: per piece of each ``M_l``, ``Q = (M_piece ⊗ G)^{-1} + gain I``.
 
-    Block ``b`` owns the entries ``index[b, :size[b]]`` of a flat vector (a
-    ``(n_pairs, N)`` array raveled row-major) and solves
-    ``min 1/2 w^T Q_b w - r_b^T w + lam_b ||w||_1``; its error is
-    ``R_b w``.
+    Problem ``b`` is piece ``b // N``, component ``b % N`` when ``G = g I``
+    (``isotropic``), else piece ``b`` with all components.  Held: the sparse
+    ``M`` and per-piece constants.  The dense stacks of ``M_piece ⊗ G`` are
+    gathered per step for the pieces that need a solve, unless all of them
+    together are small (at most :data:`CACHE_FLOATS`): then they are kept.
 
     Attributes
     ----------
-    index : ndarray of int, shape (B, m)
-        Flat indices, padded with 0 (masked).
-    mask : ndarray of bool, shape (B, m)
-    size : ndarray of int, shape (B,)
-    Q, R : ndarray, shape (B, m, m)
-        Zero-padded.
-    lam : ndarray, shape (B,)
+    pieces : Pieces
+    M : scipy.sparse.csr_array, shape (n_pairs, n_pairs)
+    G : ndarray, shape (N, N)
+        The identity for the input observer.
+    isotropic : bool
+    gain, lam : ndarray, shape (n_pieces,)
+        ``h omega_l`` (zeros for the input observer) and ``h theta_l`` or ``h pi_l``.
+    lam_flat : ndarray, shape (n_pairs, N)
+        ``lam`` of each unknown's target, for the vectorised check.
+    lam_min : float
+        Its minimum, for a cheaper first check.
+    stack_floats : int
+        Memory bound of one stack (:data:`STACK_FLOATS`).
+    keep : bool
+        Whether the stacks are kept between steps (all of them together at
+        most ``cache_floats``, :data:`CACHE_FLOATS`, at :meth:`build`).
     """
 
-    index: np.ndarray
-    mask: np.ndarray
-    size: np.ndarray
-    Q: np.ndarray
-    R: np.ndarray
+    pieces: Pieces
+    M: sp.csr_array
+    G: np.ndarray
+    isotropic: bool
+    gain: np.ndarray
     lam: np.ndarray
+    lam_flat: np.ndarray
+    lam_min: float
+    stack_floats: int = STACK_FLOATS
+    keep: bool = False
+    _cache: dict = field(default_factory=dict, init=False, repr=False)
 
     @classmethod
     def build(
@@ -167,8 +261,11 @@ class BlockLasso:
         G: np.ndarray | None,
         linear_gain: np.ndarray,
         lam: np.ndarray,
-    ) -> BlockLasso:
-        """Blocks for one observer.
+        pieces: Pieces | None = None,
+        stack_floats: int = STACK_FLOATS,
+        cache_floats: int = CACHE_FLOATS,
+    ) -> BlockLassoSet:
+        """The problems of one observer: per-piece constants only, linear in pairs.
 
         Parameters
         ----------
@@ -177,55 +274,62 @@ class BlockLasso:
             ``N``.
         G : ndarray, shape (N, N), or None
             ``None`` for the input observer (``G`` replaced by ``I``).
-        linear_gain : ndarray, shape (n,)
-            ``h omega_l`` per target (zeros for the input observer).
-        lam : ndarray, shape (n,)
-            ``h theta_l`` or ``h pi_l`` per target.
+        linear_gain, lam : ndarray, shape (n,)
+            Per target: ``h omega_l`` (zeros for the input observer) and
+            ``h theta_l`` or ``h pi_l``.
+        pieces : Pieces, optional
+            Shared by both observers (the same pieces); found if not given.
+        stack_floats, cache_floats : int
+            Memory bounds (tests shrink them to force many stacks, or none kept).
         """
-        return cls.from_problems(_problems(structure, dim, G, linear_gain, lam))
+        G = np.eye(dim) if G is None else np.asarray(G, dtype=float)
+        isotropic = bool(np.allclose(G, G[0, 0] * np.eye(dim), rtol=0, atol=1e-14 * abs(G[0, 0])))
+        pieces = Pieces.of(structure) if pieces is None else pieces
+        gain, lam = np.asarray(linear_gain, float), np.asarray(lam, float)
+        M = sp.csr_array(structure.M)
+        keep = (pieces.sizes.astype(float) ** 2).sum() * dim**2 <= cache_floats
+        return cls(
+            pieces, M, G, isotropic, gain[pieces.target], lam[pieces.target],
+            np.repeat(lam[structure.target], dim).reshape(-1, dim),
+            float(lam[structure.target].min(initial=np.inf)), stack_floats, keep,
+        )  # fmt: skip
 
-    @classmethod
-    def from_problems(cls, blocks: list) -> BlockLasso:
-        """One padded batch from a list of ``(flat indices, Q, R, lam)``."""
-        B = len(blocks)
-        m = max((len(b[0]) for b in blocks), default=1)
-        index = np.zeros((B, m), dtype=np.intp)
-        mask = np.zeros((B, m), dtype=bool)
-        Qs = np.zeros((B, m, m))
-        Rs = np.zeros((B, m, m))
-        lams = np.zeros(B)
-        size = np.zeros(B, dtype=np.intp)
-        for b, (flat, Q, R, lb) in enumerate(blocks):
-            k = len(flat)
-            index[b, :k], mask[b, :k], size[b] = flat, True, k
-            Qs[b, :k, :k], Rs[b, :k, :k], lams[b] = Q, R, lb
-        return cls(index, mask, size, Qs, Rs, lams)
-
-    @staticmethod
-    def _any_active(warm: ActiveSets) -> bool:
-        return bool(warm.active.any())
+    @property
+    def dim(self) -> int:
+        """``N``."""
+        return len(self.G)
 
     @property
     def n_blocks(self) -> int:
-        """Number of blocks ``B``."""
-        return len(self.size)
+        """Number of problems."""
+        return self.pieces.n_pieces * (self.dim if self.isotropic else 1)
+
+    def problem(self, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """Problem ``b`` in dense form, as the per-block solver had it: ``(flat, Q, R, lam)``.
+
+        ``flat`` indexes the raveled ``(n_pairs, N)`` unknowns, ``R =
+        (M_piece ⊗ G)^{-1}`` maps ``w`` to the error and ``Q = R + gain I``.
+        """
+        N = self.dim
+        p, comp = divmod(b, N) if self.isotropic else (b, None)
+        index, mask = self.pieces.members(np.array([p]))
+        Minv = np.linalg.inv(self.pieces.matrices(self.M, index, mask)[0])
+        if self.isotropic:
+            flat, R = index[0] * N + comp, Minv / self.G[0, 0]
+        else:
+            flat = (index[0][:, None] * N + np.arange(N)).ravel()
+            R = np.kron(Minv, np.linalg.inv(self.G))
+        return flat, R + self.gain[p] * np.eye(len(R)), R, float(self.lam[p])
 
     def cold_start(self, r_flat: np.ndarray) -> ActiveSets:
         """Guess from ``clip(r / lam)``: ``|r| > lam`` active, with the sign of ``r``."""
-        r = np.where(self.mask, r_flat[self.index], 0.0)
-        active = (np.abs(r) > self.lam[:, None]) & self.mask
-        sign = np.where(active, np.sign(r), 0.0)
-        inverse = np.zeros_like(self.Q)
-        busy = active.any(axis=1)
-        scalar = busy & (self.size == 1)
-        inverse[scalar, 0, 0] = 1.0 / self.Q[scalar, 0, 0]
-        for b in np.flatnonzero(busy & ~scalar):
-            idx = np.flatnonzero(active[b])
-            inverse[b][np.ix_(idx, idx)] = np.linalg.inv(self.Q[b][np.ix_(idx, idx)])
-        return ActiveSets(active, sign, inverse)
+        r = r_flat.reshape(-1, self.dim)
+        active = np.abs(r) > self.lam_flat
+        sign = np.where(active, np.sign(r), 0).astype(np.int8)
+        return ActiveSets(sign, np.unique(self.pieces.piece_of[active.any(axis=1)]))
 
     def solve(self, r_flat: np.ndarray, warm: ActiveSets) -> tuple[np.ndarray, ActiveSets, int]:
-        """Solve every block; returns the flat error ``R w``, the new warm start, blocks re-solved.
+        """Solve every problem: the flat error ``R w``, the new warm start, problems re-solved.
 
         Parameters
         ----------
@@ -238,108 +342,103 @@ class BlockLasso:
             ``R_b w_b`` scattered back (exact zeros where ``w_b = 0``).
         warm : ActiveSets
         resolved : int
-            How many blocks the guess did not settle.
+            How many problems the warm start did not settle.
         """
-        r = np.where(self.mask, r_flat[self.index], 0.0)
-        lam = self.lam[:, None]
+        error, warm, resolved = self.step(r_flat, warm)
+        return (np.zeros(len(r_flat)) if error is None else error), warm, resolved
+
+    def step(
+        self, r_flat: np.ndarray, warm: ActiveSets
+    ) -> tuple[np.ndarray | None, ActiveSets, int]:
+        """:meth:`solve`, with ``None`` for an error that is exactly zero everywhere."""
+        if (
+            not warm.busy.size
+            and max(r_flat.max(initial=0.0), -r_flat.min(initial=0.0)) <= self.lam_min
+        ):
+            # Every error slides at zero, |r| <= min lam (two reads of r, after reaching).
+            return None, warm, 0
+        r = r_flat.reshape(-1, self.dim)
         abs_r = np.abs(r)
-        scale = _RTOL * (abs_r.max(axis=1) + self.lam + 1e-300)
-        if not self._any_active(warm) and np.all(abs_r <= lam + scale[:, None]):
-            # Every error of this batch slides at zero: the guess w = 0 holds.
-            return np.zeros_like(r_flat), warm, 0
-        w = np.zeros_like(r)
-        busy = np.flatnonzero(warm.active.any(axis=1))
-        ok = np.ones(self.n_blocks, dtype=bool)
-        if busy.size:
-            rb = r[busy] - lam[busy] * warm.sign[busy]
-            w[busy] = np.einsum("bij,bj->bi", warm.inverse[busy], rb)
-            z = r[busy] - np.einsum("bij,bj->bi", self.Q[busy], w[busy])
-            act = warm.active[busy]
-            w_tol = _RTOL * (np.abs(w[busy]).max(axis=1, keepdims=True) + 1e-300)
-            good_active = np.where(act, w[busy] * warm.sign[busy] > -w_tol, True).all(axis=1)
-            good_zero = np.where(act, True, np.abs(z) <= lam[busy] + scale[busy, None]).all(axis=1)
-            ok[busy] = good_active & good_zero
-        idle = np.setdiff1d(np.arange(self.n_blocks), busy, assume_unique=True)
-        if idle.size:
-            ok[idle] = (np.abs(r[idle]) <= lam[idle] + scale[idle, None]).all(axis=1)
-        bad = np.flatnonzero(~ok)
-        if bad.size:
-            active, sign, inverse = warm.active.copy(), warm.sign.copy(), warm.inverse.copy()
-            # One-entry problems have a closed form, soft thresholding: all at once.
-            scalar = bad[self.size[bad] == 1]
-            if scalar.size:
-                q, rr = self.Q[scalar, 0, 0], r[scalar, 0]
-                ws = np.sign(rr) * np.maximum(np.abs(rr) - self.lam[scalar], 0.0) / q
-                w[scalar] = 0.0
-                w[scalar, 0] = ws
-                active[scalar, 0] = ws != 0
-                sign[scalar, 0] = np.sign(ws)
-                inverse[scalar, 0, 0] = np.where(ws != 0, 1.0 / q, 0.0)
-            for b in bad[self.size[bad] > 1]:
-                k = self.size[b]
-                Q = self.Q[b, :k, :k]
-                wb, ab, sb = solve_lasso(Q, r[b, :k], self.lam[b], active[b, :k], sign[b, :k])
-                w[b] = 0.0
-                w[b, :k] = wb
-                active[b] = False
-                active[b, :k] = ab
-                sign[b] = 0.0
-                sign[b, :k] = sb
-                inverse[b] = 0.0
-                idx = np.flatnonzero(ab)
-                if idx.size:
-                    inverse[b][np.ix_(idx, idx)] = np.linalg.inv(Q[np.ix_(idx, idx)])
-            warm = ActiveSets(active, sign, inverse)
-        error = np.zeros_like(r_flat)
-        nonzero = np.flatnonzero(warm.active.any(axis=1))
-        if nonzero.size:
-            e = np.einsum("bij,bj->bi", self.R[nonzero], w[nonzero])
-            m = self.mask[nonzero]
-            error[self.index[nonzero][m]] = e[m]
-        return error, warm, int(bad.size)
+        over = abs_r > self.lam_flat
+        if not warm.busy.size and not over.any():
+            # Every error slides at zero: the guess w = 0 holds for every problem.
+            return None, warm, 0
+        if len(warm.busy) == self.pieces.n_pieces:  # reaching on a small network: no idle piece
+            solve = warm.busy
+        else:
+            todo = np.zeros(self.pieces.n_pieces, dtype=bool)
+            todo[self.pieces.piece_of[over.any(axis=1)]] = True
+            todo[warm.busy] = False
+            idle = np.flatnonzero(todo)
+            todo[idle[self._slides(abs_r, idle)]] = False
+            todo[warm.busy] = True
+            solve = np.flatnonzero(todo)
+            if not solve.size:
+                return None, warm, 0
+        error = np.zeros(r.size)
+        sign = warm.sign.copy()
+        resolved, busy = 0, []
+        classes = self.pieces.classes
+        cuts = np.searchsorted(solve, classes) if len(classes) > 2 else [0, len(solve)]
+        for k in np.flatnonzero(np.diff(cuts)):
+            group = solve[cuts[k] : cuts[k + 1]]
+            at = 0
+            for stack in self._stacks(k, group):
+                bad, live = stack.solve(r_flat, error, sign.reshape(-1))
+                resolved += bad
+                busy.append(group[at : at + len(live)][live])
+                at += len(live)
+        return error, ActiveSets(sign, np.concatenate(busy)), resolved
 
+    def _slides(self, abs_r: np.ndarray, pieces: np.ndarray) -> np.ndarray:
+        """Whether ``w = 0`` is optimal to round-off for every problem of each idle piece.
 
-@dataclass(frozen=True, slots=True, eq=False)
-class BlockLassoSet:
-    """An observer's problems in batches of similar size.
+        ``|r_i| <= lam + RTOL (|r|_inf + lam)`` for all ``i``, the problem's
+        maximum taken per component (isotropic) or over the piece.
+        """
+        if not pieces.size:
+            return np.zeros(0, dtype=bool)
+        pairs, starts = self.pieces.concat(pieces)
+        peak = np.maximum.reduceat(abs_r[pairs], starts)
+        if not self.isotropic:
+            peak = peak.max(axis=1, keepdims=True)
+        lam = self.lam[pieces, None]
+        return np.all(peak <= lam + _RTOL * (peak + lam + 1e-300), axis=1)
 
-    Padding every problem to the largest one would make the vectorised check
-    cost ``n_blocks x max size`` (a star's 1x1 leaves beside one big block);
-    each batch here pads at most ``WASTE`` times its unknowns, and few
-    batches keep the per-call overhead low on small networks.
-    """
+    def _stacks(self, k: int, pieces: np.ndarray):
+        """Stacks for ``pieces`` of size class ``k``: from the cache, or gathered in chunks."""
+        first, last = self.pieces.classes[k], self.pieces.classes[k + 1]
+        if self.keep:
+            if k not in self._cache:
+                self._cache[k] = self._stack(np.arange(first, last))
+            full = self._cache[k]
+            yield full if len(pieces) == last - first else full.rows(pieces - first)
+            return
+        per = (self.dim if self.isotropic else self.dim**2) * int(self.pieces.sizes[last - 1]) ** 2
+        chunk = max(1, self.stack_floats // per)
+        for at in range(0, len(pieces), chunk):
+            yield self._stack(pieces[at : at + chunk])
 
-    batches: tuple[BlockLasso, ...]
-
-    @classmethod
-    def build(cls, structure, dim, G, linear_gain, lam) -> BlockLassoSet:
-        """Like :meth:`BlockLasso.build`, bucketed by problem size."""
-        problems = sorted(_problems(structure, dim, G, linear_gain, lam), key=lambda p: -len(p[0]))
-        batches, current, total = [], [], 0
-        for problem in problems:
-            size = len(problem[0])
-            # Largest first: the batch's padded size is its first problem's.
-            if current and (len(current) + 1) * len(current[0][0]) > WASTE * (total + size):
-                batches.append(BlockLasso.from_problems(current))
-                current, total = [], 0
-            current.append(problem)
-            total += size
-        if current or not batches:
-            batches.append(BlockLasso.from_problems(current))
-        return cls(tuple(batches))
-
-    def cold_start(self, r_flat: np.ndarray) -> tuple[ActiveSets, ...]:
-        """Each batch's first guess."""
-        return tuple(batch.cold_start(r_flat) for batch in self.batches)
-
-    def solve(self, r_flat: np.ndarray, warm: tuple[ActiveSets, ...]):
-        """Solve every batch: the flat error, the new warm starts, blocks re-solved."""
-        error = np.zeros_like(r_flat)
-        new_warm = []
-        resolved = 0
-        for batch, guess in zip(self.batches, warm, strict=True):
-            part, guess, bad = batch.solve(r_flat, guess)
-            error += part  # batches own disjoint entries
-            new_warm.append(guess)
-            resolved += bad
-        return error, tuple(new_warm), resolved
+    def _stack(self, pieces: np.ndarray) -> LassoStack:
+        """Gather the stack of ``pieces`` from the sparse ``M``."""
+        N = self.dim
+        index, mask = self.pieces.members(pieces)  # (c, s)
+        Ms = self.pieces.matrices(self.M, index, mask)
+        c, s = index.shape
+        lam, gain = self.lam[pieces], self.gain[pieces]
+        if self.isotropic:  # (M_piece ⊗ g I) splits: problem (piece, component)
+            at = (index[:, None, :] * N + np.arange(N)[None, :, None]).reshape(c * N, s)
+            mask = np.repeat(mask, N, axis=0)
+            return LassoStack.build(
+                at, mask, self.G[0, 0] * Ms, np.repeat(lam, N), np.repeat(gain, N), N
+            )
+        # One problem per piece, unknowns pair-major.
+        m = s * N
+        at = (index[:, :, None] * N + np.arange(N)).reshape(c, m)
+        mask = np.repeat(mask, N, axis=1)
+        A = (Ms[:, :, None, :, None] * self.G[None, None, :, None, :]).reshape(c, m, m)
+        if not mask.all():  # the padding's identity, scaled by G in the product
+            pad = np.flatnonzero(~mask.ravel())
+            A.reshape(c * m, m)[pad] = 0.0
+            A[pad // m, pad % m, pad % m] = 1.0
+        return LassoStack.build(at, mask, A, lam, gain)

@@ -19,14 +19,15 @@ Two methods:
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from khop.controllers import TaskController
 from khop.dynamics import AgentModel
 from khop.graph import PairStructure
-from khop.implicit import ActiveSets, BlockLassoSet
+from khop.implicit import ActiveSets, BlockLassoSet, Pieces
+from khop.kernels import EulerKernel, kernel_choice
 from khop.observer import ObserverGains, observer_rates
 
 __all__ = [
@@ -35,6 +36,7 @@ __all__ = [
     "ImplicitBlocks",
     "LoopState",
     "Method",
+    "euler_init",
     "euler_step",
     "implicit_init",
     "implicit_step",
@@ -84,32 +86,69 @@ class LoopState:
     x: np.ndarray
     xhat: np.ndarray
     uhat: np.ndarray
-    warm: tuple[tuple[ActiveSets, ...], tuple[ActiveSets, ...]] | None = None
+    warm: tuple[ActiveSets, ActiveSets] | None = None
     resolved: int = 0
     u: np.ndarray | None = None
 
 
+def euler_init(loop: ClosedLoop, dt: float) -> EulerKernel | None:
+    """The fused kernel's layout and buffers for this run, or ``None`` for the numpy path.
+
+    :func:`khop.kernels.kernel_choice` decides (numba for large runs, or
+    ``KHOP_KERNEL``).  The kernel computes a linear drift ``A xhat`` itself;
+    a nonlinear model's drift is computed with numpy and passed in.
+    """
+    st, model = loop.structure, loop.model
+    if kernel_choice(st.n_pairs) == "numpy":
+        return None
+    gains = loop.gains.per_target(st)
+    if gains is None:  # gains that vary within a block: only numpy handles them
+        return None
+    linear = None if model.is_zero or model.nonlinearity else model.A
+    return EulerKernel.build(st, loop.gains.G, linear, *gains)
+
+
 def euler_step(
-    loop: ClosedLoop, aux: None, state: LoopState, dt: float, u: np.ndarray
+    loop: ClosedLoop, aux: EulerKernel | None, state: LoopState, dt: float, u: np.ndarray
 ) -> LoopState:
-    """One forward-Euler step of agents and observers, with ``u`` the input at ``state``."""
-    xhat_dot, uhat_dot = observer_rates(
-        loop.structure, loop.model, loop.gains, state.x, u, state.xhat, state.uhat
-    )
-    x_dot = u if loop.model.is_zero else loop.model.drift(state.x) + u
-    return LoopState(
-        x=state.x + dt * x_dot,
-        xhat=state.xhat + dt * xhat_dot,
-        uhat=state.uhat + dt * uhat_dot,
-    )
+    """One forward-Euler step of agents and observers, with ``u`` the input at ``state``.
+
+    With ``aux`` from :func:`euler_init` the observers take the fused kernel
+    (the same floats); the returned estimates then live in ``aux``'s buffers
+    and are overwritten two steps later.
+    """
+    model = loop.model
+    fused = None
+    if aux is not None:
+        drift = model.drift(state.xhat) if model.nonlinearity else None
+        fused = aux.advance(state.x, u, state.xhat, state.uhat, dt, drift)
+    if fused is None:  # the numpy path, or a non-finite value for numpy to report
+        xhat_dot, uhat_dot = observer_rates(
+            loop.structure, model, loop.gains, state.x, u, state.xhat, state.uhat
+        )
+        fused = state.xhat + dt * xhat_dot, state.uhat + dt * uhat_dot
+    x_dot = u if model.is_zero else model.drift(state.x) + u
+    return LoopState(x=state.x + dt * x_dot, xhat=fused[0], uhat=fused[1])
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class ImplicitBlocks:
-    """The implicit method's per-run constants: one :class:`BlockLassoSet` per observer."""
+    """The implicit method's per-run constants: one :class:`BlockLassoSet` per observer.
+
+    ``scratch`` holds two ``(n_pairs, N)`` work arrays for the right-hand
+    sides, reused every step: at 10^5 agents a fresh 50 MB array per
+    intermediate costs about as much in page faults as the arithmetic.
+    """
 
     state: BlockLassoSet
     input: BlockLassoSet
+    scratch: dict = field(default_factory=dict, repr=False)
+
+    def work(self, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """The two work arrays, of ``shape``."""
+        if self.scratch.get("shape") != shape:
+            self.scratch.update(shape=shape, arrays=(np.empty(shape), np.empty(shape)))
+        return self.scratch["arrays"]
 
 
 def implicit_init(loop: ClosedLoop, dt: float) -> ImplicitBlocks:
@@ -124,9 +163,10 @@ def implicit_init(loop: ClosedLoop, dt: float) -> ImplicitBlocks:
     first = st.target_ptr[:-1][has]
     omega[has], theta[has], pi[has] = g.omega[first, 0], g.theta[first, 0], g.pi[first, 0]
     dim = loop.model.dim
+    pieces = Pieces.of(st)  # both observers solve per piece of the same M_l
     return ImplicitBlocks(
-        state=BlockLassoSet.build(st, dim, g.G, dt * omega, dt * theta),
-        input=BlockLassoSet.build(st, dim, None, np.zeros(n), dt * pi),
+        state=BlockLassoSet.build(st, dim, g.G, dt * omega, dt * theta, pieces),
+        input=BlockLassoSet.build(st, dim, None, np.zeros(n), dt * pi, pieces),
     )
 
 
@@ -148,20 +188,21 @@ def implicit_step(
     x_next = state.x + dt * (u if drift is None else drift(state.x) + u)
     explicit = state.uhat if drift is None else drift(state.xhat) + state.uhat
     true_next = np.take(x_next, st.target, axis=0)
-    r = (true_next - state.xhat - dt * explicit).ravel()
-    if state.warm is None:
-        warm_x = blocks.state.cold_start(r)
-    else:
-        warm_x = state.warm[0]
-    err_x, warm_x, bad_x = blocks.state.solve(r, warm_x)
-    xhat_next = true_next - err_x.reshape(true_next.shape)
+    r, scaled = blocks.work(true_next.shape)  # r is read only within this step
+    np.subtract(true_next, state.xhat, out=r)
+    r -= np.multiply(explicit, dt, out=scaled)
+    r = r.ravel()
+    warm_x = blocks.state.cold_start(r) if state.warm is None else state.warm[0]
+    # None: every error exactly zero (after reaching), the estimate is the true value.
+    err_x, warm_x, bad_x = blocks.state.step(r, warm_x)
+    xhat_next = true_next if err_x is None else true_next - err_x.reshape(true_next.shape)
 
     u_next = loop.input(x_next, xhat_next)
     u_true = np.take(u_next, st.target, axis=0)
-    r_u = (u_true - state.uhat).ravel()
+    r_u = np.subtract(u_true, state.uhat, out=scaled).ravel()
     warm_u = blocks.input.cold_start(r_u) if state.warm is None else state.warm[1]
-    err_u, warm_u, bad_u = blocks.input.solve(r_u, warm_u)
-    uhat_next = u_true - err_u.reshape(u_true.shape)
+    err_u, warm_u, bad_u = blocks.input.step(r_u, warm_u)
+    uhat_next = u_true if err_u is None else u_true - err_u.reshape(u_true.shape)
     return LoopState(x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u, u_next)
 
 
@@ -179,7 +220,7 @@ class Method:
 METHODS: dict[str, Method] = {
     "euler": Method(
         "euler",
-        lambda loop, dt: None,
+        euler_init,
         euler_step,
         "forward Euler, the paper's method (error floor of order theta dt)",
     ),

@@ -24,6 +24,10 @@ which ``sign`` would turn into ``+-theta``.  Every later operation is
 elementwise with a fixed order (``G xi_p`` included, no BLAS), so a row's
 result does not depend on which other rows are computed with it, and the
 per-agent update (:mod:`khop.agent`) equals this one bit for bit.
+
+Large runs step with a fused kernel instead (:mod:`khop.kernels`, numba):
+the same operations in the same order, one pass per target's block, so the
+same floats; this module stays the reference and the path without numba.
 """
 
 from __future__ import annotations
@@ -85,6 +89,23 @@ class ObserverGains:
             theta=design.theta[t][:, None],
             pi=design.pi[t][:, None],
         )
+
+    def per_target(self, structure: PairStructure) -> tuple[np.ndarray, ...] | None:
+        """``omega, theta, pi`` once per target, shape (n,) each (0 where a block is empty).
+
+        ``None`` when some block's pairs do not all carry the same gains
+        (gains built by hand), which a per-target kernel cannot represent.
+        """
+        n, t = len(structure.target_ptr) - 1, structure.target
+        first = structure.target_ptr[:-1][structure.block_sizes() > 0]
+        out = []
+        for per_pair in (self.omega[:, 0], self.theta[:, 0], self.pi[:, 0]):
+            gain = np.zeros(n)
+            gain[t[first]] = per_pair[first]
+            if not np.array_equal(gain[t], per_pair):
+                return None
+            out.append(gain)
+        return tuple(out)
 
 
 def innovation(structure: PairStructure, true: np.ndarray, estimate: np.ndarray) -> np.ndarray:
