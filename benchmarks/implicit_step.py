@@ -50,6 +50,7 @@ from khop.methods import LoopState
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from observer_step import geometric_graph  # noqa: E402  (the same graph as that benchmark)
+from scale import scenario_text  # noqa: E402  (the same large network)
 
 
 def geometric_scenario(n: int = 200, seed: int = 3) -> khop.Scenario:
@@ -156,22 +157,8 @@ def against_reference(name: str, scenario: khop.Scenario, steps: int, rounds: in
 
 
 def scale_scenario(n: int) -> khop.Scenario:
-    """``benchmarks/scale.py``'s network at dt = 1e-3."""
-    generator = (
-        f'type = "random_geometric", n = {n}, mean_degree = 8, seed = 1, component = "largest"'
-    )
-    return khop.parse_scenario(f"""
-name = "implicit-scale-{n}"
-[network]
-generator = {{ {generator} }}
-k = 3
-[controller]
-task = {{ type = "hops", hops = [2, 3], per_agent = 1, seed = 1 }}
-[simulation]
-T = 0.05
-dt = 1e-3
-method = "implicit"
-""")
+    """``benchmarks/scale.py``'s network, implicit, at dt = 1e-3."""
+    return khop.parse_scenario(scenario_text(n, T=0.05, dt=1e-3, method="implicit"))
 
 
 def _peak_mib() -> float:

@@ -38,30 +38,13 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 
+from scale import scenario_text, triad_seconds  # noqa: E402  (the same folder)
+
 import khop  # noqa: E402
-
-
-def scenario_text(n: int, T: float = 0.05, dt: float = 1e-4) -> str:
-    """The issue's large scenario: random geometric, mean degree 8, largest component, k = 3."""
-    generator = f'{{ type = "random_geometric", n = {n}, mean_degree = 8, seed = 1, '
-    generator += 'component = "largest" }'
-    return f"""
-name = "mpi-step-{n}"
-[network]
-generator = {generator}
-k = 3
-[controller]
-task = {{ type = "hops", hops = [2, 3], per_agent = 1, seed = 1 }}
-[simulation]
-T = {T}
-dt = {dt}
-"""
 
 
 def measure(text: str, ranks: int, *, steps: int = 30, warm: int = 5, triad_mib: int = 256) -> dict:
@@ -104,16 +87,8 @@ def _sleep_until_all(comm) -> None:
 
 
 def _triad(mib: int, repeats: int = 7) -> float:
-    """Median seconds of ``a = b + s * c`` over arrays of ``mib`` MiB each."""
-    m = mib * 2**20 // 8
-    b, c, a = np.random.rand(m), np.random.rand(m), np.empty(m)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        np.multiply(c, 3.0, out=a)
-        a += b
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    """Median seconds of the triad over arrays of ``mib`` MiB each (``scale.triad_seconds``)."""
+    return triad_seconds(mib * 2**20 // 8, repeats)
 
 
 def _worker(path: str, out: str, steps: int, warm: int, triad_mib: int) -> None:

@@ -7,10 +7,11 @@ form one giant component), k = 3, N = 2, consensus on generated task
 partners 2 and 3 hops away (one each), it prints per n:
 
 * the number of (estimator, target) pairs;
-* the set-up time (``khop.build_system``, the plant's step bound included);
+* the set-up time (``khop.build_system``, the plant's step bound included),
+  after a 200-agent build in the same process has paid for the imports;
 * the median time of a forward-Euler step, and of an implicit step once every
   error is exactly zero (started from the settled state: every estimate equal
-  to the truth, which the implicit method keeps exactly);
+  to the truth, which the implicit method keeps exactly; see ``settled_state``);
 * the peak resident memory of the process that did it (each n runs in its
   own process, so the peaks are per size);
 * the Euler step's effective bandwidth as a fraction of a numpy triad
@@ -98,16 +99,21 @@ def median_step(system, method: str, state: LoopState, steps: int, warm: int):
 
 
 def settled_state(system) -> LoopState:
-    """Every estimate equal to the truth: the state the implicit method reaches and keeps."""
-    x = system.x0
+    """Every estimate equal to the truth: the state the implicit method reaches and keeps.
+
+    The states are the scenario's ``x0`` divided by 100: at ``x0`` itself the
+    controller's inputs change faster, in a few hundred of the 10^5 blocks,
+    than the design's ``input_rate_bound`` (Theorem 2's assumption), and there
+    the input errors cannot stay exactly zero; the step would re-solve them.
+    """
+    x = system.x0 / 100.0
     target = system.structure.target
     u = system.loop.input(x, np.take(x, target, axis=0))
     return LoopState(x=x, xhat=np.take(x, target, axis=0), uhat=np.take(u, target, axis=0))
 
 
-def triad_bandwidth(total_bytes: int, repeats: int = 7) -> float:
-    """Bytes per second of ``a = b + s * c`` over three arrays of ``total_bytes`` together."""
-    m = max(1, total_bytes // 24)
+def triad_seconds(m: int, repeats: int = 7) -> float:
+    """Median seconds of ``a = b + s * c`` over three float64 arrays of ``m`` entries."""
     b, c, a = np.random.rand(m), np.random.rand(m), np.empty(m)
     times = []
     for _ in range(repeats):
@@ -115,13 +121,22 @@ def triad_bandwidth(total_bytes: int, repeats: int = 7) -> float:
         np.multiply(c, 3.0, out=a)
         a += b
         times.append(time.perf_counter() - start)
-    # numpy's two passes move 5 arrays' worth (c read, a written, a and b read, a
-    # written); the triad's bandwidth is quoted, as STREAM does, for 3 arrays.
-    return 24 * m / statistics.median(times)
+    return statistics.median(times)
+
+
+def triad_bandwidth(total_bytes: int, repeats: int = 7) -> float:
+    """Bytes per second of the triad over three arrays of ``total_bytes`` together.
+
+    numpy's two passes move 5 arrays' worth (c read, a written, a and b read, a
+    written); the triad's bandwidth is quoted, as STREAM does, for 3 arrays.
+    """
+    m = max(1, total_bytes // 24)
+    return 24 * m / triad_seconds(m, repeats)
 
 
 def measure_one(n: int, steps: int) -> dict:
     """Everything for one n, in this process."""
+    build(200)  # imports and first calls: a one-off cost of the process, not of n
     start = time.perf_counter()
     system = build(n)
     setup = time.perf_counter() - start

@@ -37,7 +37,7 @@ from khop.recording import (
 )
 from khop.system import System, build_system
 
-__all__ = ["SimulationResult", "run_to_folder", "simulate"]
+__all__ = ["SimulationResult", "check_measurable", "run_to_folder", "simulate"]
 
 #: An interrupted run is kept only if it recorded at least this many samples
 #: (the initial state alone says nothing a new run would not).
@@ -311,7 +311,7 @@ def simulate(
     system.check_recording()
     recorder = SampleRecorder(system, plan_recording(system), centralised=centralised)
     result = _run(system, recorder, centralised, progress)
-    _measurable(result)
+    check_measurable(result)
     return result
 
 
@@ -339,8 +339,9 @@ def _run(system: System, recorder, centralised: bool, progress, engine=None) -> 
     return SimulationResult(system, trajectory, centralised=centralised)
 
 
-def _measurable(result: SimulationResult) -> None:
-    """Refuse, rather than save, a run whose summary leaves floating point."""
+def check_measurable(result: SimulationResult) -> SimulationResult:
+    """``result``, once its summary is known to be measurable: refuse, rather than save,
+    a run whose error norms leave floating point (every engine checks its runs so)."""
     with np.errstate(over="raise", invalid="raise"):
         try:
             result.summary()
@@ -349,6 +350,7 @@ def _measurable(result: SimulationResult) -> None:
                 f"{result.scenario.source}: the run's values are too large to measure ({exc} in "
                 "its error norms); scale the scenario (x0, G, the gains) to moderate magnitudes"
             ) from None
+    return result
 
 
 def run_to_folder(
@@ -427,7 +429,7 @@ def run_to_folder(
                 raise
             stopped.append(exc)
             result = SimulationResult(system, partial)
-        _measurable(result)
+        check_measurable(result)
         runs.append(result)
         return {"results": nc, **_write_outputs(result, out, figures, animation)}
 

@@ -36,14 +36,13 @@ from khop.mpi.partition import HaloController, LocalPart, check_ranks, local_par
 from khop.mpi.partition import partition_agents as _partition
 from khop.mpi.transport import PeerFailure, RankFailure, Transport, agree, describe, settle
 from khop.recording import SampleRecorder, plan_recording
-from khop.results import SimulationResult
+from khop.results import SimulationResult, check_measurable
 from khop.system import System
 
 __all__ = [
     "STEP_EXCHANGES",
     "RankSetup",
     "abandon",
-    "measured",
     "prepare_rank",
     "run_rank",
     "simulate_mpi",
@@ -153,20 +152,7 @@ def simulate_mpi(
             transport, lambda: SampleRecorder(system, plan_recording(system)) if root else None
         )
     trajectory = run_rank(system, transport, setup, recorder=recorder, progress=progress)
-    return None if trajectory is None else measured(SimulationResult(system, trajectory))
-
-
-def measured(result: SimulationResult) -> SimulationResult:
-    """``result``, once its summary is known to be measurable (as :func:`khop.simulate` checks)."""
-    with np.errstate(over="raise", invalid="raise"):
-        try:
-            result.summary()
-        except FloatingPointError as exc:
-            raise KhopInputError(
-                f"{result.scenario.source}: the run's values are too large to measure ({exc} in "
-                "its error norms); scale the scenario (x0, G, the gains) to moderate magnitudes"
-            ) from None
-    return result
+    return None if trajectory is None else check_measurable(SimulationResult(system, trajectory))
 
 
 def run_rank(
