@@ -216,6 +216,7 @@ def test_core_modules_do_not_import_upper_layers():
         "summaries",
         "recording",
         "results",
+        "run_folder",
         "mpi",
         "study",
         "comparison",

@@ -15,7 +15,7 @@ from khop.cli import main
 from khop.errors import KhopInputError, KhopWarning
 from khop.integrate import agent_sample_bytes, measures_sample_bytes
 from khop.recording import SampleRecorder, measure, plan_recording
-from khop.results import run_to_folder
+from khop.run_folder import run_to_folder
 
 
 def paper(T: float = 0.5, **output):

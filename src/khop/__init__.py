@@ -51,6 +51,7 @@ _EXPORTS = {
     "make_model": "khop.dynamics",
     "pair_structure": "khop.graph",
     "parse_scenario": "khop.config",
+    "run_to_folder": "khop.run_folder",
     "simulate": "khop.results",
     "study_dt": "khop.study",
 }
@@ -87,6 +88,7 @@ if TYPE_CHECKING:  # for type checkers and editors: the eager imports
     from khop.errors import KhopInputError, KhopWarning
     from khop.graph import Network, PairStructure, khop_sets, pair_structure
     from khop.results import SimulationResult, simulate
+    from khop.run_folder import run_to_folder
     from khop.schema import json_schema
     from khop.study import DtStudy, study_dt
     from khop.summaries import analyze_report, design_report

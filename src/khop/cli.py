@@ -203,7 +203,7 @@ def _shows_progress(args) -> bool:
 
 
 def _cmd_run(args) -> int:
-    from khop.results import run_to_folder
+    from khop.run_folder import run_to_folder
     from khop.terminal import print_run_table
 
     if args.engine == "mpi" or args.ranks is not None:  # on several processes: khop.mpi

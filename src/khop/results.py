@@ -6,9 +6,8 @@ JSON contract of :func:`khop.summaries.run_summary`.  What a run records is
 planned by :func:`khop.recording.plan_recording` (``[output]``): every
 agent's error norms always, the full arrays of all agents or of some.
 
-:func:`run_to_folder` runs and writes a folder in one go, streaming the
-samples into ``results.nc`` as they come (memory stays flat); an interrupted
-run leaves the steps it computed, marked ``complete = 0``.  Files are
+:func:`khop.run_folder.run_to_folder` runs and writes a folder in one go,
+streaming the samples into ``results.nc`` as they come.  Files are
 written atomically: each goes to a temporary name in the same folder and is
 renamed into place only when complete, and the folder is swapped in whole
 (:func:`khop.fileio.write_folder`).
@@ -33,11 +32,18 @@ from khop.recording import (
     dataset_layout,
     measure,
     plan_recording,
-    relocated,
 )
 from khop.system import System, build_system
 
-__all__ = ["SimulationResult", "check_measurable", "run_to_folder", "simulate"]
+__all__ = [
+    "MIN_PARTIAL_SAMPLES",
+    "SimulationResult",
+    "check_measurable",
+    "run_system",
+    "simulate",
+    "system_of",
+    "write_outputs",
+]
 
 #: An interrupted run is kept only if it recorded at least this many samples
 #: (the initial state alone says nothing a new run would not).
@@ -230,12 +236,12 @@ class SimulationResult:
             else:
                 ds = self.to_xarray()
                 atomic_write(nc, lambda p: ds.to_netcdf(p, engine="netcdf4"))
-            return {"results": nc, **_write_outputs(self, out, figures, animation)}
+            return {"results": nc, **write_outputs(self, out, figures, animation)}
 
         return write_folder(folder, write, keep=("compare", "study"))
 
 
-def _write_outputs(result: SimulationResult, out: Path, figures: bool, animation: bool) -> dict:
+def write_outputs(result: SimulationResult, out: Path, figures: bool, animation: bool) -> dict:
     """``summary.json``, the figures, ``report.html`` (and the animation) of a run into ``out``."""
     from khop.report import run_report, write_report
 
@@ -261,7 +267,8 @@ def _write_outputs(result: SimulationResult, out: Path, figures: bool, animation
     return written
 
 
-def _system_of(target: Scenario | System, scheme: str | None) -> System:
+def system_of(target: Scenario | System, scheme: str | None) -> System:
+    """``target`` built (a scenario), or as it is (a system built for ``scheme``)."""
     if isinstance(target, System):
         if scheme is not None and scheme != target.structure.scheme:
             raise KhopInputError(
@@ -306,16 +313,20 @@ def simulate(
         explicit-Euler bound, the plant's), if the run would not fit in the
         machine's memory, or if the run diverges.
     """
-    system = _system_of(target, scheme)
+    system = system_of(target, scheme)
     system.check_step()
     system.check_recording()
     recorder = SampleRecorder(system, plan_recording(system), centralised=centralised)
-    result = _run(system, recorder, centralised, progress)
+    result = run_system(system, recorder, centralised, progress)
     check_measurable(result)
     return result
 
 
-def _run(system: System, recorder, centralised: bool, progress, engine=None) -> SimulationResult:
+def run_system(
+    system: System, recorder, centralised: bool, progress, engine=None
+) -> SimulationResult:
+    """Step a checked system into ``recorder``, with :func:`khop.integrate.integrate` or
+    ``engine(system, recorder, progress)``; a divergence names the scenario."""
     sim = system.scenario.simulation
     loop = dataclasses.replace(system.loop, centralised=True) if centralised else system.loop
     try:
@@ -351,102 +362,3 @@ def check_measurable(result: SimulationResult) -> SimulationResult:
                 "its error norms); scale the scenario (x0, G, the gains) to moderate magnitudes"
             ) from None
     return result
-
-
-def run_to_folder(
-    target: Scenario | System,
-    folder: str | Path,
-    *,
-    scheme: str | None = None,
-    progress: Callable[[int, int], None] | None = None,
-    figures: bool = True,
-    animation: bool = False,
-    engine: Callable | None = None,
-) -> tuple[SimulationResult, dict[str, Path]]:
-    """Run a scenario and write its folder, streaming the samples into ``results.nc``.
-
-    What ``khop run`` does.  The folder is written fresh beside ``folder``
-    and swapped in whole (:func:`khop.fileio.write_folder`), as by
-    :meth:`SimulationResult.save`; the samples go to its ``results.nc`` as
-    the run makes them (:class:`khop.recording.SampleRecorder`), so memory
-    stays flat however long the run.  A refused run (a bad step, too little
-    memory, a divergence) writes nothing.
-
-    If the run is interrupted (Ctrl-C, or SIGTERM raised as an exception)
-    after recording at least two samples, the samples so far are kept: the
-    file is closed with ``complete = 0``, ``summary.json`` says
-    ``"complete": false`` and judges the bounds by the time reached, the
-    report says so (figures are left to ``khop plot``), and this folder
-    replaces the previous one, as a complete run would have.  The
-    interruption then goes on, with a note naming the folder.  Interrupted
-    earlier, or while the figures are drawn, the previous folder stays as it was.
-
-    Parameters
-    ----------
-    target : Scenario or System
-    folder : path
-    scheme : {"khop", "predecessor"}, optional
-        Override the scenario's observer scheme (only with a scenario).
-    progress : callable, optional
-        ``progress(done, total)``, called now and then.
-    figures, animation : bool
-        As in :meth:`SimulationResult.save`.
-    engine : callable, optional
-        ``engine(system, recorder, progress) -> Trajectory`` steps the run
-        instead of :func:`khop.integrate.integrate` (the MPI engine's rank
-        0): it feeds ``recorder`` every sample (:class:`khop.integrate.Recorder`)
-        and returns what ``recorder.close`` returns, closing it with
-        ``complete=False`` if it stops early.
-
-    Returns
-    -------
-    result : SimulationResult
-        Reading its samples from the written ``results.nc``.
-    written : dict
-        What was written: name -> path.
-    """
-    system = _system_of(target, scheme)
-    system.check_step()
-    system.check_recording()
-    plan = plan_recording(system)
-    if animation and not plan.full:
-        raise KhopInputError(
-            f"{system.scenario.source}: --animate draws every agent, but this run records the "
-            f"states of {len(plan.agents)} of {system.network.n} agents (its samples exceed "
-            "[output] max_bytes); raise max_bytes or [simulation] record_every"
-        )
-    stopped: list[BaseException] = []
-    runs: list[SimulationResult] = []
-
-    def write(out: Path) -> dict[str, Path]:
-        nc = out / "results.nc"
-        recorder = SampleRecorder(system, plan, nc)
-        try:
-            result = _run(system, recorder, False, progress, engine)
-        except BaseException as exc:  # Ctrl-C, SIGTERM: keep what was computed
-            partial = recorder.result  # None if the recorder failed too
-            if isinstance(exc, Exception) or len(getattr(partial, "t", ())) < MIN_PARTIAL_SAMPLES:
-                raise
-            stopped.append(exc)
-            result = SimulationResult(system, partial)
-        check_measurable(result)
-        runs.append(result)
-        return {"results": nc, **_write_outputs(result, out, figures, animation)}
-
-    written = write_folder(folder, write, keep=("compare", "study"))
-    result = _moved(runs[0], written["results"])
-    if stopped:
-        tr = result.trajectory
-        stopped[0].add_note(
-            f"kept {len(tr.t)} samples, to t = {tr.t[-1]:g} s ({tr.steps} of {tr.steps_total} "
-            f"steps computed), in {Path(folder)} (complete = 0); 'khop plot' draws their figures"
-        )
-        raise stopped[0]
-    return result, written
-
-
-def _moved(result: SimulationResult, path: Path) -> SimulationResult:
-    """The same result, reading its samples from the file's place after the swap."""
-    moved = dataclasses.replace(result, trajectory=relocated(result.trajectory, path))
-    moved._cache.update(result._cache)
-    return moved

@@ -145,7 +145,7 @@ def run_command(args, hooks: CliHooks) -> int:
 
 def _run_rank(args, hooks: CliHooks, transport) -> int:
     from khop.mpi.engine import abandon, prepare_rank, run_rank
-    from khop.results import run_to_folder
+    from khop.run_folder import run_to_folder
 
     if args.ranks is not None and args.ranks != transport.size:
         raise RankFailure(

@@ -166,7 +166,7 @@ def run_rank(
     """Step this rank's share to ``T``, every rank at once; rank 0 records.
 
     On rank 0 this is an ``engine(system, recorder, progress)`` as
-    :func:`khop.results.run_to_folder` takes one (bind ``transport`` and
+    :func:`khop.run_folder.run_to_folder` takes one (bind ``transport`` and
     ``setup``): it feeds ``recorder`` every sample in the 1-process order
     and returns ``recorder.close(...)``, closing it with ``complete=False``
     if the run stops early.
