@@ -281,3 +281,37 @@ def test_accepted_G_is_exactly_symmetric():
     got = make_G(G, np.zeros((2, 2)))
     np.testing.assert_array_equal(got, got.T)
     np.testing.assert_allclose(got, G, rtol=0, atol=1e-13)
+
+
+def _euler_dt_max_per_block(structure, A, G, omega) -> float:
+    """The bound as computed before the batched spectra: one ``eigvalsh`` per dense block."""
+    from khop.design import MARGINAL_RTOL
+
+    lams = np.concatenate([np.linalg.eigvalsh(b) for b in structure.blocks if b.size] or [[]])
+    c = np.repeat(omega, structure.block_sizes()) * lams
+    if c.size == 0:
+        return float("inf")
+    blocks = A[None, :, :] - c[:, None, None] * G[None, :, :]
+    mu = np.linalg.eigvals(blocks)
+    tol = MARGINAL_RTOL * np.linalg.norm(blocks, axis=(1, 2))[:, None]
+    if np.any(mu.real > tol):
+        return 0.0
+    decaying = mu[mu.real < -tol]
+    if decaying.size == 0:
+        return float("inf")
+    return float(np.min(-2.0 * decaying.real / np.abs(decaying) ** 2))
+
+
+@pytest.mark.parametrize("name", list(__import__("khop").example_names()))
+def test_every_example_keeps_its_design_and_euler_bound(name):
+    """The batched spectra give every example the same gains and step bound, to the bit."""
+    import khop
+
+    system = khop.build_system(khop.builtin_scenario(name))
+    st, d = system.structure, system.design
+    A = system.model.A if system.model.A is not None else np.zeros((d.G.shape[0],) * 2)
+    assert d.euler_dt_max == _euler_dt_max_per_block(st, A, d.G, d.omega)
+    for l, block in enumerate(st.blocks):
+        if block.size:
+            lam = np.linalg.eigvalsh(block)
+            assert (d.eig_min[l], d.eig_max[l]) == (lam[0], lam[-1])
