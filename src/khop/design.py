@@ -389,6 +389,10 @@ def _number(name: str, value) -> float:
     return v
 
 
+#: Modes ``A - c G`` whose eigenvalues :func:`euler_dt_max` computes at once.
+_MODES_AT_ONCE = 2**18
+
+
 def euler_dt_max(
     structure: PairStructure, A: np.ndarray, G: np.ndarray, omega: np.ndarray
 ) -> float:
@@ -414,15 +418,17 @@ def euler_dt_max(
         step is stable).
     """
     c = np.repeat(omega, structure.block_sizes()) * structure.eigenvalues
-    if c.size == 0:
-        return float("inf")
-    blocks = A[None, :, :] - c[:, None, None] * G[None, :, :]
-    mu = np.linalg.eigvals(blocks)
-    # Each block's round-off scale: its own norm (see MARGINAL_RTOL).
-    tol = MARGINAL_RTOL * np.linalg.norm(blocks, axis=(1, 2))[:, None]
-    if np.any(mu.real > tol):
-        return 0.0
-    decaying = mu[mu.real < -tol]
-    if decaying.size == 0:
-        return float("inf")
-    return float(np.min(-2.0 * decaying.real / np.abs(decaying) ** 2))
+    bound = float("inf")
+    # In chunks of modes: the N x N blocks of 10^7 modes would take gigabytes at once.
+    for start in range(0, c.size, _MODES_AT_ONCE):
+        chunk = c[start : start + _MODES_AT_ONCE]
+        blocks = A[None, :, :] - chunk[:, None, None] * G[None, :, :]
+        mu = np.linalg.eigvals(blocks)
+        # Each block's round-off scale: its own norm (see MARGINAL_RTOL).
+        tol = MARGINAL_RTOL * np.linalg.norm(blocks, axis=(1, 2))[:, None]
+        if np.any(mu.real > tol):
+            return 0.0
+        decaying = mu[mu.real < -tol]
+        if decaying.size:
+            bound = min(bound, float(np.min(-2.0 * decaying.real / np.abs(decaying) ** 2)))
+    return bound

@@ -80,15 +80,22 @@ class PairTerms:
 
 
 def pair_terms(terms: InnovationTerms) -> PairTerms:
-    """Regroup the terms by pair, vectorised (no Python loop over pairs or terms)."""
+    """Regroup the terms by pair, vectorised (no Python loop over pairs or terms).
+
+    One pass per rank ``r`` (a few dozen): its terms belong to the first
+    ``counts[r]`` pairs of ``order``, so each is placed at its pair's start
+    plus ``r``.  The working memory is a pair-sized array, not a term-sized
+    one (at 10^6 agents, 32 million pairs but 210 million terms).
+    """
     n_pairs, n_terms = len(terms.order), len(terms.source)
-    rank = np.repeat(np.arange(len(terms.counts)), terms.counts)
-    # Term t of rank r belongs to the (t - offsets[r])-th pair of ``order``.
-    pair = terms.order[np.arange(n_terms) - terms.offsets[:-1][rank]]
+    # A pair has an r-th term iff its place in `order` is below counts[r].
+    per_pair = np.searchsorted(-terms.counts, -terms.position, side="left")
     ptr = np.zeros(n_pairs + 1, dtype=np.int64)
-    np.cumsum(np.bincount(pair, minlength=n_pairs), out=ptr[1:])
+    np.cumsum(per_pair, out=ptr[1:])
     source = np.empty(n_terms, dtype=np.int64)
-    source[ptr[pair] + rank] = terms.source
+    for r, count in enumerate(terms.counts.tolist()):
+        start = int(terms.offsets[r])
+        source[ptr[terms.order[:count]] + r] = terms.source[start : start + count]
     return PairTerms(ptr, source)
 
 

@@ -118,7 +118,7 @@ class InnovationTerms:
 
 #: Candidate terms examined at once: bounds the set-up's working memory
 #: (about 40 bytes a candidate) whatever the number of pairs.
-_CHUNK_CANDIDATES = 2**22
+_CHUNK_CANDIDATES = 2**20
 
 
 def innovation_terms(estimator, target, adjacency, scheme) -> tuple[InnovationTerms, sp.csr_array]:
