@@ -141,7 +141,9 @@ def measure_one(n: int, steps: int) -> dict:
     system = build(n)
     setup = time.perf_counter() - start
     st, dim = system.structure, system.model.dim
-    euler, _ = median_step(system, "euler", system.initial_state(), steps, warm=3)
+    # Only the time: the last state's estimates are views of the Euler kernel's
+    # buffers, which would otherwise stay alive through the implicit measurement.
+    euler = median_step(system, "euler", system.initial_state(), steps, warm=3)[0]
     implicit, after = median_step(system, "implicit", settled_state(system), steps, warm=3)
     settled = bool(
         np.array_equal(after.xhat, np.take(after.x, st.target, axis=0)) and after.resolved == 0
