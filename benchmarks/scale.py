@@ -13,7 +13,8 @@ partners 2 and 3 hops away (one each), it prints per n:
   error is exactly zero (started from the settled state: every estimate equal
   to the truth, which the implicit method keeps exactly; see ``settled_state``);
 * the peak resident memory of the process that did it (each n runs in its
-  own process, so the peaks are per size);
+  own process, so the peaks are per size), before the triad below allocates
+  its own arrays;
 * the Euler step's effective bandwidth as a fraction of a numpy triad
   ``a = b + s * c`` on arrays of the same total size, measured in that process.
 
@@ -148,6 +149,8 @@ def measure_one(n: int, steps: int) -> dict:
     settled = bool(
         np.array_equal(after.xhat, np.take(after.x, st.target, axis=0)) and after.resolved == 0
     )
+    # The run's peak, before the triad's own arrays (as large as the step's bytes) exist.
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     terms = len(st.terms.source)
     moved = 8 * 2 * dim * 2 * st.n_pairs + terms * (8 * 2 * dim + 8)
     triad = triad_bandwidth(moved)
@@ -159,7 +162,7 @@ def measure_one(n: int, steps: int) -> dict:
         "euler_ms": euler * 1e3,
         "implicit_ms": implicit * 1e3,
         "implicit_settled": settled,
-        "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_mib": peak,
         "moved_bytes": moved,
         "triad_gb_s": triad / 1e9,
         "bandwidth_fraction": moved / euler / triad,
