@@ -40,7 +40,6 @@ from khop.integrate import (
     step_times,
 )
 from khop.metrics import error_norms
-from khop.schema import OutputSpec
 
 __all__ = [
     "CHUNK_BYTES",
@@ -112,7 +111,7 @@ def plan_recording(system) -> RecordingPlan:
         If ``[output] agents`` names an agent the graph does not have.
     """
     sim, st = system.scenario.simulation, system.structure
-    out = OutputSpec.of(system.scenario)
+    out = system.scenario.output
     total, at = run_length(sim.T, sim.dt, sim.record_every)
     times = step_times(at, sim.dt)
     n = st.network.n

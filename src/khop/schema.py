@@ -265,21 +265,6 @@ class OutputSpec(_Spec, kw_only=True):
         ge=0,
     ) = MAX_OUTPUT_BYTES
 
-    @classmethod
-    def of(cls, scenario) -> OutputSpec:
-        """The ``[output]`` table of a :class:`~khop.config.Scenario`.
-
-        Read from ``scenario.output`` where the scenario carries it, else from
-        its TOML text (which :func:`khop.config.parse_scenario` has checked).
-        """
-        spec = getattr(scenario, "output", None)
-        if isinstance(spec, cls):
-            return spec
-        import tomllib
-
-        table = tomllib.loads(scenario.text).get("output", {})
-        return msgspec.convert(table, cls)
-
 
 class ScenarioSpec(_Spec, kw_only=True):
     """A khop scenario: one run, as a TOML file describes it."""

@@ -173,10 +173,9 @@ class System:
         """
         import khop.fileio as fileio
         from khop.integrate import agent_sample_bytes, measures_sample_bytes, run_length
-        from khop.schema import OutputSpec
 
         sim, st, dim = self.scenario.simulation, self.structure, self.model.dim
-        out = OutputSpec.of(self.scenario)
+        out = self.scenario.output
         n = st.network.n
         samples = len(run_length(sim.T, sim.dt, sim.record_every)[1])
         per_agent = samples * agent_sample_bytes(st.block_sizes(), dim)
