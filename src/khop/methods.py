@@ -155,13 +155,7 @@ def implicit_init(loop: ClosedLoop, dt: float) -> ImplicitBlocks:
     """Build the per-target problems of both observers for step ``dt``."""
     st, g = loop.structure, loop.gains
     n = st.network.n
-    omega = np.zeros(n)
-    theta = np.zeros(n)
-    pi = np.zeros(n)
-    # Gains are stored per pair; every pair of a target carries the target's gain.
-    has = st.block_sizes() > 0
-    first = st.target_ptr[:-1][has]
-    omega[has], theta[has], pi[has] = g.omega[first, 0], g.theta[first, 0], g.pi[first, 0]
+    omega, theta, pi = g.by_target(st)
     dim = loop.model.dim
     pieces = Pieces.of(st)  # both observers solve per piece of the same M_l
     return ImplicitBlocks(

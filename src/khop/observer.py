@@ -90,22 +90,31 @@ class ObserverGains:
             pi=design.pi[t][:, None],
         )
 
-    def per_target(self, structure: PairStructure) -> tuple[np.ndarray, ...] | None:
-        """``omega, theta, pi`` once per target, shape (n,) each (0 where a block is empty).
+    def by_target(self, structure: PairStructure) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``omega, theta, pi`` of each block's first pair, shape (n,) each (0 where empty).
 
-        ``None`` when some block's pairs do not all carry the same gains
-        (gains built by hand), which a per-target kernel cannot represent.
+        Every pair of a target carries the target's gain when the gains come
+        from a design (:meth:`from_design`).
         """
-        n, t = len(structure.target_ptr) - 1, structure.target
-        first = structure.target_ptr[:-1][structure.block_sizes() > 0]
+        n = len(structure.target_ptr) - 1
+        has = structure.block_sizes() > 0
+        first = structure.target_ptr[:-1][has]
         out = []
         for per_pair in (self.omega[:, 0], self.theta[:, 0], self.pi[:, 0]):
             gain = np.zeros(n)
-            gain[t[first]] = per_pair[first]
-            if not np.array_equal(gain[t], per_pair):
-                return None
+            gain[has] = per_pair[first]
             out.append(gain)
         return tuple(out)
+
+    def per_target(self, structure: PairStructure) -> tuple[np.ndarray, ...] | None:
+        """:meth:`by_target`, or ``None`` when some block's pairs do not all carry the
+        same gains (gains built by hand), which a per-target kernel cannot represent."""
+        gains = self.by_target(structure)
+        t = structure.target
+        per_pair = (self.omega[:, 0], self.theta[:, 0], self.pi[:, 0])
+        if any(not np.array_equal(g[t], p) for g, p in zip(gains, per_pair, strict=True)):
+            return None
+        return gains
 
 
 def innovation(structure: PairStructure, true: np.ndarray, estimate: np.ndarray) -> np.ndarray:

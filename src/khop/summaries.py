@@ -123,9 +123,7 @@ def analyze_report(target: Scenario | System, agents=None) -> dict:
         rows.append(
             {
                 "label": labels[i],
-                "neighbors": [
-                    labels[j] for j in np.sort(adj.indices[adj.indptr[i] : adj.indptr[i + 1]])
-                ],
+                "neighbors": [labels[j] for j in net.neighbors(i)],
                 "khop": [
                     labels[j]
                     for j in st.target[by_estimator[estimator_ptr[i] : estimator_ptr[i + 1]]]
