@@ -29,7 +29,7 @@ from collections.abc import Callable
 import numpy as np
 
 from khop.errors import KhopInputError
-from khop.integrate import ArrayRecorder, recorded_steps, step_times
+from khop.integrate import ArrayRecorder, run_length, step_times
 from khop.methods import METHODS
 from khop.mpi.messages import Exchange, Gather
 from khop.mpi.partition import HaloController, LocalPart, check_ranks, local_part
@@ -198,8 +198,7 @@ def run_rank(
     membership = setup.membership
     pairs_of = [np.flatnonzero(membership[st.target] == r) for r in range(transport.size)]
     gather = Gather(transport, membership, pairs_of, st.n_pairs, dim)
-    total = max(1, int(round(sim.T / sim.dt)))
-    record_at = recorded_steps(total, sim.record_every)
+    total, record_at = run_length(sim.T, sim.dt, sim.record_every)
     samples = None
     if transport.rank == 0:
         times = step_times(record_at, sim.dt)
