@@ -28,12 +28,14 @@ from scipy.sparse.csgraph import connected_components
 
 from khop.errors import KhopInputError, KhopWarning, closest
 from khop.graph import PairStructure
+from khop.objectives import flocking_error, objective_error
 from khop.pairs import entries
 
 __all__ = [
     "CONTROLLERS",
     "FLOCKING_GAINS",
     "TaskController",
+    "feedback_input",
     "flocking_error",
     "flocking_gains",
     "make_controller",
@@ -146,20 +148,17 @@ class TaskController:
         ndarray, shape (n, N)
         """
         e = self.true_part @ x + self.estimate_part @ xhat - self.degree * x + self.bias
-        return self._apply(e, x)
+        return feedback_input(e, x, *self.gains)
 
     def centralised_input(self, x: np.ndarray) -> np.ndarray:
         """The same law with true states everywhere (the reference controller), shape (n, N)."""
         e = self.adjacency @ x - self.degree * x + self.bias
-        return self._apply(e, x)
+        return feedback_input(e, x, *self.gains)
 
-    def _apply(self, e: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """``e K^T - x K_d^T`` for the task-graph sum ``e``, shape (n, N)."""
-        if self._scale is not None:
-            u = e if self._scale == 1.0 else self._scale * e
-        else:
-            u = e @ self.feedback.T
-        return u - x @ self.damping.T if self._damped else u
+    @property
+    def gains(self) -> tuple:
+        """``(K, K_d, k or None, damped)``: the last four arguments of :func:`feedback_input`."""
+        return self.feedback, self.damping, self._scale, self._damped
 
     def objective_error(self, x: np.ndarray) -> np.ndarray:
         """The objective error (docs/design-notes.md), shape ``(...,)`` for ``x`` of shape
@@ -174,42 +173,24 @@ class TaskController:
         return objective_error(x, self.offsets if self.kind == "formation" else None)
 
 
-def objective_error(x: np.ndarray, offsets: np.ndarray | None = None) -> np.ndarray:
-    """Largest distance of an agent from the agents' mean, after removing offsets.
+def feedback_input(
+    e: np.ndarray,
+    x: np.ndarray,
+    feedback: np.ndarray,
+    damping: np.ndarray,
+    scale: float | None,
+    damped: bool,
+) -> np.ndarray:
+    """``e K^T - x K_d^T``, shapes (m, N), with ``scale = k`` when ``K = k I`` (else None).
 
-    Parameters
-    ----------
-    x : ndarray, shape (..., n, N)
-    offsets : ndarray, shape (n, N), optional
-
-    Returns
-    -------
-    ndarray, shape (...)
+    For all agents or one (:mod:`khop.deploy.plan`): the same floats when
+    ``K = k I``; BLAS may round a general ``K`` (flocking) by batch size.
     """
-    z = x if offsets is None else x - offsets
-    dev = z - z.mean(axis=-2, keepdims=True)
-    return np.linalg.norm(dev, axis=-1).max(axis=-1)
-
-
-def flocking_error(x: np.ndarray, offsets: np.ndarray | None = None) -> np.ndarray:
-    """Velocity disagreement plus spacing error of double integrators ``x = [p, v]``.
-
-    ``max_i ||v_i - mean(v)|| + max_i ||(p_i - c_i) - mean(p - c)||``: zero
-    exactly on a flock, the offsets' shape translating at a common velocity.
-
-    Parameters
-    ----------
-    x : ndarray, shape (..., n, N)
-        Positions in the first ``N / 2`` components, velocities in the rest.
-    offsets : ndarray, shape (n, N / 2), optional
-        Position offsets ``c`` (default zero: all positions agree).
-
-    Returns
-    -------
-    ndarray, shape (...)
-    """
-    half = x.shape[-1] // 2
-    return objective_error(x[..., half:]) + objective_error(x[..., :half], offsets)
+    if scale is not None:
+        u = e if scale == 1.0 else scale * e
+    else:
+        u = e @ feedback.T
+    return u - x @ damping.T if damped else u
 
 
 def flocking_gains(gain) -> tuple[float, float, float]:
