@@ -60,9 +60,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--engine",
-        choices=("local", "mpi"),
+        choices=("local", "mpi", "agents"),
         default="local",
-        help="local: this process; mpi: this process is one rank under mpiexec (docs/mpi.md)",
+        help="local: this process; mpi: this process is one rank under mpiexec (docs/mpi.md); "
+        "agents: every agent through its own update, the reference of 'khop deploy'",
     )
     run.add_argument(
         "--ranks",
@@ -127,6 +128,10 @@ def _parser() -> argparse.ArgumentParser:
         "--json", action="store_true", help="print study_dt.json and the files written"
     )
     sdt.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no table")
+
+    from khop.deploy.command import add_parsers
+
+    add_parsers(sub, scenario_arg)
 
     sub.add_parser("schema", help="print the scenario format as a JSON Schema (for editors)")
 
@@ -199,7 +204,11 @@ def _progress_for(args, label: str):
 
 
 def _shows_progress(args) -> bool:
-    return not getattr(args, "quiet", False) and not args.json and sys.stderr.isatty()
+    return (
+        not getattr(args, "quiet", False)
+        and not getattr(args, "json", False)
+        and sys.stderr.isatty()
+    )
 
 
 def _cmd_run(args) -> int:
@@ -207,25 +216,51 @@ def _cmd_run(args) -> int:
     from khop.terminal import print_run_table
 
     if args.engine == "mpi" or args.ranks is not None:  # on several processes: khop.mpi
-        from khop.mpi import CliHooks, run_command
+        from khop.mpi import run_command
 
-        hooks = CliHooks(
-            load=_load,
-            build=lambda scenario: _build(scenario, args),
-            output_folder=lambda scenario: _output_folder(args, scenario),
-            progress=lambda label: _progress_for(args, label),
-            finish=lambda summary, written: _finish(args, summary, print_run_table, written),
-        )
-        return run_command(args, hooks)
+        return run_command(args, _hooks(args))
     scenario = _load(args.scenario)
     system = _build(scenario, args)
+    engine = None
+    if args.engine == "agents":
+        from khop.deploy.engine import refuse_implicit, simulate_agents
+
+        refuse_implicit(system, "--engine agents")
+        engine = simulate_agents
     out = _output_folder(args, scenario)
     with _progress_for(args, scenario.name) as progress:
         # Streamed into the new folder as the run goes; swapped in at the end.
         result, written = run_to_folder(
-            system, out, progress=progress, figures=not args.no_figures, animation=args.animate
+            system,
+            out,
+            progress=progress,
+            figures=not args.no_figures,
+            animation=args.animate,
+            engine=engine,
         )
     return _finish(args, result.summary(), print_run_table, written)
+
+
+def _hooks(args):
+    """The CLI's own steps, for the commands of other engines (MPI, deploy)."""
+    from khop.run_folder import CliHooks
+    from khop.terminal import print_run_table
+
+    return CliHooks(
+        load=_load,
+        build=lambda scenario: _build(scenario, args),
+        output_folder=lambda scenario: _output_folder(args, scenario),
+        progress=lambda label: _progress_for(args, label),
+        finish=lambda summary, written: _finish(args, summary, print_run_table, written),
+    )
+
+
+def _cmd_agents(args) -> int:
+    """``khop agent`` and ``khop deploy`` (:mod:`khop.deploy.command`)."""
+    from khop.deploy import command
+
+    chosen = command.agent_command if args.command == "agent" else command.deploy_command
+    return chosen(args, _hooks(args))
 
 
 def _cmd_compare(args) -> int:
@@ -289,37 +324,9 @@ def _cmd_schema(args) -> int:
 
 
 def _cmd_plot(args) -> int:
-    import xarray as xr
+    from khop.plotting.command import plot_command
 
-    from khop.fileio import write_folder
-    from khop.plotting import REQUIRED, plot_run, save_figures
-
-    path: Path = args.results
-    if path.is_dir():
-        raise KhopInputError(f"{path}: is a folder; give the results.nc file inside it")
-    if not path.is_file():
-        raise KhopInputError(f"{path}: results file not found")
-    if path.suffix.lower() == ".toml":
-        raise KhopInputError(
-            f"{path}: is a scenario file (TOML), not results; 'khop plot' redraws the figures "
-            f"of a results.nc that 'khop run' wrote: run 'khop run {path}' first"
-        )
-    try:
-        ds = xr.open_dataset(path)  # lazily: a large run's file is read as figures need it
-    except Exception as exc:  # netCDF4/xarray raise many types for a bad file
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise KhopInputError(f"{path}: not a readable NetCDF results file ({first})") from None
-    missing = set(REQUIRED) - set(ds.variables)
-    if missing:
-        raise KhopInputError(
-            f"{path}: not a khop results file (missing {', '.join(sorted(missing))})"
-        )
-    out = args.out if args.out is not None else path.parent / "figures"
-    with ds:
-        figures = plot_run(ds)
-    written = write_folder(
-        out, lambda tmp: save_figures(figures, tmp), owns=lambda name: name.endswith(".png")
-    )
+    written = plot_command(args.results, args.out)
     print(f"wrote {', '.join(str(p) for p in written.values())}")
     return 0
 
@@ -373,6 +380,8 @@ COMMANDS = {
     "study": _cmd_study,
     "example": _cmd_example,
     "schema": _cmd_schema,
+    "agent": _cmd_agents,
+    "deploy": _cmd_agents,
 }
 
 

@@ -33,8 +33,10 @@ import tomli_w
 
 from khop.errors import KhopInputError, closest
 from khop.schema import (
+    TABLES,
     AgentsSpec,
     ControllerSpec,
+    DeploySpec,
     NetworkSpec,
     ObserverSpec,
     OutputSpec,
@@ -74,6 +76,8 @@ class Scenario:
     simulation : SimulationSpec
     output : OutputSpec
         What a run records (``[output]``).
+    deploy : DeploySpec
+        How ``khop deploy`` runs it (``[deploy]``).
     text : str
         The scenario as TOML (the file's own text when it came from one).
     source : str
@@ -91,6 +95,7 @@ class Scenario:
     text: str = field(repr=False)
     source: str = field(default="<scenario>", repr=False)
     output: OutputSpec = field(default_factory=OutputSpec)
+    deploy: DeploySpec = field(default_factory=DeploySpec)
 
     @property
     def k(self) -> int:
@@ -316,7 +321,7 @@ def _plain(obj):
 
 
 def _build(data: dict, text: str | None, source: str = "<scenario>") -> Scenario:
-    for table in ("network", "agents", "controller", "observer", "simulation", "output"):
+    for table in TABLES:
         if table in data and not isinstance(data[table], Mapping):
             raise KhopInputError(f"[{table}] must be a table, got {type(data[table]).__name__}")
     check_keys(data, ScenarioSpec, [])
@@ -337,6 +342,7 @@ def _build(data: dict, text: str | None, source: str = "<scenario>") -> Scenario
         observer=spec.observer,
         simulation=spec.simulation,
         output=spec.output,
+        deploy=spec.deploy,
         text=text if text is not None else tomli_w.dumps(data),
         source=source,
     )

@@ -118,6 +118,10 @@ class Trajectory:
         Steps the run was to take (``steps`` when complete).
     source : path, optional
         The NetCDF file the samples were streamed to, if any.
+    engine : dict, optional
+        What the engine that made the samples measured about itself (its
+        ``"name"``, and for ``agents`` and ``deploy`` the messages, bytes
+        and delays on the wire); None: :func:`integrate` in this process.
     """
 
     t: np.ndarray
@@ -137,6 +141,7 @@ class Trajectory:
     complete: bool = True
     steps_total: int | None = None
     source: Any = None
+    engine: dict | None = None
 
     @property
     def full(self) -> bool:
@@ -151,6 +156,8 @@ class Recorder(Protocol):
     sample, ``index = 0, 1, ...`` in order, with the full arrays of that
     instant (``x, u`` shape (n, N), ``xhat, uhat`` shape (n_pairs, N)); a
     recorder copies what it keeps, since the caller may reuse the arrays.
+    An engine other than :func:`integrate` may set ``engine_info`` (a
+    JSON-able dict with ``"name"``) before closing; the record keeps it.
     ``close(steps, wall_time, complete)`` is called exactly once at the end,
     also when the run stops early (an interrupt, an error: then ``complete``
     is False and ``steps`` counts the steps taken), and returns the run's
@@ -189,6 +196,7 @@ class ArrayRecorder:
         self.xhat = np.empty((len(t), n_pairs, dim))
         self.uhat = np.empty_like(self.xhat)
         self.count = 0
+        self.engine_info: dict | None = None  # set by an engine before close
 
     def record(self, index, t, x, u, xhat, uhat) -> None:
         self.x[index], self.u[index] = x, u
@@ -207,6 +215,7 @@ class ArrayRecorder:
             wall_time=wall_time,
             complete=complete,
             steps_total=self.steps_total,
+            engine=self.engine_info,
         )
 
 

@@ -23,6 +23,7 @@ variables, shared by the writer and by
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -261,6 +262,7 @@ def dataset_layout(system, agents=None, pairs=None, *, centralised=False) -> Lay
         "input_rate_bound": d.input_rate_bound,
         "euler_dt_max": d.euler_dt_max,
         "recorded_agents": st.network.n if agents is None else len(agents),
+        "engine": "local",
         "khop_version": __version__,
     }
     return Layout(dims, coords, static, series, attrs)
@@ -330,6 +332,7 @@ class SampleRecorder:
         self.written = 0  # samples already in the file
         self.closed = self.failed = False
         self.result: Trajectory | None = None
+        self.engine_info: dict | None = None  # an engine's own measures, set before close
         self._nc = None
         if self.path is not None:
             layout = dataset_layout(system, plan.agents, plan.pairs, centralised=centralised)
@@ -388,12 +391,20 @@ class SampleRecorder:
                 else:
                     self._measure_pending()
             if self._nc is not None:
-                self._nc.setncatts({"steps": steps, "complete": int(complete)})
+                self._nc.setncatts(
+                    {"steps": steps, "complete": int(complete), **self._engine_attrs()}
+                )
         finally:
             if self._nc is not None:
                 self._nc.close()
         self.result = self._trajectory(steps, wall_time, complete)
         return self.result
+
+    def _engine_attrs(self) -> dict:
+        """``engine`` (its name) and ``engine_info`` (JSON) for the file, if an engine said."""
+        if self.engine_info is None:
+            return {}
+        return {"engine": self.engine_info["name"], "engine_info": json.dumps(self.engine_info)}
 
     def _trajectory(self, steps: int, wall_time: float, complete: bool) -> Trajectory:
         plan = self.plan
@@ -416,6 +427,7 @@ class SampleRecorder:
             complete=complete,
             steps_total=plan.steps_total,
             source=self.path,
+            engine=self.engine_info,
             **arrays,
         )
 

@@ -157,6 +157,7 @@ class SimulationResult:
             )
             if not tr.complete:
                 summary["T_scenario"] = self.scenario.simulation.T
+            summary["engine"] = tr.engine if tr.engine is not None else {"name": "local"}
             self._cache["summary"] = summary
         return copy_json(self._cache["summary"])
 

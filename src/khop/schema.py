@@ -38,6 +38,7 @@ __all__ = [
     "TaskSpec",
     "ObserverSpec",
     "OutputSpec",
+    "DeploySpec",
     "ScenarioSpec",
     "SimulationSpec",
     "Uniform",
@@ -266,6 +267,14 @@ class OutputSpec(_Spec, kw_only=True):
     ) = MAX_OUTPUT_BYTES
 
 
+class DeploySpec(_Spec, kw_only=True):
+    """``[deploy]``: how ``khop deploy`` runs the agents as processes (docs/deploy.md)."""
+
+    mode: _named("sync: rounds; async: each agent on its own clock", ("sync", "async")) = "sync"
+    timeout: _described(float, "seconds of silence after which a neighbour is lost", gt=0) = 2.0
+    on_loss: _named("when a neighbour is lost", ("stop", "continue")) = "stop"
+
+
 class ScenarioSpec(_Spec, kw_only=True):
     """A khop scenario: one run, as a TOML file describes it."""
 
@@ -278,6 +287,7 @@ class ScenarioSpec(_Spec, kw_only=True):
     observer: ObserverSpec = msgspec.field(default_factory=ObserverSpec)
     simulation: SimulationSpec = msgspec.field(default_factory=SimulationSpec)
     output: OutputSpec = msgspec.field(default_factory=OutputSpec)
+    deploy: DeploySpec = msgspec.field(default_factory=DeploySpec)
 
 
 def json_schema() -> dict:
@@ -296,16 +306,16 @@ def _where(tokens: list) -> str:
     if not tokens:
         return "the scenario"
     head, rest = tokens[0], tokens[1:]
-    where = f"[{head}]" if head in _TABLES else str(head)
+    where = f"[{head}]" if head in TABLES else str(head)
     for i, token in enumerate(rest):
         if isinstance(token, str):
-            where += f" {token}" if i == 0 and head in _TABLES else f".{token}"
+            where += f" {token}" if i == 0 and head in TABLES else f".{token}"
         else:
             where += f"[{'...' if token is None else token}]"
     return where
 
 
-_TABLES = ("network", "agents", "controller", "observer", "simulation", "output")
+TABLES = ("network", "agents", "controller", "observer", "simulation", "output", "deploy")
 
 
 def check_finite(obj, tokens: list) -> None:

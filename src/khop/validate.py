@@ -78,6 +78,8 @@ def check_values(spec: ScenarioSpec) -> None:
     _check_name(ctrl.type, CONTROLLER_NAMES, "[controller] type")
     _check_name(obs.scheme, SCHEME_NAMES, "[observer] scheme")
     _check_name(sim.method, METHOD_NAMES, "[simulation] method")
+    _check_name(spec.deploy.mode, ("sync", "async"), "[deploy] mode")
+    _check_name(spec.deploy.on_loss, ("stop", "continue"), "[deploy] on_loss")
     if agents.A is not None:
         _check_shape(agents.A, (dim, dim), "[agents] A", f"a {dim} x {dim} matrix for dim = {dim}")
     elif agents.model == "linear":

@@ -17,41 +17,16 @@ import subprocess
 import sys
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 from khop.errors import KhopInputError
 from khop.mpi.transport import EXTRA_HINT, RankFailure, agree, mpi_transport
+from khop.run_folder import CliHooks
 
 __all__ = ["CliHooks", "launch", "mpiexec_path", "require_extras", "run_command"]
 
 #: ``khop run`` options that are the engine's, not forwarded to the ranks as they are.
 _ENGINE_OPTIONS = ("command", "scenario", "engine", "ranks")
-
-
-@dataclass(frozen=True, slots=True)
-class CliHooks:
-    """The CLI's own steps, so that the ranks load, check and print as ``khop run`` does.
-
-    Attributes
-    ----------
-    load : callable
-        ``load(path_or_name) -> Scenario``.
-    build : callable
-        ``build(scenario) -> System``, its step and recording checked.
-    output_folder : callable
-        ``output_folder(scenario) -> Path``, checked (rank 0 only).
-    progress : callable
-        ``progress(label)``: a context manager giving ``progress(done, total)`` or None.
-    finish : callable
-        ``finish(summary, written) -> int``: print the table or JSON (rank 0 only).
-    """
-
-    load: Callable
-    build: Callable
-    output_folder: Callable
-    progress: Callable
-    finish: Callable
 
 
 def require_extras() -> None:
