@@ -71,6 +71,7 @@ __all__ = [
     "AgentObserver",
     "CommunicationLoad",
     "Message",
+    "agent_observer",
     "agent_observers",
     "communication_load",
     "messages_from",
@@ -193,21 +194,25 @@ def agent_observers(
     structure: PairStructure, design: ObserverDesign, model: AgentModel
 ) -> list[AgentObserver]:
     """Every agent's observer, in agent order."""
-    out = []
-    for i in range(structure.network.n):
-        targets = structure.targets_of(i)
-        out.append(
-            AgentObserver(
-                index=i,
-                targets=targets,
-                omega=design.omega[targets][:, None],
-                theta=design.theta[targets][:, None],
-                pi=design.pi[targets][:, None],
-                G=design.G,
-                model=model,
-            )
-        )
-    return out
+    return [
+        agent_observer(i, structure.targets_of(i), design, model)
+        for i in range(structure.network.n)
+    ]
+
+
+def agent_observer(
+    index: int, targets: np.ndarray, design: ObserverDesign, model: AgentModel
+) -> AgentObserver:
+    """Agent ``index``'s observer for its ``targets`` (ascending), gains from ``design``."""
+    return AgentObserver(
+        index=index,
+        targets=targets,
+        omega=design.omega[targets][:, None],
+        theta=design.theta[targets][:, None],
+        pi=design.pi[targets][:, None],
+        G=design.G,
+        model=model,
+    )
 
 
 def messages_from(

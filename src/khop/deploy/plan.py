@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from khop.agent import AgentObserver
+from khop.agent import AgentObserver, agent_observer
 from khop.controllers import feedback_input
 from khop.deploy.wire import Kind
 from khop.dynamics import AgentModel
@@ -225,15 +225,7 @@ def agent_plans(system, agents=None) -> list[AgentPlan]:
             bias=ctrl.bias[i].copy(),
             gains=ctrl.gains,
         )
-        observer = AgentObserver(
-            index=i,
-            targets=mine,
-            omega=design.omega[mine][:, None],
-            theta=design.theta[mine][:, None],
-            pi=design.pi[mine][:, None],
-            G=design.G,
-            model=model,
-        )
+        observer = agent_observer(i, mine, design, model)
         plans.append(
             AgentPlan(
                 index=i,
