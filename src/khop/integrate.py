@@ -34,6 +34,7 @@ __all__ = [
     "Recorder",
     "Trajectory",
     "agent_sample_bytes",
+    "diverged",
     "integrate",
     "measures_sample_bytes",
     "recorded_steps",
@@ -219,6 +220,15 @@ class ArrayRecorder:
         )
 
 
+def diverged(exc: FloatingPointError, step: int, dt: float) -> KhopInputError:
+    """The error every engine raises when a step leaves floating point (``exc``) at ``step``."""
+    return KhopInputError(
+        f"the run diverged ({exc} in step {step}, t = {step_times([step], dt)[0]:g}); "
+        "the closed loop is unstable for this model, controller, gains or dt, or its "
+        "values are too large for floating point"
+    )
+
+
 def run_length(T: float, dt: float, record_every: int) -> tuple[int, np.ndarray]:
     """The steps a run takes, ``round(T / dt)`` (at least 1), and the recorded ones."""
     total = max(1, int(round(T / dt)))
@@ -301,11 +311,7 @@ def integrate(
         except Exception:
             pass  # the run's own exception says more than a recorder failing after it
         if isinstance(exc, FloatingPointError):
-            raise KhopInputError(
-                f"the run diverged ({exc} in step {done}, t = {step_times([done], dt)[0]:g}); "
-                "the closed loop is unstable for this model, controller, gains or dt, or its "
-                "values are too large for floating point"
-            ) from None
+            raise diverged(exc, done, dt) from None
         raise
     wall = time.perf_counter() - start
     if progress is not None:

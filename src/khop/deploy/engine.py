@@ -18,7 +18,7 @@ from khop.deploy.plan import AgentPlan, agent_plans
 from khop.deploy.runtime import AgentRuntime
 from khop.deploy.wire import HEADER_BYTES, Kind, WireError, decode, encode
 from khop.errors import KhopInputError
-from khop.integrate import step_times
+from khop.integrate import diverged, step_times
 
 __all__ = ["WireCount", "gather_sample", "refuse_implicit", "simulate_agents"]
 
@@ -151,10 +151,7 @@ def simulate_agents(system, recorder, progress=None, *, wire: WireCount | None =
         except Exception:
             pass
         if isinstance(exc, FloatingPointError):
-            raise KhopInputError(
-                f"the run diverged ({exc} in step {done}); the closed loop is unstable for this "
-                "model, controller, gains or dt"
-            ) from None
+            raise diverged(exc, done, system.scenario.simulation.dt) from None
         raise
     if progress is not None:
         progress(total, total)

@@ -29,7 +29,7 @@ from collections.abc import Callable
 import numpy as np
 
 from khop.errors import KhopInputError
-from khop.integrate import ArrayRecorder, run_length, step_times
+from khop.integrate import ArrayRecorder, diverged, run_length, step_times
 from khop.methods import METHODS
 from khop.mpi.messages import Exchange, Gather
 from khop.mpi.partition import HaloController, LocalPart, check_ranks, local_part
@@ -294,12 +294,7 @@ class _Run:
         except PeerFailure:
             return None
         except FloatingPointError as exc:
-            message = (
-                f"the run diverged ({exc} in step {k}, t = {step_times([k], self.dt)[0]:g}); the "
-                "closed loop is unstable for this model, controller, gains or dt, or its values "
-                "are too large for floating point"
-            )
-            return self._catch_up(KhopInputError(message), k, phase, mark, next_rec)
+            return self._catch_up(diverged(exc, k, self.dt), k, phase, mark, next_rec)
         except Exception as exc:
             return self._catch_up(exc, k, phase, mark, next_rec)
         self.exchange.signal(False)  # the closing exchange: a flag here was heard by all
