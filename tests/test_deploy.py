@@ -176,6 +176,8 @@ def test_every_agent_on_its_own_equals_the_vectorised_run(name):
             for plan in plans for link in plan.links)  # fmt: skip
     messages = int(wire.sent_messages.sum())
     assert int(wire.sent_bytes.sum()) == HEADER_BYTES * messages + 8 * floats
+    assert int(wire.sent_floats.sum()) == floats
+    assert got.engine["wire"]["bytes_equal_8_floats_plus_headers"]
     assert messages == sum(len(p.links) for p in plans) * (2 * got.steps + 1)
 
 

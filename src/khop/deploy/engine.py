@@ -20,7 +20,14 @@ from khop.deploy.wire import HEADER_BYTES, Kind, WireError, decode, encode
 from khop.errors import KhopInputError
 from khop.integrate import diverged, step_times
 
-__all__ = ["WireCount", "gather_sample", "refuse_implicit", "simulate_agents"]
+__all__ = [
+    "WireCount",
+    "gather_sample",
+    "refuse_implicit",
+    "simulate_agents",
+    "spread",
+    "wire_summary",
+]
 
 
 def refuse_implicit(system, what: str) -> None:
@@ -34,35 +41,70 @@ def refuse_implicit(system, what: str) -> None:
 
 
 class WireCount:
-    """Messages and bytes each agent sent and received, measured on the bytes themselves."""
+    """Messages, bytes and floats each agent sent, measured on the bytes themselves."""
 
     def __init__(self, n: int):
         self.sent_messages = np.zeros(n, dtype=np.int64)
         self.sent_bytes = np.zeros(n, dtype=np.int64)
-        self.received_messages = np.zeros(n, dtype=np.int64)
-        self.received_bytes = np.zeros(n, dtype=np.int64)
+        self.sent_floats = np.zeros(n, dtype=np.int64)
 
-    def to_dict(self, rounds: int, plans: list[AgentPlan]) -> dict:
-        """Per-agent counts, per round, beside what the floats alone would cost."""
-        per_round = self.sent_bytes / max(rounds, 1)
-        floats = np.array([p.round_floats() for p in plans])
-        messages = self.sent_messages / max(rounds, 1)
-        return {
-            "header_bytes": HEADER_BYTES,
-            "rounds": rounds,
-            "messages_sent": int(self.sent_messages.sum()),
-            "bytes_sent": int(self.sent_bytes.sum()),
-            "per_agent_per_round": {
-                "messages": _spread(messages),
-                "bytes": _spread(per_round),
-                "floats": _spread(floats),
-                "bytes_from_floats": _spread(8 * floats + HEADER_BYTES * messages),
-            },
-        }
+    def to_dict(self, steps: int, plans: list[AgentPlan]) -> dict:
+        """:func:`wire_summary` of these counts."""
+        return wire_summary(plans, steps, self.sent_messages, self.sent_bytes, self.sent_floats)
 
 
-def _spread(values: np.ndarray) -> dict:
+def wire_summary(
+    plans: list[AgentPlan],
+    steps: int,
+    messages,
+    sent_bytes,
+    floats,
+    *,
+    heartbeats: int = 0,
+    dropped: dict | None = None,
+) -> dict:
+    """What went on the wire, for ``summary.json``: totals, and per agent per round beside
+    the floats the plans send (the counts of ``khop compare``).
+
+    Parameters
+    ----------
+    plans : list of AgentPlan
+    steps : int
+        Rounds (or asynchronous steps) taken.
+    messages, sent_bytes, floats : array_like of int, shape (n,)
+        What each agent sent (data messages, not heartbeats).
+    heartbeats : int
+    dropped : dict, optional
+        Messages dropped by the receivers, by reason.
+    """
+    messages, sent_bytes, floats = (
+        np.asarray(v, dtype=float) for v in (messages, sent_bytes, floats)
+    )
+    per = max(steps, 1)
+    return {
+        "header_bytes": HEADER_BYTES,
+        "messages_sent": int(messages.sum()),
+        "bytes_sent": int(sent_bytes.sum()),
+        "floats_sent": int(floats.sum()),
+        # Every byte is a header or a float: the payload is the values alone.
+        "bytes_equal_8_floats_plus_headers": bool(
+            sent_bytes.sum() == 8 * floats.sum() + HEADER_BYTES * messages.sum()
+        ),
+        "heartbeats": int(heartbeats),
+        "per_agent_per_round": {
+            "messages": spread(messages / per),
+            "bytes": spread(sent_bytes / per),
+            "floats": spread([p.round_floats() for p in plans]),
+        },
+        "dropped": dict(dropped or {}),
+    }
+
+
+def spread(values) -> dict:
+    """``{"min", "median", "max"}`` of ``values`` (None each when empty)."""
     v = np.asarray(values, dtype=float)
+    if not len(v):
+        return {"min": None, "median": None, "max": None}
     return {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max())}
 
 
@@ -110,12 +152,11 @@ def simulate_agents(system, recorder, progress=None, *, wire: WireCount | None =
                 data = encode(kind, 0, plan.index, link.peer, r, 0.0, out)
                 wire.sent_messages[plan.index] += 1
                 wire.sent_bytes[plan.index] += len(data)
+                wire.sent_floats[plan.index] += out.size
                 try:
                     packet = decode(data, run=0, receiver=link.peer, sender=plan.index)
                 except WireError as exc:  # the encoder and decoder disagree: a bug
                     raise AssertionError(f"the agents engine made a bad message: {exc}") from exc
-                wire.received_messages[link.peer] += 1
-                wire.received_bytes[link.peer] += len(data)
                 agents[link.peer].take(kind, position[link.peer][plan.index], r, packet.values)
 
     done, next_rec = 0, 0

@@ -31,15 +31,15 @@ import sys
 import tempfile
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from khop.deploy.engine import gather_sample, refuse_implicit
+from khop.deploy.engine import gather_sample, refuse_implicit, wire_summary
 from khop.deploy.parts import read_part
 from khop.deploy.plan import agent_plans
-from khop.deploy.wire import HEADER_BYTES
 from khop.errors import KhopInputError
 from khop.integrate import step_times
 
@@ -259,18 +259,13 @@ class DeployEngine:
         infos = [p.info or {} for p in parts]
         delays = np.concatenate([p.delays for p in parts]) if parts else np.empty(0)
         ages = np.concatenate([p.ages for p in parts]) if parts else np.empty(0)
-        sent = np.array([i.get("sent_messages", 0) for i in infos], dtype=float)
-        sent_bytes = np.array([i.get("sent_bytes", 0) for i in infos], dtype=float)
-        floats = np.array([i.get("sent_floats", 0) for i in infos], dtype=float)
-        per = max(steps, 1)
         stepping = [i.get("wall_time", np.nan) for i in infos]
         slowest = (
             int(np.argmin(rounds)) if self.outcome != "complete" else int(np.nanargmax(stepping))
         )
-        dropped: dict = {}
+        dropped: Counter = Counter()
         for i in infos:
-            for reason, c in i.get("dropped", {}).items():
-                dropped[reason] = dropped.get(reason, 0) + c
+            dropped.update(i.get("dropped", {}))
         span = wall if self.ready_at is None else max(time.time() - self.ready_at, 1e-9)
         return {
             "name": "deploy",
@@ -285,32 +280,19 @@ class DeployEngine:
             "on_loss": self.options.on_loss,
             "rounds_per_second": float(steps / span) if steps else 0.0,
             "slowest_agent": plans[slowest].label,
-            "wire": {
-                "header_bytes": HEADER_BYTES,
-                "messages_sent": int(sent.sum()),
-                "bytes_sent": int(sent_bytes.sum()),
-                "floats_sent": int(floats.sum()),
-                "bytes_equal_8_floats_plus_headers": bool(
-                    sent_bytes.sum() == 8 * floats.sum() + HEADER_BYTES * sent.sum()
+            "wire": wire_summary(
+                plans,
+                steps,
+                *(
+                    [i.get(name, 0) for i in infos]
+                    for name in ("sent_messages", "sent_bytes", "sent_floats")
                 ),
-                "heartbeats": int(sum(i.get("heartbeat_messages", 0) for i in infos)),
-                "per_agent_per_round": {
-                    "messages": _spread(sent / per),
-                    "bytes": _spread(sent_bytes / per),
-                    "floats": _spread(np.array([p.round_floats() for p in plans])),
-                },
-                "dropped": dropped,
-            },
+                heartbeats=sum(i.get("heartbeat_messages", 0) for i in infos),
+                dropped=dropped,
+            ),
             "link_delay_s": _quantiles(delays),
             "message_age_s": _quantiles(ages) if len(ages) else None,
         }
-
-
-def _spread(values) -> dict:
-    v = np.asarray(values, dtype=float)
-    if not len(v):
-        return {"min": None, "median": None, "max": None}
-    return {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max())}
 
 
 def _quantiles(values) -> dict:
