@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from khop.deploy.engine import gather_sample, refuse_implicit, wire_summary
+from khop.deploy.node import EXIT_LOST
 from khop.deploy.parts import read_part
 from khop.deploy.plan import agent_plans
 from khop.errors import KhopInputError
@@ -195,15 +196,15 @@ class DeployEngine:
                     progress(int(rounds.min()), total)
             elif kind == "lost":
                 self._note_loss(plans, ev)
+                if self.options.on_loss == "stop":
+                    self.stop_all()
             elif kind == "exit":
                 exited[agent] = True
                 code = self.processes[agent].wait()
                 if code == 0:
                     rounds[agent] = total
-                elif code != 3 and not self.lost:  # not a loss it reported
+                elif code != EXIT_LOST and not self.lost:  # not a loss it reported
                     died[agent] = (time.time(), code)
-            if self.lost and self.options.on_loss == "stop":
-                self.stop_all()
 
     def _note_loss(self, plans, ev) -> None:
         who = int(ev["neighbour"])

@@ -305,12 +305,13 @@ def _async_steps(runtime: AgentRuntime, links: _Links, writer: PartWriter, ages)
     clock = time.perf_counter()
     last_event = 0.0
     for k in range(plan.steps_total + 1):
-        while links.receive(0.0):  # everything that arrived: keep the newest of each
-            for (kind, rnd, p), (values, sent_at) in list(links.pending.items()):
-                del links.pending[(kind, rnd, p)]
-                if kind == Kind.FULL and rnd > newest[p]:
-                    runtime.take(Kind.FULL, p, rnd, values)
-                    newest[p], held[p] = rnd, sent_at
+        while links.receive(0.0):  # everything that has arrived
+            pass
+        for (kind, rnd, p), (values, sent_at) in links.pending.items():
+            if kind == Kind.FULL and rnd > newest[p]:  # hold the newest of each neighbour
+                runtime.take(Kind.FULL, p, rnd, values)
+                newest[p], held[p] = rnd, sent_at
+        links.pending.clear()
         links.check_silence(k)
         runtime.control()
         now = time.time()
