@@ -77,8 +77,7 @@ def agent_command(args, hooks: CliHooks) -> int:
     """``khop agent``: one agent of the scenario, until the run ends."""
     import pickle
 
-    from khop.deploy.launcher import require_zenoh
-    from khop.deploy.node import NodeOptions, main_entry
+    from khop.deploy.node import NodeOptions, main_entry, require_zenoh
 
     require_zenoh()
     scenario = hooks.load(args.scenario)
@@ -128,7 +127,8 @@ def deploy_command(args, hooks: CliHooks) -> int:
     """``khop deploy``: launch, merge, write the folder; exit 1 if an agent was lost and the
     run stopped, or an agent failed."""
     from khop.deploy.engine import refuse_implicit
-    from khop.deploy.launcher import DeployEngine, DeployOptions, require_zenoh
+    from khop.deploy.launcher import DeployEngine, DeployOptions
+    from khop.deploy.node import require_zenoh
     from khop.run_folder import run_to_folder
 
     scenario = hooks.load(args.scenario)

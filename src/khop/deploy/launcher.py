@@ -38,23 +38,12 @@ from pathlib import Path
 import numpy as np
 
 from khop.deploy.engine import gather_sample, refuse_implicit, wire_summary
-from khop.deploy.node import EXIT_LOST
+from khop.deploy.node import EXIT_LOST, require_zenoh
 from khop.deploy.parts import read_part
 from khop.deploy.plan import agent_plans
-from khop.errors import KhopInputError
 from khop.integrate import step_times
 
-__all__ = ["DeployEngine", "DeployOptions", "free_ports", "require_zenoh"]
-
-
-def require_zenoh() -> None:
-    """Refuse, naming the package, when eclipse-zenoh is not installed."""
-    import importlib.util
-
-    if importlib.util.find_spec("zenoh") is None:
-        raise KhopInputError(
-            "khop deploy needs eclipse-zenoh, which is not installed; pip install 'khop[deploy]'"
-        )
+__all__ = ["DeployEngine", "DeployOptions", "free_ports"]
 
 
 def free_ports(count: int) -> list[int]:

@@ -43,12 +43,31 @@ from khop.deploy.runtime import AgentRuntime
 from khop.deploy.wire import Kind, WireError, decode, encode
 from khop.errors import KhopInputError
 
-__all__ = ["EXIT_LOST", "NodeOptions", "NeighbourLost", "key", "run_node", "zenoh_config"]
+__all__ = [
+    "EXIT_LOST",
+    "NeighbourLost",
+    "NodeOptions",
+    "key",
+    "require_zenoh",
+    "run_node",
+    "zenoh_config",
+]
 
 #: Exit status of an agent that stopped because a neighbour fell silent.
 EXIT_LOST = 3
 #: Seconds between progress events.
 PROGRESS_EVERY = 0.25
+
+
+def require_zenoh() -> None:
+    """Refuse, naming the package, when eclipse-zenoh is not installed."""
+    import importlib.util
+
+    if importlib.util.find_spec("zenoh") is None:
+        raise KhopInputError(
+            "khop deploy and khop agent need eclipse-zenoh, which is not installed; "
+            "pip install 'khop[deploy]'"
+        )
 
 
 def key(run: int, sender: int, receiver: int) -> str:
@@ -223,12 +242,9 @@ def run_node(plan: AgentPlan, options: NodeOptions, parts) -> int:
     ``parts`` is the folder of its part files.  Status 0: the run completed;
     :data:`EXIT_LOST`: a neighbour fell silent and ``on_loss = "stop"``.
     """
-    try:
-        import zenoh
-    except ImportError:
-        raise KhopInputError(
-            "khop agent needs eclipse-zenoh, which is not installed; pip install 'khop[deploy]'"
-        ) from None
+    require_zenoh()
+    import zenoh
+
     runtime = AgentRuntime(plan)
     writer = PartWriter(parts, plan)
     ages: list[float] = []

@@ -184,13 +184,9 @@ class AgentPlan:
 
 
 def agent_plans(system, agents=None) -> list[AgentPlan]:
-    """The plans of ``agents`` (indices; default every agent), from a built system.
+    """The plans of ``agents`` (indices; default every agent), from a built, checked system.
 
-    Raises
-    ------
-    KhopInputError
-        Not here: the system is already checked.  The observers' gains must
-        come from a design (every pair of a target shares its gains).
+    Each target's gains come from the design, shared by all its estimators.
     """
     st, model = system.structure, system.model
     sim = system.scenario.simulation
@@ -251,17 +247,16 @@ def agent_plans(system, agents=None) -> list[AgentPlan]:
 
 def _link(scheme, i, j, neighbours, peer_neighbours, mine, theirs) -> Link:
     """The link ``i -- j``: relays each way (khop scheme only) and the shared targets."""
-    if scheme == "khop":
-        out = [p for p, m in enumerate(neighbours) if m != j and m in set(theirs.tolist())]
-        mine_set = set(mine.tolist())
-        into = [int(m) for m in peer_neighbours if m != i and int(m) in mine_set]
+    if scheme == "khop":  # i relays to j its neighbours that j estimates, and back
+        out = np.flatnonzero(np.isin(neighbours, theirs) & (neighbours != j))
+        into = peer_neighbours[np.isin(peer_neighbours, mine) & (peer_neighbours != i)]
     else:  # the predecessor scheme pins each estimate by its target alone: no relays
-        out, into = [], []
+        out = into = np.empty(0, dtype=np.intp)
     shared, rows, _ = np.intersect1d(mine, theirs, assume_unique=True, return_indices=True)
     return Link(
         peer=j,
-        relay_out=np.array(out, dtype=np.intp),
-        relay_in=np.array(into, dtype=np.intp),
+        relay_out=out.astype(np.intp),
+        relay_in=into.astype(np.intp),
         shared=shared,
         shared_rows=rows.astype(np.intp),
     )
