@@ -171,6 +171,8 @@ def test_ranks_on_threads_equal_one_process(small, monkeypatch, method, ranks, s
     same_trajectory(results[0], ref, bitwise=method == "euler" or ranks == 1)
     got, want = results[0].summary(), ref.summary()
     got.pop("wall_time"), want.pop("wall_time")
+    assert got.pop("engine") == {"name": "mpi", "ranks": ranks}
+    assert want.pop("engine") == {"name": "local"}
     assert same_numbers(got, want, tol=0.0 if method == "euler" else 1e-9)
 
 
@@ -376,6 +378,8 @@ def test_2000_agents_on_2_ranks_equal_one_process(tmp_path):
     expected = ref.summary()
     for key in ("objective_error_final", "steps", "agents"):
         assert summary[key] == expected[key]
+    assert ds.attrs["engine"] == "mpi" and want.attrs["engine"] == "local"
+    assert summary["engine"] == {"name": "mpi", "ranks": 2}
 
 
 @needs_mpiexec

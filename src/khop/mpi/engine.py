@@ -203,6 +203,7 @@ def run_rank(
     if transport.rank == 0:
         times = step_times(record_at, sim.dt)
         samples = recorder or ArrayRecorder(times, st.network.n, st.n_pairs, dim, total)
+        samples.engine_info = {"name": "mpi", "ranks": transport.size}  # in results.nc
     run = _Run(
         transport,
         setup.loop,
