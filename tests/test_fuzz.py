@@ -17,7 +17,8 @@ from hypothesis import strategies as st
 
 import khop
 from khop.errors import KhopInputError, KhopWarning
-from khop.schema import ScenarioSpec, _struct_fields
+from khop.schema import ScenarioSpec
+from khop.schema_messages import _struct_fields
 
 PAPER = tomllib.loads(khop.config.example_text("paper"))
 PAPER["simulation"]["T"] = 0.02

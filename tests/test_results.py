@@ -192,6 +192,7 @@ def test_core_modules_do_not_import_upper_layers():
     order = [
         "errors",
         "schema",
+        "schema_messages",
         "edgefile",
         "validate",
         "config",
@@ -209,7 +210,10 @@ def test_core_modules_do_not_import_upper_layers():
         "objectives",
         "controllers",
         "tasks",
+        "disturbance",
+        "channel",
         "methods",
+        "perturbed",
         "integrate",
         "plant",
         "system",
@@ -221,11 +225,14 @@ def test_core_modules_do_not_import_upper_layers():
         "mpi",
         "deploy",
         "study",
+        "robustness",
         "comparison",
         "plotting",
         "report_html",
         "report",
+        "report_sweep",
         "terminal",
+        "study_command",
         "cli",
     ]
     package = ROOT / "src" / "khop"
@@ -250,6 +257,8 @@ def test_core_modules_do_not_import_upper_layers():
         ("results", "plotting"),
         ("results", "report"),
         ("study", "plotting"),
+        ("robustness", "plotting"),
+        ("robustness", "report_sweep"),
         ("comparison", "plotting"),
         ("comparison", "report"),
     }

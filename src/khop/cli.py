@@ -109,25 +109,9 @@ def _parser() -> argparse.ArgumentParser:
     plot.add_argument("results", type=Path, help="a results.nc written by 'khop run'")
     plot.add_argument("--out", type=Path, help="figure folder (default: figures/ beside the file)")
 
-    study = sub.add_parser("study", help="convergence studies (khop study dt)")
-    study_sub = study.add_subparsers(dest="study", required=True, metavar="STUDY")
-    sdt = study_sub.add_parser(
-        "dt", help="error floor and wall time against the step size, for both methods"
-    )
-    scenario_arg(sdt)
-    sdt.add_argument(
-        "--dt",
-        type=float,
-        nargs="+",
-        metavar="DT",
-        help="steps to try (default: 1e-4 2e-4 5e-4 1e-3 2e-3 5e-3 1e-2)",
-    )
-    sdt.add_argument("--T", type=float, help="horizon for every run (default: the scenario's)")
-    sdt.add_argument("--out", type=Path, help="output folder (default: results/<name>/study)")
-    sdt.add_argument(
-        "--json", action="store_true", help="print study_dt.json and the files written"
-    )
-    sdt.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no table")
+    from khop.study_command import add_study_parsers
+
+    add_study_parsers(sub, scenario_arg)
 
     from khop.deploy.command import add_parsers
 
@@ -223,9 +207,9 @@ def _cmd_run(args) -> int:
     system = _build(scenario, args)
     engine = None
     if args.engine == "agents":
-        from khop.deploy.engine import refuse_implicit, simulate_agents
+        from khop.deploy.engine import check_per_agent, simulate_agents
 
-        refuse_implicit(system, "--engine agents")
+        check_per_agent(system, "--engine agents")
         engine = simulate_agents
     out = _output_folder(args, scenario)
     with _progress_for(args, scenario.name) as progress:
@@ -343,6 +327,10 @@ def _cmd_example(args) -> int:
 
 
 def _cmd_study(args) -> int:
+    if args.study != "dt":  # the robustness sweeps (khop.study_command)
+        from khop.study_command import sweep_command
+
+        return sweep_command(args, _load, _output_folder, _progress_for, _finish)
     from khop.study import DEFAULT_DTS, study_dt
     from khop.terminal import print_study_table
 

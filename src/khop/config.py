@@ -22,7 +22,7 @@ and the error messages use.  The format is documented in ``docs/scenario.md``.
 from __future__ import annotations
 
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -35,6 +35,7 @@ from khop.errors import KhopInputError, closest
 from khop.schema import (
     TABLES,
     AgentsSpec,
+    CommunicationSpec,
     ControllerSpec,
     DeploySpec,
     NetworkSpec,
@@ -42,11 +43,9 @@ from khop.schema import (
     OutputSpec,
     ScenarioSpec,
     SimulationSpec,
-    check_finite,
-    check_keys,
     json_schema,
-    validation_message,
 )
+from khop.schema_messages import check_finite, check_keys, validation_message
 from khop.validate import MAX_STEPS, check_values, network_source
 
 __all__ = [
@@ -78,6 +77,8 @@ class Scenario:
         What a run records (``[output]``).
     deploy : DeploySpec
         How ``khop deploy`` runs it (``[deploy]``).
+    communication : CommunicationSpec
+        The channel between neighbours (``[communication]``; all zero: perfect).
     text : str
         The scenario as TOML (the file's own text when it came from one).
     source : str
@@ -96,6 +97,7 @@ class Scenario:
     source: str = field(default="<scenario>", repr=False)
     output: OutputSpec = field(default_factory=OutputSpec)
     deploy: DeploySpec = field(default_factory=DeploySpec)
+    communication: CommunicationSpec = field(default_factory=CommunicationSpec)
 
     @property
     def k(self) -> int:
@@ -125,6 +127,8 @@ class Scenario:
         gain=None,
         observer: Mapping[str, Any] | None = None,
         simulation: Mapping[str, Any] | None = None,
+        communication: Mapping[str, Any] | None = None,
+        disturbance: Mapping[str, Any] | Sequence[Mapping[str, Any]] | None = None,
         seed: int = 0,
     ) -> Scenario:
         """Build a scenario in code from a ``networkx.Graph`` and arrays.
@@ -151,8 +155,11 @@ class Scenario:
             Drift amplitude of the nonlinear models.
         gain : float or mapping, optional
             ``[controller] gain`` (a table ``{position, velocity, damping}`` for flocking).
-        observer, simulation : mapping, optional
-            Keys of the ``[observer]`` and ``[simulation]`` tables.
+        observer, simulation, communication : mapping, optional
+            Keys of the ``[observer]``, ``[simulation]`` and ``[communication]`` tables.
+        disturbance : mapping or sequence of mappings, optional
+            ``[agents] disturbance``: ``{"type": ..., "amplitude": ..., ...}``
+            (its ``agents`` given with the graph's labels).
 
         Examples
         --------
@@ -188,6 +195,8 @@ class Scenario:
             agents["A"] = A
         if amplitude is not None:
             agents["amplitude"] = amplitude
+        if disturbance is not None:
+            agents["disturbance"] = _relabelled(disturbance, key)
         ctrl: dict[str, Any] = {"type": controller, "task_edges": task_edges}
         if offsets is not None:
             ctrl["offsets"] = offsets
@@ -205,6 +214,7 @@ class Scenario:
             "controller": ctrl,
             "observer": observer,
             "simulation": dict(simulation or {}),
+            "communication": dict(communication or {}),
         }
         return _build(_plain(data), None)
 
@@ -227,6 +237,16 @@ class Scenario:
     def to_toml(self) -> str:
         """The scenario as TOML text."""
         return self.text
+
+
+def _relabelled(disturbance, key: dict):
+    """A disturbance table (or list of them) with its ``agents`` in the scenario's labels."""
+    if not isinstance(disturbance, Mapping):
+        return [_relabelled(d, key) for d in disturbance]
+    table = dict(disturbance)
+    if isinstance(table.get("agents"), (list, tuple)):
+        table["agents"] = [key.get(a, a) for a in table["agents"]]
+    return table
 
 
 def _label_keys(nodes: list) -> dict:
@@ -343,6 +363,7 @@ def _build(data: dict, text: str | None, source: str = "<scenario>") -> Scenario
         simulation=spec.simulation,
         output=spec.output,
         deploy=spec.deploy,
+        communication=spec.communication,
         text=text if text is not None else tomli_w.dumps(data),
         source=source,
     )

@@ -147,7 +147,16 @@ class TaskController:
         -------
         ndarray, shape (n, N)
         """
-        e = self.true_part @ x + self.estimate_part @ xhat - self.degree * x + self.bias
+        return self.input_received(self.true_part @ x, x, xhat)
+
+    def input_received(self, neighbours: np.ndarray, x: np.ndarray, xhat: np.ndarray):
+        """Control inputs with the 1-hop terms as received: ``neighbours = C_true y``, (n, N).
+
+        ``y`` is what each agent holds of its neighbours' states: ``x`` itself
+        for a perfect channel, older or lost values through a modelled one
+        (:mod:`khop.perturbed`).
+        """
+        e = neighbours + self.estimate_part @ xhat - self.degree * x + self.bias
         return feedback_input(e, x, *self.gains)
 
     def centralised_input(self, x: np.ndarray) -> np.ndarray:

@@ -37,12 +37,19 @@ __all__ = [
     "StoredArray",
     "atomic_write",
     "available_memory",
+    "STUDY_FOLDERS",
+    "SWEEP_NAMES",
     "check_output_folder",
     "copy_json",
     "create_netcdf",
     "write_folder",
     "write_json",
 ]
+
+#: The robustness sweeps (``khop study <name>``), and the folders every study
+#: writes into inside a run's folder (``study`` is ``khop study dt``'s).
+SWEEP_NAMES = ("delay", "loss", "noise", "disturbance")
+STUDY_FOLDERS = ("study", *(f"study-{name}" for name in SWEEP_NAMES))
 
 #: What khop writes into an output folder, by any command.  A folder holding
 #: anything else is not khop's to replace.
@@ -57,9 +64,10 @@ OUTPUT_NAMES = frozenset(
         "compare.json",
         "study_dt.json",
         "study_dt.png",
-        # The default folders of compare and study, inside a run's folder.
+        *(f"study_{sweep}.{ext}" for sweep in SWEEP_NAMES for ext in ("json", "png")),
+        # The default folders of compare and the studies, inside a run's folder.
         "compare",
-        "study",
+        *STUDY_FOLDERS,
     }
 )
 

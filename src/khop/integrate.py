@@ -24,6 +24,7 @@ import numpy as np
 
 from khop.errors import KhopInputError
 from khop.methods import METHODS, ClosedLoop, LoopState
+from khop.perturbed import PERTURBED
 
 __all__ = [
     "FLOAT_BYTES",
@@ -273,7 +274,8 @@ def integrate(
     """
     if method not in METHODS:
         raise KhopInputError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
-    chosen = METHODS[method]
+    # A loop with a modelled channel or disturbances steps through khop.perturbed.
+    chosen = (PERTURBED if loop.perturbed else METHODS)[method]
     total, record_at = run_length(T, dt, record_every)
     times = step_times(record_at, dt)
     if recorder is None:
@@ -294,7 +296,7 @@ def integrate(
         start = time.perf_counter()
         with np.errstate(over="raise", invalid="raise", divide="raise"):
             for k in range(total + 1):
-                u = loop.input(state.x, state.xhat) if state.u is None else state.u
+                u = chosen.control(loop, aux, state)
                 if k == record_at[next_rec]:
                     recorder.record(next_rec, times[next_rec], state.x, u, state.xhat, state.uhat)
                     next_rec += 1

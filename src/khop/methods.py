@@ -24,11 +24,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from khop.controllers import TaskController
+from khop.disturbance import Disturbances
 from khop.dynamics import AgentModel
 from khop.graph import PairStructure
 from khop.implicit import ActiveSets, BlockLassoSet, Pieces
 from khop.kernels import EulerKernel, kernel_choice
 from khop.observer import ObserverGains, observer_rates
+from khop.schema import CommunicationSpec
 
 __all__ = [
     "METHODS",
@@ -40,6 +42,8 @@ __all__ = [
     "euler_step",
     "implicit_init",
     "implicit_step",
+    "nominal_control",
+    "plant_step",
 ]
 
 
@@ -49,7 +53,9 @@ class ClosedLoop:
 
     With ``centralised=True`` the controller is fed true states everywhere (the
     reference that the observers are compared against); the observers still
-    run, so their errors can be read off the same way.
+    run, so their errors can be read off the same way.  ``communication``
+    (``[communication]``, None when perfect) and ``disturbance`` (``[agents]
+    disturbance``) model an imperfect world: :mod:`khop.perturbed` steps them.
     """
 
     structure: PairStructure
@@ -57,6 +63,13 @@ class ClosedLoop:
     controller: TaskController
     gains: ObserverGains
     centralised: bool = False
+    communication: CommunicationSpec | None = None
+    disturbance: Disturbances | None = None
+
+    @property
+    def perturbed(self) -> bool:
+        """Whether the run models a channel or disturbances (:mod:`khop.perturbed` steps it)."""
+        return self.communication is not None or self.disturbance is not None
 
     def input(self, x: np.ndarray, xhat: np.ndarray) -> np.ndarray:
         """Control inputs from true neighbour states and estimates, shape (n, N)."""
@@ -108,14 +121,30 @@ def euler_init(loop: ClosedLoop, dt: float) -> EulerKernel | None:
     return EulerKernel.build(st, loop.gains.G, linear, *gains)
 
 
+def plant_step(
+    model: AgentModel, x: np.ndarray, u: np.ndarray, dt: float, disturbance: np.ndarray | None
+) -> np.ndarray:
+    """``x + dt (f(x) + A x + u + d)``, the explicit plant step of both methods, (n, N)."""
+    x_dot = u if model.is_zero else model.drift(x) + u
+    if disturbance is not None:
+        x_dot = x_dot + disturbance
+    return x + dt * x_dot
+
+
 def euler_step(
-    loop: ClosedLoop, aux: EulerKernel | None, state: LoopState, dt: float, u: np.ndarray
+    loop: ClosedLoop,
+    aux: EulerKernel | None,
+    state: LoopState,
+    dt: float,
+    u: np.ndarray,
+    disturbance: np.ndarray | None = None,
 ) -> LoopState:
     """One forward-Euler step of agents and observers, with ``u`` the input at ``state``.
 
     With ``aux`` from :func:`euler_init` the observers take the fused kernel
     (the same floats); the returned estimates then live in ``aux``'s buffers
-    and are overwritten two steps later.
+    and are overwritten two steps later.  ``disturbance``, shape (n, N),
+    enters the plant only.
     """
     model = loop.model
     fused = None
@@ -127,8 +156,8 @@ def euler_step(
             loop.structure, model, loop.gains, state.x, u, state.xhat, state.uhat
         )
         fused = state.xhat + dt * xhat_dot, state.uhat + dt * uhat_dot
-    x_dot = u if model.is_zero else model.drift(state.x) + u
-    return LoopState(x=state.x + dt * x_dot, xhat=fused[0], uhat=fused[1])
+    x_next = plant_step(model, state.x, u, dt, disturbance)
+    return LoopState(x=x_next, xhat=fused[0], uhat=fused[1])
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -165,11 +194,16 @@ def implicit_init(loop: ClosedLoop, dt: float) -> ImplicitBlocks:
 
 
 def implicit_step(
-    loop: ClosedLoop, blocks: ImplicitBlocks, state: LoopState, dt: float, u: np.ndarray
+    loop: ClosedLoop,
+    blocks: ImplicitBlocks,
+    state: LoopState,
+    dt: float,
+    u: np.ndarray,
+    disturbance: np.ndarray | None = None,
 ) -> LoopState:
     """One semi-implicit step: explicit plant, implicit sign terms in both observers.
 
-    1. ``x+ = x + h (f(x) + A x + u)``.
+    1. ``x+ = x + h (f(x) + A x + u + d)`` (``d`` the ``disturbance``, if any).
     2. State observer: with ``r = x_l+ - xhat - h (f(xhat) + A xhat + uhat)``
        per pair, solve each target's lasso for ``w = (M ⊗ G) x~+`` and set
        ``xhat+ = x_l+ - x~+``.
@@ -179,7 +213,7 @@ def implicit_step(
     """
     st, model = loop.structure, loop.model
     drift = None if model.is_zero else model.drift
-    x_next = state.x + dt * (u if drift is None else drift(state.x) + u)
+    x_next = plant_step(model, state.x, u, dt, disturbance)
     explicit = state.uhat if drift is None else drift(state.xhat) + state.uhat
     true_next = np.take(x_next, st.target, axis=0)
     r, scaled = blocks.work(true_next.shape)  # r is read only within this step
@@ -200,14 +234,21 @@ def implicit_step(
     return LoopState(x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u, u_next)
 
 
+def nominal_control(loop: ClosedLoop, aux: object, state: LoopState) -> np.ndarray:
+    """``u`` at ``state``: the one its step computed, else the controller's, (n, N)."""
+    return loop.input(state.x, state.xhat) if state.u is None else state.u
+
+
 @dataclass(frozen=True, slots=True)
 class Method:
-    """A time-stepping method: ``init(loop, dt) -> aux`` once, ``step(loop, aux, state, dt, u)``."""
+    """A time-stepping method: ``init(loop, dt) -> aux`` once, then per step
+    ``u = control(loop, aux, state)`` and ``step(loop, aux, state, dt, u)``."""
 
     name: str
     init: Callable[[ClosedLoop, float], object]
     step: Callable[[ClosedLoop, object, LoopState, float, np.ndarray], LoopState]
     description: str
+    control: Callable[[ClosedLoop, object, LoopState], np.ndarray] = nominal_control
 
 
 #: Methods by name.

@@ -47,6 +47,7 @@ __all__ = [
     "rates_from_innovations",
     "sign",
     "signed",
+    "summed_received",
 ]
 
 
@@ -145,15 +146,30 @@ def _summed_differences(terms: InnovationTerms, stacked: np.ndarray) -> np.ndarr
     ``stacked = [E; true]``, shape (n_pairs + n, C); rows ``0..n_pairs-1`` are ``E``.
     """
     # np.take is several times faster than fancy indexing for these row gathers.
-    diffs = np.take(stacked, terms.source, axis=0)
-    own = np.take(stacked, terms.order, axis=0)  # order indexes pairs, the first rows
+    return summed_received(terms, np.take(stacked, terms.source, axis=0), stacked)
+
+
+def summed_received(terms: InnovationTerms, received: np.ndarray, estimate: np.ndarray):
+    """``sum_r (received_r - E_p)`` per pair, the terms added rank by rank, (n_pairs, C).
+
+    Parameters
+    ----------
+    terms : InnovationTerms
+    received : ndarray, shape (n_terms, C)
+        What each term carries, in the order of ``terms.source`` (the values
+        themselves, or what a channel delivered of them,
+        :mod:`khop.perturbed`); overwritten.
+    estimate : ndarray, shape (>= n_pairs, C)
+        Every pair's own estimate ``E_p`` in its first ``n_pairs`` rows.
+    """
+    own = np.take(estimate, terms.order, axis=0)  # order indexes pairs, the first rows
     acc = np.zeros_like(own)
     # Rank by rank, never a reduction: numpy's pairwise sum reorders 8+ terms,
     # and the per-agent update adds its messages one at a time.  Python ints
     # for the bounds: slicing with numpy integers costs more than the arithmetic.
     bounds = terms.offsets.tolist()
     for start, stop in zip(bounds[:-1], bounds[1:], strict=True):
-        part = diffs[start:stop]
+        part = received[start:stop]
         head = acc[: stop - start]
         np.subtract(part, own[: stop - start], out=part)
         np.add(head, part, out=head)

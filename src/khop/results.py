@@ -24,7 +24,7 @@ import numpy as np
 
 from khop.config import Scenario
 from khop.errors import KhopInputError
-from khop.fileio import atomic_write, copy_json, write_folder, write_json
+from khop.fileio import STUDY_FOLDERS, atomic_write, copy_json, write_folder, write_json
 from khop.integrate import Trajectory, integrate
 from khop.recording import (
     MEASURES,
@@ -239,7 +239,7 @@ class SimulationResult:
                 atomic_write(nc, lambda p: ds.to_netcdf(p, engine="netcdf4"))
             return {"results": nc, **write_outputs(self, out, figures, animation)}
 
-        return write_folder(folder, write, keep=("compare", "study"))
+        return write_folder(folder, write, keep=("compare", *STUDY_FOLDERS))
 
 
 def write_outputs(result: SimulationResult, out: Path, figures: bool, animation: bool) -> dict:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from khop.config import Scenario
 from khop.errors import KhopInputError
-from khop.fileio import write_folder
+from khop.fileio import STUDY_FOLDERS, write_folder
 from khop.recording import SampleRecorder, plan_recording, relocated
 from khop.results import (
     MIN_PARTIAL_SAMPLES,
@@ -136,7 +136,7 @@ def run_to_folder(
         runs.append(result)
         return {"results": nc, **write_outputs(result, out, figures, animation)}
 
-    written = write_folder(folder, write, keep=("compare", "study"))
+    written = write_folder(folder, write, keep=("compare", *STUDY_FOLDERS))
     result = _moved(runs[0], written["results"])
     if stopped:
         tr = result.trajectory

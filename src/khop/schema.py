@@ -9,17 +9,10 @@ integer >= 2)``).  Like :mod:`khop.config`, it imports no numerics.
 
 from __future__ import annotations
 
-import math
-import re
-import types
-import typing
-from collections.abc import Mapping
-from typing import Annotated, Any
+from typing import Annotated
 
 import msgspec
 from msgspec import Meta, Struct
-
-from khop.errors import KhopInputError, closest
 
 __all__ = [
     "CONTROLLER_NAMES",
@@ -42,10 +35,11 @@ __all__ = [
     "ScenarioSpec",
     "SimulationSpec",
     "Uniform",
-    "check_finite",
-    "check_keys",
+    "CommunicationSpec",
+    "DISTURBANCE_TYPES",
+    "DisturbanceSpec",
+    "TABLES",
     "json_schema",
-    "validation_message",
 ]
 
 # Names the numeric layers implement; tests check that each list equals its
@@ -159,6 +153,26 @@ class NetworkSpec(_Spec, kw_only=True):
         return len(self.labels)
 
 
+DISTURBANCE_TYPES = ("constant", "sinusoid", "noise", "step")
+
+
+class DisturbanceSpec(_Spec, kw_only=True):
+    """``[agents] disturbance = {...}``: an unknown input ``d_i(t)`` on some agents' plants."""
+
+    type: _named(
+        "constant: a; sinusoid: a sin(2 pi f t); noise: Gaussian of std a, drawn each step; "
+        "step: 0 before t = at, a from then on",
+        DISTURBANCE_TYPES,
+    )
+    amplitude: _described(
+        float | tuple[float, ...], "a: one number for every component, or one per component"
+    )
+    frequency: _described(float, "f in Hz (sinusoid), >= 0", ge=0) = 1.0
+    at: _described(float, "when a step begins, in seconds (step), >= 0", ge=0) = 0.0
+    seed: _described(int, "seeds the noise, a non-negative integer", ge=0) = 0
+    agents: _described(tuple[Label, ...] | None, "the agents it acts on (default: all)") = None
+
+
 class AgentsSpec(_Spec, kw_only=True):
     """``[agents]``: the agents' model and initial states."""
 
@@ -172,6 +186,11 @@ class AgentsSpec(_Spec, kw_only=True):
     x0: _described(Matrix | Uniform, "one row of N numbers per agent, or {uniform = [lo, hi]}") = (
         msgspec.field(default_factory=lambda: Uniform(uniform=(-5.0, 5.0)))
     )
+    disturbance: _described(
+        DisturbanceSpec | tuple[DisturbanceSpec, ...] | None,
+        "d_i(t) added to the plant, x' = f(x) + A x + u + d: a table {type = ...}, or a list "
+        "of them (summed); the observers know nothing of it",
+    ) = None
 
 
 class TaskSpec(_Spec, kw_only=True):
@@ -275,6 +294,52 @@ class DeploySpec(_Spec, kw_only=True):
     on_loss: _named("when a neighbour is lost", ("stop", "continue")) = "stop"
 
 
+def _delay(text: str):
+    return Annotated[
+        Annotated[float, Meta(ge=0)] | Uniform,
+        Meta(
+            description=f"{text}: seconds, >= 0 and a whole number of steps, or "
+            "{uniform = [lo, hi]} drawn per message"
+        ),
+    ]
+
+
+class CommunicationSpec(_Spec, kw_only=True):
+    """``[communication]``: the channel between neighbours; all zero is the paper's perfect one.
+
+    A relayed value (the 2-hop propagation) is ``state_delay + relay_delay``
+    old when it arrives: the relaying neighbour forwards what it holds of its
+    own neighbour (docs/robustness.md).
+    """
+
+    relay_delay: _delay("delay the relay adds to relayed true states and inputs") = 0.0
+    estimate_delay: _delay("delay on neighbours' estimates") = 0.0
+    state_delay: _delay(
+        "delay on 1-hop neighbours' own states and inputs, as the controller uses them and "
+        "as they are relayed"
+    ) = 0.0
+    loss: _described(
+        float,
+        "probability that a message is lost, in [0, 1); the receiver holds the last value "
+        "it received",
+        ge=0,
+        lt=1,
+    ) = 0.0
+    noise: _described(float, "std of Gaussian noise on relayed true states, >= 0", ge=0) = 0.0
+    seed: _described(int, "seeds the delays drawn, the losses and the noise", ge=0) = 0
+
+    @property
+    def perfect(self) -> bool:
+        """Whether every key is at its default: no delay, loss or noise (the paper's channel)."""
+        return (
+            self.relay_delay == 0.0
+            and self.estimate_delay == 0.0
+            and self.state_delay == 0.0
+            and self.loss == 0.0
+            and self.noise == 0.0
+        )
+
+
 class ScenarioSpec(_Spec, kw_only=True):
     """A khop scenario: one run, as a TOML file describes it."""
 
@@ -288,6 +353,7 @@ class ScenarioSpec(_Spec, kw_only=True):
     simulation: SimulationSpec = msgspec.field(default_factory=SimulationSpec)
     output: OutputSpec = msgspec.field(default_factory=OutputSpec)
     deploy: DeploySpec = msgspec.field(default_factory=DeploySpec)
+    communication: CommunicationSpec = msgspec.field(default_factory=CommunicationSpec)
 
 
 def json_schema() -> dict:
@@ -298,143 +364,13 @@ def json_schema() -> dict:
     return schema
 
 
-def _where(tokens: list) -> str:
-    """Where a value sits, as messages name it: ``seed``, ``[network] k``, ``[agents] x0[0][1]``.
-
-    ``None`` tokens stand for "some value of a table" (msgspec's ``[...]``).
-    """
-    if not tokens:
-        return "the scenario"
-    head, rest = tokens[0], tokens[1:]
-    where = f"[{head}]" if head in TABLES else str(head)
-    for i, token in enumerate(rest):
-        if isinstance(token, str):
-            where += f" {token}" if i == 0 and head in TABLES else f".{token}"
-        else:
-            where += f"[{'...' if token is None else token}]"
-    return where
-
-
-TABLES = ("network", "agents", "controller", "observer", "simulation", "output", "deploy")
-
-
-def check_finite(obj, tokens: list) -> None:
-    if isinstance(obj, float) and not math.isfinite(obj):
-        raise KhopInputError(f"{_where(tokens)} is {obj}; NaN and infinity are not allowed")
-    if isinstance(obj, Mapping):
-        for k, v in obj.items():
-            check_finite(v, tokens + [k])
-    elif isinstance(obj, list):
-        for i, v in enumerate(obj):
-            check_finite(v, tokens + [i])
-
-
-def _options(kind) -> tuple:
-    """The alternatives of a field's type, through ``Annotated`` and unions."""
-    origin = typing.get_origin(kind)
-    if origin is Annotated:
-        return _options(typing.get_args(kind)[0])
-    if origin in (typing.Union, types.UnionType):
-        return tuple(o for arg in typing.get_args(kind) for o in _options(arg))
-    return (kind,)
-
-
-def _struct_fields(kind) -> dict[str, Any] | None:
-    """Field name -> annotation of the struct among ``kind``'s alternatives, if any."""
-    for option in _options(kind):
-        if isinstance(option, type) and issubclass(option, Struct):
-            return {f.name: f.type for f in msgspec.structs.fields(option)}
-    return None
-
-
-def check_keys(data: Mapping, kind, tokens: list) -> None:
-    """Refuse unknown keys with the closest valid name, table by table."""
-    fields = _struct_fields(kind)
-    if fields is None:
-        return
-    for key, value in data.items():
-        if key not in fields:
-            table = f"{_where(tokens)} " if tokens else ""
-            raise KhopInputError(
-                f"unknown key {table}{key!r}{closest(key, fields)}; valid keys: "
-                f"{', '.join(sorted(fields))}"
-            )
-        if isinstance(value, Mapping):
-            check_keys(value, fields[key], tokens + [key])
-
-
-_TYPE_WORDS = {
-    "int": "an integer",
-    "float": "a number",
-    "str": "a string",
-    "bool": "true or false",
-    "array": "a list",
-    "object": "a table",
-    "null": "nothing",
-}
-# msgspec's messages (``Expected `int`, got `str` - at `$.network.k```) have a
-# fixed form; anything else is passed on as it is.
-_EXPECTED = re.compile(r"^Expected `(?P<want>[^`]+)`(?P<rest>[^,]*)(?:, got `(?P<got>[^`]+)`)?$")
-_LENGTH = re.compile(r"^Expected `array` of length (?P<n>\d+), got (?P<got>\d+)$")
-_MISSING = re.compile(r"^Object missing required field `(?P<field>[^`]+)`$")
-
-
-def _words(types: str) -> str:
-    parts = list(dict.fromkeys(_TYPE_WORDS.get(t.strip(), t.strip()) for t in types.split("|")))
-    return parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + " or " + parts[-1]
-
-
-def _path_tokens(path: str) -> list:
-    """``$.agents.x0[0][1]`` -> ``["agents", "x0", 0, 1]``; ``[...]`` -> ``None``."""
-    return [
-        name if name else (int(index) if index.isdigit() else None)
-        for name, index in re.findall(r"\.([^.\[]+)|\[([^\]]*)\]", path)
-    ]
-
-
-def _at(data, tokens: list):
-    for token in tokens:
-        try:
-            data = data[token]
-        except (KeyError, IndexError, TypeError):
-            return None
-    return data
-
-
-def _description(tokens: list) -> str | None:
-    """The schema's description of the field at ``tokens`` (None inside lists)."""
-    kind: Any = ScenarioSpec
-    for token in tokens:
-        fields = _struct_fields(kind)
-        if not isinstance(token, str) or fields is None or token not in fields:
-            return None
-        kind = fields[token]
-    for meta in typing.get_args(kind)[1:] if typing.get_origin(kind) is Annotated else ():
-        if isinstance(meta, Meta) and meta.description:
-            return meta.description
-    return None
-
-
-def validation_message(exc: msgspec.ValidationError, data: Mapping) -> str:
-    """msgspec's message in khop's words: the table and key, the value, what is valid."""
-    text, _, path = str(exc).partition(" - at `")
-    tokens = _path_tokens(path.rstrip("`").removeprefix("$"))
-    where, value = _where(tokens), _at(data, tokens)
-    if None in tokens:  # a value somewhere in a {label = value} table
-        tokens = tokens[: tokens.index(None)]
-        m = _EXPECTED.match(text)
-        want = _words(m["want"]) if m else "valid"
-        message = f"{_where(tokens)} has an entry that is not {want}"
-    elif m := _MISSING.match(text):
-        tokens = tokens + [m["field"]]
-        message = f"{_where(tokens)} is missing"
-    elif m := _LENGTH.match(text):
-        message = f"{where} = {value!r} has {m['got']} entries, expected {m['n']}"
-    elif (m := _EXPECTED.match(text)) and m["got"] is None and m["rest"].strip():
-        message = f"{where} = {value!r} must be {m['rest'].strip()}"
-    elif m:
-        message = f"{where} = {value!r} is not {_words(m['want'])}"
-    else:
-        message = f"{where}: {text}"
-    about = _description(tokens)
-    return f"{message} ({about})" if about else message
+TABLES = (
+    "network",
+    "agents",
+    "controller",
+    "observer",
+    "simulation",
+    "output",
+    "deploy",
+    "communication",
+)

@@ -29,6 +29,7 @@ import numpy as np
 from khop.config import Scenario
 from khop.controllers import TaskController, make_controller
 from khop.design import ObserverDesign, design_observer
+from khop.disturbance import disturbances_of
 from khop.dynamics import AgentModel, make_model
 from khop.errors import KhopInputError, KhopWarning
 from khop.generators import generated_network
@@ -325,7 +326,15 @@ def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None])
         raise KhopInputError(
             f"[controller] {message}" if message.startswith("task edge") else message
         ) from None
-    loop = ClosedLoop(structure, model, controller, ObserverGains.from_design(structure, design))
+    comm = scenario.communication
+    loop = ClosedLoop(
+        structure,
+        model,
+        controller,
+        ObserverGains.from_design(structure, design),
+        communication=None if comm.perfect else comm,
+        disturbance=disturbances_of(agents.disturbance, network.labels, model.dim),
+    )
     system = System(
         scenario=scenario,
         structure=structure,

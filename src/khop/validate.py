@@ -18,18 +18,21 @@ from khop.edgefile import read_edges
 from khop.errors import KhopInputError, closest
 from khop.schema import (
     CONTROLLER_NAMES,
+    DISTURBANCE_TYPES,
     METHOD_NAMES,
     MODEL_NAMES,
     SCHEME_NAMES,
+    AgentsSpec,
+    CommunicationSpec,
+    DisturbanceSpec,
     FlockingGain,
     NetworkSpec,
-    OutputSpec,
     ScenarioSpec,
     SimulationSpec,
     Uniform,
 )
 
-__all__ = ["MAX_STEPS", "check_values", "network_source"]
+__all__ = ["MAX_STEPS", "check_values", "delay_steps", "network_source"]
 
 #: The most steps one run may take (T / dt): beyond this a run is almost surely a typo.
 MAX_STEPS = 1e9
@@ -145,16 +148,61 @@ def check_values(spec: ScenarioSpec) -> None:
     if isinstance(obs.G, tuple):
         _check_shape(obs.G, (dim, dim), "[observer] G", f"a symmetric {dim} x {dim} matrix")
     _check_steps(sim)
-    _check_output(spec.output, spec.network)
+    _check_agents(spec.output.agents or (), spec.network, "[output] agents")
+    _check_disturbances(agents, spec.network)
+    _check_communication(spec.communication, sim.dt)
 
 
-def _check_output(out: OutputSpec, net: NetworkSpec) -> None:
-    """``[output] agents``: each an agent of the graph, once."""
+def delay_steps(value: float, dt: float) -> int | None:
+    """``value / dt`` when it is a whole number of steps (to 1e-9 relative), else None."""
+    steps = value / dt
+    whole = round(steps)
+    return whole if abs(steps - whole) <= 1e-9 * max(1.0, steps) else None
+
+
+def _check_communication(comm: CommunicationSpec, dt: float) -> None:
+    """Every delay, fixed or each end of ``{uniform = [lo, hi]}``: >= 0 and whole steps."""
+    for key in ("relay_delay", "estimate_delay", "state_delay"):
+        value = getattr(comm, key)
+        ends = value.uniform if isinstance(value, Uniform) else (value,)
+        where = f"[communication] {key}" + (".uniform" if isinstance(value, Uniform) else "")
+        for end in ends:
+            if end < 0:
+                raise KhopInputError(f"{where} = {end:g} is negative; a delay is >= 0 seconds")
+            if delay_steps(end, dt) is None:
+                steps = end / dt
+                raise KhopInputError(
+                    f"{where} = {end:g} s is not a whole number of steps dt = {dt:g} "
+                    f"({steps:.4g} steps); use {math.floor(steps) * dt:g} or "
+                    f"{math.ceil(steps) * dt:g}"
+                )
+        if isinstance(value, Uniform) and not value.uniform[0] < value.uniform[1]:
+            raise KhopInputError(f"{where} must be [lo, hi] with lo < hi, got {list(ends)}")
+
+
+def _check_disturbances(agents: AgentsSpec, net: NetworkSpec) -> None:
+    """Each disturbance: its amplitude one number or ``dim`` of them, its agents known."""
+    given = agents.disturbance
+    tables = () if given is None else (given,) if isinstance(given, DisturbanceSpec) else given
+    for i, d in enumerate(tables):
+        where = "[agents] disturbance" + (
+            f"[{i}]" if not isinstance(given, DisturbanceSpec) else ""
+        )
+        _check_name(d.type, DISTURBANCE_TYPES, f"{where}.type")
+        if isinstance(d.amplitude, tuple) and len(d.amplitude) != agents.dim:
+            raise KhopInputError(
+                f"{where}.amplitude has {len(d.amplitude)} numbers, expected one or dim = "
+                f"{agents.dim} (one per component)"
+            )
+        _check_agents(d.agents or (), net, f"{where}.agents")
+
+
+def _check_agents(named, net: NetworkSpec, where: str) -> None:
+    """Agents named by a table (``where``): each an agent of the graph, once."""
     seen = set()
-    named = out.agents or ()
     for lab in named:
         if lab in seen:
-            raise KhopInputError(f"[output] agents names {lab!r} twice")
+            raise KhopInputError(f"{where} names {lab!r} twice")
         seen.add(lab)
     if net.generator is not None:
         # Agents 0..n-1; 'largest' renumbers, so the build checks the exact range.
@@ -162,7 +210,7 @@ def _check_output(out: OutputSpec, net: NetworkSpec) -> None:
         bad = [lab for lab in named if not (isinstance(lab, int) and 0 <= lab < n)]
         if bad:
             raise KhopInputError(
-                f"[output] agents: {bad[0]!r} is not an agent of the generated graph "
+                f"{where}: {bad[0]!r} is not an agent of the generated graph "
                 f"(agents are 0..{n - 1})"
             )
     elif net.edges is not None:
@@ -170,7 +218,7 @@ def _check_output(out: OutputSpec, net: NetworkSpec) -> None:
         bad = [lab for lab in named if lab not in labels]
         if bad:
             near = closest(str(bad[0]), map(str, labels))
-            raise KhopInputError(f"[output] agents: {bad[0]!r} is not an agent of [network]{near}")
+            raise KhopInputError(f"{where}: {bad[0]!r} is not an agent of [network]{near}")
 
 
 def network_source(net: NetworkSpec, source: str) -> NetworkSpec:

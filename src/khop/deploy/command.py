@@ -87,11 +87,11 @@ def agent_command(args, hooks: CliHooks) -> int:
         if str(plan.label) != args.id:
             raise KhopInputError(f"--plan {args.plan} is agent {plan.label!r}, not {args.id!r}")
     else:
-        from khop.deploy.engine import refuse_implicit
+        from khop.deploy.engine import check_per_agent
         from khop.deploy.plan import agent_plans
 
         system = hooks.build(scenario)
-        refuse_implicit(system, "khop agent")
+        check_per_agent(system, "khop agent")
         labels = [str(v) for v in system.network.labels]
         if args.id not in labels:
             from khop.errors import closest
@@ -126,7 +126,7 @@ def _run_id(text: str | None, scenario) -> int:
 def deploy_command(args, hooks: CliHooks) -> int:
     """``khop deploy``: launch, merge, write the folder; exit 1 if an agent was lost and the
     run stopped, or an agent failed."""
-    from khop.deploy.engine import refuse_implicit
+    from khop.deploy.engine import check_per_agent
     from khop.deploy.launcher import DeployEngine, DeployOptions
     from khop.deploy.node import require_zenoh
     from khop.run_folder import run_to_folder
@@ -135,7 +135,7 @@ def deploy_command(args, hooks: CliHooks) -> int:
     mode, timeout, on_loss = _options(args, scenario)
     require_zenoh()
     system = hooks.build(scenario)
-    refuse_implicit(system, "khop deploy")
+    check_per_agent(system, "khop deploy")
     out = hooks.output_folder(scenario)
     quiet = args.quiet or args.json
 

@@ -19,19 +19,23 @@ from khop.deploy.runtime import AgentRuntime
 from khop.deploy.wire import HEADER_BYTES, Kind, WireError, decode, encode
 from khop.errors import KhopInputError
 from khop.integrate import diverged, step_times
+from khop.perturbed import require_ideal
 
 __all__ = [
     "WireCount",
     "gather_sample",
-    "refuse_implicit",
+    "check_per_agent",
     "simulate_agents",
     "spread",
     "wire_summary",
 ]
 
 
-def refuse_implicit(system, what: str) -> None:
-    """The per-agent update is the paper's forward Euler; say so for the implicit method."""
+def check_per_agent(system, what: str) -> None:
+    """Refuse what the per-agent update cannot run: the implicit method (the update is
+    the paper's forward Euler) and a modelled channel or disturbance
+    (:func:`khop.perturbed.require_ideal`)."""
+    require_ideal(system, what)
     if system.scenario.simulation.method != "euler":
         raise KhopInputError(
             f"{system.scenario.source}: {what} steps each agent's own forward-Euler update; "
@@ -136,7 +140,7 @@ def simulate_agents(system, recorder, progress=None, *, wire: WireCount | None =
     -------
     What ``recorder.close`` returns.
     """
-    refuse_implicit(system, "the agents engine")
+    check_per_agent(system, "the agents engine")
     plans = agent_plans(system)
     agents = [AgentRuntime(p) for p in plans]
     position = [{int(j): p for p, j in enumerate(plan.neighbours)} for plan in plans]

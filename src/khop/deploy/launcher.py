@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from khop.deploy.engine import gather_sample, refuse_implicit, wire_summary
+from khop.deploy.engine import check_per_agent, gather_sample, wire_summary
 from khop.deploy.node import EXIT_LOST, require_zenoh
 from khop.deploy.parts import read_part
 from khop.deploy.plan import agent_plans
@@ -95,7 +95,7 @@ class DeployEngine:
     processes: list = field(default_factory=list)
 
     def __call__(self, system, recorder, progress):
-        refuse_implicit(system, "khop deploy")
+        check_per_agent(system, "khop deploy")
         require_zenoh()
         plans = agent_plans(system)
         folder = Path(tempfile.mkdtemp(prefix="khop-deploy-"))

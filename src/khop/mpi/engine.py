@@ -35,6 +35,7 @@ from khop.mpi.messages import Exchange, Gather
 from khop.mpi.partition import HaloController, LocalPart, check_ranks, local_part
 from khop.mpi.partition import partition_agents as _partition
 from khop.mpi.transport import PeerFailure, RankFailure, Transport, agree, describe, settle
+from khop.perturbed import require_ideal
 from khop.recording import SampleRecorder, plan_recording
 from khop.results import SimulationResult, check_measurable
 from khop.system import System
@@ -94,6 +95,7 @@ def prepare_rank(system: System, transport: Transport) -> RankSetup:
                 f"method {sim.method!r} is not available under MPI; use one of "
                 f"{', '.join(STEP_EXCHANGES)}"
             )
+        require_ideal(system, "the MPI engine")
         system.check_step()
         system.check_recording()
 

@@ -8,7 +8,8 @@ Three families, each named after what it draws:
 - a comparison (:func:`plot_compare` and its parts ``plot_compare_*``), from
   a :class:`~khop.comparison.Comparison` or its ``to_dict()``;
 - a step-size study (:func:`plot_study_dt`), from a
-  :class:`~khop.study.DtStudy`;
+  :class:`~khop.study.DtStudy`, and a robustness sweep
+  (:func:`plot_study_sweep`), from a :class:`~khop.robustness.RobustnessStudy`;
 - an animation of a run (:func:`khop.plotting.animation.animate`), written
   as a GIF or MP4 whose pixel size, not a print resolution, sets its DPI.
 
@@ -54,7 +55,7 @@ from khop.plotting.run import (
     plot_run_objective,
     plot_run_states,
 )
-from khop.plotting.study import plot_study_dt
+from khop.plotting.study import plot_study_dt, plot_study_sweep
 
 __all__ = [
     "DPI",
@@ -77,5 +78,6 @@ __all__ = [
     "plot_run_objective",
     "plot_run_states",
     "plot_study_dt",
+    "plot_study_sweep",
     "save_figures",
 ]
