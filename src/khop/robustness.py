@@ -243,11 +243,14 @@ def study_robustness(
     if not np.isfinite(horizon) or horizon <= 0:
         raise KhopInputError(f"study horizon T = {T!r} is not a positive number")
     base = build_system(scenario.replace(simulation={"T": horizon}))
+    # Every value checked before any run: a delay off the step grid or a loss of 1 is
+    # bad input (one line, nothing written), not a row to skip.
+    variants = {v: _with_value(base, parameter, v, on) for v in chosen}
     rows, total = [], len(chosen) * len(methods)
     for method in methods:
         for value in chosen:
             try:
-                system = _with_value(base, parameter, value, on)
+                system = variants[value]
                 dt = system.scenario.simulation.dt
                 every = max(1, int(round(horizon / dt / 1000)))  # about 1,000 samples a run
                 run = system.with_simulation(method=method, record_every=every)
@@ -274,6 +277,13 @@ def study_robustness(
 
 def _with_value(base: System, parameter: str, value: float, on: str) -> System:
     """``base`` with the swept value set, rebuilt only where it changes (the loop)."""
+    try:
+        return _rebuilt(base, parameter, value, on)
+    except KhopInputError as exc:
+        raise KhopInputError(f"study {parameter}, value {value:g}: {exc.detail}") from None
+
+
+def _rebuilt(base: System, parameter: str, value: float, on: str) -> System:
     sc = base.scenario
     if parameter == "delay":
         scenario = sc.replace(communication=dict.fromkeys(DELAY_KEYS[on], value))

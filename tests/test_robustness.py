@@ -1,0 +1,157 @@
+"""``khop study delay | loss | noise | disturbance`` (khop.robustness, khop.study_command)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+import khop
+from khop.cli import main
+from khop.errors import KhopInputError
+from khop.robustness import RobustnessStudy, study_robustness
+from khop.study_command import parse_values
+
+
+def _study(rows, parameter="delay"):
+    return RobustnessStudy(khop.builtin_scenario("paper"), parameter, "relay", 1.0, 1e-2, rows)
+
+
+def _row(method, value, floor, reach=0.5):
+    return {
+        "method": method, "value": value, "status": "ok", "state_floor": floor,
+        "input_floor": floor / 2, "state_reach_time": reach, "input_reach_time": reach,
+    }  # fmt: skip
+
+
+def test_the_slope_is_fitted_where_the_value_sets_the_floor():
+    """floor = max(base, 3 v^1.5): the fit skips the points at the method's own floor."""
+    base = 1e-3
+    values = [0.0, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1]
+    rows = tuple(_row("euler", v, max(base, 3 * v**1.5)) for v in values)
+    fit = _study(rows).slope("euler")
+    assert fit["slope"] == pytest.approx(1.5, abs=1e-12)
+    assert fit["from"] == 1e-2 and fit["points"] == 2  # 3 (1e-3)^1.5 < 2 base
+    # Exactly zero at value 0 (implicit): every positive floor counts.
+    rows = tuple(_row("implicit", v, 0.0 if v == 0 else 5 * v) for v in values)
+    assert _study(rows).slope("implicit")["slope"] == pytest.approx(1.0, abs=1e-12)
+    assert _study(rows[:2]).slope("implicit") is None
+
+
+def test_the_breaking_point_is_the_first_value_some_agent_misses():
+    rows = (
+        _row("euler", 0.0, 1e-3), _row("euler", 0.1, 1e-3), _row("euler", 0.5, 1.0, None),
+        _row("euler", 0.2, 1e-3), _row("euler", 1.0, 1.0, 3.0),
+    )  # fmt: skip
+    study = _study(rows)
+    assert study.breaking_point("euler") == 0.5
+    assert study.findings("euler")["state_breaks_at"] == 0.5
+    assert _study(rows[:2]).breaking_point("euler") is None
+
+
+@pytest.fixture(scope="module")
+def delay_study():
+    paper = khop.builtin_scenario("paper")
+    return study_robustness(paper, "delay", [0.0, 0.002, 0.01], T=3.0)
+
+
+def test_a_delay_study_measures_every_run_by_its_definition(delay_study):
+    assert [(r["method"], r["value"]) for r in delay_study.rows] == [
+        (m, v) for m in ("euler", "implicit") for v in (0.0, 0.002, 0.01)
+    ]
+    paper = khop.builtin_scenario("paper").replace(simulation={"T": 3.0})
+    for row in delay_study.rows:
+        assert row["status"] == "ok"
+        # The same run by hand: the floor is the tail median of the worst agent's error.
+        scenario = paper.replace(
+            communication={"relay_delay": row["value"]},
+            simulation={"method": row["method"], "record_every": 3},  # 1,000 samples
+        )
+        result = khop.simulate(scenario)
+        tail = result.t >= result.t[-1] * 0.8
+        assert row["state_floor"] == np.median(result.state_errors()[tail].max(axis=1))
+        assert row["objective_error_final"] == result.objective_errors()[-1]
+        reached = [a is not None for a in row["state_converged_at"]]
+        assert row["state_reached"] == sum(reached) and row["agents"] == 4
+    implicit = [r for r in delay_study.rows if r["method"] == "implicit"]
+    assert implicit[0]["state_floor"] == 0.0  # the perfect channel reaches exactly zero
+    assert 0 < implicit[1]["state_floor"] < implicit[2]["state_floor"]
+
+
+def test_a_study_is_json_a_figure_and_a_report(delay_study, tmp_path):
+    written = delay_study.save(tmp_path / "out")
+    data = json.loads(written["json"].read_text())
+    assert data["parameter"] == "delay" and data["on"] == "relay" and len(data["runs"]) == 6
+    assert set(data["findings"]) == {"euler", "implicit"}
+    assert written["figure"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    page = written["report"].read_text()
+    assert "khop study delay" in page and "Findings" in page and "data:image/png" in page
+    assert "://" not in page.replace("&#58;//", "")
+
+
+def test_the_disturbance_sweep_scales_the_scenarios_own_tables():
+    paper = khop.builtin_scenario("paper")
+    sine = {"type": "sinusoid", "amplitude": 1.0, "frequency": 0.5, "agents": [2]}
+    study = study_robustness(
+        paper.replace(agents={"disturbance": sine}), "disturbance", [0.0, 0.2], ["euler"], T=0.2
+    )
+    assert [r["status"] for r in study.rows] == ["ok", "ok"]
+    # Without one, a constant on every agent.
+    from khop.robustness import _disturbance_tables
+
+    assert _disturbance_tables(paper, 0.3) == [{"type": "constant", "amplitude": 0.3}]
+    tables = _disturbance_tables(paper.replace(agents={"disturbance": sine}), 0.3)
+    assert tables == [{**sine, "amplitude": 0.3, "at": 0.0, "seed": 0, "agents": (2,)}]
+
+
+@pytest.mark.parametrize(
+    "words, units, expected",
+    [
+        (["0", "1e-3", "2e-3"], False, [0.0, 1e-3, 2e-3]),
+        (["0,0.1", "0.2"], False, [0.0, 0.1, 0.2]),
+        (["0", "5ms", "0.1s", "250us"], True, [0.0, 5e-3, 0.1, 2.5e-4]),
+    ],
+)
+def test_values_parse_as_numbers_and_delays_with_units(words, units, expected):
+    assert parse_values(words, units) == pytest.approx(expected, rel=1e-15)
+
+
+@pytest.mark.parametrize("words", [["abc"], ["1", "x2"], ["-1"], ["nan"], ["inf"], [","]])
+def test_values_that_do_not_parse_are_refused(words):
+    with pytest.raises(KhopInputError, match="--values"):
+        parse_values(words, units=True)
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["study", "loss", "--values", "0", "abc"], "'abc' is not a number"),
+        (["study", "delay", "--values", "0", "1.5ms"], "not a whole number of steps"),
+        (["study", "loss", "--values", "0", "1"], "loss = 1.0 must be < 1.0"),
+        (["study", "delay", "--values=-1ms"], "not a finite number >= 0"),
+    ],
+)
+def test_bad_study_input_is_one_line_exit_2_and_nothing_written(argv, words, tmp_path, capsys):
+    out = tmp_path / "never"
+    assert main([*argv, "--T", "0.1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert words in err and err.count("\n") == 1
+    assert not out.exists()
+
+
+def test_khop_study_delay_writes_its_folder_and_a_run_keeps_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code = main(["study", "delay", "--values", "0", "2ms", "--T", "0.2", "--method", "euler",
+                 "--json"])  # fmt: skip
+    assert code == 0
+    data = json.loads(capsys.readouterr().out)
+    folder = tmp_path / "results" / "paper-consensus" / "study-delay"
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "report.html", "study_delay.json", "study_delay.png",
+    ]  # fmt: skip
+    assert [r["value"] for r in data["runs"]] == [0.0, 0.002]
+    assert math.isfinite(data["runs"][1]["state_floor"])
+    assert main(["run", "--no-figures", "-q"]) == 0
+    assert (folder / "study_delay.json").exists()  # a run replaces its folder, not the studies
