@@ -38,6 +38,10 @@ def test_the_slope_is_fitted_where_the_value_sets_the_floor():
     rows = tuple(_row("implicit", v, 0.0 if v == 0 else 5 * v) for v in values)
     assert _study(rows).slope("implicit")["slope"] == pytest.approx(1.0, abs=1e-12)
     assert _study(rows[:2]).slope("implicit") is None
+    # Past the breaking point (some agent never reaches) the loop fails: not fitted.
+    broken = rows + (_row("implicit", 1.0, 1e3, None),)
+    fit = _study(broken).slope("implicit")
+    assert fit["slope"] == pytest.approx(1.0, abs=1e-12) and fit["to"] == 1e-1
 
 
 def test_the_breaking_point_is_the_first_value_some_agent_misses():

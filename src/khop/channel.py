@@ -144,6 +144,11 @@ class Link:
     loss, noise : float
     rng : numpy.random.Generator
         This link's own stream, so that links draw independently of each other.
+
+    Attributes
+    ----------
+    held : ndarray, shape (m, N)
+        What each receiver holds, after :meth:`deliver`.
     """
 
     def __init__(self, ring: Ring, source, delays, loss: float, noise: float, rng):
@@ -161,6 +166,8 @@ class Link:
 
     def send(self, k: int) -> None:
         """Draw the delay (or loss) of each message sent at step ``k``, after the ring's push."""
+        if k == 0:  # every receiver starts with the values of step 0
+            self.held = self._gathered(self.slot(0))
         if self.simple:
             return
         m = len(self.source)
@@ -170,35 +177,46 @@ class Link:
         if self.loss > 0:
             delay[self.rng.random(m) < self.loss] = _NEVER
         self.drawn[k % (self.hi + 1)] = delay
-        if k == 0:  # every receiver starts with the values of step 0
-            self.held = self._values(np.zeros(m, dtype=np.int64), np.arange(m))
 
-    def received(self, k: int) -> np.ndarray:
-        """The value each receiver uses at step ``k``, shape (m, N); call once per step.
+    def slot(self, k: int) -> np.ndarray:
+        """The ring's values of step ``k - lo`` (step 0 before it), shape (rows, N), read-only:
+        what a fixed link delivers at step ``k``, before the gather by ``source``."""
+        return self.ring.values[max(k - self.lo, 0) % self.ring.length]
 
-        Read-only: with random delays or loss it is the link's own held array.
-        """
+    def deliver(self, k: int) -> np.ndarray:
+        """Update :attr:`held` for step ``k`` and return it (read-only); once per step,
+        after :meth:`send`."""
         if self.simple:
-            return self._values(np.full(len(self.source), k - self.lo), None)
+            if k > 0:
+                self.held = self._gathered(self.slot(k))
+            return self.held
+        if self.lo == self.hi:  # fixed but lossy: the message of k - lo, unless it was lost
+            if k >= self.lo:
+                arrived = self.drawn[(k - self.lo) % (self.hi + 1)] != _NEVER
+                np.copyto(self.held, self._gathered(self.slot(k)), where=arrived[:, None])
+            return self.held
         newest = np.full(len(self.source), -1, dtype=np.int64)
         for age in range(self.lo, min(self.hi, k) + 1):  # newest first
             s = k - age
             arrived = (self.drawn[s % (self.hi + 1)] <= age) & (newest < 0)
             newest[arrived] = s
-        fresh = np.flatnonzero(newest > self.sent_at)
-        if fresh.size:
-            self.held[fresh] = self._values(newest[fresh], fresh)
-            self.sent_at[fresh] = newest[fresh]
+        fresh = newest > self.sent_at
+        if fresh.any():
+            which = np.flatnonzero(fresh)
+            sent = newest[which] % self.ring.length
+            values = self.ring.values[sent, self.source[which]]
+            self.held[which] = self._noisy(values)
+            self.sent_at[which] = newest[which]
         return self.held
 
-    def _values(self, sent: np.ndarray, which: np.ndarray | None) -> np.ndarray:
-        """The values sent at steps ``sent`` by messages ``which`` (None: all), noise added."""
-        ring = self.ring.values
-        rows = self.source if which is None else self.source[which]
-        if not len(rows):
-            return np.zeros((0, ring.shape[-1]))
-        slot = np.maximum(sent, 0) % self.ring.length
-        out = ring[slot, rows] if not np.all(slot == slot[:1]) else np.take(ring[slot[0]], rows, 0)
+    def received(self, k: int) -> np.ndarray:
+        """:meth:`deliver` (the name tests and readers look for)."""
+        return self.deliver(k)
+
+    def _gathered(self, slot: np.ndarray) -> np.ndarray:
+        return self._noisy(np.take(slot, self.source, axis=0))
+
+    def _noisy(self, values: np.ndarray) -> np.ndarray:
         if self.noise > 0:
-            out += self.noise * self.rng.standard_normal(out.shape)
-        return out
+            values += self.noise * self.rng.standard_normal(values.shape)
+        return values

@@ -104,8 +104,7 @@ class ChannelRuntime:
         def link(ring, rows, delays, noise, stream):
             return Link(rings[ring], rows, delays, loss, noise, np.random.default_rng(stream))
 
-        rel_rows = source[self.relay_at] - n_pairs
-        est_rows = source[self.estimate_at]
+        rel_rows, est_rows = source[self.relay_at] - n_pairs, source[self.estimate_at]
         self.links = {
             "relayed x": link("x", rel_rows, relay, channel.noise, streams[0]),
             "estimates x": link("xhat", est_rows, est, 0.0, streams[1]),
@@ -113,6 +112,24 @@ class ChannelRuntime:
             "relayed u": link("u", rel_rows, relay, 0.0, streams[3]),
             "estimates u": link("uhat", est_rows, est, 0.0, streams[4]),
         }
+        # Term r carries row order[r] of [estimates held; relays held; own values].
+        self.order = np.empty(self.n_terms, dtype=np.intp)
+        parts = (self.estimate_at, self.relay_at, self.own_at)
+        starts = np.cumsum([0] + [len(at) for at in parts])
+        for at, first in zip(parts, starts[:-1], strict=True):
+            self.order[at] = first + np.arange(len(at))
+        # Fixed delays, no loss, no noise, and not both relays and own terms (the
+        # schemes have one or the other): whole delayed arrays, one gather, as the
+        # perfect channel does.
+        self.whole = {
+            kind: self.links[f"relayed {kind}"].simple
+            and self.links[f"estimates {kind}"].simple
+            and self.links[f"relayed {kind}"].noise == 0
+            and not (self.relay_at.size and self.own_at.size)
+            for kind in ("x", "u")
+        }
+        self.source = source
+        self.neighbours = neighbours
         nnz = len(neighbours.indices)
         # Sums each agent's received neighbour states in the order C_true @ x adds them.
         self.gather = sp.csr_array(
@@ -133,19 +150,24 @@ class ChannelRuntime:
 
     def neighbour_states(self, k: int) -> np.ndarray:
         """``C_true y``: each agent's sum of its received 1-hop states, (n, N)."""
-        return self.gather @ self.links["neighbours"].received(k)
+        link = self.links["neighbours"]
+        if link.simple:
+            return self.neighbours @ link.slot(k)
+        return self.gather @ link.deliver(k)
 
     def received(self, k: int, kind: str, own: np.ndarray) -> np.ndarray:
         """What every term carries at step ``k``, shape (n_terms, N), in the terms' order.
 
         ``kind`` is ``"x"`` (states) or ``"u"`` (inputs); ``own`` the agents'
-        own values, for the predecessor's self terms.
+        own values, for the predecessor's self terms.  A fresh array (the
+        caller may overwrite it).
         """
-        out = np.empty((self.n_terms, own.shape[1]))
-        out[self.estimate_at] = self.links[f"estimates {kind}"].received(k)
-        out[self.relay_at] = self.links[f"relayed {kind}"].received(k)
-        out[self.own_at] = own[self.own_source]
-        return out
+        estimates, relayed = self.links[f"estimates {kind}"], self.links[f"relayed {kind}"]
+        if self.whole[kind]:
+            truth = own if self.own_at.size else relayed.slot(k)
+            return np.take(np.concatenate([estimates.slot(k), truth]), self.source, axis=0)
+        held = [estimates.deliver(k), relayed.deliver(k), np.take(own, self.own_source, axis=0)]
+        return np.take(np.concatenate(held), self.order, axis=0)
 
 
 @dataclass(eq=False)

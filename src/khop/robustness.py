@@ -129,9 +129,11 @@ class RobustnessStudy:
         """Least-squares slope of log(floor) against log(value), where the value sets the floor.
 
         Fitted over the positive values whose floor is at least twice the
-        floor at value 0 (the method's own floor: Euler's chattering), so the
-        slope says how the perturbation's own effect scales; None with fewer
-        than two such points.
+        floor at value 0 (the method's own floor: Euler's chattering) and at
+        which every agent's state error still reaches the tolerance (past the
+        breaking point the loop itself fails, another regime), so the slope
+        says how the perturbation's own effect scales while the observers
+        work; None with fewer than two such points.
 
         Returns
         -------
@@ -144,7 +146,10 @@ class RobustnessStudy:
         pts = [
             (r["value"], r[f"{error}_floor"])
             for r in ok
-            if r["value"] > 0 and r[f"{error}_floor"] > 0 and r[f"{error}_floor"] >= above
+            if r["value"] > 0
+            and r[f"{error}_floor"] > 0
+            and r[f"{error}_floor"] >= above
+            and r["state_reach_time"] is not None
         ]
         if len(pts) < 2:
             return None
