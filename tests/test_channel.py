@@ -156,17 +156,20 @@ def test_every_delay_on_a_four_agent_path_is_the_delayed_recursion(relay, estima
 
 @pytest.mark.parametrize("name", khop.example_names())
 @pytest.mark.parametrize("scheme", ["khop", "predecessor"])
-def test_a_zero_channel_through_the_channel_path_is_the_perfect_run_bit_for_bit(name, scheme):
-    """The ring buffers and gathers with every delay zero give the unperturbed floats (Euler)."""
-    scenario = khop.builtin_scenario(name).replace(simulation={"T": 0.3, "method": "euler"})
+@pytest.mark.parametrize("method", ["euler", "implicit"])
+def test_a_zero_channel_through_the_channel_path_is_the_perfect_run_bit_for_bit(
+    name, scheme, method
+):
+    """The ring buffers and gathers with every delay zero give the unperturbed floats."""
+    scenario = khop.builtin_scenario(name).replace(simulation={"T": 0.3, "method": method})
     system = khop.build_system(scenario, scheme=scheme) if scheme != "khop" else None
     system = system or khop.build_system(scenario)
     sim = system.scenario.simulation
     assert not system.loop.perturbed
-    plain = integrate(system.loop, system.initial_state(), sim.T, sim.dt, method="euler")
+    plain = integrate(system.loop, system.initial_state(), sim.T, sim.dt, method=method)
     forced = dataclasses.replace(system.loop, communication=CommunicationSpec())
     assert forced.perturbed
-    through = integrate(forced, system.initial_state(), sim.T, sim.dt, method="euler")
+    through = integrate(forced, system.initial_state(), sim.T, sim.dt, method=method)
     for field in ("x", "u", "xhat", "uhat"):
         assert np.array_equal(getattr(plain, field), getattr(through, field)), field
 

@@ -35,12 +35,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from khop.errors import KhopInputError
+from khop.observer import summed_received
 from khop.schema import CommunicationSpec, Uniform
 from khop.validate import delay_steps
 
-__all__ = ["Channel", "Delay", "Link", "Ring"]
+__all__ = ["Channel", "ChannelRuntime", "Delay", "Link", "Ring"]
 
 #: The delay recorded for a lost message: it never arrives.
 _NEVER = np.iinfo(np.int32).max
@@ -220,3 +222,169 @@ class Link:
         if self.noise > 0:
             values += self.noise * self.rng.standard_normal(values.shape)
         return values
+
+
+class ChannelRuntime:
+    """One run's rings and links, laid out on the innovation terms and the controller.
+
+    Every term of a pair's innovation (:class:`khop.pairs.InnovationTerms`)
+    is a message: a neighbour's estimate (``estimate_delay``), a relayed
+    true value (``state_delay + relay_delay``, noisy for states), or, for
+    the predecessor scheme, the agent's own value (no channel).  The
+    controller's 1-hop terms are messages too (``state_delay``).
+
+    Values are handed in with :meth:`push` (once per kind and step, in
+    order: a second push of the same step is ignored, so that a step may
+    hand in the next step's states before the loop does) and read with
+    :meth:`received` and :meth:`neighbour_states`.
+
+    Parameters
+    ----------
+    structure : PairStructure
+    controller : TaskController
+    channel : Channel
+    """
+
+    #: Which links read which ring.
+    READERS = {
+        "x": ("relayed x", "neighbours"),
+        "xhat": ("estimates x",),
+        "u": ("relayed u",),
+        "uhat": ("estimates u",),
+    }
+
+    def __init__(self, structure, controller, channel: Channel):
+        st = structure
+        terms, n_pairs = st.terms, st.n_pairs
+        source = terms.source.astype(np.intp)
+        # The pair each term belongs to: rank r's terms are the first counts[r] pairs of order.
+        pair = np.concatenate([terms.order[:c] for c in terms.counts.tolist()] or [[]])
+        pair = pair.astype(np.intp)
+        relayed = source >= n_pairs
+        own = relayed & (st.estimator[pair] == st.target[pair])
+        self.estimate_at = np.flatnonzero(~relayed)
+        self.relay_at = np.flatnonzero(relayed & ~own)
+        self.own_at = np.flatnonzero(own)
+        self.own_source = source[self.own_at] - n_pairs
+        self.relay_source = source[self.relay_at] - n_pairs
+        self.terms, self.source, self.n_terms = terms, source, len(source)
+        self.channel = channel
+        neighbours = sp.csr_array(controller.true_part)
+        self.neighbours = neighbours
+        relay, est, state = (channel.state, channel.relay), (channel.estimate,), (channel.state,)
+        relay_hi = sum(d.hi for d in relay)
+        self.rings = {
+            "x": Ring(max(relay_hi, channel.state.hi) + 1),
+            "u": Ring(relay_hi + 1),
+            "xhat": Ring(channel.estimate.hi + 1),
+            "uhat": Ring(channel.estimate.hi + 1),
+        }
+        self.pushed = dict.fromkeys(self.rings, -1)
+        streams = np.random.SeedSequence(channel.seed).spawn(5)
+        rings, loss = self.rings, channel.loss
+
+        def link(ring, rows, delays, noise, stream):
+            return Link(rings[ring], rows, delays, loss, noise, np.random.default_rng(stream))
+
+        est_rows = source[self.estimate_at]
+        self.links = {
+            "relayed x": link("x", self.relay_source, relay, channel.noise, streams[0]),
+            "estimates x": link("xhat", est_rows, est, 0.0, streams[1]),
+            "neighbours": link("x", neighbours.indices, state, 0.0, streams[2]),
+            "relayed u": link("u", self.relay_source, relay, 0.0, streams[3]),
+            "estimates u": link("uhat", est_rows, est, 0.0, streams[4]),
+        }
+        self.delivered = dict.fromkeys(self.links, -1)
+        # Term r carries row order[r] of [estimates held; relays held; own values].
+        self.order = np.empty(self.n_terms, dtype=np.intp)
+        parts = (self.estimate_at, self.relay_at, self.own_at)
+        starts = np.cumsum([0] + [len(at) for at in parts])
+        for at, first in zip(parts, starts[:-1], strict=True):
+            self.order[at] = first + np.arange(len(at))
+        # Fixed delays, no loss, no noise, and not both relays and own terms (the
+        # schemes have one or the other): whole delayed arrays, one gather, as the
+        # perfect channel does.
+        self.whole = {
+            kind: self.links[f"relayed {kind}"].simple
+            and self.links[f"estimates {kind}"].simple
+            and self.links[f"relayed {kind}"].noise == 0
+            and not (self.relay_at.size and self.own_at.size)
+            for kind in ("x", "u")
+        }
+        nnz = len(neighbours.indices)
+        # Sums each agent's received neighbour states in the order C_true @ x adds them.
+        self.gather = sp.csr_array(
+            (np.ones(nnz), np.arange(nnz), neighbours.indptr), shape=(neighbours.shape[0], nnz)
+        )
+
+    @property
+    def exact_estimates(self) -> bool:
+        """Whether every estimate arrives at once and is never lost (only relays are perturbed)."""
+        return self.channel.estimate == Delay(0, 0) and self.channel.loss == 0.0
+
+    def push(self, name: str, k: int, values: np.ndarray) -> None:
+        """Hand in the values of step ``k`` of one kind (``"x"``, ``"u"``, ``"xhat"``,
+        ``"uhat"``), shape (rows, N); steps in order, a repeated step ignored."""
+        if self.pushed[name] >= k:
+            return
+        self.rings[name].push(k, values)
+        self.pushed[name] = k
+        for reader in self.READERS[name]:
+            self.links[reader].send(k)
+
+    def _deliver(self, name: str, k: int) -> np.ndarray:
+        link = self.links[name]
+        if self.delivered[name] != k:
+            link.deliver(k)
+            self.delivered[name] = k
+        return link.held
+
+    def neighbour_states(self, k: int) -> np.ndarray:
+        """``C_true y``: each agent's sum of its received 1-hop states at step ``k``, (n, N)."""
+        link = self.links["neighbours"]
+        if link.simple:
+            return self.neighbours @ link.slot(k)
+        return self.gather @ self._deliver("neighbours", k)
+
+    def received(self, kind: str, own: np.ndarray, estimates_at: int, relays_at: int):
+        """What every term carries, shape (n_terms, N), in the terms' order (a fresh array).
+
+        ``kind`` is ``"x"`` (states) or ``"u"`` (inputs); estimates as received
+        at step ``estimates_at``, relays at step ``relays_at``; ``own`` the
+        agents' own values, for the predecessor's self terms.
+        """
+        estimates, relayed = self.links[f"estimates {kind}"], self.links[f"relayed {kind}"]
+        if self.whole[kind]:
+            truth = own if self.own_at.size else relayed.slot(relays_at)
+            stacked = np.concatenate([estimates.slot(estimates_at), truth])
+            return np.take(stacked, self.source, axis=0)
+        held = [
+            self._deliver(f"estimates {kind}", estimates_at),
+            self._deliver(f"relayed {kind}", relays_at),
+            np.take(own, self.own_source, axis=0),
+        ]
+        return np.take(np.concatenate(held), self.order, axis=0)
+
+    def estimates(self, kind: str, k: int) -> np.ndarray:
+        """The estimates the estimate terms carry at step ``k``, shape (n_estimate_terms, N),
+        in the order of ``estimate_at``; read-only."""
+        link = self.links[f"estimates {kind}"]
+        if link.simple:
+            return np.take(link.slot(k), link.source, axis=0)
+        return self._deliver(f"estimates {kind}", k)
+
+    def relay_offsets(self, kind: str, truth: np.ndarray, k: int) -> np.ndarray | None:
+        """``delta_p = sum over p's relays (received - true)``, (n_pairs, N), at step ``k``;
+        None where every relayed value is exact (the implicit step's shift)."""
+        link = self.links[f"relayed {kind}"]
+        values = (
+            np.take(link.slot(k), link.source, axis=0)
+            if link.simple and link.noise == 0
+            else self._deliver(f"relayed {kind}", k)
+        )
+        off = np.zeros((self.n_terms, truth.shape[1]))
+        off[self.relay_at] = values - np.take(truth, self.relay_source, axis=0)
+        if not off.any():
+            return None
+        zeros = np.zeros((len(self.terms.order), truth.shape[1]))
+        return summed_received(self.terms, off, zeros)

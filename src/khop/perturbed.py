@@ -5,23 +5,38 @@ disturbance``, is stepped by the methods here instead of those of
 :mod:`khop.methods`; a perfect loop never comes here, so its floats are
 today's, bit for bit.  Per step ``k``:
 
-1. :func:`perturbed_control` hands the channel this step's states and
-   estimates, then computes ``u(k)`` with each agent's 1-hop terms as it
-   received them (``state_delay``), and hands the channel ``u(k)``;
+1. :func:`perturbed_control` hands the channel (:class:`khop.channel.ChannelRuntime`)
+   this step's states and estimates, computes ``u(k)`` with each agent's
+   1-hop terms as it received them (``state_delay``), and hands it ``u(k)``;
 2. the step builds each innovation from the received values
    (:func:`khop.observer.summed_received`, the same rank-by-rank sum) and
    moves the plant with ``d(k)`` added.
 
 Euler is the paper's update with received values in place of the true
-ones (numpy only: the fused kernel reads true values).  The implicit method
-with a channel cannot solve all agents' problems together, as it does with
-a perfect one: with messages from the past no agent knows its neighbours'
-next estimates.  So each agent solves its own: per pair, the innovation is
-``xi_p = n_p (c_p - E+_p)`` with ``c_p`` the mean of what it received, and
-backward Euler on the sign terms is the problem of :mod:`khop.implicit` with
-``M`` replaced by ``diag(n_p)`` and the true value by ``c_p``
-(docs/robustness.md).  Without a channel (a disturbance only), both methods
-are those of :mod:`khop.methods`, the plant taking ``d``.
+ones (numpy only: the fused kernel reads true values).
+
+The implicit method steps the plant first, so the relayed truth of the new
+step is there to be received, as the perfect implicit step uses it.  How it
+treats the estimates depends on the channel:
+
+* estimates exact (no ``estimate_delay``, no ``loss``; only relays
+  perturbed): all agents' problems are solved jointly as with a perfect
+  channel.  The innovation is ``xi = M x~+ + delta``, ``delta_p`` the sum over
+  ``p``'s relays of (received - true); with ``y = x~+ + M^{-1} delta`` it is
+  the perfect step's problem in ``y``, its residual shifted by ``M^{-1}
+  delta``.  With ``delta = 0`` it is the perfect step, float for float.
+* otherwise no agent knows its neighbours' next estimates: each solves its
+  own, from its neighbours' estimates as received at the start of the step
+  (as Euler reads them), each advanced over the step by the explicit part of
+  the neighbour's own update (``f(E) + A E + Uhat``, all of it in the
+  neighbour's messages), so that at agreement it is the next step's truth
+  and the step adds no lag of its own.  Per pair ``xi_p = n_p (c_p -
+  E+_p)``, ``c_p`` the mean of what it received, and backward Euler on the
+  sign terms is the problem of :mod:`khop.implicit` with ``M`` replaced by
+  ``diag(n_p)`` and the true value by ``c_p``.
+
+Without a channel (a disturbance only) both methods are those of
+:mod:`khop.methods`, the plant taking ``d``.
 """
 
 from __future__ import annotations
@@ -31,21 +46,23 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from khop.channel import Channel, Link, Ring
+from khop.channel import Channel, ChannelRuntime
 from khop.errors import KhopInputError
 from khop.implicit import BlockLassoSet, Pieces
 from khop.methods import (
     METHODS,
     ClosedLoop,
+    ImplicitBlocks,
     LoopState,
     Method,
     euler_step,
+    implicit_init,
     implicit_step,
     plant_step,
 )
 from khop.observer import rates_from_innovations, summed_received
 
-__all__ = ["PERTURBED", "ChannelRuntime", "PerturbedRun", "perturbed_control", "require_ideal"]
+__all__ = ["PERTURBED", "PerturbedRun", "perturbed_control", "require_ideal"]
 
 
 def require_ideal(system, what: str) -> None:
@@ -59,117 +76,6 @@ def require_ideal(system, what: str) -> None:
         )
 
 
-class ChannelRuntime:
-    """The rings and links of one run's channel (:mod:`khop.channel`), laid out on the terms.
-
-    Every term of a pair's innovation (:class:`khop.pairs.InnovationTerms`)
-    is a message: a neighbour's estimate (``estimate_delay``), a relayed
-    true value (``state_delay + relay_delay``, noisy for states), or, for
-    the predecessor scheme, the agent's own value (no channel).  The
-    controller's 1-hop terms are messages too (``state_delay``).
-
-    Parameters
-    ----------
-    loop : ClosedLoop
-    channel : Channel
-    """
-
-    def __init__(self, loop: ClosedLoop, channel: Channel):
-        st = loop.structure
-        terms, n_pairs = st.terms, st.n_pairs
-        source = terms.source.astype(np.intp)
-        # The pair each term belongs to: rank r's terms are the first counts[r] pairs of order.
-        pair = np.concatenate([terms.order[:c] for c in terms.counts.tolist()] or [[]])
-        pair = pair.astype(np.intp)
-        relayed = source >= n_pairs
-        own = relayed & (st.estimator[pair] == st.target[pair])
-        self.estimate_at = np.flatnonzero(~relayed)
-        self.relay_at = np.flatnonzero(relayed & ~own)
-        self.own_at = np.flatnonzero(own)
-        self.own_source = source[self.own_at] - n_pairs
-        self.terms = terms
-        self.n_terms = len(source)
-        neighbours = sp.csr_array(loop.controller.true_part)
-        relay, est, state = (channel.state, channel.relay), (channel.estimate,), (channel.state,)
-        longest_x = max(sum(d.hi for d in relay), channel.state.hi)
-        self.rings = {
-            "x": Ring(longest_x + 1),
-            "u": Ring(sum(d.hi for d in relay) + 1),
-            "xhat": Ring(channel.estimate.hi + 1),
-            "uhat": Ring(channel.estimate.hi + 1),
-        }
-        streams = np.random.SeedSequence(channel.seed).spawn(5)
-        rings, loss = self.rings, channel.loss
-
-        def link(ring, rows, delays, noise, stream):
-            return Link(rings[ring], rows, delays, loss, noise, np.random.default_rng(stream))
-
-        rel_rows, est_rows = source[self.relay_at] - n_pairs, source[self.estimate_at]
-        self.links = {
-            "relayed x": link("x", rel_rows, relay, channel.noise, streams[0]),
-            "estimates x": link("xhat", est_rows, est, 0.0, streams[1]),
-            "neighbours": link("x", neighbours.indices, state, 0.0, streams[2]),
-            "relayed u": link("u", rel_rows, relay, 0.0, streams[3]),
-            "estimates u": link("uhat", est_rows, est, 0.0, streams[4]),
-        }
-        # Term r carries row order[r] of [estimates held; relays held; own values].
-        self.order = np.empty(self.n_terms, dtype=np.intp)
-        parts = (self.estimate_at, self.relay_at, self.own_at)
-        starts = np.cumsum([0] + [len(at) for at in parts])
-        for at, first in zip(parts, starts[:-1], strict=True):
-            self.order[at] = first + np.arange(len(at))
-        # Fixed delays, no loss, no noise, and not both relays and own terms (the
-        # schemes have one or the other): whole delayed arrays, one gather, as the
-        # perfect channel does.
-        self.whole = {
-            kind: self.links[f"relayed {kind}"].simple
-            and self.links[f"estimates {kind}"].simple
-            and self.links[f"relayed {kind}"].noise == 0
-            and not (self.relay_at.size and self.own_at.size)
-            for kind in ("x", "u")
-        }
-        self.source = source
-        self.neighbours = neighbours
-        nnz = len(neighbours.indices)
-        # Sums each agent's received neighbour states in the order C_true @ x adds them.
-        self.gather = sp.csr_array(
-            (np.ones(nnz), np.arange(nnz), neighbours.indptr), shape=(neighbours.shape[0], nnz)
-        )
-
-    def push_states(self, k: int, x, xhat, uhat) -> None:
-        """Send this step's states and estimates (step ``k``, in order from 0)."""
-        for name, values in (("x", x), ("xhat", xhat), ("uhat", uhat)):
-            self.rings[name].push(k, values)
-        for name in ("relayed x", "estimates x", "neighbours", "estimates u"):
-            self.links[name].send(k)
-
-    def push_inputs(self, k: int, u) -> None:
-        """Send this step's inputs (after :meth:`push_states`)."""
-        self.rings["u"].push(k, u)
-        self.links["relayed u"].send(k)
-
-    def neighbour_states(self, k: int) -> np.ndarray:
-        """``C_true y``: each agent's sum of its received 1-hop states, (n, N)."""
-        link = self.links["neighbours"]
-        if link.simple:
-            return self.neighbours @ link.slot(k)
-        return self.gather @ link.deliver(k)
-
-    def received(self, k: int, kind: str, own: np.ndarray) -> np.ndarray:
-        """What every term carries at step ``k``, shape (n_terms, N), in the terms' order.
-
-        ``kind`` is ``"x"`` (states) or ``"u"`` (inputs); ``own`` the agents'
-        own values, for the predecessor's self terms.  A fresh array (the
-        caller may overwrite it).
-        """
-        estimates, relayed = self.links[f"estimates {kind}"], self.links[f"relayed {kind}"]
-        if self.whole[kind]:
-            truth = own if self.own_at.size else relayed.slot(k)
-            return np.take(np.concatenate([estimates.slot(k), truth]), self.source, axis=0)
-        held = [estimates.deliver(k), relayed.deliver(k), np.take(own, self.own_source, axis=0)]
-        return np.take(np.concatenate(held), self.order, axis=0)
-
-
 @dataclass(eq=False)
 class PerturbedRun:
     """A perturbed run's state beside the loop's: the method's own, the channel, the clock.
@@ -177,8 +83,9 @@ class PerturbedRun:
     Attributes
     ----------
     inner : object
-        What the method's ``init`` built (the fused kernel, the implicit
-        problems), or the decoupled implicit problems with a channel.
+        What the method's ``init`` built: the fused kernel or the implicit
+        problems; with a channel, the implicit problems and their
+        factorisation (:class:`_Joint`) or the decoupled ones.
     channel : ChannelRuntime or None
     disturbance : callable or None
         ``d(k, t)``, shape (n, N) (:meth:`khop.disturbance.Disturbances.runtime`).
@@ -209,17 +116,30 @@ class _Decoupled:
     n_pairs: int
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class _Joint:
+    """The perfect step's problems, and ``M``'s factorisation for the relays' shift."""
+
+    blocks: ImplicitBlocks
+    M: object  # scipy.sparse.linalg.SuperLU of M
+
+
 def _init(name: str):
     def init(loop: ClosedLoop, dt: float) -> PerturbedRun:
         channel = None
         if loop.communication is not None:
-            channel = ChannelRuntime(loop, Channel.from_spec(loop.communication, dt))
-        if channel is None:
-            inner = METHODS[name].init(loop, dt)
-        elif name == "implicit":
-            inner = _decoupled_blocks(loop, dt)
+            channel = ChannelRuntime(
+                loop.structure, loop.controller, Channel.from_spec(loop.communication, dt)
+            )
+        if channel is None or name == "euler":
+            inner = METHODS[name].init(loop, dt) if channel is None else None
+        elif channel.exact_estimates:
+            from scipy.sparse.linalg import splu
+
+            M = sp.csc_matrix(loop.structure.M)
+            inner = _Joint(implicit_init(loop, dt), splu(M) if M.shape[0] else None)
         else:
-            inner = None
+            inner = _decoupled_blocks(loop, dt)
         disturbance = None if loop.disturbance is None else loop.disturbance.runtime()
         return PerturbedRun(inner, channel, disturbance, dt)
 
@@ -240,17 +160,22 @@ def _decoupled_blocks(loop: ClosedLoop, dt: float) -> tuple[BlockLassoSet, Block
     )
 
 
+def _control(loop: ClosedLoop, ch: ChannelRuntime, k: int, x, xhat) -> np.ndarray:
+    """``u(k)`` from the 1-hop states as received at step ``k`` (after ``x(k)`` was pushed)."""
+    if loop.centralised:
+        return loop.controller.centralised_input(x)
+    return loop.controller.input_received(ch.neighbour_states(k), x, xhat)
+
+
 def perturbed_control(loop: ClosedLoop, run: PerturbedRun, state: LoopState) -> np.ndarray:
     """``u(k)``: the controller with each agent's 1-hop terms as the channel delivered them."""
-    ch = run.channel
+    ch, k = run.channel, run.k
     if ch is None:
         return loop.input(state.x, state.xhat) if state.u is None else state.u
-    ch.push_states(run.k, state.x, state.xhat, state.uhat)
-    if loop.centralised:
-        u = loop.controller.centralised_input(state.x)
-    else:
-        u = loop.controller.input_received(ch.neighbour_states(run.k), state.x, state.xhat)
-    ch.push_inputs(run.k, u)
+    for name, values in (("x", state.x), ("xhat", state.xhat), ("uhat", state.uhat)):
+        ch.push(name, k, values)  # the implicit step may have pushed them already
+    u = _control(loop, ch, k, state.x, state.xhat) if state.u is None else state.u
+    ch.push("u", k, u)
     return u
 
 
@@ -260,8 +185,8 @@ def _euler(loop: ClosedLoop, run: PerturbedRun, state: LoopState, dt: float, u) 
         out = euler_step(loop, run.inner, state, dt, u, disturbance=d)
     else:
         g, k = loop.gains, run.k
-        xi = summed_received(ch.terms, ch.received(k, "x", state.x), state.xhat)
-        rho = summed_received(ch.terms, ch.received(k, "u", u), state.uhat)
+        xi = summed_received(ch.terms, ch.received("x", state.x, k, k), state.xhat)
+        rho = summed_received(ch.terms, ch.received("u", u, k, k), state.uhat)
         xhat_dot, uhat_dot = rates_from_innovations(
             xi, rho, g.omega, g.theta, g.pi, g.G, loop.model, state.xhat, state.uhat
         )
@@ -275,30 +200,84 @@ def _implicit(loop: ClosedLoop, run: PerturbedRun, state: LoopState, dt: float, 
     d, ch = run.push(), run.channel
     if ch is None:
         out = implicit_step(loop, run.inner, state, dt, u, disturbance=d)
-        run.k += 1
-        return out
-    model, k = loop.model, run.k
-    state_blocks, input_blocks = run.inner
-    count = loop.structure.M.diagonal()[:, None]
+    elif isinstance(run.inner, _Joint):
+        out = _implicit_joint(loop, run, state, dt, u, d)
+    else:
+        out = _implicit_decoupled(loop, run, state, dt, u, d)
+    run.k += 1
+    return out
+
+
+def _implicit_joint(loop, run, state, dt, u, d) -> LoopState:
+    """The perfect implicit step with the relays' errors as a shift (module docstring)."""
+    ch, k, st, model = run.channel, run.k, loop.structure, loop.model
+    blocks = run.inner.blocks
     x_next = plant_step(model, state.x, u, dt, d)
+    ch.push("x", k + 1, x_next)
     explicit = state.uhat if model.is_zero else model.drift(state.xhat) + state.uhat
     warm = state.warm
     solved = []
-    for blocks, kind, own, estimate, rate in (
-        (state_blocks, "x", x_next, state.xhat, explicit),
-        (input_blocks, "u", u, state.uhat, None),
-    ):
+    for lasso, kind in ((blocks.state, "x"), (blocks.input, "u")):
+        if kind == "x":
+            truth, estimate = x_next, state.xhat
+        else:  # u(t+h), from the new estimates and the 1-hop states received at k + 1
+            ch.push("xhat", k + 1, solved[0][0])
+            truth, estimate = _control(loop, ch, k + 1, x_next, solved[0][0]), state.uhat
+            ch.push("u", k + 1, truth)
+        true_next = np.take(truth, st.target, axis=0)
+        r = true_next - estimate
+        if kind == "x":
+            r -= dt * explicit
+        shift = ch.relay_offsets(kind, truth, k + 1)
+        if shift is not None:
+            shift = run.inner.M.solve(shift)
+            r += shift
+        r = r.ravel()
+        start = lasso.cold_start(r) if warm is None else warm[len(solved)]
+        err, start, bad = lasso.step(r, start)
+        new = true_next if err is None else true_next - err.reshape(true_next.shape)
+        solved.append((new if shift is None else new + shift, start, bad))
+    (xhat_next, warm_x, bad_x), (uhat_next, warm_u, bad_u) = solved
+    return LoopState(x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u, truth)
+
+
+def _implicit_decoupled(loop, run, state, dt, u, d) -> LoopState:
+    """Each pair's own problem from what it received (module docstring)."""
+    ch, k, model = run.channel, run.k, loop.model
+    state_blocks, input_blocks = run.inner
+    count = loop.structure.M.diagonal()[:, None]
+    x_next = plant_step(model, state.x, u, dt, d)
+    ch.push("x", k + 1, x_next)
+    explicit = state.uhat if model.is_zero else model.drift(state.xhat) + state.uhat
+    warm = state.warm
+    solved = []
+    u_next = None
+    for blocks, kind in ((state_blocks, "x"), (input_blocks, "u")):
+        if kind == "x":
+            own, estimate = x_next, state.xhat
+        else:
+            ch.push("xhat", k + 1, solved[0][0])
+            u_next = _control(loop, ch, k + 1, x_next, solved[0][0])
+            ch.push("u", k + 1, u_next)
+            own, estimate = u_next, state.uhat
+        received = ch.received(kind, own, k, k + 1)
+        if kind == "x":
+            # A neighbour's estimate of step k, advanced by the explicit part of its own
+            # update (f(E) + A E + Uhat, all in its messages): what it will be at k + 1
+            # once it agrees, so that the step's lag leaves no floor of its own.
+            est, u_est = ch.estimates("x", k), ch.estimates("u", k)
+            ahead = u_est if model.is_zero else model.drift(est) + u_est
+            received[ch.estimate_at] += dt * ahead
         # c_p, the mean of what pair p received, stands where the true value stood.
-        mean = summed_received(ch.terms, ch.received(k, kind, own), np.zeros_like(estimate))
+        mean = summed_received(ch.terms, received, np.zeros_like(estimate))
         mean /= count
-        r = mean - estimate if rate is None else mean - estimate - dt * rate
+        r = mean - estimate if kind == "u" else mean - estimate - dt * explicit
         r = r.ravel()
         start = blocks.cold_start(r) if warm is None else warm[len(solved)]
         err, start, bad = blocks.step(r, start)
         solved.append((mean if err is None else mean - err.reshape(mean.shape), start, bad))
     (xhat_next, warm_x, bad_x), (uhat_next, warm_u, bad_u) = solved
-    run.k += 1
-    return LoopState(x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u)
+    return LoopState(x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u, u_next)
 
 
 #: The methods of :data:`khop.methods.METHODS`, for perturbed loops.

@@ -71,8 +71,8 @@ def plot_study_sweep(study):
     each method against the swept value; the value 0 (the perfect world)
     cannot sit on a log axis, so its floors are drawn as horizontal dotted
     lines.  Right: when the last agent's state error came below the
-    tolerance and stayed, against the value; a run in which some agent never
-    does is a cross at the top.
+    tolerance and stayed, against the value (dotted: at value 0); a run in
+    which some agent never does is a cross at the top.
     """
     fig, axes = _figure(1, 2, width=10.0, height=4.0, top=0.75, wgap=0.9)
     ax_floor, ax_time = axes[0]
@@ -102,6 +102,9 @@ def plot_study_sweep(study):
                     [r["value"] for r in swept], floors, marker=marker, ls=style, color=color,
                     label=label, mfc="none" if error == "input" else color,
                 )  # fmt: skip
+        for r in at_zero:  # value 0 cannot sit on the log axis: a dotted line
+            if r["state_reach_time"] is not None:
+                ax_time.axhline(r["state_reach_time"], color=color, ls=":", lw=1)
         reach = [(r["value"], r["state_reach_time"]) for r in swept]
         hit = [(v, t) for v, t in reach if t is not None]
         if hit:
@@ -114,13 +117,14 @@ def plot_study_sweep(study):
             )  # fmt: skip
     if zeros:
         _mark_exact_zero(ax_floor)
+    ax_floor.axhline(study.tolerance, color="0.3", ls="--", lw=0.8, label="tolerance")
     ax_floor.set_xlabel(study.label)
     ax_floor.set_ylabel("error floor (worst agent, median of the tail)")
     ax_floor.set_title("floors (dotted: value 0)")
     ax_time.set_xlabel(study.label)
     ax_time.set_ylabel("last agent's state convergence [s]")
     ax_time.set_ylim(0, study.T * 1.05)
-    ax_time.set_title(f"reaching the tolerance {study.tolerance:g}")
+    ax_time.set_title(f"reaching the tolerance {study.tolerance:g} (dotted: value 0)")
     for ax in (ax_floor, ax_time):
         ax.grid(alpha=0.3, which="both")
         if ax.get_legend_handles_labels()[0]:
