@@ -21,7 +21,6 @@ tolerance and stayed (:func:`khop.metrics.converged_at`).
 from __future__ import annotations
 
 import dataclasses
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,9 +32,8 @@ from khop.disturbance import disturbances_of
 from khop.errors import KhopInputError
 from khop.fileio import atomic_write, write_folder, write_json
 from khop.metrics import converged_at
-from khop.results import simulate
 from khop.schema import DisturbanceSpec
-from khop.study import TAIL_FRACTION
+from khop.study import TAIL_FRACTION, check_some_ran, timed_run
 from khop.system import System, build_system
 
 __all__ = [
@@ -255,25 +253,14 @@ def study_robustness(
     for method in methods:
         for value in chosen:
             try:
-                system = variants[value]
-                dt = system.scenario.simulation.dt
-                every = max(1, int(round(horizon / dt / 1000)))  # about 1,000 samples a run
-                run = system.with_simulation(method=method, record_every=every)
-                start = time.perf_counter()
-                result = simulate(run)
-                wall = time.perf_counter() - start
-            except KhopInputError as exc:
+                result, wall = timed_run(variants[value], method=method)
+            except KhopInputError as exc:  # a diverging run: its row says why
                 rows.append({"method": method, "value": value, "status": exc.detail})
             else:
                 rows.append(_measure(result, method, value, wall))
             if progress is not None:
                 progress(len(rows), total)
-    if all(r["status"] != "ok" for r in rows):
-        reasons = sorted({r["status"] for r in rows})
-        raise KhopInputError(
-            f"study {parameter}: none of the {len(rows)} runs could be made (first reason: "
-            f"{reasons[0]})"
-        ).within(scenario.source)
+    check_some_ran(rows, parameter, scenario.source)
     tolerance = scenario.simulation.tolerance
     return RobustnessStudy(
         scenario, parameter, on if parameter == "delay" else None, horizon, tolerance, tuple(rows)

@@ -23,7 +23,7 @@ from khop.fileio import atomic_write, write_folder, write_json
 from khop.results import simulate
 from khop.system import build_system
 
-__all__ = ["DEFAULT_DTS", "DtStudy", "study_dt"]
+__all__ = ["DEFAULT_DTS", "DtStudy", "check_some_ran", "study_dt", "timed_run"]
 
 #: The default grid: 1e-4 .. 1e-2, three points a decade.
 DEFAULT_DTS = (1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2)
@@ -129,26 +129,44 @@ def study_dt(
     total = len(dts) * len(methods)
     for method in methods:
         for dt in dts:
-            # About 1,000 recorded samples a run, whatever the step.
-            every = max(1, int(round(horizon / dt / 1000)))
             try:
-                run = system.with_simulation(method=method, dt=dt, T=horizon, record_every=every)
-                start = time.perf_counter()
-                result = simulate(run)
-                wall = time.perf_counter() - start
+                result, wall = timed_run(system, method=method, dt=dt, T=horizon)
             except KhopInputError as exc:
                 rows.append(_skipped(method, dt, exc.detail))
             else:
                 rows.append(_measure(result, method, dt, wall))
             if progress is not None:
                 progress(len(rows), total)
+    check_some_ran(rows, "dt", scenario.source)
+    return DtStudy(scenario, horizon, tuple(rows))
+
+
+def timed_run(system, **simulation):
+    """One run of a study: ``system`` with ``[simulation]`` keys changed, about 1,000
+    samples recorded whatever the step; returns ``(result, wall seconds)``.
+
+    Raises
+    ------
+    KhopInputError
+        When the run cannot be made (an unstable step) or diverges: the study's
+        row then says why.
+    """
+    sim = system.scenario.simulation
+    T, dt = simulation.get("T", sim.T), simulation.get("dt", sim.dt)
+    run = system.with_simulation(record_every=max(1, int(round(T / dt / 1000))), **simulation)
+    start = time.perf_counter()
+    result = simulate(run)
+    return result, time.perf_counter() - start
+
+
+def check_some_ran(rows: list[dict], study: str, source: str) -> None:
+    """Refuse a study none of whose runs could be made, with the first reason."""
     if all(r["status"] != "ok" for r in rows):
         reasons = sorted({r["status"] for r in rows})
         raise KhopInputError(
-            f"study dt: none of the {len(rows)} runs could be made "
+            f"study {study}: none of the {len(rows)} runs could be made "
             f"({len(reasons)} reason{'s' if len(reasons) > 1 else ''}; first: {reasons[0]})"
-        ).within(scenario.source)
-    return DtStudy(scenario, horizon, tuple(rows))
+        ).within(source)
 
 
 def _skipped(method: str, dt: float, why: str) -> dict:
