@@ -216,7 +216,7 @@ def test_a_link_delivers_the_newest_message_that_has_arrived(lo, hi, loss):
     for k in range(steps):
         ring.push(k, np.full((5, 1), float(k)) + np.arange(5)[:, None] * 1000)
         link.send(k)
-        got = link.received(k)[:, 0]
+        got = link.deliver(k)[:, 0]
         for r in range(m):
             held[r] = _brute_newest(drawn[:, r], k, held[r])
         assert np.array_equal(got, held + (np.arange(m) % 5) * 1000), k
@@ -224,12 +224,11 @@ def test_a_link_delivers_the_newest_message_that_has_arrived(lo, hi, loss):
 
 def test_noise_on_relayed_states_has_the_given_deviation():
     ring = Ring(1)
-    link = Link(
-        ring, np.zeros(20_000, dtype=int), (Delay(0, 0),), 0.0, 0.05, np.random.default_rng(1)
-    )
+    rows, streams = np.zeros(20_000, dtype=int), np.random.default_rng(1)
+    link = Link(ring, rows, (Delay(0, 0),), 0.0, 0.05, np.random.default_rng(2), streams)
     ring.push(0, np.full((1, 2), 4.0))
     link.send(0)
-    errors = link.received(0) - 4.0
+    errors = link.deliver(0) - 4.0
     assert abs(errors.mean()) < 0.05 * 5 / np.sqrt(errors.size)
     assert errors.std() == pytest.approx(0.05, rel=0.03)
 
@@ -269,3 +268,26 @@ def test_every_delay_must_be_a_whole_number_of_the_runs_step():
     ok = khop.builtin_scenario("paper").replace(communication={"relay_delay": 0.004})
     with pytest.raises(KhopInputError, match="whole number of steps"):
         ok.replace(simulation={"dt": 3e-3, "T": 15.0})
+
+
+def test_noise_draws_from_its_own_stream_so_the_losses_stay_the_same():
+    """Noise too small to change a float leaves the run of a lossy channel as it was."""
+    base = khop.builtin_scenario("paper").replace(simulation={"T": 0.5})
+    lossy = {"loss": 0.3, "seed": 4, "relay_delay": {"uniform": [0.0, 0.003]}}
+    a = khop.simulate(base.replace(communication=lossy)).trajectory
+    b = khop.simulate(base.replace(communication={**lossy, "noise": 1e-300})).trajectory
+    for field in ("x", "u", "xhat", "uhat"):
+        assert np.array_equal(getattr(a, field), getattr(b, field)), field
+
+
+@pytest.mark.parametrize(
+    "table, words",
+    [
+        ({"relay_delay": 1e300}, "longer than the run"),
+        ({"state_delay": {"uniform": [0.0, 100.0]}}, "longer than the run"),
+        ({"estimate_delay": 1e-12}, "not a whole number of steps"),
+    ],
+)
+def test_delays_beyond_the_run_or_below_a_step_are_refused(table, words):
+    with pytest.raises(KhopInputError, match=words):
+        khop.builtin_scenario("paper").replace(communication=table)

@@ -123,6 +123,10 @@ def test_the_disturbance_enters_the_plant_only():
         ({"type": "ramp", "amplitude": 1.0}, "[agents] disturbance"),
         ({"type": "sinusoid", "amplitude": 1.0, "frequency": -1.0}, "frequency"),
         ({"type": "constant"}, "amplitude"),
+        ({"type": "constant", "amplitude": 1.0, "agents": []}, "names no agent"),
+        ({"type": "noise", "amplitude": -0.1}, "std: it must be >= 0"),
+        ({"type": "constant", "amplitude": 1.0, "frequency": 2.0}, "frequency is for type"),
+        ({"type": "sinusoid", "amplitude": 1.0, "at": 2.0}, "at is for type = 'step'"),
     ],
 )
 def test_bad_disturbances_are_refused_in_one_line(table, words):

@@ -51,6 +51,9 @@ def test_the_breaking_point_is_the_first_value_some_agent_misses():
     )  # fmt: skip
     study = _study(rows)
     assert study.breaking_point("euler") == 0.5
+    # A run that diverged breaks too, whatever its place.
+    diverged = rows + ({"method": "euler", "value": 0.15, "status": "the run diverged"},)
+    assert _study(diverged).breaking_point("euler") == 0.15
     assert study.findings("euler")["state_breaks_at"] == 0.5
     assert _study(rows[:2]).breaking_point("euler") is None
 
@@ -95,7 +98,7 @@ def test_a_study_is_json_a_figure_and_a_report(delay_study, tmp_path):
     assert "://" not in page.replace("&#58;//", "")
 
 
-def test_the_disturbance_sweep_scales_the_scenarios_own_tables():
+def test_the_disturbance_sweep_sets_the_amplitude_of_the_scenarios_own_tables():
     paper = khop.builtin_scenario("paper")
     sine = {"type": "sinusoid", "amplitude": 1.0, "frequency": 0.5, "agents": [2]}
     study = study_robustness(

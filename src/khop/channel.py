@@ -11,9 +11,9 @@ has its delay in whole steps, fixed or drawn per message from
 
 * estimates: ``estimate_delay``;
 * neighbours' own states: ``state_delay``;
-* relayed states and inputs: ``state_delay + relay_delay`` (the relaying
-  neighbour forwards what it holds of its own neighbour, one hop older
-  again; two independent draws when random).
+* relayed states and inputs: ``state_delay + relay_delay`` (the first hop
+  as any neighbour's value, the second adding the relay's delay; two
+  independent draws when random, one loss for the pair of hops).
 
 A message is lost with probability ``loss``; relayed true states carry
 Gaussian noise of standard deviation ``noise``, drawn once per message.  A
@@ -145,7 +145,11 @@ class Link:
         Summed per message (one draw each): ``(state, relay)`` for relays.
     loss, noise : float
     rng : numpy.random.Generator
-        This link's own stream, so that links draw independently of each other.
+        This link's own stream for delays and losses, so that links draw
+        independently of each other.
+    noise_rng : numpy.random.Generator, optional
+        The noise's own stream (needed with ``noise > 0``), so that turning
+        noise on changes no delay and no loss.
 
     Attributes
     ----------
@@ -153,13 +157,13 @@ class Link:
         What each receiver holds, after :meth:`deliver`.
     """
 
-    def __init__(self, ring: Ring, source, delays, loss: float, noise: float, rng):
+    def __init__(self, ring: Ring, source, delays, loss: float, noise: float, rng, noise_rng=None):
         self.ring = ring
         self.source = np.asarray(source, dtype=np.intp)
         self.delays = tuple(delays)
         self.lo = sum(d.lo for d in self.delays)
         self.hi = sum(d.hi for d in self.delays)
-        self.loss, self.noise, self.rng = float(loss), float(noise), rng
+        self.loss, self.noise, self.rng, self.noise_rng = float(loss), float(noise), rng, noise_rng
         # Fixed and never lost: the message of step k - lo is always the newest.
         self.simple = all(d.fixed for d in self.delays) and self.loss == 0.0
         self.held: np.ndarray | None = None
@@ -211,16 +215,12 @@ class Link:
             self.sent_at[which] = newest[which]
         return self.held
 
-    def received(self, k: int) -> np.ndarray:
-        """:meth:`deliver` (the name tests and readers look for)."""
-        return self.deliver(k)
-
     def _gathered(self, slot: np.ndarray) -> np.ndarray:
         return self._noisy(np.take(slot, self.source, axis=0))
 
     def _noisy(self, values: np.ndarray) -> np.ndarray:
         if self.noise > 0:
-            values += self.noise * self.rng.standard_normal(values.shape)
+            values += self.noise * self.noise_rng.standard_normal(values.shape)
         return values
 
 
@@ -280,11 +280,12 @@ class ChannelRuntime:
             "uhat": Ring(channel.estimate.hi + 1),
         }
         self.pushed = dict.fromkeys(self.rings, -1)
-        streams = np.random.SeedSequence(channel.seed).spawn(5)
+        # One stream per link for delays and losses, and one for the noise.
+        streams = [np.random.default_rng(s) for s in np.random.SeedSequence(channel.seed).spawn(6)]
         rings, loss = self.rings, channel.loss
 
         def link(ring, rows, delays, noise, stream):
-            return Link(rings[ring], rows, delays, loss, noise, np.random.default_rng(stream))
+            return Link(rings[ring], rows, delays, loss, noise, stream, streams[5])
 
         est_rows = source[self.estimate_at]
         self.links = {
@@ -314,7 +315,7 @@ class ChannelRuntime:
         nnz = len(neighbours.indices)
         # Sums each agent's received neighbour states in the order C_true @ x adds them.
         self.gather = sp.csr_array(
-            (np.ones(nnz), np.arange(nnz), neighbours.indptr), shape=(neighbours.shape[0], nnz)
+            (neighbours.data, np.arange(nnz), neighbours.indptr), shape=(neighbours.shape[0], nnz)
         )
 
     @property

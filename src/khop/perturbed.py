@@ -100,7 +100,7 @@ class PerturbedRun:
     dt: float
     k: int = 0
 
-    def push(self) -> np.ndarray | None:
+    def disturbance_now(self) -> np.ndarray | None:
         """``d(k)`` of the step about to be taken (None without a disturbance)."""
         if self.disturbance is None:
             return None
@@ -180,7 +180,7 @@ def perturbed_control(loop: ClosedLoop, run: PerturbedRun, state: LoopState) -> 
 
 
 def _euler(loop: ClosedLoop, run: PerturbedRun, state: LoopState, dt: float, u) -> LoopState:
-    d, ch = run.push(), run.channel
+    d, ch = run.disturbance_now(), run.channel
     if ch is None:
         out = euler_step(loop, run.inner, state, dt, u, disturbance=d)
     else:
@@ -197,7 +197,7 @@ def _euler(loop: ClosedLoop, run: PerturbedRun, state: LoopState, dt: float, u) 
 
 
 def _implicit(loop: ClosedLoop, run: PerturbedRun, state: LoopState, dt: float, u) -> LoopState:
-    d, ch = run.push(), run.channel
+    d, ch = run.disturbance_now(), run.channel
     if ch is None:
         out = implicit_step(loop, run.inner, state, dt, u, disturbance=d)
     elif isinstance(run.inner, _Joint):

@@ -9,6 +9,7 @@ of every run, the figure, and the scenario's TOML.
 from __future__ import annotations
 
 from khop.report_html import escape, figure_section, html_page, html_table, number
+from khop.study import TAIL_FRACTION
 
 __all__ = ["sweep_findings_text", "sweep_report"]
 
@@ -66,7 +67,8 @@ def sweep_report(study, figure_png: bytes) -> str:
         [
             f"<h1>khop study {escape(study.parameter)}: {escape(sc.name)}</h1>",
             f'<p class="meta">{escape(study.label)} swept over {len(rows)} runs; T = '
-            f"{number(study.T)} s; floor = the median over the last 20% of the horizon of the "
+            f"{number(study.T)} s; floor = the median over the last "
+            f"{TAIL_FRACTION:.0%} of the horizon of the "
             f"worst agent's error; reached = below {number(study.tolerance)} at the end and "
             "from some time on.</p>",
             "<h2>Findings</h2>",

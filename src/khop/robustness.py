@@ -8,8 +8,9 @@ delays on the 2-hop propagation and about disturbances):
   relay's (the 2-hop propagation), or every hop's (``on = "all"``);
 * ``loss``: the probability that a message is lost;
 * ``noise``: the standard deviation of the noise on relayed states;
-* ``disturbance``: the amplitude of ``[agents] disturbance`` (the
-  scenario's own tables, or a constant on every agent if it has none).
+* ``disturbance``: the amplitude of ``[agents] disturbance`` (every table
+  of the scenario's own set to it, or a constant on every agent if it has
+  none).
 
 Each run is measured as :mod:`khop.study` measures one: the *floor* of an
 error is the median, over the last :data:`TAIL_FRACTION` of the horizon, of
@@ -161,9 +162,10 @@ class RobustnessStudy:
 
     def breaking_point(self, method: str, error: str = "state") -> float | None:
         """The smallest value at which some agent's error no longer reaches the tolerance
-        (and stays below it); None if every run reaches it."""
-        for r in sorted(self._ok(method), key=lambda r: r["value"]):
-            if r[f"{error}_reach_time"] is None:
+        (and stays below it), or at which the run diverged; None if every run reaches it."""
+        rows = [r for r in self.rows if r["method"] == method]
+        for r in sorted(rows, key=lambda r: r["value"]):
+            if r["status"] != "ok" or r[f"{error}_reach_time"] is None:
                 return r["value"]
         return None
 
@@ -220,9 +222,10 @@ def study_robustness(
     scenario : Scenario
     parameter : {"delay", "loss", "noise", "disturbance"}
     values : sequence of float, optional
-        Default :data:`DEFAULT_VALUES`.  A value the scenario refuses (a delay
-        that is not a whole number of steps) or a run that diverges is a row
-        with the reason as its status.
+        Default :data:`DEFAULT_VALUES`; each once, in increasing order.  A
+        value the scenario refuses (a delay that is not a whole number of
+        steps, a loss of 1) is refused before any run, in one line; a run that
+        diverges is a row with the reason as its status (and a breaking point).
     methods : sequence of str
     on : str
         For ``delay``, a key of :data:`DELAY_KEYS`: which delays take the value.
@@ -239,7 +242,7 @@ def study_robustness(
         raise KhopInputError(f"unknown study {parameter!r}; valid: dt, {', '.join(SWEEPS)}")
     if parameter == "delay" and on not in DELAY_KEYS:
         raise KhopInputError(f"--on {on!r}: valid: {', '.join(DELAY_KEYS)}")
-    chosen = sorted(float(v) for v in (DEFAULT_VALUES[parameter] if values is None else values))
+    chosen = sorted({float(v) for v in (DEFAULT_VALUES[parameter] if values is None else values)})
     if not chosen or any(not np.isfinite(v) or v < 0 for v in chosen):
         raise KhopInputError(f"study {parameter} values {chosen!r} must be numbers >= 0")
     horizon = scenario.simulation.T if T is None else float(T)
@@ -297,7 +300,8 @@ def _rebuilt(base: System, parameter: str, value: float, on: str) -> System:
 
 
 def _disturbance_tables(scenario: Scenario, amplitude: float) -> list[dict]:
-    """The scenario's disturbance tables at ``amplitude``, or a constant on every agent."""
+    """The scenario's disturbance tables, each with its amplitude set to ``amplitude`` (one
+    number for every component), or a constant on every agent if it has none."""
     given = scenario.agents.disturbance
     if given is None or (not isinstance(given, DisturbanceSpec) and not given):
         return [{"type": "constant", "amplitude": amplitude}]

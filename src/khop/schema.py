@@ -308,8 +308,8 @@ class CommunicationSpec(_Spec, kw_only=True):
     """``[communication]``: the channel between neighbours; all zero is the paper's perfect one.
 
     A relayed value (the 2-hop propagation) is ``state_delay + relay_delay``
-    old when it arrives: the relaying neighbour forwards what it holds of its
-    own neighbour (docs/robustness.md).
+    old when it arrives: its first hop as any neighbour's value, plus what the
+    relay adds (docs/design-notes.md, "The channel").
     """
 
     relay_delay: _delay("delay the relay adds to relayed true states and inputs") = 0.0

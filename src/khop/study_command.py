@@ -113,6 +113,7 @@ def sweep_command(args, load, output_folder, progress_for, finish) -> int:
 def print_sweep_table(study) -> None:
     """The sweep's runs, one row each, then each method's findings."""
     from khop.report_sweep import sweep_findings_text
+    from khop.study import TAIL_FRACTION
     from khop.terminal import table
 
     rows = []
@@ -134,7 +135,7 @@ def print_sweep_table(study) -> None:
         )
     table(
         f"{study.parameter.capitalize()} study ({study.scenario.name}, T = {study.T:g} s; floor "
-        "= median over the last 20% of the worst agent's error)",
+        f"= median over the last {TAIL_FRACTION:.0%} of the worst agent's error)",
         [
             "method", study.label, "state floor", "input floor", "state reached",
             "last [s]", "input reached", "objective", "wall [s]", "note",

@@ -150,18 +150,26 @@ def check_values(spec: ScenarioSpec) -> None:
     _check_steps(sim)
     _check_agents(spec.output.agents or (), spec.network, "[output] agents")
     _check_disturbances(agents, spec.network)
-    _check_communication(spec.communication, sim.dt)
+    _check_communication(spec.communication, sim)
 
 
 def delay_steps(value: float, dt: float) -> int | None:
-    """``value / dt`` when it is a whole number of steps (to 1e-9 relative), else None."""
+    """``value / dt`` when it is a whole number of steps (to 1e-9 relative), else None.
+
+    Zero steps only for a value of exactly zero: a delay of 1e-12 s is no
+    channel and no whole step either.
+    """
     steps = value / dt
     whole = round(steps)
+    if whole == 0 and value != 0:
+        return None
     return whole if abs(steps - whole) <= 1e-9 * max(1.0, steps) else None
 
 
-def _check_communication(comm: CommunicationSpec, dt: float) -> None:
-    """Every delay, fixed or each end of ``{uniform = [lo, hi]}``: >= 0 and whole steps."""
+def _check_communication(comm: CommunicationSpec, sim: SimulationSpec) -> None:
+    """Every delay, fixed or each end of ``{uniform = [lo, hi]}``: >= 0, at most T, and
+    whole steps."""
+    dt = sim.dt
     for key in ("relay_delay", "estimate_delay", "state_delay"):
         value = getattr(comm, key)
         ends = value.uniform if isinstance(value, Uniform) else (value,)
@@ -169,6 +177,11 @@ def _check_communication(comm: CommunicationSpec, dt: float) -> None:
         for end in ends:
             if end < 0:
                 raise KhopInputError(f"{where} = {end:g} is negative; a delay is >= 0 seconds")
+            if end > sim.T:
+                raise KhopInputError(
+                    f"{where} = {end:g} s is longer than the run ([simulation] T = {sim.T:g} s): "
+                    "no message would arrive"
+                )
             if delay_steps(end, dt) is None:
                 steps = end / dt
                 raise KhopInputError(
@@ -194,7 +207,19 @@ def _check_disturbances(agents: AgentsSpec, net: NetworkSpec) -> None:
                 f"{where}.amplitude has {len(d.amplitude)} numbers, expected one or dim = "
                 f"{agents.dim} (one per component)"
             )
+        if d.agents is not None and not d.agents:
+            raise KhopInputError(f"{where}.agents = [] names no agent; leave it out for all")
         _check_agents(d.agents or (), net, f"{where}.agents")
+        amplitudes = d.amplitude if isinstance(d.amplitude, tuple) else (d.amplitude,)
+        if d.type == "noise" and min(amplitudes) < 0:
+            raise KhopInputError(f"{where}.amplitude of a noise is its std: it must be >= 0")
+        # A key another shape reads is a mistake, not something to ignore.
+        for key, default, shape in (("frequency", 1.0, "sinusoid"), ("at", 0.0, "step"),
+                                    ("seed", 0, "noise")):  # fmt: skip
+            if getattr(d, key) != default and d.type != shape:
+                raise KhopInputError(
+                    f"{where}.{key} is for type = {shape!r}; a {d.type!r} disturbance has none"
+                )
 
 
 def _check_agents(named, net: NetworkSpec, where: str) -> None:

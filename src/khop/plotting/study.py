@@ -1,4 +1,4 @@
-"""The step-size study's figure."""
+"""The studies' figures: the step-size study and the robustness sweeps."""
 
 from __future__ import annotations
 
