@@ -291,3 +291,18 @@ def test_noise_draws_from_its_own_stream_so_the_losses_stay_the_same():
 def test_delays_beyond_the_run_or_below_a_step_are_refused(table, words):
     with pytest.raises(KhopInputError, match=words):
         khop.builtin_scenario("paper").replace(communication=table)
+
+
+def test_a_run_beyond_the_theorems_says_so_and_judges_no_bound():
+    """A channel leaves the theorems' assumptions: every verdict is open, with the reason."""
+    base = khop.builtin_scenario("paper").replace(simulation={"T": 2.0})
+    perfect = khop.simulate(base).summary()
+    assert perfect["modelled"] is None
+    assert {a["state_verdict"] for a in perfect["agents"]} == {"holds"}
+    delayed = khop.simulate(base.replace(communication={"relay_delay": 0.002})).summary()
+    assert delayed["modelled"] == {"communication": {"relay_delay": 0.002, "seed": 0},
+                                   "disturbance": None}  # fmt: skip
+    for agent in delayed["agents"]:
+        assert agent["state_verdict"] == agent["input_verdict"] == "open"
+        assert "outside the theorems' assumptions" in agent["state_verdict_reason"]
+        assert agent["state_exact_verdict"] is None

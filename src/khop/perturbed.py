@@ -62,7 +62,31 @@ from khop.methods import (
 )
 from khop.observer import rates_from_innovations, summed_received
 
-__all__ = ["PERTURBED", "PerturbedRun", "perturbed_control", "require_ideal"]
+__all__ = ["PERTURBED", "PerturbedRun", "perturbation", "perturbed_control", "require_ideal"]
+
+
+def perturbation(loop: ClosedLoop) -> dict | None:
+    """What a loop models beyond the paper's world, for summaries: ``{"communication":
+    {key: value} of the keys set, "disturbance": [tables]}``; None for the paper's."""
+    if not loop.perturbed:
+        return None
+    comm = loop.communication
+    channel = None
+    if comm is not None:
+        fields = ("relay_delay", "estimate_delay", "state_delay", "loss", "noise")
+        channel = {
+            key: (list(value.uniform) if hasattr(value, "uniform") else value)
+            for key in fields
+            if (value := getattr(comm, key)) != 0.0
+        }
+        channel["seed"] = comm.seed
+    tables = None
+    if loop.disturbance is not None:
+        tables = [
+            {"type": t.kind, "amplitude": t.amplitude.tolist(), "agents": len(t.rows)}
+            for t in loop.disturbance.terms
+        ]
+    return {"communication": channel, "disturbance": tables}
 
 
 def require_ideal(system, what: str) -> None:

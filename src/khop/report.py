@@ -287,16 +287,35 @@ def _recorded_row(summary: dict) -> list[list[str]]:
 
 
 def _incomplete_banner(summary: dict) -> str:
-    """What an interrupted run's report says first."""
+    """What an interrupted run's report says first; and what a run models beyond the paper."""
+    modelled = summary.get("modelled")
+    outside = (
+        ""
+        if not modelled
+        else '<p class="warn"><strong>Beyond the theorems:</strong> this run models '
+        f"{escape(_modelled_words(modelled))}; the bounds below are no guarantee here, so "
+        "every verdict is open (docs/robustness.md).</p>"
+    )
     if summary.get("complete", True):
-        return ""
-    return (
+        return outside
+    return outside + (
         '<p class="warn"><strong>Incomplete run:</strong> interrupted after '
         f"{summary['steps']} of {summary['steps_total']} steps, at t = {number(summary['T'])} s "
         f"of {number(summary.get('T_scenario'))} s. The bounds are judged by the time reached; "
         "results.nc holds the samples computed (complete = 0), and "
         "<code>khop plot results.nc</code> draws their figures.</p>"
     )
+
+
+def _modelled_words(modelled: dict) -> str:
+    parts = []
+    if modelled.get("communication"):
+        keys = {k: v for k, v in modelled["communication"].items() if k != "seed"}
+        parts.append("a channel (" + ", ".join(f"{k} = {v}" for k, v in keys.items()) + ")")
+    if modelled.get("disturbance"):
+        kinds = ", ".join(t["type"] for t in modelled["disturbance"])
+        parts.append(f"a disturbance on the plants ({kinds})")
+    return " and ".join(parts)
 
 
 def compare_report(comparison, figures: Mapping | None = None) -> str:

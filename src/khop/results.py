@@ -130,7 +130,10 @@ class SimulationResult:
             converged although ``T`` passed it) or ``"open"`` (not converged,
             ``T`` before the bound), with its reason
             (:func:`khop.metrics.time_verdict`); null for an agent nobody
-            estimates.  Under Euler, ``*_floor_estimate`` is the chattering
+            estimates.  ``"modelled"`` says what a run models beyond the
+            paper's world (``{"communication", "disturbance"}``, null for the
+            paper's); then every verdict is ``"open"``, the theorems' bounds
+            being no guarantee there.  Under Euler, ``*_floor_estimate`` is the chattering
             floor (:func:`khop.metrics.euler_floor`).  The events per agent:
             ``*_reached_at`` (first time below tolerance), ``*_stays_below``
             (whether it never rises above again), and ``*_exact_at`` (first

@@ -24,6 +24,7 @@ from khop.metrics import (
     reached_at,
     time_verdict,
 )
+from khop.perturbed import perturbation
 from khop.system import System, build_system, round_down
 
 __all__ = [
@@ -297,6 +298,7 @@ def run_summary(result) -> dict:
     labels = system.structure.network.labels
     T, dt, dim, euler = sc.simulation.T, sc.simulation.dt, system.model.dim, sc.simulation.method
     interval = sc.simulation.record_every * dt  # how finely a convergence time is known
+    modelled = perturbation(system.loop)
     agents = []
     for i in range(len(labels)):
         size = int(d.block_size[i])
@@ -311,6 +313,12 @@ def run_summary(result) -> dict:
         inputs = time_verdict(
             cu[i], tu[i], T, floor=floors[1], tolerance=tol, gain="π", resolution=interval
         )
+        exact = (
+            time_verdict(zx[i], tx[i], T, resolution=interval)[0],
+            time_verdict(zu[i], tu[i], T, resolution=interval)[0],
+        )
+        if modelled is not None:  # the theorems say nothing of this run
+            state, inputs, exact = _outside(state, tx[i]), _outside(inputs, tu[i]), (None, None)
         agents.append(
             {
                 "label": label(labels[i]),
@@ -326,7 +334,7 @@ def run_summary(result) -> dict:
                 "state_reached_at": number(rx[i]),
                 "state_stays_below": bool(rx[i] == cx[i]),
                 "state_exact_at": number(zx[i]),
-                "state_exact_verdict": time_verdict(zx[i], tx[i], T, resolution=interval)[0],
+                "state_exact_verdict": exact[0],
                 "input_error_initial": float(eu[0, i]),
                 "input_error_max": float(eu[:, i].max()),
                 "input_error_final": float(eu[-1, i]),
@@ -338,7 +346,7 @@ def run_summary(result) -> dict:
                 "input_reached_at": number(ru[i]),
                 "input_stays_below": bool(ru[i] == cu[i]),
                 "input_exact_at": number(zu[i]),
-                "input_exact_verdict": time_verdict(zu[i], tu[i], T, resolution=interval)[0],
+                "input_exact_verdict": exact[1],
             }
         )
     obj = result.objective_errors()
@@ -357,6 +365,19 @@ def run_summary(result) -> dict:
         "objective_error_final": float(obj[-1]),
         "objective_converged_at": number(converged_at(t, obj[:, None], tol)[0]),
         "warnings": list(system.warnings),
+        "modelled": modelled,
         "khop_version": __version__,
         "agents": agents,
     }
+
+
+def _outside(verdict: tuple, bound: float) -> tuple[str | None, str | None]:
+    """A time bound's verdict on a run the theorems do not cover (a channel, a disturbance):
+    open, saying why; None where there was no bound to judge."""
+    if verdict[0] is None:
+        return verdict
+    return "open", (
+        f"this run models [communication] or a disturbance, outside the theorems' "
+        f"assumptions (a perfect channel, exact plants): the bound {bound:.4g} s is no "
+        "guarantee here"
+    )
