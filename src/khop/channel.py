@@ -167,8 +167,11 @@ class Link:
         # Fixed and never lost: the message of step k - lo is always the newest.
         self.simple = all(d.fixed for d in self.delays) and self.loss == 0.0
         self.held: np.ndarray | None = None
-        self.sent_at = np.zeros(len(self.source), dtype=np.int64)
-        self.drawn = np.zeros((self.hi + 1, len(self.source)), dtype=np.int32)
+        # The delays drawn for the messages of the last hi + 1 steps, and the step each
+        # held value was sent at: only where a message may be late or lost.
+        m = len(self.source)
+        self.drawn = None if self.simple else np.zeros((self.hi + 1, m), dtype=np.int32)
+        self.sent_at = None if self.simple else np.zeros(m, dtype=np.int64)
 
     def send(self, k: int) -> None:
         """Draw the delay (or loss) of each message sent at step ``k``, after the ring's push."""
