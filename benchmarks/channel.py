@@ -34,20 +34,10 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 
+from teams import team_scenario  # noqa: E402
+
 import khop  # noqa: E402
 from khop.integrate import integrate  # noqa: E402
-
-SCENARIO = """name = "channel-bench"
-[network]
-generator = {{ type = "random_geometric", n = {n}, mean_degree = 8, seed = 3, \
-component = "largest" }}
-k = 3
-[controller]
-task = {{ type = "hops", hops = [2, 3], per_agent = 2, seed = 1 }}
-[simulation]
-T = {T}
-dt = 1e-3
-"""
 
 CHANNELS = {
     "perfect": {},
@@ -67,7 +57,7 @@ def main() -> None:
     args = parser.parse_args()
     T = args.steps * 1e-3
     for n in args.sizes:
-        base = khop.parse_scenario(SCENARIO.format(n=n, T=T))
+        base = khop.parse_scenario(team_scenario("channel-bench", n, T, mean_degree=8, seed=3))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             systems = {

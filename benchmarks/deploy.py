@@ -20,18 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-SCENARIO = """name = "deploy-bench"
-[network]
-generator = {{ type = "random_geometric", n = {n}, mean_degree = 6, seed = 2, \
-    component = "largest" }}
-k = 3
-[controller]
-task = {{ type = "hops", hops = [2, 3], per_agent = 2, seed = 1 }}
-[simulation]
-T = {T}
-dt = 1e-3
-record_every = 10
-"""
+from teams import team_scenario
 
 
 def main() -> None:
@@ -42,7 +31,7 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.toml"
-        path.write_text(SCENARIO.format(n=args.agents, T=args.T))
+        path.write_text(team_scenario("deploy-bench", args.agents, args.T, mean_degree=6, seed=2))
         start = time.perf_counter()
         done = subprocess.run(
             [sys.executable, "-m", "khop", "deploy", str(path), "--out", f"{tmp}/out",
