@@ -85,7 +85,8 @@ def parse_values(words: list[str] | None, units: bool) -> list[float] | None:
         try:
             value = float(text) * scale
         except ValueError:
-            raise KhopInputError(f"--values: {word!r} is not a number") from None
+            hint = " (a scenario goes before --values)" if text.isidentifier() else ""
+            raise KhopInputError(f"--values: {word!r} is not a number{hint}") from None
         if not value >= 0 or value == float("inf"):
             raise KhopInputError(f"--values: {word!r} is not a finite number >= 0")
         values.append(value)
