@@ -372,20 +372,12 @@ class ChannelRuntime:
     def estimates(self, kind: str, k: int) -> np.ndarray:
         """The estimates the estimate terms carry at step ``k``, shape (n_estimate_terms, N),
         in the order of ``estimate_at``; read-only."""
-        link = self.links[f"estimates {kind}"]
-        if link.simple:
-            return np.take(link.slot(k), link.source, axis=0)
         return self._deliver(f"estimates {kind}", k)
 
     def relay_offsets(self, kind: str, truth: np.ndarray, k: int) -> np.ndarray | None:
         """``delta_p = sum over p's relays (received - true)``, (n_pairs, N), at step ``k``;
         None where every relayed value is exact (the implicit step's shift)."""
-        link = self.links[f"relayed {kind}"]
-        values = (
-            np.take(link.slot(k), link.source, axis=0)
-            if link.simple and link.noise == 0
-            else self._deliver(f"relayed {kind}", k)
-        )
+        values = self._deliver(f"relayed {kind}", k)
         off = np.zeros((self.n_terms, truth.shape[1]))
         off[self.relay_at] = values - np.take(truth, self.relay_source, axis=0)
         if not off.any():

@@ -180,16 +180,21 @@ class ImplicitBlocks:
         return self.scratch["arrays"]
 
 
-def implicit_init(loop: ClosedLoop, dt: float) -> ImplicitBlocks:
-    """Build the per-target problems of both observers for step ``dt``."""
+def implicit_init(loop: ClosedLoop, dt: float, coupling=None) -> ImplicitBlocks:
+    """Build the per-target problems of both observers for step ``dt``.
+
+    ``coupling`` replaces the pair structure's ``M`` (anything with ``M``,
+    ``target`` and ``n_pairs``): :mod:`khop.perturbed` gives ``diag(n_p)``,
+    one problem per pair, where no agent can solve jointly with its neighbours.
+    """
     st, g = loop.structure, loop.gains
-    n = st.network.n
+    coupling = st if coupling is None else coupling
     omega, theta, pi = g.by_target(st)
     dim = loop.model.dim
-    pieces = Pieces.of(st)  # both observers solve per piece of the same M_l
+    pieces = Pieces.of(coupling)  # both observers solve per piece of the same M_l
     return ImplicitBlocks(
-        state=BlockLassoSet.build(st, dim, g.G, dt * omega, dt * theta, pieces),
-        input=BlockLassoSet.build(st, dim, None, np.zeros(n), dt * pi, pieces),
+        state=BlockLassoSet.build(coupling, dim, g.G, dt * omega, dt * theta, pieces),
+        input=BlockLassoSet.build(coupling, dim, None, np.zeros(len(omega)), dt * pi, pieces),
     )
 
 

@@ -47,8 +47,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from khop.channel import Channel, ChannelRuntime
+from khop.disturbance import disturbances_of
 from khop.errors import KhopInputError
-from khop.implicit import BlockLassoSet, Pieces
 from khop.methods import (
     METHODS,
     ClosedLoop,
@@ -58,11 +58,30 @@ from khop.methods import (
     euler_step,
     implicit_init,
     implicit_step,
+    nominal_control,
     plant_step,
 )
 from khop.observer import rates_from_innovations, summed_received
+from khop.schema import CHANNEL_KEYS
 
-__all__ = ["PERTURBED", "PerturbedRun", "perturbation", "perturbed_control", "require_ideal"]
+__all__ = [
+    "PERTURBED",
+    "PerturbedRun",
+    "perturbation",
+    "perturbations_of",
+    "perturbed_control",
+    "require_ideal",
+]
+
+
+def perturbations_of(scenario, labels, dim: int) -> dict:
+    """A scenario's ``communication`` (None when perfect) and ``disturbance`` (None when
+    there is none), as :class:`~khop.methods.ClosedLoop` takes them, for agents ``labels``."""
+    comm = scenario.communication
+    return {
+        "communication": None if comm.perfect else comm,
+        "disturbance": disturbances_of(scenario.agents.disturbance, labels, dim),
+    }
 
 
 def perturbation(loop: ClosedLoop) -> dict | None:
@@ -73,10 +92,9 @@ def perturbation(loop: ClosedLoop) -> dict | None:
     comm = loop.communication
     channel = None
     if comm is not None:
-        fields = ("relay_delay", "estimate_delay", "state_delay", "loss", "noise")
         channel = {
             key: (list(value.uniform) if hasattr(value, "uniform") else value)
-            for key in fields
+            for key in CHANNEL_KEYS
             if (value := getattr(comm, key)) != 0.0
         }
         channel["seed"] = comm.seed
@@ -170,18 +188,11 @@ def _init(name: str):
     return init
 
 
-def _decoupled_blocks(loop: ClosedLoop, dt: float) -> tuple[BlockLassoSet, BlockLassoSet]:
+def _decoupled_blocks(loop: ClosedLoop, dt: float) -> ImplicitBlocks:
     """Both observers' per-pair problems, ``Q = (n_p G)^{-1} + h omega I`` (state)."""
-    st, g = loop.structure, loop.gains
-    count = st.M.diagonal()
-    alone = _Decoupled(sp.csr_array(sp.diags_array(count)), st.target, st.n_pairs)
-    omega, theta, pi = g.by_target(st)
-    pieces = Pieces.of(alone)
-    dim = loop.model.dim
-    return (
-        BlockLassoSet.build(alone, dim, g.G, dt * omega, dt * theta, pieces),
-        BlockLassoSet.build(alone, dim, None, np.zeros(len(omega)), dt * pi, pieces),
-    )
+    st = loop.structure
+    alone = _Decoupled(sp.csr_array(sp.diags_array(st.M.diagonal())), st.target, st.n_pairs)
+    return implicit_init(loop, dt, alone)
 
 
 def _control(loop: ClosedLoop, ch: ChannelRuntime, k: int, x, xhat) -> np.ndarray:
@@ -195,7 +206,7 @@ def perturbed_control(loop: ClosedLoop, run: PerturbedRun, state: LoopState) -> 
     """``u(k)``: the controller with each agent's 1-hop terms as the channel delivered them."""
     ch, k = run.channel, run.k
     if ch is None:
-        return loop.input(state.x, state.xhat) if state.u is None else state.u
+        return nominal_control(loop, run, state)
     for name, values in (("x", state.x), ("xhat", state.xhat), ("uhat", state.uhat)):
         ch.push(name, k, values)  # the implicit step may have pushed them already
     u = _control(loop, ch, k, state.x, state.xhat) if state.u is None else state.u
@@ -224,84 +235,68 @@ def _implicit(loop: ClosedLoop, run: PerturbedRun, state: LoopState, dt: float, 
     d, ch = run.disturbance_now(), run.channel
     if ch is None:
         out = implicit_step(loop, run.inner, state, dt, u, disturbance=d)
-    elif isinstance(run.inner, _Joint):
-        out = _implicit_joint(loop, run, state, dt, u, d)
     else:
-        out = _implicit_decoupled(loop, run, state, dt, u, d)
+        out = _implicit_channel(loop, run, state, dt, u, d)
     run.k += 1
     return out
 
 
-def _implicit_joint(loop, run, state, dt, u, d) -> LoopState:
-    """The perfect implicit step with the relays' errors as a shift (module docstring)."""
-    ch, k, st, model = run.channel, run.k, loop.structure, loop.model
-    blocks = run.inner.blocks
-    x_next = plant_step(model, state.x, u, dt, d)
-    ch.push("x", k + 1, x_next)
-    explicit = state.uhat if model.is_zero else model.drift(state.xhat) + state.uhat
-    warm = state.warm
-    solved = []
-    for lasso, kind in ((blocks.state, "x"), (blocks.input, "u")):
-        if kind == "x":
-            truth, estimate = x_next, state.xhat
-        else:  # u(t+h), from the new estimates and the 1-hop states received at k + 1
-            ch.push("xhat", k + 1, solved[0][0])
-            truth, estimate = _control(loop, ch, k + 1, x_next, solved[0][0]), state.uhat
-            ch.push("u", k + 1, truth)
-        true_next = np.take(truth, st.target, axis=0)
-        r = true_next - estimate
-        if kind == "x":
-            r -= dt * explicit
-        shift = ch.relay_offsets(kind, truth, k + 1)
-        if shift is not None:
-            shift = run.inner.M.solve(shift)
-            r += shift
-        r = r.ravel()
-        start = lasso.cold_start(r) if warm is None else warm[len(solved)]
-        err, start, bad = lasso.step(r, start)
-        new = true_next if err is None else true_next - err.reshape(true_next.shape)
-        solved.append((new if shift is None else new + shift, start, bad))
-    (xhat_next, warm_x, bad_x), (uhat_next, warm_u, bad_u) = solved
-    return LoopState(x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u, truth)
-
-
-def _implicit_decoupled(loop, run, state, dt, u, d) -> LoopState:
-    """Each pair's own problem from what it received (module docstring)."""
+def _implicit_channel(loop, run, state, dt, u, d) -> LoopState:
+    """One implicit step through the channel, joint or per pair (module docstring)."""
     ch, k, model = run.channel, run.k, loop.model
-    state_blocks, input_blocks = run.inner
-    count = loop.structure.M.diagonal()[:, None]
+    joint = isinstance(run.inner, _Joint)
+    blocks = run.inner.blocks if joint else run.inner
     x_next = plant_step(model, state.x, u, dt, d)
     ch.push("x", k + 1, x_next)
     explicit = state.uhat if model.is_zero else model.drift(state.xhat) + state.uhat
     warm = state.warm
     solved = []
     u_next = None
-    for blocks, kind in ((state_blocks, "x"), (input_blocks, "u")):
+    for lasso, kind in ((blocks.state, "x"), (blocks.input, "u")):
         if kind == "x":
             own, estimate = x_next, state.xhat
-        else:
+        else:  # u(t+h), from the new estimates and the 1-hop states received at k + 1
             ch.push("xhat", k + 1, solved[0][0])
             u_next = _control(loop, ch, k + 1, x_next, solved[0][0])
             ch.push("u", k + 1, u_next)
             own, estimate = u_next, state.uhat
-        received = ch.received(kind, own, k, k + 1)
+        target, shift = (_joint_target if joint else _own_target)(loop, run, kind, own, dt)
+        r = target - estimate
         if kind == "x":
-            # A neighbour's estimate of step k, advanced by the explicit part of its own
-            # update (f(E) + A E + Uhat, all in its messages): what it will be at k + 1
-            # once it agrees, so that the step's lag leaves no floor of its own.
-            est, u_est = ch.estimates("x", k), ch.estimates("u", k)
-            ahead = u_est if model.is_zero else model.drift(est) + u_est
-            received[ch.estimate_at] += dt * ahead
-        # c_p, the mean of what pair p received, stands where the true value stood.
-        mean = summed_received(ch.terms, received, np.zeros_like(estimate))
-        mean /= count
-        r = mean - estimate if kind == "u" else mean - estimate - dt * explicit
+            r -= dt * explicit
+        if shift is not None:
+            r += shift
         r = r.ravel()
-        start = blocks.cold_start(r) if warm is None else warm[len(solved)]
-        err, start, bad = blocks.step(r, start)
-        solved.append((mean if err is None else mean - err.reshape(mean.shape), start, bad))
+        start = lasso.cold_start(r) if warm is None else warm[len(solved)]
+        err, start, bad = lasso.step(r, start)
+        new = target if err is None else target - err.reshape(target.shape)
+        solved.append((new if shift is None else new + shift, start, bad))
     (xhat_next, warm_x, bad_x), (uhat_next, warm_u, bad_u) = solved
     return LoopState(x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u, u_next)
+
+
+def _joint_target(loop, run, kind, own, dt):
+    """The perfect step's target, each pair's true ``v_l(t+h)``, and the relays' shift
+    ``M^{-1} delta`` (None where every relayed value is exact)."""
+    shift = run.channel.relay_offsets(kind, own, run.k + 1)
+    target = np.take(own, loop.structure.target, axis=0)
+    return target, None if shift is None else run.inner.M.solve(shift)
+
+
+def _own_target(loop, run, kind, own, dt):
+    """``c_p``, the mean of what pair ``p`` received, where the true value stood; no shift."""
+    ch, k, model = run.channel, run.k, loop.model
+    received = ch.received(kind, own, k, k + 1)
+    if kind == "x":
+        # A neighbour's estimate of step k, advanced by the explicit part of its own
+        # update (f(E) + A E + Uhat, all in its messages): what it will be at k + 1
+        # once it agrees, so that the step's lag leaves no floor of its own.
+        est, u_est = ch.estimates("x", k), ch.estimates("u", k)
+        ahead = u_est if model.is_zero else model.drift(est) + u_est
+        received[ch.estimate_at] += dt * ahead
+    mean = summed_received(ch.terms, received, np.zeros((len(ch.terms.order), own.shape[1])))
+    mean /= loop.structure.M.diagonal()[:, None]
+    return mean, None
 
 
 #: The methods of :data:`khop.methods.METHODS`, for perturbed loops.

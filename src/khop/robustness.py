@@ -29,10 +29,10 @@ from pathlib import Path
 import numpy as np
 
 from khop.config import Scenario
-from khop.disturbance import disturbances_of
 from khop.errors import KhopInputError
 from khop.fileio import atomic_write, write_folder, write_json
 from khop.metrics import converged_at
+from khop.perturbed import perturbations_of
 from khop.schema import DisturbanceSpec
 from khop.study import TAIL_FRACTION, check_some_ran, timed_run
 from khop.system import System, build_system
@@ -286,13 +286,8 @@ def _rebuilt(base: System, parameter: str, value: float, on: str) -> System:
         scenario = sc.replace(communication={parameter: value})
     else:
         scenario = sc.replace(agents={"disturbance": _disturbance_tables(sc, value)})
-    comm = scenario.communication
     loop = dataclasses.replace(
-        base.loop,
-        communication=None if comm.perfect else comm,
-        disturbance=disturbances_of(
-            scenario.agents.disturbance, base.network.labels, base.model.dim
-        ),
+        base.loop, **perturbations_of(scenario, base.network.labels, base.model.dim)
     )
     built = dataclasses.replace(base, scenario=scenario, loop=loop)
     built._cache.update(base._cache)  # the plant's bound does not depend on the channel

@@ -35,6 +35,7 @@ __all__ = [
     "ScenarioSpec",
     "SimulationSpec",
     "Uniform",
+    "CHANNEL_KEYS",
     "CommunicationSpec",
     "DISTURBANCE_TYPES",
     "DisturbanceSpec",
@@ -331,13 +332,11 @@ class CommunicationSpec(_Spec, kw_only=True):
     @property
     def perfect(self) -> bool:
         """Whether every key is at its default: no delay, loss or noise (the paper's channel)."""
-        return (
-            self.relay_delay == 0.0
-            and self.estimate_delay == 0.0
-            and self.state_delay == 0.0
-            and self.loss == 0.0
-            and self.noise == 0.0
-        )
+        return all(getattr(self, key) == 0.0 for key in CHANNEL_KEYS)
+
+
+#: The ``[communication]`` keys that perturb the channel (all but ``seed``).
+CHANNEL_KEYS = ("relay_delay", "estimate_delay", "state_delay", "loss", "noise")
 
 
 class ScenarioSpec(_Spec, kw_only=True):

@@ -29,13 +29,13 @@ import numpy as np
 from khop.config import Scenario
 from khop.controllers import TaskController, make_controller
 from khop.design import ObserverDesign, design_observer
-from khop.disturbance import disturbances_of
 from khop.dynamics import AgentModel, make_model
 from khop.errors import KhopInputError, KhopWarning
 from khop.generators import generated_network
 from khop.graph import Network, PairStructure, pair_structure
 from khop.methods import ClosedLoop, LoopState
 from khop.observer import ObserverGains
+from khop.perturbed import perturbations_of
 from khop.plant import NominalSpectrum, nominal_spectrum, plant_dt_max
 from khop.schema import FlockingGain, OffsetsSpec, Uniform
 from khop.tasks import offsets_of, task_edges_of
@@ -326,14 +326,12 @@ def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None])
         raise KhopInputError(
             f"[controller] {message}" if message.startswith("task edge") else message
         ) from None
-    comm = scenario.communication
     loop = ClosedLoop(
         structure,
         model,
         controller,
         ObserverGains.from_design(structure, design),
-        communication=None if comm.perfect else comm,
-        disturbance=disturbances_of(agents.disturbance, network.labels, model.dim),
+        **perturbations_of(scenario, network.labels, model.dim),
     )
     system = System(
         scenario=scenario,
