@@ -37,7 +37,7 @@ if str(ROOT / "src") not in sys.path:
 from teams import team_scenario  # noqa: E402
 
 import khop  # noqa: E402
-from khop.integrate import integrate  # noqa: E402
+from khop.engines.local import integrate  # noqa: E402
 
 CHANNELS = {
     "perfect": {},

@@ -1,7 +1,7 @@
 """Time what ``khop run`` spends on the simulation and on its output, in one run.
 
 ``khop run`` on the paper scenario does three things after parsing its
-arguments (see ``khop.cli._cmd_run``):
+arguments (see ``khop.cli.main._cmd_run``):
 
 (a) ``khop.simulate(scenario)``;
 (b) ``result.save(folder)``: ``results.nc``, ``summary.json`` and the PNG
@@ -38,7 +38,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 import khop  # noqa: E402
 from khop.plotting import plot_run, save_figures  # noqa: E402
-from khop.report import run_report, write_report  # noqa: E402
+from khop.report.run import run_report, write_report  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -45,8 +45,7 @@ import networkx as nx
 import numpy as np
 
 import khop
-from khop.integrate import METHODS
-from khop.methods import LoopState
+from khop.stepping.methods import METHODS, LoopState
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from observer_step import geometric_graph  # noqa: E402  (the same graph as that benchmark)

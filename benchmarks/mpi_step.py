@@ -66,7 +66,7 @@ def measure(text: str, ranks: int, *, steps: int = 30, warm: int = 5, triad_mib:
         ``n, pairs, ranks, setup_s, step_1_s, step_r_s, speedup, best_speedup, halo_rows,
         peak_mib_per_rank, triad_1_gbs, triad_r_gbs, triad_ratio``.
     """
-    from khop.mpi import mpiexec_path
+    from khop.cli.mpi import mpiexec_path
 
     with tempfile.TemporaryDirectory() as tmp:
         path, out = Path(tmp) / "scenario.toml", Path(tmp) / "out.json"
@@ -94,9 +94,9 @@ def _triad(mib: int, repeats: int = 7) -> float:
 def _worker(path: str, out: str, steps: int, warm: int, triad_mib: int) -> None:
     from mpi4py import MPI
 
-    from khop.methods import METHODS
-    from khop.mpi import mpi_transport
-    from khop.mpi.engine import prepare_rank
+    from khop.engines.mpi import mpi_transport
+    from khop.engines.mpi.engine import prepare_rank
+    from khop.stepping.methods import METHODS
 
     comm = MPI.COMM_WORLD
     rank, size = comm.Get_rank(), comm.Get_size()

@@ -8,9 +8,9 @@ product evaluated right to left as matrix-vector products.  Cases: the
 paper's path 1-2-3-4 (k = 3, N = 2) and a connected random geometric graph of
 200 agents with about 5,000 (estimator, target) pairs at k = 3, N = 2.
 
-Part 2.  A whole forward-Euler step (``khop.methods.euler_step``, the
+Part 2.  A whole forward-Euler step (``khop.stepping.methods.euler_step``, the
 controller's input held fixed) on the numpy path and with the fused numba
-kernel (:mod:`khop.kernels`), on random geometric graphs (mean degree 8, the
+kernel (:mod:`khop.stepping.kernels`), on random geometric graphs (mean degree 8, the
 largest component, k = 3, N = 2, task partners 2 and 3 hops away) of
 ``--sizes`` agents, from perturbed estimates.  It prints both median step
 times, their ratio, whether the two steps are identical, and each path's
@@ -20,7 +20,7 @@ move, at the least (as in ``benchmarks/scale.py``): estimates read and
 written, ``2 x 2N x 8`` per pair, plus per innovation term one gathered
 source row and its index, ``2N x 8 + 8``.  It also prints what choosing numba
 costs once per process (``import numba`` and loading the cached kernel), the
-cost that ``khop.kernels.NUMBA_MIN_PAIRS`` weighs.
+cost that ``khop.stepping.kernels.NUMBA_MIN_PAIRS`` weighs.
 
 Every number is a median over ``--repeats`` repeats in this one run, after a
 warm-up; the paths and the triad take turns within each repeat, so that load
@@ -53,10 +53,10 @@ for path in (ROOT, ROOT / "src"):
         sys.path.insert(0, str(path))
 
 import khop  # noqa: E402
-from khop.dynamics import make_model  # noqa: E402
-from khop.graph import Network, pair_structure  # noqa: E402
-from khop.methods import LoopState, euler_init, euler_step  # noqa: E402
-from khop.observer import ObserverGains, observer_rates  # noqa: E402
+from khop.control.dynamics import make_model  # noqa: E402
+from khop.control.observer import ObserverGains, observer_rates  # noqa: E402
+from khop.network.graph import Network, pair_structure  # noqa: E402
+from khop.stepping.methods import LoopState, euler_init, euler_step  # noqa: E402
 from tests.reference.phat import LiteralObserver  # noqa: E402
 
 DT = 1e-3
@@ -256,7 +256,7 @@ def once_per_process() -> tuple[float, float]:
     process on the paper's scenario."""
     code = (
         "import os, time; os.environ['KHOP_KERNEL'] = 'numba'; import khop; "
-        "from khop.methods import euler_init, euler_step; "
+        "from khop.stepping.methods import euler_init, euler_step; "
         "s = khop.build_system(khop.builtin_scenario()); lp, st = s.loop, s.initial_state(); "
         "u = lp.input(st.x, st.xhat); t0 = time.perf_counter(); import numba; "
         "t1 = time.perf_counter(); a = euler_init(lp, 1e-3); euler_step(lp, a, st, 1e-3, u); "

@@ -53,7 +53,7 @@ if str(ROOT / "src") not in sys.path:
     sys.path.insert(0, str(ROOT / "src"))
 
 import khop  # noqa: E402
-from khop.methods import METHODS, LoopState  # noqa: E402
+from khop.stepping.methods import METHODS, LoopState  # noqa: E402
 
 MEAN_DEGREE = 8
 

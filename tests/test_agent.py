@@ -6,15 +6,15 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from khop.agent import agent_observers, communication_load, messages_from
-from khop.design import design_observer
-from khop.dynamics import apply_rows, make_model
-from khop.graph import Network, pair_structure
-from khop.observer import (
+from khop.control.agent import agent_observers, communication_load, messages_from
+from khop.control.design import design_observer
+from khop.control.dynamics import apply_rows, make_model
+from khop.control.observer import (
     ObserverGains,
     observer_rates,
     rates_from_innovations,
 )
+from khop.network.graph import Network, pair_structure
 
 
 def cases():

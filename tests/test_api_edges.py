@@ -10,7 +10,7 @@ import pytest
 import xarray as xr
 
 import khop
-from khop.cli import main
+from khop.cli.main import main
 from khop.errors import KhopInputError
 
 
@@ -64,7 +64,7 @@ def test_an_example_name_typo_suggests_the_name(tmp_path, capsys, monkeypatch):
 
 def test_plot_on_a_scenario_file_says_what_it_is(tmp_path, capsys):
     path = tmp_path / "paper.toml"
-    path.write_text(khop.config.example_text("paper"))
+    path.write_text(khop.scenario.spec.example_text("paper"))
     assert main(["plot", str(path)]) == 2
     err = capsys.readouterr().err.strip()
     assert "is a scenario file (TOML), not results" in err and f"khop run {path}" in err
@@ -74,7 +74,7 @@ def test_plot_on_a_scenario_file_says_what_it_is(tmp_path, capsys):
 
 def test_times_in_json_are_rounded_to_the_step(tmp_path, capsys):
     sc = tmp_path / "short.toml"
-    sc.write_text(khop.config.example_text("paper").replace("T = 15.0", "T = 1.0"))
+    sc.write_text(khop.scenario.spec.example_text("paper").replace("T = 15.0", "T = 1.0"))
     assert main(["run", str(sc), "--out", str(tmp_path / "o"), "--json"]) == 0
     data = json.loads(capsys.readouterr().out)
     times = [a["state_converged_at"] for a in data["agents"]]

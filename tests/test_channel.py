@@ -1,4 +1,4 @@
-"""The communication model (khop.channel, khop.perturbed) against literal recursions.
+"""The communication model (khop.stepping.channel and .perturbed) against literal recursions.
 
 Oracles: the paper's observer and the consensus law written out by hand,
 agent by agent, with the received values taken from a list of past steps;
@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 import khop
-from khop.channel import Delay, Link, Ring
+from khop.engines.local import integrate
 from khop.errors import KhopInputError
-from khop.integrate import integrate
-from khop.schema import CommunicationSpec
+from khop.scenario.schema import CommunicationSpec
+from khop.stepping.channel import Delay, Link, Ring
 
 DT = 0.01
 GAINS = {"G": 2.0, "omega": 1.5, "theta": 0.7, "pi": 0.9}

@@ -2,7 +2,7 @@
 
 Every case edits the built-in paper scenario (``khop example paper``) in one
 place, writes it to ``tmp_path`` and runs ``khop run`` in-process.  The
-contract checked for each bad input (README, "Bad input"; ``khop.cli``):
+contract checked for each bad input (README, "Bad input"; ``khop.cli.main``):
 
 * exit status 2 and no traceback;
 * exactly one line on stderr, ``khop: error: ...``, naming the scenario file,
@@ -28,13 +28,15 @@ from pathlib import Path
 import pytest
 import tomli_w
 
-from khop.cli import main
-from khop.controllers import CONTROLLERS
-from khop.dynamics import MODELS
-from khop.graph import SCHEMES
-from khop.integrate import METHODS
+from khop.cli.main import main
+from khop.control.controllers import CONTROLLERS
+from khop.control.dynamics import MODELS
+from khop.network.graph import SCHEMES
+from khop.stepping.methods import METHODS
 
-PAPER_TEXT = resources.files("khop.examples").joinpath("paper.toml").read_text(encoding="utf-8")
+PAPER_TEXT = (
+    resources.files("khop.scenario.examples").joinpath("paper.toml").read_text(encoding="utf-8")
+)
 PAPER = tomllib.loads(PAPER_TEXT)
 RESULT_FILES = ("results.nc", "summary.json")
 
@@ -326,8 +328,8 @@ def test_bad_scenario(case_id, tmp_path, capsys):
 
 # ----------------------------------------------------------------- the step-size bound
 def test_dt_above_euler_bound(tmp_path, capsys):
-    from khop.config import builtin_scenario
-    from khop.summaries import design_report as design
+    from khop.results.summaries import design_report as design
+    from khop.scenario.spec import builtin_scenario
 
     bound = design(builtin_scenario("paper"))["euler_dt_max"]
     assert 0.001 < bound < 0.05

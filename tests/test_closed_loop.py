@@ -12,14 +12,15 @@ import pytest
 import scipy.linalg as sla
 
 import khop
-from khop.controllers import make_controller, objective_error
-from khop.design import design_observer
-from khop.dynamics import make_model
+from khop.control.controllers import make_controller, objective_error
+from khop.control.design import design_observer
+from khop.control.dynamics import make_model
+from khop.control.observer import ObserverGains, innovation, observer_rates, sign
+from khop.control.stability import plant_dt_max
+from khop.engines.local import integrate
 from khop.errors import KhopInputError, KhopWarning
-from khop.graph import Network, pair_structure
-from khop.integrate import ClosedLoop, LoopState, integrate
-from khop.observer import ObserverGains, innovation, observer_rates, sign
-from khop.plant import plant_dt_max
+from khop.network.graph import Network, pair_structure
+from khop.stepping.methods import ClosedLoop, LoopState
 
 PATH = Network.from_edges([[1, 2], [2, 3], [3, 4]])
 

@@ -17,11 +17,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import khop
-from khop.agent import communication_load
-from khop.cli import main
-from khop.comparison import Comparison, compare
+from khop.cli.main import main
+from khop.control.agent import communication_load
 from khop.errors import KhopInputError
-from khop.graph import Network, pair_structure
+from khop.network.graph import Network, pair_structure
+from khop.studies.compare import Comparison, compare
 
 PATH = Network.from_edges([[1, 2], [2, 3], [3, 4]])
 
@@ -218,7 +218,7 @@ def test_refused_run_names_the_scheme():
 
 def _short_file(tmp_path, T="0.5"):
     path = tmp_path / "short.toml"
-    path.write_text(khop.config.example_text("paper").replace("T = 15.0", f"T = {T}"))
+    path.write_text(khop.scenario.spec.example_text("paper").replace("T = 15.0", f"T = {T}"))
     return path
 
 
@@ -241,7 +241,7 @@ def test_cli_compare_table_and_default_folder(tmp_path, capsys, monkeypatch):
 
 def test_cli_compare_bad_step_exits_2(tmp_path, capsys):
     path = tmp_path / "fast.toml"
-    text = khop.config.example_text("paper").replace("T = 15.0", "T = 0.05")
+    text = khop.scenario.spec.example_text("paper").replace("T = 15.0", "T = 0.05")
     path.write_text(text.replace("dt = 1e-3", "dt = 5e-3"))
     out = tmp_path / "cmp"
     assert main(["compare", str(path), "--out", str(out), "--quiet", "--method", "euler"]) == 2
@@ -286,7 +286,7 @@ def test_compare_flocking_converges_for_both_schemes_under_the_default_method():
     assert all(pre["gain_max"][g] > khop_s["gain_max"][g] for g in ("omega", "theta", "pi"))
     assert pre["estimates_total"] > khop_s["estimates_total"]
     assert pre["floats_per_step_total"] > khop_s["floats_per_step_total"]
-    from khop.report import compare_report
+    from khop.report.run import compare_report
 
     html = compare_report(comparison, figures={})
     assert "max &omega; / &theta; / &pi;" in html and "slowest input observer" in html

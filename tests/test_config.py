@@ -11,15 +11,15 @@ import tomllib
 import pytest
 
 import khop
-from khop.config import Scenario, builtin_scenario, example_names
 from khop.errors import KhopInputError
-from khop.schema import (
+from khop.scenario.schema import (
     CONTROLLER_NAMES,
     METHOD_NAMES,
     MODEL_NAMES,
     SCHEME_NAMES,
     json_schema,
 )
+from khop.scenario.spec import Scenario, builtin_scenario, example_names
 
 PAPER = tomllib.loads(builtin_scenario("paper").text)
 
@@ -33,7 +33,7 @@ def edited(table: str | None, key: str, value) -> dict:
 def test_config_layer_imports_no_numerics():
     """Loading every example and the schema pulls in neither numpy, scipy nor networkx."""
     code = (
-        "import sys, khop.config as c, khop.schema as s\n"
+        "import sys, khop.scenario.spec as c, khop.scenario.schema as s\n"
         "for name in c.example_names(): c.builtin_scenario(name)\n"
         "s.json_schema()\n"
         "print(sorted(m for m in ('numpy', 'scipy', 'networkx', 'matplotlib', 'xarray')"
@@ -44,10 +44,10 @@ def test_config_layer_imports_no_numerics():
 
 
 def test_names_match_the_numeric_registries():
-    from khop.controllers import CONTROLLERS
-    from khop.dynamics import MODELS
-    from khop.graph import SCHEMES
-    from khop.integrate import METHODS
+    from khop.control.controllers import CONTROLLERS
+    from khop.control.dynamics import MODELS
+    from khop.network.graph import SCHEMES
+    from khop.stepping.methods import METHODS
 
     assert set(MODEL_NAMES) == set(MODELS)
     assert set(CONTROLLER_NAMES) == set(CONTROLLERS)
@@ -135,7 +135,7 @@ def test_json_schema_describes_every_key_of_the_examples():
 
 
 def test_cli_schema_prints_the_json_schema(capsys):
-    from khop.cli import main
+    from khop.cli.main import main
 
     assert main(["schema"]) == 0
     assert json.loads(capsys.readouterr().out) == json_schema()
@@ -159,9 +159,9 @@ def _refused(call) -> bool:
 def test_the_config_and_the_numeric_layer_apply_one_rule():
     """Where a numeric function also guards a value for direct API use, its rule is the
     config's: both refuse and both accept on each side of the boundary."""
-    from khop.design import design_observer
-    from khop.dynamics import make_model
-    from khop.graph import Network, pair_structure
+    from khop.control.design import design_observer
+    from khop.control.dynamics import make_model
+    from khop.network.graph import Network, pair_structure
 
     path = Network.from_edges([[1, 2], [2, 3], [3, 4]])
     model = make_model("single_integrator", 2)

@@ -12,9 +12,14 @@ import numpy as np
 import pytest
 
 import khop
-from khop.controllers import flocking_error, flocking_gains, make_controller, objective_error
+from khop.control.controllers import (
+    flocking_error,
+    flocking_gains,
+    make_controller,
+    objective_error,
+)
 from khop.errors import KhopInputError
-from khop.graph import Network, pair_structure
+from khop.network.graph import Network, pair_structure
 
 PATH3 = Network.from_edges([[1, 2], [2, 3]])
 PATH4 = Network.from_edges([[1, 2], [2, 3], [3, 4]])

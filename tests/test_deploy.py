@@ -9,15 +9,16 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from khop.agent import communication_load
-from khop.cli import main
-from khop.config import builtin_scenario, example_names
-from khop.deploy.engine import WireCount, simulate_agents
-from khop.deploy.node import NodeOptions, _Links
-from khop.deploy.plan import agent_plans
-from khop.deploy.wire import HEADER_BYTES, VERSION, Kind, WireError, decode, encode
-from khop.graph import Network, pair_structure
-from khop.integrate import ArrayRecorder, integrate, run_length, step_times
+from khop.cli.main import main
+from khop.control.agent import communication_load
+from khop.engines.deploy.engine import WireCount, simulate_agents
+from khop.engines.deploy.node import NodeOptions, _Links
+from khop.engines.deploy.plan import agent_plans
+from khop.engines.deploy.wire import HEADER_BYTES, VERSION, Kind, WireError, decode, encode
+from khop.engines.local import integrate
+from khop.network.graph import Network, pair_structure
+from khop.results.trajectory import ArrayRecorder, run_length, step_times
+from khop.scenario.spec import builtin_scenario, example_names
 from khop.system import build_system
 
 
@@ -113,8 +114,8 @@ def _graphs():
 @pytest.mark.parametrize(("case", "graph", "k", "scheme"), list(_graphs()))
 def test_a_round_carries_exactly_the_floats_compare_counts(case, graph, k, scheme):
     """Two exchanges per round carry 2N (1 + relays + estimates) per link, as
-    :func:`khop.agent.communication_load` counts; each link's two ends agree."""
-    from khop.config import Scenario
+    :func:`khop.control.agent.communication_load` counts; each link's two ends agree."""
+    from khop.scenario.spec import Scenario
 
     network = Network.from_networkx(graph)
     st = pair_structure(network, k, scheme)

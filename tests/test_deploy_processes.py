@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from khop.config import builtin_scenario
+from khop.scenario.spec import builtin_scenario
 
 pytest.importorskip("zenoh")
 

@@ -8,10 +8,10 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from khop.design import design_observer, euler_dt_max, g_condition, make_G
-from khop.dynamics import make_model
+from khop.control.design import design_observer, euler_dt_max, g_condition, make_G
+from khop.control.dynamics import make_model
 from khop.errors import KhopInputError, KhopWarning
-from khop.graph import Network, pair_structure
+from khop.network.graph import Network, pair_structure
 
 PATH = Network.from_edges([[1, 2], [2, 3], [3, 4]])
 
@@ -285,7 +285,7 @@ def test_accepted_G_is_exactly_symmetric():
 
 def _euler_dt_max_per_block(structure, A, G, omega) -> float:
     """The bound as computed before the batched spectra: one ``eigvalsh`` per dense block."""
-    from khop.design import MARGINAL_RTOL
+    from khop.control.design import MARGINAL_RTOL
 
     lams = np.concatenate([np.linalg.eigvalsh(b) for b in structure.blocks if b.size] or [[]])
     c = np.repeat(omega, structure.block_sizes()) * lams
@@ -320,13 +320,13 @@ def test_every_example_keeps_its_design_and_euler_bound(name):
 @pytest.mark.parametrize("chunk", [1, 3, 1000])
 def test_the_euler_bound_does_not_depend_on_its_chunking(chunk, monkeypatch):
     import khop
-    import khop.design
+    import khop.control.design
 
     system = khop.build_system(khop.builtin_scenario("formation"))
     st, d = system.structure, system.design
     A = np.array([[0.0, 1.0], [-1.0, -0.1]])
     whole = euler_dt_max(st, A, d.G, d.omega)
-    monkeypatch.setattr(khop.design, "_MODES_AT_ONCE", chunk)
+    monkeypatch.setattr(khop.control.design, "_MODES_AT_ONCE", chunk)
     assert (
         euler_dt_max(st, A, d.G, d.omega) == whole == _euler_dt_max_per_block(st, A, d.G, d.omega)
     )

@@ -1,4 +1,4 @@
-"""Disturbances on the plants (khop.disturbance): literal shapes and linear analysis.
+"""Disturbances on the plants (khop.stepping.disturbance): literal shapes and linear analysis.
 
 With the observers' errors exactly zero (the implicit method, after they
 reach) the consensus loop is ``x' = -L_T x + d``: the mean moves at
@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 import khop
-from khop.disturbance import disturbances_of
 from khop.errors import KhopInputError
-from khop.schema import DisturbanceSpec
+from khop.scenario.schema import DisturbanceSpec
+from khop.stepping.disturbance import disturbances_of
 
 AMPLITUDE = [0.05, -0.02]
 

@@ -15,10 +15,10 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from khop.design import design_observer
-from khop.dynamics import make_model
-from khop.graph import Network, pair_structure
-from khop.observer import ObserverGains, innovation, observer_rates
+from khop.control.design import design_observer
+from khop.control.dynamics import make_model
+from khop.control.observer import ObserverGains, innovation, observer_rates
+from khop.network.graph import Network, pair_structure
 
 
 def _random_connected(rng: np.random.Generator, c: int) -> nx.Graph:

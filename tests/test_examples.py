@@ -24,7 +24,7 @@ def test_the_issue_examples_are_built_in():
 
 @pytest.mark.parametrize("name", NAMES)
 def test_example_has_a_name_description_and_seed(name):
-    text = khop.config.example_text(name)
+    text = khop.scenario.spec.example_text(name)
     for key in ("name = ", "description = ", "seed = "):
         assert key in text, f"example {name!r} has no {key.strip(' =')}"
     assert khop.example_names()[name] and "\n" not in khop.example_names()[name]

@@ -17,10 +17,10 @@ from hypothesis import strategies as st
 
 import khop
 from khop.errors import KhopInputError, KhopWarning
-from khop.schema import ScenarioSpec
-from khop.schema_messages import _struct_fields
+from khop.scenario.messages import _struct_fields
+from khop.scenario.schema import ScenarioSpec
 
-PAPER = tomllib.loads(khop.config.example_text("paper"))
+PAPER = tomllib.loads(khop.scenario.spec.example_text("paper"))
 PAPER["simulation"]["T"] = 0.02
 
 DELETE = object()

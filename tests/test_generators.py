@@ -8,8 +8,8 @@ import pytest
 
 import khop
 from khop.errors import KhopInputError
-from khop.generators import _random_geometric, generate, generated_network
-from khop.schema import GeneratorSpec
+from khop.network.generators import _random_geometric, generate, generated_network
+from khop.scenario.schema import GeneratorSpec
 
 
 def spec(**kw) -> GeneratorSpec:
@@ -71,7 +71,7 @@ def test_bad_generators_are_refused_with_what_to_change(kw, says):
 
 
 def _scenario(network: dict, tmp_path=None) -> str:
-    text = khop.config.example_text("paper")
+    text = khop.scenario.spec.example_text("paper")
     body = text[text.index("[agents]") :].replace(
         "task_edges = [[1, 3], [1, 4], [2, 4]]", "task_edges = [[0, 2]]"
     )
@@ -124,7 +124,7 @@ def test_networkx_edgelist_round_trip(tmp_path):
     ],
 )
 def test_bad_network_sources_are_refused_in_one_line(tmp_path, content, network, says, capsys):
-    from khop.cli import main
+    from khop.cli.main import main
 
     if content is not None:
         (tmp_path / "e.txt").write_text(content)

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from khop.errors import KhopInputError
-from khop.graph import Network, khop_sets, pair_structure
+from khop.network.graph import Network, khop_sets, pair_structure
 
 
 @st.composite

@@ -7,20 +7,21 @@ import numpy as np
 import pytest
 
 import khop
-from khop.controllers import make_controller
-from khop.design import design_observer
-from khop.dynamics import make_model
+from khop.control.controllers import make_controller
+from khop.control.design import design_observer
+from khop.control.dynamics import make_model
+from khop.control.observer import ObserverGains
+from khop.engines.local import integrate
 from khop.errors import KhopWarning
-from khop.graph import Network, pair_structure
-from khop.implicit import (
+from khop.network.graph import Network, pair_structure
+from khop.stepping.implicit import (
     BlockLassoSet,
     kkt_residual,
     lasso_homotopy,
     lasso_pdas,
     solve_lasso,
 )
-from khop.integrate import ClosedLoop, LoopState, integrate
-from khop.observer import ObserverGains
+from khop.stepping.methods import ClosedLoop, LoopState
 
 
 def random_problem(rng, m):
@@ -250,9 +251,9 @@ def test_step_problem_from_random_spd_M_and_G(seed):
 
 
 def test_lasso_solvers_live_in_khop_lasso_and_stay_importable_from_implicit():
-    import khop.implicit
-    import khop.lasso
+    import khop.stepping.implicit
+    import khop.stepping.lasso
 
     for name in ("kkt_residual", "lasso_homotopy", "lasso_pdas", "solve_lasso"):
-        assert getattr(khop.implicit, name) is getattr(khop.lasso, name)
-        assert name in khop.implicit.__all__
+        assert getattr(khop.stepping.implicit, name) is getattr(khop.stepping.lasso, name)
+        assert name in khop.stepping.implicit.__all__

@@ -6,7 +6,7 @@ and ``Q_AA^{-1}`` held, each re-solve one block at a time.  The trajectories
 of both must agree to round-off on the built-in examples and on generated
 networks (isotropic and matrix ``G``, linear and nonlinear drift, both
 schemes), with the same exact zeros.  The batched kernel is held to the
-set-valued optimality condition and to :func:`khop.lasso.solve_lasso`.
+set-valued optimality condition and to :func:`khop.stepping.lasso.solve_lasso`.
 """
 
 from __future__ import annotations
@@ -19,11 +19,11 @@ import pytest
 from scipy.sparse.csgraph import connected_components
 
 import khop
+from khop.engines.local import integrate
 from khop.errors import KhopWarning
-from khop.graph import Network, pair_structure
-from khop.implicit import BlockLassoSet, Pieces
-from khop.integrate import integrate
-from khop.lasso import kkt_residual, lasso_pdas_batch, solve_lasso, solve_lasso_error
+from khop.network.graph import Network, pair_structure
+from khop.stepping.implicit import BlockLassoSet, Pieces
+from khop.stepping.lasso import kkt_residual, lasso_pdas_batch, solve_lasso, solve_lasso_error
 from tests.reference.dense_implicit import reference_init, reference_step
 
 
@@ -261,7 +261,7 @@ def test_batched_pdas_first_guess_right_means_one_solve():
 
 def test_shared_factorisations_change_nothing(monkeypatch):
     """Components of one piece with one active set share a factorisation: same answer."""
-    import khop.lasso
+    import khop.stepping.lasso
 
     rng = np.random.default_rng(11)
     A, r, lam, gain = _random_stack(rng, 30, 7, 2)
@@ -271,7 +271,7 @@ def test_shared_factorisations_change_nothing(monkeypatch):
     sign = np.where(active, np.sign(r), 0.0)
     out = []
     for share in (0, 10**12):
-        monkeypatch.setattr(khop.lasso, "_SHARE_FLOATS", share)
+        monkeypatch.setattr(khop.stepping.lasso, "_SHARE_FLOATS", share)
         out.append(lasso_pdas_batch(A, r, lam, gain, active.copy(), sign.copy(), 2))
     (e0, a0, s0, f0, d0), (e1, a1, s1, f1, d1) = out
     np.testing.assert_allclose(e0, e1, rtol=0, atol=1e-13 * np.abs(r).max())

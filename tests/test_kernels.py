@@ -19,16 +19,16 @@ import numpy as np
 import pytest
 
 import khop
-from khop import kernels
-from khop.agent import agent_observers, messages_from
-from khop.design import design_observer
-from khop.dynamics import make_model
-from khop.generators import generated_network
-from khop.graph import Network, pair_structure
-from khop.kernels import EulerKernel, kernel_choice, pair_terms
-from khop.methods import METHODS, LoopState, euler_init, euler_step
-from khop.observer import ObserverGains, observer_rates
-from khop.schema import GeneratorSpec
+from khop.control.agent import agent_observers, messages_from
+from khop.control.design import design_observer
+from khop.control.dynamics import make_model
+from khop.control.observer import ObserverGains, observer_rates
+from khop.network.generators import generated_network
+from khop.network.graph import Network, pair_structure
+from khop.scenario.schema import GeneratorSpec
+from khop.stepping import kernels
+from khop.stepping.kernels import EulerKernel, kernel_choice, pair_terms
+from khop.stepping.methods import METHODS, LoopState, euler_init, euler_step
 
 DT = 1e-3
 
@@ -274,7 +274,7 @@ def test_kernel_choice(monkeypatch):
     with pytest.raises(khop.KhopInputError, match="numba is not installed") as info:
         kernel_choice(1)
     assert "\n" not in str(info.value)
-    assert kernel_choice.__module__ == "khop.kernels"
+    assert kernel_choice.__module__ == "khop.stepping.kernels"
 
 
 def test_forced_numba_without_numba_is_an_input_error_from_simulate(monkeypatch):
@@ -289,7 +289,7 @@ def test_the_paper_scenario_does_not_import_numba():
         "import os, sys; os.environ.pop('KHOP_KERNEL', None); import khop; "
         "khop.simulate(khop.builtin_scenario().replace(simulation={'T': 0.5})); "
         "assert 'numba' not in sys.modules, 'numba was imported'; "
-        "from khop.methods import METHODS; assert METHODS['euler'].init is not None"
+        "from khop.stepping.methods import METHODS; assert METHODS['euler'].init is not None"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
 

@@ -24,9 +24,9 @@ import numpy as np
 import pytest
 
 import khop
-from khop.methods import METHODS, Method
-from khop.mpi import RankFailure, check_ranks, local_part, partition_agents, simulate_mpi
-from khop.mpi.partition import block_work
+from khop.engines.mpi import RankFailure, check_ranks, local_part, partition_agents, simulate_mpi
+from khop.engines.mpi.partition import block_work
+from khop.stepping.methods import METHODS, Method
 
 pytest.importorskip("pymetis")
 mpi4py = pytest.importorskip("mpi4py")  # imports the package only: MPI is not started here
@@ -160,7 +160,7 @@ def one_idle(structure, parts):
 )
 def test_ranks_on_threads_equal_one_process(small, monkeypatch, method, ranks, split):
     if split != "metis":
-        monkeypatch.setattr("khop.mpi.engine._partition", globals()[split])
+        monkeypatch.setattr("khop.engines.mpi.engine._partition", globals()[split])
     system = small.with_simulation(method=method, T=0.004 if method == "euler" else 0.005)
     ref = khop.simulate(system)
     results = on_threads(system, ranks)
@@ -276,7 +276,7 @@ def test_a_failure_in_rank_0s_progress_reaches_every_rank(small):
 
 
 def test_rank_0_failing_before_the_steps_releases_the_others(small):
-    from khop.mpi.engine import abandon, prepare_rank, run_rank
+    from khop.engines.mpi.engine import abandon, prepare_rank, run_rank
 
     hub = {"size": 3, "slots": [None] * 3, "barrier": threading.Barrier(3, timeout=60)}
     out: list = [None] * 3
@@ -320,7 +320,7 @@ def test_a_divergence_is_reported_like_one_process(small):
 
 # ------------------------------------------------------------------ the command line
 def test_missing_mpi4py_is_refused_with_the_fix(monkeypatch, tmp_path, capsys):
-    from khop.cli import main
+    from khop.cli.main import main
 
     monkeypatch.setitem(sys.modules, "mpi4py", None)
     out = tmp_path / "out"
@@ -334,7 +334,7 @@ def test_missing_mpi4py_is_refused_with_the_fix(monkeypatch, tmp_path, capsys):
 
 @pytest.mark.parametrize("ranks", ["0", "5"])
 def test_bad_rank_counts_are_refused_before_any_work(tmp_path, capsys, ranks):
-    from khop.cli import main
+    from khop.cli.main import main
 
     out = tmp_path / "out"
     assert main(["run", "paper", "--ranks", ranks, "--out", str(out)]) == 2

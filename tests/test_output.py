@@ -9,9 +9,9 @@ import signal
 import pytest
 
 import khop
-from khop.cli import main
+from khop.cli.main import main
 from khop.errors import KhopInputError
-from khop.fileio import write_folder
+from khop.results.files import write_folder
 
 
 def leftovers(root):
@@ -22,14 +22,14 @@ def leftovers(root):
 @pytest.fixture(scope="module")
 def short_paper(tmp_path_factory):
     path = tmp_path_factory.mktemp("sc") / "paper.toml"
-    path.write_text(khop.config.example_text("paper").replace("T = 15.0", "T = 0.2"))
+    path.write_text(khop.scenario.spec.example_text("paper").replace("T = 15.0", "T = 0.2"))
     return path
 
 
 @pytest.fixture(scope="module")
 def short_ring(tmp_path_factory):
     path = tmp_path_factory.mktemp("sc") / "ring.toml"
-    text = khop.config.example_text("formation").replace("T = 10.0", "T = 0.2")
+    text = khop.scenario.spec.example_text("formation").replace("T = 10.0", "T = 0.2")
     path.write_text(text)
     return path
 

@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import khop
-from khop.graph import Network, pair_structure
-from khop.pairs import entries
+from khop.network.graph import Network, pair_structure
+from khop.network.pairs import entries
 from tests.reference.dense_pairs import dense_pair_parts
 
 
@@ -95,7 +95,7 @@ def test_entries_is_a_sparse_lookup():
 def test_the_large_system_plant_bound_agrees_with_the_dense_one(name, monkeypatch):
     """Above DENSE_LIMIT the bound comes from the blocks A - λ K - K_d over [0, λ_max(L_T)];
     forced on the examples, it matches the dense Jacobian's to the grid's resolution."""
-    import khop.plant as plant
+    import khop.control.stability as plant
 
     system = khop.build_system(khop.builtin_scenario(name))
     dense = plant.plant_dt_max(system.loop)
@@ -111,11 +111,11 @@ def test_the_large_system_plant_bound_agrees_with_the_dense_one(name, monkeypatc
 @pytest.mark.parametrize("scheme", ["khop", "predecessor"])
 def test_terms_and_M_do_not_depend_on_the_chunking(chunk, scheme, monkeypatch):
     """The set-up works on chunks of pairs to bound its memory; any chunking gives the same."""
-    import khop.pairs
+    import khop.network.pairs
 
     network = Network.from_networkx(nx.connected_watts_strogatz_graph(40, 4, 0.3, seed=3))
     whole = pair_structure(network, 3, scheme)
-    monkeypatch.setattr(khop.pairs, "_CHUNK_CANDIDATES", chunk)
+    monkeypatch.setattr(khop.network.pairs, "_CHUNK_CANDIDATES", chunk)
     pieces = pair_structure(network, 3, scheme)
     for name in ("order", "position", "counts", "source", "offsets"):
         np.testing.assert_array_equal(getattr(pieces.terms, name), getattr(whole.terms, name))

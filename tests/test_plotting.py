@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import io
 import re
 import subprocess
@@ -13,9 +14,9 @@ import pytest
 
 import khop
 from khop import plotting
-from khop.comparison import Comparison, compare
 from khop.plotting import DPI, EXACT_ZERO, LOG_FLOOR, MAX_POINTS, TARGET_PANELS
-from khop.study import DtStudy
+from khop.studies.compare import Comparison, compare
+from khop.studies.dt import DtStudy
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "khop"
 
@@ -175,19 +176,27 @@ def test_figure_names_say_what_they_draw():
 
 # ----------------------------------------------------------------- one layer
 def test_compare_study_and_report_draw_nothing_themselves():
-    for name in ("comparison", "study", "report"):
-        src = (SRC / f"{name}.py").read_text()
-        assert "matplotlib" not in src, name
-        assert "savefig" not in src and "dpi" not in src.lower(), name
+    # Every figure is the plotting layer's: the studies and the reports import
+    # no matplotlib, and importing them loads none.
+    from test_layers import PACKAGE
+
+    for layer in ("studies", "report"):
+        for path in sorted((PACKAGE / layer).glob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text())):
+                names = (
+                    [a.name for a in node.names] if isinstance(node, ast.Import)
+                    else [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+                )
+                assert not any(n.split(".")[0] == "matplotlib" for n in names), path
     code = (
-        "import sys, khop, khop.comparison, khop.study, khop.report, khop.plotting; "
+        "import sys, khop, khop.studies.compare, khop.studies.dt, khop.report.run, khop.plotting; "
         "assert 'matplotlib' not in sys.modules, sorted(sys.modules)"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_plotting_imports_without_matplotlib():
-    code = "import sys; sys.modules['matplotlib'] = None; import khop.plotting, khop.report"
+    code = "import sys; sys.modules['matplotlib'] = None; import khop.plotting, khop.report.run"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
@@ -257,12 +266,15 @@ def test_study_labels_the_implicit_methods_exact_zero():
     assert _lowest(fig.axes[0]) > LOG_FLOOR
 
 
-def test_one_log_floor():
-    # The floor is written once, in the plotting layer.
-    layer = sorted((SRC / "plotting").glob("*.py"))
-    assert sum(path.read_text().count("1e-16") for path in layer) == 1
-    for name in ("comparison", "study", "report"):
-        assert "1e-16" not in (SRC / f"{name}.py").read_text(), name
+def test_one_log_floor(run_ds):
+    # Exact zeros are drawn at the plotting layer's one floor, with its dotted line.
+    from khop.plotting.common import LOG_FLOOR
+
+    zeroed = run_ds.copy()
+    zeroed["state_error"] = zeroed["state_error"] * 0.0
+    fig = plotting.plot_run_errors(zeroed)
+    drawn = [line.get_ydata() for ax in fig.axes for line in ax.get_lines()]
+    assert any(np.all(np.asarray(y) == LOG_FLOOR) for y in drawn if len(y) > 2)
 
 
 def test_log_axes_have_minor_ticks_at_2_and_5_only(run_ds):
@@ -384,7 +396,7 @@ def test_inputs_of_every_target_say_so(run_ds):
 
 
 def test_report_captions_name_the_subset():
-    from khop.report import _run_captions
+    from khop.report.run import _run_captions
 
     few, many = _run_captions(3), _run_captions(10)
     assert "all 3 targets" in few["inputs"] and "all 3 targets" in few["estimates"]

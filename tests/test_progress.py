@@ -7,8 +7,8 @@ import sys
 import time
 
 import khop
-from khop import terminal
-from khop.cli import main
+from khop.cli import terminal
+from khop.cli.main import main
 
 PHASES = [
     "network",

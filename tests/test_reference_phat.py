@@ -16,10 +16,10 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from khop.dynamics import make_model
-from khop.graph import Network, pair_structure
-from khop.observer import ObserverGains, innovation, observer_rates, signed
-from khop.observer import sign as khop_sign
+from khop.control.dynamics import make_model
+from khop.control.observer import ObserverGains, innovation, observer_rates, signed
+from khop.control.observer import sign as khop_sign
+from khop.network.graph import Network, pair_structure
 
 _ROOT = str(Path(__file__).resolve().parents[1])
 if _ROOT not in sys.path:

@@ -12,12 +12,12 @@ from html.parser import HTMLParser
 import pytest
 
 import khop
-from khop.cli import main
-from khop.comparison import compare
-from khop.dynamics import make_model
+from khop.cli.main import main
+from khop.control.dynamics import make_model
 from khop.errors import KhopInputError
 from khop.plotting.animation import animate, frame_indices, position_components
-from khop.report import compare_report, run_report
+from khop.report.run import compare_report, run_report
+from khop.studies.compare import compare
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +90,8 @@ def test_report_figures_come_from_the_plotting_layer_at_its_dpi(short_run):
 
     from PIL import Image
 
-    from khop import plotting, report
+    from khop import plotting
+    from khop.report import run as report
 
     # One renderer: the report's figure_png is the plotting layer's.
     assert report.figure_png is plotting.figure_png
@@ -119,7 +120,7 @@ def test_report_without_figures(short_run):
 
 def test_cli_run_writes_report(tmp_path, capsys):
     path = tmp_path / "short.toml"
-    path.write_text(khop.config.example_text("paper").replace("T = 15.0", "T = 0.5"))
+    path.write_text(khop.scenario.spec.example_text("paper").replace("T = 15.0", "T = 0.5"))
     out = tmp_path / "out"
     assert main(["run", str(path), "--out", str(out), "--quiet"]) == 0
     text = (out / "report.html").read_text()
@@ -136,7 +137,7 @@ def test_cli_run_animate_writes_a_gif(tmp_path, capsys):
     from PIL import Image
 
     path = tmp_path / "short.toml"
-    path.write_text(khop.config.example_text("paper").replace("T = 15.0", "T = 0.3"))
+    path.write_text(khop.scenario.spec.example_text("paper").replace("T = 15.0", "T = 0.3"))
     out = tmp_path / "out"
     assert main(["run", str(path), "--out", str(out), "--quiet", "--animate"]) == 0
     gif = out / "animation.gif"
@@ -149,7 +150,7 @@ def test_cli_run_animate_writes_a_gif(tmp_path, capsys):
 
 def test_animate_refuses_1d_positions(tmp_path, capsys):
     path = tmp_path / "line.toml"
-    text = khop.config.example_text("paper").replace("T = 15.0", "T = 0.1")
+    text = khop.scenario.spec.example_text("paper").replace("T = 15.0", "T = 0.1")
     path.write_text(text.replace("dim = 2", "dim = 1"))
     out = tmp_path / "out"
     rc = main(["run", str(path), "--out", str(out), "--animate"])
@@ -197,6 +198,6 @@ def test_animate_mp4_needs_ffmpeg(short_run, tmp_path):
 def test_report_modules_import_without_matplotlib():
     code = (
         "import sys; sys.modules['matplotlib'] = None; "
-        "import khop, khop.comparison, khop.report, khop.plotting.animation, khop.cli"
+        "import khop, khop.studies.compare, khop.report.run, khop.plotting.animation, khop.cli.main"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

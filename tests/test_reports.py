@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 import khop
-from khop.cli import TABLE_AGENTS, main
+from khop.cli.main import TABLE_AGENTS, main
 from khop.errors import KhopInputError
-from khop.summaries import analyze_report, design_report, distribution
+from khop.results.summaries import analyze_report, design_report, distribution
 
 GENERATOR = (
     f'type = "random_geometric", n = {3 * TABLE_AGENTS}, mean_degree = 9, seed = 4, '

@@ -13,9 +13,9 @@ import pytest
 import xarray as xr
 
 import khop
-from khop.cli import main
-from khop.fileio import atomic_write
-from khop.metrics import converged_at
+from khop.cli.main import main
+from khop.results.files import atomic_write
+from khop.results.metrics import converged_at
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -99,7 +99,7 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path):
 
 def test_cli_run_writes_results(tmp_path, capsys):
     scenario = tmp_path / "short.toml"
-    text = khop.config.example_text("paper").replace("T = 15.0", "T = 1.0")
+    text = khop.scenario.spec.example_text("paper").replace("T = 15.0", "T = 1.0")
     scenario.write_text(text)
     out = tmp_path / "out"
     assert main(["run", str(scenario), "--out", str(out)]) == 0
@@ -185,98 +185,3 @@ def test_import_khop_without_matplotlib():
         "khop.simulate(khop.builtin_scenario().replace(simulation={'T': 0.1})).summary()"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
-
-
-def test_core_modules_do_not_import_upper_layers():
-    """One-way layers (docs/design-notes.md): nothing below imports anything above."""
-    order = [
-        "errors",
-        "schema",
-        "schema_messages",
-        "edgefile",
-        "validate",
-        "config",
-        "fileio",
-        "pairs",
-        "graph",
-        "generators",
-        "dynamics",
-        "design",
-        "kernels",
-        "observer",
-        "agent",
-        "lasso",
-        "implicit",
-        "objectives",
-        "controllers",
-        "tasks",
-        "disturbance",
-        "channel",
-        "methods",
-        "perturbed",
-        "integrate",
-        "plant",
-        "system",
-        "metrics",
-        "summaries",
-        "recording",
-        "results",
-        "run_folder",
-        "mpi",
-        "deploy",
-        "study",
-        "robustness",
-        "comparison",
-        "plotting",
-        "report_html",
-        "report",
-        "report_sweep",
-        "terminal",
-        "study_command",
-        "cli",
-    ]
-    package = ROOT / "src" / "khop"
-
-    def sources(name: str) -> list[Path]:  # a module, or every file of a subpackage
-        return (
-            sorted((package / name).glob("*.py"))
-            if (package / name).is_dir()
-            else [package / f"{name}.py"]
-        )
-
-    order = [
-        name for name in order if (package / name).is_dir() or (package / f"{name}.py").exists()
-    ]
-    modules = {p.stem for p in package.glob("*.py")} - {"__init__", "__main__"}
-    modules |= {p.parent.name for p in package.glob("*/__init__.py")}
-    assert modules == set(order), "place every module in a layer"
-    rank = {name: i for i, name in enumerate(order)}
-    # .plot() and .save() of results, comparisons and studies delegate to the
-    # drawing layer, importing it lazily inside the method.
-    same_layer = {
-        ("results", "plotting"),
-        ("results", "report"),
-        ("study", "plotting"),
-        ("robustness", "plotting"),
-        ("robustness", "report_sweep"),
-        ("comparison", "plotting"),
-        ("comparison", "report"),
-    }
-    for name in order:
-        src = "\n".join(path.read_text() for path in sources(name))
-        for dep in re.findall(r"^\s*(?:from|import) khop\.(\w+)", src, re.M):
-            assert rank[dep] <= rank[name] or (name, dep) in same_layer, f"{name} imports {dep}"
-
-
-#: The longest a module may grow before it is split along a seam.
-MAX_MODULE_LINES = 450
-
-
-def test_no_module_is_over_the_line_limit():
-    package = ROOT / "src" / "khop"
-    long = {
-        str(p.relative_to(package)): n
-        for p in package.rglob("*.py")
-        if (n := len(p.read_text().splitlines())) > MAX_MODULE_LINES
-    }
-    assert not long, f"split these modules (over {MAX_MODULE_LINES} lines): {long}"

@@ -1,4 +1,4 @@
-"""``khop study delay | loss | noise | disturbance`` (khop.robustness, khop.study_command)."""
+"""``khop study delay | loss | noise | disturbance`` (khop.studies.sweeps, khop.cli.study)."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 import khop
-from khop.cli import main
+from khop.cli.main import main
+from khop.cli.study import parse_values
 from khop.errors import KhopInputError
-from khop.robustness import RobustnessStudy, study_robustness
-from khop.study_command import parse_values
+from khop.studies.sweeps import RobustnessStudy, study_robustness
 
 
 def _study(rows, parameter="delay"):
@@ -106,7 +106,7 @@ def test_the_disturbance_sweep_sets_the_amplitude_of_the_scenarios_own_tables():
     )
     assert [r["status"] for r in study.rows] == ["ok", "ok"]
     # Without one, a constant on every agent.
-    from khop.robustness import _disturbance_tables
+    from khop.studies.sweeps import _disturbance_tables
 
     assert _disturbance_tables(paper, 0.3) == [{"type": "constant", "amplitude": 0.3}]
     tables = _disturbance_tables(paper.replace(agents={"disturbance": sine}), 0.3)

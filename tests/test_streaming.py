@@ -10,12 +10,13 @@ import pytest
 import xarray as xr
 
 import khop
-from khop import recording
-from khop.cli import main
+from khop.cli.main import main
+from khop.engines.run import run_to_folder
 from khop.errors import KhopInputError, KhopWarning
-from khop.integrate import agent_sample_bytes, measures_sample_bytes
-from khop.recording import SampleRecorder, measure, plan_recording
-from khop.run_folder import run_to_folder
+from khop.results import recording
+from khop.results.plan import PRIORITY_AGENTS, check_recording, plan_recording
+from khop.results.recording import SampleRecorder, measure
+from khop.results.trajectory import agent_sample_bytes, measures_sample_bytes
 
 
 def paper(T: float = 0.5, **output):
@@ -142,7 +143,7 @@ def test_the_budget_keeps_the_worst_initial_targets_and_stays_under_max_bytes():
     assert plan.bytes == base + int(per_agent[plan.agents].sum())
     init = small.initial_state()
     err0 = literal_norms(st, init.x[None], init.xhat[None])[0]
-    worst = np.argsort(-err0, kind="stable")[: recording.PRIORITY_AGENTS]
+    worst = np.argsort(-err0, kind="stable")[: PRIORITY_AGENTS]
     assert set(worst) <= set(plan.agents.tolist())
     # On a ring every agent costs the same: none left out would still have fitted.
     assert len(set(per_agent.tolist())) == 1
@@ -260,8 +261,8 @@ def test_a_run_beyond_the_available_memory_is_refused_and_writes_nothing(
     tmp_path, monkeypatch, capsys
 ):
     scenario = tmp_path / "paper.toml"
-    scenario.write_text(khop.config.example_text("paper"))
-    monkeypatch.setattr("khop.fileio.available_memory", lambda: 200_000)
+    scenario.write_text(khop.scenario.spec.example_text("paper"))
+    monkeypatch.setattr("khop.results.files.available_memory", lambda: 200_000)
     out = tmp_path / "out"
     assert main(["run", str(scenario), "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
@@ -273,12 +274,12 @@ def test_a_run_beyond_the_available_memory_is_refused_and_writes_nothing(
     # The suggested record_every fits.
     every = int(err.rsplit("record_every to at least ", 1)[1].split()[0].rstrip(",;"))
     sc = khop.builtin_scenario("paper").replace(simulation={"record_every": every})
-    khop.build_system(sc).check_recording()
+    check_recording(khop.build_system(sc))
 
 
 def test_memory_unknown_refuses_nothing(monkeypatch):
-    monkeypatch.setattr("khop.fileio.available_memory", lambda: None)
-    khop.build_system(paper()).check_recording()
+    monkeypatch.setattr("khop.results.files.available_memory", lambda: None)
+    check_recording(khop.build_system(paper()))
 
 
 def test_animate_refuses_a_partial_recording_before_running(tmp_path):
@@ -311,5 +312,5 @@ def test_a_partial_recording_is_plotted_and_reported_from_its_file(tmp_path):
     assert (tmp_path / "out" / "figures" / "states.png").stat().st_size > 1000
     report = written["report"].read_text()
     # Above REPORT_ROWS agents the design table lists the telling ones, and says so.
-    assert f"{khop.report.REPORT_ROWS} of 40 targets" in report
+    assert f"{khop.report.run.REPORT_ROWS} of 40 targets" in report
     assert report.count("<tr>") < 40

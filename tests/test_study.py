@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import khop
-from khop.study import study_dt
-from khop.summaries import recommended_steps
+from khop.results.summaries import recommended_steps
+from khop.studies.dt import study_dt
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +64,7 @@ def test_recommended_steps_respect_the_bounds():
 
 
 def test_cli_study_dt(tmp_path, capsys):
-    from khop.cli import main
+    from khop.cli.main import main
 
     out = tmp_path / "study"
     rc = main(["study", "dt", "--dt", "1e-3", "2e-3", "--T", "1.0", "--out", str(out), "--json"])
@@ -80,7 +80,7 @@ def test_cli_study_dt(tmp_path, capsys):
 
 
 def test_cli_study_refuses_bad_steps(tmp_path, capsys):
-    from khop.cli import main
+    from khop.cli.main import main
 
     rc = main(["study", "dt", "--dt", "-0.001", "--out", str(tmp_path / "s")])
     err = capsys.readouterr().err.strip().splitlines()
@@ -89,7 +89,7 @@ def test_cli_study_refuses_bad_steps(tmp_path, capsys):
 
 
 def test_cli_takes_a_builtin_example_by_name(capsys):
-    from khop.cli import main
+    from khop.cli.main import main
 
     assert main(["analyze", "formation", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["scenario"] == "formation"
@@ -150,7 +150,7 @@ def test_recommended_euler_step_keeps_the_floors_under_the_tolerance(scenario):
 
 
 def test_a_study_in_which_no_run_succeeds_is_an_error_and_writes_nothing(tmp_path, capsys):
-    from khop.cli import main
+    from khop.cli.main import main
 
     out = tmp_path / "study"
     # 1 / 3e-4 is not a whole number of steps: every row would be refused.

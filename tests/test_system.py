@@ -8,7 +8,7 @@ import pytest
 import khop
 import khop.system
 from khop.errors import KhopInputError
-from khop.graph import pair_structure
+from khop.network.graph import pair_structure
 
 SHORT = {"T": 0.2}
 

@@ -10,9 +10,9 @@ from hypothesis import strategies as st
 
 import khop
 from khop.errors import KhopInputError
-from khop.graph import Network
-from khop.schema import OffsetsSpec, TaskSpec
-from khop.tasks import hop_levels, offsets_of, task_edges_of
+from khop.network.graph import Network
+from khop.network.tasks import hop_levels, offsets_of, task_edges_of
+from khop.scenario.schema import OffsetsSpec, TaskSpec
 
 
 @settings(max_examples=40, deadline=None)

@@ -8,8 +8,8 @@ import math
 import pytest
 
 import khop
-from khop.cli import main
-from khop.metrics import euler_floor, time_verdict
+from khop.cli.main import main
+from khop.results.metrics import euler_floor, time_verdict
 
 NAN, INF = math.nan, math.inf
 

@@ -7,7 +7,7 @@ Dimarogonas, "Communication-aware Multi-agent Systems Control Based on k-hop
 Distributed Observers", ECC 2025).
 
 The names below are loaded on first use, so that ``import khop`` and the
-config layer (:mod:`khop.config`) start without numpy.
+config layer (:mod:`khop.scenario.spec`) start without numpy.
 
 Examples
 --------
@@ -27,33 +27,33 @@ __version__ = "0.1.0"
 
 # Public name -> the module that defines it.
 _EXPORTS = {
-    "AgentModel": "khop.dynamics",
-    "Comparison": "khop.comparison",
-    "DtStudy": "khop.study",
+    "AgentModel": "khop.control.dynamics",
+    "Comparison": "khop.studies.compare",
+    "DtStudy": "khop.studies.dt",
     "KhopInputError": "khop.errors",
     "KhopWarning": "khop.errors",
-    "Network": "khop.graph",
-    "ObserverDesign": "khop.design",
-    "PairStructure": "khop.graph",
-    "Scenario": "khop.config",
-    "SimulationResult": "khop.results",
+    "Network": "khop.network.graph",
+    "ObserverDesign": "khop.control.design",
+    "PairStructure": "khop.network.graph",
+    "Scenario": "khop.scenario.spec",
+    "SimulationResult": "khop.results.result",
     "System": "khop.system",
-    "analyze_report": "khop.summaries",
+    "analyze_report": "khop.results.summaries",
     "build_system": "khop.system",
-    "builtin_scenario": "khop.config",
-    "compare": "khop.comparison",
-    "design_observer": "khop.design",
-    "design_report": "khop.summaries",
-    "example_names": "khop.config",
-    "json_schema": "khop.schema",
-    "khop_sets": "khop.graph",
-    "load_scenario": "khop.config",
-    "make_model": "khop.dynamics",
-    "pair_structure": "khop.graph",
-    "parse_scenario": "khop.config",
-    "run_to_folder": "khop.run_folder",
-    "simulate": "khop.results",
-    "study_dt": "khop.study",
+    "builtin_scenario": "khop.scenario.spec",
+    "compare": "khop.studies.compare",
+    "design_observer": "khop.control.design",
+    "design_report": "khop.results.summaries",
+    "example_names": "khop.scenario.spec",
+    "json_schema": "khop.scenario.schema",
+    "khop_sets": "khop.network.graph",
+    "load_scenario": "khop.scenario.spec",
+    "make_model": "khop.control.dynamics",
+    "pair_structure": "khop.network.graph",
+    "parse_scenario": "khop.scenario.spec",
+    "run_to_folder": "khop.engines.run",
+    "simulate": "khop.engines.run",
+    "study_dt": "khop.studies.dt",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -63,7 +63,7 @@ def __getattr__(name: str):
     module = _EXPORTS.get(name)
     if module is None:
         if not name.startswith("_") and importlib.util.find_spec(f"khop.{name}") is not None:
-            return importlib.import_module(f"khop.{name}")  # a submodule, e.g. khop.config
+            return importlib.import_module(f"khop.{name}")  # a submodule, e.g. khop.scenario.spec
         raise AttributeError(f"module 'khop' has no attribute {name!r}")
     value = getattr(importlib.import_module(module), name)
     globals()[name] = value  # later look-ups skip this function
@@ -75,21 +75,21 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:  # for type checkers and editors: the eager imports
-    from khop.comparison import Comparison, compare
-    from khop.config import (
+    from khop.control.design import ObserverDesign, design_observer
+    from khop.control.dynamics import AgentModel, make_model
+    from khop.engines.run import run_to_folder, simulate
+    from khop.errors import KhopInputError, KhopWarning
+    from khop.network.graph import Network, PairStructure, khop_sets, pair_structure
+    from khop.results.result import SimulationResult
+    from khop.results.summaries import analyze_report, design_report
+    from khop.scenario.schema import json_schema
+    from khop.scenario.spec import (
         Scenario,
         builtin_scenario,
         example_names,
         load_scenario,
         parse_scenario,
     )
-    from khop.design import ObserverDesign, design_observer
-    from khop.dynamics import AgentModel, make_model
-    from khop.errors import KhopInputError, KhopWarning
-    from khop.graph import Network, PairStructure, khop_sets, pair_structure
-    from khop.results import SimulationResult, simulate
-    from khop.run_folder import run_to_folder
-    from khop.schema import json_schema
-    from khop.study import DtStudy, study_dt
-    from khop.summaries import analyze_report, design_report
+    from khop.studies.compare import Comparison, compare
+    from khop.studies.dt import DtStudy, study_dt
     from khop.system import System, build_system

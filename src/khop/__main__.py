@@ -2,7 +2,7 @@
 
 import sys
 
-from khop.cli import main
+from khop.cli.main import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,6 +1,6 @@
 """A scenario's specs built into the objects a run needs, once.
 
-:func:`build_system` turns a checked :class:`~khop.config.Scenario` into a
+:func:`build_system` turns a checked :class:`~khop.scenario.spec.Scenario` into a
 :class:`System`: the network, the pair structure, the agent model, the
 controller, the observer design and the closed loop, plus the initial states.
 Everything that needs numerics to check (a connected graph, ``G`` against the
@@ -9,7 +9,7 @@ computed, and its message names the scenario and the table.
 
 Nothing in a system depends on the ``[simulation]`` table, so
 :func:`khop.simulate`, :func:`khop.compare` and
-:func:`khop.study.study_dt` build one system per observer scheme and reuse it
+:func:`khop.studies.dt.study_dt` build one system per observer scheme and reuse it
 across methods and steps (:meth:`System.with_simulation`).
 """
 
@@ -26,19 +26,19 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from khop.config import Scenario
-from khop.controllers import TaskController, make_controller
-from khop.design import ObserverDesign, design_observer
-from khop.dynamics import AgentModel, make_model
+from khop.control.controllers import TaskController, make_controller
+from khop.control.design import ObserverDesign, design_observer
+from khop.control.dynamics import AgentModel, make_model
+from khop.control.observer import ObserverGains
+from khop.control.stability import NominalSpectrum, nominal_spectrum, plant_dt_max
 from khop.errors import KhopInputError, KhopWarning
-from khop.generators import generated_network
-from khop.graph import Network, PairStructure, pair_structure
-from khop.methods import ClosedLoop, LoopState
-from khop.observer import ObserverGains
-from khop.perturbed import perturbations_of
-from khop.plant import NominalSpectrum, nominal_spectrum, plant_dt_max
-from khop.schema import FlockingGain, OffsetsSpec, Uniform
-from khop.tasks import offsets_of, task_edges_of
+from khop.network.generators import generated_network
+from khop.network.graph import Network, PairStructure, pair_structure
+from khop.network.tasks import offsets_of, task_edges_of
+from khop.scenario.schema import FlockingGain, OffsetsSpec, Uniform
+from khop.scenario.spec import Scenario
+from khop.stepping.methods import ClosedLoop, LoopState
+from khop.stepping.perturbed import perturbations_of
 
 __all__ = ["System", "build_system", "round_down"]
 
@@ -86,13 +86,13 @@ class System:
         return self.structure.network
 
     def nominal_spectrum(self) -> NominalSpectrum:
-        """:func:`khop.plant.nominal_spectrum` of this closed loop, computed once."""
+        """:func:`khop.control.stability.nominal_spectrum` of this closed loop, computed once."""
         if "spectrum" not in self._cache:
             self._cache["spectrum"] = nominal_spectrum(self.loop)
         return self._cache["spectrum"]
 
     def plant_dt_max(self) -> float:
-        """:func:`khop.plant.plant_dt_max` of this closed loop, computed once."""
+        """:func:`khop.control.stability.plant_dt_max` of this closed loop, computed once."""
         if "plant_dt_max" not in self._cache:
             self._cache["plant_dt_max"] = plant_dt_max(self.loop, self.nominal_spectrum())
         return self._cache["plant_dt_max"]
@@ -126,9 +126,9 @@ class System:
         """Refuse a step that the chosen method cannot take stably, saying what would work.
 
         Forward Euler must stay below the observers' bound
-        (:func:`khop.design.euler_dt_max`); both methods step the plant
+        (:func:`khop.control.design.euler_dt_max`); both methods step the plant
         explicitly, so both must stay below the nominal closed loop's bound
-        (:func:`khop.plant.plant_dt_max`).
+        (:func:`khop.control.stability.plant_dt_max`).
         """
         try:
             self._check_step()
@@ -158,57 +158,6 @@ class System:
                 f"{plant:.4g} of the plant's explicit step under its controller; "
                 f"use dt <= {_rounded(0.9 * plant)}"
             )
-
-    def check_recording(self) -> None:
-        """Refuse, before anything is allocated, a run that would not fit in memory.
-
-        The estimate is what the run holds beyond the built system: the
-        loop's state and a step's temporaries (about 24 arrays of its size,
-        measured for forward Euler), and the recorded samples as
-        :func:`khop.recording.plan_recording` will choose them under
-        ``[output]`` (at most ``max_bytes``, or the named agents' arrays, beside
-        every agent's error norms), which a streamed run writes as it goes
-        and the summary and the figures read back.  It is compared with the
-        machine's available memory (:func:`khop.fileio.available_memory`);
-        where that is unknown, nothing is refused.
-        """
-        import khop.fileio as fileio
-        from khop.integrate import agent_sample_bytes, measures_sample_bytes, run_length
-
-        sim, st, dim = self.scenario.simulation, self.structure, self.model.dim
-        out = self.scenario.output
-        n = st.network.n
-        samples = len(run_length(sim.T, sim.dt, sim.record_every)[1])
-        per_agent = samples * agent_sample_bytes(st.block_sizes(), dim)
-        base = samples * measures_sample_bytes(n)
-        full = base + int(per_agent.sum())
-        index = {lab: i for i, lab in enumerate(st.network.labels)}
-        named = int(sum(per_agent[index[lab]] for lab in out.agents or () if lab in index))
-        recorded = full if full <= out.max_bytes else min(full, max(out.max_bytes, base + named))
-        working = 24 * (n + 2 * st.n_pairs) * dim * 8
-        available = fileio.available_memory()
-        if available is None or recorded + working <= available:
-            return
-
-        def size(count: int) -> str:  # 1.5 GiB, 230 MiB, 12 KiB
-            unit, scale = next((u, s) for u, s in (("GiB", 30), ("MiB", 20), ("KiB", 10))
-                               if count >= 2**s or u == "KiB")  # fmt: skip
-            return f"{count / 2**scale:.3g} {unit}"
-
-        if working >= available:
-            hint = "the network is too large for this machine: fewer agents or a smaller k"
-        else:
-            every = math.ceil(sim.record_every * recorded / (available - working))
-            hint = (
-                f"raise [simulation] record_every to at least {every}"
-                + (f", or lower [output] max_bytes ({size(out.max_bytes)})" if full > base else "")
-                + (", or name fewer [output] agents" if out.agents else "")
-            )
-        raise KhopInputError(
-            f"{self.scenario.source}: the run needs about {size(recorded + working)} of memory "
-            f"({size(working)} for the loop, {size(recorded)} for {samples} recorded samples "
-            f"of {n} agents) but {size(available)} is available; {hint}"
-        )
 
 
 def build_system(
@@ -416,7 +365,7 @@ def _array_or_value(value):
 
 
 def _gain(value):
-    """A gain spec as :func:`khop.design.design_observer` takes it."""
+    """A gain spec as :func:`khop.control.design.design_observer` takes it."""
     if isinstance(value, tuple):
         return list(value)
     return dict(value) if isinstance(value, Mapping) else value

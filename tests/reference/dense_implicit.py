@@ -4,7 +4,7 @@ A copy of ``src/khop/implicit.py`` at commit 0d3ac54, with ``implicit_init``
 and ``implicit_step`` of ``src/khop/methods.py`` at that commit: every
 block's ``Q``, ``R`` and ``Q_AA^{-1}`` dense and padded, each re-solve one
 block at a time.  Quadratic in memory, but plain: ``tests/test_implicit_scale.py``
-holds the batched, on-demand solver of :mod:`khop.implicit` to it.
+holds the batched, on-demand solver of :mod:`khop.stepping.implicit` to it.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
-from khop.graph import PairStructure
+from khop.network.graph import PairStructure
 from tests.reference.dense_lasso import RTOL as _RTOL
 from tests.reference.dense_lasso import solve_lasso
 

@@ -2,7 +2,7 @@
 
 All-pairs hop distances and one dense block per target, in a Python loop:
 quadratic in memory and slow, but plain.  ``tests/test_pairs.py`` holds the
-sparse, linear construction in :func:`khop.graph.pair_structure` to it.
+sparse, linear construction in :func:`khop.network.graph.pair_structure` to it.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from khop.graph import Network, hop_distances
+from khop.network.graph import Network, hop_distances
 
 __all__ = ["dense_pair_parts"]
 

@@ -3,13 +3,13 @@
 Three families, each named after what it draws:
 
 - a run (:func:`plot_run` and its parts ``plot_run_*``), from the
-  ``xarray.Dataset`` of :meth:`khop.results.SimulationResult.to_xarray` or
+  ``xarray.Dataset`` of :meth:`khop.results.result.SimulationResult.to_xarray` or
   one read back from ``results.nc``, in the manner of the paper's Fig. 3;
 - a comparison (:func:`plot_compare` and its parts ``plot_compare_*``), from
-  a :class:`~khop.comparison.Comparison` or its ``to_dict()``;
+  a :class:`~khop.studies.compare.Comparison` or its ``to_dict()``;
 - a step-size study (:func:`plot_study_dt`), from a
-  :class:`~khop.study.DtStudy`, and a robustness sweep
-  (:func:`plot_study_sweep`), from a :class:`~khop.robustness.RobustnessStudy`;
+  :class:`~khop.studies.dt.DtStudy`, and a robustness sweep
+  (:func:`plot_study_sweep`), from a :class:`~khop.studies.sweeps.RobustnessStudy`;
 - an animation of a run (:func:`khop.plotting.animation.animate`), written
   as a GIF or MP4 whose pixel size, not a print resolution, sets its DPI.
 

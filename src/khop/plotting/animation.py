@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from khop.errors import KhopInputError
-from khop.fileio import atomic_write
+from khop.results.files import atomic_write
 
 __all__ = ["animate", "frame_indices", "position_components"]
 

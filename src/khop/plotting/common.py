@@ -115,7 +115,7 @@ def save_figures(figures: dict, folder: str | Path) -> dict[str, Path]:
     dict
         ``"figures/<name>"`` -> the path written.
     """
-    from khop.fileio import atomic_write
+    from khop.results.files import atomic_write
 
     folder = Path(folder)
     written = {}

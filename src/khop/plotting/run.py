@@ -1,7 +1,7 @@
 """Figures of one run, from its ``xarray.Dataset`` (the paper's Fig. 3 and more).
 
 The Dataset may hold every agent's arrays or some agents' only
-(:func:`khop.recording.dataset_layout`): ``x, u`` then lie along
+(:func:`khop.results.recording.dataset_layout`): ``x, u`` then lie along
 ``recorded_agent`` and ``xhat, uhat`` along ``recorded_pair``, while the
 error norms stay over every agent.  Figures read only the columns they draw,
 so a Dataset opened lazily from a large file is read in part.  A file of an

@@ -2,7 +2,7 @@
 
 A run's Dataset holds every agent's ``x, u, xhat, uhat`` or, for a large
 run, some agents' only (``recorded_agent``, ``recorded_pair``:
-:func:`khop.recording.dataset_layout`); the error norms are over every
+:func:`khop.results.recording.dataset_layout`); the error norms are over every
 agent either way.  These helpers hide the difference from the figures of
 :mod:`khop.plotting.run`, and index before reading, so that a Dataset
 opened lazily from a large ``results.nc`` is read only where drawn.
@@ -116,7 +116,7 @@ def _window(ds, rows) -> tuple[float, float]:
         run's tolerance; NaN if one never does or no tolerance is known (then
         ``end`` is the end of the run).
     """
-    from khop.metrics import converged_at
+    from khop.results.metrics import converged_at
 
     t = ds["time"].values
     tol = ds.attrs.get("tolerance")

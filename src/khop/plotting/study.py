@@ -65,7 +65,7 @@ def plot_study_dt(study):
 
 
 def plot_study_sweep(study):
-    """A robustness sweep (:class:`khop.robustness.RobustnessStudy`): floors and reach times.
+    """A robustness sweep (:class:`khop.studies.sweeps.RobustnessStudy`): floors and reach times.
 
     Left, log-log: the state floor (solid) and the input floor (dashed) of
     each method against the swept value; the value 0 (the perfect world)

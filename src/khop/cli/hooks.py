@@ -1,0 +1,36 @@
+"""The CLI's own steps, handed to the commands of other engines (``--ranks``, ``khop deploy``)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+__all__ = ["CliHooks"]
+
+
+@dataclass(frozen=True, slots=True)
+class CliHooks:
+    """The CLI's own steps, so that another engine's command (``--ranks``, ``khop deploy``)
+    loads, checks and prints as ``khop run`` does.
+
+    Attributes
+    ----------
+    load : callable
+        ``load(path_or_name) -> Scenario``.
+    build : callable
+        ``build(scenario) -> System``, its step and recording checked.
+    output_folder : callable
+        ``output_folder(scenario) -> Path``, checked (rank 0 only).
+    progress : callable
+        ``progress(label)``: a context manager giving ``progress(done, total)`` or None.
+    finish : callable
+        ``finish(summary, written) -> int``: print the table or JSON (rank 0 only).
+    """
+
+    load: Callable
+    build: Callable
+    output_folder: Callable
+    progress: Callable
+    finish: Callable
+
+

@@ -1,0 +1,429 @@
+"""What the CLI prints on a terminal: tables of the reports, and a progress bar.
+
+Every function takes the plain dicts of :mod:`khop.results.summaries`,
+:mod:`khop.studies.compare` or :mod:`khop.studies.dt` and prints them with rich; none
+computes anything.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+__all__ = [
+    "Progress",
+    "SetupProgress",
+    "aggregates",
+    "print_analyze_table",
+    "print_compare_tables",
+    "print_design_table",
+    "print_run_table",
+    "print_study_table",
+    "table",
+]
+
+#: A run table lists every agent up to this many, else the most telling ones.
+RUN_ROWS = 30
+
+#: Show a progress bar only for runs that take longer than this.
+PROGRESS_AFTER_S = 2.0
+
+
+def print_design_table(report: dict) -> None:
+    """The design report: gains beside their bounds, time bounds, step bounds.
+
+    The per-agent table lists the report's ``agents`` (all of them for a small
+    network, only those asked for with ``--agents`` for a large one); the
+    distributions over all agents are printed above it when the list is not complete.
+    """
+    aggregates(
+        f"Observer design ({report['scenario']}): distributions over agents",
+        report["aggregates"],
+        {
+            "estimators": "|K_l|",
+            "omega": "omega",
+            "omega_min": "omega bound",
+            "theta": "theta",
+            "theta_min": "theta bound",
+            "pi": "pi",
+            "pi_min": "pi bound",
+            "Tx_bound": "Tx bound",
+            "Tu_bound": "Tu bound",
+        },
+        shown=len(report["agents"]),
+        total=report["n"],
+    )
+    rows = [
+        [
+            a["label"],
+            a["estimators"],
+            a["omega"],
+            a["omega_min"],
+            a["theta"],
+            a["theta_min"],
+            a["pi"],
+            a["pi_min"],
+            a["Tx_bound"],
+            a["Tu_bound"],
+        ]
+        for a in report["agents"]
+    ]
+    if rows:
+        table(
+            f"Observer design ({report['scenario']}, scheme {report['scheme']})",
+            ["agent", "|K|", "omega", ">=", "theta", ">", "pi", ">", "Tx bound", "Tu bound"],
+            rows,
+        )
+    g = report["G"]
+    print(
+        f"G = {g if len(g) > 1 else g[0]}; G^T A + A^T G - 2 G^T G: largest eigenvalue "
+        f"{report['G_condition']:.4g} (< 0 required)"
+    )
+    print(
+        f"explicit Euler stable for dt < {fmt(report['euler_dt_max'])} (observers) and dt < "
+        f"{fmt(report['plant_dt_max'])} (plant); scenario dt = {report['dt']:g}, "
+        f"method {report['method']}"
+    )
+    rec = report["recommended_dt"]
+    print(f"recommended dt: euler {fmt(rec['euler'])}, implicit {fmt(rec['implicit'])}")
+
+
+def print_analyze_table(report: dict) -> None:
+    """The analyze report: neighbourhoods, pairs and the spectra of ``M_l``.
+
+    As :func:`print_design_table`: distributions first when the per-agent
+    list is not complete.
+    """
+    aggregates(
+        f"k-hop structure ({report['scenario']}: n = {report['n']}, k = {report['k']}, "
+        f"{report['pairs']:,} pairs): distributions over agents",
+        report["aggregates"],
+        {
+            "degree": "neighbours",
+            "targets_per_agent": "estimates (|K_i|)",
+            "estimators_per_target": "estimated by (|K_l|)",
+            "M_eigmin": "lmin(M_l)",
+            "M_eigmax": "lmax(M_l)",
+        },
+        shown=len(report["agents"]),
+        total=report["n"],
+    )
+    rows = [
+        [
+            a["label"],
+            short(a["neighbors"]),
+            short(a["khop"]),
+            short(a["estimated_by"]),
+            a["M_eigmin"],
+            a["M_eigmax"],
+        ]
+        for a in report["agents"]
+    ]
+    if rows:
+        table(
+            f"k-hop structure ({report['scenario']}: n = {report['n']}, k = {report['k']}, "
+            f"{report['pairs']} pairs)",
+            ["agent", "neighbours", "estimates (K_i)", "estimated by", "lmin(M)", "lmax(M)"],
+            rows,
+        )
+
+
+def aggregates(title: str, values: dict, names: dict, *, shown: int, total: int) -> None:
+    """A min / median / max table of a report's ``aggregates``, when not every agent is listed."""
+    if shown >= total:
+        return
+    rows = [
+        [label, values[key]["min"], values[key]["median"], values[key]["max"]]
+        for key, label in names.items()
+    ]
+    table(title, ["over agents", "min", "median", "max"], rows)
+
+
+def print_study_table(result) -> None:
+    rows = [
+        [
+            r["method"],
+            r["dt"],
+            r["steps"],
+            r["floor"],
+            r["floor_relative"],
+            r["input_floor"],
+            r["wall_time"],
+            r["objective_error_final"],
+            r["status"] if r["status"] != "ok" else "",
+        ]
+        for r in result.rows
+    ]
+    table(
+        f"Step-size study ({result.scenario.name}, T = {result.T:g} s; floor = largest state error "
+        "over the last 20% of the run)",
+        [
+            "method",
+            "dt",
+            "steps",
+            "floor",
+            "floor/max|x|",
+            "input floor",
+            "wall [s]",
+            "objective",
+            "note",
+        ],
+        rows,
+    )
+    for method in ("euler", "implicit"):
+        slope = result.slope(method)
+        if slope is not None:
+            print(f"{method}: floor grows as dt^{slope:.2f}")
+
+
+def fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def short(items: list, limit: int = 10) -> str:
+    text = ", ".join(str(v) for v in items[:limit])
+    return text + (f", ... (+{len(items) - limit})" if len(items) > limit else "")
+
+
+def table(title: str, header: list[str], rows: list[list]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    grid = Table(title=title, title_justify="left")
+    for h in header:
+        grid.add_column(h, justify="right")
+    for r in rows:
+        grid.add_row(*(fmt(v) for v in r))
+    # Off a terminal rich would wrap at 80 columns; scripts and logs read better wide.
+    Console(width=None if sys.stdout.isatty() else 140).print(grid)
+
+
+def print_run_table(summary: dict) -> None:
+    """A run's summary: each agent's errors and convergence against its bounds, with verdicts.
+
+    Above :data:`RUN_ROWS` agents, the most telling ones
+    (:func:`khop.results.summaries.telling_agents`) and the verdict counts over all.
+    """
+    from khop.results.summaries import telling_agents
+
+    everyone = summary["agents"]
+    shown = [everyone[i] for i in telling_agents(summary, RUN_ROWS)]
+    rows = [
+        [
+            a["label"],
+            a["state_error_initial"],
+            a["state_error_final"],
+            a["state_converged_at"],
+            a["Tx_bound"],
+            a["state_verdict"],
+            a["input_error_final"],
+            a["input_converged_at"],
+            a["Tu_bound"],
+            a["input_verdict"],
+        ]
+        for a in shown
+    ]
+    table(
+        f"{summary['scenario']}: {summary['method']} dt = {summary['dt']:g}, T = {summary['T']:g}, "
+        f"tolerance {summary['tolerance']:g}",
+        [
+            "agent",
+            "|x~(0)|",
+            "|x~(T)|",
+            "x conv. at",
+            "Tx bound",
+            "Tx",
+            "|u~(T)|",
+            "u conv. at",
+            "Tu bound",
+            "Tu",
+        ],
+        rows,
+    )
+    if len(shown) < len(everyone):
+        for side, bound in (("state", "Tx"), ("input", "Tu")):
+            counts = {}
+            for a in everyone:
+                counts[a[f"{side}_verdict"]] = counts.get(a[f"{side}_verdict"], 0) + 1
+            listed = ", ".join(f"{n:,} {v}" for v, n in counts.items() if v is not None)
+            print(f"{bound} bounds over all {len(everyone):,} agents: {listed}")
+        print(
+            f"(the table lists {len(shown)} of {len(everyone):,} agents: violated bounds first, "
+            "then open ones, then the slowest; summary.json lists all)"
+        )
+    # Why a bound is open or violated, once per distinct reason, for the agents listed.
+    reasons: dict[str, list] = {}
+    for a in shown:
+        for side, bound in (("state", "Tx"), ("input", "Tu")):
+            why = a[f"{side}_verdict_reason"]
+            if why:
+                reasons.setdefault(f"{bound} {a[f'{side}_verdict']}: {why}", []).append(a["label"])
+    for why, labels in reasons.items():
+        print(f"agents {short(labels)}: {why}")
+    print(
+        f"{summary['objective']} error: {summary['objective_error_initial']:.4g} -> "
+        f"{summary['objective_error_final']:.4g} ({summary['steps']} steps in "
+        f"{summary['wall_time']:.2f} s)"
+    )
+
+
+def print_compare_tables(report: dict) -> None:
+    schemes = report["schemes"]
+    table(
+        f"{report['scenario']}: {report['objective']}, {report['method']} dt = {report['dt']:g}, "
+        f"T = {report['T']:g}",
+        [
+            "run",
+            "estimates",
+            "floats/step",
+            "max omega",
+            "max theta",
+            "max pi",
+            "slowest x~ conv.",
+            "slowest u~ conv.",
+            "objective error (T)",
+        ],
+        [
+            [
+                name,
+                s["estimates_total"],
+                s["floats_per_step_total"],
+                *(s.get("gain_max", {}).get(g) for g in ("omega", "theta", "pi")),
+                s.get("state_converged_max"),
+                s.get("input_converged_max"),
+                s["objective_error_final"],
+            ]
+            for name, s in schemes.items()
+        ],
+    )
+    rows = []
+    for a, b in zip(schemes["khop"]["agents"], schemes["predecessor"]["agents"], strict=True):
+        rows.append(
+            [
+                a["label"],
+                a["M_eigmin"],
+                a["M_eigmax"],
+                b["M_eigmin"],
+                b["M_eigmax"],
+                a["state_converged_at"],
+                a["Tx_bound"],
+                b["state_converged_at"],
+                b["Tx_bound"],
+            ]
+        )
+    table(
+        "Per target: k-hop | predecessor",
+        [
+            "agent",
+            "lmin",
+            "lmax",
+            "pre lmin",
+            "pre lmax",
+            "x conv. at",
+            "Tx bound",
+            "pre x conv. at",
+            "pre Tx bound",
+        ],
+        rows,
+    )
+    for name in ("khop", "predecessor"):
+        g = report["final_configuration_gap"][name]
+        shift = (
+            f", agreement point shifted by {g['agreement_shift']:.4g}"
+            if "agreement_shift" in g
+            else f", means {g['mean_distance']:.4g} apart"
+        )
+        print(
+            f"final configuration, {name} vs centralised: largest agent distance "
+            f"{g['max_agent_distance']:.4g}{shift}"
+        )
+
+
+class Progress:
+    """A rich progress bar that appears only once a run has taken a couple of seconds."""
+
+    def __init__(self, *, enabled: bool, label: str):
+        self.enabled = enabled
+        self.label = label
+        self.start = time.perf_counter()
+        self.bar = None
+        self.task = None
+
+    def __enter__(self):
+        self.start = time.perf_counter()
+        return self if self.enabled else None
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.bar is None:
+            if time.perf_counter() - self.start < PROGRESS_AFTER_S or done >= total:
+                return
+            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.bar = Progress(
+                TextColumn("{task.description}"),
+                BarColumn(),
+                TextColumn("{task.percentage:>3.0f}%"),
+                TimeRemainingColumn(),
+                transient=True,
+            )
+            self.bar.start()
+            self.task = self.bar.add_task(f"simulating {self.label}", total=total)
+        self.bar.update(self.task, completed=done)
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+class SetupProgress:
+    """The set-up phase being worked on, on stderr, once set-up has taken a moment.
+
+    Use as a context manager around :func:`khop.build_system` and pass the
+    instance as its ``phase`` callback.  A timer shows a rich status line
+    after :data:`PROGRESS_AFTER_S` seconds (so a small scenario's set-up,
+    a few milliseconds, prints nothing); each phase then replaces the text.
+    """
+
+    def __init__(self, *, enabled: bool, label: str):
+        import threading
+
+        self.enabled = enabled
+        self.label = label
+        self.phase = "starting"
+        self.status = None
+        self.lock = threading.Lock()
+        self.timer = threading.Timer(PROGRESS_AFTER_S, self._show)
+        self.timer.daemon = True
+
+    def _text(self) -> str:
+        return f"setting up {self.label}: {self.phase}"
+
+    def _show(self) -> None:
+        from rich.console import Console
+
+        with self.lock:
+            if self.status is None and self.enabled:
+                self.status = Console(stderr=True).status(self._text())
+                self.status.start()
+
+    def __enter__(self):
+        if self.enabled:
+            self.timer.start()
+        return self
+
+    def __call__(self, phase: str) -> None:
+        with self.lock:
+            self.phase = phase
+            if self.status is not None:
+                self.status.update(self._text())
+
+    def __exit__(self, *exc) -> None:
+        self.timer.cancel()
+        with self.lock:
+            self.enabled = False
+            if self.status is not None:
+                self.status.stop()

@@ -1,0 +1,434 @@
+"""Team controllers on a task graph, fed by true neighbour states and k-hop estimates.
+
+Agent ``i``'s controller sees the true states of its 1-hop neighbours and its
+own estimates ``xhat^i_j`` of the agents 2..k hops away.  For a task edge
+``(i, j)`` it uses ``y_ij = x_j`` when ``j`` is a communication neighbour and
+``y_ij = xhat^i_j`` otherwise (the paper's equation (56)).  A task edge to an
+agent farther than k hops cannot be served and is refused at set-up.
+
+Every controller here is one linear law
+
+    u_i = K sum_{j in N^T_i} ((y_ij - c_j) - (x_i - c_i)) - K_d x_i,
+
+with offsets ``c`` (zero for consensus), a feedback matrix ``K`` (``gain I``
+for consensus and formation, ``[[0, 0], [k_p I, k_v I]]`` for flocking) and a
+damping matrix ``K_d`` (flocking only).  The sum is two sparse products, one
+over true states and one over estimates, so a step has no Python loop.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Hashable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from khop.control.objectives import flocking_error, objective_error
+from khop.errors import KhopInputError, KhopWarning, closest
+from khop.network.graph import PairStructure
+from khop.network.pairs import entries
+
+__all__ = [
+    "CONTROLLERS",
+    "FLOCKING_GAINS",
+    "TaskController",
+    "feedback_input",
+    "flocking_error",
+    "flocking_gains",
+    "make_controller",
+    "objective_error",
+]
+
+CONTROLLERS = {
+    "consensus": "u_i = sum over task neighbours j of (y_ij - x_i)",
+    "formation": "u_i = sum over task neighbours j of ((y_ij - c_j) - (x_i - c_i)), offsets c",
+    "flocking": "double integrators x = [p, v]: a_i = sum over task neighbours j of "
+    "(-k_p ((p_i - p_j) - (c_i - c_j)) - k_v (v_i - v_j)) - k_d v_i",
+}
+
+#: Keys of a flocking ``gain`` table and their defaults: ``k_p``, ``k_v``, ``k_d``.
+FLOCKING_GAINS = {"position": 1.0, "velocity": 1.0, "damping": 0.0}
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class TaskController:
+    """A linear task-graph controller ``u = (C_true x + C_est xhat - D x + b) K^T - x K_d^T``.
+
+    Consensus (``kind = "consensus"``): under perfect knowledge ``u = -L_T x``,
+    and with estimates ``u = -L_T x - v``, ``v_i = sum_{j in N^T_i \\ N_i}
+    x~^i_j``.  The paper's (57) shows ``||x||_A <= e^{-lambda_2 t}
+    ||x(0)||_A + sup ||v|| / lambda_2`` (``A`` the consensus set): set-ISS
+    with respect to the estimation error, so Theorem 3 gives consensus once
+    the observers converge.  With a drift ``f`` of Lipschitz constant
+    ``l_f`` (the same ``f`` for every agent), the disagreement ``z = x -
+    1 mean(x)`` obeys ``z' = Pi (F(x) - F(1 mean(x))) - L_T z - Pi v``
+    (``Pi`` the projection off ``1``), so ``d/dt ||z|| <= -(lambda_2 -
+    l_f) ||z|| + ||v||``: set-ISS again when ``lambda_2(L_T) > l_f`` (with
+    ``gain``, ``gain lambda_2 > l_f``).
+
+    Formation (``kind = "formation"``): the same argument applied to
+    ``z_i = x_i - c_i``, which obeys the consensus dynamics; the set is
+    ``{x : x_i - c_i = x_j - c_j}``.
+
+    Flocking (``kind = "flocking"``, double integrators ``x_i = [p_i, v_i]``,
+    ``A = [[0, I], [0, 0]]``): the input acts on the velocities only, ``u_i =
+    [0, a_i]`` with ``a_i = sum_j (-k_p ((p_i - p_j) - (c_i - c_j)) - k_v (v_i
+    - v_j)) - k_d v_i``.  With ``z = p - c`` and perfect knowledge the stacked
+    loop is linear, ``[z; v]' = ([[0, I], [-k_p L_T, -k_v L_T - k_d I]] ⊗ I)
+    [z; v]``.  On each eigenvector of ``L_T`` with eigenvalue ``lambda > 0``
+    it is ``s^2 + (k_v lambda + k_d) s + k_p lambda``, Hurwitz for ``k_p, k_v
+    > 0, k_d >= 0``; a connected task graph has ``lambda > 0`` on the whole
+    disagreement subspace (``1_n``'s complement), so the loop decays
+    exponentially, at the slowest of those roots' rates ``alpha``, to the set
+    ``A = {x : z_i = z_j, v_i = v_j}`` (the offsets' shape, translating at a
+    common velocity).  With estimates, ``a_i`` gains the additive term ``w_i
+    = -sum_{j in N^T_i \\ N_i} (k_p p~^i_j + k_v v~^i_j)``, so by variation
+    of constants ``||x(t)||_A <= c e^{-alpha t} ||x(0)||_A + (c / alpha) sup
+    ||w||`` for a constant ``c`` of the modal transformation: set-ISS with
+    respect to the estimation error, and Theorem 3 gives the flock once the
+    observers converge.
+
+    Attributes
+    ----------
+    kind : str
+    task_edges : ndarray of int, shape (m, 2)
+        Undirected task edges as agent indices, ``i < j``.
+    feedback : ndarray, shape (N, N)
+        ``K``.
+    damping : ndarray, shape (N, N)
+        ``K_d`` (zero except for a damped flock).
+    true_part : scipy.sparse.csr_array, shape (n, n)
+        ``C_true[i, j] = 1`` for task edges served by the true ``x_j``.
+    estimate_part : scipy.sparse.csr_array, shape (n, n_pairs)
+        ``C_est[i, p] = 1`` for task edges served by the estimate of pair ``p = (i, j)``.
+    adjacency : scipy.sparse.csr_array, shape (n, n)
+        The task graph's adjacency ``C_true + C_est`` seen on true states.
+    degree : ndarray, shape (n, 1)
+        Task degrees.
+    bias : ndarray, shape (n, N)
+        ``L_T c`` (zero for consensus).
+    offsets : ndarray, shape (n, N)
+        Offsets ``c`` in state coordinates (zero for consensus; for flocking
+        the position offsets, with zero velocity offsets).
+    """
+
+    kind: str
+    task_edges: np.ndarray
+    feedback: np.ndarray
+    damping: np.ndarray
+    true_part: sp.csr_array
+    estimate_part: sp.csr_array
+    adjacency: sp.csr_array
+    degree: np.ndarray
+    bias: np.ndarray
+    offsets: np.ndarray
+    # K = k I and K_d = 0 (consensus, formation) skip the dense products.
+    _scale: float | None = field(init=False, repr=False)
+    _damped: bool = field(init=False, repr=False)
+
+    def __post_init__(self):
+        K = self.feedback
+        scalar = np.array_equal(K, K[0, 0] * np.eye(K.shape[0]))
+        object.__setattr__(self, "_scale", float(K[0, 0]) if scalar else None)
+        object.__setattr__(self, "_damped", bool(np.any(self.damping)))
+
+    def input(self, x: np.ndarray, xhat: np.ndarray) -> np.ndarray:
+        """Control inputs of all agents.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n, N)
+        xhat : ndarray, shape (n_pairs, N)
+
+        Returns
+        -------
+        ndarray, shape (n, N)
+        """
+        return self.input_received(self.true_part @ x, x, xhat)
+
+    def input_received(self, neighbours: np.ndarray, x: np.ndarray, xhat: np.ndarray):
+        """Control inputs with the 1-hop terms as received: ``neighbours = C_true y``, (n, N).
+
+        ``y`` is what each agent holds of its neighbours' states: ``x`` itself
+        for a perfect channel, older or lost values through a modelled one
+        (:mod:`khop.stepping.perturbed`).
+        """
+        e = neighbours + self.estimate_part @ xhat - self.degree * x + self.bias
+        return feedback_input(e, x, *self.gains)
+
+    def centralised_input(self, x: np.ndarray) -> np.ndarray:
+        """The same law with true states everywhere (the reference controller), shape (n, N)."""
+        e = self.adjacency @ x - self.degree * x + self.bias
+        return feedback_input(e, x, *self.gains)
+
+    @property
+    def gains(self) -> tuple:
+        """``(K, K_d, k or None, damped)``: the last four arguments of :func:`feedback_input`."""
+        return self.feedback, self.damping, self._scale, self._damped
+
+    def objective_error(self, x: np.ndarray) -> np.ndarray:
+        """The objective error (docs/design-notes.md), shape ``(...,)`` for ``x`` of shape
+        ``(..., n, N)``.
+
+        Consensus and formation: :func:`objective_error` (after the offsets);
+        flocking: :func:`flocking_error`.
+        """
+        if self.kind == "flocking":
+            half = self.offsets.shape[-1] // 2
+            return flocking_error(x, self.offsets[:, :half])
+        return objective_error(x, self.offsets if self.kind == "formation" else None)
+
+
+def feedback_input(
+    e: np.ndarray,
+    x: np.ndarray,
+    feedback: np.ndarray,
+    damping: np.ndarray,
+    scale: float | None,
+    damped: bool,
+) -> np.ndarray:
+    """``e K^T - x K_d^T``, shapes (m, N), with ``scale = k`` when ``K = k I`` (else None).
+
+    For all agents or one (:mod:`khop.engines.deploy.plan`): the same floats when
+    ``K = k I``; BLAS may round a general ``K`` (flocking) by batch size.
+    """
+    if scale is not None:
+        u = e if scale == 1.0 else scale * e
+    else:
+        u = e @ feedback.T
+    return u - x @ damping.T if damped else u
+
+
+def flocking_gains(gain) -> tuple[float, float, float]:
+    """``(k_p, k_v, k_d)`` from a flocking ``gain``: a number (``k_p = k_v``, ``k_d = 0``)
+    or a mapping with keys of :data:`FLOCKING_GAINS`.
+
+    Raises
+    ------
+    KhopInputError
+        For an unknown key, a non-positive ``k_p`` or ``k_v`` or a negative ``k_d``.
+    """
+    if not isinstance(gain, Mapping):
+        k = _gain_value("controller.gain", gain, positive=True)
+        return k, k, 0.0
+    for key in gain:
+        if key not in FLOCKING_GAINS:
+            raise KhopInputError(
+                f"unknown key controller.gain.{key}{closest(str(key), FLOCKING_GAINS)}; "
+                f"valid keys: {', '.join(FLOCKING_GAINS)}"
+            )
+    values = {**FLOCKING_GAINS, **gain}
+    return (
+        _gain_value("controller.gain.position", values["position"], positive=True),
+        _gain_value("controller.gain.velocity", values["velocity"], positive=True),
+        _gain_value("controller.gain.damping", values["damping"], positive=False),
+    )
+
+
+def _gain_value(where: str, value, *, positive: bool) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)):
+        raise KhopInputError(f"{where} = {value!r} is not a number")
+    v = float(value)
+    if not np.isfinite(v) or v < 0 or (positive and v == 0):
+        raise KhopInputError(
+            f"{where} = {value!r} is not a {'positive' if positive else 'non-negative'} number"
+        )
+    return v
+
+
+def make_controller(
+    structure: PairStructure,
+    kind: str,
+    task_edges: Iterable[Sequence[Hashable]],
+    dim: int,
+    *,
+    offsets=None,
+    gain=1.0,
+    task_index: np.ndarray | None = None,
+) -> TaskController:
+    """Build a task-graph controller served by the observer of ``structure``.
+
+    Parameters
+    ----------
+    structure : PairStructure
+    kind : {"consensus", "formation", "flocking"}
+    task_edges : iterable of (label, label), or None
+        Pairs of labels (None when ``task_index`` is given).
+    dim : int
+        State dimension ``N`` (even for flocking: positions, then velocities).
+    offsets : array_like, optional
+        Formation offsets ``c_i``, shape (n, N), one row per agent in label
+        order (required); flocking position offsets, shape (n, N / 2)
+        (default zero).
+    gain : float or mapping
+        ``k`` of ``K = k I``.  For flocking a number sets ``k_p = k_v``, or a
+        mapping ``{"position": k_p, "velocity": k_v, "damping": k_d}`` (keys
+        optional, defaults :data:`FLOCKING_GAINS`).
+
+    task_index : ndarray of int, shape (m, 2), optional
+        The task edges as agent index pairs instead of labels (what
+        :func:`khop.network.tasks.task_edges_of` generates): no lookup per edge.
+
+    Raises
+    ------
+    KhopInputError
+        For an unknown kind or label, a self-loop, bad offsets or gains, or a
+        task edge whose endpoints are farther apart than ``k`` hops (naming
+        the edge and its distance).
+    """
+    if kind not in CONTROLLERS:
+        raise KhopInputError(
+            f"unknown controller type {kind!r}{closest(kind, CONTROLLERS)}; "
+            f"valid: {', '.join(CONTROLLERS)}"
+        )
+    network = structure.network
+    n = network.n
+    if kind == "flocking":
+        if dim % 2:
+            raise KhopInputError(
+                f"a flocking controller needs an even state dimension (positions, then "
+                f"velocities), got dim = {dim}"
+            )
+        k_p, k_v, k_d = flocking_gains(gain)
+        half = dim // 2
+        feedback = np.zeros((dim, dim))
+        feedback[half:, :half] = k_p * np.eye(half)
+        feedback[half:, half:] = k_v * np.eye(half)
+        damping = np.zeros((dim, dim))
+        damping[half:, half:] = k_d * np.eye(half)
+    else:
+        if isinstance(gain, Mapping):
+            raise KhopInputError(
+                f"controller.gain is a table; a table of gains is for flocking, {kind} takes "
+                "one positive number"
+            )
+        feedback = _gain_value("controller.gain", gain, positive=True) * np.eye(dim)
+        damping = np.zeros((dim, dim))
+    if task_index is not None:
+        ends = np.asarray(task_index, dtype=np.intp).reshape(-1, 2)
+        if np.any((ends < 0) | (ends >= n)) or np.any(ends[:, 0] == ends[:, 1]):
+            raise KhopInputError("task edge index pairs must name two different agents 0..n-1")
+        edges = _within_k(structure, ends)
+    else:
+        edges = _task_edges(structure, task_edges)
+    directed = np.r_[edges, edges[:, ::-1]]
+    rows, cols = directed[:, 0], directed[:, 1]
+    adjacent = entries(structure.hops, rows, cols) == 1
+    true_part = sp.csr_array(
+        (np.ones(adjacent.sum()), (rows[adjacent], cols[adjacent])), shape=(n, n)
+    )
+    far = ~adjacent
+    pair_idx = entries(structure.pair_of, rows[far], cols[far]).astype(np.intp) - 1
+    if np.any(pair_idx < 0):  # cannot happen for distance 2..k, kept as a guard
+        raise KhopInputError("a task edge has no estimate to serve it")
+    estimate_part = sp.csr_array(
+        (np.ones(far.sum()), (rows[far], pair_idx)), shape=(n, structure.n_pairs)
+    )
+    degree = np.bincount(rows, minlength=n).astype(float)[:, None]
+    _warn_if_disconnected(structure, edges)
+    c = _offsets(kind, offsets, n, dim)
+    adjacency = sp.csr_array((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    bias = degree * c - adjacency @ c  # L_T c
+    return TaskController(
+        kind=kind,
+        task_edges=edges,
+        feedback=feedback,
+        damping=damping,
+        true_part=true_part,
+        estimate_part=estimate_part,
+        adjacency=adjacency,
+        degree=degree,
+        bias=bias,
+        offsets=c,
+    )
+
+
+def _task_edges(structure: PairStructure, task_edges) -> np.ndarray:
+    """Task edges as sorted index pairs, each checked against the network and ``k``."""
+    network = structure.network
+    index = {v: i for i, v in enumerate(network.labels)}
+    ends = []
+    for edge in task_edges:
+        edge = tuple(edge)
+        if len(edge) != 2:
+            raise KhopInputError(f"task edge {list(edge)!r} is not a pair of agent labels")
+        a, b = edge
+        for v in (a, b):
+            if v not in index:
+                raise KhopInputError(
+                    f"task edge {[a, b]!r} names unknown agent {v!r}; "
+                    f"agents are {list(network.labels)!r}"
+                )
+        if index[a] == index[b]:
+            raise KhopInputError(f"task edge {[a, b]!r} is a self-loop")
+        ends.append((index[a], index[b]))
+    return _within_k(structure, np.array(ends, dtype=np.intp).reshape(-1, 2))
+
+
+def _within_k(structure: PairStructure, ends: np.ndarray) -> np.ndarray:
+    """``ends``, shape (m, 2), sorted and unique, once every edge is checked to be within k."""
+    network = structure.network
+    if not len(ends):
+        raise KhopInputError("controller.task_edges is empty; give at least one task edge")
+    # Within k hops is what the sparse hop matrix holds; the first edge beyond is named.
+    beyond = np.flatnonzero(entries(structure.hops, ends[:, 0], ends[:, 1]) == 0)
+    if beyond.size:
+        i, j = ends[beyond[0]]
+        d = structure.distance(int(i), int(j))
+        a, b = network.labels[i], network.labels[j]
+        raise KhopInputError(
+            f"task edge {[a, b]!r} joins agents {d} hops apart, beyond k = {structure.k}; "
+            f"raise k to at least {d} or drop the edge"
+        )
+    return np.unique(np.sort(ends, axis=1), axis=0)
+
+
+def _warn_if_disconnected(structure: PairStructure, edges: np.ndarray) -> None:
+    """The set-ISS arguments need a connected task graph; say so when it is not."""
+    n = structure.network.n
+    task = sp.csr_array((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    count, label = connected_components(task, directed=False)
+    if count > 1:
+        labels = structure.network.labels
+        groups = [[labels[i] for i in np.flatnonzero(label == c)] for c in range(min(count, 4))]
+        shown = "; ".join(
+            "{" + ", ".join(repr(v) for v in g[:6]) + (", ..." if len(g) > 6 else "") + "}"
+            for g in groups
+        )
+        warnings.warn(
+            f"the task graph is disconnected ({count} components: {shown}"
+            f"{'; ...' if count > 4 else ''}); the objective is reached within each component "
+            "only",
+            KhopWarning,
+            stacklevel=3,
+        )
+
+
+def _offsets(kind: str, offsets, n: int, dim: int) -> np.ndarray:
+    """Offsets in state coordinates, shape (n, dim): zero, as given, or positions padded."""
+    if kind == "consensus":
+        if offsets is not None:
+            raise KhopInputError(
+                "controller.offsets is set for consensus; offsets are for a formation or flocking"
+            )
+        return np.zeros((n, dim))
+    if kind == "flocking" and offsets is None:
+        return np.zeros((n, dim))
+    if offsets is None:
+        raise KhopInputError("controller.offsets is required for a formation")
+    c = np.asarray(offsets, dtype=float)
+    width = dim // 2 if kind == "flocking" else dim
+    what = "position offset" if kind == "flocking" else "offset"
+    if c.shape != (n, width):
+        raise KhopInputError(
+            f"controller.offsets has shape {c.shape}, expected ({n}, {width}): one {what} row "
+            "per agent"
+        )
+    if not np.all(np.isfinite(c)):
+        raise KhopInputError("controller.offsets contains NaN or infinity")
+    if kind == "flocking":  # positions only: a velocity offset has no steady flock
+        c = np.concatenate([c, np.zeros((n, dim - width))], axis=1)
+    return c

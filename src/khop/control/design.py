@@ -1,0 +1,434 @@
+"""Observer design from the paper's Lemma 3 and Theorems 1 and 2.
+
+Per target ``l`` with ``lmin, lmax`` the extreme eigenvalues of ``M_l``:
+
+* ``G``: symmetric positive definite with ``G^T A + A^T G - 2 G^T G < 0``
+  (condition (26)); ``G = g I`` passes iff ``g > lambda_max((A + A^T) / 2)``.
+* ``omega_l >= (1/lmin) (1 + l_f ||M_l ⊗ G|| / (lmin lambda_min(G^T G)))`` (25).
+* ``theta_l > lmax lambda_max(G) / (lmin lambda_min(G)) d_utilde`` (34).
+* ``pi_l > lmax / lmin sqrt(|K_l|) d_udot`` (Theorem 2).
+* ``T_x,l <= lmax lambda_max(G) / phi_l ||x~_l(0)||``,
+  ``phi_l = theta_l lmin lambda_min(G) - ||M_l ⊗ G|| d_utilde`` (35, 36).
+* ``T_u,l <= lmax / psi_l ||u~_l(0)||``,
+  ``psi_l = pi_l lmin - ||M_l ⊗ I|| sqrt(|K_l|) d_udot`` (46).
+
+Equation numbers are those of the paper's source as it compiles.
+
+An ``"auto"`` gain is ``margin`` times its lower bound.  Agents that nobody
+estimates (``K_l`` empty) get gain 0 and NaN bounds.
+
+Round-off and the strict bounds
+-------------------------------
+``theta`` and ``pi`` must lie *strictly* above their bounds, and ``phi``,
+``psi`` are differences of two nearly equal terms there, so both decisions
+are made with an explicit round-off slack:
+
+* a strict gain counts as above its bound only if ``gain > bound (1 +
+  16 eps)`` (the bound and the rate's two terms each carry a few roundings);
+  otherwise it warns and its rate is clamped to ``<= 0``, so that its time
+  bound is infinite rather than ``scale / round-off``;
+* an ``"auto"`` strict gain is ``max(margin, 1 + sqrt(eps)) x bound``: at
+  ``margin = 1`` it sits ``1.5e-8`` relative above the bound, the gain
+  passes, and ``phi = sqrt(eps) ||M_l ⊗ G|| d_utilde`` is positive and
+  resolved (to ``~1e-7``).  As ``phi = (margin - 1) ||M_l ⊗ G|| d_utilde``,
+  its time bound is then finite but ``3e6`` times that at ``margin = 1.05``:
+  at equality a strict bound guarantees convergence, not a useful time.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from khop.control.dynamics import AgentModel
+from khop.errors import KhopInputError, KhopWarning
+from khop.network.graph import PairStructure
+
+__all__ = [
+    "AUTO_STEP",
+    "MARGINAL_RTOL",
+    "STRICT_SLACK",
+    "ObserverDesign",
+    "design_observer",
+    "euler_dt_max",
+    "g_condition",
+    "make_G",
+]
+
+_EPS = float(np.finfo(float).eps)
+#: A strict gain must exceed its bound by this relative round-off slack.
+STRICT_SLACK = 16 * _EPS
+#: ``"auto"`` strict gains are at least ``(1 + AUTO_STEP) x bound``.
+AUTO_STEP = float(np.sqrt(_EPS))
+#: A mode ``mu`` of a matrix ``J`` is marginal (neither decays nor grows) when
+#: ``|Re mu| <= MARGINAL_RTOL ||J||_F``.  Computed eigenvalues carry errors of
+#: ``eps ||J||`` (``eps^(1/m) ||J||`` in a defective m-block, whose spurious
+#: step bounds ``2 |Re mu| / |mu|^2`` stay above ``2 / ||J||`` once ``|Re mu|``
+#: exceeds ``eps^(2/m) ||J||``): 1e-9 covers blocks up to m = 3.
+MARGINAL_RTOL = 1e-9
+
+
+def make_G(G, A: np.ndarray) -> np.ndarray:
+    """Turn a scalar ``g`` or an ``N x N`` matrix into ``G`` and check it.
+
+    Parameters
+    ----------
+    G : float or array_like, shape (N, N) or "auto"
+        ``"auto"`` picks ``g = max(1, 2 lambda_max((A + A^T) / 2))``.
+    A : ndarray, shape (N, N)
+
+    Returns
+    -------
+    ndarray, shape (N, N)
+
+    Raises
+    ------
+    KhopInputError
+        If ``G`` is not symmetric positive definite or fails condition (26).
+    """
+    dim = A.shape[0]
+    sym_a_max = float(np.linalg.eigvalsh((A + A.T) / 2)[-1])
+    if isinstance(G, str):
+        if G != "auto":
+            raise KhopInputError(
+                f"observer.G = {G!r}; give a number g (G = g I), a matrix or 'auto'"
+            )
+        G = max(1.0, 2.0 * sym_a_max)
+    if isinstance(G, bool):
+        raise KhopInputError(f"observer.G = {G!r}; give a number g (G = g I), a matrix or 'auto'")
+    try:
+        G = G if np.ndim(G) == 0 else np.asarray(G, dtype=float)
+    except (TypeError, ValueError):
+        raise KhopInputError(
+            f"observer.G is not a number or a {dim} x {dim} numeric matrix"
+        ) from None
+    if np.ndim(G) == 0:
+        g = float(G)
+        if not np.isfinite(g):
+            raise KhopInputError("observer.G is NaN or infinity")
+        if g <= 0:
+            raise KhopInputError(f"observer.G = {g} is not positive; G = g I needs g > 0")
+        matrix = g * np.eye(dim)
+    else:
+        matrix = np.asarray(G, dtype=float)
+        if matrix.shape != (dim, dim):
+            raise KhopInputError(f"observer.G has shape {matrix.shape}, expected ({dim}, {dim})")
+        if not np.all(np.isfinite(matrix)):
+            raise KhopInputError("observer.G contains NaN or infinity")
+        if not np.allclose(matrix, matrix.T, rtol=0, atol=1e-12 * max(1.0, np.abs(matrix).max())):
+            raise KhopInputError(
+                "observer.G is not symmetric; G must be symmetric positive definite"
+            )
+        # Exactly symmetric from here on: the observers compute G xi_p from G's
+        # columns, and the design and the implicit step assume G = G^T.
+        matrix = (matrix + matrix.T) / 2
+        if np.linalg.eigvalsh(matrix)[0] <= 0:
+            raise KhopInputError(
+                "observer.G is not positive definite (smallest eigenvalue "
+                f"{np.linalg.eigvalsh(matrix)[0]:.4g}); G must be symmetric positive definite"
+            )
+    worst = g_condition(matrix, A)
+    if worst >= 0:
+        raise KhopInputError(
+            "observer.G fails the condition G^T A + A^T G - 2 G^T G < 0 (largest eigenvalue "
+            f"{worst:.4g}); G = g I passes for any g > {max(sym_a_max, 0.0):.4g}"
+        )
+    return matrix
+
+
+def g_condition(G: np.ndarray, A: np.ndarray) -> float:
+    """Largest eigenvalue of ``G^T A + A^T G - 2 G^T G``; negative means (26) holds."""
+    lhs = G.T @ A + A.T @ G - 2.0 * G.T @ G
+    return float(np.linalg.eigvalsh((lhs + lhs.T) / 2)[-1])
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ObserverDesign:
+    """Gains, their lower bounds and the convergence-rate constants, per target.
+
+    Arrays have shape (n,) and are indexed by the *estimated* agent ``l``.
+
+    Attributes
+    ----------
+    G : ndarray, shape (N, N)
+    omega, theta, pi : ndarray
+        The gains used.
+    omega_min, theta_min, pi_min : ndarray
+        Lower bounds from (25), (34) and Theorem 2 (NaN where ``K_l`` is empty).
+    phi, psi : ndarray
+        The decrease rates of Theorems 1 and 2 (positive when the bounds hold;
+        clamped to ``<= 0`` where the gain is not above its bound by more than
+        round-off, :data:`STRICT_SLACK`).
+    eig_min, eig_max : ndarray
+        Extreme eigenvalues of ``M_l``.
+    block_size : ndarray of int
+        ``|K_l|``.
+    input_bound, input_rate_bound : float
+        ``d_utilde`` and ``d_udot``.
+    lipschitz : float
+        ``l_f``.
+    g_condition : float
+        Largest eigenvalue of ``G^T A + A^T G - 2 G^T G`` (negative).
+    euler_dt_max : float
+        Largest stable forward-Euler step of the observers' linear part.
+    warnings : tuple of str
+        Gains below their bounds.
+    """
+
+    G: np.ndarray
+    omega: np.ndarray
+    theta: np.ndarray
+    pi: np.ndarray
+    omega_min: np.ndarray
+    theta_min: np.ndarray
+    pi_min: np.ndarray
+    phi: np.ndarray
+    psi: np.ndarray
+    eig_min: np.ndarray
+    eig_max: np.ndarray
+    block_size: np.ndarray
+    input_bound: float
+    input_rate_bound: float
+    lipschitz: float
+    g_condition: float
+    euler_dt_max: float
+    warnings: tuple[str, ...] = ()
+
+    def state_time_bound(self, initial_error: np.ndarray) -> np.ndarray:
+        """Theorem 1's ``T_x,l`` for the given ``||x~_l(0)||``, shape (n,).
+
+        Infinite where ``phi_l <= 0`` (the bound does not apply); NaN where
+        nobody estimates ``l``; zero where the initial error is.
+        """
+        g_max = np.linalg.eigvalsh(self.G)[-1]
+        return _time_bound(self.eig_max * g_max, self.phi, initial_error)
+
+    def input_time_bound(self, initial_error: np.ndarray) -> np.ndarray:
+        """Theorem 2's ``T_u,l`` for the given ``||u~_l(0)||``, shape (n,)."""
+        return _time_bound(self.eig_max, self.psi, initial_error)
+
+
+def _time_bound(scale: np.ndarray, rate: np.ndarray, initial_error: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bound = np.where(rate > 0, scale / np.where(rate > 0, rate, 1.0) * initial_error, np.inf)
+    bound = np.where(np.asarray(initial_error) == 0, 0.0, bound)
+    return np.where(np.isnan(scale), np.nan, bound)
+
+
+def design_observer(
+    structure: PairStructure,
+    model: AgentModel,
+    G=20.0,
+    *,
+    omega="auto",
+    theta="auto",
+    pi="auto",
+    margin: float = 1.05,
+    input_bound: float = 0.5,
+    input_rate_bound: float = 1.0,
+) -> ObserverDesign:
+    """Design the observer gains for a pair structure and agent model.
+
+    Parameters
+    ----------
+    structure : PairStructure
+    model : AgentModel
+    G : float, array_like of shape (N, N), or "auto"
+        ``g`` for ``G = g I``, or the matrix.
+    omega, theta, pi : "auto", float, mapping of label to float, or array_like of shape (n,)
+        A mapping may omit agents; those get the automatic value.
+    margin : float
+        ``"auto"`` gain = ``margin`` x lower bound; at least 1.
+    input_bound : float
+        ``d_utilde``, the bound on the input estimation error (theta's bound).
+    input_rate_bound : float
+        ``d_udot``, the bound on the input rate (pi's bound).
+
+    Returns
+    -------
+    ObserverDesign
+
+    Warns
+    -----
+    KhopWarning
+        For each gain below its bound, naming the bound.
+    """
+    network = structure.network
+    for name, value in (
+        ("margin", margin),
+        ("input_bound", input_bound),
+        ("input_rate_bound", input_rate_bound),
+    ):
+        if not np.isfinite(value):
+            raise KhopInputError(f"observer.{name} is NaN or infinity")
+        if value < 0:
+            raise KhopInputError(f"observer.{name} = {value} is negative; it must be >= 0")
+    if margin < 1:
+        raise KhopInputError(f"observer.margin = {margin} is below 1; auto gains need margin >= 1")
+    Gm = make_G(G, model.A)
+    g_eig = np.linalg.eigvalsh(Gm)
+    g_min, g_max = g_eig[0], g_eig[-1]
+    gtg_min = np.linalg.eigvalsh(Gm.T @ Gm)[0]
+    lmin, lmax = structure.eig_min, structure.eig_max
+    size = structure.block_sizes()
+    norm_MG = lmax * g_max  # ||M ⊗ G||_2 for symmetric PD factors
+    l_f = model.lipschitz
+    with np.errstate(invalid="ignore"):
+        omega_min = (1.0 / lmin) * (1.0 + l_f * norm_MG / (lmin * gtg_min))
+        theta_min = lmax * g_max / (lmin * g_min) * input_bound
+        pi_min = lmax / lmin * np.sqrt(size) * input_rate_bound
+
+    empty = size == 0
+    found: list[str] = []
+    omega_v = _gain("omega", omega, omega_min, margin, network.labels, empty, found, strict=False)
+    theta_v = _gain("theta", theta, theta_min, margin, network.labels, empty, found, strict=True)
+    pi_v = _gain("pi", pi, pi_min, margin, network.labels, empty, found, strict=True)
+    with np.errstate(invalid="ignore"):
+        phi = theta_v * lmin * g_min - norm_MG * input_bound
+        psi = pi_v * lmin - lmax * np.sqrt(size) * input_rate_bound
+        # Not strictly above its bound (to round-off): no positive rate, no finite time.
+        phi = np.where(_strictly_above(theta_v, theta_min), phi, np.minimum(phi, 0.0))
+        psi = np.where(_strictly_above(pi_v, pi_min), psi, np.minimum(psi, 0.0))
+    for message in found:
+        warnings.warn(message, KhopWarning, stacklevel=2)
+    return ObserverDesign(
+        G=Gm,
+        omega=omega_v,
+        theta=theta_v,
+        pi=pi_v,
+        omega_min=omega_min,
+        theta_min=theta_min,
+        pi_min=pi_min,
+        phi=phi,
+        psi=psi,
+        eig_min=lmin,
+        eig_max=lmax,
+        block_size=size,
+        input_bound=float(input_bound),
+        input_rate_bound=float(input_rate_bound),
+        lipschitz=l_f,
+        g_condition=g_condition(Gm, model.A),
+        euler_dt_max=euler_dt_max(structure, model.A, Gm, omega_v),
+        warnings=tuple(found),
+    )
+
+
+def _gain(name, spec, lower, margin, labels, empty, found, *, strict) -> np.ndarray:
+    """Resolve one gain spec to an array over targets, collecting bound warnings."""
+    n = len(labels)
+    # A strict bound cannot be met with equality: margin 1 still lands above it.
+    factor = max(margin, 1.0 + AUTO_STEP) if strict else margin
+    auto = np.where(empty, 0.0, factor * np.nan_to_num(lower))
+    if isinstance(spec, str):
+        if spec != "auto":
+            raise KhopInputError(
+                f"observer.{name} = {spec!r}; give 'auto', a number or a table {{label = value}}"
+            )
+        values = auto
+    elif isinstance(spec, Mapping):
+        values = auto.copy()
+        lookup = {str(v): i for i, v in enumerate(labels)}
+        for key, val in spec.items():
+            i = labels.index(key) if key in labels else lookup.get(str(key))
+            if i is None:
+                raise KhopInputError(
+                    f"observer.{name} names unknown agent {key!r}; agents are {list(labels)!r}"
+                )
+            values[i] = _number(f"{name} for agent {labels[i]!r}", val)
+    elif isinstance(spec, (list, tuple, np.ndarray)):
+        if len(spec) != n:
+            raise KhopInputError(
+                f"observer.{name} lists {len(spec)} values for {n} agents; give one per agent, "
+                "a number, 'auto' or a table {label = value}"
+            )
+        values = np.array(
+            [_number(f"{name} for agent {lab!r}", v) for lab, v in zip(labels, spec, strict=True)]
+        )
+    else:
+        values = np.full(n, _number(name, spec))
+    values = np.where(empty, 0.0, values)
+    live = ~empty
+    below = live & (~_strictly_above(values, lower) if strict else (values < lower))
+    if np.any(below):
+        relation = ">" if strict else ">="
+        listed = ", ".join(
+            f"agent {labels[i]!r} {values[i]:.4g} (bound {name} {relation} {lower[i]:.4g})"
+            for i in np.flatnonzero(below)[:6]
+        )
+        more = f", and {below.sum() - 6} more" if below.sum() > 6 else ""
+        # A strict bound met with equality (to round-off) is "at", not "below".
+        with np.errstate(invalid="ignore"):
+            at = below & (np.abs(values - lower) <= STRICT_SLACK * np.abs(lower))
+        where = "at" if np.all(at[below]) else ("at or below" if np.any(at) else "below")
+        found.append(
+            f"{name} is {where} its bound for {listed}{more}; "
+            "the paper's convergence guarantee does not apply there"
+            + (" (the bound is strict)" if strict and np.any(at) else "")
+        )
+    return values
+
+
+def _strictly_above(values: np.ndarray, lower: np.ndarray) -> np.ndarray:
+    """``values > lower`` by more than round-off (:data:`STRICT_SLACK`), shape (n,)."""
+    with np.errstate(invalid="ignore"):
+        return values > lower * (1.0 + STRICT_SLACK)
+
+
+def _number(name: str, value) -> float:
+    # bool is an int in Python; a gain of `true` is a typo, not 1.0.
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+        raise KhopInputError(f"observer.{name} value {value!r} is not a number")
+    v = float(value)
+    if not np.isfinite(v):
+        raise KhopInputError(f"observer.{name} is NaN or infinity")
+    if v < 0:
+        raise KhopInputError(f"observer.{name} = {v} is negative; gains must be >= 0")
+    return v
+
+
+#: Modes ``A - c G`` whose eigenvalues :func:`euler_dt_max` computes at once.
+_MODES_AT_ONCE = 2**18
+
+
+def euler_dt_max(
+    structure: PairStructure, A: np.ndarray, G: np.ndarray, omega: np.ndarray
+) -> float:
+    """Largest step for which forward Euler is stable on the observers' linear part.
+
+    The linear part of the state-error dynamics of target ``l`` is
+    ``I ⊗ A - omega_l (M_l ⊗ G)``; with ``M_l = T diag(lambda_j) T^T`` it
+    splits into the ``N x N`` blocks ``A - omega_l lambda_j G``.  Euler is
+    stable iff ``|1 + dt mu| < 1`` for every eigenvalue ``mu`` of every block,
+    i.e. ``dt < -2 Re(mu) / |mu|^2``.
+
+    Modes with ``|Re mu| <= MARGINAL_RTOL ||block||_F`` are marginal: zero
+    modes (``omega_l = 0`` with a singular ``A``) and rotations, along which
+    the continuous error does not decay either and no step size helps; they
+    set no bound.  Exact ``>= 0`` tests would let round-off (``Re mu =
+    +-1e-17``) decide between ``0``, a spurious tiny bound and ``inf``.
+
+    Returns
+    -------
+    float
+        The bound (``inf`` when there are no pairs or no decaying mode; 0 if
+        some mode grows, ``Re mu > MARGINAL_RTOL ||block||_F``, so that no
+        step is stable).
+    """
+    c = np.repeat(omega, structure.block_sizes()) * structure.eigenvalues
+    bound = float("inf")
+    # In chunks of modes: the N x N blocks of 10^7 modes would take gigabytes at once.
+    for start in range(0, c.size, _MODES_AT_ONCE):
+        chunk = c[start : start + _MODES_AT_ONCE]
+        blocks = A[None, :, :] - chunk[:, None, None] * G[None, :, :]
+        mu = np.linalg.eigvals(blocks)
+        # Each block's round-off scale: its own norm (see MARGINAL_RTOL).
+        tol = MARGINAL_RTOL * np.linalg.norm(blocks, axis=(1, 2))[:, None]
+        if np.any(mu.real > tol):
+            return 0.0
+        decaying = mu[mu.real < -tol]
+        if decaying.size:
+            bound = min(bound, float(np.min(-2.0 * decaying.real / np.abs(decaying) ** 2)))
+    return bound

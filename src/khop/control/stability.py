@@ -1,0 +1,135 @@
+"""The plant under its nominal controller: its spectrum and the explicit step's bound.
+
+Both methods step the plant explicitly, so a run's step must stay below the
+forward-Euler bound of the nominal closed loop ``x' = A x + q(x)`` (the
+controller on true states).  For khop's task laws ``q(x) = -(L_T ⊗ K) x -
+(I ⊗ K_d) x + c``, so with ``L_T = Q Λ Q^T`` (symmetric) the Jacobian is
+similar to ``blockdiag_j(A - λ_j K - K_d)``: its eigenvalues are those of
+``N x N`` blocks, one per eigenvalue of ``L_T``.  Small systems are solved
+densely, exactly as read off the controller; large ones use that structure.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from khop.control.design import MARGINAL_RTOL
+
+__all__ = ["DENSE_LIMIT", "LAMBDA_SAMPLES", "NominalSpectrum", "nominal_spectrum", "plant_dt_max"]
+
+#: Above this many unknowns ``n N`` the dense Jacobian (``O((nN)^3)``) gives way
+#: to the per-eigenvalue blocks.
+DENSE_LIMIT = 600
+#: Points of ``[0, λ_max(L_T)]`` at which the blocks are evaluated above
+#: :data:`DENSE_LIMIT`.
+LAMBDA_SAMPLES = 4001
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class NominalSpectrum:
+    """The eigenvalues of the nominal closed loop ``x' = A x + q(x)`` (true states).
+
+    Attributes
+    ----------
+    eigenvalues : ndarray of complex, shape (n N,)
+    scale : float
+        ``||J||_F``: a mode with ``|Re mu| <= MARGINAL_RTOL scale`` is marginal
+        (the objective's invariant directions, e.g. the consensus value, and
+        rotations from ``A``; see :data:`khop.control.design.MARGINAL_RTOL`).
+    """
+
+    eigenvalues: np.ndarray
+    scale: float
+
+    def growing(self) -> np.ndarray:
+        """The modes that grow, ``Re mu > MARGINAL_RTOL ||J||``, largest real part first."""
+        mu = self.eigenvalues[self.eigenvalues.real > MARGINAL_RTOL * self.scale]
+        return mu[np.argsort(-mu.real)]
+
+    def decaying(self) -> np.ndarray:
+        """The modes that decay, ``Re mu < -MARGINAL_RTOL ||J||``."""
+        return self.eigenvalues[self.eigenvalues.real < -MARGINAL_RTOL * self.scale]
+
+
+def nominal_spectrum(loop) -> NominalSpectrum:
+    """Eigenvalues of the plant under its nominal (centralised) controller.
+
+    The nominal closed loop ``x' = A x + q(x)`` is affine for khop's
+    controllers (the Lipschitz drift ``f`` is not included).  Up to
+    :data:`DENSE_LIMIT` unknowns its Jacobian is read off column by column
+    and its eigenvalues computed densely; above, :func:`_sampled_spectrum`.
+    """
+    n, dim = loop.structure.network.n, loop.model.dim
+    if n * dim > DENSE_LIMIT:
+        return _sampled_spectrum(loop)
+    base = loop.controller.centralised_input(np.zeros((n, dim)))
+    size = n * dim
+    jac = np.empty((size, size))
+    unit = np.zeros((n, dim))
+    for col in range(size):
+        unit.flat[col] = 1.0
+        du = loop.controller.centralised_input(unit) - base
+        jac[:, col] = (unit @ loop.model.A.T + du).ravel()
+        unit.flat[col] = 0.0
+    # ||J||_F scaled by its largest entry first: the plain sum of squares
+    # overflows for entries near 1e154 and beyond.
+    peak = float(np.abs(jac).max(initial=0.0))
+    scale = peak * float(np.linalg.norm(jac / peak)) if peak > 0 else 0.0
+    return NominalSpectrum(np.linalg.eigvals(jac), scale)
+
+
+def plant_dt_max(loop, spectrum: NominalSpectrum | None = None) -> float:
+    """Largest stable forward-Euler step of the plant under its nominal (centralised) controller.
+
+    The Euler condition ``dt < -2 Re(mu) / |mu|^2`` applied to the decaying
+    eigenvalues of :func:`nominal_spectrum`.  Zero and purely imaginary modes
+    carry no stability bound; round-off moves them off the axis by about
+    ``eps ||J||`` (more in a defective block), so "decaying" is judged
+    relative to ``||J||``, the same rule as the observers' bound.
+
+    Returns
+    -------
+    float
+        ``inf`` when the nominal loop has no decaying mode.
+    """
+    decaying = (spectrum or nominal_spectrum(loop)).decaying()
+    if decaying.size == 0:
+        return float("inf")
+    size = np.abs(decaying)
+    # -2 Re(mu) / |mu|^2 as (-2 Re(mu) / |mu|) / |mu|: |mu|^2 underflows to 0 for |mu| < 1e-154.
+    return float(np.min((-2.0 * decaying.real / size) / size))
+
+
+def _sampled_spectrum(loop) -> NominalSpectrum:
+    """The block eigenvalues ``eig(A - λ K - K_d)`` for ``λ`` across ``[0, λ_max(L_T)]``.
+
+    ``λ_max`` comes from a sparse eigensolver (Lanczos); the blocks are
+    evaluated at ``λ = 0``, ``λ_max`` and :data:`LAMBDA_SAMPLES` points
+    between.  The Laplacian's true eigenvalues lie in that interval, so for
+    the common laws the bound is exact: with ``A = 0`` and ``K = k I`` the
+    blocks are ``-k λ`` and the bound ``2 / (k λ_max)``; in general the grid
+    covers the spectrum to within ``λ_max / 4000``.
+    """
+    from scipy.sparse.linalg import eigsh
+
+    ctrl, model = loop.controller, loop.model
+    laplacian = sp.diags(np.asarray(ctrl.degree).ravel()) - sp.csr_array(ctrl.adjacency)
+    top = float(
+        eigsh(
+            sp.csr_matrix(laplacian, dtype=float),
+            k=1,
+            which="LA",
+            return_eigenvectors=False,
+            tol=1e-10,
+        )[0]
+    )
+    lams = np.linspace(0.0, top, LAMBDA_SAMPLES)
+    A, K, Kd = model.A, ctrl.feedback, ctrl.damping
+    blocks = A[None] - lams[:, None, None] * K[None] - Kd[None]
+    mu = np.linalg.eigvals(blocks).ravel()
+    # ||J||_F of the whole loop, for the marginal test: n copies of the blocks' scale.
+    scale = float(np.sqrt(loop.structure.network.n) * np.linalg.norm(blocks[-1]))
+    return NominalSpectrum(mu, scale)

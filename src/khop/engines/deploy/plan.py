@@ -1,0 +1,262 @@
+"""What one agent knows before a run: its neighbours, its targets, its gains, its links.
+
+The paper's Assumption 2 gives every agent the static facts of the scenario:
+its 1-hop neighbours, its k-hop set and the gains designed from the
+theorems.  :func:`agent_plans` extracts them from a built
+:class:`~khop.system.System`, one :class:`AgentPlan` per agent, holding
+only that agent's rows; the per-agent runtime (:mod:`khop.engines.deploy.runtime`)
+needs nothing else.
+
+What flows on a link
+--------------------
+A synchronous round ``r`` is two exchanges on every directed link ``i -> j``
+(:class:`~khop.engines.deploy.wire.Kind`):
+
+* ``STATE``: ``x_i(r)``, then the relayed inputs ``u_m(r - 1)`` of the
+  agents ``m`` that ``i`` relays to ``j`` (none in round 0);
+* ``INPUT``: ``u_i(r)``, the relayed states ``x_m(r)``, then ``i``'s
+  estimates ``xhat^i_l(r)`` and ``uhat^i_l(r)`` of the targets ``l`` both
+  estimate.
+
+Two exchanges are the fewest that serve the paper's step: ``u_i(r)`` needs
+the neighbours' ``x_j(r)``, so it can only be sent after them, and a relay
+of ``u_m(r)`` can only follow ``m``'s ``INPUT``; it rides on the next
+round's ``STATE``, which is why the observers' update of round ``r``
+completes when round ``r + 1``'s states arrive.  A round carries exactly
+the floats of :class:`khop.control.agent.Message`, ``2N (1 + relays + estimates)``
+per link.  The asynchronous mode sends all of them in one ``FULL`` message
+per step, in the order ``x_i, u_i``, relayed states, relayed inputs,
+estimated states, estimated inputs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from khop.control.agent import AgentObserver, agent_observer
+from khop.control.controllers import feedback_input
+from khop.control.dynamics import AgentModel
+from khop.engines.deploy.wire import Kind
+from khop.results.trajectory import run_length
+
+__all__ = ["AgentLaw", "AgentPlan", "Link", "agent_plans"]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Link:
+    """One neighbour and what the two of them exchange, as seen by the agent.
+
+    Attributes
+    ----------
+    peer : int
+        The neighbour's index.
+    relay_out : ndarray of int, shape (r_out,)
+        Positions, in the agent's neighbour list, of the neighbours whose
+        true state and input it relays to ``peer`` (``peer`` estimates them).
+    relay_in : ndarray of int, shape (r_in,)
+        Agents whose state and input ``peer`` relays to the agent, ascending.
+    shared : ndarray of int, shape (s,)
+        Targets both estimate, ascending.
+    shared_rows : ndarray of int, shape (s,)
+        The agent's estimate rows of those targets.
+    """
+
+    peer: int
+    relay_out: np.ndarray
+    relay_in: np.ndarray
+    shared: np.ndarray
+    shared_rows: np.ndarray
+
+    def floats(self, kind: Kind, round: int, dim: int, *, incoming: bool = False) -> int:
+        """Values in one message of ``kind`` on this link (sent, or ``incoming``)."""
+        relays = len(self.relay_in if incoming else self.relay_out)
+        if kind == Kind.STATE:
+            return dim * (1 + (relays if round > 0 else 0))
+        if kind == Kind.INPUT:
+            return dim * (1 + relays + 2 * len(self.shared))
+        if kind == Kind.FULL:
+            return 2 * dim * (1 + relays + len(self.shared))
+        return 0
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class AgentLaw:
+    """Agent ``i``'s row of the task controller (:class:`khop.control.controllers.TaskController`).
+
+    ``u_i = (sum of true neighbour states + sum of estimates - d_i x_i + b_i) K^T - x_i K_d^T``,
+    summed in the order of the sparse rows, so that the floats are the vectorised law's.
+
+    Attributes
+    ----------
+    true_neighbours : ndarray of int
+        Positions in the agent's neighbour list of the task neighbours it sees.
+    estimate_rows : ndarray of int
+        Its estimate rows of the task neighbours 2..k hops away.
+    degree : float
+    bias : ndarray, shape (N,)
+    gains : tuple
+        ``(K, K_d, k or None, damped)`` (:attr:`TaskController.gains`).
+    """
+
+    true_neighbours: np.ndarray
+    estimate_rows: np.ndarray
+    degree: float
+    bias: np.ndarray
+    gains: tuple
+
+    def input(self, x: np.ndarray, neighbour_x: np.ndarray, xhat: np.ndarray) -> np.ndarray:
+        """``u_i``, shape (N,), from ``x_i`` (N,), the neighbours' states (d, N), its estimates."""
+        seen = np.zeros_like(x)
+        for c in self.true_neighbours:
+            seen += neighbour_x[c]
+        estimated = np.zeros_like(x)
+        for r in self.estimate_rows:
+            estimated += xhat[r]
+        e = seen + estimated - self.degree * x + self.bias
+        return feedback_input(e[None], x[None], *self.gains)[0]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class AgentPlan:
+    """Everything agent ``index`` holds before the run starts.
+
+    Attributes
+    ----------
+    index : int
+    label : hashable
+    n : int
+        Agents in the team (for the wire's bounds only).
+    dim : int
+    dt : float
+    steps_total : int
+    record_at : ndarray of int
+        The recorded steps.
+    neighbours : ndarray of int, shape (d,)
+        Ascending.
+    links : tuple of Link
+        One per neighbour, in that order.
+    observer : AgentObserver
+        Its targets, their gains, ``G`` and the model.
+    law : AgentLaw
+    model : AgentModel
+    x0 : ndarray, shape (N,)
+    xhat0, uhat0 : ndarray, shape (eta, N)
+        Initial estimates, one row per target.
+    pair_rows : ndarray of int, shape (eta,)
+        The global pair index of each estimate row (to merge the parts).
+    """
+
+    index: int
+    label: object
+    n: int
+    dim: int
+    dt: float
+    steps_total: int
+    record_at: np.ndarray
+    neighbours: np.ndarray
+    links: tuple[Link, ...]
+    observer: AgentObserver
+    law: AgentLaw
+    model: AgentModel
+    x0: np.ndarray
+    xhat0: np.ndarray
+    uhat0: np.ndarray
+    pair_rows: np.ndarray
+
+    @property
+    def targets(self) -> np.ndarray:
+        return self.observer.targets
+
+    def position(self, peer: int) -> int:
+        """Where ``peer`` sits in :attr:`neighbours` (``-1`` if it is no neighbour)."""
+        at = int(np.searchsorted(self.neighbours, peer))
+        return at if at < len(self.neighbours) and self.neighbours[at] == peer else -1
+
+    def round_floats(self, *, incoming: bool = False) -> int:
+        """Values sent (or received) per synchronous round, after round 0, over all links."""
+        return sum(
+            link.floats(kind, 1, self.dim, incoming=incoming)
+            for link in self.links
+            for kind in (Kind.STATE, Kind.INPUT)
+        )
+
+
+def agent_plans(system, agents=None) -> list[AgentPlan]:
+    """The plans of ``agents`` (indices; default every agent), from a built, checked system.
+
+    Each target's gains come from the design, shared by all its estimators.
+    """
+    st, model = system.structure, system.model
+    sim = system.scenario.simulation
+    steps_total, record_at = run_length(sim.T, sim.dt, sim.record_every)
+    initial = system.initial_state()
+    ctrl = system.controller
+    # Each agent's pairs as estimator, by target: the estimate rows it holds.
+    order = np.lexsort((st.target, st.estimator))
+    ptr = np.r_[0, np.cumsum(np.bincount(st.estimator, minlength=st.network.n))]
+    rows_of = [order[ptr[i] : ptr[i + 1]] for i in range(st.network.n)]
+    targets_of = [st.target[r] for r in rows_of]
+    design = system.design
+    chosen = range(st.network.n) if agents is None else agents
+    plans = []
+    for i in chosen:
+        i = int(i)
+        neighbours = st.network.neighbors(i)
+        mine = targets_of[i]
+        links = tuple(
+            _link(st.scheme, i, int(j), neighbours, st.network.neighbors(int(j)), mine,
+                  targets_of[int(j)])
+            for j in neighbours
+        )  # fmt: skip
+        row = dict(zip(mine.tolist(), range(len(mine)), strict=True))
+        true_lo, true_hi = ctrl.true_part.indptr[i], ctrl.true_part.indptr[i + 1]
+        est_lo, est_hi = ctrl.estimate_part.indptr[i], ctrl.estimate_part.indptr[i + 1]
+        est_pairs = ctrl.estimate_part.indices[est_lo:est_hi]
+        law = AgentLaw(
+            true_neighbours=np.searchsorted(neighbours, ctrl.true_part.indices[true_lo:true_hi]),
+            estimate_rows=np.array([row[int(st.target[p])] for p in est_pairs], dtype=np.intp),
+            degree=float(ctrl.degree[i, 0]),
+            bias=ctrl.bias[i].copy(),
+            gains=ctrl.gains,
+        )
+        observer = agent_observer(i, mine, design, model)
+        plans.append(
+            AgentPlan(
+                index=i,
+                label=st.network.labels[i],
+                n=st.network.n,
+                dim=model.dim,
+                dt=sim.dt,
+                steps_total=steps_total,
+                record_at=record_at,
+                neighbours=neighbours,
+                links=links,
+                observer=observer,
+                law=law,
+                model=model,
+                x0=initial.x[i].copy(),
+                xhat0=initial.xhat[rows_of[i]].copy(),
+                uhat0=initial.uhat[rows_of[i]].copy(),
+                pair_rows=rows_of[i],
+            )
+        )
+    return plans
+
+
+def _link(scheme, i, j, neighbours, peer_neighbours, mine, theirs) -> Link:
+    """The link ``i -- j``: relays each way (khop scheme only) and the shared targets."""
+    if scheme == "khop":  # i relays to j its neighbours that j estimates, and back
+        out = np.flatnonzero(np.isin(neighbours, theirs) & (neighbours != j))
+        into = peer_neighbours[np.isin(peer_neighbours, mine) & (peer_neighbours != i)]
+    else:  # the predecessor scheme pins each estimate by its target alone: no relays
+        out = into = np.empty(0, dtype=np.intp)
+    shared, rows, _ = np.intersect1d(mine, theirs, assume_unique=True, return_indices=True)
+    return Link(
+        peer=j,
+        relay_out=out.astype(np.intp),
+        relay_in=into.astype(np.intp),
+        shared=shared,
+        shared_rows=rows.astype(np.intp),
+    )

@@ -1,0 +1,331 @@
+"""The distributed run: each rank steps its part, exchanges the halo, rank 0 records.
+
+Per step a rank does what :func:`khop.engines.local.integrate` does on one
+process, on its own rows: the control input (after one halo exchange,
+:class:`Exchange`), the recorded sample (gathered to rank 0 in the
+1-process order, :class:`Gather`), then the method's step
+(:data:`khop.stepping.methods.METHODS`, the same functions as on one process).  The
+implicit step computes ``u(t + h)`` in the middle of its step, so its
+exchange happens there, through the same controller.
+
+Failures
+--------
+The collectives of the step loop follow a fixed sequence on every rank:
+an exchange, at most one gather, an exchange, ...  A rank whose own work
+fails runs the collectives that the others run next (a zero-filled gather
+if one is due) up to the next exchange, which it sends with its flag set;
+every rank sees the flag in that same exchange, stops, and all agree on
+the failing rank's message (:func:`khop.engines.mpi.transport.settle`).  A run that
+ends normally closes with one more exchange, so that a failure in the last
+steps is heard too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from khop.engines.local import diverged
+from khop.engines.mpi.messages import Exchange, Gather
+from khop.engines.mpi.partition import HaloController, LocalPart, check_ranks, local_part
+from khop.engines.mpi.partition import partition_agents as _partition
+from khop.engines.mpi.transport import PeerFailure, RankFailure, Transport, agree, describe, settle
+from khop.engines.run import check_measurable
+from khop.errors import KhopInputError
+from khop.results.plan import check_recording, plan_recording
+from khop.results.recording import SampleRecorder
+from khop.results.result import SimulationResult
+from khop.results.trajectory import ArrayRecorder, run_length, step_times
+from khop.stepping.methods import METHODS
+from khop.stepping.perturbed import require_ideal
+from khop.system import System
+
+__all__ = [
+    "STEP_EXCHANGES",
+    "RankSetup",
+    "abandon",
+    "prepare_rank",
+    "run_rank",
+    "simulate_mpi",
+]
+
+#: Per method: (halo exchanges inside one step, whether the step returns ``u`` of its new
+#: state).  The engine checks both on every step it takes.
+STEP_EXCHANGES = {"euler": (0, False), "implicit": (1, True)}
+
+
+def partition(transport: Transport, system: System) -> np.ndarray:
+    """Rank 0 partitions the agents (METIS), every rank receives the same membership."""
+    n = system.network.n
+    membership = np.zeros(n, dtype=np.int64)
+    if transport.rank == 0:
+        membership[:] = agree(transport, lambda: _partition(system.structure, transport.size))
+    else:
+        agree(transport, lambda: None)
+    return transport.bcast(membership).astype(np.intp)
+
+
+@dataclasses.dataclass(frozen=True, slots=True, eq=False)
+class RankSetup:
+    """What a rank steps with: its part, its loop (halo-exchanging controller), the
+    method's per-run constants, its initial rows, the exchange and the partition."""
+
+    part: LocalPart
+    loop: object
+    aux: object
+    initial: object
+    exchange: Exchange
+    membership: np.ndarray
+
+
+def prepare_rank(system: System, transport: Transport) -> RankSetup:
+    """Check the run, partition the agents and build this rank's share, on every rank at once.
+
+    Raises
+    ------
+    RankFailure
+        On every rank, when any rank's set-up failed.
+    """
+    sim = system.scenario.simulation
+
+    def checks():
+        check_ranks(transport.size, system.network.n)
+        if sim.method not in STEP_EXCHANGES:
+            raise KhopInputError(
+                f"method {sim.method!r} is not available under MPI; use one of "
+                f"{', '.join(STEP_EXCHANGES)}"
+            )
+        require_ideal(system, "the MPI engine")
+        system.check_step()
+        check_recording(system)
+
+    agree(transport, checks)
+    membership = partition(transport, system)
+
+    def share() -> RankSetup:
+        part = local_part(system, membership, transport.rank, transport.size)
+        exchange = Exchange(transport, part, system.model.dim)
+        loop = dataclasses.replace(
+            part.loop, controller=HaloController(part.controller, exchange, part.n_own)
+        )
+        aux = METHODS[sim.method].init(loop, sim.dt)
+        initial = part.initial_state(system.initial_state())
+        return RankSetup(part, loop, aux, initial, exchange, membership)
+
+    return agree(transport, share)
+
+
+def simulate_mpi(
+    system: System,
+    transport: Transport,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+    recorder=None,
+) -> SimulationResult | None:
+    """Run a built system on every rank of ``transport``; rank 0 gets the result.
+
+    Every rank passes the same system (each builds it from the scenario: the
+    build is deterministic).  The result equals :func:`khop.simulate`'s.
+
+    Parameters
+    ----------
+    system : System
+    transport : Transport
+        :func:`khop.engines.mpi.mpi_transport` for MPI.
+    progress : callable, optional
+        ``progress(done, total)`` on rank 0.
+    recorder : optional
+        Rank 0's recorder (:func:`run_rank`); by default what :func:`khop.simulate`
+        records (:func:`khop.results.plan.plan_recording`), in memory.
+
+    Returns
+    -------
+    SimulationResult on rank 0, None on the other ranks.
+
+    Raises
+    ------
+    RankFailure
+        On every rank, when any rank failed (bad input, a diverging run, a bug).
+    """
+    setup = prepare_rank(system, transport)
+    if recorder is None:  # what simulate() records; made under a checkpoint: it can fail
+        root = transport.rank == 0
+        recorder = agree(
+            transport, lambda: SampleRecorder(system, plan_recording(system)) if root else None
+        )
+    trajectory = run_rank(system, transport, setup, recorder=recorder, progress=progress)
+    return None if trajectory is None else check_measurable(SimulationResult(system, trajectory))
+
+
+def run_rank(
+    system: System,
+    transport: Transport,
+    setup: RankSetup,
+    *,
+    recorder=None,
+    progress: Callable[[int, int], None] | None = None,
+):
+    """Step this rank's share to ``T``, every rank at once; rank 0 records.
+
+    On rank 0 this is an ``engine(system, recorder, progress)`` as
+    :func:`khop.engines.run.run_to_folder` takes one (bind ``transport`` and
+    ``setup``): it feeds ``recorder`` every sample in the 1-process order
+    and returns ``recorder.close(...)``, closing it with ``complete=False``
+    if the run stops early.
+
+    Parameters
+    ----------
+    system : System
+    transport : Transport
+    setup : RankSetup
+        From :func:`prepare_rank`.
+    recorder : optional
+        Rank 0's: ``record(index, t, x, u, xhat, uhat)`` per sample and
+        ``close(steps, wall_time, complete)`` (:class:`khop.results.trajectory.Recorder`);
+        by default :class:`khop.results.trajectory.ArrayRecorder` (every array).  Ignored
+        on the other ranks.
+    progress : callable, optional
+        ``progress(done, total)`` on rank 0.
+
+    Returns
+    -------
+    What ``recorder.close`` returns (a Trajectory by default) on rank 0; None elsewhere.
+
+    Raises
+    ------
+    RankFailure
+        On every rank, when any rank failed.
+    """
+    sim, st, dim = system.scenario.simulation, system.structure, system.model.dim
+    membership = setup.membership
+    pairs_of = [np.flatnonzero(membership[st.target] == r) for r in range(transport.size)]
+    gather = Gather(transport, membership, pairs_of, st.n_pairs, dim)
+    total, record_at = run_length(sim.T, sim.dt, sim.record_every)
+    samples = None
+    if transport.rank == 0:
+        times = step_times(record_at, sim.dt)
+        samples = recorder or ArrayRecorder(times, st.network.n, st.n_pairs, dim, total)
+        samples.engine_info = {"name": "mpi", "ranks": transport.size}  # in results.nc
+    run = _Run(
+        transport,
+        setup.loop,
+        setup.aux,
+        sim.method,
+        setup.exchange,
+        gather,
+        record_at,
+        sim.dt,
+        total,
+    )
+    start = time.perf_counter()
+    failure = run.steps(setup.initial, samples, progress)
+    wall = time.perf_counter() - start
+    try:
+        settle(transport, failure)
+    except RankFailure as exc:
+        if samples is not None:  # the recorder keeps what it has, as on one process
+            try:
+                samples.close(run.done, wall, False)
+            except Exception:
+                pass  # the run's own failure says more than a recorder failing after it
+        source = system.scenario.source
+        if exc.kind == "input" and not exc.message.startswith(source):  # as simulate() says it
+            raise RankFailure(exc.kind, f"{source}: {exc.message}", exc.rank) from None
+        raise
+    if samples is None:
+        return None
+    if progress is not None:
+        progress(total, total)
+    return samples.close(total, wall, True)
+
+
+def abandon(transport: Transport, setup: RankSetup, exc: BaseException) -> None:
+    """Rank 0 failed after :func:`prepare_rank` but before :func:`run_rank`: tell the others.
+
+    They are waiting in the first exchange of the step loop; this sends it
+    with the failure flag, and every rank raises the failure.
+    """
+    failure = describe(exc, transport.rank)
+    setup.exchange.signal(True)
+    settle(transport, failure)
+
+
+@dataclasses.dataclass(eq=False)
+class _Run:
+    """The step loop and its failure protocol (module docstring)."""
+
+    transport: Transport
+    loop: object
+    aux: object
+    method: str
+    exchange: Exchange
+    gather: Gather
+    record_at: np.ndarray
+    dt: float
+    total: int
+    done: int = 0  # steps taken
+
+    def steps(self, state, samples, progress):
+        """Step to the end; ``None``, or this rank's failure ``(kind, message, rank)``."""
+        in_step, sets_u = STEP_EXCHANGES[self.method]
+        step = METHODS[self.method].step
+        report_every = max(1, self.total // 200)
+        next_rec, k, phase, mark = 0, 0, "input", self.exchange.count
+        try:
+            with np.errstate(over="raise", invalid="raise", divide="raise"):
+                for k in range(self.total + 1):
+                    phase, mark = "input", self.exchange.count
+                    if (state.u is None) != (not sets_u or k == 0):
+                        raise RuntimeError(f"the {self.method} step's input is not as declared")
+                    u = self.loop.input(state.x, state.xhat) if state.u is None else state.u
+                    phase = "record"
+                    if k == self.record_at[next_rec]:
+                        sample = self.gather(state.x, u, state.xhat, state.uhat)
+                        phase, next_rec = "recorded", next_rec + 1
+                        if samples is not None:
+                            t = float(step_times([k], self.dt)[0])
+                            samples.record(next_rec - 1, t, *sample)
+                    if k == self.total:
+                        break
+                    phase, mark = "step", self.exchange.count
+                    state = step(self.loop, self.aux, state, self.dt, u)
+                    self.done = k + 1
+                    if self.exchange.count - mark != in_step:
+                        raise RuntimeError(f"the {self.method} step exchanged an unexpected count")
+                    if progress is not None and (k + 1) % report_every == 0:
+                        progress(k + 1, self.total)
+        except PeerFailure:
+            return None
+        except FloatingPointError as exc:
+            return self._catch_up(diverged(exc, k, self.dt), k, phase, mark, next_rec)
+        except Exception as exc:
+            return self._catch_up(exc, k, phase, mark, next_rec)
+        self.exchange.signal(False)  # the closing exchange: a flag here was heard by all
+        return None
+
+    def _catch_up(self, exc, k, phase, mark, next_rec):
+        """After a failure here: the others' next collectives, up to an exchange with the flag."""
+        failure = describe(exc, self.transport.rank)
+        in_step, sets_u = STEP_EXCHANGES[self.method]
+        while True:
+            if phase == "input":
+                if (not sets_u or k == 0) and self.exchange.count == mark:
+                    break  # the input's exchange is the next collective
+                phase = "record"
+            if phase == "record":
+                if k == self.record_at[next_rec]:
+                    self.gather.dummy()
+                    next_rec += 1
+                phase = "recorded"
+            if phase == "recorded":
+                if k == self.total:
+                    break  # the closing exchange
+                phase, mark = "step", self.exchange.count
+            if in_step and self.exchange.count == mark:
+                break  # the step's exchange
+            k, phase, mark = k + 1, "input", self.exchange.count
+        self.exchange.signal(True)
+        return failure

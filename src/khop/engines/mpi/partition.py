@@ -1,0 +1,351 @@
+"""One rank's share of a run: its agents, their target blocks, and what crosses to other ranks.
+
+A rank owns a set of agents ``P`` (a METIS part of the communication
+graph): their plants, their controllers and the target blocks of ``l in P``
+(every pair ``(i, l)`` whatever rank ``i`` is on).  An innovation term of
+pair ``(i, l)`` is an estimate of the same target or the true ``x_l`` /
+``u_l``, so the observers need nothing from other ranks.  What crosses is
+what the controllers read: ``x_j`` of a 1-hop task neighbour ``j`` and the
+estimate ``xhat^i_j`` of a farther task partner ``j`` (it lives in ``j``'s
+block), where ``j`` is on another rank.  :class:`LocalPart` holds the
+rank's pair structure, gains and controller in local indices and that halo
+plan; nothing here needs MPI, so tests can run every part in one process.
+
+Each local row is computed from the same values in the same order as in
+the 1-process run: the innovation terms keep each pair's order, and the
+controller's sparse rows keep their entries' storage order, so a rank's
+rows equal the 1-process rows bit for bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from khop.control.controllers import TaskController
+from khop.control.observer import ObserverGains
+from khop.errors import KhopInputError
+from khop.network.graph import InnovationTerms, Network, PairStructure
+from khop.stepping.methods import ClosedLoop, LoopState
+from khop.system import System
+
+__all__ = [
+    "HaloController",
+    "LocalPart",
+    "block_work",
+    "check_ranks",
+    "local_part",
+    "owned_pairs",
+    "partition_agents",
+]
+
+
+def check_ranks(ranks: int, n: int) -> None:
+    """Refuse fewer than one rank or more ranks than agents, saying what would work."""
+    if ranks < 1:
+        raise KhopInputError(f"--ranks {ranks}: give at least 1 rank")
+    if ranks > n:
+        raise KhopInputError(
+            f"{ranks} MPI ranks for {n} agents: every rank needs an agent; "
+            f"use at most {n} ranks (mpiexec -n {n}, or --ranks {n})"
+        )
+
+
+def block_work(structure: PairStructure) -> np.ndarray:
+    """Work per agent, shape (n,): 1 (its plant) + pairs + innovation terms of its block.
+
+    A step's cost follows the pairs and their terms, so METIS balances these.
+    """
+    terms = structure.terms
+    # Pair p has a term of rank r iff its place in ``order`` is below counts[r].
+    per_pair = np.zeros(structure.n_pairs, dtype=np.int64)
+    per_pair[terms.order] = np.searchsorted(-terms.counts, -np.arange(structure.n_pairs), "left")
+    per_target = np.bincount(structure.target, weights=per_pair + 1, minlength=structure.network.n)
+    work = 1 + per_target.astype(np.int64)
+    # METIS sums the weights in 32-bit integers: scale huge networks' weights down.
+    total = int(work.sum())
+    return work if total < 2**30 else 1 + (work * (2**30 / total)).astype(np.int64)
+
+
+def partition_agents(structure: PairStructure, parts: int) -> np.ndarray:
+    """Assign every agent to one of ``parts`` ranks: METIS (pymetis) on the communication graph.
+
+    Vertices are weighted by :func:`block_work`, so ranks get similar work;
+    the cut follows the communication graph, so task partners (within k
+    hops) mostly share a rank and little crosses.
+
+    Returns
+    -------
+    ndarray of int, shape (n,)
+        The rank of each agent.
+    """
+    n = structure.network.n
+    check_ranks(parts, n)
+    if parts == 1:
+        return np.zeros(n, dtype=np.intp)
+    import pymetis
+
+    adj = sp.csr_array(structure.network.adjacency)
+    adj.sort_indices()
+    xadj, adjncy = adj.indptr.astype(np.int64), adj.indices.astype(np.int64)
+    if hasattr(pymetis, "CSRAdjacency"):  # pymetis >= 2025.2; older ones take xadj, adjncy
+        graph = {"adjacency": pymetis.CSRAdjacency(adj_starts=xadj, adjacent=adjncy)}
+    else:
+        graph = {"xadj": xadj, "adjncy": adjncy}
+    _, membership = pymetis.part_graph(parts, **graph, vweights=block_work(structure))
+    return np.asarray(membership, dtype=np.intp)
+
+
+def owned_pairs(structure: PairStructure, membership: np.ndarray, rank: int) -> np.ndarray:
+    """Global indices of the pairs whose target is on ``rank``, ascending (whole blocks)."""
+    return np.flatnonzero(membership[structure.target] == rank)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class LocalPart:
+    """A rank's share of a system, in local indices.
+
+    Local agents are the rank's agents in ascending global order; local
+    pairs are their target blocks, in ascending global order (so grouped by
+    target, as in a :class:`~khop.network.graph.PairStructure`).  The controller reads
+    ``x_ext = [x_own; halo x]`` and ``e_ext = [xhat_own[est_own]; halo xhat]``,
+    the halo ordered by sending rank, then by global index.
+
+    Attributes
+    ----------
+    rank, ranks : int
+    agents : ndarray of int, shape (n_own,)
+        Global indices of the rank's agents.
+    pairs : ndarray of int, shape (n_own_pairs,)
+        Global indices of the rank's pairs.
+    loop : ClosedLoop
+        Local pair structure, model and gains; its controller is a
+        placeholder until the engine wraps :attr:`controller` with an exchange.
+    controller : TaskController
+        The owned agents' control law over ``x_ext`` rows (rows past
+        ``n_own`` are the halo's, empty) and ``e_ext`` columns.
+    est_own : ndarray of int, shape (n_est_own,)
+        Local pairs that the rank's own controllers read.
+    send_agents, send_pairs : tuple of ndarray of int, length ranks
+        Local agent / pair indices each rank needs from this one.
+    recv_agents, recv_pairs : tuple of ndarray of int, length ranks
+        Global agent / pair indices this rank receives from each rank, in order.
+    """
+
+    rank: int
+    ranks: int
+    agents: np.ndarray
+    pairs: np.ndarray
+    loop: ClosedLoop
+    controller: TaskController
+    est_own: np.ndarray
+    send_agents: tuple[np.ndarray, ...]
+    send_pairs: tuple[np.ndarray, ...]
+    recv_agents: tuple[np.ndarray, ...]
+    recv_pairs: tuple[np.ndarray, ...]
+
+    @property
+    def n_own(self) -> int:
+        """Agents on this rank."""
+        return len(self.agents)
+
+    def initial_state(self, state: LoopState) -> LoopState:
+        """This rank's rows of a global state."""
+        return LoopState(
+            x=state.x[self.agents].copy(),
+            xhat=state.xhat[self.pairs].copy(),
+            uhat=state.uhat[self.pairs].copy(),
+        )
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class HaloController:
+    """A rank's controller: fetch the halo rows, then apply the local law.
+
+    ``exchange(x, xhat) -> (x_ext, e_ext)`` is the engine's collective, so
+    the time-stepping methods call ``loop.input`` as on one process (the
+    implicit step calls it in the middle of a step).
+    """
+
+    controller: TaskController
+    exchange: object
+    n_own: int
+
+    def input(self, x: np.ndarray, xhat: np.ndarray) -> np.ndarray:
+        """The owned agents' inputs, shape (n_own, N)."""
+        x_ext, e_ext = self.exchange(x, xhat)
+        return self.controller.input(x_ext, e_ext)[: self.n_own]
+
+    def centralised_input(self, x: np.ndarray) -> np.ndarray:
+        raise KhopInputError("the centralised reference run is not available under MPI")
+
+
+def local_part(system: System, membership: np.ndarray, rank: int, ranks: int) -> LocalPart:
+    """Build ``rank``'s :class:`LocalPart` from the full system and the partition.
+
+    Every rank holds the full system, so each one derives every other
+    rank's needs itself: the halo plan takes no messages to set up.
+    """
+    st, ctrl = system.structure, system.controller
+    n = st.network.n
+    agents = np.flatnonzero(membership == rank)
+    pairs = owned_pairs(st, membership, rank)
+    agent_local = np.full(n, -1, dtype=np.intp)
+    agent_local[agents] = np.arange(len(agents))
+    pair_owner = membership[st.target]
+    pair_local = np.full(st.n_pairs, -1, dtype=np.intp)
+    pair_local[pairs] = np.arange(len(pairs))
+
+    # What each rank's controllers read that lives elsewhere (every rank computes all of it).
+    true_part, est_part = sp.csr_array(ctrl.true_part), sp.csr_array(ctrl.estimate_part)
+    row_of_x = np.repeat(np.arange(n), np.diff(true_part.indptr))
+    row_of_e = np.repeat(np.arange(n), np.diff(est_part.indptr))
+    reader_x, col_x = membership[row_of_x], true_part.indices
+    reader_e, col_e = membership[row_of_e], est_part.indices
+    need_x = [np.unique(col_x[(reader_x == r) & (membership[col_x] != r)]) for r in range(ranks)]
+    need_e = [np.unique(col_e[(reader_e == r) & (pair_owner[col_e] != r)]) for r in range(ranks)]
+    send_agents = tuple(agent_local[need[membership[need] == rank]] for need in need_x)
+    send_pairs = tuple(pair_local[need[pair_owner[need] == rank]] for need in need_e)
+    recv_agents = tuple(need_x[rank][membership[need_x[rank]] == s] for s in range(ranks))
+    recv_pairs = tuple(need_e[rank][pair_owner[need_e[rank]] == s] for s in range(ranks))
+    halo_x, halo_e = np.concatenate(recv_agents), np.concatenate(recv_pairs)
+    x_ext = agent_local.copy()
+    x_ext[halo_x] = len(agents) + np.arange(len(halo_x))
+    est_own = np.unique(col_e[reader_e == rank])
+    est_own = est_own[pair_owner[est_own] == rank]
+    e_ext = np.full(st.n_pairs, -1, dtype=np.intp)
+    e_ext[est_own] = np.arange(len(est_own))
+    e_ext[halo_e] = len(est_own) + np.arange(len(halo_e))
+    n_ext = len(agents) + len(halo_x)
+    controller = _local_controller(ctrl, agents, n_ext, x_ext, e_ext, len(est_own) + len(halo_e))
+
+    structure = _local_structure(st, agents, pairs, agent_local, pair_local)
+    g = system.loop.gains
+    gains = ObserverGains(G=g.G, omega=g.omega[pairs], theta=g.theta[pairs], pi=g.pi[pairs])
+    loop = ClosedLoop(structure, system.model, controller, gains)
+    return LocalPart(
+        rank=rank,
+        ranks=ranks,
+        agents=agents,
+        pairs=pairs,
+        loop=loop,
+        controller=controller,
+        est_own=pair_local[est_own],
+        send_agents=send_agents,
+        send_pairs=send_pairs,
+        recv_agents=recv_agents,
+        recv_pairs=recv_pairs,
+    )
+
+
+def _rows(matrix: sp.csr_array, rows: np.ndarray, column_map: np.ndarray, shape) -> sp.csr_array:
+    """``matrix[rows]`` with columns relabelled, entries in their stored order.
+
+    Keeping the storage order keeps each row's summation order in a product,
+    so a row's result is the 1-process one bit for bit.
+    """
+    starts, stops = matrix.indptr[rows], matrix.indptr[rows + 1]
+    length = stops - starts
+    take = np.repeat(starts - np.cumsum(length) + length, length) + np.arange(length.sum())
+    indptr = np.zeros(shape[0] + 1, dtype=np.intp)
+    indptr[1 : len(rows) + 1] = np.cumsum(length)
+    indptr[len(rows) + 1 :] = indptr[len(rows)]
+    indices = column_map[matrix.indices[take]]
+    assert not len(indices) or indices.min() >= 0, "a controller reads a row not in the halo"
+    return sp.csr_array((matrix.data[take], indices.astype(np.intp), indptr), shape=shape)
+
+
+def _local_controller(ctrl, agents, n_ext, x_ext, e_ext, n_est) -> TaskController:
+    """The owned rows of the control law; the halo's rows are empty (zero degree and bias)."""
+    dim = ctrl.bias.shape[1]
+    padded = np.zeros((n_ext, 1)), np.zeros((n_ext, dim)), np.zeros((n_ext, ctrl.offsets.shape[1]))
+    degree, bias, offsets = padded
+    degree[: len(agents)], bias[: len(agents)] = ctrl.degree[agents], ctrl.bias[agents]
+    offsets[: len(agents)] = ctrl.offsets[agents]
+    return TaskController(
+        kind=ctrl.kind,
+        task_edges=ctrl.task_edges,
+        feedback=ctrl.feedback,
+        damping=ctrl.damping,
+        true_part=_rows(sp.csr_array(ctrl.true_part), agents, x_ext, (n_ext, n_ext)),
+        estimate_part=_rows(sp.csr_array(ctrl.estimate_part), agents, e_ext, (n_ext, n_est)),
+        adjacency=sp.csr_array((n_ext, n_ext)),  # the centralised law is not served here
+        degree=degree,
+        bias=bias,
+        offsets=offsets,
+    )
+
+
+def _local_terms(terms: InnovationTerms, own: np.ndarray, pair_local, agent_local, n_pairs):
+    """The owned pairs' innovation terms, each pair's sources in its own order.
+
+    The global layout filtered to the owned pairs stays sorted by descending
+    term count (ties by pair index), as :func:`khop.network.pairs.innovation_terms`
+    lays it out, and a pair's sources are all in its own target's block.
+    """
+    n_local = int(own.sum())
+    kept = own[terms.order]
+    order = pair_local[terms.order[kept]]
+    position = np.empty(n_local, dtype=np.intp)
+    position[order] = np.arange(n_local)
+    before = np.concatenate([[0], np.cumsum(kept)])
+    counts = before[terms.counts]
+    counts = counts[counts > 0].astype(np.intp)
+    rank_of = np.repeat(np.arange(len(terms.counts)), terms.counts)
+    column = np.arange(len(terms.source)) - terms.offsets[rank_of]
+    src = terms.source[kept[column]]
+    is_estimate = src < n_pairs
+    local_src = np.where(
+        is_estimate,
+        pair_local[np.where(is_estimate, src, 0)],
+        n_local + agent_local[np.where(is_estimate, 0, src - n_pairs)],
+    )
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.intp)
+    return InnovationTerms(order, position, counts, local_src.astype(np.intp), offsets)
+
+
+def _local_structure(st: PairStructure, agents, pairs, agent_local, pair_local) -> PairStructure:
+    """The rank's target blocks as a pair structure over its own agents (a view for stepping).
+
+    ``estimator`` keeps global agent indices (estimators may live on other
+    ranks); ``pair_of`` is empty.  What the steps read (``terms``,
+    ``target``, ``target_ptr``, ``M``, the gains' layout) is local and exact.
+    """
+    net = st.network
+    adjacency = sp.csr_array(net.adjacency[agents][:, agents])
+    upper = sp.triu(adjacency, k=1).tocoo()
+    network = Network(
+        tuple(net.labels[i] for i in agents),
+        np.stack([upper.row, upper.col], axis=1).astype(np.intp).reshape(-1, 2),
+        adjacency,
+    )
+    own = np.zeros(st.n_pairs, dtype=bool)
+    own[pairs] = True
+    n_own = len(agents)
+    sizes = np.diff(st.target_ptr)[agents]
+    fields = {
+        "network": network,
+        "hops": sp.csr_array(st.hops[agents][:, agents]),
+        "target": agent_local[st.target[pairs]],
+        "target_ptr": np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp),
+        "M": _rows(st.M, pairs, pair_local, (len(pairs), len(pairs))),
+        "pair_of": sp.csr_array((n_own, n_own), dtype=np.intp),
+        "terms": _local_terms(st.terms, own, pair_local, agent_local, st.n_pairs),
+    }
+    for f in dataclasses.fields(PairStructure):
+        if not f.init or f.name in fields:
+            continue
+        value = getattr(st, f.name)
+        # Per-pair and per-agent arrays (estimator, pin, the spectra) keep the rank's rows;
+        # whole blocks are kept, so per-block layouts stay valid.
+        if isinstance(value, np.ndarray) and value.shape[:1] == (st.n_pairs,):
+            value = value[pairs]
+        elif isinstance(value, np.ndarray) and value.shape[:1] == (net.n,):
+            value = value[agents]
+        elif isinstance(value, (np.ndarray, sp.sparray)):
+            raise TypeError(f"PairStructure.{f.name}: no rule to split it between ranks")
+        fields[f.name] = value
+    return PairStructure(**fields)

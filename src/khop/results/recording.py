@@ -1,0 +1,343 @@
+"""What a run records of each sample, and the NetCDF file it streams to as it goes.
+
+Every recorded sample keeps the *measures* of all agents: each agent's state
+and input estimation-error norms (:func:`khop.results.metrics.error_norms`), the
+objective error and the largest state and input magnitudes, ``2 n + 4``
+numbers.  The full arrays (``x_l, u_l`` and every estimate of ``l``) are
+kept for every agent when the whole results file fits in ``[output]
+max_bytes``, otherwise for the agents that :func:`plan_recording` picks: the
+named ones, then as many others as fit (:class:`khop.results.plan.RecordingPlan`).
+
+A :class:`SampleRecorder` is the :class:`khop.results.trajectory.Recorder` that does
+this.  Without a path it keeps the samples in memory; with one it writes
+them to a NetCDF-4 file with an unlimited ``time`` dimension, one chunk of
+samples at a time (about :data:`CHUNK_BYTES` of them), so that memory stays
+flat however long the run.  The file says ``complete = 0`` from the moment it
+is created until :meth:`~SampleRecorder.close` marks it ``complete = 1``, so
+a run stopped part-way leaves a valid file of the samples written so far,
+marked as such.  :func:`dataset_layout` is the one description of the file's
+variables, shared by the writer and by
+:meth:`khop.results.result.SimulationResult.to_xarray`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from khop import __version__
+from khop.errors import KhopInputError
+from khop.results.files import StoredArray, create_netcdf
+from khop.results.metrics import error_norms
+from khop.results.plan import RecordingPlan
+from khop.results.trajectory import (
+    FLOAT_BYTES,
+    Trajectory,
+)
+
+__all__ = [
+    "CHUNK_BYTES",
+    "MEASURES",
+    "SampleRecorder",
+    "dataset_layout",
+    "measure",
+    "relocated",
+]
+
+#: About how many bytes of samples a streaming recorder holds before writing them.
+CHUNK_BYTES = 64 * 2**20
+#: The measures every sample records, (time, agent) or (time,).
+MEASURES = ("state_error", "input_error", "objective_error", "state_scale", "input_scale")
+_FULL = ("x", "u", "xhat", "uhat")
+
+
+def measure(system, x, u, xhat, uhat) -> dict[str, np.ndarray]:
+    """The measures of samples, computed from their full arrays.
+
+    Parameters
+    ----------
+    system : System
+    x, u : ndarray, shape (s, n, N)
+    xhat, uhat : ndarray, shape (s, n_pairs, N)
+
+    Returns
+    -------
+    dict
+        ``state_error``, ``input_error`` shape (s, n); ``objective_error``,
+        ``state_scale`` (``max |x|``), ``input_scale`` (``max |u|``) shape (s,).
+
+    Raises
+    ------
+    KhopInputError
+        If a norm leaves floating point (states near 1e300: their squares overflow).
+    """
+    st = system.structure
+    with np.errstate(over="raise", invalid="raise"):
+        try:
+            return {
+                "state_error": error_norms(st, x, xhat),
+                "input_error": error_norms(st, u, uhat),
+                "objective_error": system.controller.objective_error(x),
+                "state_scale": np.abs(x).max(axis=(1, 2)),
+                "input_scale": np.abs(u).max(axis=(1, 2)),
+            }
+        except FloatingPointError as exc:
+            raise KhopInputError(
+                f"{system.scenario.source}: the run's values are too large to measure ({exc} "
+                "in its error norms); scale the scenario (x0, G, the gains) to moderate magnitudes"
+            ) from None
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Layout:
+    """A results file's variables apart from the samples: see :func:`dataset_layout`."""
+
+    dims: dict  # name -> size, besides the unlimited "time"
+    coords: dict  # name -> (dims, values): the coordinates besides "time"
+    static: dict  # name -> (dims, values): per-agent design values
+    series: dict  # name -> dims after "time"
+    attrs: dict
+
+
+def dataset_layout(system, agents=None, pairs=None, *, centralised=False) -> Layout:
+    """The variables of a run's results, for the file and for ``to_xarray`` alike.
+
+    With every array recorded (``agents`` and ``pairs`` None) the layout is
+    khop's since its first version: ``x, u (time, agent, component)``,
+    ``xhat, uhat (time, pair, component)`` with coords ``estimator(pair)``,
+    ``target(pair)``.  With some agents recorded, ``x, u`` lie along
+    ``recorded_agent`` (their labels) and ``xhat, uhat`` along
+    ``recorded_pair`` (the pairs' indices), with ``estimator`` and
+    ``target`` along it.  The measures are always over ``agent`` or ``time``.
+    """
+    st, d, sc = system.structure, system.design, system.scenario
+    labels = _coord_labels(st.network.labels)
+    dim = system.model.dim
+    coords = {"agent": (("agent",), labels), "component": (("component",), np.arange(dim))}
+    if agents is None:
+        along, pair_dim = "agent", "pair"
+        coords["pair"] = (("pair",), np.arange(st.n_pairs))
+        shown = np.arange(st.n_pairs)
+    else:
+        along, pair_dim = "recorded_agent", "recorded_pair"
+        coords["recorded_agent"] = (("recorded_agent",), labels[agents])
+        coords["recorded_pair"] = (("recorded_pair",), np.asarray(pairs, dtype=np.int64))
+        shown = pairs
+    coords["estimator"] = ((pair_dim,), labels[st.estimator[shown]])
+    coords["target"] = ((pair_dim,), labels[st.target[shown]])
+    dims = {name: len(values) for name, ((dim_name,), values) in coords.items() if name == dim_name}
+    static = {
+        name: (("agent",), getattr(d, name))
+        for name in ("omega", "theta", "pi", "omega_min", "theta_min", "pi_min")
+    }
+    series = {
+        "x": (along, "component"),
+        "u": (along, "component"),
+        "xhat": (pair_dim, "component"),
+        "uhat": (pair_dim, "component"),
+        "state_error": ("agent",),
+        "input_error": ("agent",),
+        "objective_error": (),
+        "state_scale": (),
+        "input_scale": (),
+    }
+    attrs = {
+        "title": f"khop run of scenario {sc.name}",
+        "scenario_name": sc.name,
+        "scenario": sc.text,
+        "scheme": st.scheme,
+        "method": sc.simulation.method,
+        "dt": sc.simulation.dt,
+        "T": sc.simulation.T,
+        "k": st.k,
+        "tolerance": sc.simulation.tolerance,
+        "objective": sc.controller.type,
+        "controller_feed": "true states (centralised)" if centralised else "observers",
+        "G": d.G.ravel(),
+        "G_shape": np.array(d.G.shape),
+        "input_bound": d.input_bound,
+        "input_rate_bound": d.input_rate_bound,
+        "euler_dt_max": d.euler_dt_max,
+        "recorded_agents": st.network.n if agents is None else len(agents),
+        "engine": "local",
+        "khop_version": __version__,
+    }
+    return Layout(dims, coords, static, series, attrs)
+
+
+def _coord_labels(labels) -> np.ndarray:
+    """Labels as a homogeneous array: ints stay ints, anything else becomes str."""
+    if all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in labels):
+        return np.array(labels, dtype=np.int64)
+    return np.array([str(v) for v in labels], dtype=object)
+
+
+class SampleRecorder:
+    """The :class:`~khop.results.trajectory.Recorder` of a planned run: measures, arrays, a file.
+
+    Parameters
+    ----------
+    system : System
+    plan : RecordingPlan
+    path : path, optional
+        Stream the samples to this NetCDF file (created now, ``complete = 0``);
+        by default they stay in memory.
+    centralised : bool
+        Recorded in the file's attrs (``controller_feed``).
+    chunk_bytes : int, optional
+        About how many bytes of samples are held before they are written
+        (default :data:`CHUNK_BYTES`).
+
+    Examples
+    --------
+    An engine that makes its own samples feeds them the same way
+    :func:`khop.engines.local.integrate` does::
+
+        plan = plan_recording(system)
+        rec = SampleRecorder(system, plan, "results.nc")
+        for index, t in enumerate(plan.times):
+            rec.record(index, t, x, u, xhat, uhat)   # full arrays of that sample
+        trajectory = rec.close(steps, wall_time, complete=True)
+    """
+
+    def __init__(
+        self,
+        system,
+        plan: RecordingPlan,
+        path=None,
+        *,
+        centralised: bool = False,
+        chunk_bytes: int | None = None,
+    ):
+        self.system, self.plan = system, plan
+        self.path = None if path is None else Path(path)
+        n, dim = system.network.n, system.model.dim
+        m = n if plan.full else len(plan.agents)
+        p = system.structure.n_pairs if plan.full else len(plan.pairs)
+        shapes = {"x": (m, dim), "u": (m, dim), "xhat": (p, dim), "uhat": (p, dim),
+                  "state_error": (n,), "input_error": (n,), "objective_error": (),
+                  "state_scale": (), "input_scale": ()}  # fmt: skip
+        per_sample = sum(int(np.prod(s)) for s in shapes.values()) * FLOAT_BYTES + FLOAT_BYTES
+        chunk_bytes = CHUNK_BYTES if chunk_bytes is None else chunk_bytes
+        rows = plan.samples if path is None else chunk_bytes // per_sample
+        self.chunk = int(min(plan.samples, max(1, rows)))
+        self.shapes = shapes
+        self.buffer = {name: np.empty((self.chunk, *shape)) for name, shape in shapes.items()}
+        self.t = np.empty(self.chunk)
+        self.rows = 0  # samples in the buffer
+        self.measured = 0  # of those, how many have their measures (full plans measure late)
+        self.written = 0  # samples already in the file
+        self.closed = self.failed = False
+        self.result: Trajectory | None = None
+        self.engine_info: dict | None = None  # an engine's own measures, set before close
+        self._nc = None
+        if self.path is not None:
+            layout = dataset_layout(system, plan.agents, plan.pairs, centralised=centralised)
+            layout.attrs.update(complete=0, steps=0, steps_total=plan.steps_total)
+            self._nc = create_netcdf(self.path, layout, shapes, self.chunk)
+
+    def record(self, index, t, x, u, xhat, uhat) -> None:
+        """Keep one sample (see :class:`khop.results.trajectory.Recorder`)."""
+        i, b, plan = self.rows, self.buffer, self.plan
+        self.t[i] = t
+        if plan.full:
+            b["x"][i], b["u"][i], b["xhat"][i], b["uhat"][i] = x, u, xhat, uhat
+        else:
+            b["x"][i], b["u"][i] = x[plan.agents], u[plan.agents]
+            b["xhat"][i], b["uhat"][i] = xhat[plan.pairs], uhat[plan.pairs]
+            self._store(i, i + 1, measure(self.system, x[None], u[None], xhat[None], uhat[None]))
+        self.rows = i + 1
+        if self.rows == self.chunk and self._nc is not None:
+            self._flush()
+
+    def _store(self, lo: int, hi: int, values: dict) -> None:
+        for name in MEASURES:
+            self.buffer[name][lo:hi] = values[name]
+        self.measured = hi
+
+    def _measure_pending(self) -> None:
+        lo, hi, b = self.measured, self.rows, self.buffer
+        if hi > lo:  # full plans: the buffer holds every array, measured in one batch
+            try:
+                values = measure(self.system, *(b[name][lo:hi] for name in _FULL))
+            except KhopInputError:
+                self.failed = True
+                raise
+            self._store(lo, hi, values)
+
+    def _flush(self) -> None:
+        self._measure_pending()
+        lo, rows, nc = self.written, self.rows, self._nc
+        # Every variable of these rows, then the time: a flush cut short is
+        # written again whole by the next one, so rows never mix two samples.
+        for name in self.shapes:
+            nc[name][lo : lo + rows] = self.buffer[name][:rows]
+        nc["time"][lo : lo + rows] = self.t[:rows]
+        nc.sync()  # what is on disk is a readable file, even after a kill
+        self.written, self.rows, self.measured = lo + rows, 0, 0
+
+    def close(self, steps: int, wall_time: float, complete: bool) -> Trajectory:
+        """Write what is left, mark the file complete or not, and return the record."""
+        if self.closed:
+            return self.result
+        self.closed = True
+        try:
+            if not self.failed:
+                if self._nc is not None:
+                    self._flush()
+                else:
+                    self._measure_pending()
+            if self._nc is not None:
+                self._nc.setncatts(
+                    {"steps": steps, "complete": int(complete), **self._engine_attrs()}
+                )
+        finally:
+            if self._nc is not None:
+                self._nc.close()
+        self.result = self._trajectory(steps, wall_time, complete)
+        return self.result
+
+    def _engine_attrs(self) -> dict:
+        """``engine`` (its name) and ``engine_info`` (JSON) for the file, if an engine said."""
+        if self.engine_info is None:
+            return {}
+        return {"engine": self.engine_info["name"], "engine_info": json.dumps(self.engine_info)}
+
+    def _trajectory(self, steps: int, wall_time: float, complete: bool) -> Trajectory:
+        plan = self.plan
+        if self._nc is None:
+            k = self.rows
+            arrays = {name: self.buffer[name][:k] for name in self.shapes}
+            t = self.t[:k]
+        else:
+            k = self.written
+            arrays = {
+                name: StoredArray(self.path, name, (k, *s)) for name, s in self.shapes.items()
+            }
+            t = StoredArray(self.path, "time", (k,))[...] if k else np.empty(0)
+        return Trajectory(
+            t=t,
+            steps=steps,
+            wall_time=wall_time,
+            agents=plan.agents,
+            pairs=plan.pairs,
+            complete=complete,
+            steps_total=plan.steps_total,
+            source=self.path,
+            engine=self.engine_info,
+            **arrays,
+        )
+
+
+def relocated(trajectory: Trajectory, path: Path) -> Trajectory:
+    """A streamed trajectory reading from its file's new place (after a folder swap)."""
+    arrays = {
+        name: value.moved(path)
+        for name in (*_FULL, *MEASURES)
+        if isinstance(value := getattr(trajectory, name), StoredArray)
+    }
+    return dataclasses.replace(trajectory, source=Path(path), **arrays)

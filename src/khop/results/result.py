@@ -1,0 +1,265 @@
+"""A run's result: the scenario, its built system and the recorded trajectory.
+
+:class:`SimulationResult` gives the data (:meth:`~SimulationResult.to_xarray`),
+the measured convergence against the theorems' bounds
+(:meth:`~SimulationResult.summary`, the JSON contract of
+:func:`khop.results.summaries.run_summary`), figures
+(:meth:`~SimulationResult.plot`) and the run's folder
+(:meth:`~SimulationResult.save`, through
+:func:`khop.results.folder.write_run_folder`).  Runs are made by the engines
+(:func:`khop.simulate`, :func:`khop.run_to_folder`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from khop.results.files import atomic_write, copy_json, write_json
+from khop.results.folder import write_run_folder
+from khop.results.recording import MEASURES, dataset_layout, measure
+from khop.results.trajectory import Trajectory
+from khop.scenario.spec import Scenario
+from khop.system import System
+
+__all__ = ["MIN_PARTIAL_SAMPLES", "SimulationResult"]
+
+#: An interrupted run is kept only if it recorded at least this many samples
+#: (the initial state alone says nothing a new run would not).
+MIN_PARTIAL_SAMPLES = 2
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class SimulationResult:
+    """A run: the scenario, its built system and the recorded trajectory.
+
+    Use :meth:`to_xarray` for the data, :meth:`summary` for the measured
+    convergence against the theorems' bounds, :meth:`plot` for figures and
+    :meth:`save` to write them all.  A run stopped part-way (Ctrl-C while
+    :func:`khop.run_to_folder` streamed it) has ``complete`` False: its samples
+    end where it stopped, and its summary judges the bounds by the time it
+    reached.
+    """
+
+    system: System
+    trajectory: Trajectory
+    centralised: bool = False
+    # The summary is read by save(), the CLI and the report: compute it once.
+    _cache: dict = field(default_factory=dict, init=False, repr=False)
+
+    @property
+    def scenario(self) -> Scenario:
+        """The scenario that was run (its ``[simulation]`` table is the run's)."""
+        return self.system.scenario
+
+    @property
+    def t(self) -> np.ndarray:
+        """Recorded times, shape (n_samples,)."""
+        return self.trajectory.t
+
+    @property
+    def complete(self) -> bool:
+        """Whether the run reached ``T``."""
+        return self.trajectory.complete
+
+    def _measures(self, name: str) -> np.ndarray:
+        tr = self.trajectory
+        if getattr(tr, name) is not None:
+            return np.asarray(getattr(tr, name))
+        if "measures" not in self._cache:  # a trajectory of full arrays only
+            self._cache["measures"] = measure(self.system, tr.x, tr.u, tr.xhat, tr.uhat)
+        return self._cache["measures"][name]
+
+    def state_errors(self) -> np.ndarray:
+        """``||x~_l(t)||`` for every agent ``l``, shape (n_samples, n)."""
+        return self._measures("state_error")
+
+    def input_errors(self) -> np.ndarray:
+        """``||u~_l(t)||`` for every agent ``l``, shape (n_samples, n)."""
+        return self._measures("input_error")
+
+    def objective_errors(self) -> np.ndarray:
+        """The objective error over time, shape (n_samples,) (docs/design-notes.md)."""
+        return self._measures("objective_error")
+
+    def state_scale(self) -> float:
+        """The largest state magnitude ``max |x_{i,c}(t)|`` of the run, over every agent."""
+        return float(self._measures("state_scale").max(initial=0.0))
+
+    def input_scale(self) -> float:
+        """The largest input magnitude ``max |u_{i,c}(t)|`` of the run, over every agent."""
+        return float(self._measures("input_scale").max(initial=0.0))
+
+    def summary(self) -> dict:
+        """Measured convergence per agent beside Theorem 1 and 2's bounds.
+
+        Returns
+        -------
+        dict
+            ``{"scenario", "method", "dt", "T", "tolerance", "objective",
+            "objective_error_final", "warnings", "complete", "steps",
+            "steps_total", "recorded_agents", "agents": [{"label",
+            "state_error_initial", "state_error_final", "state_converged_at",
+            "Tx_bound", "state_verdict", "state_verdict_reason",
+            "input_error_final", "input_converged_at", "Tu_bound",
+            "input_verdict", ...}]}``; ``*_converged_at`` is null if the error
+            is not below tolerance at the end.  A verdict is ``"holds"``
+            (converged before the bound), ``"violated"`` (after it, or not
+            converged although ``T`` passed it) or ``"open"`` (not converged,
+            ``T`` before the bound), with its reason
+            (:func:`khop.results.metrics.time_verdict`); null for an agent nobody
+            estimates.  ``"modelled"`` says what a run models beyond the
+            paper's world (``{"communication", "disturbance"}``, null for the
+            paper's); then every verdict is ``"open"``, the theorems' bounds
+            being no guarantee there.  Under Euler, ``*_floor_estimate`` is the chattering
+            floor (:func:`khop.results.metrics.euler_floor`).  The events per agent:
+            ``*_reached_at`` (first time below tolerance), ``*_stays_below``
+            (whether it never rises above again), and ``*_exact_at`` (first
+            time after which the error stays below ``EXACT_RTOL`` times the
+            largest state or input magnitude: exact zero to round-off).  For
+            an incomplete run ``T`` is the last recorded time, so the
+            verdicts judge what was computed; ``T_scenario`` is the planned one.
+        """
+        if "summary" not in self._cache:
+            from khop.results.summaries import run_summary
+
+            judged = self
+            tr = self.trajectory
+            if not tr.complete and len(tr.t) >= MIN_PARTIAL_SAMPLES:
+                # Judge the bounds by the time reached, not the one planned.
+                system = self.system.with_simulation(T=float(tr.t[-1]))
+                judged = dataclasses.replace(self, system=system)
+                judged._cache.update(self._cache)
+            summary = run_summary(judged)
+            summary["complete"] = tr.complete
+            summary["steps_total"] = tr.steps_total if tr.steps_total is not None else tr.steps
+            summary["recorded_agents"] = (
+                self.system.network.n if tr.agents is None else len(tr.agents)
+            )
+            if not tr.complete:
+                summary["T_scenario"] = self.scenario.simulation.T
+            summary["engine"] = tr.engine if tr.engine is not None else {"name": "local"}
+            self._cache["summary"] = summary
+        return copy_json(self._cache["summary"])
+
+    def to_xarray(self):
+        """The run as an ``xarray.Dataset`` (dims ``time, agent, component, pair``).
+
+        Variables ``x, u (time, agent, component)``, ``xhat, uhat (time, pair,
+        component)`` with coords ``estimator(pair)`` and ``target(pair)``;
+        the measures ``state_error, input_error (time, agent)``,
+        ``objective_error``, ``state_scale``, ``input_scale (time)``; the
+        scenario text, the gains, ``complete`` and ``steps`` in attrs; with
+        some agents recorded, ``x, u`` along ``recorded_agent`` and ``xhat,
+        uhat`` along ``recorded_pair`` (:func:`khop.results.recording.dataset_layout`).
+        A streamed run's Dataset is its file, opened lazily.
+        """
+        import xarray as xr
+
+        tr = self.trajectory
+        if tr.source is not None:
+            return xr.open_dataset(tr.source, engine="netcdf4")
+        layout = dataset_layout(self.system, tr.agents, tr.pairs, centralised=self.centralised)
+        coords = {"time": tr.t, **layout.coords}
+        values = {"x": tr.x, "u": tr.u, "xhat": tr.xhat, "uhat": tr.uhat}
+        values.update({name: self._measures(name) for name in MEASURES})
+        data = {name: (("time", *dims), values[name]) for name, dims in layout.series.items()}
+        ds = xr.Dataset({**data, **layout.static}, coords=coords)
+        ds.attrs.update(layout.attrs)
+        ds.attrs.update(
+            complete=int(tr.complete),
+            steps=tr.steps,
+            steps_total=tr.steps_total if tr.steps_total is not None else tr.steps,
+        )
+        ds["time"].attrs["units"] = "s"
+        return ds
+
+    def plot(self) -> dict:
+        """Figures: ``{"states", "errors", "inputs", "estimates", "objective"}`` -> Figure.
+
+        In the manner of the paper's Fig. 3, plus each state beside its
+        estimates (:func:`khop.plotting.plot_run_estimates`).
+        """
+        from khop.plotting import plot_run
+
+        return plot_run(self.to_xarray())
+
+    def save(
+        self,
+        folder: str | Path,
+        *,
+        figures: bool = True,
+        animation: bool = False,
+        swap: bool = True,
+    ) -> dict[str, Path]:
+        """Write the run's folder: ``results.nc``, ``summary.json``, ``figures/``, ``report.html``.
+
+        The folder is written fresh beside ``folder`` and swapped in whole
+        (:func:`khop.results.files.write_folder`): it never mixes two runs, and an
+        error or interruption leaves the previous contents as they were.  A
+        previous run's ``compare/`` and ``study/`` folders inside it are kept.
+
+        Parameters
+        ----------
+        folder : path
+        figures : bool
+            Draw ``figures/*.png`` (the report then embeds them).
+        animation : bool
+            Also write ``animation.gif`` (2-D positions only).
+        swap : bool
+            True: write a fresh folder and swap it in.  False: ``folder`` is
+            the staging folder of a run being written
+            (:func:`khop.engines.run.run_to_folder`), whose ``results.nc`` is
+            already there; add the other files to it.
+
+        Returns
+        -------
+        dict
+            What was written: name -> path.
+        """
+        if swap:
+            return self._swapped_in(folder, figures, animation)
+        out = Path(folder)
+        from khop.report.run import run_report, write_report
+
+        summary = self.summary()
+        written: dict[str, Path] = {"summary": write_json(out / "summary.json", summary)}
+        pngs: dict[str, Path] = {}
+        if figures and self.complete:
+            from khop.plotting import plot_run, save_figures
+
+            ds = self.to_xarray()
+            try:
+                pngs = save_figures(plot_run(ds), out / "figures")
+            finally:
+                ds.close()
+            written.update(pngs)
+        # The report embeds the PNGs just written rather than drawing them again.
+        report = run_report(self, figures=pngs, summary=summary)
+        written["report"] = write_report(report, out / "report.html")
+        if animation and self.complete:
+            from khop.plotting.animation import animate
+
+            written["animation"] = animate(self, out / "animation.gif")
+        return written
+
+    def _swapped_in(self, folder, figures: bool, animation: bool) -> dict[str, Path]:
+        """:meth:`save` into a fresh folder, swapped in whole."""
+        source = self.trajectory.source
+
+        def write(out: Path) -> dict[str, Path]:
+            nc = out / "results.nc"
+            if source is not None:
+                import shutil
+
+                atomic_write(nc, lambda p: shutil.copyfile(source, p))
+            else:
+                ds = self.to_xarray()
+                atomic_write(nc, lambda p: ds.to_netcdf(p, engine="netcdf4"))
+            outputs = self.save(out, figures=figures, animation=animation, swap=False)
+            return {"results": nc, **outputs}
+
+        return write_run_folder(folder, write)

@@ -1,0 +1,431 @@
+"""The k-hop observer beside its predecessor and the centralised reference.
+
+:func:`compare` runs one scenario three times from the same initial
+conditions: with the paper's k-hop observer (``scheme = "khop"``), with the
+earlier observer it improves on (``scheme = "predecessor"``: every agent of
+the closed k-hop ball of ``l`` estimates ``x_l``, only ``l`` pinned), and with
+the controller fed true states everywhere (the centralised reference).  The
+:class:`Comparison` it returns reports, per scheme, the spectra of the
+``M_l``, the designed gains, the convergence-time bounds beside the measured
+times, how many estimates each agent stores and how many floats it sends per
+step, and how far the observer-fed runs end from the reference.
+
+The communication accounting (what each scheme stores and sends) is in
+:mod:`khop.control.agent`, next to the messages it counts.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from khop import __version__
+from khop.control.agent import COMMUNICATION_RULE, CommunicationLoad, communication_load
+from khop.engines.run import simulate
+from khop.errors import KhopInputError
+from khop.results.files import atomic_write, write_folder, write_json
+from khop.results.result import SimulationResult
+from khop.results.summaries import design_report, label
+from khop.scenario.spec import Scenario
+from khop.system import System, build_system
+
+__all__ = ["SCHEME_NAMES", "Comparison", "compare"]
+
+#: The three runs of a comparison, in report order.
+SCHEME_NAMES = ("khop", "predecessor", "centralised")
+
+
+def _centralised_links(result: SimulationResult) -> tuple[np.ndarray, np.ndarray]:
+    """Directed task links ``j -> i``: the reference reads every task neighbour's state."""
+    edges = result.system.controller.task_edges
+    return np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]]
+
+
+# --------------------------------------------------------------- helpers
+def _gap(x: np.ndarray, reference: np.ndarray, objective: str) -> dict:
+    """How far one final configuration lies from the reference's.
+
+    Parameters
+    ----------
+    x, reference : ndarray, shape (n, N)
+        Final states.
+    """
+    dist = np.linalg.norm(x - reference, axis=1)
+    out = {
+        "max_agent_distance": float(dist.max()),
+        "agent_distance": [float(d) for d in dist],
+        "mean_distance": float(np.linalg.norm(x.mean(axis=0) - reference.mean(axis=0))),
+    }
+    if objective == "consensus":
+        # Both runs agree on a point; the gap between the two is the shift.
+        out["agreement_shift"] = out["mean_distance"]
+    return out
+
+
+# --------------------------------------------------------------- comparison
+@dataclass(frozen=True, slots=True, eq=False)
+class Comparison:
+    """Three runs of one scenario from the same initial conditions.
+
+    Attributes
+    ----------
+    scenario : Scenario
+    khop, predecessor : SimulationResult
+        The observer-fed runs with each scheme.
+    centralised : SimulationResult
+        The reference: the controller fed true states everywhere.
+    same_gains : bool
+        Whether the predecessor ran with the k-hop design's gains (the
+        paper's Remark compares the schemes at fixed gains) instead of its own.
+    """
+
+    scenario: Scenario
+    khop: SimulationResult
+    predecessor: SimulationResult
+    centralised: SimulationResult
+    same_gains: bool = False
+    # to_dict() is read by save(), plot(), the report and the CLI: build it once.
+    _cache: dict = field(default_factory=dict, init=False, repr=False)
+
+    @property
+    def results(self) -> dict[str, SimulationResult]:
+        """``{"khop", "predecessor", "centralised"}`` -> result, in report order."""
+        return {name: getattr(self, name) for name in SCHEME_NAMES}
+
+    def communication(self, scheme: str) -> CommunicationLoad:
+        """The communication load of ``"khop"`` or ``"predecessor"``."""
+        if scheme not in ("khop", "predecessor"):
+            raise KhopInputError(f"no observer communication for {scheme!r}")
+        result = getattr(self, scheme)
+        return communication_load(result.system.structure, result.system.model.dim)
+
+    def final_gap(self) -> dict:
+        """Final configurations of the observer-fed runs against the centralised one.
+
+        Returns
+        -------
+        dict
+            ``{"reference": "centralised", "khop": {...}, "predecessor": {...}}``,
+            each with ``max_agent_distance`` (``max_i ||x_i(T) - x_i^c(T)||``
+            over the full state), ``agent_distance`` (per agent),
+            ``mean_distance`` (between the two final means) and, for
+            consensus, ``agreement_shift`` (the same number: how far the
+            agreement point moved).
+        """
+        partial = [
+            name
+            for name, run in (("khop", self.khop), ("predecessor", self.predecessor))
+            if not run.trajectory.full
+        ] + ([] if self.centralised.trajectory.full else ["centralised"])
+        if partial:
+            raise KhopInputError(
+                f"{self.scenario.source}: the {', '.join(partial)} run recorded full states for "
+                "some agents only ([output] max_bytes); the final gap needs every agent's: raise "
+                "[output] max_bytes or [simulation] record_every"
+            )
+        ref = self.centralised.trajectory.x[-1]
+        kind = self.scenario.controller.type
+        return {
+            "reference": "centralised",
+            "khop": _gap(self.khop.trajectory.x[-1], ref, kind),
+            "predecessor": _gap(self.predecessor.trajectory.x[-1], ref, kind),
+        }
+
+    def to_dict(self) -> dict:
+        """The comparison as JSON-ready data (``compare.json``).
+
+        Returns
+        -------
+        dict
+            ``{"scenario", "objective", ..., "communication_rule", "schemes":
+            {"khop": {...}, "predecessor": {...}, "centralised": {...}},
+            "final_configuration_gap": {...}}``; each scheme has
+            ``estimates_total``, ``floats_per_step_total``,
+            ``objective_error_final`` and ``agents``, one entry per agent
+            with ``label``, ``M_eigmin``, ``M_eigmax``, the gains beside their
+            bounds, ``Tx_bound``, ``state_converged_at``, ``Tu_bound``,
+            ``input_converged_at``, ``estimates_stored``, ``floats_per_step``
+            and ``sends`` (per neighbour: ``to``, ``floats``, ``own``,
+            ``relayed``, ``estimates``, the last three in floats).
+        """
+        if "dict" not in self._cache:
+            self._cache["dict"] = self._to_dict()
+        return copy.deepcopy(self._cache["dict"])
+
+    def _to_dict(self) -> dict:
+        sc = self.scenario
+        schemes = {
+            "khop": self._observer_scheme("khop"),
+            "predecessor": self._observer_scheme("predecessor"),
+            "centralised": self._centralised_scheme(),
+        }
+        gap = self.final_gap()
+        for name in ("khop", "predecessor"):
+            for agent, d in zip(schemes[name]["agents"], gap[name]["agent_distance"], strict=True):
+                agent["final_distance_to_centralised"] = d
+        return {
+            "scenario": sc.name,
+            "objective": sc.controller.type,
+            "n": sc.network.n,
+            "k": sc.k,
+            "dim": self.khop.system.model.dim,
+            "model": self.khop.system.model.name,
+            "method": sc.simulation.method,
+            "dt": sc.simulation.dt,
+            "T": sc.simulation.T,
+            "tolerance": sc.simulation.tolerance,
+            "communication_rule": COMMUNICATION_RULE,
+            "gains": "the k-hop design's, for both observer schemes"
+            if self.same_gains
+            else "each scheme's own design",
+            "schemes": schemes,
+            "final_configuration_gap": gap,
+            "khop_version": __version__,
+        }
+
+    def _observer_scheme(self, name: str) -> dict:
+        result = getattr(self, name)
+        summary = result.summary()
+        des = design_report(result.system)
+        load = self.communication(name)
+        labels = result.system.structure.network.labels
+        sent = load.floats_sent()
+        N = load.dim
+        agents = []
+        for i, (s, d) in enumerate(zip(summary["agents"], des["agents"], strict=True)):
+            links = np.flatnonzero(load.sender == i)
+            agents.append(
+                {
+                    "label": s["label"],
+                    "estimators": d["estimators"],
+                    "M_eigmin": d["M_eigmin"],
+                    "M_eigmax": d["M_eigmax"],
+                    "omega": d["omega"],
+                    "omega_min": d["omega_min"],
+                    "theta": d["theta"],
+                    "theta_min": d["theta_min"],
+                    "pi": d["pi"],
+                    "pi_min": d["pi_min"],
+                    "Tx_bound": s["Tx_bound"],
+                    "state_converged_at": s["state_converged_at"],
+                    "state_verdict": s["state_verdict"],
+                    "state_verdict_reason": s["state_verdict_reason"],
+                    "Tu_bound": s["Tu_bound"],
+                    "input_converged_at": s["input_converged_at"],
+                    "input_verdict": s["input_verdict"],
+                    "input_verdict_reason": s["input_verdict_reason"],
+                    "state_error_final": s["state_error_final"],
+                    "estimates_stored": int(load.estimates_stored[i]),
+                    "floats_per_step": int(sent[i]),
+                    "sends": [
+                        {
+                            "to": label(labels[load.receiver[e]]),
+                            "floats": int(load.floats[e]),
+                            "own": 2 * N,
+                            "relayed": 2 * N * int(load.relayed[e]),
+                            "estimates": 2 * N * int(load.shared_estimates[e]),
+                        }
+                        for e in links
+                    ],
+                }
+            )
+
+        def slowest(key: str):
+            # Null if some agent's estimates never settle below tolerance.
+            times = [a[key] for a in agents if a["estimators"]]
+            return None if None in times else (max(times) if times else 0.0)
+
+        live = [a for a in agents if a["estimators"]]
+        return {
+            "scheme": name,
+            "controller_feed": "observers",
+            "pairs": result.system.structure.n_pairs,
+            "estimates_total": load.estimates_total,
+            "floats_per_step_total": load.floats_total,
+            "objective_error_initial": summary["objective_error_initial"],
+            "objective_error_final": summary["objective_error_final"],
+            "objective_converged_at": summary["objective_converged_at"],
+            "state_converged_max": slowest("state_converged_at"),
+            "input_converged_max": slowest("input_converged_at"),
+            # The price of speed: the largest gain of each kind over the targets.
+            "gain_max": {
+                g: max((a[g] for a in live), default=0.0) for g in ("omega", "theta", "pi")
+            },
+            "euler_dt_max": des["euler_dt_max"],
+            "warnings": des["warnings"],
+            "agents": agents,
+        }
+
+    def _centralised_scheme(self) -> dict:
+        result = self.centralised
+        summary = result.summary()
+        labels = result.system.structure.network.labels
+        N = result.system.model.dim
+        src, dst = _centralised_links(result)
+        agents = []
+        for i, s in enumerate(summary["agents"]):
+            to = np.sort(dst[src == i])
+            agents.append(
+                {
+                    "label": s["label"],
+                    "estimators": 0,
+                    "M_eigmin": None,
+                    "M_eigmax": None,
+                    "Tx_bound": None,
+                    "state_converged_at": None,
+                    "estimates_stored": 0,
+                    "floats_per_step": int(N * len(to)),
+                    "sends": [
+                        {
+                            "to": label(labels[j]),
+                            "floats": N,
+                            "own": N,
+                            "relayed": 0,
+                            "estimates": 0,
+                        }
+                        for j in to
+                    ],
+                }
+            )
+        return {
+            "scheme": "centralised",
+            "controller_feed": "true states (centralised)",
+            "links": "task edges, direct (not the communication graph)",
+            "pairs": 0,
+            "estimates_total": 0,
+            "floats_per_step_total": int(N * len(src)),
+            "objective_error_initial": summary["objective_error_initial"],
+            "objective_error_final": summary["objective_error_final"],
+            "objective_converged_at": summary["objective_converged_at"],
+            "agents": agents,
+        }
+
+    # ----------------------------------------------------------- figures, files
+    def plot(self) -> dict:
+        """Figures: ``{"objective", "spectra", "communication", "convergence"}`` -> Figure.
+
+        ``objective``: the objective error of the three runs over time (log
+        axis); ``spectra``: ``lmin`` and ``lmax`` of each ``M_l`` per scheme;
+        ``communication``: estimates stored and floats sent per step, per
+        agent; ``convergence``: measured state convergence beside Theorem 1's
+        bound, per target (log axis).
+        """
+        from khop.plotting import plot_compare
+
+        return plot_compare(self)
+
+    def save(self, folder: str | Path, *, figures: bool = True) -> dict[str, Path]:
+        """Write ``compare.json``, ``figures/*.png`` and ``report.html``, swapped in whole.
+
+        Returns
+        -------
+        dict
+            What was written: name -> path.
+        """
+        from khop.report.run import compare_report, write_report
+
+        def write(out: Path) -> dict[str, Path]:
+            written: dict[str, Path] = {}
+            written["compare"] = write_json(out / "compare.json", self.to_dict())
+            pngs: dict[str, bytes] = {}
+            if figures:
+                from khop.plotting import figure_png
+
+                for name, fig in self.plot().items():
+                    png = pngs[name] = figure_png(fig)
+                    target = out / "figures" / f"{name}.png"
+                    atomic_write(target, lambda p, png=png: p.write_bytes(png))
+                    written[f"figures/{name}"] = target
+            written["report"] = write_report(
+                compare_report(self, figures=pngs if figures else {}), out / "report.html"
+            )
+            return written
+
+        return write_folder(folder, write)
+
+
+def compare(
+    scenario: Scenario,
+    progress: Callable[[int, int], None] | None = None,
+    *,
+    same_gains: bool = False,
+    method: str | None = "implicit",
+) -> Comparison:
+    """Run a scenario with both observer schemes and the centralised reference.
+
+    All three runs start from the scenario's ``x0`` and estimate starting
+    values.  By default each observer scheme gets its own gains from the same
+    design formulas (``"auto"`` gains follow each scheme's ``M_l``), so the
+    predecessor's smaller ``lmin`` buys it larger gains.  With
+    ``same_gains=True`` the predecessor runs with the k-hop design's gains
+    (agents nobody estimates under the k-hop scheme keep the predecessor's
+    own), the setting of the paper's Remark on fixed gains; gains below the
+    predecessor's bounds then warn, and its bounds may not apply.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    progress : callable, optional
+        ``progress(done, total)`` over the three runs together.
+    same_gains : bool
+    method : {"implicit", "euler"} or None
+        The time-stepping method of all three runs; None keeps the
+        scenario's.  Implicit by default: forward Euler's chattering floor
+        grows with the gains, so under Euler the scheme with the larger gains
+        (the predecessor) may never reach the tolerance, a verdict on the
+        discretisation rather than on the scheme.
+
+    Returns
+    -------
+    Comparison
+
+    Raises
+    ------
+    KhopInputError
+        If a run is refused (e.g. the step is above one scheme's Euler bound);
+        the message names the scheme.
+    """
+    # One system per observer scheme; the reference reuses the one of the
+    # scenario's own scheme for its idle observers.
+    try:
+        systems = {"khop": build_system(scenario, scheme="khop")}
+        own = _with_gains_of(scenario, systems["khop"]) if same_gains else scenario
+        systems["predecessor"] = build_system(own, scheme="predecessor")
+    except KhopInputError as exc:
+        raise exc.within("compare") from None
+    if method is not None and method != scenario.simulation.method:
+        try:
+            systems = {name: sys.with_simulation(method=method) for name, sys in systems.items()}
+        except KhopInputError as exc:
+            raise exc.within("compare") from None
+        scenario = systems["khop"].scenario
+    systems["centralised"] = systems[scenario.observer.scheme]
+    runs = {}
+    for k, name in enumerate(SCHEME_NAMES):
+        step = None
+        if progress is not None:
+
+            def step(done, total, k=k):
+                progress(k * total + done, len(SCHEME_NAMES) * total)
+
+        try:
+            runs[name] = simulate(systems[name], centralised=name == "centralised", progress=step)
+        except KhopInputError as exc:
+            raise exc.within(f"compare, {name} run") from None
+    return Comparison(scenario, **runs, same_gains=same_gains)
+
+
+def _with_gains_of(scenario: Scenario, system: System) -> Scenario:
+    """``scenario`` with the gains of ``system``'s design as explicit tables."""
+    design, structure = system.design, system.structure
+    labels = structure.network.labels
+    estimated = np.flatnonzero(structure.block_sizes() > 0)
+    tables = {
+        name: {str(labels[i]): float(getattr(design, name)[i]) for i in estimated}
+        for name in ("omega", "theta", "pi")
+    }
+    return scenario.replace(observer=tables)

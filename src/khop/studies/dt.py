@@ -1,0 +1,201 @@
+"""Convergence studies: how the error floor and the cost depend on the step size.
+
+:func:`study_dt` runs a scenario with each method over a range of steps and
+measures, per run, the *error floor* (the largest state-estimation error of
+any agent over the last part of the horizon, after the transient) and the
+wall time.  Forward Euler's floor grows in proportion to ``dt`` (the sign
+terms chatter with amplitude of order ``theta dt``); the implicit method's
+floor is exactly zero.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from khop.engines.run import simulate
+from khop.errors import KhopInputError
+from khop.results.files import atomic_write, write_folder, write_json
+from khop.scenario.spec import Scenario
+from khop.system import build_system
+
+__all__ = ["DEFAULT_DTS", "DtStudy", "check_some_ran", "study_dt", "timed_run"]
+
+#: The default grid: 1e-4 .. 1e-2, three points a decade.
+DEFAULT_DTS = (1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2)
+#: The floor is measured over this last fraction of the horizon.
+TAIL_FRACTION = 0.2
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class DtStudy:
+    """Results of :func:`study_dt`.
+
+    Attributes
+    ----------
+    scenario : Scenario
+    T : float
+        The horizon every run used.
+    rows : tuple of dict
+        One per (method, dt): ``method, dt, steps, floor, floor_relative,
+        input_floor, wall_time, objective_error_final, status`` (``status``
+        is ``"ok"`` or why the run was skipped).
+    """
+
+    scenario: Scenario
+    T: float
+    rows: tuple[dict, ...]
+
+    def to_dict(self) -> dict:
+        """JSON-ready: ``{"scenario", "T", "tail_fraction", "runs": [...]}``."""
+        return {
+            "scenario": self.scenario.name,
+            "T": self.T,
+            "tail_fraction": TAIL_FRACTION,
+            "runs": [dict(r) for r in self.rows],
+        }
+
+    def slope(self, method: str) -> float | None:
+        """Least-squares slope of log(floor) against log(dt) over the positive floors."""
+        pts = [
+            (r["dt"], r["floor"])
+            for r in self.rows
+            if r["method"] == method and r["status"] == "ok" and r["floor"] > 0
+        ]
+        if len(pts) < 2:
+            return None
+        x, y = np.log10(np.array(pts)).T
+        return float(np.polyfit(x, y, 1)[0])
+
+    def plot(self):
+        """Log-log figure: floor against dt (left) and wall time against dt (right)."""
+        from khop.plotting import plot_study_dt
+
+        return plot_study_dt(self)
+
+    def save(self, folder: str | Path) -> dict[str, Path]:
+        """Write ``study_dt.json`` and ``study_dt.png`` into ``folder``, swapped in whole."""
+        from khop.plotting import figure_png
+
+        png_bytes = figure_png(self.plot())
+
+        def write(out: Path) -> dict[str, Path]:
+            png = out / "study_dt.png"
+            atomic_write(png, lambda p: p.write_bytes(png_bytes))
+            return {"json": write_json(out / "study_dt.json", self.to_dict()), "figure": png}
+
+        return write_folder(folder, write)
+
+
+def study_dt(
+    scenario: Scenario,
+    dts: Sequence[float] = DEFAULT_DTS,
+    methods: Sequence[str] = ("euler", "implicit"),
+    *,
+    T: float | None = None,
+    progress=None,
+) -> DtStudy:
+    """Run ``scenario`` for every method and step; measure error floors and wall times.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    dts : sequence of float
+        Steps to try.  A step a method cannot take stably is skipped, with the
+        reason in its row.
+    methods : sequence of str
+    T : float, optional
+        Horizon (default: the scenario's).  It must leave the transient
+        behind in the first ``1 - TAIL_FRACTION`` of the run.
+    progress : callable, optional
+        ``progress(done, total)`` over the runs.
+
+    Returns
+    -------
+    DtStudy
+    """
+    dts = sorted(float(d) for d in dts)
+    if not dts or any(not np.isfinite(d) or d <= 0 for d in dts):
+        raise KhopInputError(f"study steps {dts!r} must be positive numbers")
+    horizon = scenario.simulation.T if T is None else float(T)
+    if not np.isfinite(horizon) or horizon <= 0:
+        raise KhopInputError(f"study horizon T = {T!r} is not a positive number")
+    system = build_system(scenario)  # nothing built depends on the method or the step
+    rows = []
+    total = len(dts) * len(methods)
+    for method in methods:
+        for dt in dts:
+            try:
+                result, wall = timed_run(system, method=method, dt=dt, T=horizon)
+            except KhopInputError as exc:
+                rows.append(_skipped(method, dt, exc.detail))
+            else:
+                rows.append(_measure(result, method, dt, wall))
+            if progress is not None:
+                progress(len(rows), total)
+    check_some_ran(rows, "dt", scenario.source)
+    return DtStudy(scenario, horizon, tuple(rows))
+
+
+def timed_run(system, **simulation):
+    """One run of a study: ``system`` with ``[simulation]`` keys changed, about 1,000
+    samples recorded whatever the step; returns ``(result, wall seconds)``.
+
+    Raises
+    ------
+    KhopInputError
+        When the run cannot be made (an unstable step) or diverges: the study's
+        row then says why.
+    """
+    sim = system.scenario.simulation
+    T, dt = simulation.get("T", sim.T), simulation.get("dt", sim.dt)
+    run = system.with_simulation(record_every=max(1, int(round(T / dt / 1000))), **simulation)
+    start = time.perf_counter()
+    result = simulate(run)
+    return result, time.perf_counter() - start
+
+
+def check_some_ran(rows: list[dict], study: str, source: str) -> None:
+    """Refuse a study none of whose runs could be made, with the first reason."""
+    if all(r["status"] != "ok" for r in rows):
+        reasons = sorted({r["status"] for r in rows})
+        raise KhopInputError(
+            f"study {study}: none of the {len(rows)} runs could be made "
+            f"({len(reasons)} reason{'s' if len(reasons) > 1 else ''}; first: {reasons[0]})"
+        ).within(source)
+
+
+def _skipped(method: str, dt: float, why: str) -> dict:
+    return {
+        "method": method,
+        "dt": dt,
+        "steps": None,
+        "floor": None,
+        "floor_relative": None,
+        "input_floor": None,
+        "wall_time": None,
+        "objective_error_final": None,
+        "status": why,
+    }
+
+
+def _measure(result, method: str, dt: float, wall: float) -> dict:
+    t = result.t
+    tail = t >= t[-1] * (1 - TAIL_FRACTION)
+    floor = float(result.state_errors()[tail].max())
+    scale = result.state_scale() or 1.0
+    return {
+        "method": method,
+        "dt": dt,
+        "steps": result.trajectory.steps,
+        "floor": floor,
+        "floor_relative": floor / scale,
+        "input_floor": float(result.input_errors()[tail].max()),
+        "wall_time": wall,
+        "objective_error_final": float(result.objective_errors()[-1]),
+        "status": "ok",
+    }

@@ -1,0 +1,328 @@
+"""Robustness studies: the paper's open questions, swept one parameter at a time.
+
+:func:`study_robustness` runs a scenario with each method for every value of
+one perturbation the paper's theorems leave out (its Conclusion asks about
+delays on the 2-hop propagation and about disturbances):
+
+* ``delay``: the channel's delays (``[communication]``), by default the
+  relay's (the 2-hop propagation), or every hop's (``on = "all"``);
+* ``loss``: the probability that a message is lost;
+* ``noise``: the standard deviation of the noise on relayed states;
+* ``disturbance``: the amplitude of ``[agents] disturbance`` (every table
+  of the scenario's own set to it, or a constant on every agent if it has
+  none).
+
+Each run is measured as :mod:`khop.studies.dt` measures one: the *floor* of an
+error is the median, over the last :data:`TAIL_FRACTION` of the horizon, of
+the worst agent's error (a median, so a rare late spike does not set it);
+each agent's convergence time is when its error last came below the
+tolerance and stayed (:func:`khop.results.metrics.converged_at`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from khop.errors import KhopInputError
+from khop.results.files import atomic_write, write_folder, write_json
+from khop.results.metrics import converged_at
+from khop.scenario.schema import DisturbanceSpec
+from khop.scenario.spec import Scenario
+from khop.stepping.perturbed import perturbations_of
+from khop.studies.dt import TAIL_FRACTION, check_some_ran, timed_run
+from khop.system import System, build_system
+
+__all__ = [
+    "DEFAULT_VALUES",
+    "DELAY_KEYS",
+    "SWEEPS",
+    "RobustnessStudy",
+    "study_robustness",
+]
+
+#: What each sweep varies, in words (for help texts and reports); keys as
+#: :data:`khop.results.files.SWEEP_NAMES`.
+SWEEPS = {
+    "delay": "channel delay [s]",
+    "loss": "probability that a message is lost",
+    "noise": "std of the noise on relayed states",
+    "disturbance": "disturbance amplitude",
+}
+#: The default values of each sweep (0 first: the paper's perfect world).
+DEFAULT_VALUES = {
+    "delay": (0.0, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2, 1e-1),
+    "loss": (0.0, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9),
+    "noise": (0.0, 1e-4, 1e-3, 1e-2, 1e-1),
+    "disturbance": (0.0, 0.01, 0.03, 0.1, 0.3, 1.0),
+}
+#: ``on`` of a delay sweep: which ``[communication]`` delays take the value.
+DELAY_KEYS = {
+    "relay": ("relay_delay",),
+    "estimate": ("estimate_delay",),
+    "state": ("state_delay",),
+    "all": ("relay_delay", "estimate_delay", "state_delay"),
+}
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class RobustnessStudy:
+    """Results of :func:`study_robustness`.
+
+    Attributes
+    ----------
+    scenario : Scenario
+    parameter : str
+        A key of :data:`SWEEPS`.
+    on : str or None
+        For ``delay``: the key of :data:`DELAY_KEYS`.
+    T, tolerance : float
+    rows : tuple of dict
+        One per (method, value): ``method, value, state_floor, input_floor,
+        state_reached, input_reached`` (agents below the tolerance at the end,
+        and staying), ``state_converged_at`` (per agent, None where never),
+        ``state_reach_time`` (the last agent's, None unless all),
+        ``input_reach_time``, ``objective_error_final``, ``objective_floor``,
+        ``wall_time``, ``status`` (``"ok"`` or why the run was not made).
+    """
+
+    scenario: Scenario
+    parameter: str
+    on: str | None
+    T: float
+    tolerance: float
+    rows: tuple[dict, ...]
+
+    @property
+    def label(self) -> str:
+        """What was swept, in words: ``relay delay [s]``, ``loss``, ..."""
+        if self.parameter == "delay":
+            return f"{self.on} delay [s]" if self.on != "all" else "every hop's delay [s]"
+        return SWEEPS[self.parameter]
+
+    def methods(self) -> list[str]:
+        """The methods swept, in order."""
+        return list(dict.fromkeys(r["method"] for r in self.rows))
+
+    def to_dict(self) -> dict:
+        """JSON-ready: the sweep, its findings per method, and every run."""
+        return {
+            "scenario": self.scenario.name,
+            "parameter": self.parameter,
+            "on": self.on,
+            "T": self.T,
+            "tolerance": self.tolerance,
+            "tail_fraction": TAIL_FRACTION,
+            "findings": {m: self.findings(m) for m in self.methods()},
+            "runs": [dict(r) for r in self.rows],
+        }
+
+    def _ok(self, method: str) -> list[dict]:
+        return [r for r in self.rows if r["method"] == method and r["status"] == "ok"]
+
+    def slope(self, method: str, error: str = "state") -> dict | None:
+        """Least-squares slope of log(floor) against log(value), where the value sets the floor.
+
+        Fitted over the positive values whose floor is at least twice the
+        floor at value 0 (the method's own floor: Euler's chattering) and at
+        which every agent's state error still reaches the tolerance (past the
+        breaking point the loop itself fails, another regime), so the slope
+        says how the perturbation's own effect scales while the observers
+        work; None with fewer than two such points.
+
+        Returns
+        -------
+        dict or None
+            ``{"slope", "from", "to", "points"}``.
+        """
+        ok = self._ok(method)
+        base = [r[f"{error}_floor"] for r in ok if r["value"] == 0]
+        above = 2 * base[0] if base else 0.0
+        pts = [
+            (r["value"], r[f"{error}_floor"])
+            for r in ok
+            if r["value"] > 0
+            and r[f"{error}_floor"] > 0
+            and r[f"{error}_floor"] >= above
+            and r["state_reach_time"] is not None
+        ]
+        if len(pts) < 2:
+            return None
+        x, y = np.log10(np.array(pts)).T
+        return {
+            "slope": float(np.polyfit(x, y, 1)[0]),
+            "from": pts[0][0],
+            "to": pts[-1][0],
+            "points": len(pts),
+        }
+
+    def breaking_point(self, method: str, error: str = "state") -> float | None:
+        """The smallest value at which some agent's error no longer reaches the tolerance
+        (and stays below it), or at which the run diverged; None if every run reaches it."""
+        rows = [r for r in self.rows if r["method"] == method]
+        for r in sorted(rows, key=lambda r: r["value"]):
+            if r["status"] != "ok" or r[f"{error}_reach_time"] is None:
+                return r["value"]
+        return None
+
+    def findings(self, method: str) -> dict:
+        """Per method: the slopes of both floors and the breaking points."""
+        return {
+            "state_slope": self.slope(method, "state"),
+            "input_slope": self.slope(method, "input"),
+            "state_breaks_at": self.breaking_point(method, "state"),
+            "input_breaks_at": self.breaking_point(method, "input"),
+        }
+
+    def plot(self):
+        """Log-log figure: both floors against the value (left), reach times (right)."""
+        from khop.plotting import plot_study_sweep
+
+        return plot_study_sweep(self)
+
+    def save(self, folder: str | Path) -> dict[str, Path]:
+        """Write ``study_<parameter>.json``, ``.png`` and ``report.html`` into ``folder``,
+        swapped in whole."""
+        from khop.plotting import figure_png
+        from khop.report.sweep import sweep_report
+
+        png_bytes = figure_png(self.plot())
+        page = sweep_report(self, png_bytes)
+        stem = f"study_{self.parameter}"
+
+        def write(out: Path) -> dict[str, Path]:
+            png, html = out / f"{stem}.png", out / "report.html"
+            atomic_write(png, lambda p: p.write_bytes(png_bytes))
+            atomic_write(html, lambda p: p.write_text(page, encoding="utf-8"))
+            return {"json": write_json(out / f"{stem}.json", self.to_dict()), "figure": png,
+                    "report": html}  # fmt: skip
+
+        return write_folder(folder, write)
+
+
+def study_robustness(
+    scenario: Scenario,
+    parameter: str,
+    values: Sequence[float] | None = None,
+    methods: Sequence[str] = ("euler", "implicit"),
+    *,
+    on: str = "relay",
+    T: float | None = None,
+    progress=None,
+) -> RobustnessStudy:
+    """Run ``scenario`` for every method and value of ``parameter``; measure floors and
+    convergence.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    parameter : {"delay", "loss", "noise", "disturbance"}
+    values : sequence of float, optional
+        Default :data:`DEFAULT_VALUES`; each once, in increasing order.  A
+        value the scenario refuses (a delay that is not a whole number of
+        steps, a loss of 1) is refused before any run, in one line; a run that
+        diverges is a row with the reason as its status (and a breaking point).
+    methods : sequence of str
+    on : str
+        For ``delay``, a key of :data:`DELAY_KEYS`: which delays take the value.
+    T : float, optional
+        Horizon (default: the scenario's).
+    progress : callable, optional
+        ``progress(done, total)`` over the runs.
+
+    Returns
+    -------
+    RobustnessStudy
+    """
+    if parameter not in SWEEPS:
+        raise KhopInputError(f"unknown study {parameter!r}; valid: dt, {', '.join(SWEEPS)}")
+    if parameter == "delay" and on not in DELAY_KEYS:
+        raise KhopInputError(f"--on {on!r}: valid: {', '.join(DELAY_KEYS)}")
+    chosen = sorted({float(v) for v in (DEFAULT_VALUES[parameter] if values is None else values)})
+    if not chosen or any(not np.isfinite(v) or v < 0 for v in chosen):
+        raise KhopInputError(f"study {parameter} values {chosen!r} must be numbers >= 0")
+    horizon = scenario.simulation.T if T is None else float(T)
+    if not np.isfinite(horizon) or horizon <= 0:
+        raise KhopInputError(f"study horizon T = {T!r} is not a positive number")
+    base = build_system(scenario.replace(simulation={"T": horizon}))
+    # Every value checked before any run: a delay off the step grid or a loss of 1 is
+    # bad input (one line, nothing written), not a row to skip.
+    variants = {v: _with_value(base, parameter, v, on) for v in chosen}
+    rows, total = [], len(chosen) * len(methods)
+    for method in methods:
+        for value in chosen:
+            try:
+                result, wall = timed_run(variants[value], method=method)
+            except KhopInputError as exc:  # a diverging run: its row says why
+                rows.append({"method": method, "value": value, "status": exc.detail})
+            else:
+                rows.append(_measure(result, method, value, wall))
+            if progress is not None:
+                progress(len(rows), total)
+    check_some_ran(rows, parameter, scenario.source)
+    tolerance = scenario.simulation.tolerance
+    return RobustnessStudy(
+        scenario, parameter, on if parameter == "delay" else None, horizon, tolerance, tuple(rows)
+    )
+
+
+def _with_value(base: System, parameter: str, value: float, on: str) -> System:
+    """``base`` with the swept value set, rebuilt only where it changes (the loop)."""
+    try:
+        return _rebuilt(base, parameter, value, on)
+    except KhopInputError as exc:
+        raise KhopInputError(f"study {parameter}, value {value:g}: {exc.detail}") from None
+
+
+def _rebuilt(base: System, parameter: str, value: float, on: str) -> System:
+    sc = base.scenario
+    if parameter == "delay":
+        scenario = sc.replace(communication=dict.fromkeys(DELAY_KEYS[on], value))
+    elif parameter in ("loss", "noise"):
+        scenario = sc.replace(communication={parameter: value})
+    else:
+        scenario = sc.replace(agents={"disturbance": _disturbance_tables(sc, value)})
+    loop = dataclasses.replace(
+        base.loop, **perturbations_of(scenario, base.network.labels, base.model.dim)
+    )
+    built = dataclasses.replace(base, scenario=scenario, loop=loop)
+    built._cache.update(base._cache)  # the plant's bound does not depend on the channel
+    return built
+
+
+def _disturbance_tables(scenario: Scenario, amplitude: float) -> list[dict]:
+    """The scenario's disturbance tables, each with its amplitude set to ``amplitude`` (one
+    number for every component), or a constant on every agent if it has none."""
+    given = scenario.agents.disturbance
+    if given is None or (not isinstance(given, DisturbanceSpec) and not given):
+        return [{"type": "constant", "amplitude": amplitude}]
+    tables = (given,) if isinstance(given, DisturbanceSpec) else given
+    out = []
+    for table in tables:
+        fields = {f: getattr(table, f) for f in table.__struct_fields__}
+        fields = {k: v for k, v in fields.items() if v is not None}
+        out.append({**fields, "amplitude": amplitude})
+    return out
+
+
+def _measure(result, method: str, value: float, wall: float) -> dict:
+    t, tol = result.t, result.scenario.simulation.tolerance
+    tail = t >= t[-1] * (1 - TAIL_FRACTION)
+    row = {"method": method, "value": value}
+    for name, errors in (("state", result.state_errors()), ("input", result.input_errors())):
+        at = converged_at(t, errors, tol)
+        row[f"{name}_floor"] = float(np.median(errors[tail].max(axis=1)))
+        row[f"{name}_reached"] = int(np.isfinite(at).sum())
+        row[f"{name}_converged_at"] = [None if np.isnan(v) else float(v) for v in at]
+        row[f"{name}_reach_time"] = None if np.isnan(at).any() else float(at.max(initial=0.0))
+    objective = result.objective_errors()
+    row["objective_error_final"] = float(objective[-1])
+    row["objective_floor"] = float(np.median(objective[tail]))
+    row["agents"] = len(row["state_converged_at"])
+    row["wall_time"] = wall
+    row["status"] = "ok"
+    return row
