@@ -13,6 +13,7 @@ contract checked for each bad input (README, "Bad input"; ``khop.cli.main``):
 from __future__ import annotations
 
 import copy
+import json
 import math
 import os
 import re
@@ -416,6 +417,31 @@ def test_output_folder_not_writable(tmp_path, capsys):
     assert not list(tmp_path.rglob("summary.json"))
 
 
+#: Output folders whose parent refuses a new folder though ``os.access`` may say yes (to
+#: root it does, everywhere): the OS's reason for each; ``/proc/self`` refuses even root.
+UNCREATABLE = {
+    "/proc/x": "no such file or directory",  # /proc takes no entries; mkdir says ENOENT
+    "/sys/x": "not permitted",
+    "/proc/self/x/y": "permission denied",
+}
+
+
+@pytest.mark.parametrize("command", ["run", "compare", "study dt"])
+@pytest.mark.parametrize("out", list(UNCREATABLE))
+def test_an_output_folder_that_cannot_be_created(out, command, tmp_path, capsys):
+    first = "/" + Path(out).parts[1]
+    if not os.path.isdir(first) or os.path.lexists(out):
+        pytest.skip(f"{first} is not a pseudo file system here")
+    scenario = write_scenario(tmp_path / "ok.toml", short(paper()))
+    argv = [*command.split(), str(scenario), "--out", out, "--quiet"]
+    rc, stdout, err = call(argv, capsys)
+    line = error_line(rc, err)  # one line, exit 2: not "internal error", exit 1
+    assert_mentions(line, ("output folder", out, UNCREATABLE[out]))
+    assert stdout == ""
+    assert not os.path.lexists(out)
+    assert [p.name for p in Path(out).parent.glob(".*.part")] == []  # no probe left behind
+
+
 # ----------------------------------------------------------------- a gain below its bound
 def test_gain_below_bound_warns_and_runs(tmp_path, capsys):
     data = short(paper())
@@ -504,6 +530,31 @@ def test_example_paper_is_the_builtin(capsys):
     rc, out, err = call(["example", "paper"], capsys)
     assert rc == 0, err
     assert tomllib.loads(out) == PAPER
+
+
+# ----------------------------------------------------------------- khop schema
+def test_schema_prints_the_scenarios_or_an_outputs_schema(capsys):
+    from khop.results.contracts import summary_schema
+    from khop.scenario.schema import json_schema
+    from khop.studies.contracts import compare_schema
+
+    for argv, want in [
+        (["schema"], json_schema()),
+        (["schema", "--output", "summary"], summary_schema()),
+        (["schema", "--output", "compare"], compare_schema()),
+    ]:
+        rc, out, err = call(argv, capsys)
+        assert rc == 0 and err == "", err
+        assert json.loads(out) == want, argv
+    assert summary_schema() != compare_schema() != json_schema()  # three different answers
+
+
+def test_schema_output_of_another_word_names_the_choices(capsys):
+    rc, out, err = call(["schema", "--output", "results"], capsys)
+    assert rc == 2 and out == "" and "Traceback" not in err
+    line = err.strip().splitlines()[-1]  # argparse's error line, after its usage line
+    assert line.startswith("khop schema: error:"), err
+    assert_mentions(line, ("--output", "'results'", "summary", "compare"))
 
 
 # ----------------------------------------------------------------- the installed command

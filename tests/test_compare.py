@@ -120,7 +120,8 @@ def test_same_initial_conditions_and_schema(paper_short, paper_dict):
             assert key in a
         # Each scheme has its own design: gains follow the predecessor's M_l.
         assert a["omega"] == pytest.approx(1.05 / a["M_eigmin"])
-    json.dumps(paper_dict)  # serialisable, NaN-free
+    # Serialisable and NaN-free: json.dumps writes NaN (not JSON) unless told not to.
+    json.dumps(paper_dict.to_dict(), allow_nan=False)
 
 
 def test_plot_returns_the_figures(paper_short):
@@ -143,7 +144,7 @@ def test_save_writes_json_figures_report(paper_short, tmp_path):
         "convergence.png",
     }
     assert json.loads((out / "compare.json").read_text()) == json.loads(
-        json.dumps(paper_short.to_dict())
+        json.dumps(paper_short.to_dict().to_dict())
     )
     assert written["report"] == out / "report.html"
     assert not list(out.rglob("*.part"))

@@ -14,13 +14,8 @@ from khop.control.observer import ObserverGains
 from khop.engines.local import integrate
 from khop.errors import KhopWarning
 from khop.network.graph import Network, pair_structure
-from khop.stepping.implicit import (
-    BlockLassoSet,
-    kkt_residual,
-    lasso_homotopy,
-    lasso_pdas,
-    solve_lasso,
-)
+from khop.stepping.implicit import BlockLassoSet
+from khop.stepping.lasso import kkt_residual, lasso_homotopy, lasso_pdas, solve_lasso
 from khop.stepping.methods import ClosedLoop, LoopState
 
 
@@ -248,12 +243,3 @@ def test_step_problem_from_random_spd_M_and_G(seed):
     ):
         w, _, _ = solve_lasso(Q, r, lam)
         assert kkt_residual(Q, r, lam, w) <= 1e-12 * (np.abs(r).max() + lam)
-
-
-def test_lasso_solvers_live_in_khop_lasso_and_stay_importable_from_implicit():
-    import khop.stepping.implicit
-    import khop.stepping.lasso
-
-    for name in ("kkt_residual", "lasso_homotopy", "lasso_pdas", "solve_lasso"):
-        assert getattr(khop.stepping.implicit, name) is getattr(khop.stepping.lasso, name)
-        assert name in khop.stepping.implicit.__all__

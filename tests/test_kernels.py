@@ -26,8 +26,9 @@ from khop.control.observer import ObserverGains, observer_rates
 from khop.network.generators import generated_network
 from khop.network.graph import Network, pair_structure
 from khop.scenario.schema import GeneratorSpec
-from khop.stepping import kernels
-from khop.stepping.kernels import EulerKernel, kernel_choice, pair_terms
+from khop.stepping import kernels, methods
+from khop.stepping.kernels import EulerKernel, pair_terms
+from khop.stepping.methods import kernel_choice
 from khop.stepping.methods import METHODS, LoopState, euler_init, euler_step
 
 DT = 1e-3
@@ -260,7 +261,7 @@ def test_a_diverging_run_is_reported_the_same_way_by_both_kernels(monkeypatch):
 def test_kernel_choice(monkeypatch):
     monkeypatch.delenv("KHOP_KERNEL", raising=False)
     assert kernel_choice(kernels.NUMBA_MIN_PAIRS - 1) == "numpy"
-    installed = kernels._numba_installed()
+    installed = methods.numba_installed()
     assert kernel_choice(kernels.NUMBA_MIN_PAIRS) == ("numba" if installed else "numpy")
     monkeypatch.setenv("KHOP_KERNEL", "numpy")
     assert kernel_choice(10**9) == "numpy"
@@ -270,16 +271,16 @@ def test_kernel_choice(monkeypatch):
     with pytest.raises(khop.KhopInputError, match="KHOP_KERNEL='fortran' is not one of"):
         kernel_choice(1)
     monkeypatch.setenv("KHOP_KERNEL", "numba")
-    monkeypatch.setattr(kernels, "_numba_installed", lambda: False)
+    monkeypatch.setattr(methods, "numba_installed", lambda: False)
     with pytest.raises(khop.KhopInputError, match="numba is not installed") as info:
         kernel_choice(1)
     assert "\n" not in str(info.value)
-    assert kernel_choice.__module__ == "khop.stepping.kernels"
+    assert kernel_choice.__module__ == "khop.stepping.methods"
 
 
 def test_forced_numba_without_numba_is_an_input_error_from_simulate(monkeypatch):
     monkeypatch.setenv("KHOP_KERNEL", "numba")
-    monkeypatch.setattr(kernels, "_numba_installed", lambda: False)
+    monkeypatch.setattr(methods, "numba_installed", lambda: False)
     with pytest.raises(khop.KhopInputError, match="numba is not installed"):
         khop.simulate(khop.builtin_scenario().replace(simulation={"T": 0.01}))
 
@@ -314,6 +315,6 @@ def test_per_target_gains_are_the_designs_and_varying_ones_keep_numpy(monkeypatc
     varying = ObserverGains(gains.G, rng.uniform(1, 2, gains.omega.shape), gains.theta, gains.pi)
     assert varying.per_target(st) is None
     monkeypatch.setenv("KHOP_KERNEL", "numba")
-    monkeypatch.setattr(kernels, "_numba_installed", lambda: True)  # not imported: not needed
+    monkeypatch.setattr(methods, "numba_installed", lambda: True)  # not imported: not needed
     loop = SimpleNamespace(structure=st, model=model, gains=varying)
     assert euler_init(loop, DT) is None

@@ -199,6 +199,7 @@ def test_the_check_fails_on_a_planted_upward_import(tmp_path):
 @pytest.mark.parametrize("code", [
     "import khop.scenario, khop.scenario.spec, khop.errors",
     "import khop; khop.builtin_scenario('paper'); khop.json_schema()",
+    "import khop.cli.parser as p; p.build_parser()",
 ])
 def test_the_scenario_layer_and_the_parser_import_nothing_numeric(code):
     check = (
@@ -207,6 +208,29 @@ def test_the_scenario_layer_and_the_parser_import_nothing_numeric(code):
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", check], check=True)
+
+
+#: The numeric stack, which the light commands must not import.
+NUMERIC = ("numpy", "scipy", "networkx", "xarray", "matplotlib")
+
+
+@pytest.mark.parametrize(
+    "argv", [["--help"], ["schema"], ["example", "--list"], ["example", "paper"]]
+)
+def test_the_light_commands_start_without_the_numeric_stack(argv):
+    # -X importtime names every module imported, on stderr, one a line:
+    # "import time: self | cumulative | <indent>name".
+    proc = subprocess.run(
+        [sys.executable, "-X", "importtime", "-m", "khop", *argv],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    imported = [line.rsplit("|", 1)[-1].strip() for line in proc.stderr.splitlines()
+                if line.startswith("import time:")]  # fmt: skip
+    assert "khop.cli.main" in imported and proc.stdout  # the command ran, and was timed
+    numeric = [name for name in imported if name.split(".")[0] in NUMERIC]
+    assert not numeric, f"khop {' '.join(argv)} imports {numeric[:5]}"
 
 
 #: The longest a module may grow before it is split along a seam.

@@ -169,7 +169,7 @@ def test_ranks_on_threads_equal_one_process(small, monkeypatch, method, ranks, s
     # implicit method solves its per-target problems in padded batches of similar size,
     # and which blocks share a batch changes the last bits (docs/mpi.md).
     same_trajectory(results[0], ref, bitwise=method == "euler" or ranks == 1)
-    got, want = results[0].summary(), ref.summary()
+    got, want = results[0].summary().to_dict(), ref.summary().to_dict()
     got.pop("wall_time"), want.pop("wall_time")
     assert got.pop("engine") == {"name": "mpi", "ranks": ranks}
     assert want.pop("engine") == {"name": "local"}

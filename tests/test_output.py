@@ -11,7 +11,8 @@ import pytest
 import khop
 from khop.cli.main import main
 from khop.errors import KhopInputError
-from khop.results.files import write_folder
+from khop.results.folder import SUMMARY_FILE, check_output_folder, write_folder, write_run_folder
+from khop.scenario.spec import example_text
 
 
 def leftovers(root):
@@ -22,14 +23,14 @@ def leftovers(root):
 @pytest.fixture(scope="module")
 def short_paper(tmp_path_factory):
     path = tmp_path_factory.mktemp("sc") / "paper.toml"
-    path.write_text(khop.scenario.spec.example_text("paper").replace("T = 15.0", "T = 0.2"))
+    path.write_text(example_text("paper").replace("T = 15.0", "T = 0.2"))
     return path
 
 
 @pytest.fixture(scope="module")
 def short_ring(tmp_path_factory):
     path = tmp_path_factory.mktemp("sc") / "ring.toml"
-    text = khop.scenario.spec.example_text("formation").replace("T = 10.0", "T = 0.2")
+    text = example_text("formation").replace("T = 10.0", "T = 0.2")
     path.write_text(text)
     return path
 
@@ -131,6 +132,73 @@ def test_write_folder_returns_final_paths_and_restores_on_error(tmp_path):
 def _touch(path):
     path.write_text("{}")
     return path
+
+
+def _other_outputs() -> tuple[list[str], list[str]]:
+    """The default folders and the files of compare and every study, as their layers name them."""
+    from khop.cli.parser import COMPARE_FOLDER, study_folder
+    from khop.studies.catalogue import COMPARE_JSON, SWEEPS, study_stem
+
+    studies = ["dt", *SWEEPS]
+    folders = [COMPARE_FOLDER, *(study_folder(s) for s in studies)]
+    files = [COMPARE_JSON, *(f"{study_stem(s)}.{ext}" for s in studies for ext in ("json", "png"))]
+    return folders, files
+
+
+def test_a_run_keeps_every_other_outputs_folder_and_replaces_their_files(tmp_path):
+    folders, files = _other_outputs()
+    assert len(set(folders)) == len(folders) == 6  # compare, study, and four sweeps
+    out = tmp_path / "run"
+    out.mkdir()
+    for name in folders:
+        (out / name).mkdir()
+        (out / name / "inside.json").write_text(name)
+    for name in files:
+        (out / name).write_text("a file of another output, at the top of the folder")
+    written = write_run_folder(out, lambda d: {"summary": _touch(d / SUMMARY_FILE)})
+    assert written == {"summary": out / SUMMARY_FILE}
+    assert sorted(p.name for p in out.iterdir()) == sorted([*folders, SUMMARY_FILE])
+    assert all((out / name / "inside.json").read_text() == name for name in folders)
+    assert leftovers(tmp_path) == []
+
+
+@pytest.mark.parametrize(
+    "name", ["notes", "compared", "studies", "study_dt.txt", "Study", "results.nc.bak"]
+)
+def test_a_name_no_khop_output_writes_is_refused_however_close(tmp_path, name):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / name).write_text("precious")
+    with pytest.raises(KhopInputError, match=f"holds files khop did not write \\({name}\\)"):
+        check_output_folder(out)
+    with pytest.raises(KhopInputError):
+        write_run_folder(out, lambda d: {"summary": _touch(d / SUMMARY_FILE)})
+    assert [p.name for p in out.iterdir()] == [name]
+
+
+def test_a_folder_the_os_refuses_after_the_check_is_bad_input_and_leaves_nothing(
+    tmp_path, monkeypatch
+):
+    import errno
+    import tempfile
+
+    from khop.results import folder as folders
+
+    # The check passed (its probe too); then the disk fills before the staging folder is made.
+    monkeypatch.setattr(folders, "check_output_folder", lambda f, owns: f.absolute())
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(tempfile, "mkdtemp", full)
+    target = tmp_path / "a" / "b" / "out"
+    with pytest.raises(KhopInputError) as refused:
+        write_folder(target, lambda d: {"a": _touch(d / "a.json")})
+    assert str(refused.value) == (
+        f"cannot create output folder {target}: {target.parent} takes no new folder "
+        f"({os.strerror(errno.ENOSPC)})"
+    )
+    assert list(tmp_path.iterdir()) == []  # the parents made for it are gone again
 
 
 def test_save_writes_the_report_like_the_cli(tmp_path):

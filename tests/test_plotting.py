@@ -200,14 +200,48 @@ def test_plotting_imports_without_matplotlib():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-def test_the_plot_methods_delegate_to_the_plotting_layer(comparison, monkeypatch):
-    calls = []
-    monkeypatch.setattr(plotting, "plot_compare", lambda c: calls.append(c) or "compare")
-    monkeypatch.setattr(plotting, "plot_study_dt", lambda s: calls.append(s) or "study")
-    study = _study(0.0)
-    assert Comparison.plot(comparison) == "compare"
-    assert study.plot() == "study"
-    assert calls == [comparison, study]
+def test_the_plot_methods_delegate_to_the_plotting_layer(comparison):
+    # Each object's plot() returns the plotting layer's figures of that object's own data.
+    from matplotlib.figure import Figure
+
+    assert isinstance(comparison, Comparison)
+    figs = comparison.plot()
+    assert set(figs) == {"objective", "spectra", "communication", "convergence"}
+    assert all(isinstance(f, Figure) for f in figs.values())
+    assert figs["objective"].get_suptitle() == f"Objective error ({comparison.scenario.name})"
+    lines = {line.get_label(): line for line in figs["objective"].axes[0].get_lines()}
+    for name, result in comparison.results.items():
+        np.testing.assert_array_equal(lines[name].get_xdata(), result.t)
+        want = np.maximum(result.objective_errors(), LOG_FLOOR)
+        np.testing.assert_array_equal(lines[name].get_ydata(), want, err_msg=name)
+
+    # The study's rows, by hand: Euler's floor_relative = 0.5 dt / 2, wall time 1e-3 / dt;
+    # the implicit floor is exactly 0, drawn on the log floor.
+    fig = _study(0.0).plot()
+    assert isinstance(fig, Figure) and len(fig.axes) == 2
+    assert fig.get_suptitle() == "Step-size study: paper-consensus, T = 1 s"
+    floor_ax, time_ax = fig.axes
+    drawn = {line.get_label(): line for line in floor_ax.get_lines()}
+    np.testing.assert_array_equal(drawn["euler (slope 1.00)"].get_xdata(), [1e-3, 2e-3, 4e-3])
+    np.testing.assert_allclose(drawn["euler (slope 1.00)"].get_ydata(), [2.5e-4, 5e-4, 1e-3])
+    np.testing.assert_array_equal(drawn["implicit (exactly 0)"].get_ydata(), [LOG_FLOOR] * 3)
+    timed = {line.get_label(): line for line in time_ax.get_lines()}
+    np.testing.assert_allclose(timed["euler"].get_ydata(), [1.0, 0.5, 0.25])
+
+    # A run: one states panel per component, one line per agent holding its x.
+    run = comparison.results["khop"]
+    figs = run.plot()
+    assert set(figs) == {"states", "estimates", "errors", "inputs", "objective"}
+    assert all(isinstance(f, Figure) for f in figs.values())
+    n_samples, n_agents, dim = run.trajectory.x.shape
+    assert n_samples <= MAX_POINTS  # drawn undecimated: every sample is on the line
+    assert len(figs["states"].axes) == dim
+    for component, ax in enumerate(figs["states"].axes):
+        drawn = {line.get_label(): line.get_ydata() for line in ax.get_lines()}
+        assert len(drawn) == n_agents
+        for agent, label in enumerate(run.system.network.labels):
+            want = run.trajectory.x[:, agent, component]
+            np.testing.assert_array_equal(drawn[f"agent {label}"], want)
 
 
 def test_comparison_figures(comparison):

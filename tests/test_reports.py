@@ -82,8 +82,10 @@ def test_aggregates_are_the_distributions_over_agents(large_system):
 
 
 def test_distribution_ignores_missing_values():
-    assert distribution([np.nan, 1.0, np.inf, 3.0]) == {"min": 1.0, "median": 2.0, "max": 3.0}
-    assert distribution([]) == {"min": None, "median": None, "max": None}
+    spread = distribution([np.nan, 1.0, np.inf, 3.0])
+    assert spread.to_dict() == {"min": 1.0, "median": 2.0, "max": 3.0}
+    assert (spread.min, spread["median"], spread.get("max")) == (1.0, 2.0, 3.0)
+    assert distribution([]).to_dict() == {"min": None, "median": None, "max": None}
 
 
 def test_an_unknown_agent_is_refused(large_system):

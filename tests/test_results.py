@@ -65,7 +65,9 @@ def test_summary_schema(short_run):
             "Tu_bound",
         ):
             assert key in a
-    json.dumps(s)  # serialisable
+    # Serialisable and NaN-free (a never-reached time is None): json.dumps writes NaN,
+    # which is not JSON, unless told not to.
+    json.dumps(s.to_dict(), allow_nan=False)
 
 
 def test_converged_at_is_first_time_after_which_it_stays_below():

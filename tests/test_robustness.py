@@ -64,24 +64,57 @@ def delay_study():
     return study_robustness(paper, "delay", [0.0, 0.002, 0.01], T=3.0)
 
 
+def test_a_run_is_measured_by_the_definition_on_errors_chosen_by_hand():
+    """Floor: median over t >= 0.8 T of the worst agent's error; times: when it stays below."""
+    from types import SimpleNamespace
+
+    from khop.studies.sweeps import _measure
+
+    t = np.arange(15.0)  # T = 14: the tail is t = 12, 13, 14 (t = 11 is just before it)
+    state = np.array(
+        [[1.0] * 11 + [5.0, 0.08, 0.01, 0.04], [2.0] * 6 + [0.05] * 6 + [0.01, 0.09, 0.02]]
+    ).T  # worst agent over the tail: 0.08, 0.09, 0.04 (it changes from sample to sample)
+    inputs = np.array([[0.5] * 15, [0.0] * 15]).T  # agent 1 never reaches; agent 2 always
+    objective = np.array([10.0] * 12 + [3.0, 2.0, 1.0])
+    run = SimpleNamespace(
+        t=t,
+        scenario=SimpleNamespace(simulation=SimpleNamespace(tolerance=0.1)),
+        state_errors=lambda: state,
+        input_errors=lambda: inputs,
+        objective_errors=lambda: objective,
+    )
+    # By hand; the mean (0.07), the max (0.09), the last (0.04), the worst of the
+    # per-agent medians (0.04) or a tail from t = 11 (0.085) would each differ.
+    assert _measure(run, "euler", 0.25, 0.5) == {
+        "method": "euler", "value": 0.25,
+        "state_floor": 0.08, "state_reached": 2,
+        "state_converged_at": [12.0, 6.0], "state_reach_time": 12.0,
+        "input_floor": 0.5, "input_reached": 1,
+        "input_converged_at": [None, 0.0], "input_reach_time": None,
+        "objective_error_final": 1.0, "objective_floor": 2.0,
+        "agents": 2, "wall_time": 0.5, "status": "ok",
+    }  # fmt: skip
+
+
 def test_a_delay_study_measures_every_run_by_its_definition(delay_study):
+    from khop.studies.sweeps import _measure
+
     assert [(r["method"], r["value"]) for r in delay_study.rows] == [
         (m, v) for m in ("euler", "implicit") for v in (0.0, 0.002, 0.01)
     ]
     paper = khop.builtin_scenario("paper").replace(simulation={"T": 3.0})
     for row in delay_study.rows:
         assert row["status"] == "ok"
-        # The same run by hand: the floor is the tail median of the worst agent's error.
+        # The same run by hand (the delay on the relay, the method, 1,000 samples): the
+        # row is its measure (the measure itself is checked on errors chosen by hand).
         scenario = paper.replace(
             communication={"relay_delay": row["value"]},
-            simulation={"method": row["method"], "record_every": 3},  # 1,000 samples
+            simulation={"method": row["method"], "record_every": 3},
         )
         result = khop.simulate(scenario)
-        tail = result.t >= result.t[-1] * 0.8
-        assert row["state_floor"] == np.median(result.state_errors()[tail].max(axis=1))
+        assert row == _measure(result, row["method"], row["value"], row["wall_time"])
         assert row["objective_error_final"] == result.objective_errors()[-1]
-        reached = [a is not None for a in row["state_converged_at"]]
-        assert row["state_reached"] == sum(reached) and row["agents"] == 4
+        assert row["agents"] == 4
     implicit = [r for r in delay_study.rows if r["method"] == "implicit"]
     assert implicit[0]["state_floor"] == 0.0  # the perfect channel reaches exactly zero
     assert 0 < implicit[1]["state_floor"] < implicit[2]["state_floor"]
@@ -162,3 +195,31 @@ def test_khop_study_delay_writes_its_folder_and_a_run_keeps_it(tmp_path, capsys,
     assert math.isfinite(data["runs"][1]["state_floor"])
     assert main(["run", "--no-figures", "-q"]) == 0
     assert (folder / "study_delay.json").exists()  # a run replaces its folder, not the studies
+
+
+@pytest.mark.parametrize("method", ["euler", "implicit"])
+def test_a_swept_system_is_the_base_with_only_its_perturbations_rebuilt(method):
+    """System.with_perturbations, the sweeps' one way to a variant: the parts that do not depend
+    on the channel or d are the base's own objects, the cached plant bound is carried, and
+    its run is the run of the same scenario built from scratch, bit for bit."""
+    from khop.studies.sweeps import _with_value
+
+    base = khop.build_system(
+        khop.builtin_scenario("paper").replace(simulation={"T": 0.2, "method": method})
+    )
+    table = {"type": "sinusoid", "amplitude": 0.2, "frequency": 1.0}
+    varied = base.with_perturbations(communication={"relay_delay": 0.002}, disturbance=[table])
+    fresh = khop.build_system(varied.scenario)
+    assert varied.scenario.communication.relay_delay == 0.002
+    for part in ("structure", "model", "controller", "design", "x0"):
+        assert getattr(varied, part) is getattr(base, part)
+    assert varied.loop.perturbed and varied.loop.communication == fresh.loop.communication
+    assert varied._cache["spectrum"] is base._cache["spectrum"]
+    assert varied.plant_dt_max() == fresh.plant_dt_max()
+    a, b = khop.simulate(varied).trajectory, khop.simulate(fresh).trajectory
+    for name in ("x", "u", "xhat", "uhat"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    # The sweeps derive theirs the same way, and the value 0 is the paper's world again.
+    swept = _with_value(base, "delay", 0.002, "all")
+    assert (swept.loop.communication.estimate_delay, swept.structure) == (0.002, base.structure)
+    assert not _with_value(base, "loss", 0.0, "relay").loop.perturbed

@@ -14,9 +14,14 @@ from khop.cli.main import main
 from khop.engines.run import run_to_folder
 from khop.errors import KhopInputError, KhopWarning
 from khop.results import recording
-from khop.results.plan import PRIORITY_AGENTS, check_recording, plan_recording
 from khop.results.recording import SampleRecorder, measure
-from khop.results.trajectory import agent_sample_bytes, measures_sample_bytes
+from khop.results.trajectory import (
+    PRIORITY_AGENTS,
+    agent_sample_bytes,
+    check_recording,
+    measures_sample_bytes,
+    plan_recording,
+)
 
 
 def paper(T: float = 0.5, **output):
@@ -262,7 +267,7 @@ def test_a_run_beyond_the_available_memory_is_refused_and_writes_nothing(
 ):
     scenario = tmp_path / "paper.toml"
     scenario.write_text(khop.scenario.spec.example_text("paper"))
-    monkeypatch.setattr("khop.results.files.available_memory", lambda: 200_000)
+    monkeypatch.setattr("khop.results.trajectory.available_memory", lambda: 200_000)
     out = tmp_path / "out"
     assert main(["run", str(scenario), "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
@@ -278,7 +283,7 @@ def test_a_run_beyond_the_available_memory_is_refused_and_writes_nothing(
 
 
 def test_memory_unknown_refuses_nothing(monkeypatch):
-    monkeypatch.setattr("khop.results.files.available_memory", lambda: None)
+    monkeypatch.setattr("khop.results.trajectory.available_memory", lambda: None)
     check_recording(khop.build_system(paper()))
 
 

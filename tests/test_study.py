@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 import khop
-from khop.results.summaries import recommended_steps
-from khop.studies.dt import study_dt
+from khop.control.stability import recommended_steps
+from khop.results.metrics import FLOOR_FACTOR
+from khop.studies.dt import DtStudy, study_dt
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +61,7 @@ def test_recommended_steps_respect_the_bounds():
     lap = np.array([[2, 0, -1, -1], [0, 1, 0, -1], [-1, 0, 1, 0], [-1, -1, 0, 2]])
     assert report["plant_dt_max"] == pytest.approx(2 / np.linalg.eigvalsh(lap)[-1])
     design = khop.build_system(sc).design
-    assert recommended_steps(design, np.inf, 1e-2)["implicit"] is None
+    assert recommended_steps(design, np.inf, 1e-2, FLOOR_FACTOR)["implicit"] is None
 
 
 def test_cli_study_dt(tmp_path, capsys):
@@ -164,3 +165,31 @@ def test_skipped_rows_give_the_reason_without_its_context(study):
     """The reason is the error's own detail, not a message split at ': '."""
     skipped = [r for r in study.rows if r["status"] != "ok"]
     assert skipped and all(r["status"].startswith("[simulation] dt = ") for r in skipped)
+
+
+def test_the_two_floors_on_one_run_are_their_literal_definitions():
+    """khop study dt's *max floor* and the robustness studies' *median floor*, on the paper's
+    run (Euler, dt = 1e-3, T = 3): each study's number is its own definition, written out
+    here, and the two differ (the numbers docs/robustness.md quotes)."""
+    import statistics
+
+    from khop.studies.sweeps import study_robustness
+
+    scenario = khop.builtin_scenario("paper")
+    dt_row = study_dt(scenario, dts=(1e-3,), methods=("euler",), T=3.0).rows[0]
+    sweep = study_robustness(scenario, "noise", values=(0.0,), methods=("euler",), T=3.0)
+    sweep_row = sweep.rows[0]
+    # The same run as both studies make: every 3rd of 3,000 steps recorded (about 1,000).
+    run = khop.simulate(khop.build_system(scenario).with_simulation(T=3.0, dt=1e-3, record_every=3))
+    t, tail = run.t.tolist(), []
+    for errors in (run.state_errors(), run.input_errors()):
+        tail.append([max(errors[i].tolist()) for i, ti in enumerate(t) if ti >= 0.8 * t[-1]])
+    assert dt_row["floor"] == max(tail[0]) and dt_row["input_floor"] == max(tail[1])
+    assert sweep_row["state_floor"] == statistics.median(tail[0])
+    assert sweep_row["input_floor"] == statistics.median(tail[1])
+    assert dt_row["floor"] == pytest.approx(5.10e-3, rel=0.02)
+    assert sweep_row["state_floor"] == pytest.approx(4.46e-3, rel=0.02)
+    # The files say which floor they hold.
+    assert sweep.to_dict()["floor_statistic"] == "median_of_worst"
+    dt_json = DtStudy(scenario, 3.0, (dt_row,)).to_dict()
+    assert dt_json["floor_statistic"] == "max"

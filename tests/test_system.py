@@ -32,13 +32,23 @@ def test_simulate_builds_once(count_builds):
 
 
 def test_simulate_reuses_a_built_system(count_builds):
-    system = khop.build_system(khop.builtin_scenario("paper").replace(simulation=SHORT))
+    scenario = khop.builtin_scenario("paper").replace(simulation=SHORT)
+    system = khop.build_system(scenario)
     euler = khop.simulate(system)
     implicit = khop.simulate(system.with_simulation(method="implicit"))
     assert count_builds == ["khop"]
     assert implicit.system.structure is euler.system.structure
     assert implicit.scenario.simulation.method == "implicit"
-    np.testing.assert_array_equal(implicit.trajectory.x[0], euler.trajectory.x[0])
+    # Reusing the system changes nothing: each run is, bit for bit, the run of a
+    # system built afresh from the scenario with that method.
+    for reused in (euler, implicit):
+        method = reused.scenario.simulation.method
+        fresh = khop.simulate(scenario.replace(simulation={"method": method}))
+        for name in ("x", "u", "xhat", "uhat"):
+            got, want = getattr(reused.trajectory, name), getattr(fresh.trajectory, name)
+            np.testing.assert_array_equal(got, want, err_msg=f"{method} {name}")
+    # ... and the method did change: the trajectories part after the first step.
+    assert not np.array_equal(implicit.trajectory.xhat[-1], euler.trajectory.xhat[-1])
 
 
 @pytest.mark.filterwarnings("ignore::khop.errors.KhopWarning")  # same gains: below the bounds

@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 import khop
 from khop.errors import KhopInputError
 from khop.network.graph import Network
-from khop.network.tasks import hop_levels, offsets_of, task_edges_of
+from khop.network.pairs import hop_levels
+from khop.network.tasks import offsets_of, task_edges_of
 from khop.scenario.schema import OffsetsSpec, TaskSpec
 
 

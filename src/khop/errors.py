@@ -1,4 +1,4 @@
-"""The one exception type khop raises for bad input.
+"""The one exception type khop raises for bad input, and the one for SIGTERM.
 
 Every check of user input (a scenario file, a graph, gains, a step size)
 raises :class:`KhopInputError` with a single line that names the problem and,
@@ -12,7 +12,7 @@ from __future__ import annotations
 import difflib
 from collections.abc import Iterable
 
-__all__ = ["KhopInputError", "KhopWarning", "closest"]
+__all__ = ["KhopInputError", "KhopWarning", "Terminated", "closest"]
 
 
 class KhopInputError(ValueError):
@@ -37,6 +37,15 @@ class KhopInputError(ValueError):
 
 class KhopWarning(UserWarning):
     """A setting khop accepts but the paper's guarantees do not cover."""
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised where the process is, as Ctrl-C raises ``KeyboardInterrupt``.
+
+    So that every engine unwinds the same way for both: the recorder keeps
+    the samples so far, a partial folder is swapped in or the previous one
+    stays, and the CLI exits with 143 (130 for Ctrl-C).
+    """
 
 
 def closest(word: str, choices: Iterable[str]) -> str:

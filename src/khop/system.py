@@ -10,14 +10,14 @@ computed, and its message names the scenario and the table.
 Nothing in a system depends on the ``[simulation]`` table, so
 :func:`khop.simulate`, :func:`khop.compare` and
 :func:`khop.studies.dt.study_dt` build one system per observer scheme and reuse it
-across methods and steps (:meth:`System.with_simulation`).
+across methods and steps (:meth:`System.with_simulation`); only the closed
+loop depends on ``[communication]`` and ``[agents] disturbance``, so the
+robustness studies derive one system per value (:meth:`System.with_perturbations`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
-import time
 import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -30,17 +30,31 @@ from khop.control.controllers import TaskController, make_controller
 from khop.control.design import ObserverDesign, design_observer
 from khop.control.dynamics import AgentModel, make_model
 from khop.control.observer import ObserverGains
-from khop.control.stability import NominalSpectrum, nominal_spectrum, plant_dt_max
+from khop.control.stability import NominalSpectrum, nominal_spectrum, plant_dt_max, round_down
 from khop.errors import KhopInputError, KhopWarning
 from khop.network.generators import generated_network
 from khop.network.graph import Network, PairStructure, pair_structure
+from khop.network.pairs import PhaseClock
 from khop.network.tasks import offsets_of, task_edges_of
-from khop.scenario.schema import FlockingGain, OffsetsSpec, Uniform
+from khop.scenario.schema import CommunicationSpec, FlockingGain, OffsetsSpec, Uniform
 from khop.scenario.spec import Scenario
 from khop.stepping.methods import ClosedLoop, LoopState
 from khop.stepping.perturbed import perturbations_of
 
-__all__ = ["System", "build_system", "round_down"]
+__all__ = ["System", "build_system", "replace_cached"]
+
+
+def replace_cached(obj, **changes):
+    """``dataclasses.replace(obj, **changes)``, keeping ``obj``'s ``_cache`` of derived values.
+
+    For the frozen classes that compute values from their parts on first use
+    and keep them in a ``_cache`` dict (:class:`System`, a simulation
+    result).  The caller vouches that ``changes`` leave every cached value
+    valid: say why where it is called.
+    """
+    new = dataclasses.replace(obj, **changes)
+    new._cache.update(obj._cache)
+    return new
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -108,9 +122,41 @@ class System:
         'implicit'
         """
         scenario = self.scenario.replace(simulation=changes)
-        built = dataclasses.replace(self, scenario=scenario)
-        built._cache.update(self._cache)  # the plant bound does not depend on [simulation]
-        return built
+        # The plant's bound and the spectrum do not depend on [simulation].
+        return replace_cached(self, scenario=scenario)
+
+    def with_perturbations(
+        self, *, communication: Mapping[str, Any] | None = None, disturbance: Any = None
+    ) -> System:
+        """The same built system with a changed channel or disturbance (checked as in a file).
+
+        Only the closed loop's ``communication`` and ``disturbance`` are
+        rebuilt: nothing else built depends on them.
+
+        Parameters
+        ----------
+        communication : mapping, optional
+            ``[communication]`` keys to change, e.g. ``{"relay_delay": 0.01}``.
+        disturbance : table or list of tables, optional
+            The new ``[agents] disturbance`` (``[]`` for none); None keeps it.
+
+        Examples
+        --------
+        >>> import khop
+        >>> system = khop.build_system(khop.builtin_scenario("paper"))
+        >>> system.with_perturbations(communication={"loss": 0.1}).loop.perturbed
+        True
+        """
+        changes: dict[str, Any] = {}
+        if communication is not None:
+            changes["communication"] = dict(communication)
+        if disturbance is not None:
+            changes["agents"] = {"disturbance": disturbance}
+        scenario = self.scenario.replace(**changes)
+        perturbations = perturbations_of(scenario, self.network.labels, self.model.dim)
+        loop = dataclasses.replace(self.loop, **perturbations)
+        # The plant's bound and the spectrum are the nominal loop's, channel and d aside.
+        return replace_cached(self, scenario=scenario, loop=loop)
 
     def initial_state(self) -> LoopState:
         """The run's initial state: ``x0`` and the estimates' starting values."""
@@ -186,7 +232,7 @@ def build_system(
         edge beyond k hops, ``G`` failing the paper's condition, a gain below
         zero.  The message starts with the scenario's source.
     """
-    clock = _PhaseClock(phase)
+    clock = PhaseClock(phase)
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", KhopWarning)
@@ -198,34 +244,8 @@ def build_system(
         if issubclass(w.category, KhopWarning):
             messages.append(str(w.message))
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-    built = dataclasses.replace(system, warnings=tuple(messages), setup_seconds=clock.finish())
-    built._cache.update(system._cache)  # the plant's bound, computed once during the build
-    return built
-
-
-class _PhaseClock:
-    """Names the current set-up phase to a callback and times each phase."""
-
-    def __init__(self, callback: Callable[[str], None] | None):
-        self.callback = callback
-        self.times: list[tuple[str, float]] = []
-        self.name: str | None = None
-        self.started = time.perf_counter()
-
-    def __call__(self, name: str) -> None:
-        self._close()
-        self.name, self.started = name, time.perf_counter()
-        if self.callback is not None:
-            self.callback(name)
-
-    def _close(self) -> None:
-        if self.name is not None:
-            self.times.append((self.name, time.perf_counter() - self.started))
-            self.name = None
-
-    def finish(self) -> tuple[tuple[str, float], ...]:
-        self._close()
-        return tuple(self.times)
+    # The plant's bound, computed once during the build, stays.
+    return replace_cached(system, warnings=tuple(messages), setup_seconds=clock.finish())
 
 
 def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None]) -> System:
@@ -280,7 +300,7 @@ def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None])
         model,
         controller,
         ObserverGains.from_design(structure, design),
-        **perturbations_of(scenario, network.labels, model.dim),
+        **_perturbations(scenario, network.labels, model.dim),
     )
     system = System(
         scenario=scenario,
@@ -313,6 +333,18 @@ def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None])
             stacklevel=3,
         )
     return system
+
+
+#: A scenario without a ``[communication]`` table has this one: the paper's perfect channel.
+_NO_CHANNEL = CommunicationSpec()
+
+
+def _perturbations(scenario: Scenario, labels, dim: int) -> dict:
+    """:func:`~khop.stepping.perturbed.perturbations_of`, unless the scenario plainly has none
+    (the paper's world never enters the perturbed code, not even to be told it is perfect)."""
+    if scenario.communication == _NO_CHANNEL and not scenario.agents.disturbance:
+        return {"communication": None, "disturbance": None}
+    return perturbations_of(scenario, labels, dim)
 
 
 def _complex(mu: complex) -> str:
@@ -375,14 +407,6 @@ def _controller_gain(gain):
     if gain is None:
         return 1.0
     return msgspec.structs.asdict(gain) if isinstance(gain, FlockingGain) else gain
-
-
-def round_down(value: float) -> float | None:
-    """``value`` rounded down to two significant digits (0.0125 -> 0.012); None if not > 0."""
-    if not math.isfinite(value) or value < 1e-300:  # 10**exp would underflow below
-        return None
-    exp = math.floor(math.log10(value)) - 1
-    return round(math.floor(value / 10**exp) * 10**exp, max(0, -exp))
 
 
 def _rounded(value: float) -> str:

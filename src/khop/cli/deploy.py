@@ -1,7 +1,7 @@
-"""The ``khop agent`` and ``khop deploy`` commands: their options and what they do.
+"""The ``khop agent`` and ``khop deploy`` commands: what they do.
 
-Nothing here imports numpy or Zenoh until a command runs, so that ``khop
---help`` stays quick.
+Their options are :mod:`khop.cli.parser`'s.  Nothing here imports numpy or
+Zenoh until a command runs.
 """
 
 from __future__ import annotations
@@ -13,54 +13,10 @@ from pathlib import Path
 from khop.cli.hooks import CliHooks
 from khop.errors import KhopInputError
 
-__all__ = ["add_parsers", "agent_command", "deploy_command"]
+__all__ = ["agent_command", "deploy_command"]
 
 #: Exit status of a deployment that lost an agent and stopped, or whose agent failed.
 EXIT_DEPLOY_FAILED = 1
-
-
-def add_parsers(sub, scenario_arg) -> None:
-    """Add ``agent`` and ``deploy`` to the CLI's subparsers."""
-    import argparse
-
-    def runtime_options(p, defaults: bool) -> None:
-        d = (lambda v: v) if defaults else (lambda v: None)
-        p.add_argument("--mode", choices=("sync", "async"), default=d("sync"),
-                       help="sync: rounds; async: each agent on its own clock "
-                       "(default: the scenario's [deploy] mode)")  # fmt: skip
-        p.add_argument("--timeout", type=float, metavar="S", default=d(2.0),
-                       help="seconds of silence after which a neighbour is lost "
-                       "(default: [deploy] timeout)")  # fmt: skip
-        p.add_argument("--on-loss", choices=("stop", "continue"), default=d("stop"),
-                       help="what the others do when an agent is lost "
-                       "(default: [deploy] on_loss)")  # fmt: skip
-
-    agent = sub.add_parser(
-        "agent", help="run one agent as this process, over Zenoh, with its 1-hop neighbours"
-    )
-    scenario_arg(agent)
-    agent.add_argument("--id", required=True, metavar="LABEL", help="the agent's label")
-    agent.add_argument("--listen", metavar="ENDPOINT", default="tcp/127.0.0.1:0",
-                       help="Zenoh endpoint to listen on (default tcp/127.0.0.1:0)")  # fmt: skip
-    agent.add_argument("--connect", nargs="+", metavar="ENDPOINT", default=[],
-                       help="neighbours' endpoints to connect to")  # fmt: skip
-    agent.add_argument("--parts", type=Path, help="folder for its samples and measures "
-                       "(default: results/<scenario name>/agents)")  # fmt: skip
-    agent.add_argument("--run", metavar="HEX", help="run id shared by the agents "
-                       "(default: from the scenario's text)")  # fmt: skip
-    runtime_options(agent, defaults=False)
-    agent.add_argument("--plan", type=Path, help=argparse.SUPPRESS)  # the launcher's
-    agent.add_argument("--start-timeout", type=float, default=120.0, help=argparse.SUPPRESS)
-
-    dep = sub.add_parser(
-        "deploy", help="run every agent as its own process over Zenoh on this machine"
-    )
-    scenario_arg(dep)
-    dep.add_argument("--out", type=Path, help="output folder (default: results/<scenario name>)")
-    runtime_options(dep, defaults=False)
-    dep.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no table")
-    dep.add_argument("--json", action="store_true", help="print the summary as JSON")
-    dep.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
 def _options(args, scenario):
@@ -89,9 +45,11 @@ def agent_command(args, hooks: CliHooks) -> int:
     else:
         from khop.engines.deploy.engine import check_per_agent
         from khop.engines.deploy.plan import agent_plans
+        from khop.results.trajectory import check_run
 
         system = hooks.build(scenario)
         check_per_agent(system, "khop agent")
+        check_run(system)
         labels = [str(v) for v in system.network.labels]
         if args.id not in labels:
             from khop.errors import closest
@@ -126,16 +84,14 @@ def _run_id(text: str | None, scenario) -> int:
 def deploy_command(args, hooks: CliHooks) -> int:
     """``khop deploy``: launch, merge, write the folder; exit 1 if an agent was lost and the
     run stopped, or an agent failed."""
-    from khop.engines.deploy.engine import check_per_agent
     from khop.engines.deploy.launcher import DeployEngine, DeployOptions
     from khop.engines.deploy.node import require_zenoh
-    from khop.engines.run import run_to_folder
+    from khop.engines.run import complete_in, run_to_folder
 
     scenario = hooks.load(args.scenario)
     mode, timeout, on_loss = _options(args, scenario)
     require_zenoh()
     system = hooks.build(scenario)
-    check_per_agent(system, "khop deploy")
     out = hooks.output_folder(scenario)
     quiet = args.quiet or args.json
 
@@ -153,8 +109,9 @@ def deploy_command(args, hooks: CliHooks) -> int:
         result, written = run_to_folder(
             system, out, progress=progress, figures=not args.no_figures, engine=engine
         )
-    summary = result.summary()
-    status = hooks.finish(summary, written)
+    with complete_in(out):
+        summary = result.summary()
+        status = hooks.finish(summary, written)
     info = summary["engine"]
     if not quiet:
         print(deploy_line(info))

@@ -18,13 +18,15 @@ class CliHooks:
     load : callable
         ``load(path_or_name) -> Scenario``.
     build : callable
-        ``build(scenario) -> System``, its step and recording checked.
+        ``build(scenario) -> System`` (the engine checks its step and memory).
     output_folder : callable
         ``output_folder(scenario) -> Path``, checked (rank 0 only).
     progress : callable
         ``progress(label)``: a context manager giving ``progress(done, total)`` or None.
     finish : callable
         ``finish(summary, written) -> int``: print the table or JSON (rank 0 only).
+    shows_progress : bool
+        Whether this command shows progress (a terminal, neither ``--quiet`` nor ``--json``).
     """
 
     load: Callable
@@ -32,5 +34,6 @@ class CliHooks:
     output_folder: Callable
     progress: Callable
     finish: Callable
+    shows_progress: bool = False
 
 

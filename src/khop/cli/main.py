@@ -1,15 +1,16 @@
 """The ``khop`` command: a thin layer over the public API.
 
-Parses arguments, calls the public API (:mod:`khop.scenario.spec`,
-:mod:`khop.system`, :mod:`khop.results.result`, :mod:`khop.results.summaries`,
-:mod:`khop.studies.compare`, :mod:`khop.studies.dt`, :mod:`khop.report.run`), prints tables
-(:mod:`khop.cli.terminal`) or JSON and writes files.  No maths lives here.  Bad input of any kind
-ends in one line on stderr, ``khop: error: ...``, and exit status 2.
+Parses arguments (:mod:`khop.cli.parser`), calls the public API
+(:mod:`khop.scenario.spec`, :mod:`khop.system`, :mod:`khop.results.result`,
+:mod:`khop.results.summaries`, :mod:`khop.studies.compare`, :mod:`khop.studies.dt`,
+:mod:`khop.report.run`), prints tables (:mod:`khop.cli.terminal`) or JSON and writes files.
+No maths lives here, and each command imports what it runs when it runs: the parser imports
+nothing numeric, so that ``khop --help``, ``khop schema`` and ``khop example`` start at once.
+Bad input of any kind ends in one line on stderr, ``khop: error: ...``, and exit status 2.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -18,111 +19,10 @@ import threading
 import warnings
 from pathlib import Path
 
-from khop import __version__
-from khop.errors import KhopInputError, KhopWarning
+from khop.cli.parser import COMPARE_FOLDER, TABLE_AGENTS, build_parser, study_folder
+from khop.errors import KhopInputError, KhopWarning, Terminated
 
 EXIT_BAD_INPUT = 2
-
-
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="khop",
-        description="k-hop distributed observers for multi-agent control "
-        "(Zaccherini, Liu, Dimarogonas, ECC 2025).",
-    )
-    p.add_argument("--version", action="version", version=f"khop {__version__}")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
-    def agents_arg(parser) -> None:
-        parser.add_argument(
-            "--agents",
-            metavar="LABELS",
-            help=f"comma-separated agent labels for the per-agent rows (above {TABLE_AGENTS} "
-            "agents the table shows only the distributions over agents unless given; --json "
-            "lists every agent)",
-        )
-
-    def scenario_arg(sp):
-        sp.add_argument(
-            "scenario",
-            nargs="?",
-            help="scenario TOML file, or a built-in example's name (default: the paper's scenario)",
-        )
-
-    run = sub.add_parser("run", help="simulate a scenario and write results, summary and figures")
-    scenario_arg(run)
-    run.add_argument("--out", type=Path, help="output folder (default: results/<scenario name>)")
-    run.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no table")
-    run.add_argument("--json", action="store_true", help="print the summary as JSON")
-    run.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    run.add_argument(
-        "--animate", action="store_true", help="also write animation.gif (2-D positions only)"
-    )
-    run.add_argument(
-        "--engine",
-        choices=("local", "mpi", "agents"),
-        default="local",
-        help="local: this process; mpi: this process is one rank under mpiexec (docs/mpi.md); "
-        "agents: every agent through its own update, the reference of 'khop deploy'",
-    )
-    run.add_argument(
-        "--ranks",
-        type=int,
-        metavar="R",
-        help="run on R MPI processes (launches mpiexec -n R; needs khop[mpi])",
-    )
-
-    cmp = sub.add_parser(
-        "compare",
-        help="run the k-hop observer, its predecessor and the centralised reference side by side",
-    )
-    scenario_arg(cmp)
-    cmp.add_argument(
-        "--out", type=Path, help="output folder (default: results/<scenario name>/compare)"
-    )
-    cmp.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no table")
-    cmp.add_argument("--json", action="store_true", help="print compare.json and the files written")
-    cmp.add_argument(
-        "--method",
-        choices=("implicit", "euler"),
-        default="implicit",
-        help="time-stepping method of all three runs (default: implicit, which does not "
-        "chatter; euler is the paper's)",
-    )
-    cmp.add_argument(
-        "--same-gains",
-        action="store_true",
-        help="run the predecessor with the k-hop design's gains (the paper's fixed-gain remark)",
-    )
-
-    des = sub.add_parser("design", help="observer gains, their bounds and the step-size bound")
-    scenario_arg(des)
-    des.add_argument("--json", action="store_true", help="print JSON")
-    agents_arg(des)
-
-    ana = sub.add_parser("analyze", help="k-hop neighbourhoods, pairs and the spectra of M_l")
-    scenario_arg(ana)
-    ana.add_argument("--json", action="store_true", help="print JSON")
-    agents_arg(ana)
-
-    plot = sub.add_parser("plot", help="draw the figures of a results.nc file")
-    plot.add_argument("results", type=Path, help="a results.nc written by 'khop run'")
-    plot.add_argument("--out", type=Path, help="figure folder (default: figures/ beside the file)")
-
-    from khop.cli.study import add_study_parsers
-
-    add_study_parsers(sub, scenario_arg)
-
-    from khop.cli.deploy import add_parsers
-
-    add_parsers(sub, scenario_arg)
-
-    sub.add_parser("schema", help="print the scenario format as a JSON Schema (for editors)")
-
-    ex = sub.add_parser("example", help="print a built-in scenario's TOML, to copy and edit")
-    ex.add_argument("name", nargs="?", help="example name ('paper' is the paper's scenario)")
-    ex.add_argument("--list", action="store_true", help="list the built-in examples")
-    return p
 
 
 # ----------------------------------------------------------------- commands
@@ -146,13 +46,12 @@ def _load(path: str | None):
 
 
 def _build(scenario, args):
-    """The scenario's system, with its step and recording checked: refused before any file.
+    """The scenario's system (a run's engine checks its step and memory, once).
 
     On a terminal the set-up phase in progress is shown once set-up takes a
     moment (10^5 agents take some seconds), unless ``--quiet`` or ``--json``.
     """
     from khop.cli.terminal import SetupProgress
-    from khop.results.plan import check_recording
     from khop.system import build_system
 
     with SetupProgress(enabled=_shows_progress(args), label=scenario.name) as phase:
@@ -161,8 +60,6 @@ def _build(scenario, args):
         from khop.plotting.animation import position_components
 
         position_components(system.model)  # refuse before any work, on every engine
-    system.check_step()
-    check_recording(system)
     return system
 
 
@@ -171,7 +68,7 @@ def _output_folder(args, scenario, sub: str | None = None) -> Path:
 
     Nothing is created here: the folder appears, complete, when the results do.
     """
-    from khop.results.files import check_output_folder
+    from khop.results.folder import check_output_folder
 
     out = args.out
     if out is None:
@@ -189,29 +86,28 @@ def _progress_for(args, label: str):
 
 
 def _shows_progress(args) -> bool:
+    # KHOP_PROGRESS=1: an MPI rank 0 whose stderr reaches the launcher's terminal
+    # through mpiexec's pipes (khop.cli.mpi).
     return (
         not getattr(args, "quiet", False)
         and not getattr(args, "json", False)
-        and sys.stderr.isatty()
+        and (sys.stderr.isatty() or os.environ.get("KHOP_PROGRESS") == "1")
     )
 
 
 def _cmd_run(args) -> int:
     from khop.cli.terminal import print_run_table
-    from khop.engines.run import run_to_folder
+    from khop.engines.run import complete_in, run_to_folder
 
     if args.engine == "mpi" or args.ranks is not None:  # on several processes: khop.engines.mpi
         from khop.cli.mpi import run_command
 
         return run_command(args, _hooks(args))
-    scenario = _load(args.scenario)
-    system = _build(scenario, args)
-    engine = None
-    if args.engine == "agents":
-        from khop.engines.deploy.engine import check_per_agent, simulate_agents
+    from khop.engines.run import engine_named
 
-        check_per_agent(system, "--engine agents")
-        engine = simulate_agents
+    scenario = _load(args.scenario)
+    engine = engine_named(args.engine)
+    system = _build(scenario, args)
     out = _output_folder(args, scenario)
     with _progress_for(args, scenario.name) as progress:
         # Streamed into the new folder as the run goes; swapped in at the end.
@@ -223,7 +119,8 @@ def _cmd_run(args) -> int:
             animation=args.animate,
             engine=engine,
         )
-    return _finish(args, result.summary(), print_run_table, written)
+    with complete_in(out):  # Ctrl-C from here on finds the run complete
+        return _finish(args, result.summary(), print_run_table, written)
 
 
 def _hooks(args):
@@ -237,6 +134,7 @@ def _hooks(args):
         output_folder=lambda scenario: _output_folder(args, scenario),
         progress=lambda label: _progress_for(args, label),
         finish=lambda summary, written: _finish(args, summary, print_run_table, written),
+        shows_progress=_shows_progress(args),
     )
 
 
@@ -253,7 +151,7 @@ def _cmd_compare(args) -> int:
     from khop.studies.compare import compare
 
     scenario = _load(args.scenario)
-    out = _output_folder(args, scenario, "compare")
+    out = _output_folder(args, scenario, COMPARE_FOLDER)
     with _progress_for(args, f"{scenario.name} (3 runs)") as progress:
         comparison = compare(
             scenario, progress=progress, same_gains=args.same_gains, method=args.method
@@ -265,11 +163,13 @@ def _cmd_compare(args) -> int:
 def _cmd_design(args) -> int:
     from khop.cli.terminal import print_design_table
     from khop.results.summaries import design_report
+    from khop.results.trajectory import check_run
 
     system = _build(_load(args.scenario), args)
+    check_run(system)  # the run this report is for must be one khop can make
     report = design_report(system, agents=_listed_agents(args, system))
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(json.dumps(report.to_dict(), indent=2))
     else:
         print_design_table(report)
     return 0
@@ -278,18 +178,16 @@ def _cmd_design(args) -> int:
 def _cmd_analyze(args) -> int:
     from khop.cli.terminal import print_analyze_table
     from khop.results.summaries import analyze_report
+    from khop.results.trajectory import check_run
 
     system = _build(_load(args.scenario), args)
+    check_run(system)  # the run this report is for must be one khop can make
     report = analyze_report(system, agents=_listed_agents(args, system))
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(json.dumps(report.to_dict(), indent=2))
     else:
         print_analyze_table(report)
     return 0
-
-
-#: Above this many agents a table lists only the agents named with --agents.
-TABLE_AGENTS = 100
 
 
 def _listed_agents(args, system) -> list | None:
@@ -302,9 +200,14 @@ def _listed_agents(args, system) -> list | None:
 
 
 def _cmd_schema(args) -> int:
-    from khop.scenario.schema import json_schema
-
-    print(json.dumps(json_schema(), indent=2))
+    """The scenario's JSON Schema; with ``--output``, that of an output file."""
+    if args.output == "summary":
+        from khop.results.contracts import summary_schema as schema
+    elif args.output == "compare":
+        from khop.studies.contracts import compare_schema as schema
+    else:
+        from khop.scenario.schema import json_schema as schema
+    print(json.dumps(schema(), indent=2))
     return 0
 
 
@@ -336,7 +239,7 @@ def _cmd_study(args) -> int:
     from khop.studies.dt import DEFAULT_DTS, study_dt
 
     scenario = _load(args.scenario)
-    out = _output_folder(args, scenario, "study")
+    out = _output_folder(args, scenario, study_folder("dt"))
     with _progress_for(args, f"{scenario.name} (dt study)") as progress:
         result = study_dt(scenario, args.dt or DEFAULT_DTS, T=args.T, progress=progress)
     written = result.save(out)
@@ -378,7 +281,7 @@ COMMANDS = {
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit status (2 for bad input)."""
     os.environ.setdefault("MPLBACKEND", "Agg")
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
 
     def show_warning(message, category, filename, lineno, file=None, line=None):
         prefix = "warning" if issubclass(category, KhopWarning) else category.__name__
@@ -397,7 +300,9 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyboardInterrupt, Terminated) as exc:
         # A run interrupted part-way keeps its samples so far, and says where (a note).
         notes = getattr(exc, "__notes__", None)
-        kept = notes[-1] if notes else "the output folder is as it was before this run"
+        from khop.results.files import NOT_WRITTEN
+
+        kept = notes[-1] if notes else NOT_WRITTEN
         print(f"khop: interrupted; {kept}", file=sys.stderr)
         return 143 if isinstance(exc, Terminated) else 130
     except BrokenPipeError:
@@ -424,8 +329,18 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(signal.SIGTERM, previous)
 
 
-class Terminated(BaseException):
-    """SIGTERM, raised where the process is so that clean-up code runs."""
+def entry() -> None:
+    """The ``khop`` command: :func:`main`, then exit with its status.
+
+    Once :func:`main` has returned, its work is done and said: a Ctrl-C or
+    SIGTERM that lands while the process exits changes nothing, so it is
+    let pass instead of turning a finished run's status into a signal's.
+    """
+    status = main()
+    if threading.current_thread() is threading.main_thread():
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, signal.SIG_IGN)
+    sys.exit(status)
 
 
 def _raise_terminated(signum, frame):
@@ -433,4 +348,4 @@ def _raise_terminated(signum, frame):
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

@@ -11,17 +11,23 @@ stay silent.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import os
+import shutil
+import signal
 import subprocess
 import sys
+import tempfile
+import threading
+import time
 import warnings
-from collections.abc import Callable
 from pathlib import Path
 
 from khop.cli.hooks import CliHooks
 from khop.engines.mpi.transport import EXTRA_HINT, RankFailure, agree, mpi_transport
-from khop.errors import KhopInputError
+from khop.errors import KhopInputError, Terminated
+from khop.results.files import AFTER_SWAP, NOT_WRITTEN
 
 __all__ = ["CliHooks", "launch", "mpiexec_path", "require_extras", "run_command"]
 
@@ -70,13 +76,21 @@ def _forwarded(args) -> list[str]:
     return out
 
 
-def launch(args, load: Callable) -> int:
-    """``khop run --ranks R``: run the same command on R MPI ranks; their exit status."""
+def launch(args, hooks: CliHooks) -> int:
+    """``khop run --ranks R``: run the same command on R MPI ranks; their exit status.
+
+    The ranks run in a session of their own, so that a terminal's Ctrl-C
+    reaches this launcher alone, which then decides (:class:`_Launched`):
+    before rank 0 steps, the ranks are ended at once (nothing was kept);
+    from then on rank 0 is handed the signal and stops every rank at one
+    step, as one process would.
+    """
     ranks = args.ranks
     if ranks < 1:
         raise KhopInputError(f"--ranks {ranks}: give at least 1 rank")
     require_extras()
-    declared = load(args.scenario).network.n  # before any generator's component is taken
+    scenario = hooks.load(args.scenario)
+    declared = scenario.network.n  # before any generator's component is taken
     if ranks > declared:
         raise KhopInputError(
             f"--ranks {ranks} for {declared} agents: every rank needs an agent; "
@@ -87,7 +101,102 @@ def launch(args, load: Callable) -> int:
     env = dict(os.environ)
     here = str(Path(__file__).resolve().parents[2])  # where this khop is imported from
     env["PYTHONPATH"] = os.pathsep.join(p for p in (here, env.get("PYTHONPATH")) if p)
-    return subprocess.run(command, env=env, check=False).returncode
+    if hooks.shows_progress:  # rank 0's stderr reaches this terminal through mpiexec's pipes
+        env.update({PROGRESS_ENV: "1", "TTY_COMPATIBLE": "1", "TTY_INTERACTIVE": "1"})
+    out = Path(args.out) if args.out is not None else Path("results") / scenario.name
+    with tempfile.TemporaryDirectory(prefix="khop-mpi-") as control:
+        env[CONTROL_ENV] = control
+        leftovers = _staging(out)
+        proc = subprocess.Popen(command, env=env, start_new_session=True)
+        return _Launched(proc, Path(control), out, leftovers).wait()
+
+
+#: The folder where rank 0 tells the launcher its pid once it steps (``stepping``).
+CONTROL_ENV = "KHOP_MPI_CONTROL"
+#: Set by the launcher when rank 0 should show progress though its stderr is a pipe.
+PROGRESS_ENV = "KHOP_PROGRESS"
+#: Seconds the launcher waits, after handing rank 0 a signal, before ending a stuck run.
+_STUCK_S = 30.0
+
+
+def _staging(out: Path) -> set[Path]:
+    """The staging folders of ``out`` that exist now (``.name.*.part``, ``.name.*.old``)."""
+    parent = out.absolute().parent
+    if not parent.is_dir():
+        return set()
+    return {p for p in parent.glob(f".{out.name}.*") if p.name.endswith((".part", ".old"))}
+
+
+class _Launched:
+    """The ranks under way, and what a SIGINT or SIGTERM to the launcher does to them."""
+
+    def __init__(self, proc: subprocess.Popen, control: Path, out: Path, before: set[Path]):
+        self.proc, self.control, self.out, self.before = proc, control, out, before
+        self.signum: int | None = None
+        self.asked_at = 0.0
+        self.ended = False  # the launcher ended the ranks itself
+
+    def _rank0(self) -> int | None:
+        try:
+            return int((self.control / "stepping").read_text())
+        except (OSError, ValueError):
+            return None
+
+    def _end(self) -> None:
+        """End every rank and mpiexec at once: silently, so that no MPI banner is printed."""
+        self.ended = True
+        pids = [self.proc.pid]
+        for path in self.control.glob("rank-*.pid"):
+            with contextlib.suppress(OSError, ValueError):
+                pids.append(int(path.read_text()))
+        with contextlib.suppress(OSError):
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        for pid in pids:
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+
+    def _on_signal(self, signum, frame) -> None:
+        if self.signum is not None:  # asked twice: stop now
+            self._end()
+            return
+        self.signum, self.asked_at = signum, time.monotonic()
+        if (self.control / "complete").exists():  # nothing left to stop
+            return
+        rank0 = self._rank0()
+        if rank0 is None:  # still setting up: nothing to keep
+            self._end()
+            return
+        try:
+            os.kill(rank0, signum)  # rank 0 stops every rank at one step
+        except OSError:
+            self._end()
+
+    def wait(self) -> int:
+        handled = (signal.SIGINT, signal.SIGTERM)
+        main = threading.current_thread() is threading.main_thread()
+        previous = {s: signal.signal(s, self._on_signal) for s in handled} if main else {}
+        try:
+            while True:
+                try:
+                    code = self.proc.wait(timeout=0.1)
+                    break
+                except subprocess.TimeoutExpired:
+                    stuck = time.monotonic() - self.asked_at > _STUCK_S
+                    if self.signum is not None and not self.ended and stuck:
+                        self._end()
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+        if not self.ended:
+            if self.signum is not None and (self.control / "complete").exists():
+                print(f"khop: interrupted; {AFTER_SWAP} {self.out}", file=sys.stderr)
+                return 143 if self.signum == signal.SIGTERM else 130
+            return code
+        for leftover in _staging(self.out) - self.before:  # rank 0 was stopped mid-write
+            shutil.rmtree(leftover, ignore_errors=True)
+        if self._rank0() is None:
+            print(f"khop: interrupted; {NOT_WRITTEN}", file=sys.stderr)
+        return 143 if self.signum == signal.SIGTERM else 130
 
 
 def run_command(args, hooks: CliHooks) -> int:
@@ -98,8 +207,12 @@ def run_command(args, hooks: CliHooks) -> int:
     ``RuntimeError``) for the CLI to print, once.
     """
     if args.engine != "mpi":
-        return launch(args, hooks.load)
+        return launch(args, hooks)
     rank_env = os.environ.get("PMI_RANK", os.environ.get("OMPI_COMM_WORLD_RANK", "0"))
+    control = os.environ.get(CONTROL_ENV)
+    if control:  # so that the launcher can end a rank that is still setting up
+        with contextlib.suppress(OSError):
+            Path(control, f"rank-{rank_env}.pid").write_text(str(os.getpid()))
     try:
         require_extras()
     except KhopInputError:
@@ -115,12 +228,20 @@ def run_command(args, hooks: CliHooks) -> int:
     except RankFailure as failure:
         if transport.rank == 0:
             raise failure.as_error() from None
+        if failure.kind == "interrupted":  # rank 0 says it, with the same status
+            return 143 if int(failure.message) == signal.SIGTERM else 130
         return 2 if failure.kind in ("input", "memory") else 1
 
 
 def _run_rank(args, hooks: CliHooks, transport) -> int:
-    from khop.engines.mpi.engine import abandon, prepare_rank, run_rank
-    from khop.engines.run import run_to_folder
+    from khop.engines.mpi.engine import (
+        MpiRankEngine,
+        StopRequest,
+        abandon,
+        prepare_rank,
+        run_rank,
+    )
+    from khop.engines.run import complete_in, run_to_folder
 
     if args.ranks is not None and args.ranks != transport.size:
         raise RankFailure(
@@ -141,12 +262,8 @@ def _run_rank(args, hooks: CliHooks, transport) -> int:
     if not root:
         run_rank(system, transport, setup)
         return 0
-    started = []
-
-    def engine(system, recorder, progress):
-        started.append(True)
-        return run_rank(system, transport, setup, recorder=recorder, progress=progress)
-
+    engine = MpiRankEngine(transport, setup, StopRequest())
+    _hand_signals_to(engine.stop)
     try:
         with hooks.progress(system.scenario.name) as progress:  # streamed, as khop run does
             result, written = run_to_folder(
@@ -160,7 +277,49 @@ def _run_rank(args, hooks: CliHooks, transport) -> int:
     except RankFailure:
         raise
     except BaseException as exc:
-        if not started:  # the other ranks wait in the first step: they must hear of it
+        if not engine.started:  # the other ranks wait in the first step: they must hear of it
             abandon(transport, setup, exc)
         raise
-    return hooks.finish(result.summary(), written)
+    _ignore_signals()  # the folder is in place: nothing left to stop (the launcher says so)
+    with complete_in(out):
+        return hooks.finish(result.summary(), written)
+
+
+def _hand_signals_to(stop) -> None:
+    """Rank 0 under the launcher: from now on, take its SIGINT and SIGTERM.
+
+    While the step loop runs a signal asks every rank to stop at the next
+    step (:class:`~khop.engines.mpi.engine.StopRequest`); before and after
+    it (rank 0 alone is working: opening or writing the folder) it unwinds
+    rank 0 as it would one process.  Then tell the launcher where to send them.
+    """
+    control = os.environ.get(CONTROL_ENV)
+    if not control or threading.current_thread() is not threading.main_thread():
+        return
+
+    def on_signal(signum, frame):
+        if stop.armed and stop.signum is None:
+            stop.signum = signum
+            return
+        raise Terminated if signum == signal.SIGTERM else KeyboardInterrupt
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, on_signal)
+    _mark(control, "stepping", str(os.getpid()))
+
+
+def _ignore_signals() -> None:
+    """Rank 0 under the launcher, once its folder is in place: let SIGINT and SIGTERM pass."""
+    control = os.environ.get(CONTROL_ENV)
+    if not control or threading.current_thread() is not threading.main_thread():
+        return
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
+    _mark(control, "complete", "")
+
+
+def _mark(control: str, name: str, text: str) -> None:
+    """A marker for the launcher, written whole or not at all."""
+    marker = Path(control, name)
+    marker.with_suffix(".tmp").write_text(text)
+    os.replace(marker.with_suffix(".tmp"), marker)

@@ -21,7 +21,7 @@ def plot_command(path: Path, out: Path | None = None) -> dict[str, Path]:
     import xarray as xr
 
     from khop.plotting import REQUIRED, plot_run, save_figures
-    from khop.results.files import write_folder
+    from khop.results.folder import FIGURES_FOLDER, write_folder
 
     path = Path(path)
     if path.is_dir():
@@ -43,7 +43,7 @@ def plot_command(path: Path, out: Path | None = None) -> dict[str, Path]:
         raise KhopInputError(
             f"{path}: not a khop results file (missing {', '.join(sorted(missing))})"
         )
-    out = Path(out) if out is not None else path.parent / "figures"
+    out = Path(out) if out is not None else path.parent / FIGURES_FOLDER
     with ds:
         figures = plot_run(ds)
     return write_folder(

@@ -1,68 +1,23 @@
-"""``khop study delay | loss | noise | disturbance``: the robustness sweeps' options and table.
+"""``khop study delay | loss | noise | disturbance``: the robustness sweeps' values and table.
 
-The sweeps themselves are :func:`khop.studies.sweeps.study_robustness`; this
-module parses their options (``--values`` with one clear line when a value
-does not parse), prints their table and hands the rest to the CLI's own
-steps, so that they load, show progress and write as ``khop study dt`` does.
-Nothing numeric is imported until a command runs.
+The sweeps themselves are :func:`khop.studies.sweeps.study_robustness`, and
+their arguments are :mod:`khop.cli.parser`'s; this module reads their
+``--values`` (with one clear line when a value does not parse), prints their
+table and hands the rest to the CLI's own steps, so that they load, show
+progress and write as ``khop study dt`` does.  Nothing numeric is imported
+until a command runs.
 """
 
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 from khop.errors import KhopInputError
 
-__all__ = ["add_study_parsers", "parse_values", "print_sweep_table", "sweep_command"]
+__all__ = ["parse_values", "print_sweep_table", "sweep_command"]
 
-_HELP = {
-    "delay": "error floors and convergence against the channel's delay ([communication])",
-    "loss": "error floors and convergence against the probability of losing a message",
-    "noise": "error floors and convergence against the noise on relayed states",
-    "disturbance": "error floors and convergence against a disturbance's amplitude",
-}
+#: The units a delay sweep's ``--values`` reads, in seconds.
 _UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6}
-
-
-def add_study_parsers(sub, scenario_arg) -> None:
-    """Add ``khop study`` and its studies (``dt`` and the sweeps) to the CLI's subparsers."""
-    from khop.studies.sweeps import DEFAULT_VALUES, DELAY_KEYS
-
-    study = sub.add_parser(
-        "study", help="studies: khop study dt, and delay, loss, noise or disturbance sweeps"
-    )
-    study_sub = study.add_subparsers(dest="study", required=True, metavar="STUDY")
-
-    def common(p, out: str, json_name: str) -> None:
-        p.add_argument("--T", type=float, help="horizon for every run (default: the scenario's)")
-        p.add_argument("--out", type=Path, help=f"output folder (default: results/<name>/{out})")
-        p.add_argument("--json", action="store_true",
-                       help=f"print {json_name} and the files written")  # fmt: skip
-        p.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no table")
-
-    sdt = study_sub.add_parser(
-        "dt", help="error floor and wall time against the step size, for both methods"
-    )
-    scenario_arg(sdt)
-    sdt.add_argument("--dt", type=float, nargs="+", metavar="DT",
-                     help="steps to try (default: 1e-4 2e-4 5e-4 1e-3 2e-3 5e-3 1e-2)")  # fmt: skip
-    common(sdt, "study", "study_dt.json")
-    for name, text in _HELP.items():
-        p = study_sub.add_parser(name, help=text)
-        scenario_arg(p)
-        defaults = " ".join(f"{v:g}" for v in DEFAULT_VALUES[name])
-        unit = " (seconds; 5ms, 0.1s also read)" if name == "delay" else ""
-        p.add_argument("--values", nargs="+", metavar="V",
-                       help=f"values to sweep{unit}, spaces or commas between "
-                       f"(default: {defaults})")  # fmt: skip
-        if name == "delay":
-            p.add_argument("--on", choices=tuple(DELAY_KEYS), default="relay",
-                           help="which delays take the value: relay (the 2-hop propagation, the "
-                           "paper's question; default), estimate, state, or all")  # fmt: skip
-        p.add_argument("--method", nargs="+", choices=("euler", "implicit"),
-                       default=["euler", "implicit"], help="methods (default: both)")  # fmt: skip
-        common(p, f"study-{name}", f"study_{name}.json")
 
 
 def parse_values(words: list[str] | None, units: bool) -> list[float] | None:
@@ -97,11 +52,12 @@ def parse_values(words: list[str] | None, units: bool) -> list[float] | None:
 
 def sweep_command(args, load, output_folder, progress_for, finish) -> int:
     """Run one sweep with the CLI's own steps (``load``, ``output_folder``, ...)."""
+    from khop.cli.parser import study_folder
     from khop.studies.sweeps import study_robustness
 
     values = parse_values(args.values, units=args.study == "delay")
     scenario = load(args.scenario)
-    out = output_folder(args, scenario, f"study-{args.study}")
+    out = output_folder(args, scenario, study_folder(args.study))
     on = getattr(args, "on", "relay")
     with progress_for(args, f"{scenario.name} ({args.study} study)") as progress:
         result = study_robustness(

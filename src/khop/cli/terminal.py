@@ -1,14 +1,20 @@
 """What the CLI prints on a terminal: tables of the reports, and a progress bar.
 
-Every function takes the plain dicts of :mod:`khop.results.summaries`,
-:mod:`khop.studies.compare` or :mod:`khop.studies.dt` and prints them with rich; none
-computes anything.
+Every function takes a report of :mod:`khop.results.summaries` or
+:mod:`khop.studies.compare` (their contracts, :mod:`khop.results.contracts`
+and :mod:`khop.studies.contracts`, read as dicts) or a study of
+:mod:`khop.studies.dt` and prints it with rich; none computes anything.
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from khop.results.contracts import AnalysisReport, DesignReport, RunSummary
+    from khop.studies.contracts import ComparisonReport
 
 __all__ = [
     "Progress",
@@ -29,7 +35,7 @@ RUN_ROWS = 30
 PROGRESS_AFTER_S = 2.0
 
 
-def print_design_table(report: dict) -> None:
+def print_design_table(report: DesignReport) -> None:
     """The design report: gains beside their bounds, time bounds, step bounds.
 
     The per-agent table lists the report's ``agents`` (all of them for a small
@@ -88,7 +94,7 @@ def print_design_table(report: dict) -> None:
     print(f"recommended dt: euler {fmt(rec['euler'])}, implicit {fmt(rec['implicit'])}")
 
 
-def print_analyze_table(report: dict) -> None:
+def print_analyze_table(report: AnalysisReport) -> None:
     """The analyze report: neighbourhoods, pairs and the spectra of ``M_l``.
 
     As :func:`print_design_table`: distributions first when the per-agent
@@ -202,15 +208,15 @@ def table(title: str, header: list[str], rows: list[list]) -> None:
     Console(width=None if sys.stdout.isatty() else 140).print(grid)
 
 
-def print_run_table(summary: dict) -> None:
+def print_run_table(summary: RunSummary) -> None:
     """A run's summary: each agent's errors and convergence against its bounds, with verdicts.
 
     Above :data:`RUN_ROWS` agents, the most telling ones
-    (:func:`khop.results.summaries.telling_agents`) and the verdict counts over all.
+    (:func:`khop.plotting.selection.telling_agents`) and the verdict counts over all.
     """
-    from khop.results.summaries import telling_agents
+    from khop.plotting.selection import telling_agents
 
-    everyone = summary["agents"]
+    everyone = summary.agents
     shown = [everyone[i] for i in telling_agents(summary, RUN_ROWS)]
     rows = [
         [
@@ -271,7 +277,7 @@ def print_run_table(summary: dict) -> None:
     )
 
 
-def print_compare_tables(report: dict) -> None:
+def print_compare_tables(report: ComparisonReport) -> None:
     schemes = report["schemes"]
     table(
         f"{report['scenario']}: {report['objective']}, {report['method']} dt = {report['dt']:g}, "

@@ -38,7 +38,8 @@ import numpy as np
 
 from khop.control.design import ObserverDesign
 from khop.control.dynamics import FEW_ROWS, AgentModel, apply_rows
-from khop.network.graph import InnovationTerms, PairStructure
+from khop.network.graph import PairStructure
+from khop.network.pairs import InnovationTerms
 
 __all__ = [
     "ObserverGains",

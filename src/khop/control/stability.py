@@ -1,4 +1,4 @@
-"""The plant under its nominal controller: its spectrum and the explicit step's bound.
+"""The plant under its nominal controller, its explicit step's bound, and the recommended steps.
 
 Both methods step the plant explicitly, so a run's step must stay below the
 forward-Euler bound of the nominal closed loop ``x' = A x + q(x)`` (the
@@ -7,10 +7,15 @@ controller on true states).  For khop's task laws ``q(x) = -(L_T ⊗ K) x -
 similar to ``blockdiag_j(A - λ_j K - K_d)``: its eigenvalues are those of
 ``N x N`` blocks, one per eigenvalue of ``L_T``.  Small systems are solved
 densely, exactly as read off the controller; large ones use that structure.
+
+:func:`recommended_steps` turns these bounds and the observers' into the
+step each method is recommended to run with.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,7 +23,15 @@ import scipy.sparse as sp
 
 from khop.control.design import MARGINAL_RTOL
 
-__all__ = ["DENSE_LIMIT", "LAMBDA_SAMPLES", "NominalSpectrum", "nominal_spectrum", "plant_dt_max"]
+__all__ = [
+    "DENSE_LIMIT",
+    "LAMBDA_SAMPLES",
+    "NominalSpectrum",
+    "nominal_spectrum",
+    "plant_dt_max",
+    "recommended_steps",
+    "round_down",
+]
 
 #: Above this many unknowns ``n N`` the dense Jacobian (``O((nN)^3)``) gives way
 #: to the per-eigenvalue blocks.
@@ -133,3 +146,53 @@ def _sampled_spectrum(loop) -> NominalSpectrum:
     # ||J||_F of the whole loop, for the marginal test: n copies of the blocks' scale.
     scale = float(np.sqrt(loop.structure.network.n) * np.linalg.norm(blocks[-1]))
     return NominalSpectrum(mu, scale)
+
+
+def round_down(value: float) -> float | None:
+    """``value`` rounded down to two significant digits (0.0125 -> 0.012); None if not > 0."""
+    if not math.isfinite(value) or value < 1e-300:  # 10**exp would underflow below
+        return None
+    exp = math.floor(math.log10(value)) - 1
+    return round(math.floor(value / 10**exp) * 10**exp, max(0, -exp))
+
+
+def recommended_steps(
+    design, plant_bound: float, tolerance: float, floor_factor: Mapping[str, float]
+) -> dict[str, float | None]:
+    """The step each method is recommended to run with.
+
+    * ``euler``: half of the smaller stability bound (observers, plant), and
+      small enough that the chattering floors stay below half the tolerance:
+      ``floor_factor[side] * gain_l * dt * sqrt(|K_l| N) <= tolerance / 2``
+      for every target, with ``theta_l`` for the state and ``pi_l`` for the
+      input (the floor of :func:`khop.results.metrics.euler_floor`).
+    * ``implicit``: the observers impose no bound; a tenth of the plant's
+      bound keeps the plant's explicit step accurate.
+
+    Parameters
+    ----------
+    design : ObserverDesign
+        The gains ``theta, pi``, shape (n,), ``block_size`` (``|K_l|``),
+        ``G`` (N x N) and ``euler_dt_max``.
+    plant_bound : float
+        :func:`plant_dt_max` (``inf`` when the plant gives none).
+    tolerance : float
+    floor_factor : mapping
+        ``{"state", "input"}`` -> how far above the order-of-magnitude floor
+        the measured one lies (:data:`khop.results.metrics.FLOOR_FACTOR`).
+
+    Returns
+    -------
+    dict
+        ``{"euler", "implicit"}``, each rounded down to two significant
+        digits (:func:`round_down`); None where no positive step results.
+    """
+    live = design.block_size > 0
+    spread = np.sqrt(design.block_size[live] * design.G.shape[0])
+    euler = min(0.5 * design.euler_dt_max, 0.5 * plant_bound)
+    for side, gain in (("state", design.theta), ("input", design.pi)):
+        # The floor is linear in dt: the dt at which the worst target's floor is tol / 2.
+        per_dt = floor_factor[side] * float(np.max(gain[live] * spread, initial=0.0))
+        if per_dt > 0:
+            euler = min(euler, tolerance / (2.0 * per_dt))
+    return {"euler": round_down(euler), "implicit": round_down(0.1 * plant_bound)}

@@ -1,26 +1,31 @@
 """The local engine: the closed loop integrated in this process, vectorised over all pairs.
 
-:func:`integrate` advances a :class:`~khop.stepping.methods.LoopState` with a
-:class:`~khop.stepping.methods.Method` and owns the step count, the
-recording of every m-th step and the progress callback, so that a method
-only writes one step.  What happens to a recorded sample is a
-:class:`~khop.results.trajectory.Recorder`'s business.
+:func:`integrate` advances a :class:`~khop.stepping.methods.LoopState` with the
+loop's :class:`~khop.stepping.methods.Method` (:func:`khop.stepping.methods.method_for`)
+and owns the length of the run, the recording of every m-th step and the
+progress callback, so that a method only writes one step (the step index
+is the state's).  What happens to a recorded sample is a
+:class:`~khop.results.trajectory.Recorder`'s business: it is handed the
+state's arrays and keeps copies, since the fused Euler step overwrites a
+state's estimates two steps later (:class:`~khop.stepping.methods.Method`,
+"Buffer lifetimes").
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from khop.errors import KhopInputError
-from khop.results.trajectory import ArrayRecorder, Recorder, run_length, step_times
-from khop.stepping.methods import METHODS, ClosedLoop, LoopState
-from khop.stepping.perturbed import PERTURBED
+from khop.results.trajectory import ArrayRecorder, Recorder, check_run, run_length, step_times
+from khop.stepping.methods import ClosedLoop, LoopState, method_for
 
-__all__ = ["diverged", "integrate"]
+__all__ = ["LocalEngine", "diverged", "integrate"]
 
 
 def diverged(exc: FloatingPointError, step: int, dt: float) -> KhopInputError:
@@ -49,12 +54,15 @@ def integrate(
     ----------
     loop : ClosedLoop
     initial : LoopState
+        The state at ``t = 0``, so at step ``k = 0`` (a perturbed run reads
+        its disturbance and channel steps from the states' ``k``).
     T, dt : float
         Horizon and step; the run takes ``round(T / dt)`` steps.
     record_every : int
         Record every m-th step (the first and last state are always recorded).
     method : str
-        A key of :data:`METHODS`.
+        A key of :data:`khop.stepping.methods.METHODS`; a loop that models a
+        channel or disturbances steps it wrapped (:func:`~khop.stepping.methods.method_for`).
     progress : callable, optional
         Called as ``progress(steps_done, steps_total)`` now and then.
     recorder : Recorder, optional
@@ -68,10 +76,7 @@ def integrate(
     Trajectory
         Or whatever the given recorder's ``close`` returns.
     """
-    if method not in METHODS:
-        raise KhopInputError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
-    # A loop with a modelled channel or disturbances steps through khop.stepping.perturbed.
-    chosen = (PERTURBED if loop.perturbed else METHODS)[method]
+    chosen = method_for(loop, method)
     total, record_at = run_length(T, dt, record_every)
     times = step_times(record_at, dt)
     if recorder is None:
@@ -115,3 +120,37 @@ def integrate(
     if progress is not None:
         progress(total, total)
     return recorder.close(total, wall, True)
+
+
+@dataclass(frozen=True, slots=True)
+class LocalEngine:
+    """The vectorised loop in this process.
+
+    Parameters
+    ----------
+    centralised : bool
+        Feed the controller true states everywhere (the reference run); the
+        observers still run alongside.
+    """
+
+    centralised: bool = False
+    name: str = "local"
+
+    def check(self, system) -> None:
+        check_run(system)
+
+    def run(self, system, recorder, progress=None):
+        sim = system.scenario.simulation
+        loop = system.loop
+        if self.centralised:
+            loop = dataclasses.replace(loop, centralised=True)
+        return integrate(
+            loop,
+            system.initial_state(),
+            sim.T,
+            sim.dt,
+            record_every=sim.record_every,
+            method=sim.method,
+            progress=progress,
+            recorder=recorder,
+        )

@@ -48,7 +48,6 @@ from khop.network.pairs import (
 
 __all__ = [
     "SCHEMES",
-    "InnovationTerms",
     "Network",
     "PairStructure",
     "hop_distances",

@@ -10,12 +10,16 @@ and the spectra of the blocks ``M_l``, batched by block size
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 
 __all__ = [
+    "PhaseClock",
+    "error_norms",
     "InnovationTerms",
     "block_extremes",
     "block_spectra",
@@ -301,3 +305,52 @@ def dense_blocks(M: sp.csr_array, target_ptr: np.ndarray) -> tuple[np.ndarray, .
         for b, l in enumerate(targets):
             blocks[l] = stack[b]
     return tuple(blocks)
+
+
+def error_norms(structure, true: np.ndarray, estimate: np.ndarray) -> np.ndarray:
+    """Norm of all estimation errors *of* each agent, over time.
+
+    Parameters
+    ----------
+    structure : PairStructure
+    true : ndarray, shape (n_samples, n, N)
+    estimate : ndarray, shape (n_samples, n_pairs, N)
+
+    Returns
+    -------
+    ndarray, shape (n_samples, n)
+        ``||x~_l(t)||``: zero for agents nobody estimates.
+    """
+    err2 = ((true[:, structure.target] - estimate) ** 2).sum(axis=-1)
+    out = np.zeros(true.shape[:2])
+    np.add.at(out, (slice(None), structure.target), err2)
+    return np.sqrt(out)
+
+
+class PhaseClock:
+    """Names the current set-up phase to a callback and times each phase.
+
+    The set-up's steps (:func:`khop.network.graph.pair_structure` among them)
+    call it with each phase's name; :meth:`finish` gives ``((name, seconds), ...)``.
+    """
+
+    def __init__(self, callback: Callable[[str], None] | None):
+        self.callback = callback
+        self.times: list[tuple[str, float]] = []
+        self.name: str | None = None
+        self.started = time.perf_counter()
+
+    def __call__(self, name: str) -> None:
+        self._close()
+        self.name, self.started = name, time.perf_counter()
+        if self.callback is not None:
+            self.callback(name)
+
+    def _close(self) -> None:
+        if self.name is not None:
+            self.times.append((self.name, time.perf_counter() - self.started))
+            self.name = None
+
+    def finish(self) -> tuple[tuple[str, float], ...]:
+        self._close()
+        return tuple(self.times)

@@ -6,6 +6,9 @@ run, some agents' only (``recorded_agent``, ``recorded_pair``:
 agent either way.  These helpers hide the difference from the figures of
 :mod:`khop.plotting.run`, and index before reading, so that a Dataset
 opened lazily from a large ``results.nc`` is read only where drawn.
+
+:func:`telling_agents` picks the rows a table of a large run shows (the
+terminal's and the report's).
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import numpy as np
 
 from khop.plotting.common import _LEGEND_LIMIT, TARGET_PANELS, _worst
 
-__all__ = ["incomplete_note"]
+__all__ = ["incomplete_note", "telling_agents"]
 
 
 def _recorded(ds) -> tuple[str, np.ndarray, np.ndarray]:
@@ -128,3 +131,36 @@ def _window(ds, rows) -> tuple[float, float]:
     converged = float(np.max(conv))
     end = max(1.5 * converged, t[0] + 0.05 * (t[-1] - t[0]))
     return float(min(t[-1], end)), converged
+
+
+#: How a verdict ranks in a table of a large run: violated first, no bound last.
+_VERDICT_RANK = {"violated": 0, "open": 1, "holds": 2, None: 3}
+
+
+def telling_agents(summary, limit: int) -> list[int]:
+    """Indices of the ``limit`` most telling agents of a run summary, ascending.
+
+    All of them up to ``limit``; above, the targets (agents that someone
+    estimates) with a violated bound first, then an open one, then the
+    latest convergence (an unconverged error last of all): what a table
+    of a large run should show.
+
+    Parameters
+    ----------
+    summary : RunSummary
+        :meth:`khop.results.result.SimulationResult.summary`.
+    limit : int
+    """
+    agents = summary.agents
+    if len(agents) <= limit:
+        return list(range(len(agents)))
+
+    def key(i: int):
+        a = agents[i]
+        verdict = min(_VERDICT_RANK[a.state_verdict], _VERDICT_RANK[a.input_verdict])
+        times = [a.state_converged_at, a.input_converged_at]
+        latest = max((t if t is not None else float("inf")) for t in times)
+        return (verdict, -latest, i)
+
+    live = [i for i, a in enumerate(agents) if a.estimators]
+    return sorted(sorted(live, key=key)[:limit])

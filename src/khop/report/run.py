@@ -18,8 +18,10 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from khop.plotting import figure_png  # re-exported: the one renderer of figures
+from khop.plotting.selection import telling_agents
 from khop.report.html import (
     escape,
     figure_section,
@@ -30,6 +32,9 @@ from khop.report.html import (
     verdict_tag,
 )
 from khop.results.files import atomic_write
+
+if TYPE_CHECKING:
+    from khop.results.contracts import DesignReport, RunSummary
 
 __all__ = ["REPORT_ROWS", "compare_report", "figure_png", "run_report", "write_report"]
 
@@ -52,26 +57,24 @@ def _verdict_row(title: str, observed: list[dict], side: str) -> list[str]:
     return [title, f"{shown} (of {len(observed)})", verdict_tag(worst if observed else None) + why]
 
 
-def _rows_shown(summary: dict) -> tuple[list[int], str]:
+def _rows_shown(summary: RunSummary) -> tuple[list[int], str]:
     """The agents the design table lists, and a sentence saying which, if not all.
 
     Up to :data:`REPORT_ROWS` agents, all; above, the :data:`REPORT_ROWS`
-    most telling targets (:func:`khop.results.summaries.telling_agents`).
+    most telling targets (:func:`khop.plotting.selection.telling_agents`).
     """
-    from khop.results.summaries import telling_agents
-
-    agents = summary["agents"]
+    agents = summary.agents
     shown = telling_agents(summary, REPORT_ROWS)
     if len(shown) == len(agents):
         return shown, ""
-    live = sum(1 for a in agents if a["estimators"])
+    live = sum(1 for a in agents if a.estimators)
     return shown, (
         f"<p>{len(shown)} of {live} targets ({len(agents)} agents): violated bounds "
         "first, then open ones, then the slowest to converge; summary.json lists all.</p>"
     )
 
 
-def _design_table(design: dict, summary: dict) -> str:
+def _design_table(design: DesignReport, summary: RunSummary) -> str:
     """Per target: spectrum, each gain beside its bound, each time beside its bound."""
 
     def pair(value, relation: str, bound, *, strict: bool) -> str:
@@ -84,7 +87,7 @@ def _design_table(design: dict, summary: dict) -> str:
     rows = []
     shown, which = _rows_shown(summary)
     for k in shown:
-        d, s = design["agents"][k], summary["agents"][k]
+        d, s = design.agents[k], summary.agents[k]
         rows.append(
             [
                 number(d["label"]),
@@ -142,7 +145,7 @@ def _design_table(design: dict, summary: dict) -> str:
     floor_note = ""
     unreached = any(
         a[bound] is not None and a[f"{side}_converged_at"] is None
-        for a in summary["agents"]
+        for a in summary.agents
         for side, bound in (("input", "Tu_bound"), ("state", "Tx_bound"))
     )
     if unreached and design["method"] == "euler":
@@ -198,7 +201,7 @@ def _run_captions(n: int) -> dict[str, str]:
     }
 
 
-def run_report(result, figures: Mapping | None = None, *, summary: dict | None = None) -> str:
+def run_report(result, figures: Mapping | None = None, *, summary: RunSummary | None = None) -> str:
     """The HTML report of one run.
 
     Parameters
@@ -206,9 +209,8 @@ def run_report(result, figures: Mapping | None = None, *, summary: dict | None =
     result : SimulationResult
     figures : mapping of name to Figure, PNG bytes or PNG path, optional
         Figures to embed; by default ``result.plot()``.  Pass ``{}`` for none.
-    summary : dict, optional
-        ``result.summary()``, if the caller has it already (a copy of a
-        large run's summary takes a while).
+    summary : RunSummary, optional
+        ``result.summary()``, if the caller has it already.
 
     Returns
     -------
@@ -222,8 +224,8 @@ def run_report(result, figures: Mapping | None = None, *, summary: dict | None =
     des = design_report(result.system)
     if figures is None:
         figures = result.plot()
-    agents = summary["agents"]
-    observed = [a for a in agents if a["estimators"]]
+    agents = summary.agents
+    observed = [a for a in agents if a.estimators]
     obj_ok = summary["objective_error_final"] < summary["tolerance"]
     facts = html_table(
         ["", "value", ""],
@@ -265,16 +267,16 @@ def run_report(result, figures: Mapping | None = None, *, summary: dict | None =
             "T<sub>u,l</sub> computed from this run's initial errors.</p>",
             _design_table(des, summary),
             "<h2>Figures</h2>",
-            figure_section(figures, _run_captions(sum(bool(a["estimators"]) for a in agents))),
+            figure_section(figures, _run_captions(len(observed))),
             _scenario_section(sc),
         ]
     )
     return html_page(f"khop run: {sc.name}", body)
 
 
-def _recorded_row(summary: dict) -> list[list[str]]:
+def _recorded_row(summary: RunSummary) -> list[list[str]]:
     """A summary row saying whose full arrays ``results.nc`` holds, when not everyone's."""
-    n, m = len(summary["agents"]), summary.get("recorded_agents", len(summary["agents"]))
+    n, m = len(summary.agents), summary.recorded_agents
     if m >= n:
         return []
     return [
@@ -286,9 +288,9 @@ def _recorded_row(summary: dict) -> list[list[str]]:
     ]
 
 
-def _incomplete_banner(summary: dict) -> str:
+def _incomplete_banner(summary: RunSummary) -> str:
     """What an interrupted run's report says first; and what a run models beyond the paper."""
-    modelled = summary.get("modelled")
+    modelled = summary["modelled"]
     outside = (
         ""
         if not modelled
@@ -296,7 +298,7 @@ def _incomplete_banner(summary: dict) -> str:
         f"{escape(_modelled_words(modelled))}; the bounds below are no guarantee here, so "
         "every verdict is open (docs/robustness.md).</p>"
     )
-    if summary.get("complete", True):
+    if summary.complete:
         return outside
     return outside + (
         '<p class="warn"><strong>Incomplete run:</strong> interrupted after '

@@ -67,10 +67,11 @@ def sweep_report(study, figure_png: bytes) -> str:
         [
             f"<h1>khop study {escape(study.parameter)}: {escape(sc.name)}</h1>",
             f'<p class="meta">{escape(study.label)} swept over {len(rows)} runs; T = '
-            f"{number(study.T)} s; floor = the median over the last "
+            f"{number(study.T)} s; floor = the median floor, the median over the last "
             f"{TAIL_FRACTION:.0%} of the horizon of the "
-            f"worst agent's error; reached = below {number(study.tolerance)} at the end and "
-            "from some time on.</p>",
+            "worst agent's error (khop study dt's floor is the largest error over the "
+            "same tail, which a single late spike sets); "
+            f"reached = below {number(study.tolerance)} at the end and from some time on.</p>",
             "<h2>Findings</h2>",
             f"<ul>{findings}</ul>",
             "<h2>Runs</h2>",

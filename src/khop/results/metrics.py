@@ -15,7 +15,6 @@ __all__ = [
     "FLOOR_FACTOR",
     "VERDICTS",
     "converged_at",
-    "error_norms",
     "euler_floor",
     "reached_at",
     "time_verdict",
@@ -30,26 +29,6 @@ VERDICTS = ("holds", "violated", "open")
 #: "Exactly zero", relative to the largest magnitude of the estimated quantity:
 #: what the implicit method reaches and forward Euler never does.
 EXACT_RTOL = 1e-12
-
-
-def error_norms(structure, true: np.ndarray, estimate: np.ndarray) -> np.ndarray:
-    """Norm of all estimation errors *of* each agent, over time.
-
-    Parameters
-    ----------
-    structure : PairStructure
-    true : ndarray, shape (n_samples, n, N)
-    estimate : ndarray, shape (n_samples, n_pairs, N)
-
-    Returns
-    -------
-    ndarray, shape (n_samples, n)
-        ``||x~_l(t)||``: zero for agents nobody estimates.
-    """
-    err2 = ((true[:, structure.target] - estimate) ** 2).sum(axis=-1)
-    out = np.zeros(true.shape[:2])
-    np.add.at(out, (slice(None), structure.target), err2)
-    return np.sqrt(out)
 
 
 def reached_at(t: np.ndarray, error: np.ndarray, tolerance: float) -> np.ndarray:

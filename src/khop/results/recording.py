@@ -1,12 +1,12 @@
 """What a run records of each sample, and the NetCDF file it streams to as it goes.
 
 Every recorded sample keeps the *measures* of all agents: each agent's state
-and input estimation-error norms (:func:`khop.results.metrics.error_norms`), the
+and input estimation-error norms (:func:`khop.network.pairs.error_norms`), the
 objective error and the largest state and input magnitudes, ``2 n + 4``
 numbers.  The full arrays (``x_l, u_l`` and every estimate of ``l``) are
 kept for every agent when the whole results file fits in ``[output]
 max_bytes``, otherwise for the agents that :func:`plan_recording` picks: the
-named ones, then as many others as fit (:class:`khop.results.plan.RecordingPlan`).
+named ones, then as many others as fit (:class:`khop.results.trajectory.RecordingPlan`).
 
 A :class:`SampleRecorder` is the :class:`khop.results.trajectory.Recorder` that does
 this.  Without a path it keeps the samples in memory; with one it writes
@@ -31,11 +31,11 @@ import numpy as np
 
 from khop import __version__
 from khop.errors import KhopInputError
+from khop.network.pairs import error_norms
 from khop.results.files import StoredArray, create_netcdf
-from khop.results.metrics import error_norms
-from khop.results.plan import RecordingPlan
 from khop.results.trajectory import (
     FLOAT_BYTES,
+    RecordingPlan,
     Trajectory,
 )
 

@@ -18,8 +18,16 @@ from pathlib import Path
 
 import numpy as np
 
-from khop.results.files import atomic_write, copy_json, write_json
-from khop.results.folder import write_run_folder
+from khop.results.contracts import RunSummary
+from khop.results.files import atomic_write, write_json
+from khop.results.folder import (
+    ANIMATION_FILE,
+    FIGURES_FOLDER,
+    REPORT_FILE,
+    RESULTS_FILE,
+    SUMMARY_FILE,
+    write_run_folder,
+)
 from khop.results.recording import MEASURES, dataset_layout, measure
 from khop.results.trajectory import Trajectory
 from khop.scenario.spec import Scenario
@@ -93,35 +101,26 @@ class SimulationResult:
         """The largest input magnitude ``max |u_{i,c}(t)|`` of the run, over every agent."""
         return float(self._measures("input_scale").max(initial=0.0))
 
-    def summary(self) -> dict:
-        """Measured convergence per agent beside Theorem 1 and 2's bounds.
+    def summary(self) -> RunSummary:
+        """Measured convergence per agent beside Theorem 1 and 2's bounds (``summary.json``).
 
         Returns
         -------
-        dict
-            ``{"scenario", "method", "dt", "T", "tolerance", "objective",
-            "objective_error_final", "warnings", "complete", "steps",
-            "steps_total", "recorded_agents", "agents": [{"label",
-            "state_error_initial", "state_error_final", "state_converged_at",
-            "Tx_bound", "state_verdict", "state_verdict_reason",
-            "input_error_final", "input_converged_at", "Tu_bound",
-            "input_verdict", ...}]}``; ``*_converged_at`` is null if the error
+        RunSummary
+            Frozen, computed once; read as a dict (``summary["agents"][0]["label"]``)
+            or by attribute (``summary.agents[0].label``), ``to_dict()`` for the
+            JSON's builtins (:mod:`khop.results.contracts`; every key in
+            docs/results.md).  Per agent, ``*_converged_at`` is null if the error
             is not below tolerance at the end.  A verdict is ``"holds"``
             (converged before the bound), ``"violated"`` (after it, or not
             converged although ``T`` passed it) or ``"open"`` (not converged,
             ``T`` before the bound), with its reason
             (:func:`khop.results.metrics.time_verdict`); null for an agent nobody
-            estimates.  ``"modelled"`` says what a run models beyond the
-            paper's world (``{"communication", "disturbance"}``, null for the
-            paper's); then every verdict is ``"open"``, the theorems' bounds
-            being no guarantee there.  Under Euler, ``*_floor_estimate`` is the chattering
-            floor (:func:`khop.results.metrics.euler_floor`).  The events per agent:
-            ``*_reached_at`` (first time below tolerance), ``*_stays_below``
-            (whether it never rises above again), and ``*_exact_at`` (first
-            time after which the error stays below ``EXACT_RTOL`` times the
-            largest state or input magnitude: exact zero to round-off).  For
-            an incomplete run ``T`` is the last recorded time, so the
-            verdicts judge what was computed; ``T_scenario`` is the planned one.
+            estimates.  ``modelled`` says what a run models beyond the paper's
+            world (null for the paper's); then every verdict is ``"open"``, the
+            theorems' bounds being no guarantee there.  For an incomplete run
+            ``T`` is the last recorded time, so the verdicts judge what was
+            computed; ``T_scenario`` is the planned one.
         """
         if "summary" not in self._cache:
             from khop.results.summaries import run_summary
@@ -133,17 +132,9 @@ class SimulationResult:
                 system = self.system.with_simulation(T=float(tr.t[-1]))
                 judged = dataclasses.replace(self, system=system)
                 judged._cache.update(self._cache)
-            summary = run_summary(judged)
-            summary["complete"] = tr.complete
-            summary["steps_total"] = tr.steps_total if tr.steps_total is not None else tr.steps
-            summary["recorded_agents"] = (
-                self.system.network.n if tr.agents is None else len(tr.agents)
-            )
-            if not tr.complete:
-                summary["T_scenario"] = self.scenario.simulation.T
-            summary["engine"] = tr.engine if tr.engine is not None else {"name": "local"}
-            self._cache["summary"] = summary
-        return copy_json(self._cache["summary"])
+            planned = None if tr.complete else self.scenario.simulation.T
+            self._cache["summary"] = run_summary(judged, T_scenario=planned)
+        return self._cache["summary"]
 
     def to_xarray(self):
         """The run as an ``xarray.Dataset`` (dims ``time, agent, component, pair``).
@@ -198,7 +189,7 @@ class SimulationResult:
         """Write the run's folder: ``results.nc``, ``summary.json``, ``figures/``, ``report.html``.
 
         The folder is written fresh beside ``folder`` and swapped in whole
-        (:func:`khop.results.files.write_folder`): it never mixes two runs, and an
+        (:func:`khop.results.folder.write_folder`): it never mixes two runs, and an
         error or interruption leaves the previous contents as they were.  A
         previous run's ``compare/`` and ``study/`` folders inside it are kept.
 
@@ -226,24 +217,24 @@ class SimulationResult:
         from khop.report.run import run_report, write_report
 
         summary = self.summary()
-        written: dict[str, Path] = {"summary": write_json(out / "summary.json", summary)}
+        written: dict[str, Path] = {"summary": write_json(out / SUMMARY_FILE, summary.to_dict())}
         pngs: dict[str, Path] = {}
         if figures and self.complete:
             from khop.plotting import plot_run, save_figures
 
             ds = self.to_xarray()
             try:
-                pngs = save_figures(plot_run(ds), out / "figures")
+                pngs = save_figures(plot_run(ds), out / FIGURES_FOLDER)
             finally:
                 ds.close()
             written.update(pngs)
         # The report embeds the PNGs just written rather than drawing them again.
         report = run_report(self, figures=pngs, summary=summary)
-        written["report"] = write_report(report, out / "report.html")
+        written["report"] = write_report(report, out / REPORT_FILE)
         if animation and self.complete:
             from khop.plotting.animation import animate
 
-            written["animation"] = animate(self, out / "animation.gif")
+            written["animation"] = animate(self, out / ANIMATION_FILE)
         return written
 
     def _swapped_in(self, folder, figures: bool, animation: bool) -> dict[str, Path]:
@@ -251,7 +242,7 @@ class SimulationResult:
         source = self.trajectory.source
 
         def write(out: Path) -> dict[str, Path]:
-            nc = out / "results.nc"
+            nc = out / RESULTS_FILE
             if source is not None:
                 import shutil
 

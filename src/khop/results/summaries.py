@@ -1,8 +1,9 @@
-"""The JSON contracts: the analyze and design reports and a run's summary.
+"""The analyze and design reports and a run's summary, as their typed contracts.
 
-Each function returns plain dicts (labels as stored, floats, ``None`` for
-NaN or infinity) that the CLI prints as tables or JSON and that the report
-renders.  They read a built :class:`~khop.system.System`; given a
+Each function returns a frozen struct of :mod:`khop.results.contracts`
+(labels as stored, floats, ``None`` for NaN or infinity) that the CLI prints
+as a table or JSON, that the report renders and that ``summary.json`` holds.
+They read a built :class:`~khop.system.System`; given a
 :class:`~khop.scenario.spec.Scenario` they build one.
 """
 
@@ -11,30 +12,44 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from msgspec import UNSET
 
 from khop import __version__
+from khop.control.stability import recommended_steps
 from khop.errors import KhopInputError
+from khop.network.pairs import error_norms
+from khop.results.contract_base import Distribution, from_plain
+from khop.results.contracts import (
+    AgentSummary,
+    AnalysisAgent,
+    AnalysisAggregates,
+    AnalysisReport,
+    DesignAgent,
+    DesignAggregates,
+    DesignReport,
+    EngineInfo,
+    Modelled,
+    RecommendedSteps,
+    RunSummary,
+)
 from khop.results.metrics import (
     EXACT_RTOL,
     FLOOR_FACTOR,
     converged_at,
-    error_norms,
     euler_floor,
     reached_at,
     time_verdict,
 )
 from khop.scenario.spec import Scenario
 from khop.stepping.perturbed import perturbation
-from khop.system import System, build_system, round_down
+from khop.system import System, build_system
 
 __all__ = [
     "analyze_report",
     "design_report",
     "distribution",
-    "recommended_steps",
     "run_summary",
     "select_agents",
-    "telling_agents",
 ]
 
 
@@ -80,16 +95,16 @@ def select_agents(system: System, wanted) -> np.ndarray:
     return np.asarray(picked, dtype=np.intp)
 
 
-def distribution(values) -> dict:
-    """``{"min", "median", "max"}`` of the finite values (all ``None`` when there are none)."""
+def distribution(values) -> Distribution:
+    """Min, median and max of the finite values (all ``None`` when there are none)."""
     v = np.asarray(values, dtype=float)
     v = v[np.isfinite(v)]
     if not v.size:
-        return {"min": None, "median": None, "max": None}
-    return {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max())}
+        return Distribution(min=None, median=None, max=None)
+    return Distribution(min=float(v.min()), median=float(np.median(v)), max=float(v.max()))
 
 
-def analyze_report(target: Scenario | System, agents=None) -> dict:
+def analyze_report(target: Scenario | System, agents=None) -> AnalysisReport:
     """The k-hop structure: neighbourhoods, pairs and the spectrum of each ``M_l``.
 
     Parameters
@@ -100,15 +115,15 @@ def analyze_report(target: Scenario | System, agents=None) -> dict:
 
     Returns
     -------
-    dict
-        ``{"n", "k", "scheme", "pairs", "aggregates", "agents": [{"label",
-        "neighbors", "khop", "estimated_by", "M_eigmin", "M_eigmax"}]}``;
+    AnalysisReport
+        ``n, k, scheme, edges, pairs, aggregates`` and one
+        :class:`~khop.results.contracts.AnalysisAgent` per agent listed:
         ``khop`` lists the agents that ``label`` estimates, ``estimated_by``
         those that estimate it, and the eigenvalues are those of ``M_label``
         (null when nobody does).  ``aggregates`` holds the distributions
         (min, median, max) over agents of the degree, ``|K_i|`` (targets
         estimated), ``|K_l|`` (estimators of each target) and the extreme
-        eigenvalues of ``M_l``.
+        eigenvalues of ``M_l`` (docs/results.md).
     """
     system = _system(target)
     st = system.structure
@@ -122,37 +137,37 @@ def analyze_report(target: Scenario | System, agents=None) -> dict:
     rows = []
     for i in select_agents(system, agents).tolist():
         rows.append(
-            {
-                "label": labels[i],
-                "neighbors": [labels[j] for j in net.neighbors(i)],
-                "khop": [
+            AnalysisAgent(
+                label=labels[i],
+                neighbors=tuple(labels[j] for j in net.neighbors(i)),
+                khop=tuple(
                     labels[j]
                     for j in st.target[by_estimator[estimator_ptr[i] : estimator_ptr[i + 1]]]
-                ],
-                "estimated_by": [labels[j] for j in st.estimator[st.block(i)]],
-                "M_eigmin": number(st.eig_min[i]),
-                "M_eigmax": number(st.eig_max[i]),
-            }
+                ),
+                estimated_by=tuple(labels[j] for j in st.estimator[st.block(i)]),
+                M_eigmin=number(st.eig_min[i]),
+                M_eigmax=number(st.eig_max[i]),
+            )
         )
-    return {
-        "scenario": system.scenario.name,
-        "n": net.n,
-        "k": st.k,
-        "scheme": st.scheme,
-        "edges": len(net.edges),
-        "pairs": st.n_pairs,
-        "aggregates": {
-            "degree": distribution(np.diff(adj.indptr)),
-            "targets_per_agent": distribution(np.diff(estimator_ptr)),
-            "estimators_per_target": distribution(st.block_sizes()),
-            "M_eigmin": distribution(st.eig_min),
-            "M_eigmax": distribution(st.eig_max),
-        },
-        "agents": rows,
-    }
+    return AnalysisReport(
+        scenario=system.scenario.name,
+        n=int(net.n),
+        k=int(st.k),
+        scheme=st.scheme,
+        edges=len(net.edges),
+        pairs=int(st.n_pairs),
+        aggregates=AnalysisAggregates(
+            degree=distribution(np.diff(adj.indptr)),
+            targets_per_agent=distribution(np.diff(estimator_ptr)),
+            estimators_per_target=distribution(st.block_sizes()),
+            M_eigmin=distribution(st.eig_min),
+            M_eigmax=distribution(st.eig_max),
+        ),
+        agents=tuple(rows),
+    )
 
 
-def design_report(target: Scenario | System, agents=None) -> dict:
+def design_report(target: Scenario | System, agents=None) -> DesignReport:
     """The observer design: ``G``, each gain beside its bound, time bounds, step bound.
 
     Time bounds use the scenario's initial conditions (``x0`` and the
@@ -166,13 +181,13 @@ def design_report(target: Scenario | System, agents=None) -> dict:
 
     Returns
     -------
-    dict
-        ``{"G", "G_condition", "euler_dt_max", "plant_dt_max",
-        "recommended_dt": {"euler", "implicit"}, "dt", "aggregates",
-        "agents": [{"label", "omega", "omega_min", "theta", "theta_min", "pi",
-        "pi_min", "Tx_bound", "Tu_bound", ...}]}``; ``aggregates`` holds the
-        distributions (min, median, max) over agents of ``|K_l|``, the gains,
-        their bounds and the time bounds.
+    DesignReport
+        ``G, G_condition, euler_dt_max, plant_dt_max, recommended_dt
+        (euler, implicit), dt, aggregates`` and one
+        :class:`~khop.results.contracts.DesignAgent` per agent listed (each
+        gain beside its bound, ``Tx_bound``, ``Tu_bound``); ``aggregates``
+        holds the distributions (min, median, max) over agents of ``|K_l|``,
+        the gains, their bounds and the time bounds (docs/results.md).
     """
     system = _system(target)
     scenario = system.scenario
@@ -186,7 +201,7 @@ def design_report(target: Scenario | System, agents=None) -> dict:
         eu0 = error_norms(st, u0[None], init.uhat[None])[0]
         tx, tu = d.state_time_bound(ex0), d.input_time_bound(eu0)
     plant = system.plant_dt_max()
-    recommended = recommended_steps(d, plant, scenario.simulation.tolerance)
+    recommended = recommended_steps(d, plant, scenario.simulation.tolerance, FLOOR_FACTOR)
     labels = st.network.labels
     columns = {
         "estimators": d.block_size,
@@ -206,83 +221,46 @@ def design_report(target: Scenario | System, agents=None) -> dict:
     always_finite = {"omega", "theta", "pi"}
     rows = []
     for i in select_agents(system, agents).tolist():
-        row = {"label": label(labels[i]), "estimators": int(d.block_size[i])}
-        for key, values in columns.items():
-            if key != "estimators":
-                row[key] = float(values[i]) if key in always_finite else number(values[i])
-        rows.append(row)
-    return {
-        "scenario": scenario.name,
-        "scheme": st.scheme,
-        "n": st.network.n,
-        "G": d.G.tolist(),
-        "G_condition": d.g_condition,
-        "lipschitz": d.lipschitz,
-        "input_bound": d.input_bound,
-        "input_rate_bound": d.input_rate_bound,
-        "euler_dt_max": number(d.euler_dt_max),
-        "plant_dt_max": number(plant),
-        "recommended_dt": recommended,
-        "dt": scenario.simulation.dt,
-        "method": scenario.simulation.method,
-        "warnings": list(system.warnings),
-        "aggregates": {key: distribution(values) for key, values in columns.items()},
-        "agents": rows,
-    }
+        row = {
+            key: float(values[i]) if key in always_finite else number(values[i])
+            for key, values in columns.items()
+            if key != "estimators"
+        }
+        rows.append(DesignAgent(label=label(labels[i]), estimators=int(d.block_size[i]), **row))
+    return DesignReport(
+        scenario=scenario.name,
+        scheme=st.scheme,
+        n=int(st.network.n),
+        G=tuple(tuple(row) for row in d.G.tolist()),
+        G_condition=float(d.g_condition),
+        lipschitz=float(d.lipschitz),
+        input_bound=float(d.input_bound),
+        input_rate_bound=float(d.input_rate_bound),
+        euler_dt_max=number(d.euler_dt_max),
+        plant_dt_max=number(plant),
+        recommended_dt=RecommendedSteps(**recommended),
+        dt=scenario.simulation.dt,
+        method=scenario.simulation.method,
+        warnings=tuple(system.warnings),
+        aggregates=DesignAggregates(
+            **{key: distribution(values) for key, values in columns.items()}
+        ),
+        agents=tuple(rows),
+    )
 
 
-def telling_agents(summary: dict, limit: int) -> list[int]:
-    """Indices of the ``limit`` most telling agents of a run summary, ascending.
+def run_summary(result, *, T_scenario: float | None = None) -> RunSummary:
+    """Measured convergence per agent beside Theorem 1 and 2's bounds (``summary.json``).
 
-    All of them up to ``limit``; above, the targets (agents that someone
-    estimates) with a violated bound first, then an open one, then the
-    latest convergence (an unconverged error last of all): what a table
-    of a large run should show.
-    """
-    agents = summary["agents"]
-    if len(agents) <= limit:
-        return list(range(len(agents)))
-    rank = {"violated": 0, "open": 1, "holds": 2, None: 3}
+    Parameters
+    ----------
+    result : SimulationResult
+        The run, its scenario's ``T`` the horizon the verdicts judge.
+    T_scenario : float, optional
+        The planned ``T`` of an incomplete run (written as ``T_scenario``).
 
-    def key(i: int):
-        a = agents[i]
-        verdict = min(rank[a["state_verdict"]], rank[a["input_verdict"]])
-        times = [a["state_converged_at"], a["input_converged_at"]]
-        latest = max((t if t is not None else float("inf")) for t in times)
-        return (verdict, -latest, i)
-
-    live = [i for i, a in enumerate(agents) if a["estimators"]]
-    return sorted(sorted(live, key=key)[:limit])
-
-
-def recommended_steps(design, plant_bound: float, tolerance: float) -> dict[str, float]:
-    """The step each method is recommended to run with.
-
-    * ``euler``: half of the smaller stability bound (observers, plant), and
-      small enough that the chattering floors stay below half the tolerance:
-      ``FLOOR_FACTOR[side] * euler_floor(gain_l, dt, |K_l|, N) <= tolerance / 2``
-      for every target, with ``theta_l`` for the state and ``pi_l`` for the
-      input (:func:`khop.results.metrics.euler_floor`).
-    * ``implicit``: the observers impose no bound; a tenth of the plant's
-      bound keeps the plant's explicit step accurate.
-
-    Each is rounded down to two significant digits.
-    """
-    live = design.block_size > 0
-    spread = np.sqrt(design.block_size[live] * design.G.shape[0])
-    euler = min(0.5 * design.euler_dt_max, 0.5 * plant_bound)
-    for side, gain in (("state", design.theta), ("input", design.pi)):
-        # euler_floor is linear in dt: the dt at which the worst target's floor is tol / 2.
-        per_dt = FLOOR_FACTOR[side] * float(np.max(gain[live] * spread, initial=0.0))
-        if per_dt > 0:
-            euler = min(euler, tolerance / (2.0 * per_dt))
-    return {"euler": round_down(euler), "implicit": round_down(0.1 * plant_bound)}
-
-
-def run_summary(result) -> dict:
-    """Measured convergence per agent beside Theorem 1 and 2's bounds.
-
-    See :meth:`khop.results.result.SimulationResult.summary` for the keys.
+    See :meth:`khop.results.result.SimulationResult.summary` and
+    :class:`~khop.results.contracts.RunSummary` for the keys.
     """
     system, tr = result.system, result.trajectory
     sc, d = system.scenario, system.design
@@ -320,55 +298,62 @@ def run_summary(result) -> dict:
         if modelled is not None:  # the theorems say nothing of this run
             state, inputs, exact = _outside(state, tx[i]), _outside(inputs, tu[i]), (None, None)
         agents.append(
-            {
-                "label": label(labels[i]),
-                "estimators": size,
-                "state_error_initial": float(ex[0, i]),
-                "state_error_max": float(ex[:, i].max()),
-                "state_error_final": float(ex[-1, i]),
-                "state_converged_at": number(cx[i]),
-                "Tx_bound": number(tx[i]),
-                "state_verdict": state[0],
-                "state_verdict_reason": state[1],
-                "state_floor_estimate": floors[0],
-                "state_reached_at": number(rx[i]),
-                "state_stays_below": bool(rx[i] == cx[i]),
-                "state_exact_at": number(zx[i]),
-                "state_exact_verdict": exact[0],
-                "input_error_initial": float(eu[0, i]),
-                "input_error_max": float(eu[:, i].max()),
-                "input_error_final": float(eu[-1, i]),
-                "input_converged_at": number(cu[i]),
-                "Tu_bound": number(tu[i]),
-                "input_verdict": inputs[0],
-                "input_verdict_reason": inputs[1],
-                "input_floor_estimate": floors[1],
-                "input_reached_at": number(ru[i]),
-                "input_stays_below": bool(ru[i] == cu[i]),
-                "input_exact_at": number(zu[i]),
-                "input_exact_verdict": exact[1],
-            }
+            AgentSummary(
+                label=label(labels[i]),
+                estimators=size,
+                state_error_initial=float(ex[0, i]),
+                state_error_max=float(ex[:, i].max()),
+                state_error_final=float(ex[-1, i]),
+                state_converged_at=number(cx[i]),
+                Tx_bound=number(tx[i]),
+                state_verdict=state[0],
+                state_verdict_reason=state[1],
+                state_floor_estimate=floors[0],
+                state_reached_at=number(rx[i]),
+                state_stays_below=bool(rx[i] == cx[i]),
+                state_exact_at=number(zx[i]),
+                state_exact_verdict=exact[0],
+                input_error_initial=float(eu[0, i]),
+                input_error_max=float(eu[:, i].max()),
+                input_error_final=float(eu[-1, i]),
+                input_converged_at=number(cu[i]),
+                Tu_bound=number(tu[i]),
+                input_verdict=inputs[0],
+                input_verdict_reason=inputs[1],
+                input_floor_estimate=floors[1],
+                input_reached_at=number(ru[i]),
+                input_stays_below=bool(ru[i] == cu[i]),
+                input_exact_at=number(zu[i]),
+                input_exact_verdict=exact[1],
+            )
         )
     obj = result.objective_errors()
-    return {
-        "scenario": sc.name,
-        "scheme": system.structure.scheme,
-        "controller_feed": "true states (centralised)" if result.centralised else "observers",
-        "method": sc.simulation.method,
-        "dt": sc.simulation.dt,
-        "T": sc.simulation.T,
-        "steps": tr.steps,
-        "wall_time": tr.wall_time,
-        "tolerance": tol,
-        "objective": sc.controller.type,
-        "objective_error_initial": float(obj[0]),
-        "objective_error_final": float(obj[-1]),
-        "objective_converged_at": number(converged_at(t, obj[:, None], tol)[0]),
-        "warnings": list(system.warnings),
-        "modelled": modelled,
-        "khop_version": __version__,
-        "agents": agents,
-    }
+    # An engine's own measures (wire counts, ranks) as it reported them, validated.
+    engine = from_plain(tr.engine if tr.engine is not None else {"name": "local"}, EngineInfo)
+    return RunSummary(
+        scenario=sc.name,
+        scheme=system.structure.scheme,
+        controller_feed="true states (centralised)" if result.centralised else "observers",
+        method=sc.simulation.method,
+        dt=sc.simulation.dt,
+        T=sc.simulation.T,
+        steps=int(tr.steps),
+        wall_time=float(tr.wall_time),
+        tolerance=tol,
+        objective=sc.controller.type,
+        objective_error_initial=float(obj[0]),
+        objective_error_final=float(obj[-1]),
+        objective_converged_at=number(converged_at(t, obj[:, None], tol)[0]),
+        warnings=tuple(system.warnings),
+        modelled=None if modelled is None else from_plain(modelled, Modelled),
+        khop_version=__version__,
+        agents=tuple(agents),
+        complete=bool(tr.complete),
+        steps_total=int(tr.steps_total if tr.steps_total is not None else tr.steps),
+        recorded_agents=int(system.network.n if tr.agents is None else len(tr.agents)),
+        T_scenario=UNSET if T_scenario is None else T_scenario,
+        engine=engine,
+    )
 
 
 def _outside(verdict: tuple, bound: float) -> tuple[str | None, str | None]:

@@ -1,21 +1,39 @@
-"""What a run records: the samples (:class:`Trajectory`), the recorder protocol, its length.
+"""What a run records: the plan, the recorder protocol, the record, the run's length.
 
-Every engine hands its recorded samples to a :class:`Recorder` with the same
-two calls, ``record`` and ``close``: by default an :class:`ArrayRecorder`
-keeps every array in memory and returns a :class:`Trajectory`;
-:class:`khop.results.recording.SampleRecorder` keeps the error norms of every
-agent and the full arrays of some, in memory or streamed to a NetCDF file.
+* :func:`plan_recording` chooses, before a run starts, what it records
+  under ``[output]``: every sample keeps the *measures* of all agents
+  (``2 n + 4`` numbers); the full arrays (``x_l, u_l`` and every estimate of
+  ``l``) are kept for every agent when the whole results file fits in
+  ``max_bytes``, otherwise for the named agents, then as many others as fit.
+  :func:`check_recording` refuses a run that would not fit in the machine's
+  memory, before anything is allocated; :func:`check_run` adds the step bounds.
+* Every engine hands its recorded samples to a :class:`Recorder` with the same
+  two calls, ``record`` and ``close``: by default an :class:`ArrayRecorder`
+  keeps every array in memory and returns a :class:`Trajectory`;
+  :class:`khop.results.recording.SampleRecorder` follows the plan, in memory
+  or streamed to a NetCDF file.
 """
 
 from __future__ import annotations
 
+import math
+import os
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 
+from khop.errors import KhopInputError
+from khop.network.pairs import error_norms
+
 __all__ = [
     "FLOAT_BYTES",
+    "PRIORITY_AGENTS",
+    "RecordingPlan",
+    "available_memory",
+    "check_recording",
+    "check_run",
+    "plan_recording",
     "ArrayRecorder",
     "Recorder",
     "Trajectory",
@@ -94,7 +112,7 @@ class Trajectory:
         Which pairs ``xhat, uhat`` hold (sorted; every estimate of each agent
         of ``agents``); None: all of them.
     state_error, input_error : ndarray, shape (n_samples, n), optional
-        ``||x~_l||``, ``||u~_l||`` of every agent (:func:`khop.results.metrics.error_norms`),
+        ``||x~_l||``, ``||u~_l||`` of every agent (:func:`khop.network.pairs.error_norms`),
         where a recorder measured them; None: to be computed from the full arrays.
     objective_error, state_scale, input_scale : ndarray, shape (n_samples,), optional
         The objective error and ``max |x|``, ``max |u|`` over all agents, likewise.
@@ -209,3 +227,172 @@ def run_length(T: float, dt: float, record_every: int) -> tuple[int, np.ndarray]
     """The steps a run takes, ``round(T / dt)`` (at least 1), and the recorded ones."""
     total = max(1, int(round(T / dt)))
     return total, recorded_steps(total, record_every)
+
+
+def available_memory() -> int | None:
+    """Bytes of memory the machine can give a new allocation now, or None if unknown.
+
+    Linux's ``MemAvailable`` (free memory plus the caches it can drop); where
+    there is no ``/proc/meminfo``, the free physical pages (an underestimate
+    on systems that cache much).
+    """
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_run(system) -> None:
+    """The checks every engine makes once before a run: the step bounds and the memory."""
+    system.check_step()
+    check_recording(system)
+
+
+#: Without ``[output] agents``, the targets with the largest initial state error
+#: that a partial recording keeps first: the ones the estimates figure shows.
+PRIORITY_AGENTS = 4
+
+@dataclass(frozen=True, slots=True, eq=False)
+class RecordingPlan:
+    """Which samples a run records and which agents' full arrays each keeps.
+
+    Attributes
+    ----------
+    times : ndarray, shape (n_samples,)
+        The recorded times.
+    steps_total : int
+    agents : ndarray of int, shape (m,), or None
+        Agents whose ``x, u`` and estimates are kept (sorted); None: all.
+    pairs : ndarray of int, shape (p,), or None
+        The pairs estimating those agents (sorted); None: all.
+    bytes : int
+        What the recorded samples take, measures included.
+    """
+
+    times: np.ndarray
+    steps_total: int
+    agents: np.ndarray | None
+    pairs: np.ndarray | None
+    bytes: int
+
+    @property
+    def full(self) -> bool:
+        return self.agents is None
+
+    @property
+    def samples(self) -> int:
+        return len(self.times)
+
+
+def check_recording(system) -> None:
+    """Refuse, before anything is allocated, a run that would not fit in memory.
+
+    The estimate is what the run holds beyond the built system: the
+    loop's state and a step's temporaries (about 24 arrays of its size,
+    measured for forward Euler), and the recorded samples as
+    :func:`khop.results.trajectory.plan_recording` will choose them under
+    ``[output]`` (at most ``max_bytes``, or the named agents' arrays, beside
+    every agent's error norms), which a streamed run writes as it goes
+    and the summary and the figures read back.  It is compared with the
+    machine's available memory (:func:`available_memory`);
+    where that is unknown, nothing is refused.
+    """
+    sim, st, dim = system.scenario.simulation, system.structure, system.model.dim
+    out = system.scenario.output
+    n = st.network.n
+    samples = len(run_length(sim.T, sim.dt, sim.record_every)[1])
+    per_agent = samples * agent_sample_bytes(st.block_sizes(), dim)
+    base = samples * measures_sample_bytes(n)
+    full = base + int(per_agent.sum())
+    index = {lab: i for i, lab in enumerate(st.network.labels)}
+    named = int(sum(per_agent[index[lab]] for lab in out.agents or () if lab in index))
+    recorded = full if full <= out.max_bytes else min(full, max(out.max_bytes, base + named))
+    working = 24 * (n + 2 * st.n_pairs) * dim * 8
+    available = available_memory()
+    if available is None or recorded + working <= available:
+        return
+
+    def size(count: int) -> str:  # 1.5 GiB, 230 MiB, 12 KiB
+        unit, scale = next((u, s) for u, s in (("GiB", 30), ("MiB", 20), ("KiB", 10))
+                           if count >= 2**s or u == "KiB")  # fmt: skip
+        return f"{count / 2**scale:.3g} {unit}"
+
+    if working >= available:
+        hint = "the network is too large for this machine: fewer agents or a smaller k"
+    else:
+        every = math.ceil(sim.record_every * recorded / (available - working))
+        hint = (
+            f"raise [simulation] record_every to at least {every}"
+            + (f", or lower [output] max_bytes ({size(out.max_bytes)})" if full > base else "")
+            + (", or name fewer [output] agents" if out.agents else "")
+        )
+    raise KhopInputError(
+        f"{system.scenario.source}: the run needs about {size(recorded + working)} of memory "
+        f"({size(working)} for the loop, {size(recorded)} for {samples} recorded samples "
+        f"of {n} agents) but {size(available)} is available; {hint}"
+    )
+
+
+def plan_recording(system) -> RecordingPlan:
+    """What a run of ``system`` records, under its ``[output]`` table.
+
+    All full arrays if the samples fit in ``max_bytes``; else the agents of
+    ``[output] agents``, then (while the samples fit) the
+    :data:`PRIORITY_AGENTS` targets with the largest initial state error,
+    then others in a seeded random order: an unbiased sample of the team
+    for the states figure.  At least one agent is kept, so that every figure
+    has a state to draw.
+
+    Raises
+    ------
+    KhopInputError
+        If ``[output] agents`` names an agent the graph does not have.
+    """
+    sim, st = system.scenario.simulation, system.structure
+    out = system.scenario.output
+    total, at = run_length(sim.T, sim.dt, sim.record_every)
+    times = step_times(at, sim.dt)
+    n = st.network.n
+    per_agent = len(times) * agent_sample_bytes(st.block_sizes(), system.model.dim)
+    base = len(times) * measures_sample_bytes(n)
+    if base + int(per_agent.sum()) <= out.max_bytes:
+        return RecordingPlan(times, total, None, None, base + int(per_agent.sum()))
+    named = _named(system, out.agents or ())
+    init = system.initial_state()
+    err0 = error_norms(st, init.x[None], init.xhat[None])[0]
+    targets = np.flatnonzero(st.block_sizes() > 0)
+    first = targets[np.argsort(-err0[targets], kind="stable")[:PRIORITY_AGENTS]]
+    order = np.concatenate([first, np.random.default_rng(0).permutation(n)])
+    order = order[~np.isin(order, named)]
+    _, keep = np.unique(order, return_index=True)  # first occurrence of each, in order
+    order = order[np.sort(keep)]
+    budget = out.max_bytes - base - int(per_agent[named].sum())
+    fits = order[np.cumsum(per_agent[order]) <= budget]
+    if len(named) + len(fits) == 0:  # at least one agent, so that every figure draws something
+        fits = order[:1]
+    agents = np.sort(np.concatenate([named, fits]).astype(np.intp))
+    if len(agents) == n:
+        return RecordingPlan(times, total, None, None, base + int(per_agent.sum()))
+    ptr = st.target_ptr
+    pairs = np.concatenate([np.arange(ptr[a], ptr[a + 1]) for a in agents] or [[]])
+    return RecordingPlan(
+        times, total, agents, pairs.astype(np.intp), base + int(per_agent[agents].sum())
+    )
+
+
+def _named(system, labels) -> np.ndarray:
+    index = {lab: i for i, lab in enumerate(system.network.labels)}
+    missing = [lab for lab in labels if lab not in index]
+    if missing:
+        raise KhopInputError(
+            f"{system.scenario.source}: [output] agents: {missing[0]!r} is not an agent of "
+            f"the graph ({system.network.n} agents)"
+        )
+    return np.array([index[lab] for lab in labels], dtype=np.intp)

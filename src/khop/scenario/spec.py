@@ -32,7 +32,7 @@ import msgspec
 import tomli_w
 
 from khop.errors import KhopInputError, closest
-from khop.scenario.checks import MAX_STEPS, check_values, network_source
+from khop.scenario.checks import check_values, network_source
 from khop.scenario.messages import check_finite, check_keys, validation_message
 from khop.scenario.schema import (
     TABLES,
@@ -45,16 +45,13 @@ from khop.scenario.schema import (
     OutputSpec,
     ScenarioSpec,
     SimulationSpec,
-    json_schema,
 )
 
 __all__ = [
-    "MAX_STEPS",
     "Scenario",
     "builtin_scenario",
     "example_names",
     "example_text",
-    "json_schema",
     "load_scenario",
     "parse_scenario",
 ]

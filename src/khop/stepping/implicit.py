@@ -59,23 +59,9 @@ from scipy.sparse.csgraph import connected_components
 
 from khop.network.graph import PairStructure
 from khop.stepping.lasso import RTOL as _RTOL
-from khop.stepping.lasso import (
-    LassoStack,
-    kkt_residual,
-    lasso_homotopy,
-    lasso_pdas,
-    solve_lasso,
-)
+from khop.stepping.lasso import LassoStack
 
-__all__ = [
-    "ActiveSets",
-    "BlockLassoSet",
-    "Pieces",
-    "kkt_residual",
-    "lasso_homotopy",
-    "lasso_pdas",
-    "solve_lasso",
-]
+__all__ = ["ActiveSets", "BlockLassoSet", "Pieces"]
 
 #: A stack of problems solved at once holds at most this many floats per array.
 STACK_FLOATS = 2**22

@@ -19,18 +19,16 @@ fastmath (no reassociation, no fused multiply-add), so the two paths give the
 same floats bit for bit (``tests/test_kernels.py``).  The same function runs
 as plain Python (slowly: the tests use it without numba) or compiled by numba
 (:func:`compiled_kernel`), which is imported only when a run chooses it
-(:func:`kernel_choice`), so ``import khop`` and small runs never load numba.
+(:func:`khop.stepping.methods.kernel_choice`), so ``import khop`` and small runs never load numba.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 
 import numpy as np
 
-from khop.errors import KhopInputError
 from khop.network.pairs import InnovationTerms
 
 __all__ = [
@@ -41,7 +39,6 @@ __all__ = [
     "PairTerms",
     "compiled_kernel",
     "fused_euler_pairs",
-    "kernel_choice",
     "pair_terms",
 ]
 
@@ -97,44 +94,6 @@ def pair_terms(terms: InnovationTerms) -> PairTerms:
         start = int(terms.offsets[r])
         source[ptr[terms.order[:count]] + r] = terms.source[start : start + count]
     return PairTerms(ptr, source)
-
-
-def _numba_installed() -> bool:
-    """Whether numba imports (asked only when a run would use it: importing it is slow).
-
-    An installed numba that does not import (built for another numpy) counts as absent.
-    """
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def kernel_choice(n_pairs: int) -> str:
-    """``"numba"`` or ``"numpy"`` for a run with ``n_pairs`` pairs.
-
-    :data:`KERNEL_ENV` (``KHOP_KERNEL``) decides when set to ``numpy`` or
-    ``numba``; unset, empty or ``auto``, numba is used when it is installed
-    and ``n_pairs >= NUMBA_MIN_PAIRS``.  Below that numba is not even imported.
-
-    Raises
-    ------
-    KhopInputError
-        On an unknown value, or ``numba`` when numba is not installed.
-    """
-    wanted = os.environ.get(KERNEL_ENV, "").strip().lower() or "auto"
-    if wanted not in KERNELS:
-        raise KhopInputError(
-            f"{KERNEL_ENV}={os.environ[KERNEL_ENV]!r} is not one of {', '.join(KERNELS)}"
-        )
-    if wanted == "auto":  # small runs do not even look for numba
-        return "numba" if n_pairs >= NUMBA_MIN_PAIRS and _numba_installed() else "numpy"
-    if wanted == "numba" and not _numba_installed():
-        raise KhopInputError(
-            f"{KERNEL_ENV}=numba but numba is not installed; install khop[fast] or unset it"
-        )
-    return wanted
 
 
 def fused_euler_pairs(
@@ -258,7 +217,9 @@ class EulerKernel:
     (copying ``x`` and ``u`` into its last ``n`` rows, or the whole input
     when it came from elsewhere) and writes the other, so steps alternate
     and allocate nothing per pair.  A returned estimate array is therefore
-    overwritten two steps later: the run loop (:func:`khop.engines.local.integrate`)
+    overwritten two steps later, as the method contract says
+    (:class:`khop.stepping.methods.Method`, "Buffer lifetimes";
+    ``tests/test_methods.py``): the run loop (:func:`khop.engines.local.integrate`)
     copies the samples it records and keeps no older state, so that is safe
     there.
 

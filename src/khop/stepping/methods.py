@@ -1,10 +1,17 @@
 """Time-stepping methods for the closed loop: what one step of a run does.
 
-A method is an ``init``/``step`` pair over a frozen :class:`LoopState`
-(after jax-md's integrators): ``init`` builds what a run needs once (for the
-implicit method, the per-target problems for this step size), ``step``
-advances one step.  :func:`khop.engines.local.integrate` owns the bookkeeping
-(step count, recording, progress), so a method only writes one step.
+A :class:`Method` is an ``init``/``control``/``step`` triple over a frozen
+:class:`LoopState` (after jax-md's integrators and diffrax's solvers):
+``init`` builds what a run needs once (for the implicit method, the
+per-target problems for this step size), ``control`` gives the input at a
+state, ``step`` advances one step and returns a new state whose step index
+``k`` is one more.  The index lives in the state, so a method holds nothing
+that counts steps; which arrays of a returned state a later step may
+overwrite is part of the contract (:class:`Method`, "Buffer lifetimes").
+:func:`khop.engines.local.integrate` owns the rest of the bookkeeping
+(recording, progress), so a method only writes one step.  A modelled
+channel or disturbance wraps a method (:func:`khop.stepping.perturbed.perturbed`);
+it is not a method of its own.
 
 Two methods:
 
@@ -18,6 +25,7 @@ Two methods:
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -26,13 +34,19 @@ import numpy as np
 from khop.control.controllers import TaskController
 from khop.control.dynamics import AgentModel
 from khop.control.observer import ObserverGains, observer_rates
+from khop.errors import KhopInputError
 from khop.network.graph import PairStructure
 from khop.scenario.schema import CommunicationSpec
 from khop.stepping.disturbance import Disturbances
 from khop.stepping.implicit import ActiveSets, BlockLassoSet, Pieces
-from khop.stepping.kernels import EulerKernel, kernel_choice
+from khop.stepping.kernels import KERNEL_ENV, KERNELS, NUMBA_MIN_PAIRS, EulerKernel
 
 __all__ = [
+    "kernel_choice",
+    "method_for",
+    "numba_installed",
+    "EULER",
+    "IMPLICIT",
     "METHODS",
     "ClosedLoop",
     "ImplicitBlocks",
@@ -55,7 +69,8 @@ class ClosedLoop:
     reference that the observers are compared against); the observers still
     run, so their errors can be read off the same way.  ``communication``
     (``[communication]``, None when perfect) and ``disturbance`` (``[agents]
-    disturbance``) model an imperfect world: :mod:`khop.stepping.perturbed` steps them.
+    disturbance``) model an imperfect world: :func:`khop.stepping.perturbed.perturbed`
+    wraps a method to step them.
     """
 
     structure: PairStructure
@@ -68,7 +83,8 @@ class ClosedLoop:
 
     @property
     def perturbed(self) -> bool:
-        """Whether the run models a channel or disturbances (:mod:`~khop.stepping.perturbed`)."""
+        """Whether the run models a channel or disturbances (:mod:`~khop.stepping.perturbed`
+        wraps its method)."""
         return self.communication is not None or self.disturbance is not None
 
     def input(self, x: np.ndarray, xhat: np.ndarray) -> np.ndarray:
@@ -80,7 +96,10 @@ class ClosedLoop:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class LoopState:
-    """The closed loop's state at one time.
+    """The closed loop's state at step ``k``, time ``k dt``.
+
+    A method's ``step`` returns a new one; what it may share with the buffers
+    of the run is in :class:`Method` ("Buffer lifetimes").
 
     Attributes
     ----------
@@ -94,6 +113,10 @@ class LoopState:
     u : ndarray, shape (n, N), optional
         The control input at this state, when the step that made it had to
         compute it anyway (the implicit input observer needs ``u(t+h)``).
+    k : int
+        The step index: 0 for the initial state, ``state.k + 1`` for what
+        ``step(..., state, ...)`` returns.  A perturbed run reads its
+        disturbance ``d(k)`` and its channel's step from it.
     """
 
     x: np.ndarray
@@ -102,12 +125,51 @@ class LoopState:
     warm: tuple[ActiveSets, ActiveSets] | None = None
     resolved: int = 0
     u: np.ndarray | None = None
+    k: int = 0
+
+
+def numba_installed() -> bool:
+    """Whether numba imports (asked only when a run would use it: importing it is slow).
+
+    An installed numba that does not import (built for another numpy) counts as absent.
+    """
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def kernel_choice(n_pairs: int) -> str:
+    """The Euler step a run of ``n_pairs`` pairs takes: ``"numba"`` (fused) or ``"numpy"``.
+
+    :data:`KERNEL_ENV` (``KHOP_KERNEL``) decides when set to ``numpy`` or
+    ``numba``; unset, empty or ``auto``, numba is used when it is installed
+    and ``n_pairs >= NUMBA_MIN_PAIRS``.  Below that numba is not even imported.
+
+    Raises
+    ------
+    KhopInputError
+        On an unknown value, or ``numba`` when numba is not installed.
+    """
+    wanted = os.environ.get(KERNEL_ENV, "").strip().lower() or "auto"
+    if wanted not in KERNELS:
+        raise KhopInputError(
+            f"{KERNEL_ENV}={os.environ[KERNEL_ENV]!r} is not one of {', '.join(KERNELS)}"
+        )
+    if wanted == "auto":  # small runs do not even look for numba
+        return "numba" if n_pairs >= NUMBA_MIN_PAIRS and numba_installed() else "numpy"
+    if wanted == "numba" and not numba_installed():
+        raise KhopInputError(
+            f"{KERNEL_ENV}=numba but numba is not installed; install khop[fast] or unset it"
+        )
+    return wanted
 
 
 def euler_init(loop: ClosedLoop, dt: float) -> EulerKernel | None:
     """The fused kernel's layout and buffers for this run, or ``None`` for the numpy path.
 
-    :func:`khop.stepping.kernels.kernel_choice` decides (numba for large runs, or
+    :func:`kernel_choice` decides (numba for large runs, or
     ``KHOP_KERNEL``).  The kernel computes a linear drift ``A xhat`` itself;
     a nonlinear model's drift is computed with numpy and passed in.
     """
@@ -143,8 +205,8 @@ def euler_step(
 
     With ``aux`` from :func:`euler_init` the observers take the fused kernel
     (the same floats); the returned estimates then live in ``aux``'s buffers
-    and are overwritten two steps later.  ``disturbance``, shape (n, N),
-    enters the plant only.
+    and are overwritten two steps later (:class:`Method`, "Buffer
+    lifetimes").  ``disturbance``, shape (n, N), enters the plant only.
     """
     model = loop.model
     fused = None
@@ -157,7 +219,7 @@ def euler_step(
         )
         fused = state.xhat + dt * xhat_dot, state.uhat + dt * uhat_dot
     x_next = plant_step(model, state.x, u, dt, disturbance)
-    return LoopState(x=x_next, xhat=fused[0], uhat=fused[1])
+    return LoopState(x=x_next, xhat=fused[0], uhat=fused[1], k=state.k + 1)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -236,7 +298,9 @@ def implicit_step(
     warm_u = blocks.input.cold_start(r_u) if state.warm is None else state.warm[1]
     err_u, warm_u, bad_u = blocks.input.step(r_u, warm_u)
     uhat_next = u_true if err_u is None else u_true - err_u.reshape(u_true.shape)
-    return LoopState(x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u, u_next)
+    return LoopState(
+        x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u, u_next, state.k + 1
+    )
 
 
 def nominal_control(loop: ClosedLoop, aux: object, state: LoopState) -> np.ndarray:
@@ -246,28 +310,95 @@ def nominal_control(loop: ClosedLoop, aux: object, state: LoopState) -> np.ndarr
 
 @dataclass(frozen=True, slots=True)
 class Method:
-    """A time-stepping method: ``init(loop, dt) -> aux`` once, then per step
-    ``u = control(loop, aux, state)`` and ``step(loop, aux, state, dt, u)``."""
+    """A time-stepping method: three functions over a frozen :class:`LoopState`.
+
+    * ``aux = init(loop, dt)``, once per run: the per-run constants (the
+      fused kernel's layout, the implicit problems for this step size) and
+      the buffers the run's steps reuse.
+    * ``u = control(loop, aux, state)``: the input at ``state``, shape (n, N).
+    * ``step(loop, aux, state, dt, u)``: the state one step later, with
+      ``k = state.k + 1``.  The methods of :data:`METHODS` also take
+      ``disturbance=d``, shape (n, N), added to the plants' rate only
+      (:func:`plant_step`); :func:`khop.stepping.perturbed.perturbed` passes
+      the loop's ``d(k)``.
+
+    Neither ``control`` nor ``step`` writes into the arrays of the state or
+    the ``u`` it is given, and the step index is the state's own, so a
+    method keeps no count of its own.  Steps are taken in order from one
+    ``aux``: a run's buffers (below) and its random streams (a channel's
+    losses, a noise disturbance) assume it.
+
+    Attributes
+    ----------
+    name, description : str
+    init, control, step : callable
+        As above.
+
+    Notes
+    -----
+    Buffer lifetimes: a returned state's arrays are fresh, except
+
+    * ``"euler"`` with the fused kernel (``aux`` an
+      :class:`~khop.stepping.kernels.EulerKernel`): ``xhat`` and ``uhat`` of
+      the state returned by step ``j`` are views of one of ``aux``'s two
+      buffers.  Step ``j + 1`` reads them and writes the other buffer, step
+      ``j + 2`` writes them: they hold while their state is the current or
+      the previous one, and are overwritten by the second step after the one
+      that made them.  A caller that keeps a state longer copies its
+      ``xhat`` and ``uhat`` (:func:`khop.engines.local.integrate`'s
+      recorders copy every sample they keep); ``x`` is fresh every step.
+    * through a channel (:func:`khop.stepping.perturbed.perturbed`), the
+      channel's rings belong to the run (``aux``) for its whole length:
+      ``control`` and ``step`` copy into them what they are handed, so a
+      state never shares memory with them.
+
+    The implicit method's work arrays (:meth:`ImplicitBlocks.work`) are
+    read only within the step that fills them.
+    """
 
     name: str
     init: Callable[[ClosedLoop, float], object]
-    step: Callable[[ClosedLoop, object, LoopState, float, np.ndarray], LoopState]
+    step: Callable[..., LoopState]
     description: str
     control: Callable[[ClosedLoop, object, LoopState], np.ndarray] = nominal_control
 
 
-#: Methods by name.
-METHODS: dict[str, Method] = {
-    "euler": Method(
-        "euler",
-        euler_init,
-        euler_step,
-        "forward Euler, the paper's method (error floor of order theta dt)",
-    ),
-    "implicit": Method(
-        "implicit",
-        implicit_init,
-        implicit_step,
-        "backward Euler on the sign terms: exact finite-time convergence",
-    ),
-}
+#: The paper's method.
+EULER = Method(
+    "euler",
+    euler_init,
+    euler_step,
+    "forward Euler, the paper's method (error floor of order theta dt)",
+)
+#: Backward Euler on the sign terms.
+IMPLICIT = Method(
+    "implicit",
+    implicit_init,
+    implicit_step,
+    "backward Euler on the sign terms: exact finite-time convergence",
+)
+#: The methods, by name: the one registry (a channel or disturbance wraps one of them,
+#: :func:`method_for`).
+METHODS: dict[str, Method] = {"euler": EULER, "implicit": IMPLICIT}
+
+
+def method_for(loop: ClosedLoop, name: str) -> Method:
+    """The method that steps ``loop``: ``METHODS[name]``, wrapped by
+    :func:`~khop.stepping.perturbed.perturbed` when the loop models a channel or disturbances.
+
+    A perfect loop gets ``METHODS[name]`` itself, so its floats are the
+    paper world's, bit for bit.
+
+    Raises
+    ------
+    KhopInputError
+        For a name that is not a key of :data:`METHODS`.
+    """
+    if name not in METHODS:
+        raise KhopInputError(f"unknown method {name!r}; valid: {', '.join(METHODS)}")
+    method = METHODS[name]
+    if not loop.perturbed:
+        return method
+    from khop.stepping.perturbed import perturbed  # the wrapper, for the loops that need it
+
+    return perturbed(method)

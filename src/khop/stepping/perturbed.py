@@ -1,9 +1,10 @@
 """Stepping an imperfect world: a modelled channel and disturbances on the plants.
 
 A loop with ``[communication]`` other than perfect, or with ``[agents]
-disturbance``, is stepped by the methods here instead of those of
-:mod:`khop.stepping.methods`; a perfect loop never comes here, so its floats are
-today's, bit for bit.  Per step ``k``:
+disturbance``, is stepped by its method wrapped here (:func:`perturbed`, as
+diffrax wraps a solver; :func:`khop.stepping.methods.method_for` picks): one registry of methods,
+:data:`khop.stepping.methods.METHODS`.  A perfect loop is never wrapped, so its
+floats are today's, bit for bit.  Per step ``k`` (the state's own index):
 
 1. :func:`perturbed_control` hands the channel (:class:`khop.stepping.channel.ChannelRuntime`)
    this step's states and estimates, computes ``u(k)`` with each agent's
@@ -36,12 +37,14 @@ treats the estimates depends on the channel:
   ``diag(n_p)`` and the true value by ``c_p``.
 
 Without a channel (a disturbance only) both methods are those of
-:mod:`khop.stepping.methods`, the plant taking ``d``.
+:mod:`khop.stepping.methods` as they are, the plant taking ``d``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import scipy.sparse as sp
@@ -52,23 +55,21 @@ from khop.scenario.schema import CHANNEL_KEYS
 from khop.stepping.channel import Channel, ChannelRuntime
 from khop.stepping.disturbance import disturbances_of
 from khop.stepping.methods import (
-    METHODS,
     ClosedLoop,
     ImplicitBlocks,
     LoopState,
     Method,
-    euler_step,
     implicit_init,
-    implicit_step,
-    nominal_control,
     plant_step,
 )
 
 __all__ = [
-    "PERTURBED",
-    "PerturbedRun",
+    "THROUGH_CHANNEL",
+    "ChannelForm",
+    "PerturbedAux",
     "perturbation",
     "perturbations_of",
+    "perturbed",
     "perturbed_control",
     "require_ideal",
 ]
@@ -118,35 +119,38 @@ def require_ideal(system, what: str) -> None:
         )
 
 
-@dataclass(eq=False)
-class PerturbedRun:
-    """A perturbed run's state beside the loop's: the method's own, the channel, the clock.
+@dataclass(frozen=True, slots=True, eq=False)
+class PerturbedAux:
+    """What a wrapped method's ``init`` builds: the method's own part, the channel, ``d``.
 
     Attributes
     ----------
     inner : object
-        What the method's ``init`` built: the fused kernel or the implicit
-        problems; with a channel, the implicit problems and their
-        factorisation (:class:`_Joint`) or the decoupled ones.
+        Without a channel, what the wrapped method's ``init`` built (the
+        fused kernel or the implicit problems); with one, what its channel
+        form needs (:data:`THROUGH_CHANNEL`): nothing for Euler, the implicit
+        problems and ``M``'s factorisation (:class:`_Joint`) or the per-pair ones.
     channel : ChannelRuntime or None
+        The run's rings and links, owned by the run for its whole length:
+        ``control`` hands in step ``k``'s values (the implicit step, step
+        ``k + 1``'s), the steps read what was received; the rings keep
+        copies, so no state shares memory with them.
     disturbance : callable or None
-        ``d(k, t)``, shape (n, N) (:meth:`khop.stepping.disturbance.Disturbances.runtime`).
+        ``d(k, t)``, shape (n, N) (:meth:`khop.stepping.disturbance.Disturbances.runtime`);
+        a noise disturbance draws once per step, so steps are taken in order.
     dt : float
-    k : int
-        The step about to be taken.
     """
 
     inner: object
     channel: ChannelRuntime | None
     disturbance: object
     dt: float
-    k: int = 0
 
-    def disturbance_now(self) -> np.ndarray | None:
-        """``d(k)`` of the step about to be taken (None without a disturbance)."""
+    def disturbance_at(self, k: int) -> np.ndarray | None:
+        """``d(k)``, the disturbance over step ``k`` (None without a disturbance)."""
         if self.disturbance is None:
             return None
-        return self.disturbance(self.k, self.k * self.dt)
+        return self.disturbance(k, k * self.dt)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -166,26 +170,97 @@ class _Joint:
     M: object  # scipy.sparse.linalg.SuperLU of M
 
 
-def _init(name: str):
-    def init(loop: ClosedLoop, dt: float) -> PerturbedRun:
-        channel = None
-        if loop.communication is not None:
-            channel = ChannelRuntime(
-                loop.structure, loop.controller, Channel.from_spec(loop.communication, dt)
-            )
-        if channel is None or name == "euler":
-            inner = METHODS[name].init(loop, dt) if channel is None else None
-        elif channel.exact_estimates:
-            from scipy.sparse.linalg import splu
+@dataclass(frozen=True, slots=True)
+class ChannelForm:
+    """How a method steps through a modelled channel.
 
-            M = sp.csc_matrix(loop.structure.M)
-            inner = _Joint(implicit_init(loop, dt), splu(M) if M.shape[0] else None)
-        else:
-            inner = _decoupled_blocks(loop, dt)
-        disturbance = None if loop.disturbance is None else loop.disturbance.runtime()
-        return PerturbedRun(inner, channel, disturbance, dt)
+    Attributes
+    ----------
+    init : callable
+        ``init(loop, dt, channel) -> inner``: the problems the form needs.
+    step : callable
+        ``step(loop, aux, state, dt, u, d) -> LoopState``, with ``aux`` a
+        :class:`PerturbedAux` and ``d`` the disturbance over the step (or None).
+    """
 
-    return init
+    init: Callable[[ClosedLoop, float, ChannelRuntime], object]
+    step: Callable[..., LoopState]
+
+
+def perturbed(method: Method) -> Method:
+    """``method`` wrapped to step a modelled channel and disturbances (as diffrax wraps a solver).
+
+    The wrapped ``init`` returns a :class:`PerturbedAux`.  Without a channel
+    (a disturbance only), ``control`` and ``step`` are ``method``'s own on
+    ``aux.inner``, the step given ``d(k)`` for the state's ``k``.  With one,
+    ``control`` hands the channel the state's values and computes ``u(k)``
+    from what each agent received (:func:`perturbed_control`), and ``step``
+    is the method's form in :data:`THROUGH_CHANNEL` (module docstring).
+
+    Raises
+    ------
+    KhopInputError
+        From ``init``, when the loop has a channel and ``method`` has no
+        channel form.
+    """
+    return Method(
+        method.name,
+        partial(_init, method),
+        partial(_step, method),
+        method.description,
+        partial(_control, method),
+    )
+
+
+def _channel_form(method: Method) -> ChannelForm:
+    if method.name not in THROUGH_CHANNEL:
+        raise KhopInputError(
+            f"method {method.name!r} cannot step a modelled [communication]; "
+            f"use one of {', '.join(THROUGH_CHANNEL)}"
+        )
+    return THROUGH_CHANNEL[method.name]
+
+
+def _init(method: Method, loop: ClosedLoop, dt: float) -> PerturbedAux:
+    channel = None
+    if loop.communication is not None:
+        form = _channel_form(method)
+        channel = ChannelRuntime(
+            loop.structure, loop.controller, Channel.from_spec(loop.communication, dt)
+        )
+        inner = form.init(loop, dt, channel)
+    else:
+        inner = method.init(loop, dt)
+    disturbance = None if loop.disturbance is None else loop.disturbance.runtime()
+    return PerturbedAux(inner, channel, disturbance, dt)
+
+
+def _control(method: Method, loop: ClosedLoop, aux: PerturbedAux, state: LoopState):
+    if aux.channel is None:
+        return method.control(loop, aux.inner, state)
+    return perturbed_control(loop, aux, state)
+
+
+def _step(method: Method, loop: ClosedLoop, aux: PerturbedAux, state: LoopState, dt, u):
+    d = aux.disturbance_at(state.k)
+    if aux.channel is None:
+        return method.step(loop, aux.inner, state, dt, u, disturbance=d)
+    return _channel_form(method).step(loop, aux, state, dt, u, d)
+
+
+def _no_problems(loop: ClosedLoop, dt: float, channel: ChannelRuntime) -> None:
+    """Euler through a channel reads received values with numpy: no kernel, no problems."""
+    return None
+
+
+def _implicit_problems(loop: ClosedLoop, dt: float, channel: ChannelRuntime):
+    """The perfect step's problems where estimates arrive exact, else the per-pair ones."""
+    if channel.exact_estimates:
+        from scipy.sparse.linalg import splu
+
+        M = sp.csc_matrix(loop.structure.M)
+        return _Joint(implicit_init(loop, dt), splu(M) if M.shape[0] else None)
+    return _decoupled_blocks(loop, dt)
 
 
 def _decoupled_blocks(loop: ClosedLoop, dt: float) -> ImplicitBlocks:
@@ -195,57 +270,40 @@ def _decoupled_blocks(loop: ClosedLoop, dt: float) -> ImplicitBlocks:
     return implicit_init(loop, dt, alone)
 
 
-def _control(loop: ClosedLoop, ch: ChannelRuntime, k: int, x, xhat) -> np.ndarray:
+def _control_received(loop: ClosedLoop, ch: ChannelRuntime, k: int, x, xhat) -> np.ndarray:
     """``u(k)`` from the 1-hop states as received at step ``k`` (after ``x(k)`` was pushed)."""
     if loop.centralised:
         return loop.controller.centralised_input(x)
     return loop.controller.input_received(ch.neighbour_states(k), x, xhat)
 
 
-def perturbed_control(loop: ClosedLoop, run: PerturbedRun, state: LoopState) -> np.ndarray:
+def perturbed_control(loop: ClosedLoop, aux: PerturbedAux, state: LoopState) -> np.ndarray:
     """``u(k)``: the controller with each agent's 1-hop terms as the channel delivered them."""
-    ch, k = run.channel, run.k
-    if ch is None:
-        return nominal_control(loop, run, state)
+    ch, k = aux.channel, state.k
     for name, values in (("x", state.x), ("xhat", state.xhat), ("uhat", state.uhat)):
         ch.push(name, k, values)  # the implicit step may have pushed them already
-    u = _control(loop, ch, k, state.x, state.xhat) if state.u is None else state.u
+    u = _control_received(loop, ch, k, state.x, state.xhat) if state.u is None else state.u
     ch.push("u", k, u)
     return u
 
 
-def _euler(loop: ClosedLoop, run: PerturbedRun, state: LoopState, dt: float, u) -> LoopState:
-    d, ch = run.disturbance_now(), run.channel
-    if ch is None:
-        out = euler_step(loop, run.inner, state, dt, u, disturbance=d)
-    else:
-        g, k = loop.gains, run.k
-        xi = summed_received(ch.terms, ch.received("x", state.x, k, k), state.xhat)
-        rho = summed_received(ch.terms, ch.received("u", u, k, k), state.uhat)
-        xhat_dot, uhat_dot = rates_from_innovations(
-            xi, rho, g.omega, g.theta, g.pi, g.G, loop.model, state.xhat, state.uhat
-        )
-        x_next = plant_step(loop.model, state.x, u, dt, d)
-        out = LoopState(x_next, state.xhat + dt * xhat_dot, state.uhat + dt * uhat_dot)
-    run.k += 1
-    return out
+def _euler_channel(loop: ClosedLoop, aux: PerturbedAux, state: LoopState, dt, u, d) -> LoopState:
+    """The paper's update with received values in place of the true ones (numpy)."""
+    g, ch, k = loop.gains, aux.channel, state.k
+    xi = summed_received(ch.terms, ch.received("x", state.x, k, k), state.xhat)
+    rho = summed_received(ch.terms, ch.received("u", u, k, k), state.uhat)
+    xhat_dot, uhat_dot = rates_from_innovations(
+        xi, rho, g.omega, g.theta, g.pi, g.G, loop.model, state.xhat, state.uhat
+    )
+    x_next = plant_step(loop.model, state.x, u, dt, d)
+    return LoopState(x_next, state.xhat + dt * xhat_dot, state.uhat + dt * uhat_dot, k=k + 1)
 
 
-def _implicit(loop: ClosedLoop, run: PerturbedRun, state: LoopState, dt: float, u) -> LoopState:
-    d, ch = run.disturbance_now(), run.channel
-    if ch is None:
-        out = implicit_step(loop, run.inner, state, dt, u, disturbance=d)
-    else:
-        out = _implicit_channel(loop, run, state, dt, u, d)
-    run.k += 1
-    return out
-
-
-def _implicit_channel(loop, run, state, dt, u, d) -> LoopState:
+def _implicit_channel(loop, aux: PerturbedAux, state: LoopState, dt, u, d) -> LoopState:
     """One implicit step through the channel, joint or per pair (module docstring)."""
-    ch, k, model = run.channel, run.k, loop.model
-    joint = isinstance(run.inner, _Joint)
-    blocks = run.inner.blocks if joint else run.inner
+    ch, k, model = aux.channel, state.k, loop.model
+    joint = isinstance(aux.inner, _Joint)
+    blocks = aux.inner.blocks if joint else aux.inner
     x_next = plant_step(model, state.x, u, dt, d)
     ch.push("x", k + 1, x_next)
     explicit = state.uhat if model.is_zero else model.drift(state.xhat) + state.uhat
@@ -257,10 +315,10 @@ def _implicit_channel(loop, run, state, dt, u, d) -> LoopState:
             own, estimate = x_next, state.xhat
         else:  # u(t+h), from the new estimates and the 1-hop states received at k + 1
             ch.push("xhat", k + 1, solved[0][0])
-            u_next = _control(loop, ch, k + 1, x_next, solved[0][0])
+            u_next = _control_received(loop, ch, k + 1, x_next, solved[0][0])
             ch.push("u", k + 1, u_next)
             own, estimate = u_next, state.uhat
-        target, shift = (_joint_target if joint else _own_target)(loop, run, kind, own, dt)
+        target, shift = (_joint_target if joint else _own_target)(loop, aux, k, kind, own, dt)
         r = target - estimate
         if kind == "x":
             r -= dt * explicit
@@ -272,20 +330,20 @@ def _implicit_channel(loop, run, state, dt, u, d) -> LoopState:
         new = target if err is None else target - err.reshape(target.shape)
         solved.append((new if shift is None else new + shift, start, bad))
     (xhat_next, warm_x, bad_x), (uhat_next, warm_u, bad_u) = solved
-    return LoopState(x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u, u_next)
+    return LoopState(x_next, xhat_next, uhat_next, (warm_x, warm_u), bad_x + bad_u, u_next, k + 1)
 
 
-def _joint_target(loop, run, kind, own, dt):
+def _joint_target(loop, aux: PerturbedAux, k: int, kind, own, dt):
     """The perfect step's target, each pair's true ``v_l(t+h)``, and the relays' shift
     ``M^{-1} delta`` (None where every relayed value is exact)."""
-    shift = run.channel.relay_offsets(kind, own, run.k + 1)
+    shift = aux.channel.relay_offsets(kind, own, k + 1)
     target = np.take(own, loop.structure.target, axis=0)
-    return target, None if shift is None else run.inner.M.solve(shift)
+    return target, None if shift is None else aux.inner.M.solve(shift)
 
 
-def _own_target(loop, run, kind, own, dt):
+def _own_target(loop, aux: PerturbedAux, k: int, kind, own, dt):
     """``c_p``, the mean of what pair ``p`` received, where the true value stood; no shift."""
-    ch, k, model = run.channel, run.k, loop.model
+    ch, model = aux.channel, loop.model
     received = ch.received(kind, own, k, k + 1)
     if kind == "x":
         # A neighbour's estimate of step k, advanced by the explicit part of its own
@@ -299,8 +357,9 @@ def _own_target(loop, run, kind, own, dt):
     return mean, None
 
 
-#: The methods of :data:`khop.stepping.methods.METHODS`, for perturbed loops.
-PERTURBED: dict[str, Method] = {
-    name: Method(name, _init(name), step, METHODS[name].description, perturbed_control)
-    for name, step in (("euler", _euler), ("implicit", _implicit))
+#: Each method's form through a modelled channel, by the method's name: a channel
+#: changes what the innovations are built from, which is each method's own business.
+THROUGH_CHANNEL: dict[str, ChannelForm] = {
+    "euler": ChannelForm(_no_problems, _euler_channel),
+    "implicit": ChannelForm(_implicit_problems, _implicit_channel),
 }

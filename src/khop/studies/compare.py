@@ -16,21 +16,35 @@ The communication accounting (what each scheme stores and sends) is in
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from msgspec import UNSET
 
 from khop import __version__
 from khop.control.agent import COMMUNICATION_RULE, CommunicationLoad, communication_load
 from khop.engines.run import simulate
 from khop.errors import KhopInputError
-from khop.results.files import atomic_write, write_folder, write_json
+from khop.results.files import atomic_write, write_json
+from khop.results.folder import write_folder
 from khop.results.result import SimulationResult
 from khop.results.summaries import design_report, label
 from khop.scenario.spec import Scenario
+from khop.studies.catalogue import COMPARE_JSON
+from khop.studies.contracts import (
+    CentralisedAgent,
+    CentralisedScheme,
+    ComparisonReport,
+    FinalGap,
+    GainMax,
+    ObserverAgent,
+    ObserverScheme,
+    RunGap,
+    Schemes,
+    Send,
+)
 from khop.system import System, build_system
 
 __all__ = ["SCHEME_NAMES", "Comparison", "compare"]
@@ -46,7 +60,7 @@ def _centralised_links(result: SimulationResult) -> tuple[np.ndarray, np.ndarray
 
 
 # --------------------------------------------------------------- helpers
-def _gap(x: np.ndarray, reference: np.ndarray, objective: str) -> dict:
+def _gap(x: np.ndarray, reference: np.ndarray, objective: str) -> RunGap:
     """How far one final configuration lies from the reference's.
 
     Parameters
@@ -55,15 +69,14 @@ def _gap(x: np.ndarray, reference: np.ndarray, objective: str) -> dict:
         Final states.
     """
     dist = np.linalg.norm(x - reference, axis=1)
-    out = {
-        "max_agent_distance": float(dist.max()),
-        "agent_distance": [float(d) for d in dist],
-        "mean_distance": float(np.linalg.norm(x.mean(axis=0) - reference.mean(axis=0))),
-    }
-    if objective == "consensus":
+    mean = float(np.linalg.norm(x.mean(axis=0) - reference.mean(axis=0)))
+    return RunGap(
+        max_agent_distance=float(dist.max()),
+        agent_distance=tuple(float(d) for d in dist),
+        mean_distance=mean,
         # Both runs agree on a point; the gap between the two is the shift.
-        out["agreement_shift"] = out["mean_distance"]
-    return out
+        agreement_shift=mean if objective == "consensus" else UNSET,
+    )
 
 
 # --------------------------------------------------------------- comparison
@@ -103,18 +116,18 @@ class Comparison:
         result = getattr(self, scheme)
         return communication_load(result.system.structure, result.system.model.dim)
 
-    def final_gap(self) -> dict:
+    def final_gap(self) -> FinalGap:
         """Final configurations of the observer-fed runs against the centralised one.
 
         Returns
         -------
-        dict
-            ``{"reference": "centralised", "khop": {...}, "predecessor": {...}}``,
-            each with ``max_agent_distance`` (``max_i ||x_i(T) - x_i^c(T)||``
-            over the full state), ``agent_distance`` (per agent),
-            ``mean_distance`` (between the two final means) and, for
-            consensus, ``agreement_shift`` (the same number: how far the
-            agreement point moved).
+        FinalGap
+            ``reference`` ("centralised"), ``khop`` and ``predecessor``, each
+            with ``max_agent_distance`` (``max_i ||x_i(T) - x_i^c(T)||`` over
+            the full state), ``agent_distance`` (per agent), ``mean_distance``
+            (between the two final means) and, for consensus,
+            ``agreement_shift`` (the same number: how far the agreement point
+            moved).
         """
         partial = [
             name
@@ -129,21 +142,23 @@ class Comparison:
             )
         ref = self.centralised.trajectory.x[-1]
         kind = self.scenario.controller.type
-        return {
-            "reference": "centralised",
-            "khop": _gap(self.khop.trajectory.x[-1], ref, kind),
-            "predecessor": _gap(self.predecessor.trajectory.x[-1], ref, kind),
-        }
+        return FinalGap(
+            reference="centralised",
+            khop=_gap(self.khop.trajectory.x[-1], ref, kind),
+            predecessor=_gap(self.predecessor.trajectory.x[-1], ref, kind),
+        )
 
-    def to_dict(self) -> dict:
-        """The comparison as JSON-ready data (``compare.json``).
+    def to_dict(self) -> ComparisonReport:
+        """The comparison as its typed contract (``compare.json``).
 
         Returns
         -------
-        dict
-            ``{"scenario", "objective", ..., "communication_rule", "schemes":
-            {"khop": {...}, "predecessor": {...}, "centralised": {...}},
-            "final_configuration_gap": {...}}``; each scheme has
+        ComparisonReport
+            Frozen, built once, read as a dict (``["schemes"]["khop"]``) or by
+            attribute (``.schemes.khop``), ``.to_dict()`` for plain builtins
+            (:mod:`khop.studies.contracts`, docs/results.md): ``scenario,
+            objective, ..., communication_rule, schemes (khop, predecessor,
+            centralised), final_configuration_gap``; each scheme has
             ``estimates_total``, ``floats_per_step_total``,
             ``objective_error_final`` and ``agents``, one entry per agent
             with ``label``, ``M_eigmin``, ``M_eigmax``, the gains beside their
@@ -152,42 +167,39 @@ class Comparison:
             and ``sends`` (per neighbour: ``to``, ``floats``, ``own``,
             ``relayed``, ``estimates``, the last three in floats).
         """
-        if "dict" not in self._cache:
-            self._cache["dict"] = self._to_dict()
-        return copy.deepcopy(self._cache["dict"])
+        if "report" not in self._cache:
+            self._cache["report"] = self._report()
+        return self._cache["report"]
 
-    def _to_dict(self) -> dict:
+    def _report(self) -> ComparisonReport:
         sc = self.scenario
-        schemes = {
-            "khop": self._observer_scheme("khop"),
-            "predecessor": self._observer_scheme("predecessor"),
-            "centralised": self._centralised_scheme(),
-        }
         gap = self.final_gap()
-        for name in ("khop", "predecessor"):
-            for agent, d in zip(schemes[name]["agents"], gap[name]["agent_distance"], strict=True):
-                agent["final_distance_to_centralised"] = d
-        return {
-            "scenario": sc.name,
-            "objective": sc.controller.type,
-            "n": sc.network.n,
-            "k": sc.k,
-            "dim": self.khop.system.model.dim,
-            "model": self.khop.system.model.name,
-            "method": sc.simulation.method,
-            "dt": sc.simulation.dt,
-            "T": sc.simulation.T,
-            "tolerance": sc.simulation.tolerance,
-            "communication_rule": COMMUNICATION_RULE,
-            "gains": "the k-hop design's, for both observer schemes"
+        return ComparisonReport(
+            scenario=sc.name,
+            objective=sc.controller.type,
+            n=int(sc.network.n),
+            k=int(sc.k),
+            dim=int(self.khop.system.model.dim),
+            model=self.khop.system.model.name,
+            method=sc.simulation.method,
+            dt=sc.simulation.dt,
+            T=sc.simulation.T,
+            tolerance=sc.simulation.tolerance,
+            communication_rule=COMMUNICATION_RULE,
+            gains="the k-hop design's, for both observer schemes"
             if self.same_gains
             else "each scheme's own design",
-            "schemes": schemes,
-            "final_configuration_gap": gap,
-            "khop_version": __version__,
-        }
+            schemes=Schemes(
+                khop=self._observer_scheme("khop", gap.khop.agent_distance),
+                predecessor=self._observer_scheme("predecessor", gap.predecessor.agent_distance),
+                centralised=self._centralised_scheme(),
+            ),
+            final_configuration_gap=gap,
+            khop_version=__version__,
+        )
 
-    def _observer_scheme(self, name: str) -> dict:
+    def _observer_scheme(self, name: str, distances: tuple[float, ...]) -> ObserverScheme:
+        """One observer-fed run; ``distances``: each agent's final distance to the reference."""
         result = getattr(self, name)
         summary = result.summary()
         des = design_report(result.system)
@@ -196,113 +208,109 @@ class Comparison:
         sent = load.floats_sent()
         N = load.dim
         agents = []
-        for i, (s, d) in enumerate(zip(summary["agents"], des["agents"], strict=True)):
+        rows = zip(summary.agents, des.agents, distances, strict=True)
+        for i, (s, d, distance) in enumerate(rows):
             links = np.flatnonzero(load.sender == i)
             agents.append(
-                {
-                    "label": s["label"],
-                    "estimators": d["estimators"],
-                    "M_eigmin": d["M_eigmin"],
-                    "M_eigmax": d["M_eigmax"],
-                    "omega": d["omega"],
-                    "omega_min": d["omega_min"],
-                    "theta": d["theta"],
-                    "theta_min": d["theta_min"],
-                    "pi": d["pi"],
-                    "pi_min": d["pi_min"],
-                    "Tx_bound": s["Tx_bound"],
-                    "state_converged_at": s["state_converged_at"],
-                    "state_verdict": s["state_verdict"],
-                    "state_verdict_reason": s["state_verdict_reason"],
-                    "Tu_bound": s["Tu_bound"],
-                    "input_converged_at": s["input_converged_at"],
-                    "input_verdict": s["input_verdict"],
-                    "input_verdict_reason": s["input_verdict_reason"],
-                    "state_error_final": s["state_error_final"],
-                    "estimates_stored": int(load.estimates_stored[i]),
-                    "floats_per_step": int(sent[i]),
-                    "sends": [
-                        {
-                            "to": label(labels[load.receiver[e]]),
-                            "floats": int(load.floats[e]),
-                            "own": 2 * N,
-                            "relayed": 2 * N * int(load.relayed[e]),
-                            "estimates": 2 * N * int(load.shared_estimates[e]),
-                        }
+                ObserverAgent(
+                    label=s.label,
+                    estimators=d.estimators,
+                    M_eigmin=d.M_eigmin,
+                    M_eigmax=d.M_eigmax,
+                    omega=d.omega,
+                    omega_min=d.omega_min,
+                    theta=d.theta,
+                    theta_min=d.theta_min,
+                    pi=d.pi,
+                    pi_min=d.pi_min,
+                    Tx_bound=s.Tx_bound,
+                    state_converged_at=s.state_converged_at,
+                    state_verdict=s.state_verdict,
+                    state_verdict_reason=s.state_verdict_reason,
+                    Tu_bound=s.Tu_bound,
+                    input_converged_at=s.input_converged_at,
+                    input_verdict=s.input_verdict,
+                    input_verdict_reason=s.input_verdict_reason,
+                    state_error_final=s.state_error_final,
+                    estimates_stored=int(load.estimates_stored[i]),
+                    floats_per_step=int(sent[i]),
+                    sends=tuple(
+                        Send(
+                            to=label(labels[load.receiver[e]]),
+                            floats=int(load.floats[e]),
+                            own=2 * N,
+                            relayed=2 * N * int(load.relayed[e]),
+                            estimates=2 * N * int(load.shared_estimates[e]),
+                        )
                         for e in links
-                    ],
-                }
+                    ),
+                    final_distance_to_centralised=distance,
+                )
             )
+        live = [a for a in agents if a.estimators]
 
-        def slowest(key: str):
+        def slowest(times: list) -> float | None:
             # Null if some agent's estimates never settle below tolerance.
-            times = [a[key] for a in agents if a["estimators"]]
             return None if None in times else (max(times) if times else 0.0)
 
-        live = [a for a in agents if a["estimators"]]
-        return {
-            "scheme": name,
-            "controller_feed": "observers",
-            "pairs": result.system.structure.n_pairs,
-            "estimates_total": load.estimates_total,
-            "floats_per_step_total": load.floats_total,
-            "objective_error_initial": summary["objective_error_initial"],
-            "objective_error_final": summary["objective_error_final"],
-            "objective_converged_at": summary["objective_converged_at"],
-            "state_converged_max": slowest("state_converged_at"),
-            "input_converged_max": slowest("input_converged_at"),
-            # The price of speed: the largest gain of each kind over the targets.
-            "gain_max": {
-                g: max((a[g] for a in live), default=0.0) for g in ("omega", "theta", "pi")
-            },
-            "euler_dt_max": des["euler_dt_max"],
-            "warnings": des["warnings"],
-            "agents": agents,
+        # The price of speed: the largest gain of each kind over the targets.
+        gain_max = {
+            g: max((getattr(a, g) for a in live), default=0.0) for g in ("omega", "theta", "pi")
         }
+        return ObserverScheme(
+            scheme=name,
+            controller_feed="observers",
+            pairs=int(result.system.structure.n_pairs),
+            estimates_total=int(load.estimates_total),
+            floats_per_step_total=int(load.floats_total),
+            objective_error_initial=summary.objective_error_initial,
+            objective_error_final=summary.objective_error_final,
+            objective_converged_at=summary.objective_converged_at,
+            state_converged_max=slowest([a.state_converged_at for a in live]),
+            input_converged_max=slowest([a.input_converged_at for a in live]),
+            gain_max=GainMax(**gain_max),
+            euler_dt_max=des.euler_dt_max,
+            warnings=des.warnings,
+            agents=tuple(agents),
+        )
 
-    def _centralised_scheme(self) -> dict:
+    def _centralised_scheme(self) -> CentralisedScheme:
         result = self.centralised
         summary = result.summary()
         labels = result.system.structure.network.labels
         N = result.system.model.dim
         src, dst = _centralised_links(result)
         agents = []
-        for i, s in enumerate(summary["agents"]):
+        for i, s in enumerate(summary.agents):
             to = np.sort(dst[src == i])
             agents.append(
-                {
-                    "label": s["label"],
-                    "estimators": 0,
-                    "M_eigmin": None,
-                    "M_eigmax": None,
-                    "Tx_bound": None,
-                    "state_converged_at": None,
-                    "estimates_stored": 0,
-                    "floats_per_step": int(N * len(to)),
-                    "sends": [
-                        {
-                            "to": label(labels[j]),
-                            "floats": N,
-                            "own": N,
-                            "relayed": 0,
-                            "estimates": 0,
-                        }
+                CentralisedAgent(
+                    label=s.label,
+                    estimators=0,
+                    M_eigmin=None,
+                    M_eigmax=None,
+                    Tx_bound=None,
+                    state_converged_at=None,
+                    estimates_stored=0,
+                    floats_per_step=int(N * len(to)),
+                    sends=tuple(
+                        Send(to=label(labels[j]), floats=N, own=N, relayed=0, estimates=0)
                         for j in to
-                    ],
-                }
+                    ),
+                )
             )
-        return {
-            "scheme": "centralised",
-            "controller_feed": "true states (centralised)",
-            "links": "task edges, direct (not the communication graph)",
-            "pairs": 0,
-            "estimates_total": 0,
-            "floats_per_step_total": int(N * len(src)),
-            "objective_error_initial": summary["objective_error_initial"],
-            "objective_error_final": summary["objective_error_final"],
-            "objective_converged_at": summary["objective_converged_at"],
-            "agents": agents,
-        }
+        return CentralisedScheme(
+            scheme="centralised",
+            controller_feed="true states (centralised)",
+            links="task edges, direct (not the communication graph)",
+            pairs=0,
+            estimates_total=0,
+            floats_per_step_total=int(N * len(src)),
+            objective_error_initial=summary.objective_error_initial,
+            objective_error_final=summary.objective_error_final,
+            objective_converged_at=summary.objective_converged_at,
+            agents=tuple(agents),
+        )
 
     # ----------------------------------------------------------- figures, files
     def plot(self) -> dict:
@@ -330,7 +338,7 @@ class Comparison:
 
         def write(out: Path) -> dict[str, Path]:
             written: dict[str, Path] = {}
-            written["compare"] = write_json(out / "compare.json", self.to_dict())
+            written["compare"] = write_json(out / COMPARE_JSON, self.to_dict().to_dict())
             pngs: dict[str, bytes] = {}
             if figures:
                 from khop.plotting import figure_png

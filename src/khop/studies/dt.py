@@ -1,11 +1,20 @@
 """Convergence studies: how the error floor and the cost depend on the step size.
 
 :func:`study_dt` runs a scenario with each method over a range of steps and
-measures, per run, the *error floor* (the largest state-estimation error of
-any agent over the last part of the horizon, after the transient) and the
-wall time.  Forward Euler's floor grows in proportion to ``dt`` (the sign
-terms chatter with amplitude of order ``theta dt``); the implicit method's
-floor is exactly zero.
+measures, per run, the *error floor* and the wall time.  Forward Euler's
+floor grows in proportion to ``dt`` (the sign terms chatter with amplitude
+of order ``theta dt``); the implicit method's floor is exactly zero.
+
+Two floors, both over the last :data:`TAIL_FRACTION` of the horizon (after
+the transient), each with its own name:
+
+* :func:`floor_max`, this study's: the largest error of any agent at any
+  sample of the tail, the chattering's full amplitude;
+* :func:`floor_median`, the robustness studies' (:mod:`khop.studies.sweeps`):
+  the median over the tail's samples of the worst agent's error, so that a
+  rare late spike (a lost message, a noisy relay) does not set it.
+
+On the paper's run (Euler, dt = 1e-3, T = 3) they are 5.1e-3 and 4.5e-3.
 """
 
 from __future__ import annotations
@@ -19,16 +28,58 @@ import numpy as np
 
 from khop.engines.run import simulate
 from khop.errors import KhopInputError
-from khop.results.files import atomic_write, write_folder, write_json
+from khop.results.files import atomic_write, write_json
+from khop.results.folder import write_folder
 from khop.scenario.spec import Scenario
+from khop.studies.catalogue import study_stem
 from khop.system import build_system
 
-__all__ = ["DEFAULT_DTS", "DtStudy", "check_some_ran", "study_dt", "timed_run"]
+__all__ = [
+    "DEFAULT_DTS",
+    "TAIL_FRACTION",
+    "DtStudy",
+    "check_some_ran",
+    "floor_max",
+    "floor_median",
+    "study_dt",
+    "tail_of",
+    "timed_run",
+]
 
 #: The default grid: 1e-4 .. 1e-2, three points a decade.
 DEFAULT_DTS = (1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2)
-#: The floor is measured over this last fraction of the horizon.
+#: Both floors are measured over this last fraction of the horizon.
 TAIL_FRACTION = 0.2
+
+
+def tail_of(t: np.ndarray) -> np.ndarray:
+    """The samples of the last :data:`TAIL_FRACTION` of the run, a mask of shape (n_samples,)."""
+    return t >= t[-1] * (1 - TAIL_FRACTION)
+
+
+def floor_max(t: np.ndarray, errors: np.ndarray) -> float:
+    """The *max floor*: the largest error over the tail, of any agent (``khop study dt``'s).
+
+    Parameters
+    ----------
+    t : ndarray, shape (n_samples,)
+    errors : ndarray, shape (n_samples, n_agents)
+    """
+    return float(errors[tail_of(t)].max())
+
+
+def floor_median(t: np.ndarray, errors: np.ndarray) -> float:
+    """The *median floor*: the median over the tail's samples of the worst agent's error
+    (the robustness studies'), so that a rare late spike does not set it.
+
+    Parameters
+    ----------
+    t : ndarray, shape (n_samples,)
+    errors : ndarray, shape (n_samples, n_agents), or (n_samples,) for one error
+        (the objective's).
+    """
+    tail = errors[tail_of(t)]
+    return float(np.median(tail if tail.ndim == 1 else tail.max(axis=1)))
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -43,7 +94,9 @@ class DtStudy:
     rows : tuple of dict
         One per (method, dt): ``method, dt, steps, floor, floor_relative,
         input_floor, wall_time, objective_error_final, status`` (``status``
-        is ``"ok"`` or why the run was skipped).
+        is ``"ok"`` or why the run was skipped).  ``floor`` and
+        ``input_floor`` are :func:`floor_max` of the state and input errors,
+        ``floor_relative`` the state's over the largest ``|x|``.
     """
 
     scenario: Scenario
@@ -51,11 +104,13 @@ class DtStudy:
     rows: tuple[dict, ...]
 
     def to_dict(self) -> dict:
-        """JSON-ready: ``{"scenario", "T", "tail_fraction", "runs": [...]}``."""
+        """JSON-ready: ``{"scenario", "T", "tail_fraction", "floor_statistic", "runs"}``;
+        ``floor_statistic`` is ``"max"`` (:func:`floor_max`)."""
         return {
             "scenario": self.scenario.name,
             "T": self.T,
             "tail_fraction": TAIL_FRACTION,
+            "floor_statistic": "max",
             "runs": [dict(r) for r in self.rows],
         }
 
@@ -84,9 +139,10 @@ class DtStudy:
         png_bytes = figure_png(self.plot())
 
         def write(out: Path) -> dict[str, Path]:
-            png = out / "study_dt.png"
+            stem = study_stem("dt")
+            png = out / f"{stem}.png"
             atomic_write(png, lambda p: p.write_bytes(png_bytes))
-            return {"json": write_json(out / "study_dt.json", self.to_dict()), "figure": png}
+            return {"json": write_json(out / f"{stem}.json", self.to_dict()), "figure": png}
 
         return write_folder(folder, write)
 
@@ -185,8 +241,7 @@ def _skipped(method: str, dt: float, why: str) -> dict:
 
 def _measure(result, method: str, dt: float, wall: float) -> dict:
     t = result.t
-    tail = t >= t[-1] * (1 - TAIL_FRACTION)
-    floor = float(result.state_errors()[tail].max())
+    floor = floor_max(t, result.state_errors())
     scale = result.state_scale() or 1.0
     return {
         "method": method,
@@ -194,7 +249,7 @@ def _measure(result, method: str, dt: float, wall: float) -> dict:
         "steps": result.trajectory.steps,
         "floor": floor,
         "floor_relative": floor / scale,
-        "input_floor": float(result.input_errors()[tail].max()),
+        "input_floor": floor_max(t, result.input_errors()),
         "wall_time": wall,
         "objective_error_final": float(result.objective_errors()[-1]),
         "status": "ok",

@@ -12,16 +12,18 @@ delays on the 2-hop propagation and about disturbances):
   of the scenario's own set to it, or a constant on every agent if it has
   none).
 
-Each run is measured as :mod:`khop.studies.dt` measures one: the *floor* of an
-error is the median, over the last :data:`TAIL_FRACTION` of the horizon, of
-the worst agent's error (a median, so a rare late spike does not set it);
-each agent's convergence time is when its error last came below the
-tolerance and stayed (:func:`khop.results.metrics.converged_at`).
+Each run's *floor* of an error is its median floor
+(:func:`khop.studies.dt.floor_median`): the median, over the last
+:data:`~khop.studies.dt.TAIL_FRACTION` of the horizon, of the worst agent's
+error, so that a rare late spike (a lost message, a noisy relay) does not
+set it.  It is not ``khop study dt``'s floor, the largest error over the
+same tail (:func:`~khop.studies.dt.floor_max`), which sits higher.  Each
+agent's convergence time is when its error last came below the tolerance
+and stayed (:func:`khop.results.metrics.converged_at`).
 """
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,12 +31,13 @@ from pathlib import Path
 import numpy as np
 
 from khop.errors import KhopInputError
-from khop.results.files import atomic_write, write_folder, write_json
+from khop.results.files import atomic_write, write_json
+from khop.results.folder import write_folder
 from khop.results.metrics import converged_at
 from khop.scenario.schema import DisturbanceSpec
 from khop.scenario.spec import Scenario
-from khop.stepping.perturbed import perturbations_of
-from khop.studies.dt import TAIL_FRACTION, check_some_ran, timed_run
+from khop.studies.catalogue import DEFAULT_VALUES, DELAY_KEYS, SWEEPS, study_stem
+from khop.studies.dt import TAIL_FRACTION, check_some_ran, floor_median, timed_run
 from khop.system import System, build_system
 
 __all__ = [
@@ -44,29 +47,8 @@ __all__ = [
     "RobustnessStudy",
     "study_robustness",
 ]
-
-#: What each sweep varies, in words (for help texts and reports); keys as
-#: :data:`khop.results.files.SWEEP_NAMES`.
-SWEEPS = {
-    "delay": "channel delay [s]",
-    "loss": "probability that a message is lost",
-    "noise": "std of the noise on relayed states",
-    "disturbance": "disturbance amplitude",
-}
-#: The default values of each sweep (0 first: the paper's perfect world).
-DEFAULT_VALUES = {
-    "delay": (0.0, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2, 1e-1),
-    "loss": (0.0, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9),
-    "noise": (0.0, 1e-4, 1e-3, 1e-2, 1e-1),
-    "disturbance": (0.0, 0.01, 0.03, 0.1, 0.3, 1.0),
-}
-#: ``on`` of a delay sweep: which ``[communication]`` delays take the value.
-DELAY_KEYS = {
-    "relay": ("relay_delay",),
-    "estimate": ("estimate_delay",),
-    "state": ("state_delay",),
-    "all": ("relay_delay", "estimate_delay", "state_delay"),
-}
+# SWEEPS, DEFAULT_VALUES and DELAY_KEYS live in khop.studies.catalogue (no numpy: the
+# CLI's parser reads them) and are re-exported here, where the sweeps are run.
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -88,6 +70,7 @@ class RobustnessStudy:
         ``state_reach_time`` (the last agent's, None unless all),
         ``input_reach_time``, ``objective_error_final``, ``objective_floor``,
         ``wall_time``, ``status`` (``"ok"`` or why the run was not made).
+        Every ``*_floor`` is a median floor (:func:`~khop.studies.dt.floor_median`).
     """
 
     scenario: Scenario
@@ -109,7 +92,8 @@ class RobustnessStudy:
         return list(dict.fromkeys(r["method"] for r in self.rows))
 
     def to_dict(self) -> dict:
-        """JSON-ready: the sweep, its findings per method, and every run."""
+        """JSON-ready: the sweep, its findings per method, and every run;
+        ``floor_statistic`` is ``"median_of_worst"`` (:func:`~khop.studies.dt.floor_median`)."""
         return {
             "scenario": self.scenario.name,
             "parameter": self.parameter,
@@ -117,6 +101,7 @@ class RobustnessStudy:
             "T": self.T,
             "tolerance": self.tolerance,
             "tail_fraction": TAIL_FRACTION,
+            "floor_statistic": "median_of_worst",
             "findings": {m: self.findings(m) for m in self.methods()},
             "runs": [dict(r) for r in self.rows],
         }
@@ -192,7 +177,7 @@ class RobustnessStudy:
 
         png_bytes = figure_png(self.plot())
         page = sweep_report(self, png_bytes)
-        stem = f"study_{self.parameter}"
+        stem = study_stem(self.parameter)
 
         def write(out: Path) -> dict[str, Path]:
             png, html = out / f"{stem}.png", out / "report.html"
@@ -279,19 +264,11 @@ def _with_value(base: System, parameter: str, value: float, on: str) -> System:
 
 
 def _rebuilt(base: System, parameter: str, value: float, on: str) -> System:
-    sc = base.scenario
     if parameter == "delay":
-        scenario = sc.replace(communication=dict.fromkeys(DELAY_KEYS[on], value))
-    elif parameter in ("loss", "noise"):
-        scenario = sc.replace(communication={parameter: value})
-    else:
-        scenario = sc.replace(agents={"disturbance": _disturbance_tables(sc, value)})
-    loop = dataclasses.replace(
-        base.loop, **perturbations_of(scenario, base.network.labels, base.model.dim)
-    )
-    built = dataclasses.replace(base, scenario=scenario, loop=loop)
-    built._cache.update(base._cache)  # the plant's bound does not depend on the channel
-    return built
+        return base.with_perturbations(communication=dict.fromkeys(DELAY_KEYS[on], value))
+    if parameter in ("loss", "noise"):
+        return base.with_perturbations(communication={parameter: value})
+    return base.with_perturbations(disturbance=_disturbance_tables(base.scenario, value))
 
 
 def _disturbance_tables(scenario: Scenario, amplitude: float) -> list[dict]:
@@ -311,17 +288,16 @@ def _disturbance_tables(scenario: Scenario, amplitude: float) -> list[dict]:
 
 def _measure(result, method: str, value: float, wall: float) -> dict:
     t, tol = result.t, result.scenario.simulation.tolerance
-    tail = t >= t[-1] * (1 - TAIL_FRACTION)
     row = {"method": method, "value": value}
     for name, errors in (("state", result.state_errors()), ("input", result.input_errors())):
         at = converged_at(t, errors, tol)
-        row[f"{name}_floor"] = float(np.median(errors[tail].max(axis=1)))
+        row[f"{name}_floor"] = floor_median(t, errors)
         row[f"{name}_reached"] = int(np.isfinite(at).sum())
         row[f"{name}_converged_at"] = [None if np.isnan(v) else float(v) for v in at]
         row[f"{name}_reach_time"] = None if np.isnan(at).any() else float(at.max(initial=0.0))
     objective = result.objective_errors()
     row["objective_error_final"] = float(objective[-1])
-    row["objective_floor"] = float(np.median(objective[tail]))
+    row["objective_floor"] = floor_median(t, objective)
     row["agents"] = len(row["state_converged_at"])
     row["wall_time"] = wall
     row["status"] = "ok"

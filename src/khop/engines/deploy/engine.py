@@ -11,6 +11,7 @@ does, so the results folder is ``khop run``'s.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -19,10 +20,11 @@ from khop.engines.deploy.runtime import AgentRuntime
 from khop.engines.deploy.wire import HEADER_BYTES, Kind, WireError, decode, encode
 from khop.engines.local import diverged
 from khop.errors import KhopInputError
-from khop.results.trajectory import step_times
+from khop.results.trajectory import check_run, step_times
 from khop.stepping.perturbed import require_ideal
 
 __all__ = [
+    "AgentsEngine",
     "WireCount",
     "gather_sample",
     "check_per_agent",
@@ -202,3 +204,20 @@ def simulate_agents(system, recorder, progress=None, *, wire: WireCount | None =
     if progress is not None:
         progress(total, total)
     return close(True)
+
+
+@dataclass(frozen=True, slots=True)
+class AgentsEngine:
+    """Every agent stepped through its own update (its plan, runtime and wire), in this process.
+
+    The reference a deployment equals bit for bit; forward Euler on an ideal channel only.
+    """
+
+    name: str = "agents"
+
+    def check(self, system) -> None:
+        check_per_agent(system, "the agents engine")
+        check_run(system)
+
+    def run(self, system, recorder, progress=None):
+        return simulate_agents(system, recorder, progress)

@@ -41,7 +41,7 @@ from khop.engines.deploy.engine import check_per_agent, gather_sample, wire_summ
 from khop.engines.deploy.node import EXIT_LOST, require_zenoh
 from khop.engines.deploy.parts import read_part
 from khop.engines.deploy.plan import agent_plans
-from khop.results.trajectory import step_times
+from khop.results.trajectory import check_run, step_times
 
 __all__ = ["DeployEngine", "DeployOptions", "free_ports"]
 
@@ -80,7 +80,7 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child
 
 @dataclass
 class DeployEngine:
-    """The engine ``run_to_folder`` calls for ``khop deploy``: launch, watch, merge.
+    """The engine of ``khop deploy`` (:class:`khop.engines.run.Engine`): launch, watch, merge.
 
     After the run, ``outcome`` says how it ended: ``"complete"``, ``"degraded"``
     (agents were lost and the others went on) or ``"lost"`` (stopped), and
@@ -94,9 +94,16 @@ class DeployEngine:
     lost: list = field(default_factory=list)
     processes: list = field(default_factory=list)
 
-    def __call__(self, system, recorder, progress):
+    name = "deploy"
+
+    def check(self, system) -> None:
+        """Refuse what the agents cannot run, and what no run can (see ``Engine.check``)."""
         check_per_agent(system, "khop deploy")
         require_zenoh()
+        check_run(system)
+
+    def run(self, system, recorder, progress):
+        """Launch the agents, follow them, merge their parts into ``recorder``."""
         plans = agent_plans(system)
         folder = Path(tempfile.mkdtemp(prefix="khop-deploy-"))
         began = time.time()

@@ -32,19 +32,34 @@ from khop.engines.local import diverged
 from khop.engines.mpi.messages import Exchange, Gather
 from khop.engines.mpi.partition import HaloController, LocalPart, check_ranks, local_part
 from khop.engines.mpi.partition import partition_agents as _partition
-from khop.engines.mpi.transport import PeerFailure, RankFailure, Transport, agree, describe, settle
+from khop.engines.mpi.transport import (
+    PeerFailure,
+    RankFailure,
+    StopAsked,
+    Transport,
+    agree,
+    describe,
+    settle,
+)
 from khop.engines.run import check_measurable
 from khop.errors import KhopInputError
-from khop.results.plan import check_recording, plan_recording
 from khop.results.recording import SampleRecorder
 from khop.results.result import SimulationResult
-from khop.results.trajectory import ArrayRecorder, run_length, step_times
+from khop.results.trajectory import (
+    ArrayRecorder,
+    check_recording,
+    plan_recording,
+    run_length,
+    step_times,
+)
 from khop.stepping.methods import METHODS
 from khop.stepping.perturbed import require_ideal
 from khop.system import System
 
 __all__ = [
     "STEP_EXCHANGES",
+    "MpiRankEngine",
+    "StopRequest",
     "RankSetup",
     "abandon",
     "prepare_rank",
@@ -66,6 +81,28 @@ def partition(transport: Transport, system: System) -> np.ndarray:
     else:
         agree(transport, lambda: None)
     return transport.bcast(membership).astype(np.intp)
+
+
+@dataclasses.dataclass(eq=False)
+class StopRequest:
+    """A stop asked of a running distributed run, honoured by every rank at one step.
+
+    Rank 0's CLI sets ``signum`` from a signal handler while ``armed`` (the
+    step loop is running): the loop then stops at its next step, every rank
+    hears of it in the same exchange (the failure flag), and the ranks leave
+    together, rank 0 closing its recorder with the steps so far.  Nothing is
+    interrupted inside a collective, so no rank is left waiting in one.
+
+    Attributes
+    ----------
+    signum : int, optional
+        The signal that asked (``signal.SIGINT``, ``signal.SIGTERM``); None: none yet.
+    armed : bool
+        True while the step loop runs (set by the engine).
+    """
+
+    signum: int | None = None
+    armed: bool = False
 
 
 @dataclasses.dataclass(frozen=True, slots=True, eq=False)
@@ -139,7 +176,7 @@ def simulate_mpi(
         ``progress(done, total)`` on rank 0.
     recorder : optional
         Rank 0's recorder (:func:`run_rank`); by default what :func:`khop.simulate`
-        records (:func:`khop.results.plan.plan_recording`), in memory.
+        records (:func:`khop.results.trajectory.plan_recording`), in memory.
 
     Returns
     -------
@@ -167,6 +204,7 @@ def run_rank(
     *,
     recorder=None,
     progress: Callable[[int, int], None] | None = None,
+    stop: StopRequest | None = None,
 ):
     """Step this rank's share to ``T``, every rank at once; rank 0 records.
 
@@ -189,6 +227,10 @@ def run_rank(
         on the other ranks.
     progress : callable, optional
         ``progress(done, total)`` on rank 0.
+    stop : StopRequest, optional
+        Rank 0's: a stop asked while the loop runs ends it on every rank at
+        the next step, as a :class:`RankFailure` of kind ``"interrupted"``
+        whose message is the signal's number.
 
     Returns
     -------
@@ -219,6 +261,7 @@ def run_rank(
         record_at,
         sim.dt,
         total,
+        stop if transport.rank == 0 else None,
     )
     start = time.perf_counter()
     failure = run.steps(setup.initial, samples, progress)
@@ -240,6 +283,40 @@ def run_rank(
     if progress is not None:
         progress(total, total)
     return samples.close(total, wall, True)
+
+
+@dataclasses.dataclass(eq=False)
+class MpiRankEngine:
+    """Rank 0's :class:`khop.engines.run.Engine`: this rank's share, stepped with the others.
+
+    :func:`prepare_rank` has checked the run on every rank (the step bounds,
+    the memory), so :meth:`check` has nothing left to do; :meth:`run` is
+    :func:`run_rank`, and a stop asked through ``stop`` unwinds rank 0 as
+    the signal would one process (``KeyboardInterrupt`` or
+    :class:`~khop.errors.Terminated`), after every rank left the loop at
+    the same step and the recorder kept the steps so far.
+    """
+
+    transport: Transport
+    setup: RankSetup
+    stop: StopRequest | None = None
+    started: bool = False  # whether run() was entered: the others then hear of a failure
+    name: str = "mpi"
+
+    def check(self, system: System) -> None:
+        """Nothing: :func:`prepare_rank` agreed on the checks on every rank."""
+
+    def run(self, system: System, recorder, progress=None):
+        self.started = True
+        try:
+            return run_rank(
+                system, self.transport, self.setup, recorder=recorder, progress=progress,
+                stop=self.stop,
+            )  # fmt: skip
+        except RankFailure as failure:
+            if failure.kind == "interrupted":
+                raise failure.as_error() from None
+            raise
 
 
 def abandon(transport: Transport, setup: RankSetup, exc: BaseException) -> None:
@@ -266,18 +343,31 @@ class _Run:
     record_at: np.ndarray
     dt: float
     total: int
+    stop: StopRequest | None = None  # rank 0's
     done: int = 0  # steps taken
 
     def steps(self, state, samples, progress):
         """Step to the end; ``None``, or this rank's failure ``(kind, message, rank)``."""
+        if self.stop is None:
+            return self._steps(state, samples, progress)
+        self.stop.armed = True
+        try:
+            return self._steps(state, samples, progress)
+        finally:
+            self.stop.armed = False
+
+    def _steps(self, state, samples, progress):
         in_step, sets_u = STEP_EXCHANGES[self.method]
         step = METHODS[self.method].step
         report_every = max(1, self.total // 200)
         next_rec, k, phase, mark = 0, 0, "input", self.exchange.count
+        stop = self.stop
         try:
             with np.errstate(over="raise", invalid="raise", divide="raise"):
                 for k in range(self.total + 1):
                     phase, mark = "input", self.exchange.count
+                    if stop is not None and stop.signum is not None and k < self.total:
+                        raise StopAsked(stop.signum)  # heard by all in this step's exchange
                     if (state.u is None) != (not sets_u or k == 0):
                         raise RuntimeError(f"the {self.method} step's input is not as declared")
                     u = self.loop.input(state.x, state.xhat) if state.u is None else state.u

@@ -28,7 +28,8 @@ import scipy.sparse as sp
 from khop.control.controllers import TaskController
 from khop.control.observer import ObserverGains
 from khop.errors import KhopInputError
-from khop.network.graph import InnovationTerms, Network, PairStructure
+from khop.network.graph import Network, PairStructure
+from khop.network.pairs import InnovationTerms
 from khop.stepping.methods import ClosedLoop, LoopState
 from khop.system import System
 

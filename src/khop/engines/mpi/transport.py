@@ -18,6 +18,7 @@ and agree on one message (:func:`agree`, :func:`settle`), which rank 0 prints.
 from __future__ import annotations
 
 import os
+import signal
 import sys
 import traceback
 from collections.abc import Callable
@@ -26,13 +27,14 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from khop.errors import KhopInputError
+from khop.errors import KhopInputError, Terminated
 
 __all__ = [
     "EXTRA_HINT",
     "MpiTransport",
     "PeerFailure",
     "RankFailure",
+    "StopAsked",
     "Transport",
     "agree",
     "describe",
@@ -66,8 +68,9 @@ class RankFailure(Exception):
 
     Attributes
     ----------
-    kind : {"input", "memory", "internal"}
-        Bad input (a :class:`~khop.errors.KhopInputError`), out of memory, or a bug.
+    kind : {"input", "memory", "internal", "interrupted"}
+        Bad input (a :class:`~khop.errors.KhopInputError`), out of memory, a
+        bug, or a stop asked by a signal (the message is its number).
     message : str
     rank : int
         The lowest rank that failed.
@@ -78,12 +81,15 @@ class RankFailure(Exception):
         self.kind, self.message, self.rank = kind, message, rank
 
     def as_error(self) -> BaseException:
-        """What rank 0 raises for the CLI: a KhopInputError, a MemoryError or a RuntimeError."""
+        """What rank 0 raises: a KhopInputError, a MemoryError, a RuntimeError, or for
+        a stop the signal's own (``KeyboardInterrupt``, :class:`~khop.errors.Terminated`)."""
         message = self.message if self.rank == 0 else f"{self.message} (MPI rank {self.rank})"
         if self.kind == "input":
             return KhopInputError(message)
         if self.kind == "memory":
             return MemoryError(message)
+        if self.kind == "interrupted":  # as one process unwinds for that signal
+            return Terminated() if int(self.message) == signal.SIGTERM else KeyboardInterrupt()
         return RuntimeError(message)
 
 
@@ -91,10 +97,21 @@ class PeerFailure(Exception):
     """Raised inside the step loop when a collective shows that another rank failed."""
 
 
+class StopAsked(Exception):
+    """Raised in rank 0's step loop when a stop was asked (a signal): every rank hears
+    it as a failure of kind ``"interrupted"``, whose message is the signal's number."""
+
+    def __init__(self, signum: int):
+        super().__init__(str(int(signum)))
+        self.signum = int(signum)
+
+
 def describe(exc: BaseException, rank: int) -> tuple[str, str, int]:
     """``(kind, message, rank)`` of an exception, for :class:`RankFailure`."""
     if isinstance(exc, RankFailure):
         return exc.kind, exc.message, exc.rank
+    if isinstance(exc, StopAsked):
+        return "interrupted", str(exc.signum), rank
     if isinstance(exc, KhopInputError):
         return "input", str(exc), rank
     if isinstance(exc, MemoryError):
