@@ -19,8 +19,9 @@ import khop
 from khop.errors import KhopInputError, KhopWarning
 from khop.scenario.messages import _struct_fields
 from khop.scenario.schema import ScenarioSpec
+from khop.scenario.spec import example_text
 
-PAPER = tomllib.loads(khop.scenario.spec.example_text("paper"))
+PAPER = tomllib.loads(example_text("paper"))
 PAPER["simulation"]["T"] = 0.02
 
 DELETE = object()

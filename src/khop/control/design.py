@@ -212,7 +212,9 @@ class ObserverDesign:
 
 
 def _time_bound(scale: np.ndarray, rate: np.ndarray, initial_error: np.ndarray) -> np.ndarray:
-    with np.errstate(divide="ignore", invalid="ignore"):
+    # A rate of a few ulps above zero gives a bound beyond floating point: inf, the
+    # same "no finite bound" as a rate of zero.
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         bound = np.where(rate > 0, scale / np.where(rate > 0, rate, 1.0) * initial_error, np.inf)
     bound = np.where(np.asarray(initial_error) == 0, 0.0, bound)
     return np.where(np.isnan(scale), np.nan, bound)

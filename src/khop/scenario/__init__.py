@@ -7,3 +7,5 @@
 * :mod:`~khop.scenario.spec`: :class:`~khop.scenario.spec.Scenario`, files and the
   built-in examples (``examples/*.toml``).
 """
+
+from khop.scenario import spec  # noqa: F401  (khop.scenario.spec.* once khop.scenario is)
