@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from khop.control.agent import agent_observers, communication_load, messages_from
+from khop.control.controllers import agent_input, make_controller
 from khop.control.design import design_observer
 from khop.control.dynamics import apply_rows, make_model
 from khop.control.observer import (
@@ -123,3 +124,29 @@ def test_paper_path_messages_by_hand():
     assert set(to_1.relayed) == {2} and set(to_1.estimates) == {3}
     to_4 = [m for m in messages_from(st, 2, x, x, est, est) if m.receiver == 3][0]
     assert set(to_4.relayed) == {1} and set(to_4.estimates) == {0}
+
+
+@pytest.mark.parametrize("kind", ["consensus", "formation", "flocking"])
+@pytest.mark.parametrize("n", [12, 300])
+def test_one_agents_law_equals_its_row_of_the_vectorised_law_bit_for_bit(kind, n):
+    """Each agent from its own row's values (1-hop states, then its estimates, as the
+    deploy runtime holds them) gives its row of the team's input exactly: flocking's
+    matrix gain and damping included, where BLAS would round by batch size."""
+    rng = np.random.default_rng([n, len(kind)])
+    g = nx.connected_watts_strogatz_graph(n, 4, 0.3, seed=n)
+    st = pair_structure(Network.from_networkx(g), 3)
+    hops = dict(nx.all_pairs_shortest_path_length(g, cutoff=3))
+    edges = [(a, b) for a in g for b in hops[a] if a < b and rng.random() < 0.5]
+    dim = 4 if kind == "flocking" else 3
+    width = dim // 2 if kind == "flocking" else dim
+    offsets = None if kind == "consensus" else rng.normal(size=(n, width))
+    gain = {"position": 1.3, "velocity": 0.7, "damping": 0.2} if kind == "flocking" else 1.7
+    c = make_controller(st, kind, edges, dim=dim, offsets=offsets, gain=gain)
+    x, xhat = rng.normal(size=(n, dim)), rng.normal(size=(st.n_pairs, dim))
+    want = c.input(x, xhat)
+    true_part, estimate_part = c.true_part, c.estimate_part
+    for i in range(n):
+        seen = true_part.indices[true_part.indptr[i] : true_part.indptr[i + 1]]
+        held = estimate_part.indices[estimate_part.indptr[i] : estimate_part.indptr[i + 1]]
+        received = np.concatenate([x[seen], xhat[held]])
+        np.testing.assert_array_equal(agent_input(x[i], received, c.bias[i], c.gains), want[i])

@@ -75,12 +75,13 @@ def test_relay_delay_on_a_three_agent_path_is_the_delayed_recursion(d):
     U = {(0, 2): 0.0, (2, 0): 0.0}
     xs, us = [], []
     for step in range(len(traj.t)):
-        # u_i = sum over task neighbours (y_ij - x_i), as C_true x + C_est xhat - deg x.
+        # u_i = sum over task neighbours (y_ij - x_i), one difference each from +0.0,
+        # 1-hop partners first, then estimates.
         u = np.array(
             [
-                (x[1] + E[(0, 2)]) - 2 * x[0],
-                (x[0] + x[2]) - 2 * x[1],
-                (x[1] + E[(2, 0)]) - 2 * x[2],
+                0.0 + (x[1] - x[0]) + (E[(0, 2)] - x[0]),
+                0.0 + (x[0] - x[1]) + (x[2] - x[1]),
+                0.0 + (x[1] - x[2]) + (E[(2, 0)] - x[2]),
             ]
         )
         xs.append(x.copy())
@@ -125,10 +126,10 @@ def test_every_delay_on_a_four_agent_path_is_the_delayed_recursion(relay, estima
         seen = hist[max(step - state, 0)][0]  # 1-hop states, state steps old
         u = np.array(
             [
-                (seen[1] + E[(0, 3)]) - 2 * x[0],
-                (seen[0] + seen[2]) - 2 * x[1],
-                (seen[1] + seen[3]) - 2 * x[2],
-                (seen[2] + E[(3, 0)]) - 2 * x[3],
+                0.0 + (seen[1] - x[0]) + (E[(0, 3)] - x[0]),
+                0.0 + (seen[0] - x[1]) + (seen[2] - x[1]),
+                0.0 + (seen[1] - x[2]) + (seen[3] - x[2]),
+                0.0 + (seen[2] - x[3]) + (E[(3, 0)] - x[3]),
             ]
         )
         hist[-1] = (x.copy(), u.copy(), dict(E), dict(U))

@@ -265,3 +265,128 @@ def test_scenario_flocking_needs_a_double_integrator():
     )
     with pytest.raises(KhopInputError, match="needs \\[agents\\] model = 'double_integrator'"):
         khop.parse_scenario(text)
+
+
+# ------------------------------------------------ difference form, fixed order
+def _mixed(kind: str, dim: int = 2, seed: int = 3):
+    """A Watts-Strogatz graph of 14, k = 3, task edges at distances 1..3 (true and
+    estimated terms in one row, up to a dozen per agent, so the order shows)."""
+    g = nx.connected_watts_strogatz_graph(14, 4, 0.3, seed=seed)
+    st = pair_structure(Network.from_networkx(g), 3)
+    hops = dict(nx.all_pairs_shortest_path_length(g, cutoff=3))
+    edges = [(a, b) for a in g for b in hops[a] if a < b]
+    rng = np.random.default_rng(seed)
+    width = dim // 2 if kind == "flocking" else dim
+    offsets = None if kind == "consensus" else rng.normal(size=(14, width))
+    gain = {"position": 1.3, "velocity": 0.7, "damping": 0.2} if kind == "flocking" else 1.7
+    c = make_controller(st, kind, edges, dim=dim, offsets=offsets, gain=gain)
+    return st, c, rng
+
+
+def _literal_law(st, c, x, xhat):
+    """u_i written out: 0.0, then + (y_ij - x_i) per partner j, 1-hop partners ascending,
+    then estimated partners ascending; then + (0.0 - sum_j (c_j - c_i)) in that order,
+    then each entry of K (then K_d) times e, k ascending from 0.0, zeros skipped."""
+    n, dim = x.shape
+    hops = st.hops.toarray()
+    task = c.adjacency.toarray() > 0
+    u = np.empty_like(x)
+    for i in range(n):
+        partners = np.flatnonzero(task[i])
+        order = [j for j in partners if hops[i, j] == 1] + [j for j in partners if hops[i, j] > 1]
+        acc, off = np.zeros(dim), np.zeros(dim)
+        for j in order:
+            y = x[j] if hops[i, j] == 1 else xhat[st.pair_index(i, j)]
+            acc = acc + (y - x[i])
+            off = off + (c.offsets[j] - c.offsets[i])
+        e = acc + (0.0 - off)
+        for row in range(dim):
+            total = 0.0
+            for k in range(dim):
+                if c.feedback[row, k] != 0:
+                    total += c.feedback[row, k] * e[k]
+            damp = sum(c.damping[row, k] * x[i, k] for k in range(dim) if c.damping[row, k])
+            u[i, row] = total - damp if np.any(c.damping) else total
+    return u
+
+
+@pytest.mark.parametrize(("kind", "dim"), [("consensus", 2), ("formation", 3), ("flocking", 4)])
+def test_the_law_is_its_differences_summed_in_the_documented_order(kind, dim):
+    """Bit for bit against the sum written out term by term (the order matters for
+    three terms or more: a product form or another order differs in the last bit)."""
+    st, c, rng = _mixed(kind, dim)
+    x = rng.normal(size=(14, dim))
+    xhat = rng.normal(size=(st.n_pairs, dim))
+    assert int(c.degree.max()) >= 6
+    np.testing.assert_array_equal(c.input(x, xhat), _literal_law(st, c, x, xhat))
+    # The reference law is the same partners in the same order on true states.
+    np.testing.assert_array_equal(c.centralised_input(x), c.input(x, x[st.target]))
+    np.testing.assert_array_equal(c.centralised_input(x), _literal_law(st, c, x, x[st.target]))
+    # Received 1-hop states, one row per entry of true_part: x itself gives input().
+    received = x[c.true_part.indices]
+    np.testing.assert_array_equal(c.input_received(received, x, xhat), c.input(x, xhat))
+    with pytest.raises(ValueError, match="not one per term"):
+        c.input_received(c.true_part @ x, x, xhat)  # the old (n, N) sums
+
+
+@pytest.mark.parametrize("kind", ["consensus", "formation", "flocking"])
+def test_the_laws_are_exactly_plus_zero_at_agreement(kind):
+    """At the objective with exact estimates u is +0.0 in every component, both laws.
+
+    Consensus at 0.3 (not dyadic, so deg * 0.3 rounds in a product form); a
+    formation or flock at x = c itself (random offsets; the damped flock at
+    rest, velocity 0), where each fl(x_j - x_i) is fl(c_j - c_i) and cancels
+    ``L_T c`` summed in the same order exactly.
+    """
+    dim = 4 if kind == "flocking" else 2
+    st, c, _ = _mixed(kind, dim)
+    x = np.full((14, dim), 0.3) if kind == "consensus" else c.offsets.copy()
+    for u in (c.input(x, x[st.target]), c.centralised_input(x)):
+        assert np.all(u == 0.0) and not np.any(np.signbit(u)), u
+
+
+@pytest.mark.parametrize("n", [14, 200])
+def test_padded_and_rank_by_rank_sums_are_the_same_floats(n):
+    """The two layouts of the sums (few rows: padded (n, t) tables; many: rank by rank),
+    for the observer-fed law, the received-values form and the centralised law."""
+    from khop.control.task_terms import TermSum, central_parts
+
+    g = nx.connected_watts_strogatz_graph(n, 6, 0.3, seed=n)
+    st = pair_structure(Network.from_networkx(g), 3)
+    hops = dict(nx.all_pairs_shortest_path_length(g, cutoff=3))
+    rng = np.random.default_rng(n)
+    edges = [(a, b) for a in g for b in hops[a] if a < b and rng.random() < 0.6]
+    c = make_controller(st, "consensus", edges, dim=3)
+    x, xhat = rng.normal(size=(n, 3)), rng.normal(size=(st.n_pairs, 3))
+    received = rng.normal(size=(c.true_part.nnz, 3))
+    for parts, tables, by_entry in [
+        ((c.true_part, c.estimate_part), (x, xhat), ()),
+        ((c.true_part, c.estimate_part), (received, xhat), (True, False)),
+        (central_parts(c.true_part, c.adjacency), (x, x), ()),
+    ]:
+        padded, ranked = TermSum.of(parts, padded=True), TermSum.of(parts, padded=False)
+        assert padded.padded is not None and ranked.padded is None
+        np.testing.assert_array_equal(padded(x, tables, by_entry), ranked(x, tables, by_entry))
+
+
+def test_a_row_gain_is_each_row_alone_and_blas_to_rounding():
+    """K and K_d row by row: one row alone, a slice or all rows, the same floats; the
+    literal sum k ascending; and v @ K^T to rounding."""
+    from khop.control.task_terms import RowGain
+
+    rng = np.random.default_rng(5)
+    B = rng.normal(size=(5, 5)) * (rng.random((5, 5)) < 0.6)
+    v = rng.normal(size=(40, 5))
+    gain = RowGain.of(B)
+    full = gain(v)
+    for rows in (slice(0, 1), slice(7, 8), slice(3, 29)):
+        np.testing.assert_array_equal(gain(v[rows]), full[rows])
+    literal = np.zeros_like(full)
+    for p in range(40):
+        for r in range(5):
+            for k in range(5):
+                if B[r, k]:
+                    literal[p, r] += B[r, k] * v[p, k]
+    np.testing.assert_array_equal(full, literal)
+    np.testing.assert_allclose(full, v @ B.T, rtol=1e-14, atol=1e-14)
+    assert RowGain.of(2.0 * np.eye(3)).scale == 2.0  # k I: one multiply

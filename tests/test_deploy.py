@@ -157,16 +157,12 @@ def _both(system):
 
 @pytest.mark.parametrize("name", sorted(example_names()))
 def test_every_agent_on_its_own_equals_the_vectorised_run(name):
-    """Bit for bit where the law is a multiple of the identity; flocking's K is a
-    matrix, which BLAS rounds by batch size, so there to 1e-12."""
+    """Bit for bit, flocking's matrix gain included (applied row by row, not by BLAS)."""
     system = build_system(builtin_scenario(name)).with_simulation(method="euler", T=1.0)
     want, got, wire = _both(system)
     for field in ("x", "u", "xhat", "uhat"):
         a, b = getattr(want, field), getattr(got, field)
-        if name == "flocking":
-            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12)
-        else:
-            assert np.array_equal(a, b), field
+        assert np.array_equal(a, b), field
     assert got.engine["name"] == "agents"
     # Every byte is a header or a float: 32 per message, 8 per value.
     plans = agent_plans(system)

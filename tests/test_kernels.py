@@ -28,8 +28,7 @@ from khop.network.graph import Network, pair_structure
 from khop.scenario.schema import GeneratorSpec
 from khop.stepping import kernels, methods
 from khop.stepping.kernels import EulerKernel, pair_terms
-from khop.stepping.methods import kernel_choice
-from khop.stepping.methods import METHODS, LoopState, euler_init, euler_step
+from khop.stepping.methods import METHODS, LoopState, euler_init, euler_step, kernel_choice
 
 DT = 1e-3
 

@@ -18,8 +18,7 @@ import khop
 from khop.engines.local import integrate
 from khop.stepping import perturbed as perturbed_module
 from khop.stepping.kernels import EulerKernel
-from khop.stepping.methods import EULER, IMPLICIT, METHODS, LoopState, euler_step
-from khop.stepping.methods import method_for
+from khop.stepping.methods import EULER, IMPLICIT, METHODS, LoopState, euler_step, method_for
 from khop.stepping.perturbed import PerturbedAux, perturbed
 
 DT = 1e-3

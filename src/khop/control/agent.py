@@ -5,7 +5,10 @@ from global arrays.  This module computes the same update the way one agent
 would, from what it holds (its own state, input and estimates) and what its
 1-hop neighbours sent it in this step, so that a per-agent runtime (one
 process per agent over middleware) and the vectorised simulator share the
-maths and can be tested against each other.
+maths and can be tested against each other.  The agent's task law, from its
+1-hop partners' states and its own estimates, is
+:func:`khop.control.controllers.agent_input`, the same floats as its row of
+the vectorised law.
 
 Communication accounting
 ------------------------

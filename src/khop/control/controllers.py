@@ -12,8 +12,12 @@ Every controller here is one linear law
 
 with offsets ``c`` (zero for consensus), a feedback matrix ``K`` (``gain I``
 for consensus and formation, ``[[0, 0], [k_p I, k_v I]]`` for flocking) and a
-damping matrix ``K_d`` (flocking only).  The sum is two sparse products, one
-over true states and one over estimates, so a step has no Python loop.
+damping matrix ``K_d`` (flocking only).  The sum is taken as written, one
+difference ``(y_ij - x_i)`` per task edge in a fixed order
+(:mod:`khop.control.task_terms`), plus ``L_T c`` summed in the same order:
+at agreement ``u`` is exactly ``+0.0``, and the per-agent law
+(:func:`agent_input`) gives the same floats as the vectorised one.  ``K`` and
+``K_d`` act row by row in a fixed order, not through BLAS, for the same reason.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from khop.control.objectives import flocking_error, objective_error
+from khop.control.task_terms import FeedbackGains, TermSum, agent_input, central_parts
 from khop.errors import KhopInputError, KhopWarning, closest
 from khop.network.graph import PairStructure
 from khop.network.pairs import entries
@@ -34,8 +39,9 @@ from khop.network.pairs import entries
 __all__ = [
     "CONTROLLERS",
     "FLOCKING_GAINS",
+    "FeedbackGains",
     "TaskController",
-    "feedback_input",
+    "agent_input",
     "flocking_error",
     "flocking_gains",
     "make_controller",
@@ -55,7 +61,14 @@ FLOCKING_GAINS = {"position": 1.0, "velocity": 1.0, "damping": 0.0}
 
 @dataclass(frozen=True, slots=True, eq=False)
 class TaskController:
-    """A linear task-graph controller ``u = (C_true x + C_est xhat - D x + b) K^T - x K_d^T``.
+    """A linear task-graph controller ``u = (sum_j (y_ij - x_i) + (L_T c)_i) K^T - x_i K_d^T``.
+
+    The sum runs over agent ``i``'s task partners, its 1-hop ones (true
+    ``x_j``, as ``true_part`` stores them) first, then those served by its
+    estimates (as ``estimate_part`` stores them), each difference added in
+    turn to a running sum started at ``+0.0``; the centralised law takes the
+    same partners in the same order on true states, so with exact estimates
+    the two laws give the same floats.
 
     Consensus (``kind = "consensus"``): under perfect knowledge ``u = -L_T x``,
     and with estimates ``u = -L_T x - v``, ``v_i = sum_{j in N^T_i \\ N_i}
@@ -109,7 +122,9 @@ class TaskController:
     degree : ndarray, shape (n, 1)
         Task degrees.
     bias : ndarray, shape (n, N)
-        ``L_T c`` (zero for consensus).
+        ``L_T c``, row ``i`` summed as ``0 - sum_j (c_j - c_i)`` in the law's
+        partner order (zero for consensus): at a formation where every
+        ``fl(x_j - x_i)`` is ``fl(c_j - c_i)`` the law's sum cancels it exactly.
     offsets : ndarray, shape (n, N)
         Offsets ``c`` in state coordinates (zero for consensus; for flocking
         the position offsets, with zero velocity offsets).
@@ -125,15 +140,19 @@ class TaskController:
     degree: np.ndarray
     bias: np.ndarray
     offsets: np.ndarray
-    # K = k I and K_d = 0 (consensus, formation) skip the dense products.
-    _scale: float | None = field(init=False, repr=False)
-    _damped: bool = field(init=False, repr=False)
+    _gains: FeedbackGains = field(init=False, repr=False)
+    _biased: bool = field(init=False, repr=False)
+    # The sums' layouts: observer-fed (true_part, estimate_part), centralised.
+    _law: TermSum = field(init=False, repr=False)
+    _central: TermSum = field(init=False, repr=False)
 
     def __post_init__(self):
-        K = self.feedback
-        scalar = np.array_equal(K, K[0, 0] * np.eye(K.shape[0]))
-        object.__setattr__(self, "_scale", float(K[0, 0]) if scalar else None)
-        object.__setattr__(self, "_damped", bool(np.any(self.damping)))
+        object.__setattr__(self, "_gains", FeedbackGains(self.feedback, self.damping))
+        object.__setattr__(self, "_biased", bool(np.any(self.bias)))
+        true_part, estimate_part = sp.csr_array(self.true_part), sp.csr_array(self.estimate_part)
+        object.__setattr__(self, "_law", TermSum.of((true_part, estimate_part)))
+        central = TermSum.of(central_parts(true_part, self.adjacency))
+        object.__setattr__(self, "_central", central)
 
     def input(self, x: np.ndarray, xhat: np.ndarray) -> np.ndarray:
         """Control inputs of all agents.
@@ -147,27 +166,36 @@ class TaskController:
         -------
         ndarray, shape (n, N)
         """
-        return self.input_received(self.true_part @ x, x, xhat)
+        return self._input(self._law(x, (x, xhat)), x)
 
     def input_received(self, neighbours: np.ndarray, x: np.ndarray, xhat: np.ndarray):
-        """Control inputs with the 1-hop terms as received: ``neighbours = C_true y``, (n, N).
+        """Control inputs with the 1-hop terms as received, shape (n, N).
 
-        ``y`` is what each agent holds of its neighbours' states: ``x`` itself
-        for a perfect channel, older or lost values through a modelled one
-        (:mod:`khop.stepping.perturbed`).
+        ``neighbours``, shape (nnz(true_part), N): what each agent holds of
+        each 1-hop task partner's state, one row per entry of ``true_part``
+        in its storage order (``x[true_part.indices]`` for a perfect
+        channel; older or lost values through a modelled one,
+        :mod:`khop.stepping.perturbed`).
         """
-        e = neighbours + self.estimate_part @ xhat - self.degree * x + self.bias
-        return feedback_input(e, x, *self.gains)
+        terms = self._law.sizes[0]
+        if neighbours.shape[0] != terms:  # (n, N) sums are the old contract, refused loudly
+            raise ValueError(f"neighbours: {neighbours.shape[0]} rows, not one per term ({terms})")
+        return self._input(self._law(x, (neighbours, xhat), by_entry=(True, False)), x)
 
     def centralised_input(self, x: np.ndarray) -> np.ndarray:
         """The same law with true states everywhere (the reference controller), shape (n, N)."""
-        e = self.adjacency @ x - self.degree * x + self.bias
-        return feedback_input(e, x, *self.gains)
+        return self._input(self._central(x, (x, x)), x)
+
+    def _input(self, summed: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """``(summed + L_T c) K^T - x K_d^T``; ``summed`` is fresh, so it is reused."""
+        if self._biased:
+            summed += self.bias
+        return self._gains(summed, x)
 
     @property
-    def gains(self) -> tuple:
-        """``(K, K_d, k or None, damped)``: the last four arguments of :func:`feedback_input`."""
-        return self.feedback, self.damping, self._scale, self._damped
+    def gains(self) -> FeedbackGains:
+        """``K`` and ``K_d``, applied row by row (what :func:`agent_input` takes)."""
+        return self._gains
 
     def objective_error(self, x: np.ndarray) -> np.ndarray:
         """The objective error (docs/design-notes.md), shape ``(...,)`` for ``x`` of shape
@@ -180,26 +208,6 @@ class TaskController:
             half = self.offsets.shape[-1] // 2
             return flocking_error(x, self.offsets[:, :half])
         return objective_error(x, self.offsets if self.kind == "formation" else None)
-
-
-def feedback_input(
-    e: np.ndarray,
-    x: np.ndarray,
-    feedback: np.ndarray,
-    damping: np.ndarray,
-    scale: float | None,
-    damped: bool,
-) -> np.ndarray:
-    """``e K^T - x K_d^T``, shapes (m, N), with ``scale = k`` when ``K = k I`` (else None).
-
-    For all agents or one (:mod:`khop.engines.deploy.plan`): the same floats when
-    ``K = k I``; BLAS may round a general ``K`` (flocking) by batch size.
-    """
-    if scale is not None:
-        u = e if scale == 1.0 else scale * e
-    else:
-        u = e @ feedback.T
-    return u - x @ damping.T if damped else u
 
 
 def flocking_gains(gain) -> tuple[float, float, float]:
@@ -331,7 +339,10 @@ def make_controller(
     _warn_if_disconnected(structure, edges)
     c = _offsets(kind, offsets, n, dim)
     adjacency = sp.csr_array((np.ones(len(rows)), (rows, cols)), shape=(n, n))
-    bias = degree * c - adjacency @ c  # L_T c
+    # L_T c as 0 - sum_j (c_j - c_i) in the laws' partner order: at a formation
+    # the law's sum of fl(x_j - x_i) = fl(c_j - c_i) cancels it exactly.
+    central = TermSum.of(central_parts(true_part, adjacency))
+    bias = np.subtract(0.0, central(c, (c, c)))
     return TaskController(
         kind=kind,
         task_edges=edges,

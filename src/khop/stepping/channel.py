@@ -315,11 +315,6 @@ class ChannelRuntime:
             and not (self.relay_at.size and self.own_at.size)
             for kind in ("x", "u")
         }
-        nnz = len(neighbours.indices)
-        # Sums each agent's received neighbour states in the order C_true @ x adds them.
-        self.gather = sp.csr_array(
-            (neighbours.data, np.arange(nnz), neighbours.indptr), shape=(neighbours.shape[0], nnz)
-        )
 
     @property
     def exact_estimates(self) -> bool:
@@ -344,11 +339,13 @@ class ChannelRuntime:
         return link.held
 
     def neighbour_states(self, k: int) -> np.ndarray:
-        """``C_true y``: each agent's sum of its received 1-hop states at step ``k``, (n, N)."""
+        """The 1-hop task partners' states as received at step ``k``, shape (nnz(C_true), N):
+        one row per entry of ``C_true`` in its storage order, as
+        :meth:`~khop.control.controllers.TaskController.input_received` reads them."""
         link = self.links["neighbours"]
         if link.simple:
-            return self.neighbours @ link.slot(k)
-        return self.gather @ self._deliver("neighbours", k)
+            return np.take(link.slot(k), self.neighbours.indices, axis=0)
+        return self._deliver("neighbours", k)
 
     def received(self, kind: str, own: np.ndarray, estimates_at: int, relays_at: int):
         """What every term carries, shape (n_terms, N), in the terms' order (a fresh array).

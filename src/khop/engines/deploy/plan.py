@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from khop.control.agent import AgentObserver, agent_observer
-from khop.control.controllers import feedback_input
+from khop.control.controllers import FeedbackGains, agent_input
 from khop.control.dynamics import AgentModel
 from khop.engines.deploy.wire import Kind
 from khop.results.trajectory import run_length
@@ -85,8 +85,9 @@ class Link:
 class AgentLaw:
     """Agent ``i``'s row of the task controller (:class:`khop.control.controllers.TaskController`).
 
-    ``u_i = (sum of true neighbour states + sum of estimates - d_i x_i + b_i) K^T - x_i K_d^T``,
-    summed in the order of the sparse rows, so that the floats are the vectorised law's.
+    ``u_i = (sum_j (y_ij - x_i) + b_i) K^T - x_i K_d^T``, the true neighbour states, then the
+    estimates, in the order of the sparse rows, so that the floats are the vectorised law's
+    (:func:`khop.control.controllers.agent_input`).
 
     Attributes
     ----------
@@ -96,26 +97,20 @@ class AgentLaw:
         Its estimate rows of the task neighbours 2..k hops away.
     degree : float
     bias : ndarray, shape (N,)
-    gains : tuple
-        ``(K, K_d, k or None, damped)`` (:attr:`TaskController.gains`).
+    gains : FeedbackGains
+        ``K`` and ``K_d`` (:attr:`TaskController.gains`).
     """
 
     true_neighbours: np.ndarray
     estimate_rows: np.ndarray
     degree: float
     bias: np.ndarray
-    gains: tuple
+    gains: FeedbackGains
 
     def input(self, x: np.ndarray, neighbour_x: np.ndarray, xhat: np.ndarray) -> np.ndarray:
         """``u_i``, shape (N,), from ``x_i`` (N,), the neighbours' states (d, N), its estimates."""
-        seen = np.zeros_like(x)
-        for c in self.true_neighbours:
-            seen += neighbour_x[c]
-        estimated = np.zeros_like(x)
-        for r in self.estimate_rows:
-            estimated += xhat[r]
-        e = seen + estimated - self.degree * x + self.bias
-        return feedback_input(e[None], x[None], *self.gains)[0]
+        received = np.concatenate([neighbour_x[self.true_neighbours], xhat[self.estimate_rows]])
+        return agent_input(x, received, self.bias, self.gains)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
