@@ -9,6 +9,7 @@ import networkx as nx
 import numpy as np
 import pytest
 
+import khop
 from khop.cli.main import main
 from khop.control.agent import communication_load
 from khop.engines.deploy.engine import WireCount, simulate_agents
@@ -16,6 +17,7 @@ from khop.engines.deploy.node import NodeOptions, _Links
 from khop.engines.deploy.plan import agent_plans
 from khop.engines.deploy.wire import HEADER_BYTES, VERSION, Kind, WireError, decode, encode
 from khop.engines.local import integrate
+from khop.errors import KhopInputError
 from khop.network.graph import Network, pair_structure
 from khop.results.trajectory import ArrayRecorder, run_length, step_times
 from khop.scenario.spec import builtin_scenario, example_names
@@ -203,3 +205,62 @@ def test_engine_agents_refuses_the_implicit_method(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "implicit" in err[0] and "euler" in err[0]
     assert not (tmp_path / "f").exists()
+
+
+def test_simulate_engine_agents_equals_khop_run_engine_agents_bit_for_bit(tmp_path):
+    # One way into every engine: the API and the CLI reach the same one.
+    import xarray as xr
+
+    scenario = khop.builtin_scenario("paper").replace(simulation={"T": 0.5})
+    api = khop.simulate(scenario, engine="agents").to_xarray()
+    path = tmp_path / "paper.toml"
+    path.write_text(khop.scenario.spec.example_text("paper").replace("T = 15.0", "T = 0.5"))
+    assert main(["run", str(path), "--engine", "agents", "--out", str(tmp_path / "o"),
+                 "--no-figures", "--quiet"]) == 0  # fmt: skip
+    with xr.open_dataset(tmp_path / "o" / "results.nc") as cli:
+        assert cli.attrs["engine"] == "agents"
+        for name in ("x", "u", "xhat", "uhat"):
+            assert np.array_equal(api[name].values, cli[name].values), name
+    local = khop.simulate(scenario).to_xarray()
+    assert np.array_equal(api["xhat"].values, local["xhat"].values)
+
+
+def test_engines_by_name_and_their_refusals():
+    from khop.engines.run import ENGINES, Engine, engine_named
+
+    assert set(ENGINES) == {"local", "agents"}
+    for name in ENGINES:
+        engine = engine_named(name)
+        assert isinstance(engine, Engine) and engine.name == name
+    for name, hint in (("mpi", "--ranks"), ("deploy", "khop deploy"), ("gpu", "valid: local")):
+        with pytest.raises(KhopInputError, match=hint):
+            engine_named(name)
+    with pytest.raises(KhopInputError, match="centralised"):
+        khop.simulate(khop.builtin_scenario("paper"), engine="agents", centralised=True)
+
+
+def test_a_khop_run_checks_its_step_and_memory_once(tmp_path, monkeypatch):
+    from khop import system as system_module
+    from khop.results import trajectory
+
+    calls = {"step": 0, "recording": 0}
+    check_step, check_recording = system_module.System.check_step, trajectory.check_recording
+
+    def counted_step(self):
+        calls["step"] += 1
+        return check_step(self)
+
+    def counted_recording(system):
+        calls["recording"] += 1
+        return check_recording(system)
+
+    monkeypatch.setattr(system_module.System, "check_step", counted_step)
+    monkeypatch.setattr(trajectory, "check_recording", counted_recording)
+    path = tmp_path / "paper.toml"
+    path.write_text(khop.scenario.spec.example_text("paper").replace("T = 15.0", "T = 0.2"))
+    for engine in ("local", "agents"):
+        calls.update(step=0, recording=0)
+        out = tmp_path / engine
+        argv = ["run", str(path), "--engine", engine, "--out", str(out), "--no-figures", "--quiet"]
+        assert main(argv) == 0
+        assert calls == {"step": 1, "recording": 1}, engine

@@ -30,6 +30,7 @@ _EXPORTS = {
     "AgentModel": "khop.control.dynamics",
     "Comparison": "khop.studies.compare",
     "DtStudy": "khop.studies.dt",
+    "Engine": "khop.engines.run",
     "KhopInputError": "khop.errors",
     "KhopWarning": "khop.errors",
     "Network": "khop.network.graph",
@@ -77,7 +78,7 @@ def __dir__() -> list[str]:
 if TYPE_CHECKING:  # for type checkers and editors: the eager imports
     from khop.control.design import ObserverDesign, design_observer
     from khop.control.dynamics import AgentModel, make_model
-    from khop.engines.run import run_to_folder, simulate
+    from khop.engines.run import Engine, run_to_folder, simulate
     from khop.errors import KhopInputError, KhopWarning
     from khop.network.graph import Network, PairStructure, khop_sets, pair_structure
     from khop.results.result import SimulationResult
