@@ -291,3 +291,22 @@ def test_compare_flocking_converges_for_both_schemes_under_the_default_method():
 
     html = compare_report(comparison, figures={})
     assert "max &omega; / &theta; / &pi;" in html and "slowest input observer" in html
+
+
+def test_compare_takes_a_built_system_and_reuses_it(monkeypatch):
+    import khop.studies.compare as module
+
+    sc = khop.builtin_scenario("paper").replace(simulation={"T": 0.3})
+    system = khop.build_system(sc)
+    built = []
+    real = module.build_system
+    monkeypatch.setattr(module, "build_system", lambda s, **kw: built.append(kw) or real(s, **kw))
+    from_system = compare(system)
+    assert built == [{"scheme": "predecessor"}]  # the khop system was reused, not rebuilt
+    from_scenario = compare(sc)
+    a, b = from_system.to_dict(), from_scenario.to_dict()
+    for name in ("khop", "predecessor"):
+        assert a["schemes"][name]["estimates_total"] == b["schemes"][name]["estimates_total"]
+    assert np.array_equal(from_system.khop.to_xarray().xhat, from_scenario.khop.to_xarray().xhat)
+    with pytest.raises(TypeError):
+        compare(sc, None)  # progress is a keyword

@@ -357,9 +357,9 @@ class Comparison:
 
 
 def compare(
-    scenario: Scenario,
-    progress: Callable[[int, int], None] | None = None,
+    target: Scenario | System,
     *,
+    progress: Callable[[int, int], None] | None = None,
     same_gains: bool = False,
     method: str | None = "implicit",
 ) -> Comparison:
@@ -376,7 +376,9 @@ def compare(
 
     Parameters
     ----------
-    scenario : Scenario
+    target : Scenario or System
+        A scenario, or a system built from one (:func:`khop.build_system`),
+        reused for its own scheme; the other scheme is built here.
     progress : callable, optional
         ``progress(done, total)`` over the three runs together.
     same_gains : bool
@@ -399,10 +401,13 @@ def compare(
     """
     # One system per observer scheme; the reference reuses the one of the
     # scenario's own scheme for its idle observers.
+    given = {target.structure.scheme: target} if isinstance(target, System) else {}
+    scenario = target.scenario if isinstance(target, System) else target
     try:
-        systems = {"khop": build_system(scenario, scheme="khop")}
+        systems = {"khop": given.get("khop") or build_system(scenario, scheme="khop")}
         own = _with_gains_of(scenario, systems["khop"]) if same_gains else scenario
-        systems["predecessor"] = build_system(own, scheme="predecessor")
+        reuse = given.get("predecessor") if not same_gains else None
+        systems["predecessor"] = reuse or build_system(own, scheme="predecessor")
     except KhopInputError as exc:
         raise exc.within("compare") from None
     if method is not None and method != scenario.simulation.method:
