@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from khop.control.agent import agent_observers, communication_load, messages_from
-from khop.control.controllers import agent_input, make_controller
+from khop.control.controllers import make_controller
 from khop.control.design import design_observer
 from khop.control.dynamics import apply_rows, make_model
 from khop.control.observer import (
@@ -15,6 +15,7 @@ from khop.control.observer import (
     observer_rates,
     rates_from_innovations,
 )
+from khop.control.task_terms import agent_input
 from khop.network.graph import Network, pair_structure
 
 

@@ -12,9 +12,10 @@ import pytest
 import scipy.linalg as sla
 
 import khop
-from khop.control.controllers import make_controller, objective_error
+from khop.control.controllers import make_controller
 from khop.control.design import design_observer
 from khop.control.dynamics import make_model
+from khop.control.objectives import objective_error
 from khop.control.observer import ObserverGains, innovation, observer_rates, sign
 from khop.control.stability import plant_dt_max
 from khop.engines.local import integrate

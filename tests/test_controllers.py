@@ -12,12 +12,8 @@ import numpy as np
 import pytest
 
 import khop
-from khop.control.controllers import (
-    flocking_error,
-    flocking_gains,
-    make_controller,
-    objective_error,
-)
+from khop.control.controllers import flocking_gains, make_controller
+from khop.control.objectives import flocking_error, objective_error
 from khop.errors import KhopInputError
 from khop.network.graph import Network, pair_structure
 

@@ -91,11 +91,8 @@ def test_report_figures_come_from_the_plotting_layer_at_its_dpi(short_run):
     from PIL import Image
 
     from khop import plotting
-    from khop.report import run as report
 
-    # One renderer: the report's figure_png is the plotting layer's.
-    assert report.figure_png is plotting.figure_png
-    assert not hasattr(report, "DPI")
+    # One renderer: the report embeds PNGs at the plotting layer's DPI.
     figures = short_run.plot()
     refs = assert_self_contained(run_report(short_run, figures=figures))
     for (_, _, value), fig in zip(refs.refs, figures.values(), strict=True):

@@ -29,7 +29,7 @@ from khop.engines.mpi.transport import EXTRA_HINT, RankFailure, agree, mpi_trans
 from khop.errors import KhopInputError, Terminated
 from khop.results.files import AFTER_SWAP, NOT_WRITTEN
 
-__all__ = ["CliHooks", "launch", "mpiexec_path", "require_extras", "run_command"]
+__all__ = ["launch", "mpiexec_path", "require_extras", "run_command"]
 
 #: ``khop run`` options that are the engine's, not forwarded to the ranks as they are.
 _ENGINE_OPTIONS = ("command", "scenario", "engine", "ranks")

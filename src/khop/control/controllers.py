@@ -31,7 +31,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from khop.control.objectives import flocking_error, objective_error
-from khop.control.task_terms import FeedbackGains, TermSum, agent_input, central_parts
+from khop.control.task_terms import FeedbackGains, TermSum, central_parts
 from khop.errors import KhopInputError, KhopWarning, closest
 from khop.network.graph import PairStructure
 from khop.network.pairs import entries
@@ -39,13 +39,9 @@ from khop.network.pairs import entries
 __all__ = [
     "CONTROLLERS",
     "FLOCKING_GAINS",
-    "FeedbackGains",
     "TaskController",
-    "agent_input",
-    "flocking_error",
     "flocking_gains",
     "make_controller",
-    "objective_error",
 ]
 
 CONTROLLERS = {

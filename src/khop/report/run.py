@@ -20,7 +20,6 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from khop.plotting import figure_png  # re-exported: the one renderer of figures
 from khop.plotting.selection import telling_agents
 from khop.report.html import (
     escape,
@@ -36,7 +35,7 @@ from khop.results.files import atomic_write
 if TYPE_CHECKING:
     from khop.results.contracts import DesignReport, RunSummary
 
-__all__ = ["REPORT_ROWS", "compare_report", "figure_png", "run_report", "write_report"]
+__all__ = ["REPORT_ROWS", "compare_report", "run_report", "write_report"]
 
 #: The design table lists every target up to this many; above, this many of
 #: them (violated bounds first, then open ones, then the slowest to converge).

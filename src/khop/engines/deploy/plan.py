@@ -36,8 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from khop.control.agent import AgentObserver, agent_observer
-from khop.control.controllers import FeedbackGains, agent_input
 from khop.control.dynamics import AgentModel
+from khop.control.task_terms import FeedbackGains, agent_input
 from khop.engines.deploy.wire import Kind
 from khop.results.trajectory import run_length
 
