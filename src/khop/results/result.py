@@ -12,7 +12,6 @@ the measured convergence against the theorems' bounds
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,7 +30,7 @@ from khop.results.folder import (
 from khop.results.recording import MEASURES, dataset_layout, measure
 from khop.results.trajectory import Trajectory
 from khop.scenario.spec import Scenario
-from khop.system import System
+from khop.system import System, replace_cached
 
 __all__ = ["MIN_PARTIAL_SAMPLES", "SimulationResult"]
 
@@ -130,8 +129,8 @@ class SimulationResult:
             if not tr.complete and len(tr.t) >= MIN_PARTIAL_SAMPLES:
                 # Judge the bounds by the time reached, not the one planned.
                 system = self.system.with_simulation(T=float(tr.t[-1]))
-                judged = dataclasses.replace(self, system=system)
-                judged._cache.update(self._cache)
+                # The measures are the same samples' whatever T the bounds are judged by.
+                judged = replace_cached(self, system=system)
             planned = None if tr.complete else self.scenario.simulation.T
             self._cache["summary"] = run_summary(judged, T_scenario=planned)
         return self._cache["summary"]
