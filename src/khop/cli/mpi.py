@@ -108,7 +108,12 @@ def launch(args, hooks: CliHooks) -> int:
         env[CONTROL_ENV] = control
         leftovers = _staging(out)
         proc = subprocess.Popen(command, env=env, start_new_session=True)
-        return _Launched(proc, Path(control), out, leftovers).wait()
+        launched = _Launched(proc, Path(control), out, leftovers)
+        try:
+            return launched.wait()
+        except BaseException:  # a signal before wait() took them over: leave no rank behind
+            launched._end()
+            raise
 
 
 #: The folder where rank 0 tells the launcher its pid once it steps (``stepping``).
