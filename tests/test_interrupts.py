@@ -180,8 +180,8 @@ def test_after_the_swap_says_the_run_is_complete(tmp_path, engine):
 def test_interrupt_note_after_the_swap_is_added_once(tmp_path):
     # The library's side of the last case: an interruption raised once the
     # folder is in place carries the note that the CLI prints.
-    from khop.engines.run import complete_in
     from khop.results.files import AFTER_SWAP
+    from khop.results.folder import complete_in
 
     with pytest.raises(KeyboardInterrupt) as caught, complete_in(tmp_path / "x"):
         with complete_in(tmp_path / "x"):

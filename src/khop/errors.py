@@ -12,7 +12,7 @@ from __future__ import annotations
 import difflib
 from collections.abc import Iterable
 
-__all__ = ["KhopInputError", "KhopWarning", "Terminated", "closest"]
+__all__ = ["KhopInputError", "KhopWarning", "Terminated", "closest", "interruption"]
 
 
 class KhopInputError(ValueError):
@@ -46,6 +46,13 @@ class Terminated(BaseException):
     the samples so far, a partial folder is swapped in or the previous one
     stays, and the CLI exits with 143 (130 for Ctrl-C).
     """
+
+
+def interruption(signum: int) -> BaseException:
+    """The exception a signal unwinds with: :class:`Terminated` for SIGTERM, else Ctrl-C's."""
+    import signal
+
+    return Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
 
 
 def closest(word: str, choices: Iterable[str]) -> str:

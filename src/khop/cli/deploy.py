@@ -86,7 +86,8 @@ def deploy_command(args, hooks: CliHooks) -> int:
     run stopped, or an agent failed."""
     from khop.engines.deploy.launcher import DeployEngine, DeployOptions
     from khop.engines.deploy.node import require_zenoh
-    from khop.engines.run import complete_in, run_to_folder
+    from khop.engines.run import run_to_folder
+    from khop.results.folder import complete_in
 
     scenario = hooks.load(args.scenario)
     mode, timeout, on_loss = _options(args, scenario)

@@ -21,6 +21,8 @@ class CliHooks:
         ``build(scenario) -> System`` (the engine checks its step and memory).
     output_folder : callable
         ``output_folder(scenario) -> Path``, checked (rank 0 only).
+    output_path : callable
+        ``output_path(scenario) -> Path``: the same folder, unchecked (the MPI launcher's).
     progress : callable
         ``progress(label)``: a context manager giving ``progress(done, total)`` or None.
     finish : callable
@@ -32,6 +34,7 @@ class CliHooks:
     load: Callable
     build: Callable
     output_folder: Callable
+    output_path: Callable
     progress: Callable
     finish: Callable
     shows_progress: bool = False

@@ -64,18 +64,23 @@ def _build(scenario, args):
 
 
 def _output_folder(args, scenario, sub: str | None = None) -> Path:
-    """``--out`` or ``results/<scenario name>[/sub]``, checked before any work.
+    """:func:`_output_path`, checked before any work.
 
     Nothing is created here: the folder appears, complete, when the results do.
     """
     from khop.results.folder import check_output_folder
 
-    out = args.out
-    if out is None:
-        out = Path("results") / scenario.name
-        out = out / sub if sub else out
+    out = _output_path(args, scenario, sub)
     check_output_folder(out)
     return out
+
+
+def _output_path(args, scenario, sub: str | None = None) -> Path:
+    """``--out`` or ``results/<scenario name>[/sub]``."""
+    if args.out is not None:
+        return Path(args.out)
+    out = Path("results") / scenario.name
+    return out / sub if sub else out
 
 
 def _progress_for(args, label: str):
@@ -97,7 +102,8 @@ def _shows_progress(args) -> bool:
 
 def _cmd_run(args) -> int:
     from khop.cli.terminal import print_run_table
-    from khop.engines.run import complete_in, run_to_folder
+    from khop.engines.run import run_to_folder
+    from khop.results.folder import complete_in
 
     if args.engine == "mpi" or args.ranks is not None:  # on several processes: khop.engines.mpi
         from khop.cli.mpi import run_command
@@ -132,6 +138,7 @@ def _hooks(args):
         load=_load,
         build=lambda scenario: _build(scenario, args),
         output_folder=lambda scenario: _output_folder(args, scenario),
+        output_path=lambda scenario: _output_path(args, scenario),
         progress=lambda label: _progress_for(args, label),
         finish=lambda summary, written: _finish(args, summary, print_run_table, written),
         shows_progress=_shows_progress(args),
@@ -163,30 +170,28 @@ def _cmd_compare(args) -> int:
 def _cmd_design(args) -> int:
     from khop.cli.terminal import print_design_table
     from khop.results.summaries import design_report
-    from khop.results.trajectory import check_run
 
-    system = _build(_load(args.scenario), args)
-    check_run(system)  # the run this report is for must be one khop can make
-    report = design_report(system, agents=_listed_agents(args, system))
-    if args.json:
-        print(json.dumps(report.to_dict(), indent=2))
-    else:
-        print_design_table(report)
-    return 0
+    return _report_command(args, design_report, print_design_table)
 
 
 def _cmd_analyze(args) -> int:
     from khop.cli.terminal import print_analyze_table
     from khop.results.summaries import analyze_report
+
+    return _report_command(args, analyze_report, print_analyze_table)
+
+
+def _report_command(args, make_report, print_table) -> int:
+    """``khop design`` and ``khop analyze``: a report of the built system, as JSON or tables."""
     from khop.results.trajectory import check_run
 
     system = _build(_load(args.scenario), args)
     check_run(system)  # the run this report is for must be one khop can make
-    report = analyze_report(system, agents=_listed_agents(args, system))
+    report = make_report(system, agents=_listed_agents(args, system))
     if args.json:
         print(json.dumps(report.to_dict(), indent=2))
     else:
-        print_analyze_table(report)
+        print_table(report)
     return 0
 
 

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from khop.cli.hooks import CliHooks
 from khop.engines.mpi.transport import EXTRA_HINT, RankFailure, agree, mpi_transport
-from khop.errors import KhopInputError, Terminated
+from khop.errors import KhopInputError, interruption
 from khop.results.files import AFTER_SWAP, NOT_WRITTEN
 
 __all__ = ["launch", "mpiexec_path", "require_extras", "run_command"]
@@ -103,7 +103,7 @@ def launch(args, hooks: CliHooks) -> int:
     env["PYTHONPATH"] = os.pathsep.join(p for p in (here, env.get("PYTHONPATH")) if p)
     if hooks.shows_progress:  # rank 0's stderr reaches this terminal through mpiexec's pipes
         env.update({PROGRESS_ENV: "1", "TTY_COMPATIBLE": "1", "TTY_INTERACTIVE": "1"})
-    out = Path(args.out) if args.out is not None else Path("results") / scenario.name
+    out = hooks.output_path(scenario)  # where rank 0 stages: what to clean if it is ended
     with tempfile.TemporaryDirectory(prefix="khop-mpi-") as control:
         env[CONTROL_ENV] = control
         leftovers = _staging(out)
@@ -195,13 +195,13 @@ class _Launched:
         if not self.ended:
             if self.signum is not None and (self.control / "complete").exists():
                 print(f"khop: interrupted; {AFTER_SWAP} {self.out}", file=sys.stderr)
-                return 143 if self.signum == signal.SIGTERM else 130
+                return 128 + self.signum  # the shell's status for a signal: 130, 143
             return code
         for leftover in _staging(self.out) - self.before:  # rank 0 was stopped mid-write
             shutil.rmtree(leftover, ignore_errors=True)
         if self._rank0() is None:
             print(f"khop: interrupted; {NOT_WRITTEN}", file=sys.stderr)
-        return 143 if self.signum == signal.SIGTERM else 130
+        return 128 + self.signum
 
 
 def run_command(args, hooks: CliHooks) -> int:
@@ -234,7 +234,7 @@ def run_command(args, hooks: CliHooks) -> int:
         if transport.rank == 0:
             raise failure.as_error() from None
         if failure.kind == "interrupted":  # rank 0 says it, with the same status
-            return 143 if int(failure.message) == signal.SIGTERM else 130
+            return 128 + int(failure.message)
         return 2 if failure.kind in ("input", "memory") else 1
 
 
@@ -246,7 +246,8 @@ def _run_rank(args, hooks: CliHooks, transport) -> int:
         prepare_rank,
         run_rank,
     )
-    from khop.engines.run import complete_in, run_to_folder
+    from khop.engines.run import run_to_folder
+    from khop.results.folder import complete_in
 
     if args.ranks is not None and args.ranks != transport.size:
         raise RankFailure(
@@ -298,33 +299,29 @@ def _hand_signals_to(stop) -> None:
     it (rank 0 alone is working: opening or writing the folder) it unwinds
     rank 0 as it would one process.  Then tell the launcher where to send them.
     """
-    control = os.environ.get(CONTROL_ENV)
-    if not control or threading.current_thread() is not threading.main_thread():
-        return
 
     def on_signal(signum, frame):
         if stop.armed and stop.signum is None:
             stop.signum = signum
             return
-        raise Terminated if signum == signal.SIGTERM else KeyboardInterrupt
+        raise interruption(signum)
 
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, on_signal)
-    _mark(control, "stepping", str(os.getpid()))
+    _take_signals(on_signal, "stepping", str(os.getpid()))
 
 
 def _ignore_signals() -> None:
     """Rank 0 under the launcher, once its folder is in place: let SIGINT and SIGTERM pass."""
+    _take_signals(signal.SIG_IGN, "complete", "")
+
+
+def _take_signals(handler, marker: str, text: str) -> None:
+    """Under the launcher, in the main thread: ``handler`` for SIGINT and SIGTERM, then
+    the marker that tells the launcher so, written whole or not at all."""
     control = os.environ.get(CONTROL_ENV)
     if not control or threading.current_thread() is not threading.main_thread():
         return
     for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, signal.SIG_IGN)
-    _mark(control, "complete", "")
-
-
-def _mark(control: str, name: str, text: str) -> None:
-    """A marker for the launcher, written whole or not at all."""
-    marker = Path(control, name)
-    marker.with_suffix(".tmp").write_text(text)
-    os.replace(marker.with_suffix(".tmp"), marker)
+        signal.signal(s, handler)
+    path = Path(control, marker)
+    path.with_suffix(".tmp").write_text(text)
+    os.replace(path.with_suffix(".tmp"), path)

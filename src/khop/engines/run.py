@@ -8,7 +8,6 @@ swaps the folder in whole (:func:`khop.results.folder.write_run_folder`).
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -17,8 +16,7 @@ import numpy as np
 
 from khop.engines.local import LocalEngine
 from khop.errors import KhopInputError
-from khop.results.files import AFTER_SWAP
-from khop.results.folder import RESULTS_FILE, write_run_folder
+from khop.results.folder import RESULTS_FILE, complete_in, write_run_folder
 from khop.results.recording import SampleRecorder, relocated
 from khop.results.result import MIN_PARTIAL_SAMPLES, SimulationResult
 from khop.results.trajectory import plan_recording
@@ -30,7 +28,6 @@ __all__ = [
     "Engine",
     "engine_named",
     "check_measurable",
-    "complete_in",
     "run_system",
     "run_to_folder",
     "simulate",
@@ -319,23 +316,6 @@ def run_to_folder(
         )
         raise stopped[0]
     return result, written
-
-
-@contextlib.contextmanager
-def complete_in(folder: str | Path, *, partial: bool = False):
-    """Code run once a run's folder is in place: an interruption in it says so.
-
-    Ctrl-C or SIGTERM there changes nothing on disk; the note it carries
-    (the CLI prints an interruption's last note) says that the folder holds
-    the complete run, instead of the default "as it was before this run".
-    """
-    try:
-        yield
-    except BaseException as exc:
-        noted = any(AFTER_SWAP in note for note in getattr(exc, "__notes__", ()))
-        if not isinstance(exc, Exception) and not partial and not noted:
-            exc.add_note(f"{AFTER_SWAP} {Path(folder)}")
-        raise
 
 
 def _moved(result: SimulationResult, path: Path) -> SimulationResult:

@@ -24,6 +24,7 @@ or ``study``.  A new sweep needs no entry here.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
@@ -35,6 +36,7 @@ from khop.errors import KhopInputError
 from khop.results.files import AFTER_SWAP, ordinary_permissions
 
 __all__ = [
+    "complete_in",
     "ANIMATION_FILE",
     "FIGURES_FOLDER",
     "REPORT_FILE",
@@ -244,17 +246,31 @@ def write_folder(
     except BaseException:
         _roll_back(folder, tmp, aside, moved, created)
         raise
-    try:
-        if aside is not None:
-            shutil.rmtree(aside, ignore_errors=True)
-    except BaseException as exc:
-        # Interrupted after the swap: the new output is in place, complete; say so,
-        # and still remove the previous one.
-        if aside is not None:
-            shutil.rmtree(aside, ignore_errors=True)
-        exc.add_note(f"{AFTER_SWAP} {folder}")
-        raise
+    if aside is not None:
+        with complete_in(folder):  # interrupted now, the new output is in place all the same
+            try:
+                shutil.rmtree(aside, ignore_errors=True)
+            except BaseException:
+                shutil.rmtree(aside, ignore_errors=True)  # still remove the previous one
+                raise
     return {name: folder / path.relative_to(tmp) for name, path in written.items()}
+
+
+@contextlib.contextmanager
+def complete_in(folder: str | Path, *, partial: bool = False):
+    """Code run once a run's folder is in place: an interruption in it says so.
+
+    Ctrl-C or SIGTERM there changes nothing on disk; the note it carries
+    (the CLI prints an interruption's last note) says that the folder holds
+    the complete run, instead of the default "as it was before this run".
+    """
+    try:
+        yield
+    except BaseException as exc:
+        noted = any(AFTER_SWAP in note for note in getattr(exc, "__notes__", ()))
+        if not isinstance(exc, Exception) and not partial and not noted:
+            exc.add_note(f"{AFTER_SWAP} {Path(folder)}")
+        raise
 
 
 def _roll_back(folder: Path, tmp: Path, aside: Path | None, moved: list, created: list) -> None:

@@ -18,7 +18,6 @@ and agree on one message (:func:`agree`, :func:`settle`), which rank 0 prints.
 from __future__ import annotations
 
 import os
-import signal
 import sys
 import traceback
 from collections.abc import Callable
@@ -27,7 +26,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from khop.errors import KhopInputError, Terminated
+from khop.errors import KhopInputError, interruption
 
 __all__ = [
     "EXTRA_HINT",
@@ -89,7 +88,7 @@ class RankFailure(Exception):
         if self.kind == "memory":
             return MemoryError(message)
         if self.kind == "interrupted":  # as one process unwinds for that signal
-            return Terminated() if int(self.message) == signal.SIGTERM else KeyboardInterrupt()
+            return interruption(int(self.message))
         return RuntimeError(message)
 
 
