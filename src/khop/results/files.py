@@ -25,7 +25,6 @@ __all__ = [
     "NOT_WRITTEN",
     "StoredArray",
     "atomic_write",
-    "copy_json",
     "create_netcdf",
     "ordinary_permissions",
     "write_json",
@@ -58,16 +57,6 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
-
-
-def copy_json(value):
-    """A copy of JSON-like data (dicts, lists, scalars): ``copy.deepcopy`` without its
-    memo, which took seconds on the summary of 10^4 agents."""
-    if isinstance(value, dict):
-        return {k: copy_json(v) if isinstance(v, (dict, list)) else v for k, v in value.items()}
-    if isinstance(value, list):
-        return [copy_json(v) if isinstance(v, (dict, list)) else v for v in value]
-    return value
 
 
 #: Above this many characters, JSON lists of objects are written one object a line.

@@ -95,7 +95,6 @@ class AgentLaw:
         Positions in the agent's neighbour list of the task neighbours it sees.
     estimate_rows : ndarray of int
         Its estimate rows of the task neighbours 2..k hops away.
-    degree : float
     bias : ndarray, shape (N,)
     gains : FeedbackGains
         ``K`` and ``K_d`` (:attr:`TaskController.gains`).
@@ -103,7 +102,6 @@ class AgentLaw:
 
     true_neighbours: np.ndarray
     estimate_rows: np.ndarray
-    degree: float
     bias: np.ndarray
     gains: FeedbackGains
 
@@ -212,7 +210,6 @@ def agent_plans(system, agents=None) -> list[AgentPlan]:
         law = AgentLaw(
             true_neighbours=np.searchsorted(neighbours, ctrl.true_part.indices[true_lo:true_hi]),
             estimate_rows=np.array([row[int(st.target[p])] for p in est_pairs], dtype=np.intp),
-            degree=float(ctrl.degree[i, 0]),
             bias=ctrl.bias[i].copy(),
             gains=ctrl.gains,
         )
