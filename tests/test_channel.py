@@ -296,7 +296,10 @@ def test_delays_beyond_the_run_or_below_a_step_are_refused(table, words):
 
 def test_a_run_beyond_the_theorems_says_so_and_judges_no_bound():
     """A channel leaves the theorems' assumptions: every verdict is open, with the reason."""
-    base = khop.builtin_scenario("paper").replace(simulation={"T": 2.0})
+    base = khop.builtin_scenario("paper").replace(
+        simulation={"T": 2.0, "method": "implicit"},
+        observer={"input_bound": "auto", "input_rate_bound": "auto"},
+    )
     perfect = khop.simulate(base).summary()
     assert perfect["modelled"] is None
     assert {a["state_verdict"] for a in perfect["agents"]} == {"holds"}
@@ -306,4 +309,4 @@ def test_a_run_beyond_the_theorems_says_so_and_judges_no_bound():
     for agent in delayed["agents"]:
         assert agent["state_verdict"] == agent["input_verdict"] == "open"
         assert "outside the theorems' assumptions" in agent["state_verdict_reason"]
-        assert agent["state_exact_verdict"] is None
+        assert agent["state_zero_verdict"] is None

@@ -151,11 +151,19 @@ def test_observer_rates_zero_at_exact_estimates():
 
 
 def test_demo_meets_the_must_show(demo):
+    """The demo converges, and its summary carries each agent's premises, measured: the
+    paper's d_utilde = 0.5 and d_udot = 1 break, so no bound reads a plain holds."""
     s = demo.summary()
     for a in s["agents"]:
         assert a["state_converged_at"] is not None, a
         assert a["state_error_final"] < 1e-2
-        assert a["state_verdict"] == "holds"
+        assert a["input_error_sup"] >= a["input_error_initial"] > a["input_bound"] == 0.5
+        assert a["theorem1_premise"] == "broken" and a["theorem2_premise"] == "broken"
+        assert a["input_rate_sup"] > a["input_rate_bound"] + a["input_rate_euler_excess"]
+        assert a["state_verdict"] == a["input_verdict"] == "open"
+        assert "not a guarantee" in a["state_verdict_reason"]
+    assert s["premises"]["measured"] == "every step"
+    assert s["premises"]["theorem1"]["broken"] == 4
     assert s["objective_error_final"] < 1e-2
 
 

@@ -20,17 +20,15 @@ import pytest
 jsonschema = pytest.importorskip("jsonschema")
 
 import khop  # noqa: E402
-from khop.results.contract_base import contract_schema, from_plain, plain  # noqa: E402
+from khop.results.contract_base import Distribution, contract_schema, from_plain, plain  # noqa: E402
 from khop.results.contracts import (  # noqa: E402
     VERDICT_NAMES,
-    AnalysisReport,
-    DesignReport,
-    Distribution,
-    EngineInfo,
     RunSummary,
     summary_schema,
 )
+from khop.results.engine_contracts import EngineInfo  # noqa: E402
 from khop.results.files import write_json  # noqa: E402
+from khop.results.report_contracts import AnalysisReport, DesignReport  # noqa: E402
 from khop.results.result import SimulationResult  # noqa: E402
 from khop.studies.contracts import ComparisonReport, GainMax, compare_schema  # noqa: E402
 

@@ -141,10 +141,10 @@ def test_async_deploy_of_the_paper_scenario_converges_as_the_simulator_does(tmp_
     got = json.loads((tmp_path / "d" / "summary.json").read_text())
     want = json.loads((tmp_path / "v" / "summary.json").read_text())
     for a, b in zip(got["agents"], want["agents"], strict=True):
-        if b["estimators"] and b["state_reached_at"] is not None:  # below 1e-2 in simulation
+        if b["estimators"] and b["state_first_below_at"] is not None:  # below 1e-2 in simulation
             # Reached, as in the simulator; where it then sits on the floor moves with
             # the real delays (the machine's load), so the final value is not held to it.
-            assert a["state_reached_at"] is not None, a["label"]
+            assert a["state_first_below_at"] is not None, a["label"]
     info = got["engine"]
     assert info["mode"] == "async" and info["message_age_s"]["count"] > 0
     assert info["link_delay_s"]["median"] > 0 and info["link_delay_s"]["p99"] > 0

@@ -36,7 +36,13 @@ def test_example_reaches_its_objective(run):
     assert summary["objective_error_final"] < 1e-2, scenario.name
     for agent in summary["agents"]:
         assert agent["state_converged_at"] is not None, (scenario.name, agent["label"])
-        assert agent["state_verdict"] == "holds", (scenario.name, agent["label"])
+        # Where the premise behind the bound held, the bound holds; the paper's own bounds
+        # (d_utilde = 0.5, d_udot = 1) break theirs, and the verdict says so.
+        if agent["theorem1_premise"] == "broken" and agent["state_bound"] == "Tx":
+            assert agent["state_verdict"] == "open", (scenario.name, agent["label"])
+            assert "not a guarantee" in agent["state_verdict_reason"]
+        else:
+            assert agent["state_verdict"] == "holds", (scenario.name, agent["label"])
     # Converged means below the tolerance at every recorded time after that.
     tol = scenario.simulation.tolerance
     errors = result.state_errors()
@@ -54,16 +60,21 @@ def test_every_observer_converges_except_the_papers_euler_inputs(run):
     scenario, result = run
     observed = [a for a in result.summary()["agents"] if a["estimators"]]
     if scenario.name != "paper-consensus":
+        # Their bounds are "auto": every premise is met, so every bound is a guarantee.
         for agent in observed:
+            assert agent["theorem1_premise"] == agent["theorem2_premise"] == "met"
             assert agent["state_verdict"] == "holds", (scenario.name, agent["label"])
             assert agent["input_verdict"] == "holds", (scenario.name, agent["label"])
         return
-    stuck = [a for a in observed if a["input_verdict"] != "holds"]
-    assert stuck, "the paper's Euler run has input observers on the floor"
-    for agent in stuck:
+    unconverged = [a for a in observed if a["input_converged_at"] is None]
+    assert unconverged, "the paper's Euler run has input observers on the floor"
+    for agent in unconverged:
         assert agent["input_verdict"] == "open"
-        assert agent["input_floor_estimate"] >= scenario.simulation.tolerance
+        assert agent["input_euler_floor"] >= scenario.simulation.tolerance
         assert agent["input_verdict_reason"].startswith("Euler floor")
+    # And no bound reads holds: the paper's d_udot = 1 is broken from the first step.
+    assert all(a["theorem2_premise"] == "broken" for a in observed)
+    assert all(a["input_verdict"] == "open" for a in observed)
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -83,7 +94,10 @@ def test_implicit_method_reaches_exact_zero_on_every_example(name):
     summary = khop.simulate(short).summary()
     for agent in summary["agents"]:
         assert agent["state_error_final"] == 0.0, (name, agent["label"])
-        assert agent["state_exact_verdict"] == "holds", (name, agent["label"])
+        # Exact zero by the bound, where the bound is a guarantee; open where its premise broke.
+        broken = agent["theorem1_premise"] == "broken" and agent["state_bound"] == "Tx"
+        expected = "open" if broken else "holds"
+        assert agent["state_zero_verdict"] == expected, (name, agent["label"])
 
 
 def _distance(structure, a, b) -> int:

@@ -142,8 +142,10 @@ def test_implicit_agrees_with_explicit_to_first_order_without_sign_terms():
 
 @pytest.fixture(scope="module")
 def paper_implicit():
+    # Bounds whose premises hold ("auto"): the time bounds are then guarantees to judge by.
     sc = khop.builtin_scenario("paper").replace(
-        simulation={"method": "implicit", "dt": 1e-3, "record_every": 1}
+        simulation={"method": "implicit", "dt": 1e-3, "record_every": 1},
+        observer={"input_bound": "auto", "input_rate_bound": "auto"},
     )
     return khop.simulate(sc)
 
@@ -157,13 +159,13 @@ def test_paper_implicit_reaches_exact_zero_within_the_bounds(paper_implicit):
     ex, eu = r.state_errors(), r.input_errors()
     uscale = np.abs(r.trajectory.u).max()
     for i, a in enumerate(s["agents"]):
-        tx, tu = a["state_exact_at"], a["input_exact_at"]
-        assert tx is not None and tx <= a["Tx_bound"] and a["state_exact_verdict"] == "holds"
-        assert tu is not None and tu <= a["Tu_bound"] and a["input_exact_verdict"] == "holds"
+        tx, tu = a["state_zero_at"], a["input_zero_at"]
+        assert tx is not None and tx <= a["Tx_bound"] and a["state_zero_verdict"] == "holds"
+        assert tu is not None and tu <= a["Tu_bound"] and a["input_zero_verdict"] == "holds"
         assert np.all(ex[r.t >= tx, i] <= 1e-12 * scale)
         assert np.all(eu[r.t >= tu, i] <= 1e-12 * uscale)
         assert ex[-1, i] == 0.0 and eu[-1, i] == 0.0  # exactly zero, not just small
-        assert isinstance(a["input_stays_below"], bool)
+        assert isinstance(a["input_rose_again"], bool)
     assert s["objective_error_final"] < 1e-2
 
 

@@ -222,8 +222,8 @@ def test_the_plot_methods_delegate_to_the_plotting_layer(comparison):
     assert fig.get_suptitle() == "Step-size study: paper-consensus, T = 1 s"
     floor_ax, time_ax = fig.axes
     drawn = {line.get_label(): line for line in floor_ax.get_lines()}
-    np.testing.assert_array_equal(drawn["euler (slope 1.00)"].get_xdata(), [1e-3, 2e-3, 4e-3])
-    np.testing.assert_allclose(drawn["euler (slope 1.00)"].get_ydata(), [2.5e-4, 5e-4, 1e-3])
+    np.testing.assert_array_equal(drawn["euler"].get_xdata(), [1e-3, 2e-3, 4e-3])
+    np.testing.assert_allclose(drawn["euler"].get_ydata(), [2.5e-4, 5e-4, 1e-3])
     np.testing.assert_array_equal(drawn["implicit (exactly 0)"].get_ydata(), [LOG_FLOOR] * 3)
     timed = {line.get_label(): line for line in time_ax.get_lines()}
     np.testing.assert_allclose(timed["euler"].get_ydata(), [1.0, 0.5, 0.25])

@@ -15,8 +15,8 @@ PHASES = [
     "k-hop sets",
     "innovation terms",
     "spectra of M_l",
-    "observer design",
     "controller",
+    "observer design",
     "plant step bound",
 ]
 

@@ -12,6 +12,7 @@ import khop
 from khop.cli.main import main
 from khop.cli.study import parse_values
 from khop.errors import KhopInputError
+from khop.report.sweep import sweep_findings_text
 from khop.studies.sweeps import RobustnessStudy, study_robustness
 
 
@@ -29,19 +30,82 @@ def _row(method, value, floor, reach=0.5):
 def test_the_slope_is_fitted_where_the_value_sets_the_floor():
     """floor = max(base, 3 v^1.5): the fit skips the points at the method's own floor."""
     base = 1e-3
-    values = [0.0, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1]
+    values = [0.0, 1e-5, 1e-4, 1e-3, 1e-2, 3e-2, 1e-1, 3e-1, 1.0]
     rows = tuple(_row("euler", v, max(base, 3 * v**1.5)) for v in values)
     fit = _study(rows).slope("euler")
     assert fit["slope"] == pytest.approx(1.5, abs=1e-12)
-    assert fit["from"] == 1e-2 and fit["points"] == 2  # 3 (1e-3)^1.5 < 2 base
+    assert fit["from"] == 1e-2 and fit["points"] == 5  # 3 (1e-3)^1.5 < 2 base
     # Exactly zero at value 0 (implicit): every positive floor counts.
     rows = tuple(_row("implicit", v, 0.0 if v == 0 else 5 * v) for v in values)
     assert _study(rows).slope("implicit")["slope"] == pytest.approx(1.0, abs=1e-12)
-    assert _study(rows[:2]).slope("implicit") is None
     # Past the breaking point (some agent never reaches) the loop fails: not fitted.
-    broken = rows + (_row("implicit", 1.0, 1e3, None),)
+    broken = rows + (_row("implicit", 2.0, 1e3, None),)
     fit = _study(broken).slope("implicit")
-    assert fit["slope"] == pytest.approx(1.0, abs=1e-12) and fit["to"] == 1e-1
+    assert fit["slope"] == pytest.approx(1.0, abs=1e-12) and fit["to"] == 1.0
+
+
+def test_no_slope_is_fitted_on_fewer_than_four_runs():
+    """Three points where the value sets the floor: no slope, and the findings say why."""
+    rows = tuple(_row("implicit", v, 0.0 if v == 0 else 5 * v) for v in (0.0, 0.1, 0.2, 0.4))
+    study = _study(rows)
+    assert study.slope_points("implicit") == [(0.1, 0.5), (0.2, 1.0), (0.4, 2.0)]
+    assert study.slope("implicit") is None and study.findings("implicit")["state_slope"] is None
+    text = sweep_findings_text(study, "implicit")
+    assert "state floor: too few runs to fit a slope (3; at least 4)" in text
+    assert not any("grows as" in sentence for sentence in text)
+    four = _study(rows + (_row("implicit", 0.8, 4.0),))
+    assert "state floor grows as value^1.00 (fitted on 0.1 to 0.8, 4 runs)" in (
+        sweep_findings_text(four, "implicit")
+    )
+
+
+def _reach_rows(reached):
+    """Rows of a sweep over 0, 0.1, 0.2 where ``reached[i]`` of 2 agents' inputs reach."""
+    rows = []
+    for value, n in zip((0.0, 0.1, 0.2), reached, strict=True):
+        times = [0.5] * n + [None] * (2 - n)
+        rows.append({
+            **_row("euler", value, 1e-3), "state_reached": 2, "agents": 2,
+            "input_reached": n, "input_reach_time": 0.5 if n == 2 else None,
+            "state_converged_at": [0.5, 0.25], "input_converged_at": times,
+        })  # fmt: skip
+    return tuple(rows)
+
+
+@pytest.mark.parametrize(
+    ("reached", "sentence"),
+    [
+        ((0, 0, 0), "input errors never reach 0.01 in this study"),
+        ((1, 0, 1), "input errors of some agents never reach 0.01 in this study (at most 1 of "
+                    "2 agents at any value)"),
+        ((2, 2, 1), "input errors stop reaching 0.01 at relay delay [s] = 0.2"),
+        ((1, 2, 2), "input errors do not reach 0.01 at relay delay [s] = 0, the smallest value "
+                    "swept, but do at 0.1, 0.2"),
+        ((2, 2, 2), "every input error reaches 0.01 at every value swept"),
+    ],
+)  # fmt: skip
+def test_a_study_says_never_where_no_run_reaches_and_stop_only_after_one_did(reached, sentence):
+    text = sweep_findings_text(_study(_reach_rows(reached)), "euler")
+    assert text[0] == "every state error reaches 0.01 at every value swept"
+    assert text[2] == sentence
+
+
+def test_each_row_notes_the_agents_that_do_not_reach_or_the_last_that_does():
+    study = RobustnessStudy(
+        khop.builtin_scenario("paper"), "delay", "relay", 1.0, 1e-2,
+        _reach_rows((2, 1, 0)) + ({"method": "euler", "value": 0.3, "status": "the run diverged"},),
+        ("a", "b"),
+    )  # fmt: skip
+    assert [study.note(r) for r in study.rows] == [
+        "last state: agent a",  # 0.5 s, after b's 0.25 s
+        "input: agent b never reaches",
+        "input: no agent reaches",
+        "the run diverged",
+    ]
+    exact = {**study.rows[0], "state_floor": 0.0, "input_floor": 0.0}
+    assert study.note(exact) == "last state: agent a; floors exactly 0"
+    # Without labels, the agents' positions.
+    assert _study(study.rows).note(study.rows[1]) == "input: agent 1 never reaches"
 
 
 def test_the_breaking_point_is_the_first_value_some_agent_misses():
@@ -128,6 +192,11 @@ def test_a_study_is_json_a_figure_and_a_report(delay_study, tmp_path):
     assert written["figure"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     page = written["report"].read_text()
     assert "khop study delay" in page and "Findings" in page and "data:image/png" in page
+    # Every row's note is in the table: the implicit run at value 0 reaches exactly zero.
+    assert delay_study.labels == (1, 2, 3, 4)
+    notes = [delay_study.note(r) for r in delay_study.rows]
+    assert all(notes) and notes[3].endswith("floors exactly 0")
+    assert all(f"<td>{note}</td>" in page for note in notes)
     assert "://" not in page.replace("&#58;//", "")
 
 

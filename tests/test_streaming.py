@@ -318,4 +318,6 @@ def test_a_partial_recording_is_plotted_and_reported_from_its_file(tmp_path):
     report = written["report"].read_text()
     # Above REPORT_ROWS agents the design table lists the telling ones, and says so.
     assert f"{khop.report.run.REPORT_ROWS} of 40 targets" in report
-    assert report.count("<tr>") < 40
+    # Two per-target tables (the design, the premises), each cut to REPORT_ROWS of 40.
+    rows = khop.report.run.REPORT_ROWS
+    assert report.count("<tr>") < 2 * 40 and report.count("<tr>") <= 2 * (rows + 1) + 20

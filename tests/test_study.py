@@ -15,7 +15,7 @@ from khop.studies.dt import DtStudy, study_dt
 
 @pytest.fixture(scope="module")
 def study():
-    return study_dt(khop.builtin_scenario("paper"), dts=(5e-4, 1e-3, 2e-3, 0.02), T=2.5)
+    return study_dt(khop.builtin_scenario("paper"), dts=(2.5e-4, 5e-4, 1e-3, 2e-3, 0.02), T=2.5)
 
 
 def rows(study, method):
@@ -25,7 +25,7 @@ def rows(study, method):
 def test_euler_floor_is_proportional_to_dt(study):
     ok = [r for r in rows(study, "euler") if r["status"] == "ok"]
     floors = np.array([r["floor"] for r in ok])
-    assert len(ok) == 3 and np.all(floors > 0)
+    assert len(ok) == 4 and np.all(floors > 0)
     ratios = floors[1:] / floors[:-1]  # dt doubles each time
     assert np.all((ratios > 1.5) & (ratios < 3.0))
     assert 0.7 < study.slope("euler") < 1.5
@@ -33,7 +33,7 @@ def test_euler_floor_is_proportional_to_dt(study):
 
 def test_implicit_floor_is_exactly_zero(study):
     ok = [r for r in rows(study, "implicit") if r["status"] == "ok"]
-    assert len(ok) == 4  # including the step Euler cannot take
+    assert len(ok) == 5  # including the step Euler cannot take
     assert all(r["floor"] == 0.0 and r["input_floor"] == 0.0 for r in ok)
     assert study.slope("implicit") is None
 
@@ -47,8 +47,55 @@ def test_unstable_euler_step_is_skipped_with_the_reason(study):
 def test_study_files(study, tmp_path):
     written = study.save(tmp_path)
     data = json.loads(written["json"].read_text())
-    assert data["T"] == 2.5 and len(data["runs"]) == 8
+    assert data["T"] == 2.5 and len(data["runs"]) == 10
     assert written["figure"].stat().st_size > 5000
+
+
+def _dt_row(method, dt, floor, input_floor=None, status="ok"):
+    return {
+        "method": method, "dt": dt, "steps": 100, "floor": floor, "floor_relative": floor,
+        "input_floor": floor if input_floor is None else input_floor, "wall_time": 0.1,
+        "objective_error_final": 0.5, "status": status,
+    }  # fmt: skip
+
+
+def test_no_dt_slope_is_fitted_on_fewer_than_four_runs(capsys):
+    """floor = 3 dt: three runs give no slope, four give exactly 1; the table says which."""
+    from khop.cli.terminal import print_study_table
+
+    paper = khop.builtin_scenario("paper")  # tolerance 1e-2
+    three = tuple(_dt_row("euler", dt, 3 * dt) for dt in (1e-4, 1e-3, 2e-3))
+    three += (_dt_row("implicit", 1e-3, 0.0), _dt_row("euler", 0.02, None, status="unstable"))
+    study = DtStudy(paper, 1.0, three)
+    assert study.slope("euler") is None and len(study.slope_points("euler")) == 3
+    four = DtStudy(paper, 1.0, (*three, _dt_row("euler", 1e-2, 3e-2)))
+    assert four.slope("euler") == pytest.approx(1.0, abs=1e-12)
+    print_study_table(study)
+    out = capsys.readouterr().out
+    assert "euler: too few runs to fit a slope (3; at least 4)" in out
+    assert "implicit: floor exactly 0 at every step" in out and "grows as" not in out
+    print_study_table(four)
+    assert "euler: floor grows as dt^1.00 (fitted on 4 runs)" in capsys.readouterr().out
+
+
+def test_each_dt_row_notes_where_its_floors_sit_against_the_tolerance():
+    study = DtStudy(khop.builtin_scenario("paper"), 1.0, ())  # tolerance 1e-2
+    assert [
+        study.note(r)
+        for r in (
+            _dt_row("implicit", 1e-3, 0.0),
+            _dt_row("euler", 1e-4, 3e-4),
+            _dt_row("euler", 1e-3, 3e-3, input_floor=0.05),
+            _dt_row("euler", 5e-3, 0.01, input_floor=0.2),
+            _dt_row("euler", 0.02, None, status="dt = 0.02 is above the bound"),
+        )
+    ] == [
+        "floors exactly 0",
+        "floors below the tolerance 0.01",
+        "input floor at or above the tolerance 0.01",
+        "both floors at or above the tolerance 0.01",
+        "dt = 0.02 is above the bound",
+    ]
 
 
 def test_recommended_steps_respect_the_bounds():
@@ -138,7 +185,7 @@ def test_recommended_euler_step_keeps_the_floors_under_the_tolerance(scenario):
     system = khop.build_system(scenario)
     exact = khop.simulate(system.with_simulation(method="implicit", T=4.0)).summary()
     observed = [a for a in exact["agents"] if a["estimators"]]
-    settled = max(a[f"{side}_exact_at"] for a in observed for side in ("state", "input"))
+    settled = max(a[f"{side}_zero_at"] for a in observed for side in ("state", "input"))
     dt = khop.design_report(system)["recommended_dt"]["euler"]
     T = round((settled + 0.6) / dt) * dt
     result = khop.simulate(system.with_simulation(dt=dt, T=T, record_every=20))

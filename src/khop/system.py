@@ -30,6 +30,7 @@ from khop.control.controllers import TaskController, make_controller
 from khop.control.design import ObserverDesign, design_observer
 from khop.control.dynamics import AgentModel, make_model
 from khop.control.observer import ObserverGains
+from khop.control.premises import premise_bounds
 from khop.control.stability import NominalSpectrum, nominal_spectrum, plant_dt_max, round_down
 from khop.errors import KhopInputError, KhopWarning
 from khop.network.generators import generated_network
@@ -270,16 +271,15 @@ def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None])
         amplitude=agents.amplitude,
     )
     structure = pair_structure(network, net.k, scheme or obs.scheme, phase=phase)
-    phase("observer design")
-    with np.errstate(over="raise", invalid="raise", divide="raise"):
-        try:
-            design = _design(structure, model, obs)
-        except FloatingPointError as exc:
-            raise KhopInputError(
-                f"[observer] the design's arithmetic leaves floating point ({exc}): G or a "
-                "gain is too large (or too small) to compute the bounds with; "
-                f"G = {obs.G!r}, omega = {obs.omega!r}, theta = {obs.theta!r}, pi = {obs.pi!r}"
-            ) from None
+    farthest = int(structure.hops.data.max(initial=0))
+    if network.n > 1 and farthest < net.k:
+        warnings.warn(
+            f"k = {net.k} is larger than the graph's diameter {farthest}: the hops beyond "
+            f"{farthest} add nothing (each agent already reaches every other within "
+            f"{farthest}); k = {farthest} gives the same observers",
+            KhopWarning,
+            stacklevel=3,
+        )
     phase("controller")
     try:
         controller = make_controller(
@@ -295,6 +295,17 @@ def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None])
         raise KhopInputError(
             f"[controller] {message}" if message.startswith("task edge") else message
         ) from None
+    x0 = _initial_states(scenario, network.n)
+    phase("observer design")
+    with np.errstate(over="raise", invalid="raise", divide="raise"):
+        try:
+            design = _design(structure, model, obs, controller, x0)
+        except FloatingPointError as exc:
+            raise KhopInputError(
+                f"[observer] the design's arithmetic leaves floating point ({exc}): G or a "
+                "gain is too large (or too small) to compute the bounds with; "
+                f"G = {obs.G!r}, omega = {obs.omega!r}, theta = {obs.theta!r}, pi = {obs.pi!r}"
+            ) from None
     loop = ClosedLoop(
         structure,
         model,
@@ -309,7 +320,7 @@ def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None])
         controller=controller,
         design=design,
         loop=loop,
-        x0=_initial_states(scenario, network.n),
+        x0=x0,
     )
     phase("plant step bound")
     with np.errstate(over="raise", invalid="raise", divide="raise"):
@@ -351,7 +362,12 @@ def _complex(mu: complex) -> str:
     return f"{mu.real:.4g}" if abs(mu.imag) <= 1e-12 * abs(mu) else f"{mu.real:.4g}{mu.imag:+.4g}j"
 
 
-def _design(structure: PairStructure, model: AgentModel, obs) -> ObserverDesign:
+def _design(
+    structure: PairStructure, model: AgentModel, obs, controller: TaskController, x0: np.ndarray
+) -> ObserverDesign:
+    """The observer design, the premises' bounds resolved (``"auto"`` derived in the design's
+    order: :func:`khop.control.premises.premise_bounds`)."""
+    input_bound, input_rate_bound = premise_bounds(structure, model, obs, controller, x0)
     return design_observer(
         structure,
         model,
@@ -360,8 +376,8 @@ def _design(structure: PairStructure, model: AgentModel, obs) -> ObserverDesign:
         theta=_gain(obs.theta),
         pi=_gain(obs.pi),
         margin=obs.margin,
-        input_bound=obs.input_bound,
-        input_rate_bound=obs.input_rate_bound,
+        input_bound=input_bound,
+        input_rate_bound=input_rate_bound,
     )
 
 

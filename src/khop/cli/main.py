@@ -171,7 +171,37 @@ def _cmd_design(args) -> int:
     from khop.cli.terminal import print_design_table
     from khop.results.summaries import design_report
 
+    if args.from_run:
+        return _design_from_run(args)
     return _report_command(args, design_report, print_design_table)
+
+
+def _design_from_run(args) -> int:
+    """``khop design --from-run``: design, run, measure, raise the broken bounds; each round."""
+    from khop.cli.lines import design_round_line
+    from khop.cli.terminal import print_design_table
+    from khop.results.trajectory import check_run
+    from khop.studies.verified import verified_design
+
+    if args.rounds < 1:
+        raise KhopInputError(f"--rounds {args.rounds}: give at least 1")
+    scenario = _load(args.scenario)
+    check_run(_build(scenario, args))  # refused before the first run, as khop run would
+    verified = verified_design(
+        scenario,
+        rounds=args.rounds,
+        on_round=None if args.json else (lambda r: print(design_round_line(r), flush=True)),
+    )
+    if args.json:
+        print(json.dumps(verified.to_dict(), indent=2))
+        return 0
+    print_design_table(verified.design)
+    if verified.outcome == "met":
+        print(f"every premise met after {len(verified.rounds)} round(s); in [observer]:")
+        print(verified.observer_toml, end="")
+    else:
+        print(f"premises {verified.outcome}: {verified.reason}")
+    return 0
 
 
 def _cmd_analyze(args) -> int:

@@ -241,7 +241,6 @@ def run_command(args, hooks: CliHooks) -> int:
 def _run_rank(args, hooks: CliHooks, transport) -> int:
     from khop.engines.mpi.engine import (
         MpiRankEngine,
-        StopRequest,
         abandon,
         prepare_rank,
         run_rank,
@@ -268,6 +267,8 @@ def _run_rank(args, hooks: CliHooks, transport) -> int:
     if not root:
         run_rank(system, transport, setup)
         return 0
+    from khop.engines.mpi.loop import StopRequest
+
     engine = MpiRankEngine(transport, setup, StopRequest())
     _hand_signals_to(engine.stop)
     try:
@@ -295,7 +296,7 @@ def _hand_signals_to(stop) -> None:
     """Rank 0 under the launcher: from now on, take its SIGINT and SIGTERM.
 
     While the step loop runs a signal asks every rank to stop at the next
-    step (:class:`~khop.engines.mpi.engine.StopRequest`); before and after
+    step (:class:`~khop.engines.mpi.loop.StopRequest`); before and after
     it (rank 0 alone is working: opening or writing the folder) it unwinds
     rank 0 as it would one process.  Then tell the launcher where to send them.
     """

@@ -157,6 +157,16 @@ def _add_reports(sub) -> None:
     _scenario_arg(des)
     des.add_argument("--json", action="store_true", help="print JSON")
     agents_arg(des)
+    des.add_argument(
+        "--from-run",
+        action="store_true",
+        help="design, run the scenario, measure the theorems' premises (sup|u~|, sup|u'|) "
+        "and raise the bounds that broke, until every premise is met; prints each round",
+    )
+    des.add_argument(
+        "--rounds", type=int, default=6, metavar="N",
+        help="--from-run: at most N runs (default 6)",
+    )  # fmt: skip
 
     ana = sub.add_parser("analyze", help="k-hop neighbourhoods, pairs and the spectra of M_l")
     _scenario_arg(ana)

@@ -68,7 +68,7 @@ def sweep_command(args, load, output_folder, progress_for, finish) -> int:
 
 
 def print_sweep_table(study) -> None:
-    """The sweep's runs, one row each, then each method's findings."""
+    """The sweep's runs, one row each with its note, then each method's findings."""
     from khop.cli.terminal import table
     from khop.report.sweep import sweep_findings_text
     from khop.studies.dt import TAIL_FRACTION
@@ -87,7 +87,7 @@ def print_sweep_table(study) -> None:
                 f"{r['input_reached']}/{r['agents']}" if ok else None,
                 r.get("objective_error_final"),
                 r.get("wall_time"),
-                "" if ok else r["status"],
+                study.note(r),
             ]
         )
     table(

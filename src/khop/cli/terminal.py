@@ -13,7 +13,8 @@ import time
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from khop.results.contracts import AnalysisReport, DesignReport, RunSummary
+    from khop.results.contracts import RunSummary
+    from khop.results.report_contracts import AnalysisReport, DesignReport
     from khop.studies.contracts import ComparisonReport
 
 __all__ = [
@@ -146,6 +147,7 @@ def aggregates(title: str, values: dict, names: dict, *, shown: int, total: int)
 
 
 def print_study_table(result) -> None:
+    """A step-size study: one row per run with its note, then how each method's floor scales."""
     rows = [
         [
             r["method"],
@@ -156,7 +158,7 @@ def print_study_table(result) -> None:
             r["input_floor"],
             r["wall_time"],
             r["objective_error_final"],
-            r["status"] if r["status"] != "ok" else "",
+            result.note(r),
         ]
         for r in result.rows
     ]
@@ -177,9 +179,8 @@ def print_study_table(result) -> None:
         rows,
     )
     for method in ("euler", "implicit"):
-        slope = result.slope(method)
-        if slope is not None:
-            print(f"{method}: floor grows as dt^{slope:.2f}")
+        if (line := result.slope_text(method)) is not None:
+            print(f"{method}: {line}")
 
 
 def fmt(v) -> str:
@@ -214,6 +215,7 @@ def print_run_table(summary: RunSummary) -> None:
     Above :data:`RUN_ROWS` agents, the most telling ones
     (:func:`khop.plotting.selection.telling_agents`) and the verdict counts over all.
     """
+    from khop.cli.lines import objective_line, premise_lines, verdict_lines
     from khop.plotting.selection import telling_agents
 
     everyone = summary.agents
@@ -224,12 +226,14 @@ def print_run_table(summary: RunSummary) -> None:
             a["state_error_initial"],
             a["state_error_final"],
             a["state_converged_at"],
-            a["Tx_bound"],
-            a["state_verdict"],
+            a["Txu_bound"] if a["state_bound"] == "Txu" else a["Tx_bound"],
+            _verdict(a["state_verdict"], a["state_bound"] == "Txu"),
+            a["theorem1_premise"],
             a["input_error_final"],
             a["input_converged_at"],
             a["Tu_bound"],
             a["input_verdict"],
+            a["theorem2_premise"],
         ]
         for a in shown
     ]
@@ -243,10 +247,12 @@ def print_run_table(summary: RunSummary) -> None:
             "x conv. at",
             "Tx bound",
             "Tx",
+            "Th. 1 premise",
             "|u~(T)|",
             "u conv. at",
             "Tu bound",
             "Tu",
+            "Th. 2 premise",
         ],
         rows,
     )
@@ -261,23 +267,23 @@ def print_run_table(summary: RunSummary) -> None:
             f"(the table lists {len(shown)} of {len(everyone):,} agents: violated bounds first, "
             "then open ones, then the slowest; summary.json lists all)"
         )
-    # Why a bound is open or violated, once per distinct reason, for the agents listed.
-    reasons: dict[str, list] = {}
-    for a in shown:
-        for side, bound in (("state", "Tx"), ("input", "Tu")):
-            why = a[f"{side}_verdict_reason"]
-            if why:
-                reasons.setdefault(f"{bound} {a[f'{side}_verdict']}: {why}", []).append(a["label"])
-    for why, labels in reasons.items():
-        print(f"agents {short(labels)}: {why}")
-    print(
-        f"{summary['objective']} error: {summary['objective_error_initial']:.4g} -> "
-        f"{summary['objective_error_final']:.4g} ({summary['steps']} steps in "
-        f"{summary['wall_time']:.2f} s)"
-    )
+    # Why bounds are open or violated, over every agent, once per kind of reason.
+    for line in [*verdict_lines(everyone), *premise_lines(summary["premises"])]:
+        print(line)
+    print(objective_line(summary))
+    print(f"({summary['steps']} steps in {summary['wall_time']:.2f} s)")
+
+
+def _verdict(verdict: str | None, combined: bool) -> str | None:
+    """A state verdict, marked when it judges the Lemma's T_u + T_x."""
+    return verdict if verdict is None or not combined else f"{verdict} (Txu)"
 
 
 def print_compare_tables(report: ComparisonReport) -> None:
+    """A comparison: the method it ran, the three runs side by side, then per target."""
+    from khop.cli.lines import compare_method, premise_lines
+
+    print(compare_method(report))
     schemes = report["schemes"]
     table(
         f"{report['scenario']}: {report['objective']}, {report['method']} dt = {report['dt']:g}, "
@@ -336,6 +342,9 @@ def print_compare_tables(report: ComparisonReport) -> None:
         ],
         rows,
     )
+    for name in ("khop", "predecessor"):
+        for line in premise_lines(schemes[name]["premises"]):
+            print(f"{name}: {line}")
     for name in ("khop", "predecessor"):
         g = report["final_configuration_gap"][name]
         shift = (

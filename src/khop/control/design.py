@@ -44,6 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from khop.control.dynamics import AgentModel
+from khop.control.premises import checked_bound
 from khop.errors import KhopInputError, KhopWarning
 from khop.network.graph import PairStructure
 
@@ -166,8 +167,9 @@ class ObserverDesign:
         Extreme eigenvalues of ``M_l``.
     block_size : ndarray of int
         ``|K_l|``.
-    input_bound, input_rate_bound : float
-        ``d_utilde`` and ``d_udot``.
+    input_bound, input_rate_bound : ndarray
+        ``d_utilde,l`` and ``d_udot,l`` per target (the scenario's number for
+        every agent, or derived: :mod:`khop.control.premises`).
     lipschitz : float
         ``l_f``.
     g_condition : float
@@ -190,8 +192,8 @@ class ObserverDesign:
     eig_min: np.ndarray
     eig_max: np.ndarray
     block_size: np.ndarray
-    input_bound: float
-    input_rate_bound: float
+    input_bound: np.ndarray
+    input_rate_bound: np.ndarray
     lipschitz: float
     g_condition: float
     euler_dt_max: float
@@ -229,8 +231,8 @@ def design_observer(
     theta="auto",
     pi="auto",
     margin: float = 1.05,
-    input_bound: float = 0.5,
-    input_rate_bound: float = 1.0,
+    input_bound=0.5,
+    input_rate_bound=1.0,
 ) -> ObserverDesign:
     """Design the observer gains for a pair structure and agent model.
 
@@ -244,10 +246,14 @@ def design_observer(
         A mapping may omit agents; those get the automatic value.
     margin : float
         ``"auto"`` gain = ``margin`` x lower bound; at least 1.
-    input_bound : float
-        ``d_utilde``, the bound on the input estimation error (theta's bound).
-    input_rate_bound : float
-        ``d_udot``, the bound on the input rate (pi's bound).
+    input_bound : float or array_like of shape (n,)
+        ``d_utilde,l``, the bound on the input estimation error (theta's bound).
+    input_rate_bound : float, array_like of shape (n,), or callable
+        ``d_udot,l``, the bound on the input rate (pi's bound).  A callable is
+        called as ``input_rate_bound(omega=..., theta=..., G=...)`` once those
+        gains are known and returns the array: the design order
+        ``d_utilde -> theta -> d_udot -> pi`` of ``input_rate_bound = "auto"``
+        (:func:`khop.control.premises.auto_input_rate_bound`).
 
     Returns
     -------
@@ -259,15 +265,11 @@ def design_observer(
         For each gain below its bound, naming the bound.
     """
     network = structure.network
-    for name, value in (
-        ("margin", margin),
-        ("input_bound", input_bound),
-        ("input_rate_bound", input_rate_bound),
-    ):
-        if not np.isfinite(value):
-            raise KhopInputError(f"observer.{name} is NaN or infinity")
-        if value < 0:
-            raise KhopInputError(f"observer.{name} = {value} is negative; it must be >= 0")
+    empty = structure.block_sizes() == 0
+    checked_bound("margin", margin, empty)
+    input_bound = checked_bound("input_bound", input_bound, empty)
+    if not callable(input_rate_bound):
+        input_rate_bound = checked_bound("input_rate_bound", input_rate_bound, empty)
     if margin < 1:
         raise KhopInputError(f"observer.margin = {margin} is below 1; auto gains need margin >= 1")
     Gm = make_G(G, model.A)
@@ -281,12 +283,15 @@ def design_observer(
     with np.errstate(invalid="ignore"):
         omega_min = (1.0 / lmin) * (1.0 + l_f * norm_MG / (lmin * gtg_min))
         theta_min = lmax * g_max / (lmin * g_min) * input_bound
-        pi_min = lmax / lmin * np.sqrt(size) * input_rate_bound
 
-    empty = size == 0
     found: list[str] = []
     omega_v = _gain("omega", omega, omega_min, margin, network.labels, empty, found, strict=False)
     theta_v = _gain("theta", theta, theta_min, margin, network.labels, empty, found, strict=True)
+    if callable(input_rate_bound):  # derived from the gains so far (the design order)
+        derived = input_rate_bound(omega=omega_v, theta=theta_v, G=Gm)
+        input_rate_bound = checked_bound("input_rate_bound", derived, empty)
+    with np.errstate(invalid="ignore"):
+        pi_min = lmax / lmin * np.sqrt(size) * input_rate_bound
     pi_v = _gain("pi", pi, pi_min, margin, network.labels, empty, found, strict=True)
     with np.errstate(invalid="ignore"):
         phi = theta_v * lmin * g_min - norm_MG * input_bound
@@ -309,8 +314,8 @@ def design_observer(
         eig_min=lmin,
         eig_max=lmax,
         block_size=size,
-        input_bound=float(input_bound),
-        input_rate_bound=float(input_rate_bound),
+        input_bound=input_bound,
+        input_rate_bound=input_rate_bound,
         lipschitz=l_f,
         g_condition=g_condition(Gm, model.A),
         euler_dt_max=euler_dt_max(structure, model.A, Gm, omega_v),

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from khop.errors import KhopInputError
+from khop.results.premises import PremiseMonitor, monitor_for
 from khop.results.trajectory import ArrayRecorder, Recorder, check_run, run_length, step_times
 from khop.stepping.methods import ClosedLoop, LoopState, method_for
 
@@ -47,6 +48,7 @@ def integrate(
     method: str = "euler",
     progress: Callable[[int, int], None] | None = None,
     recorder: Recorder | None = None,
+    monitor: PremiseMonitor | None = None,
 ) -> Any:
     """Integrate the closed loop from ``t = 0`` to ``T`` with a fixed step.
 
@@ -70,6 +72,9 @@ def integrate(
         :class:`ArrayRecorder`.  If the run stops early (Ctrl-C, an error),
         the recorder is closed with ``complete=False`` before the exception
         goes on, so that it can keep the samples it has.
+    monitor : PremiseMonitor, optional
+        Handed every step's arrays (:mod:`khop.results.premises`); what it
+        measured is the recorder's ``premises`` when it closes.
 
     Returns
     -------
@@ -98,6 +103,8 @@ def integrate(
         with np.errstate(over="raise", invalid="raise", divide="raise"):
             for k in range(total + 1):
                 u = chosen.control(loop, aux, state)
+                if monitor is not None:
+                    monitor.update(k, state.x, u, state.xhat, state.uhat)
                 if k == record_at[next_rec]:
                     recorder.record(next_rec, times[next_rec], state.x, u, state.xhat, state.uhat)
                     next_rec += 1
@@ -110,6 +117,8 @@ def integrate(
     except BaseException as exc:
         # Stopped early: the recorder keeps what it has, then the exception goes on.
         try:
+            if monitor is not None:
+                recorder.premises = monitor.finish()
             recorder.close(done, time.perf_counter() - start, False)
         except Exception:
             pass  # the run's own exception says more than a recorder failing after it
@@ -119,6 +128,8 @@ def integrate(
     wall = time.perf_counter() - start
     if progress is not None:
         progress(total, total)
+    if monitor is not None:
+        recorder.premises = monitor.finish()
     return recorder.close(total, wall, True)
 
 
@@ -144,6 +155,7 @@ class LocalEngine:
         loop = system.loop
         if self.centralised:
             loop = dataclasses.replace(loop, centralised=True)
+        _, record_at = run_length(sim.T, sim.dt, sim.record_every)
         return integrate(
             loop,
             system.initial_state(),
@@ -153,4 +165,5 @@ class LocalEngine:
             method=sim.method,
             progress=progress,
             recorder=recorder,
+            monitor=monitor_for(system, record_at),
         )

@@ -70,7 +70,16 @@ def number(value, digits: int = 4) -> str:
     return escape(value)
 
 
-VERDICT_CLASS = {"holds": "ok", "violated": "bad", "open": "na", "at": "na", "below": "bad"}
+VERDICT_CLASS = {
+    "holds": "ok",
+    "violated": "bad",
+    "open": "na",
+    "at": "na",
+    "below": "bad",
+    "met": "ok",
+    "broken": "bad",
+    "unknown": "na",
+}
 
 
 def verdict_tag(verdict: str | bool | None, reason: str | None = None) -> str:

@@ -20,11 +20,16 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from khop.plotting.selection import telling_agents
+from khop.report.guarantees import (
+    REPORT_ROWS,
+    design_table,
+    objective_rows,
+    premises_table,
+    verdict_row,
+)
 from khop.report.html import (
     escape,
     figure_section,
-    gain_verdict,
     html_page,
     html_table,
     number,
@@ -33,140 +38,9 @@ from khop.report.html import (
 from khop.results.files import atomic_write
 
 if TYPE_CHECKING:
-    from khop.results.contracts import DesignReport, RunSummary
+    from khop.results.contracts import RunSummary
 
 __all__ = ["REPORT_ROWS", "compare_report", "run_report", "write_report"]
-
-#: The design table lists every target up to this many; above, this many of
-#: them (violated bounds first, then open ones, then the slowest to converge).
-REPORT_ROWS = 30
-
-
-def _verdict_row(title: str, observed: list[dict], side: str) -> list[str]:
-    """A summary row: how many observers' bounds hold, are violated or stay open, and why."""
-    counts = {
-        v: sum(a[f"{side}_verdict"] == v for a in observed) for v in ("holds", "violated", "open")
-    }
-    shown = ", ".join(f"{n} {v}" for v, n in counts.items() if n) or "none"
-    worst = "violated" if counts["violated"] else ("open" if counts["open"] else "holds")
-    reasons = sorted(
-        {a[f"{side}_verdict_reason"] for a in observed if a[f"{side}_verdict"] == worst} - {None}
-    )
-    why = "".join(f"<br><small>{escape(r)}</small>" for r in reasons)
-    return [title, f"{shown} (of {len(observed)})", verdict_tag(worst if observed else None) + why]
-
-
-def _rows_shown(summary: RunSummary) -> tuple[list[int], str]:
-    """The agents the design table lists, and a sentence saying which, if not all.
-
-    Up to :data:`REPORT_ROWS` agents, all; above, the :data:`REPORT_ROWS`
-    most telling targets (:func:`khop.plotting.selection.telling_agents`).
-    """
-    agents = summary.agents
-    shown = telling_agents(summary, REPORT_ROWS)
-    if len(shown) == len(agents):
-        return shown, ""
-    live = sum(1 for a in agents if a.estimators)
-    return shown, (
-        f"<p>{len(shown)} of {live} targets ({len(agents)} agents): violated bounds "
-        "first, then open ones, then the slowest to converge; summary.json lists all.</p>"
-    )
-
-
-def _design_table(design: DesignReport, summary: RunSummary) -> str:
-    """Per target: spectrum, each gain beside its bound, each time beside its bound."""
-
-    def pair(value, relation: str, bound, *, strict: bool) -> str:
-        verdict = gain_verdict(value, bound, strict=strict)
-        return f"{number(value)} {relation} {number(bound)} {verdict_tag(verdict)}"
-
-    def timed(measured, bound, verdict, reason) -> str:
-        return f"{number(measured)} &le; {number(bound)} {verdict_tag(verdict, reason)}"
-
-    rows = []
-    shown, which = _rows_shown(summary)
-    for k in shown:
-        d, s = design.agents[k], summary.agents[k]
-        rows.append(
-            [
-                number(d["label"]),
-                number(d["estimators"]),
-                number(d["M_eigmin"]),
-                number(d["M_eigmax"]),
-                pair(d["omega"], "&ge;", d["omega_min"], strict=False),
-                pair(d["theta"], "&gt;", d["theta_min"], strict=True),
-                pair(d["pi"], "&gt;", d["pi_min"], strict=True),
-                timed(
-                    s["state_converged_at"],
-                    s["Tx_bound"],
-                    s["state_verdict"],
-                    s["state_verdict_reason"],
-                ),
-                timed(
-                    s["input_converged_at"],
-                    s["Tu_bound"],
-                    s["input_verdict"],
-                    s["input_verdict_reason"],
-                ),
-            ]
-        )
-    header = [
-        "agent l",
-        "|K<sub>l</sub>|",
-        "&lambda;<sub>min</sub>(M<sub>l</sub>)",
-        "&lambda;<sub>max</sub>(M<sub>l</sub>)",
-        "&omega;<sub>l</sub> vs bound",
-        "&theta;<sub>l</sub> vs bound",
-        "&pi;<sub>l</sub> vs bound",
-        "x&#771; converged at [s] vs T<sub>x,l</sub>",
-        "u&#771; converged at [s] vs T<sub>u,l</sub>",
-    ]
-    g = design["G"]
-    g_text = number(g[0][0]) + " I" if _is_scalar_identity(g) else escape(g)
-    # The explicit-Euler bound concerns only the explicit method.
-    dt_ok = (
-        (design["euler_dt_max"] is None or design["dt"] < design["euler_dt_max"])
-        if design["method"] == "euler"
-        else None
-    )
-    notes = (
-        f"<p>G = {g_text}; largest eigenvalue of G<sup>T</sup>A + A<sup>T</sup>G &minus; "
-        f"2G<sup>T</sup>G: {number(design['G_condition'])} (&lt; 0 required: "
-        f"{verdict_tag(design['G_condition'] < 0)}). "
-        f"l<sub>f</sub> = {number(design['lipschitz'])}, "
-        f"d<sub>&#361;</sub> = {number(design['input_bound'])}, "
-        f"d<sub>u&#775;</sub> = {number(design['input_rate_bound'])}. "
-        f"Step: dt = {number(design['dt'])} ({escape(design['method'])}), explicit-Euler bound "
-        f"{number(design['euler_dt_max'])}: {verdict_tag(dt_ok)}. Convergence is measured to the "
-        f"tolerance {number(summary['tolerance'])}; &ndash; means not converged by the end "
-        "(or no bound).</p>"
-    )
-    floor_note = ""
-    unreached = any(
-        a[bound] is not None and a[f"{side}_converged_at"] is None
-        for a in summary.agents
-        for side, bound in (("input", "Tu_bound"), ("state", "Tx_bound"))
-    )
-    if unreached and design["method"] == "euler":
-        floor_note = (
-            "<p>Forward Euler on the sign terms leaves a chattering floor of order "
-            "&theta; dt (state) and &pi; dt (input): an error that stays above the tolerance "
-            "here may be that floor rather than a failed theorem. The implicit method "
-            '(method = "implicit") removes it; the recommended Euler step is '
-            f"{number(design['recommended_dt']['euler'])}.</p>"
-        )
-    warnings = ""
-    if design.get("warnings"):
-        items = "".join(f"<li>{escape(w)}</li>" for w in design["warnings"])
-        warnings = f'<ul class="warn">{items}</ul>'
-    return which + html_table(header, rows) + notes + floor_note + warnings
-
-
-def _is_scalar_identity(g) -> bool:
-    return all(
-        (v == g[0][0]) if r == c else (v == 0) for r, row in enumerate(g) for c, v in enumerate(row)
-    )
-
 
 def _scenario_section(scenario) -> str:
     return f"<h2>Scenario</h2><pre>{escape(scenario.text)}</pre>"
@@ -240,8 +114,9 @@ def run_report(result, figures: Mapping | None = None, *, summary: RunSummary | 
                 number(summary["objective_converged_at"]),
                 "",
             ],
-            _verdict_row("state observers against T<sub>x</sub>", observed, "state"),
-            _verdict_row("input observers against T<sub>u</sub>", observed, "input"),
+            *objective_rows(summary),
+            verdict_row("state observers against T<sub>x</sub>", observed, "state"),
+            verdict_row("input observers against T<sub>u</sub>", observed, "input"),
             ["steps (wall time)", f"{summary['steps']} ({summary['wall_time']:.2f} s)", ""],
             *_recorded_row(summary),
         ],
@@ -264,7 +139,12 @@ def run_report(result, figures: Mapping | None = None, *, summary: RunSummary | 
             "<p>Per target l: gains beside the lower bounds of Lemma 3 and Theorems 1 and 2, "
             "and the measured convergence times beside the bounds T<sub>x,l</sub>, "
             "T<sub>u,l</sub> computed from this run's initial errors.</p>",
-            _design_table(des, summary),
+            design_table(des, summary),
+            "<h2>The theorems' premises, measured</h2>",
+            "<p>Theorem 1 assumes |u&#771;<sub>l</sub>| &le; d<sub>&#361;</sub> and Theorem 2 "
+            "|u&#775;<sub>l</sub>| &le; d<sub>u&#775;</sub>; this run measured both at every "
+            "step.</p>",
+            premises_table(summary),
             "<h2>Figures</h2>",
             figure_section(figures, _run_captions(len(observed))),
             _scenario_section(sc),
@@ -409,7 +289,7 @@ def compare_report(comparison, figures: Mapping | None = None) -> str:
     for name in ("khop", "predecessor"):
         result = getattr(comparison, name)
         designs.append(f"<h3>{escape(name)}</h3>")
-        designs.append(_design_table(design_report(result.system), result.summary()))
+        designs.append(design_table(design_report(result.system), result.summary()))
     meta = (
         f"{escape(sc.description)}<br>n = {sc.network.n}, k = {sc.k}, model "
         f"{escape(model.name)} (N = {model.dim}), {escape(sc.controller.type)}, "

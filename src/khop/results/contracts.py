@@ -1,8 +1,9 @@
-"""The JSON contracts of one scenario: a run's ``summary.json``, the design and analysis reports.
+"""The JSON contract of a run: ``summary.json`` (the design and analysis reports:
+:mod:`khop.results.report_contracts`).
 
 Each is a frozen ``msgspec`` struct (:class:`~khop.results.contract_base.Contract`)
 whose fields carry their description: one tree gives the typed objects that
-:func:`khop.results.summaries.run_summary`,
+:func:`khop.results.run_summary.run_summary`,
 :func:`~khop.results.summaries.design_report` and
 :func:`~khop.results.summaries.analyze_report` return, the JSON they are
 written as (fields in the order below), and its JSON Schema
@@ -29,35 +30,25 @@ from msgspec import UNSET
 
 from khop.results.contract_base import (
     Contract,
-    Distribution,
     Label,
     Seconds,
     contract_schema,
     described,
     maybe,
 )
+from khop.results.engine_contracts import EngineInfo, Modelled
 from khop.scenario.schema import CONTROLLER_NAMES, METHOD_NAMES, SCHEME_NAMES
 
 __all__ = [
     "HTML_ROWS",
+    "PREMISE_NAMES",
     "VERDICT_NAMES",
     "AgentSummary",
-    "AnalysisAgent",
-    "AnalysisAggregates",
-    "AnalysisReport",
-    "Channel",
-    "DesignAgent",
-    "DesignAggregates",
-    "DesignReport",
-    "DisturbanceTerm",
-    "EngineInfo",
-    "LostAgent",
-    "Modelled",
-    "PerRound",
-    "Quantiles",
-    "RecommendedSteps",
+    "ObjectiveVerdict",
+    "PremiseBreach",
+    "PremiseCounts",
+    "PremiseSummary",
     "RunSummary",
-    "WireSummary",
     "summary_schema",
 ]
 
@@ -65,6 +56,9 @@ __all__ = [
 #: this numpy-free module cannot import; a test checks that the two agree).
 VERDICT_NAMES = ("holds", "violated", "open")
 Verdict = Literal[VERDICT_NAMES]
+#: What a run says of a premise (:data:`khop.results.premises.PREMISES`; a test checks).
+PREMISE_NAMES = ("met", "broken", "unknown")
+Premise = Literal[PREMISE_NAMES]
 
 
 # --------------------------------------------------------------- summary.json
@@ -101,23 +95,43 @@ class AgentSummary(Contract, frozen=True, kw_only=True):
     state_verdict_reason: described(
         str | None, "why a verdict is violated or open, or why there is no bound; else null"
     )
-    state_floor_estimate: described(
-        float | None,
-        "forward Euler's chattering floor theta_l dt sqrt(|K_l| N) (method euler); else null",
+    state_bound: described(
+        Literal["Tx", "Txu"] | None,
+        "the bound state_verdict judges: Tx (Theorem 1, its premise met or unknown) or Txu "
+        "(the Lemma on combining the observers, Theorem 1's premise broken and Theorem 2's "
+        "met); null without a finite bound",
     )
-    state_reached_at: described(
+    Txu_bound: described(
+        Seconds | None,
+        "T_u,l + T_x,l(t_s): Tu_bound, then Theorem 1's time from ||x~_l(t_s)|| at the first "
+        "recorded sample t_s >= Tu_bound with phi_l at u~_l = 0 (a bound a-posteriori); null "
+        "unless Theorem 1's premise is broken and Theorem 2's met",
+    )
+    state_euler_floor: described(
+        float | None,
+        "forward Euler's chattering floor theta_l dt sqrt(|K_l| N), an order of magnitude "
+        "(method euler); else null",
+    )
+    state_first_below_at: described(
         Seconds | None, "first recorded time ||x~_l|| is below the tolerance, s; null if never"
     )
-    state_stays_below: described(
-        bool, "whether it stays below from then on (false also if it never came below)"
+    state_rose_again: described(
+        bool,
+        "whether ||x~_l|| rose above the tolerance again after state_first_below_at (then "
+        "state_converged_at is later); false if it never came below",
     )
-    state_exact_at: described(
+    state_zero_at: described(
         Seconds | None,
         "first recorded time after which ||x~_l|| stays below 1e-12 times the largest state "
         "magnitude of the run (exact zero up to round-off), s; null if it does not",
     )
-    state_exact_verdict: described(
-        Verdict | None, "that time's verdict against Tx_bound; null without a bound or modelled"
+    state_zero_verdict: described(
+        Verdict | None,
+        "that time's verdict against the state's bound; null without a bound or modelled",
+    )
+    state_error_sup: described(
+        float | None,
+        "sup over every step of ||x~_l|| (the Lemma's X for this agent); null if not measured",
     )
     input_error_initial: described(float, "||u~_l(0)||")
     input_error_max: described(float, "largest ||u~_l(t)|| over the recorded samples")
@@ -126,109 +140,160 @@ class AgentSummary(Contract, frozen=True, kw_only=True):
     Tu_bound: described(Seconds | None, "Theorem 2's bound T_u,l, s; null as Tx_bound")
     input_verdict: described(Verdict | None, "as state_verdict, against Tu_bound")
     input_verdict_reason: described(str | None, "as state_verdict_reason")
-    input_floor_estimate: described(
+    input_euler_floor: described(
         float | None, "Euler's floor pi_l dt sqrt(|K_l| N) (method euler); else null"
     )
-    input_reached_at: described(Seconds | None, "as state_reached_at, for u~_l")
-    input_stays_below: described(bool, "as state_stays_below, for u~_l")
-    input_exact_at: described(
-        Seconds | None, "as state_exact_at, relative to the largest input magnitude"
+    input_first_below_at: described(Seconds | None, "as state_first_below_at, for u~_l")
+    input_rose_again: described(bool, "as state_rose_again, for u~_l")
+    input_zero_at: described(
+        Seconds | None, "as state_zero_at, relative to the largest input magnitude"
     )
-    input_exact_verdict: described(Verdict | None, "as state_exact_verdict, against Tu_bound")
-
-
-class Channel(Contract, frozen=True, kw_only=True):
-    """The ``[communication]`` keys a run set (those at zero are absent), and its seed."""
-
-    relay_delay: maybe(Seconds | tuple[Seconds, Seconds], "s, or [lo, hi] drawn per message") = (
-        UNSET
+    input_zero_verdict: described(Verdict | None, "as state_zero_verdict, against Tu_bound")
+    input_bound: described(
+        float | None, "d_utilde,l, the design's bound on ||u~_l|| (Theorem 1's premise); null "
+        "when nobody estimates l",
     )
-    estimate_delay: maybe(Seconds | tuple[Seconds, Seconds], "s, or [lo, hi]") = UNSET
-    state_delay: maybe(Seconds | tuple[Seconds, Seconds], "s, or [lo, hi]") = UNSET
-    loss: maybe(float, "probability that a message is lost") = UNSET
-    noise: maybe(float, "std of the Gaussian noise on relayed true states") = UNSET
-    seed: described(int, "seeds the delays drawn, the losses and the noise")
-
-
-class DisturbanceTerm(Contract, frozen=True, kw_only=True):
-    """One ``[agents] disturbance`` table."""
-
-    type: described(str, "constant, sinusoid, noise or step")
-    amplitude: described(tuple[float, ...], "a, one number per component (length N)")
-    agents: described(int, "how many agents it acts on")
-
-
-class Modelled(Contract, frozen=True, kw_only=True):
-    """What a run models beyond the paper's world (a channel, a disturbance)."""
-
-    communication: described(Channel | None, "the channel; null for the perfect one")
-    disturbance: described(tuple[DisturbanceTerm, ...] | None, "the disturbances; null if none")
-
-
-class Quantiles(Contract, frozen=True, kw_only=True):
-    """Median, 99th percentile and maximum of measured seconds (null each when none)."""
-
-    median: described(Seconds | None, "s")
-    p99: described(Seconds | None, "s")
-    max: described(Seconds | None, "s")
-    count: described(int, "how many were measured")
-
-
-class PerRound(Contract, frozen=True, kw_only=True):
-    """What each agent sent per round, over agents."""
-
-    messages: described(Distribution, "data messages per agent per round")
-    bytes: described(Distribution, "bytes per agent per round")
-    floats: described(Distribution, "floats each agent's plan sends per round")
-
-
-class WireSummary(Contract, frozen=True, kw_only=True):
-    """What went on the wire (the agents and deploy engines)."""
-
-    header_bytes: described(int, "bytes of each message's header")
-    messages_sent: described(int, "data messages sent, every agent together")
-    bytes_sent: described(int, "bytes sent")
-    floats_sent: described(int, "floats sent")
-    bytes_equal_8_floats_plus_headers: described(
-        bool, "whether every byte is a header or an 8-byte float"
+    input_error_sup: described(
+        float | None, "sup over every step of ||u~_l||; null if not measured"
     )
-    heartbeats: described(int, "heartbeat messages (deploy's liveness checks)")
-    per_agent_per_round: described(PerRound, "per agent per round, over agents")
-    dropped: described(dict[str, int], "messages the receivers dropped, by reason")
+    input_error_sup_at: described(Seconds | None, "when that supremum was reached, s")
+    theorem1_premise: described(
+        Premise | None,
+        "||u~_l|| <= input_bound at every step: met, broken, or unknown (not measured); null "
+        "when nobody estimates l",
+    )
+    input_rate_bound: described(
+        float | None, "d_udot,l, the design's bound on ||u'_l|| (Theorem 2's premise); null "
+        "when nobody estimates l",
+    )
+    input_rate_sup: described(
+        float | None,
+        "sup over the steps of ||u_l(k) - u_l(k-1)|| / dt, the measured ||u'_l||; null if not "
+        "measured",
+    )
+    input_rate_sup_at: described(Seconds | None, "when (the end of that step), s")
+    input_rate_euler_excess: described(
+        float | None,
+        "method euler: what Euler's chattering may add to input_rate_sup, ||K|| sum over the "
+        "estimate-fed partners j of theta_j sqrt(N); a rate above input_rate_bound but within "
+        "it is unknown; null for implicit",
+    )
+    theorem2_premise: described(
+        Premise | None,
+        "input_rate_sup <= input_rate_bound: met, broken, or unknown (not measured, or within "
+        "Euler's excess); null when nobody estimates l",
+    )
+    input_sup: described(float | None, "sup over every step of ||u_l||; null if not measured")
+    input_box_bound: described(
+        float,
+        "||u_l|| while every state and estimate stays in the box: ||K|| (|N^T_l| d_max + "
+        "||(L_T c)_l||) + ||K_d|| r_max (the case study's |N^T_l| d_max)",
+    )
+    box_excess: described(
+        float | None,
+        "sup over every step of how far x_l or an estimate of it lay outside the box (largest "
+        "component), 0 if never; null if not measured",
+    )
+    box_excess_at: described(Seconds | None, "when, s; null if never outside")
+    box_premise: described(
+        Premise,
+        "x_l and its estimates stay in the box (within the tolerance): met, broken or unknown; "
+        "the premise of input_box_bound and of input_rate_bound = 'auto'",
+    )
 
 
-class LostAgent(Contract, frozen=True, kw_only=True):
-    """An agent a deploy run lost."""
+class PremiseCounts(Contract, frozen=True, kw_only=True):
+    """How many agents met, broke, or left unknown one premise."""
 
-    agent: described(Label, "its label")
-    round: described(int, "the round at which it fell silent")
-    noticed_by: described(tuple[Label, ...], "the neighbours that noticed")
-    after: described(Seconds, "how long it had been silent when noticed, s")
+    met: described(int, "agents whose premise held at every step")
+    broken: described(int, "agents whose premise failed at some step")
+    unknown: described(int, "agents whose premise the run could not tell")
 
 
-class EngineInfo(Contract, frozen=True, kw_only=True, forbid_unknown_fields=True):
-    """The engine that made the run and its own measures (keys present for that engine only)."""
+class PremiseBreach(Contract, frozen=True, kw_only=True):
+    """The agent that broke a premise by the largest factor."""
 
-    name: described(Literal["local", "agents", "mpi", "deploy"], "the engine")
-    ranks: maybe(int, "mpi: MPI processes") = UNSET
-    mode: maybe(Literal["sync", "async"], "deploy: rounds in lock-step, or not") = UNSET
-    agents: maybe(int, "deploy: agents run") = UNSET
-    processes: maybe(int, "deploy: processes launched") = UNSET
-    outcome: maybe(
-        Literal["complete", "degraded", "lost", "interrupted", "failed"], "deploy: how it ended"
-    ) = UNSET
-    degraded: maybe(bool, "deploy: agents were lost and the others went on") = UNSET
-    lost: maybe(tuple[LostAgent, ...], "deploy: the agents lost") = UNSET
-    failure: maybe(str | None, "deploy: why an agent failed; null if none did") = UNSET
-    timeout: maybe(Seconds, "deploy: silence after which a neighbour counts as lost, s") = UNSET
-    on_loss: maybe(str, "deploy: what the others do on a loss (stop or continue)") = UNSET
-    rounds_per_second: maybe(float, "deploy: rounds per wall-clock second") = UNSET
-    slowest_agent: maybe(Label, "deploy: the agent that stepped slowest") = UNSET
-    wire: maybe(WireSummary, "agents, deploy: what went on the wire") = UNSET
-    link_delay_s: maybe(Quantiles, "deploy: measured delay of a message on a link") = UNSET
-    message_age_s: maybe(
-        Quantiles | None, "deploy: age of the values used (async); null in sync mode"
-    ) = UNSET
+    label: described(Label, "the agent")
+    measured: described(float | None, "the measured supremum; null if it overflowed")
+    bound: described(float, "the design's bound (0 for the box: the excess itself)")
+    at: described(Seconds, "when, s")
+
+
+class PremiseSummary(Contract, frozen=True, kw_only=True):
+    """The theorems' premises over all agents (each agent's in its row)."""
+
+    measured: described(
+        Literal["every step", "not measured"], "how the premises were measured"
+    )
+    steps: described(int, "steps measured")
+    box_lo: described(tuple[float, ...], "the box's lower corner (docs/design-notes.md)")
+    box_hi: described(tuple[float, ...], "its upper corner")
+    theorem1: described(PremiseCounts, "||u~_l|| <= d_utilde,l (Theorem 1)")
+    theorem2: described(PremiseCounts, "||u'_l|| <= d_udot,l (Theorem 2)")
+    box: described(PremiseCounts, "states and estimates in the box")
+    theorem1_worst: described(PremiseBreach | None, "the largest breach of Theorem 1's")
+    theorem2_worst: described(PremiseBreach | None, "the largest breach of Theorem 2's")
+    box_worst: described(PremiseBreach | None, "the largest excursion from the box")
+
+
+class ObjectiveVerdict(Contract, frozen=True, kw_only=True):
+    """What the run says of the team objective (Theorem 3 and the set-ISS estimate)."""
+
+    kind: described(Literal[CONTROLLER_NAMES], "the objective")
+    task_lambda2: described(
+        float | None, "lambda_2 of the task graph's Laplacian; null if not computed"
+    )
+    lambda2_method: described(
+        Literal["dense", "sparse", "not computed"], "how lambda_2 was computed"
+    )
+    rate_predicted: described(
+        float | None,
+        "the decay rate the controller's derivation gives: g lambda_2 - l_f - mu(A) "
+        "(consensus, formation; g the least eigenvalue of (K + K^T) / 2, the gain for K = g I, "
+        "mu(A) the largest of (A + A^T) / 2, 0 without A), the slowest mode's rate (flocking: "
+        "over L_T's nonzero eigenvalues, or at lambda_2 and lambda_max when solved sparsely); "
+        "null if not known (lambda_2 not computed, a formation under a drift)",
+    )
+    rate_measured: described(
+        float | None,
+        "the objective error's measured exponential decay rate after the state estimates "
+        "converged (a least-squares fit of log error down to tolerance / 10); null with "
+        "fewer than 4 such samples",
+    )
+    envelope: described(
+        Verdict | None,
+        "the set-ISS estimate ||x(t)||_A <= e^(-r t) ||x(0)||_A + ||K|| sup||v|| (1 - "
+        "e^(-r t)) / r, r = rate_predicted, on every recorded sample: holds, violated, or "
+        "open (with the reason: not measured, some agents recorded, no decay rate, or an "
+        "excess within the explicit plant step's margin); null where khop has no such "
+        "estimate (flocking)",
+    )
+    envelope_reason: described(str | None, "why the envelope is violated or open; else null")
+    envelope_ratio_max: described(
+        float | None,
+        "largest ||x(t)||_A / envelope(t) over the samples after t = 0 (1 there by "
+        "construction; <= 1: holds); null where the envelope was not judged",
+    )
+    input_rate_premise: described(
+        Premise | None,
+        "bounded u' (Theorem 2's premise, which Theorem 3 assumes) over all agents: met if "
+        "every agent met it, broken if one broke it, else unknown",
+    )
+    verdict: described(
+        Verdict,
+        "holds: the objective error came below the tolerance for good, the envelope is not "
+        "violated and the premise is met (or not needed: true states, no estimate read); "
+        "violated: the envelope failed, or the premise is met and the envelope (restarted at "
+        "a sample, with the measured ||v||) reaches the tolerance by T but the error is not "
+        "below it; open: the run cannot say",
+    )
+    reason: described(str | None, "why, for violated and open; else null")
+    velocity_error_final: described(
+        float | None, "flocking: the velocity-agreement error at T; else null"
+    )
+    spacing_error_final: described(
+        float | None, "flocking: the spacing (formation) error at T; else null"
+    )
 
 
 class RunSummary(Contract, frozen=True, kw_only=True):
@@ -255,6 +320,8 @@ class RunSummary(Contract, frozen=True, kw_only=True):
     objective_converged_at: described(
         Seconds | None, "first recorded time after which it stays below the tolerance; or null"
     )
+    objective_verdict: described(ObjectiveVerdict, "what the run says of the objective")
+    premises: described(PremiseSummary, "the theorems' premises, measured on the run")
     warnings: described(tuple[str, ...], "the design's and set-up's warnings")
     modelled: described(
         Modelled | None,
@@ -280,111 +347,6 @@ class RunSummary(Contract, frozen=True, kw_only=True):
     def _repr_html_(self) -> str:
         """A small table for notebooks: the run's facts, then its first agents."""
         return _summary_html(self)
-
-
-# ------------------------------------------------------- design and analysis
-class DesignAgent(Contract, frozen=True, kw_only=True):
-    """One agent ``l`` of the design: its gains beside their lower bounds, its time bounds.
-
-    Bounds are null for an agent nobody estimates (its gains are 0).
-    """
-
-    label: described(Label, "the agent's label")
-    estimators: described(int, "|K_l|")
-    M_eigmin: described(float | None, "lambda_min(M_l); null when nobody estimates l")
-    M_eigmax: described(float | None, "lambda_max(M_l); null as M_eigmin")
-    omega: described(float, "omega_l, the observer's coupling gain")
-    omega_min: described(float | None, "Lemma 3's lower bound on omega_l (>=)")
-    theta: described(float, "theta_l, the state observer's sign gain")
-    theta_min: described(float | None, "Theorem 1's strict lower bound on theta_l (>)")
-    pi: described(float, "pi_l, the input observer's sign gain")
-    pi_min: described(float | None, "Theorem 2's strict lower bound on pi_l (>)")
-    phi: described(float | None, "phi_l, the rate of Theorem 1's time bound (> 0 for one)")
-    psi: described(float | None, "psi_l, the rate of Theorem 2's time bound")
-    Tx_bound: described(Seconds | None, "T_x,l from the scenario's initial errors, s; or null")
-    Tu_bound: described(Seconds | None, "T_u,l from the initial errors, s; or null")
-
-
-class RecommendedSteps(Contract, frozen=True, kw_only=True):
-    """The step each method is recommended to run with, two significant digits, rounded down."""
-
-    euler: described(Seconds | None, "s; null if no positive step")
-    implicit: described(Seconds | None, "s; null if the plant gives no bound")
-
-
-class DesignAggregates(Contract, frozen=True, kw_only=True):
-    """Each per-agent column of the design, over every agent."""
-
-    estimators: described(Distribution, "|K_l|")
-    M_eigmin: described(Distribution, "lambda_min(M_l)")
-    M_eigmax: described(Distribution, "lambda_max(M_l)")
-    omega: described(Distribution, "omega_l")
-    omega_min: described(Distribution, "its bound")
-    theta: described(Distribution, "theta_l")
-    theta_min: described(Distribution, "its bound")
-    pi: described(Distribution, "pi_l")
-    pi_min: described(Distribution, "its bound")
-    phi: described(Distribution, "phi_l")
-    psi: described(Distribution, "psi_l")
-    Tx_bound: described(Distribution, "T_x,l")
-    Tu_bound: described(Distribution, "T_u,l")
-
-
-class DesignReport(Contract, frozen=True, kw_only=True):
-    """``khop design --json``: ``G``, each gain beside its bound, the time and step bounds."""
-
-    scenario: described(str, "the scenario's name")
-    scheme: described(Literal[SCHEME_NAMES], "the observer scheme")
-    n: described(int, "agents")
-    G: described(tuple[tuple[float, ...], ...], "the N x N matrix G of the observers")
-    G_condition: described(float, "largest eigenvalue of G^T A + A^T G - 2 G^T G (< 0 needed)")
-    lipschitz: described(float, "l_f, the drift's Lipschitz constant")
-    input_bound: described(float, "d_utilde, the bound on the input estimation error")
-    input_rate_bound: described(float, "d_udot, the bound on the input's rate")
-    euler_dt_max: described(Seconds | None, "the observers' forward-Euler bound, s; or null")
-    plant_dt_max: described(
-        Seconds | None, "the plant's explicit-step bound, s; null when it gives none"
-    )
-    recommended_dt: described(RecommendedSteps, "the recommended step of each method")
-    dt: described(Seconds, "the scenario's step, s")
-    method: described(Literal[METHOD_NAMES], "the scenario's method")
-    warnings: described(tuple[str, ...], "the design's and set-up's warnings")
-    aggregates: described(DesignAggregates, "every agent's columns, over agents")
-    agents: described(tuple[DesignAgent, ...], "the agents asked for (default: all)")
-
-
-class AnalysisAgent(Contract, frozen=True, kw_only=True):
-    """One agent ``i`` of the k-hop structure."""
-
-    label: described(Label, "the agent's label")
-    neighbors: described(tuple[Label, ...], "its 1-hop neighbours")
-    khop: described(tuple[Label, ...], "K_i: the agents it estimates (2..k hops away)")
-    estimated_by: described(tuple[Label, ...], "K_l for l = this agent: those estimating it")
-    M_eigmin: described(float | None, "lambda_min(M_l); null when nobody estimates it")
-    M_eigmax: described(float | None, "lambda_max(M_l); null as M_eigmin")
-
-
-class AnalysisAggregates(Contract, frozen=True, kw_only=True):
-    """The structure's per-agent counts and spectra, over every agent."""
-
-    degree: described(Distribution, "neighbours per agent")
-    targets_per_agent: described(Distribution, "|K_i|, the agents each one estimates")
-    estimators_per_target: described(Distribution, "|K_l|, of the agents estimated")
-    M_eigmin: described(Distribution, "lambda_min(M_l)")
-    M_eigmax: described(Distribution, "lambda_max(M_l)")
-
-
-class AnalysisReport(Contract, frozen=True, kw_only=True):
-    """``khop analyze --json``: neighbourhoods, estimation pairs and the spectra of ``M_l``."""
-
-    scenario: described(str, "the scenario's name")
-    n: described(int, "agents")
-    k: described(int, "the hop radius")
-    scheme: described(Literal[SCHEME_NAMES], "the observer scheme")
-    edges: described(int, "edges of the communication graph")
-    pairs: described(int, "estimation pairs (estimator, target)")
-    aggregates: described(AnalysisAggregates, "over every agent")
-    agents: described(tuple[AnalysisAgent, ...], "the agents asked for (default: all)")
 
 
 #: The agents a notebook's table of a summary lists.

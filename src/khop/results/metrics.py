@@ -93,6 +93,7 @@ def time_verdict(
     tolerance: float | None = None,
     gain: str = "gain",
     resolution: float = 0.0,
+    euler_dt: float | None = None,
 ) -> tuple[str | None, str | None]:
     """What a run says of one convergence-time bound, and why.
 
@@ -113,6 +114,10 @@ def time_verdict(
     resolution : float
         The interval between recorded samples: ``measured`` is known only to
         within it, so a time up to one interval past the bound still holds.
+    euler_dt : float, optional
+        The design's recommended forward-Euler step
+        (``recommended_dt["euler"]``): an open verdict on Euler's floor then
+        names it ("use dt <= ..."), instead of asking for "a smaller dt".
 
     Returns
     -------
@@ -130,11 +135,13 @@ def time_verdict(
     # Euler's floor above the tolerance: the discretisation, not the theorem,
     # keeps the error up, however long the run; the run cannot judge the bound.
     if floor is not None and tolerance is not None and floor >= tolerance:
-        return "open", (
+        head = (
             f"Euler floor ≈ {gain}·dt·√(N|K|) = {floor:.2g} above the tolerance "
-            f"{tolerance:g}: the error chatters there; method = 'implicit' or a smaller dt "
-            "reaches it"
+            f"{tolerance:g}: the error chatters there; "
         )
+        if euler_dt is not None:  # the concrete step, not "a smaller dt"
+            return "open", head + f"use dt ≤ {euler_dt:g} or method = 'implicit'"
+        return "open", head + "method = 'implicit' or a smaller dt reaches it"
     if T >= bound:
         return "violated", f"not converged by T = {T:g} s, past the bound {bound:.4g} s"
     return "open", f"not converged by T = {T:g} s, before the bound {bound:.4g} s"

@@ -159,8 +159,9 @@ def dataset_layout(system, agents=None, pairs=None, *, centralised=False) -> Lay
         "controller_feed": "true states (centralised)" if centralised else "observers",
         "G": d.G.ravel(),
         "G_shape": np.array(d.G.shape),
-        "input_bound": d.input_bound,
-        "input_rate_bound": d.input_rate_bound,
+        # The largest over agents (each agent's is in summary.json); NaN: nobody estimates.
+        "input_bound": _largest(d.input_bound),
+        "input_rate_bound": _largest(d.input_rate_bound),
         "euler_dt_max": d.euler_dt_max,
         "recorded_agents": st.network.n if agents is None else len(agents),
         "engine": "local",
@@ -234,6 +235,7 @@ class SampleRecorder:
         self.closed = self.failed = False
         self.result: Trajectory | None = None
         self.engine_info: dict | None = None  # an engine's own measures, set before close
+        self.premises = None  # a PremiseMeasures, set by the engine before close
         self._nc = None
         if self.path is not None:
             layout = dataset_layout(system, plan.agents, plan.pairs, centralised=centralised)
@@ -329,6 +331,7 @@ class SampleRecorder:
             steps_total=plan.steps_total,
             source=self.path,
             engine=self.engine_info,
+            premises=self.premises,
             **arrays,
         )
 
@@ -341,3 +344,9 @@ def relocated(trajectory: Trajectory, path: Path) -> Trajectory:
         if isinstance(value := getattr(trajectory, name), StoredArray)
     }
     return dataclasses.replace(trajectory, source=Path(path), **arrays)
+
+
+def _largest(values: np.ndarray) -> float:
+    """The largest finite value, NaN if none."""
+    finite = values[np.isfinite(values)]
+    return float(finite.max()) if finite.size else float("nan")

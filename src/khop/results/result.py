@@ -3,7 +3,7 @@
 :class:`SimulationResult` gives the data (:meth:`~SimulationResult.to_xarray`),
 the measured convergence against the theorems' bounds
 (:meth:`~SimulationResult.summary`, the JSON contract of
-:func:`khop.results.summaries.run_summary`), figures
+:func:`khop.results.run_summary.run_summary`), figures
 (:meth:`~SimulationResult.plot`) and the run's folder
 (:meth:`~SimulationResult.save`, through
 :func:`khop.results.folder.write_run_folder`).  Runs are made by the engines
@@ -122,7 +122,7 @@ class SimulationResult:
             computed; ``T_scenario`` is the planned one.
         """
         if "summary" not in self._cache:
-            from khop.results.summaries import run_summary
+            from khop.results.run_summary import run_summary
 
             judged = self
             tr = self.trajectory

@@ -1,4 +1,6 @@
-"""The analyze and design reports and a run's summary, as their typed contracts.
+"""The analyze and design reports, as their typed contracts.
+
+A run's summary is :mod:`khop.results.run_summary`'s.
 
 Each function returns a frozen struct of :mod:`khop.results.contracts`
 (labels as stored, floats, ``None`` for NaN or infinity) that the CLI prints
@@ -12,43 +14,30 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from msgspec import UNSET
 
-from khop import __version__
 from khop.control.stability import recommended_steps
 from khop.errors import KhopInputError
 from khop.network.pairs import error_norms
-from khop.results.contract_base import Distribution, from_plain
-from khop.results.contracts import (
-    AgentSummary,
+from khop.results.contract_base import Distribution
+from khop.results.metrics import FLOOR_FACTOR
+from khop.results.report_contracts import (
     AnalysisAgent,
     AnalysisAggregates,
     AnalysisReport,
     DesignAgent,
     DesignAggregates,
     DesignReport,
-    EngineInfo,
-    Modelled,
     RecommendedSteps,
-    RunSummary,
-)
-from khop.results.metrics import (
-    EXACT_RTOL,
-    FLOOR_FACTOR,
-    converged_at,
-    euler_floor,
-    reached_at,
-    time_verdict,
 )
 from khop.scenario.spec import Scenario
-from khop.stepping.perturbed import perturbation
 from khop.system import System, build_system
 
 __all__ = [
     "analyze_report",
     "design_report",
     "distribution",
-    "run_summary",
+    "label",
+    "number",
     "select_agents",
 ]
 
@@ -64,6 +53,12 @@ def number(v) -> float | None:
         return None
     v = float(v)
     return v if math.isfinite(v) else None
+
+
+def _largest(values: np.ndarray) -> float | None:
+    """The largest finite value, None if none (nobody estimates anyone)."""
+    finite = values[np.isfinite(values)]
+    return float(finite.max()) if finite.size else None
 
 
 def _system(target: Scenario | System) -> System:
@@ -117,7 +112,7 @@ def analyze_report(target: Scenario | System, agents=None) -> AnalysisReport:
     -------
     AnalysisReport
         ``n, k, scheme, edges, pairs, aggregates`` and one
-        :class:`~khop.results.contracts.AnalysisAgent` per agent listed:
+        :class:`~khop.results.report_contracts.AnalysisAgent` per agent listed:
         ``khop`` lists the agents that ``label`` estimates, ``estimated_by``
         those that estimate it, and the eigenvalues are those of ``M_label``
         (null when nobody does).  ``aggregates`` holds the distributions
@@ -184,7 +179,7 @@ def design_report(target: Scenario | System, agents=None) -> DesignReport:
     DesignReport
         ``G, G_condition, euler_dt_max, plant_dt_max, recommended_dt
         (euler, implicit), dt, aggregates`` and one
-        :class:`~khop.results.contracts.DesignAgent` per agent listed (each
+        :class:`~khop.results.report_contracts.DesignAgent` per agent listed (each
         gain beside its bound, ``Tx_bound``, ``Tu_bound``); ``aggregates``
         holds the distributions (min, median, max) over agents of ``|K_l|``,
         the gains, their bounds and the time bounds (docs/results.md).
@@ -215,6 +210,8 @@ def design_report(target: Scenario | System, agents=None) -> DesignReport:
         "pi_min": d.pi_min,
         "phi": d.phi,
         "psi": d.psi,
+        "input_bound": d.input_bound,
+        "input_rate_bound": d.input_rate_bound,
         "Tx_bound": tx,
         "Tu_bound": tu,
     }
@@ -234,8 +231,10 @@ def design_report(target: Scenario | System, agents=None) -> DesignReport:
         G=tuple(tuple(row) for row in d.G.tolist()),
         G_condition=float(d.g_condition),
         lipschitz=float(d.lipschitz),
-        input_bound=float(d.input_bound),
-        input_rate_bound=float(d.input_rate_bound),
+        input_bound=_largest(d.input_bound),
+        input_rate_bound=_largest(d.input_rate_bound),
+        input_bound_auto=scenario.observer.input_bound == "auto",
+        input_rate_bound_auto=scenario.observer.input_rate_bound == "auto",
         euler_dt_max=number(d.euler_dt_max),
         plant_dt_max=number(plant),
         recommended_dt=RecommendedSteps(**recommended),
@@ -243,126 +242,11 @@ def design_report(target: Scenario | System, agents=None) -> DesignReport:
         method=scenario.simulation.method,
         warnings=tuple(system.warnings),
         aggregates=DesignAggregates(
-            **{key: distribution(values) for key, values in columns.items()}
+            **{
+                key: distribution(values)
+                for key, values in columns.items()
+                if key not in ("input_bound", "input_rate_bound")
+            }
         ),
         agents=tuple(rows),
-    )
-
-
-def run_summary(result, *, T_scenario: float | None = None) -> RunSummary:
-    """Measured convergence per agent beside Theorem 1 and 2's bounds (``summary.json``).
-
-    Parameters
-    ----------
-    result : SimulationResult
-        The run, its scenario's ``T`` the horizon the verdicts judge.
-    T_scenario : float, optional
-        The planned ``T`` of an incomplete run (written as ``T_scenario``).
-
-    See :meth:`khop.results.result.SimulationResult.summary` and
-    :class:`~khop.results.contracts.RunSummary` for the keys.
-    """
-    system, tr = result.system, result.trajectory
-    sc, d = system.scenario, system.design
-    tol = sc.simulation.tolerance
-    t = tr.t
-    ex, eu = result.state_errors(), result.input_errors()
-    tx, tu = d.state_time_bound(ex[0]), d.input_time_bound(eu[0])
-    cx, cu = converged_at(t, ex, tol), converged_at(t, eu, tol)
-    rx, ru = reached_at(t, ex, tol), reached_at(t, eu, tol)
-    # Every agent's magnitudes (recorded always), not only those recorded in full.
-    zx = converged_at(t, ex, EXACT_RTOL * max(result.state_scale(), 1e-300))
-    zu = converged_at(t, eu, EXACT_RTOL * max(result.input_scale(), 1e-300))
-    labels = system.structure.network.labels
-    T, dt, dim, euler = sc.simulation.T, sc.simulation.dt, system.model.dim, sc.simulation.method
-    interval = sc.simulation.record_every * dt  # how finely a convergence time is known
-    modelled = perturbation(system.loop)
-    agents = []
-    for i in range(len(labels)):
-        size = int(d.block_size[i])
-        floors = (
-            (euler_floor(d.theta[i], dt, size, dim), euler_floor(d.pi[i], dt, size, dim))
-            if euler == "euler"
-            else (None, None)
-        )
-        state = time_verdict(
-            cx[i], tx[i], T, floor=floors[0], tolerance=tol, gain="θ", resolution=interval
-        )
-        inputs = time_verdict(
-            cu[i], tu[i], T, floor=floors[1], tolerance=tol, gain="π", resolution=interval
-        )
-        exact = (
-            time_verdict(zx[i], tx[i], T, resolution=interval)[0],
-            time_verdict(zu[i], tu[i], T, resolution=interval)[0],
-        )
-        if modelled is not None:  # the theorems say nothing of this run
-            state, inputs, exact = _outside(state, tx[i]), _outside(inputs, tu[i]), (None, None)
-        agents.append(
-            AgentSummary(
-                label=label(labels[i]),
-                estimators=size,
-                state_error_initial=float(ex[0, i]),
-                state_error_max=float(ex[:, i].max()),
-                state_error_final=float(ex[-1, i]),
-                state_converged_at=number(cx[i]),
-                Tx_bound=number(tx[i]),
-                state_verdict=state[0],
-                state_verdict_reason=state[1],
-                state_floor_estimate=floors[0],
-                state_reached_at=number(rx[i]),
-                state_stays_below=bool(rx[i] == cx[i]),
-                state_exact_at=number(zx[i]),
-                state_exact_verdict=exact[0],
-                input_error_initial=float(eu[0, i]),
-                input_error_max=float(eu[:, i].max()),
-                input_error_final=float(eu[-1, i]),
-                input_converged_at=number(cu[i]),
-                Tu_bound=number(tu[i]),
-                input_verdict=inputs[0],
-                input_verdict_reason=inputs[1],
-                input_floor_estimate=floors[1],
-                input_reached_at=number(ru[i]),
-                input_stays_below=bool(ru[i] == cu[i]),
-                input_exact_at=number(zu[i]),
-                input_exact_verdict=exact[1],
-            )
-        )
-    obj = result.objective_errors()
-    # An engine's own measures (wire counts, ranks) as it reported them, validated.
-    engine = from_plain(tr.engine if tr.engine is not None else {"name": "local"}, EngineInfo)
-    return RunSummary(
-        scenario=sc.name,
-        scheme=system.structure.scheme,
-        controller_feed="true states (centralised)" if result.centralised else "observers",
-        method=sc.simulation.method,
-        dt=sc.simulation.dt,
-        T=sc.simulation.T,
-        steps=int(tr.steps),
-        wall_time=float(tr.wall_time),
-        tolerance=tol,
-        objective=sc.controller.type,
-        objective_error_initial=float(obj[0]),
-        objective_error_final=float(obj[-1]),
-        objective_converged_at=number(converged_at(t, obj[:, None], tol)[0]),
-        warnings=tuple(system.warnings),
-        modelled=None if modelled is None else from_plain(modelled, Modelled),
-        khop_version=__version__,
-        agents=tuple(agents),
-        complete=bool(tr.complete),
-        steps_total=int(tr.steps_total if tr.steps_total is not None else tr.steps),
-        recorded_agents=int(system.network.n if tr.agents is None else len(tr.agents)),
-        T_scenario=UNSET if T_scenario is None else T_scenario,
-        engine=engine,
-    )
-
-
-def _outside(verdict: tuple, bound: float) -> tuple[str | None, str | None]:
-    """A time bound's verdict on a run the theorems do not cover (a channel, a disturbance):
-    open, saying why; None where there was no bound to judge."""
-    if verdict[0] is None:
-        return verdict
-    return "open", (
-        f"this run models [communication] or a disturbance, outside the theorems' "
-        f"assumptions (a perfect channel, exact plants): the bound {bound:.4g} s is no "
-        "guarantee here"
     )

@@ -126,6 +126,9 @@ class Trajectory:
         What the engine that made the samples measured about itself (its
         ``"name"``, and for ``agents`` and ``deploy`` the messages, bytes
         and delays on the wire); None: :func:`khop.engines.local.integrate` in this process.
+    premises : PremiseMeasures, optional
+        The theorems' premises measured at every step
+        (:class:`khop.results.premises.PremiseMeasures`); None: not measured.
     """
 
     t: np.ndarray
@@ -146,6 +149,7 @@ class Trajectory:
     steps_total: int | None = None
     source: Any = None
     engine: dict | None = None
+    premises: Any = None
 
     @property
     def full(self) -> bool:
@@ -162,6 +166,8 @@ class Recorder(Protocol):
     recorder copies what it keeps, since the caller may reuse the arrays.
     An engine other than :func:`integrate` may set ``engine_info`` (a
     JSON-able dict with ``"name"``) before closing; the record keeps it.
+    Every engine sets ``premises`` (a :class:`khop.results.premises.PremiseMeasures`,
+    measured at every step) before closing, also when it stops early.
     ``close(steps, wall_time, complete)`` is called exactly once at the end,
     also when the run stops early (an interrupt, an error: then ``complete``
     is False and ``steps`` counts the steps taken), and returns the run's
@@ -201,6 +207,7 @@ class ArrayRecorder:
         self.uhat = np.empty_like(self.xhat)
         self.count = 0
         self.engine_info: dict | None = None  # set by an engine before close
+        self.premises = None  # a PremiseMeasures, set by an engine before close
 
     def record(self, index, t, x, u, xhat, uhat) -> None:
         self.x[index], self.u[index] = x, u
@@ -220,6 +227,7 @@ class ArrayRecorder:
             complete=complete,
             steps_total=self.steps_total,
             engine=self.engine_info,
+            premises=self.premises,
         )
 
 

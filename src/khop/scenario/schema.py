@@ -9,7 +9,7 @@ integer >= 2)``).  Like :mod:`khop.scenario.spec`, it imports no numerics.
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 import msgspec
 from msgspec import Meta, Struct
@@ -62,6 +62,12 @@ def _described(kind, text: str, **constraints):
 def _optional(kind, text: str, **constraints):
     """An optional field with constraints on its value (msgspec puts them inside the union)."""
     return Annotated[Annotated[kind, Meta(**constraints)] | None, Meta(description=text)]
+
+
+def _bound(text: str):
+    """A premise's bound: a number >= 0, a table {label = number >= 0}, or ``"auto"``."""
+    value = Annotated[float, Meta(ge=0)]
+    return Annotated[value | dict[str, value] | Literal["auto"], Meta(description=text)]
 
 
 def _named(text: str, names: tuple[str, ...]):
@@ -243,8 +249,15 @@ class ObserverSpec(_Spec, kw_only=True):
     theta: Gain = "auto"
     pi: Gain = "auto"
     margin: _described(float, "auto gain = margin x its strict lower bound, >= 1", ge=1) = 1.05
-    input_bound: _described(float, "d_utilde in theta's bound, >= 0", ge=0) = 0.5
-    input_rate_bound: _described(float, "d_udot in pi's bound, >= 0", ge=0) = 1.0
+    input_bound: _bound(
+        "d_utilde in theta's bound (Theorem 1's premise ||u~_l|| <= d_utilde): a number "
+        ">= 0, one per agent as a table {label = value}, or 'auto' (sqrt(kappa(M_l)) "
+        "||u~_l(0)||)"
+    ) = 0.5
+    input_rate_bound: _bound(
+        "d_udot in pi's bound (Theorem 2's premise ||u'_l|| <= d_udot): a number >= 0, a "
+        "table {label = value}, or 'auto' (from the law, the state box, omega and theta)"
+    ) = 1.0
     xhat0: _described(float, "starting value of every state estimate") = 0.0
     uhat0: _described(float, "starting value of every input estimate") = 0.0
 

@@ -79,6 +79,15 @@ def _gap(x: np.ndarray, reference: np.ndarray, objective: str) -> RunGap:
     )
 
 
+#: An observer-fed agent's row takes these from its design row, and the next from its
+#: summary row, as they are (compare.json says "as in khop design", "as in summary.json").
+_FROM_DESIGN = ("estimators", "M_eigmin", "M_eigmax", "omega", "omega_min", "theta",
+                "theta_min", "pi", "pi_min")  # fmt: skip
+_FROM_SUMMARY = ("Tx_bound", "state_converged_at", "state_verdict", "state_verdict_reason",
+                 "Tu_bound", "input_converged_at", "input_verdict", "input_verdict_reason",
+                 "theorem1_premise", "theorem2_premise", "state_error_final")  # fmt: skip
+
+
 # --------------------------------------------------------------- comparison
 @dataclass(frozen=True, slots=True, eq=False)
 class Comparison:
@@ -94,6 +103,8 @@ class Comparison:
     same_gains : bool
         Whether the predecessor ran with the k-hop design's gains (the
         paper's Remark compares the schemes at fixed gains) instead of its own.
+    scenario_method : str or None
+        The scenario's own method (``scenario`` says the one run); None: as ``scenario``.
     """
 
     scenario: Scenario
@@ -101,6 +112,7 @@ class Comparison:
     predecessor: SimulationResult
     centralised: SimulationResult
     same_gains: bool = False
+    scenario_method: str | None = None
     # to_dict() is read by save(), plot(), the report and the CLI: build it once.
     _cache: dict = field(default_factory=dict, init=False, repr=False)
 
@@ -182,6 +194,7 @@ class Comparison:
             dim=int(self.khop.system.model.dim),
             model=self.khop.system.model.name,
             method=sc.simulation.method,
+            scenario_method=self.scenario_method or sc.simulation.method,
             dt=sc.simulation.dt,
             T=sc.simulation.T,
             tolerance=sc.simulation.tolerance,
@@ -214,24 +227,8 @@ class Comparison:
             agents.append(
                 ObserverAgent(
                     label=s.label,
-                    estimators=d.estimators,
-                    M_eigmin=d.M_eigmin,
-                    M_eigmax=d.M_eigmax,
-                    omega=d.omega,
-                    omega_min=d.omega_min,
-                    theta=d.theta,
-                    theta_min=d.theta_min,
-                    pi=d.pi,
-                    pi_min=d.pi_min,
-                    Tx_bound=s.Tx_bound,
-                    state_converged_at=s.state_converged_at,
-                    state_verdict=s.state_verdict,
-                    state_verdict_reason=s.state_verdict_reason,
-                    Tu_bound=s.Tu_bound,
-                    input_converged_at=s.input_converged_at,
-                    input_verdict=s.input_verdict,
-                    input_verdict_reason=s.input_verdict_reason,
-                    state_error_final=s.state_error_final,
+                    **{key: getattr(d, key) for key in _FROM_DESIGN},
+                    **{key: getattr(s, key) for key in _FROM_SUMMARY},
                     estimates_stored=int(load.estimates_stored[i]),
                     floats_per_step=int(sent[i]),
                     sends=tuple(
@@ -270,6 +267,7 @@ class Comparison:
             input_converged_max=slowest([a.input_converged_at for a in live]),
             gain_max=GainMax(**gain_max),
             euler_dt_max=des.euler_dt_max,
+            premises=summary.premises,
             warnings=des.warnings,
             agents=tuple(agents),
         )
@@ -410,7 +408,8 @@ def compare(
         systems["predecessor"] = reuse or build_system(own, scheme="predecessor")
     except KhopInputError as exc:
         raise exc.within("compare") from None
-    if method is not None and method != scenario.simulation.method:
+    own_method = scenario.simulation.method  # the report says it beside the one run
+    if method is not None and method != own_method:
         try:
             systems = {name: sys.with_simulation(method=method) for name, sys in systems.items()}
         except KhopInputError as exc:
@@ -429,7 +428,7 @@ def compare(
             runs[name] = simulate(systems[name], centralised=name == "centralised", progress=step)
         except KhopInputError as exc:
             raise exc.within(f"compare, {name} run") from None
-    return Comparison(scenario, **runs, same_gains=same_gains)
+    return Comparison(scenario, **runs, same_gains=same_gains, scenario_method=own_method)
 
 
 def _with_gains_of(scenario: Scenario, system: System) -> Scenario:

@@ -23,11 +23,14 @@ from khop.results.contract_base import (
     described,
     maybe,
 )
-from khop.results.contracts import VERDICT_NAMES
+from khop.results.contracts import PREMISE_NAMES, VERDICT_NAMES, PremiseCounts, PremiseSummary
+from khop.results.report_contracts import DesignReport
 from khop.scenario.schema import CONTROLLER_NAMES, METHOD_NAMES
 
 __all__ = [
     "CentralisedAgent",
+    "DesignRound",
+    "VerifiedDesign",
     "CentralisedScheme",
     "ComparisonReport",
     "FinalGap",
@@ -38,9 +41,11 @@ __all__ = [
     "Schemes",
     "Send",
     "compare_schema",
+    "verified_schema",
 ]
 
 Verdict = Literal[VERDICT_NAMES]
+Premise = Literal[PREMISE_NAMES]
 
 
 class Send(Contract, frozen=True, kw_only=True):
@@ -76,6 +81,12 @@ class ObserverAgent(Contract, frozen=True, kw_only=True):
     input_converged_at: described(Seconds | None, "as state_converged_at, for u~_l")
     input_verdict: described(Verdict | None, "as state_verdict, against Tu_bound")
     input_verdict_reason: described(str | None, "as state_verdict_reason")
+    theorem1_premise: described(
+        Premise | None, "sup ||u~_l|| <= d_utilde,l on this run (summary.json's key)"
+    )
+    theorem2_premise: described(
+        Premise | None, "sup ||u'_l|| <= d_udot,l on this run (summary.json's key)"
+    )
     state_error_final: described(float, "||x~_l(T)||")
     estimates_stored: described(int, "estimates this agent keeps (of other agents' states)")
     floats_per_step: described(int, "floats it sends per step, every neighbour together")
@@ -111,6 +122,7 @@ class ObserverScheme(Contract, frozen=True, kw_only=True):
     input_converged_max: described(Seconds | None, "the same for input_converged_at")
     gain_max: described(GainMax, "the largest gains: the price of speed")
     euler_dt_max: described(Seconds | None, "the observers' forward-Euler bound, s; or null")
+    premises: described(PremiseSummary, "the theorems' premises on this run (summary.json's)")
     warnings: described(tuple[str, ...], "the design's and set-up's warnings")
     agents: described(tuple[ObserverAgent, ...], "one per agent, in the scenario's order")
 
@@ -181,6 +193,9 @@ class ComparisonReport(Contract, frozen=True, kw_only=True):
     dim: described(int, "N, the state dimension")
     model: described(str, "the agent model")
     method: described(Literal[METHOD_NAMES], "the time-stepping method of all three runs")
+    scenario_method: described(
+        Literal[METHOD_NAMES], "the scenario's own method (compare runs implicit unless asked)"
+    )
     dt: described(Seconds, "the step, s")
     T: described(Seconds, "the horizon, s")
     tolerance: described(float, "the tolerance the errors are measured against")
@@ -194,3 +209,52 @@ class ComparisonReport(Contract, frozen=True, kw_only=True):
 def compare_schema() -> dict:
     """The JSON Schema of ``compare.json`` (``khop schema --output compare``)."""
     return contract_schema(ComparisonReport, "khop compare.json")
+
+
+# ------------------------------------------------------- khop design --from-run
+class DesignRound(Contract, frozen=True, kw_only=True):
+    """One round of ``khop design --from-run``: the design used, and what its run measured."""
+
+    round: described(int, "1, 2, ...")
+    input_bound_max: described(float | None, "the largest d_utilde,l designed with")
+    input_rate_bound_max: described(float | None, "the largest d_udot,l designed with")
+    theta_max: described(float, "the largest theta_l")
+    pi_max: described(float, "the largest pi_l")
+    input_error_sup_max: described(float | None, "the run's largest sup ||u~_l||")
+    input_rate_sup_max: described(float | None, "the run's largest sup ||u'_l||")
+    theorem1: described(PremiseCounts, "Theorem 1's premise over the agents")
+    theorem2: described(PremiseCounts, "Theorem 2's premise over the agents")
+    box: described(PremiseCounts, "the box premise over the agents")
+    state_euler_floor_max: described(float | None, "method euler: the largest state floor")
+    input_euler_floor_max: described(float | None, "method euler: the largest input floor")
+    objective_error_final: described(float, "the run's objective error at T")
+    wall_time: described(Seconds, "the run's stepping time, s")
+
+
+class VerifiedDesign(Contract, frozen=True, kw_only=True):
+    """``khop design --from-run --json``: design, run, measure, until the premises hold."""
+
+    scenario: described(str, "the scenario's name")
+    method: described(Literal[METHOD_NAMES], "the method every round ran")
+    margin: described(float, "a broken bound is raised to (1 + margin) x the measured sup")
+    outcome: described(
+        Literal["met", "not met", "unknown"],
+        "met: the last round met every premise of both theorems; not met: some broke "
+        "(see reason); unknown: none broke, but the run could not tell some (within Euler's "
+        "chattering excess)",
+    )
+    reason: described(str | None, "why not, when not met; else null")
+    rounds: described(tuple[DesignRound, ...], "every round, in order")
+    input_bound: described(
+        dict[str, float], "the last round's d_utilde,l per agent label (agents estimated)"
+    )
+    input_rate_bound: described(dict[str, float], "the last round's d_udot,l per agent label")
+    observer_toml: described(
+        str, "the [observer] lines that give this design (paste into the scenario)"
+    )
+    design: described(DesignReport, "the last round's design report (khop design --json)")
+
+
+def verified_schema() -> dict:
+    """The JSON Schema of ``khop design --from-run --json``."""
+    return contract_schema(VerifiedDesign, "khop design --from-run")

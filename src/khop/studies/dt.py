@@ -36,6 +36,7 @@ from khop.system import build_system
 
 __all__ = [
     "DEFAULT_DTS",
+    "MIN_SLOPE_POINTS",
     "TAIL_FRACTION",
     "DtStudy",
     "check_some_ran",
@@ -50,6 +51,9 @@ __all__ = [
 DEFAULT_DTS = (1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2)
 #: Both floors are measured over this last fraction of the horizon.
 TAIL_FRACTION = 0.2
+#: A study fits a slope on at least this many runs: through two or three points
+#: a least-squares line says little more than the points themselves.
+MIN_SLOPE_POINTS = 4
 
 
 def tail_of(t: np.ndarray) -> np.ndarray:
@@ -114,17 +118,51 @@ class DtStudy:
             "runs": [dict(r) for r in self.rows],
         }
 
-    def slope(self, method: str) -> float | None:
-        """Least-squares slope of log(floor) against log(dt) over the positive floors."""
-        pts = [
+    def slope_points(self, method: str) -> list[tuple[float, float]]:
+        """``(dt, floor)`` of the runs :meth:`slope` fits: those made, with a positive floor."""
+        return [
             (r["dt"], r["floor"])
             for r in self.rows
             if r["method"] == method and r["status"] == "ok" and r["floor"] > 0
         ]
-        if len(pts) < 2:
+
+    def slope(self, method: str) -> float | None:
+        """Least-squares slope of log(floor) against log(dt) over the positive floors;
+        None with fewer than :data:`MIN_SLOPE_POINTS` of them."""
+        pts = self.slope_points(method)
+        if len(pts) < MIN_SLOPE_POINTS:
             return None
         x, y = np.log10(np.array(pts)).T
         return float(np.polyfit(x, y, 1)[0])
+
+    def slope_text(self, method: str) -> str | None:
+        """How ``method``'s floor scales with dt, in words; None if none of its runs was made.
+
+        A slope only from :data:`MIN_SLOPE_POINTS` runs with a positive floor;
+        floors of exactly 0 at every step are said as such.
+        """
+        if not any(r["method"] == method and r["status"] == "ok" for r in self.rows):
+            return None
+        slope, points = self.slope(method), len(self.slope_points(method))
+        if slope is not None:
+            return f"floor grows as dt^{slope:.2f} (fitted on {points} runs)"
+        if points == 0:
+            return "floor exactly 0 at every step"
+        return f"too few runs to fit a slope ({points}; at least {MIN_SLOPE_POINTS})"
+
+    def note(self, row: dict) -> str:
+        """What a row's table says beside its numbers: why it was skipped, or where its
+        floors sit against the scenario's tolerance (exactly 0, below or above it)."""
+        if row["status"] != "ok":
+            return row["status"]
+        if row["floor"] == 0 and row["input_floor"] == 0:
+            return "floors exactly 0"
+        tol = self.scenario.simulation.tolerance
+        above = [e for e, f in (("state", row["floor"]), ("input", row["input_floor"])) if f >= tol]
+        if not above:
+            return f"floors below the tolerance {tol:g}"
+        which = "both floors" if len(above) == 2 else f"{above[0]} floor"
+        return f"{which} at or above the tolerance {tol:g}"
 
     def plot(self):
         """Log-log figure: floor against dt (left) and wall time against dt (right)."""

@@ -34,10 +34,17 @@ from khop.errors import KhopInputError
 from khop.results.files import atomic_write, write_json
 from khop.results.folder import write_folder
 from khop.results.metrics import converged_at
+from khop.results.summaries import label
 from khop.scenario.schema import DisturbanceSpec
 from khop.scenario.spec import Scenario
 from khop.studies.catalogue import DEFAULT_VALUES, DELAY_KEYS, SWEEPS, study_stem
-from khop.studies.dt import TAIL_FRACTION, check_some_ran, floor_median, timed_run
+from khop.studies.dt import (
+    MIN_SLOPE_POINTS,
+    TAIL_FRACTION,
+    check_some_ran,
+    floor_median,
+    timed_run,
+)
 from khop.system import System, build_system
 
 __all__ = [
@@ -71,6 +78,9 @@ class RobustnessStudy:
         ``input_reach_time``, ``objective_error_final``, ``objective_floor``,
         ``wall_time``, ``status`` (``"ok"`` or why the run was not made).
         Every ``*_floor`` is a median floor (:func:`~khop.studies.dt.floor_median`).
+    labels : tuple
+        The agents' labels, in the order of the rows' per-agent lists (empty:
+        their positions stand for them).
     """
 
     scenario: Scenario
@@ -79,6 +89,7 @@ class RobustnessStudy:
     T: float
     tolerance: float
     rows: tuple[dict, ...]
+    labels: tuple = ()
 
     @property
     def label(self) -> str:
@@ -109,25 +120,18 @@ class RobustnessStudy:
     def _ok(self, method: str) -> list[dict]:
         return [r for r in self.rows if r["method"] == method and r["status"] == "ok"]
 
-    def slope(self, method: str, error: str = "state") -> dict | None:
-        """Least-squares slope of log(floor) against log(value), where the value sets the floor.
+    def slope_points(self, method: str, error: str = "state") -> list[tuple[float, float]]:
+        """``(value, floor)`` of the runs :meth:`slope` fits, where the value sets the floor.
 
-        Fitted over the positive values whose floor is at least twice the
-        floor at value 0 (the method's own floor: Euler's chattering) and at
-        which every agent's state error still reaches the tolerance (past the
-        breaking point the loop itself fails, another regime), so the slope
-        says how the perturbation's own effect scales while the observers
-        work; None with fewer than two such points.
-
-        Returns
-        -------
-        dict or None
-            ``{"slope", "from", "to", "points"}``.
+        The positive values whose floor is at least twice the floor at value
+        0 (the method's own floor: Euler's chattering) and at which every
+        agent's state error still reaches the tolerance (past the breaking
+        point the loop itself fails, another regime).
         """
         ok = self._ok(method)
         base = [r[f"{error}_floor"] for r in ok if r["value"] == 0]
         above = 2 * base[0] if base else 0.0
-        pts = [
+        return [
             (r["value"], r[f"{error}_floor"])
             for r in ok
             if r["value"] > 0
@@ -135,7 +139,21 @@ class RobustnessStudy:
             and r[f"{error}_floor"] >= above
             and r["state_reach_time"] is not None
         ]
-        if len(pts) < 2:
+
+    def slope(self, method: str, error: str = "state") -> dict | None:
+        """Least-squares slope of log(floor) against log(value), where the value sets the floor.
+
+        Fitted over :meth:`slope_points`, so the slope says how the
+        perturbation's own effect scales while the observers work; None with
+        fewer than :data:`~khop.studies.dt.MIN_SLOPE_POINTS` such points.
+
+        Returns
+        -------
+        dict or None
+            ``{"slope", "from", "to", "points"}``.
+        """
+        pts = self.slope_points(method, error)
+        if len(pts) < MIN_SLOPE_POINTS:
             return None
         x, y = np.log10(np.array(pts)).T
         return {
@@ -153,6 +171,34 @@ class RobustnessStudy:
             if r["status"] != "ok" or r[f"{error}_reach_time"] is None:
                 return r["value"]
         return None
+
+    def note(self, row: dict) -> str:
+        """What a row's table says beside its numbers.
+
+        Why the run was not made (it diverged, say); else which agents' state
+        or input errors never reach the tolerance, or, where every agent
+        reaches it, the agent that does last; and floors of exactly 0.
+        """
+        if row["status"] != "ok":
+            return row["status"]
+        parts = []
+        for error in ("state", "input"):
+            times = row.get(f"{error}_converged_at") or []
+            missed = [self._label(i) for i, t in enumerate(times) if t is None]
+            if missed and len(missed) == len(times):
+                parts.append(f"{error}: no agent reaches")
+            elif missed:
+                parts.append(f"{error}: {_agents(missed)} never reach{'es' * (len(missed) == 1)}")
+        times = row.get("state_converged_at") or []
+        if times and not parts:
+            last = max(range(len(times)), key=times.__getitem__)
+            parts.append(f"last state: agent {self._label(last)}")
+        if row.get("state_floor") == 0 and row.get("input_floor") == 0:
+            parts.append("floors exactly 0")
+        return "; ".join(parts)
+
+    def _label(self, i: int):
+        return self.labels[i] if i < len(self.labels) else i
 
     def findings(self, method: str) -> dict:
         """Per method: the slopes of both floors and the breaking points."""
@@ -250,9 +296,19 @@ def study_robustness(
                 progress(len(rows), total)
     check_some_ran(rows, parameter, scenario.source)
     tolerance = scenario.simulation.tolerance
+    labels = tuple(label(v) for v in base.structure.network.labels)
     return RobustnessStudy(
-        scenario, parameter, on if parameter == "delay" else None, horizon, tolerance, tuple(rows)
-    )
+        scenario, parameter, on if parameter == "delay" else None, horizon, tolerance,
+        tuple(rows), labels,
+    )  # fmt: skip
+
+
+def _agents(labels: list, limit: int = 5) -> str:
+    """``agent 3``, or ``agents 3, 5, 8, ... (+4)``: the first ``limit`` of them."""
+    if len(labels) == 1:
+        return f"agent {labels[0]}"
+    text = ", ".join(str(v) for v in labels[:limit])
+    return "agents " + text + (f", ... (+{len(labels) - limit})" if len(labels) > limit else "")
 
 
 def _with_value(base: System, parameter: str, value: float, on: str) -> System:

@@ -5,7 +5,11 @@ The reference a deployment is held to bit for bit: the same
 (:mod:`khop.engines.deploy.wire`) as ``khop deploy``, moved by a loop instead of
 middleware.  It is also the way to debug a change to the protocol without
 processes.  Its samples feed a recorder as :func:`khop.engines.local.integrate`
-does, so the results folder is ``khop run``'s.
+does, so the results folder is ``khop run``'s, and every round's ``x, u, xhat,
+uhat`` (gathered after the states are in, where ``u`` is the round's input,
+the point the local engine measures at) feed a
+:class:`~khop.results.premises.PremiseMonitor`, so the premises are the local
+engine's bit for bit.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from khop.engines.deploy.runtime import AgentRuntime
 from khop.engines.deploy.wire import HEADER_BYTES, Kind, WireError, decode, encode
 from khop.engines.local import diverged
 from khop.errors import KhopInputError
+from khop.results.premises import monitor_for
 from khop.results.trajectory import check_run, step_times
 from khop.stepping.perturbed import require_ideal
 
@@ -141,7 +146,8 @@ def simulate_agents(system, recorder, progress=None, *, wire: WireCount | None =
 
     Returns
     -------
-    What ``recorder.close`` returns.
+    What ``recorder.close`` returns; ``recorder.premises`` is set first (every
+    round measured, :mod:`khop.results.premises`), also when the run stops early.
     """
     check_per_agent(system, "the agents engine")
     plans = agent_plans(system)
@@ -151,6 +157,7 @@ def simulate_agents(system, recorder, progress=None, *, wire: WireCount | None =
     total, record_at = plans[0].steps_total, plans[0].record_at
     times = step_times(record_at, system.scenario.simulation.dt)
     n_pairs, dim = system.structure.n_pairs, system.model.dim
+    monitor = monitor_for(system, record_at)
 
     def exchange(kind: Kind, r: int) -> None:
         for plan, agent in zip(plans, agents, strict=True):
@@ -172,6 +179,7 @@ def simulate_agents(system, recorder, progress=None, *, wire: WireCount | None =
 
     def close(complete: bool):
         recorder.engine_info = {"name": "agents", "wire": wire.to_dict(done, plans)}
+        recorder.premises = monitor.finish()
         return recorder.close(done, time.perf_counter() - start, complete)
 
     try:
@@ -180,9 +188,11 @@ def simulate_agents(system, recorder, progress=None, *, wire: WireCount | None =
                 exchange(Kind.STATE, r)
                 for agent in agents:
                     agent.after_states(r)
+                # Every round: the premises are measured at every step, as on one process.
+                rows = [(a.x, a.u, a.xhat, a.uhat) for a in agents]
+                sample = gather_sample(plans, rows, n_pairs, dim)
+                monitor.update(r, *sample)
                 if r == record_at[next_rec]:
-                    rows = [(a.x, a.u, a.xhat, a.uhat) for a in agents]
-                    sample = gather_sample(plans, rows, n_pairs, dim)
                     recorder.record(next_rec, times[next_rec], *sample)
                     next_rec += 1
                 if r == total:

@@ -9,7 +9,9 @@ ports of its lower-numbered neighbours).  It reads their events (progress,
 losses) from their stdout, and when they end merges their parts into the
 samples of one run, fed to the same recorder as ``khop run``'s, so the
 folder (``results.nc`` with ``engine = "deploy"``, ``summary.json``,
-figures, report) is the same.
+figures, report) is the same; the steps every agent wrote (``.steps``,
+:mod:`khop.engines.deploy.parts`) are replayed through a premise monitor,
+so the premises are measured at every step as on one process.
 
 Every agent is started in its own session with ``PR_SET_PDEATHSIG`` (it
 dies with the launcher), and the launcher ends every agent it started
@@ -39,8 +41,15 @@ import numpy as np
 
 from khop.engines.deploy.engine import check_per_agent, gather_sample, wire_summary
 from khop.engines.deploy.node import EXIT_LOST, require_zenoh
-from khop.engines.deploy.parts import read_part
+from khop.engines.deploy.parts import (
+    read_part,
+    read_steps,
+    sample_width,
+    split_rows,
+    steps_written,
+)
 from khop.engines.deploy.plan import agent_plans
+from khop.results.premises import BATCH_BYTES, monitor_for
 from khop.results.trajectory import check_run, step_times
 
 __all__ = ["DeployEngine", "DeployOptions", "free_ports"]
@@ -250,6 +259,7 @@ class DeployEngine:
             recorder.record(s, times[s], *gather_sample(plans, rows, n_pairs, dim))
         steps = int(record_at[count - 1]) if count else 0
         recorder.engine_info = self._info(plans, parts, rounds, wall, steps)
+        recorder.premises = _premises(system, plans, folder, held)
         return recorder.close(steps, wall, complete)
 
     def _info(self, plans, parts, rounds, wall, steps) -> dict:
@@ -290,6 +300,45 @@ class DeployEngine:
             "link_delay_s": _quantiles(delays),
             "message_age_s": _quantiles(ages) if len(ages) else None,
         }
+
+
+def _premises(system, plans, folder: Path, held: set):
+    """The premises measured over the steps every agent wrote (``.steps``), or None if none.
+
+    The steps ``0 .. m - 1``, ``m`` the fewest any agent not in ``held``
+    wrote, are replayed through a :func:`~khop.results.premises.monitor_for`
+    monitor in the 1-process layout (as :func:`gather_sample` lays out a
+    sample), a chunk at a time; an agent in ``held`` (lost in a degraded
+    run) is held at its last step, as its samples are.
+    """
+    n_pairs, dim = system.structure.n_pairs, system.model.dim
+    have = np.array([steps_written(folder, plan) for plan in plans])
+    alive = [i for i in range(len(plans)) if i not in held]
+    count = int(have[alive].min()) if alive else 0
+    if count == 0 or (held and have[sorted(held)].min() == 0):
+        return None  # nothing measured (or a lost agent left no step to hold)
+    monitor = monitor_for(system, plans[0].record_at)
+    width = sum(sample_width(plan) for plan in plans)
+    chunk = int(max(64, BATCH_BYTES // (8 * width)))
+    n = len(plans)
+    for start in range(0, count, chunk):
+        stop = min(start + chunk, count)
+        m = stop - start
+        x, u = np.empty((m, n, dim)), np.empty((m, n, dim))
+        xhat, uhat = np.empty((m, n_pairs, dim)), np.empty((m, n_pairs, dim))
+        for plan, written in zip(plans, have, strict=True):
+            if stop <= written:
+                rows = read_steps(folder, plan, start, stop)
+            else:  # a lost agent past its last step: hold its last row
+                last = int(written) - 1
+                rows = read_steps(folder, plan, min(start, last), stop)
+                rows = rows[np.minimum(np.arange(start, stop), last) - min(start, last)]
+            px, pu, pxhat, puhat = split_rows(rows, plan)
+            x[:, plan.index], u[:, plan.index] = px, pu
+            xhat[:, plan.pair_rows], uhat[:, plan.pair_rows] = pxhat, puhat
+        for j in range(m):
+            monitor.update(start + j, x[j], u[j], xhat[j], uhat[j])
+    return monitor.finish()
 
 
 def _quantiles(values) -> dict:

@@ -22,8 +22,9 @@ last values.  Every message is checked (:func:`khop.engines.deploy.wire.decode`
 and the link's expected size); a bad one is dropped and counted.
 
 Events go to stdout, one JSON object a line (``ready``, ``progress``,
-``lost``, ``done``), for the launcher; samples and measures go to the part
-files (:mod:`khop.engines.deploy.parts`).
+``lost``, ``done``), for the launcher; every step's rows (for the premises),
+the samples and the measures go to the part files
+(:mod:`khop.engines.deploy.parts`).
 """
 
 from __future__ import annotations
@@ -293,8 +294,8 @@ def _sync_rounds(runtime: AgentRuntime, links: _Links, writer: PartWriter, ages)
         links.send(Kind.STATE, r, runtime.state_values(r))
         links.gather(Kind.STATE, r, runtime.take)
         runtime.after_states(r)
-        if r in record:
-            writer.sample(r, runtime.x, runtime.u, runtime.xhat, runtime.uhat)
+        # Every round to the steps stream (the premises), the recorded ones to the samples too.
+        writer.step(r, runtime.x, runtime.u, runtime.xhat, runtime.uhat, sample=r in record)
         if r == plan.steps_total:
             yield r
             return
@@ -333,8 +334,7 @@ def _async_steps(runtime: AgentRuntime, links: _Links, writer: PartWriter, ages)
         now = time.time()
         ages.extend((now - held).tolist())
         links.send(Kind.FULL, k, runtime.full_values())
-        if k in record:
-            writer.sample(k, runtime.x, runtime.u, runtime.xhat, runtime.uhat)
+        writer.step(k, runtime.x, runtime.u, runtime.xhat, runtime.uhat, sample=k in record)
         if k == plan.steps_total:
             yield k
             return

@@ -18,6 +18,21 @@ every rank sees the flag in that same exchange, stops, and all agree on
 the failing rank's message (:func:`khop.engines.mpi.transport.settle`).  A run that
 ends normally closes with one more exchange, so that a failure in the last
 steps is heard too.
+
+Premises
+--------
+Each rank measures the premises of its own agents at every step
+(:func:`khop.results.premises.monitor_for` over its local pair structure,
+handed its own rows right after the input, where one process measures).
+After :func:`~khop.engines.mpi.transport.settle`, which every rank reaches
+whether the run succeeded or failed, one more collective brings them to
+rank 0 (:class:`~khop.engines.mpi.messages.PremiseGather`), combined
+(:meth:`khop.results.premises.PremiseMeasures.combine`) into its recorder's
+``premises``: the per-agent measures equal one process's, the ``||v||``
+bound per interval is an upper bound of its.  A stopped or failed run
+keeps the steps each rank measured (``steps`` is the fewest); :func:`abandon`
+joins that collective too.  Rank 0 gets None (every premise *unknown*)
+where some rank could not measure.
 """
 
 from __future__ import annotations
@@ -28,14 +43,12 @@ from collections.abc import Callable
 
 import numpy as np
 
-from khop.engines.local import diverged
-from khop.engines.mpi.messages import Exchange, Gather
+from khop.engines.mpi.loop import STEP_EXCHANGES, StepLoop, StopRequest
+from khop.engines.mpi.messages import Exchange, Gather, PremiseGather
 from khop.engines.mpi.partition import HaloController, LocalPart, check_ranks, local_part
 from khop.engines.mpi.partition import partition_agents as _partition
 from khop.engines.mpi.transport import (
-    PeerFailure,
     RankFailure,
-    StopAsked,
     Transport,
     agree,
     describe,
@@ -43,6 +56,7 @@ from khop.engines.mpi.transport import (
 )
 from khop.engines.run import check_measurable
 from khop.errors import KhopInputError
+from khop.results.premises import PremiseMonitor, monitor_for
 from khop.results.recording import SampleRecorder
 from khop.results.result import SimulationResult
 from khop.results.trajectory import (
@@ -57,9 +71,7 @@ from khop.stepping.perturbed import require_ideal
 from khop.system import System
 
 __all__ = [
-    "STEP_EXCHANGES",
     "MpiRankEngine",
-    "StopRequest",
     "RankSetup",
     "abandon",
     "prepare_rank",
@@ -67,9 +79,6 @@ __all__ = [
     "simulate_mpi",
 ]
 
-#: Per method: (halo exchanges inside one step, whether the step returns ``u`` of its new
-#: state).  The engine checks both on every step it takes.
-STEP_EXCHANGES = {"euler": (0, False), "implicit": (1, True)}
 
 
 def partition(transport: Transport, system: System) -> np.ndarray:
@@ -83,32 +92,12 @@ def partition(transport: Transport, system: System) -> np.ndarray:
     return transport.bcast(membership).astype(np.intp)
 
 
-@dataclasses.dataclass(eq=False)
-class StopRequest:
-    """A stop asked of a running distributed run, honoured by every rank at one step.
-
-    Rank 0's CLI sets ``signum`` from a signal handler while ``armed`` (the
-    step loop is running): the loop then stops at its next step, every rank
-    hears of it in the same exchange (the failure flag), and the ranks leave
-    together, rank 0 closing its recorder with the steps so far.  Nothing is
-    interrupted inside a collective, so no rank is left waiting in one.
-
-    Attributes
-    ----------
-    signum : int, optional
-        The signal that asked (``signal.SIGINT``, ``signal.SIGTERM``); None: none yet.
-    armed : bool
-        True while the step loop runs (set by the engine).
-    """
-
-    signum: int | None = None
-    armed: bool = False
-
-
 @dataclasses.dataclass(frozen=True, slots=True, eq=False)
 class RankSetup:
     """What a rank steps with: its part, its loop (halo-exchanging controller), the
-    method's per-run constants, its initial rows, the exchange and the partition."""
+    method's per-run constants, its initial rows, the exchange and the partition,
+    and for the premises its (one run's) monitor over its own agents and the gather
+    that brings every rank's to rank 0."""
 
     part: LocalPart
     loop: object
@@ -116,6 +105,8 @@ class RankSetup:
     initial: object
     exchange: Exchange
     membership: np.ndarray
+    monitor: PremiseMonitor
+    premises: PremiseGather
 
 
 def prepare_rank(system: System, transport: Transport) -> RankSetup:
@@ -150,7 +141,10 @@ def prepare_rank(system: System, transport: Transport) -> RankSetup:
         )
         aux = METHODS[sim.method].init(loop, sim.dt)
         initial = part.initial_state(system.initial_state())
-        return RankSetup(part, loop, aux, initial, exchange, membership)
+        _, record_at = run_length(sim.T, sim.dt, sim.record_every)
+        monitor = monitor_for(system, record_at, part=(loop.structure, part.agents))
+        premises = PremiseGather(transport, membership, len(record_at))
+        return RankSetup(part, loop, aux, initial, exchange, membership, monitor, premises)
 
     return agree(transport, share)
 
@@ -235,6 +229,8 @@ def run_rank(
     Returns
     -------
     What ``recorder.close`` returns (a Trajectory by default) on rank 0; None elsewhere.
+    The recorder's ``premises`` are set first, also when the run stops early
+    (module docstring, "Premises").
 
     Raises
     ------
@@ -251,7 +247,7 @@ def run_rank(
         times = step_times(record_at, sim.dt)
         samples = recorder or ArrayRecorder(times, st.network.n, st.n_pairs, dim, total)
         samples.engine_info = {"name": "mpi", "ranks": transport.size}  # in results.nc
-    run = _Run(
+    run = StepLoop(
         transport,
         setup.loop,
         setup.aux,
@@ -262,6 +258,7 @@ def run_rank(
         sim.dt,
         total,
         stop if transport.rank == 0 else None,
+        setup.monitor,
     )
     start = time.perf_counter()
     failure = run.steps(setup.initial, samples, progress)
@@ -269,8 +266,10 @@ def run_rank(
     try:
         settle(transport, failure)
     except RankFailure as exc:
+        premises = _gather_premises(setup)  # every rank is here: each one's steps so far
         if samples is not None:  # the recorder keeps what it has, as on one process
             try:
+                samples.premises = premises
                 samples.close(run.done, wall, False)
             except Exception:
                 pass  # the run's own failure says more than a recorder failing after it
@@ -278,11 +277,26 @@ def run_rank(
         if exc.kind == "input" and not exc.message.startswith(source):  # as simulate() says it
             raise RankFailure(exc.kind, f"{source}: {exc.message}", exc.rank) from None
         raise
+    premises = _gather_premises(setup)
     if samples is None:
         return None
     if progress is not None:
         progress(total, total)
+    samples.premises = premises
     return samples.close(total, wall, True)
+
+
+def _gather_premises(setup: RankSetup):
+    """Every rank's premise measures, combined on rank 0 (None elsewhere, or if any failed).
+
+    A collective: every rank calls it at the same point (after :func:`settle`).
+    A rank whose monitor fails still joins it, saying so.
+    """
+    try:
+        measures = setup.monitor.finish()
+    except Exception:
+        measures = None  # rank 0 then gets None: not measured everywhere
+    return setup.premises(measures)
 
 
 @dataclasses.dataclass(eq=False)
@@ -323,99 +337,12 @@ def abandon(transport: Transport, setup: RankSetup, exc: BaseException) -> None:
     """Rank 0 failed after :func:`prepare_rank` but before :func:`run_rank`: tell the others.
 
     They are waiting in the first exchange of the step loop; this sends it
-    with the failure flag, and every rank raises the failure.
+    with the failure flag, joins the premises' gather that follows, and every
+    rank raises the failure.
     """
     failure = describe(exc, transport.rank)
     setup.exchange.signal(True)
-    settle(transport, failure)
-
-
-@dataclasses.dataclass(eq=False)
-class _Run:
-    """The step loop and its failure protocol (module docstring)."""
-
-    transport: Transport
-    loop: object
-    aux: object
-    method: str
-    exchange: Exchange
-    gather: Gather
-    record_at: np.ndarray
-    dt: float
-    total: int
-    stop: StopRequest | None = None  # rank 0's
-    done: int = 0  # steps taken
-
-    def steps(self, state, samples, progress):
-        """Step to the end; ``None``, or this rank's failure ``(kind, message, rank)``."""
-        if self.stop is None:
-            return self._steps(state, samples, progress)
-        self.stop.armed = True
-        try:
-            return self._steps(state, samples, progress)
-        finally:
-            self.stop.armed = False
-
-    def _steps(self, state, samples, progress):
-        in_step, sets_u = STEP_EXCHANGES[self.method]
-        step = METHODS[self.method].step
-        report_every = max(1, self.total // 200)
-        next_rec, k, phase, mark = 0, 0, "input", self.exchange.count
-        stop = self.stop
-        try:
-            with np.errstate(over="raise", invalid="raise", divide="raise"):
-                for k in range(self.total + 1):
-                    phase, mark = "input", self.exchange.count
-                    if stop is not None and stop.signum is not None and k < self.total:
-                        raise StopAsked(stop.signum)  # heard by all in this step's exchange
-                    if (state.u is None) != (not sets_u or k == 0):
-                        raise RuntimeError(f"the {self.method} step's input is not as declared")
-                    u = self.loop.input(state.x, state.xhat) if state.u is None else state.u
-                    phase = "record"
-                    if k == self.record_at[next_rec]:
-                        sample = self.gather(state.x, u, state.xhat, state.uhat)
-                        phase, next_rec = "recorded", next_rec + 1
-                        if samples is not None:
-                            t = float(step_times([k], self.dt)[0])
-                            samples.record(next_rec - 1, t, *sample)
-                    if k == self.total:
-                        break
-                    phase, mark = "step", self.exchange.count
-                    state = step(self.loop, self.aux, state, self.dt, u)
-                    self.done = k + 1
-                    if self.exchange.count - mark != in_step:
-                        raise RuntimeError(f"the {self.method} step exchanged an unexpected count")
-                    if progress is not None and (k + 1) % report_every == 0:
-                        progress(k + 1, self.total)
-        except PeerFailure:
-            return None
-        except FloatingPointError as exc:
-            return self._catch_up(diverged(exc, k, self.dt), k, phase, mark, next_rec)
-        except Exception as exc:
-            return self._catch_up(exc, k, phase, mark, next_rec)
-        self.exchange.signal(False)  # the closing exchange: a flag here was heard by all
-        return None
-
-    def _catch_up(self, exc, k, phase, mark, next_rec):
-        """After a failure here: the others' next collectives, up to an exchange with the flag."""
-        failure = describe(exc, self.transport.rank)
-        in_step, sets_u = STEP_EXCHANGES[self.method]
-        while True:
-            if phase == "input":
-                if (not sets_u or k == 0) and self.exchange.count == mark:
-                    break  # the input's exchange is the next collective
-                phase = "record"
-            if phase == "record":
-                if k == self.record_at[next_rec]:
-                    self.gather.dummy()
-                    next_rec += 1
-                phase = "recorded"
-            if phase == "recorded":
-                if k == self.total:
-                    break  # the closing exchange
-                phase, mark = "step", self.exchange.count
-            if in_step and self.exchange.count == mark:
-                break  # the step's exchange
-            k, phase, mark = k + 1, "input", self.exchange.count
-        self.exchange.signal(True)
-        return failure
+    try:
+        settle(transport, failure)
+    finally:
+        setup.premises(None)  # the others gather the premises next (module docstring)

@@ -2,18 +2,22 @@
 
 :class:`Exchange` sends each rank the rows its controllers read from this
 one (and a failure flag, :mod:`khop.engines.mpi.engine`); :class:`Gather` brings a
-recorded sample to rank 0 in the 1-process order.  Buffers are float64
-numpy arrays laid out once.
+recorded sample to rank 0 in the 1-process order; :class:`PremiseGather`
+brings each rank's premise measures to rank 0 once, after the steps.
+Buffers are float64 numpy arrays laid out once.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
 from khop.engines.mpi.partition import LocalPart
 from khop.engines.mpi.transport import PeerFailure, Transport
+from khop.results.premises import PremiseMeasures
 
-__all__ = ["Exchange", "Gather"]
+__all__ = ["Exchange", "Gather", "PremiseGather"]
 
 
 class Exchange:
@@ -113,3 +117,52 @@ class Gather:
                 arr[rows] = self.recv[off : off + size].reshape(-1, dim)
                 off += size
         return tuple(out)
+
+
+class PremiseGather:
+    """Each rank's :class:`~khop.results.premises.PremiseMeasures` gathered to rank 0 and combined.
+
+    One ``gatherv`` of ``2 + 10 n_own + n_samples`` floats per rank: a flag
+    (1: measured), the last step measured, the per-agent fields
+    (:attr:`PremiseMeasures.PER_AGENT`; the steps exact as float64) and the
+    rank's ``disturbance_interval``.  A rank with nothing to send (its
+    monitor failed, or it never ran the steps) sends the flag at 0, and
+    rank 0 gets None: the premises were not measured everywhere.
+    """
+
+    def __init__(self, transport: Transport, membership: np.ndarray, n_samples: int):
+        self.transport, self.n, self.n_samples = transport, len(membership), int(n_samples)
+        self.agents = [np.flatnonzero(membership == r) for r in range(transport.size)]
+        fields = len(PremiseMeasures.PER_AGENT)
+        self.counts = np.array(
+            [2 + fields * len(a) + self.n_samples for a in self.agents], dtype=np.int64
+        )
+        self.recv = np.empty(int(self.counts.sum())) if transport.rank == 0 else None
+
+    def __call__(self, measures: PremiseMeasures | None) -> PremiseMeasures | None:
+        """Send this rank's measures (None: none); the run's on rank 0, None elsewhere."""
+        send = np.zeros(int(self.counts[self.transport.rank]))
+        if measures is not None:
+            send[0], send[1] = 1.0, measures.steps
+            values = [getattr(measures, name) for name in PremiseMeasures.PER_AGENT]
+            n_own = len(self.agents[self.transport.rank])
+            send[2 : 2 + len(values) * n_own] = np.concatenate(values) if n_own else []
+            send[2 + len(values) * n_own :] = measures.disturbance_interval
+        self.transport.gatherv(send, self.recv, self.counts)
+        if self.recv is None:
+            return None
+        parts, off, width = [], 0, len(PremiseMeasures.PER_AGENT)
+        for agents, count in zip(self.agents, self.counts, strict=True):
+            block, off = self.recv[off : off + count], off + count
+            if block[0] != 1.0:
+                return None
+            fields, n_own = {}, len(agents)
+            for i, name in enumerate(PremiseMeasures.PER_AGENT):
+                value = block[2 + i * n_own : 2 + (i + 1) * n_own]
+                fields[name] = value.astype(np.int64) if name.endswith("_step") else value.copy()
+            fields["disturbance_interval"] = block[2 + width * n_own :].copy()
+            parts.append((agents, PremiseMeasures(steps=int(block[1]), **fields)))
+        live = [part for agents, part in parts if len(agents)]
+        if len(live) == 1:  # one rank holds every agent: its measures, bit for bit
+            return dataclasses.replace(live[0], steps=min(p.steps for _, p in parts))
+        return PremiseMeasures.combine(parts, self.n)

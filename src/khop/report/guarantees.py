@@ -1,0 +1,266 @@
+"""The report's guarantees: each gain and time beside its bound, each premise as measured.
+
+:func:`design_table` (per target: the spectrum, each gain beside its bound,
+each measured convergence time beside its bound), :func:`premises_table`
+(each theorem's premise, the bound beside the supremum measured at every
+step) and :func:`objective_rows` (the objective's verdict, lambda_2, the
+set-ISS envelope) for :func:`khop.report.run.run_report`.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from khop.plotting.selection import telling_agents
+from khop.report.html import escape, gain_verdict, html_table, number, verdict_tag
+
+if TYPE_CHECKING:
+    from khop.results.contracts import RunSummary
+    from khop.results.report_contracts import DesignReport
+
+__all__ = ["REPORT_ROWS", "design_table", "objective_rows", "premises_table", "verdict_row"]
+
+
+#: The design table lists every target up to this many; above, this many of
+#: them (violated bounds first, then open ones, then the slowest to converge).
+REPORT_ROWS = 30
+
+
+def verdict_row(title: str, observed: list[dict], side: str) -> list[str]:
+    """A summary row: how many observers' bounds hold, are violated or stay open, and why."""
+    counts = {
+        v: sum(a[f"{side}_verdict"] == v for a in observed) for v in ("holds", "violated", "open")
+    }
+    shown = ", ".join(f"{n} {v}" for v, n in counts.items() if n) or "none"
+    worst = "violated" if counts["violated"] else ("open" if counts["open"] else "holds")
+    reasons = sorted(
+        {a[f"{side}_verdict_reason"] for a in observed if a[f"{side}_verdict"] == worst} - {None}
+    )
+    why = "".join(f"<br><small>{escape(r)}</small>" for r in reasons)
+    return [title, f"{shown} (of {len(observed)})", verdict_tag(worst if observed else None) + why]
+
+
+def _rows_shown(summary: RunSummary) -> tuple[list[int], str]:
+    """The agents the design table lists, and a sentence saying which, if not all.
+
+    Up to :data:`REPORT_ROWS` agents, all; above, the :data:`REPORT_ROWS`
+    most telling targets (:func:`khop.plotting.selection.telling_agents`).
+    """
+    agents = summary.agents
+    shown = telling_agents(summary, REPORT_ROWS)
+    if len(shown) == len(agents):
+        return shown, ""
+    live = sum(1 for a in agents if a.estimators)
+    return shown, (
+        f"<p>{len(shown)} of {live} targets ({len(agents)} agents): violated bounds "
+        "first, then open ones, then the slowest to converge; summary.json lists all.</p>"
+    )
+
+
+def design_table(design: DesignReport, summary: RunSummary) -> str:
+    """Per target: spectrum, each gain beside its bound, each time beside its bound."""
+
+    def pair(value, relation: str, bound, *, strict: bool) -> str:
+        verdict = gain_verdict(value, bound, strict=strict)
+        return f"{number(value)} {relation} {number(bound)} {verdict_tag(verdict)}"
+
+    def timed(measured, bound, verdict, reason) -> str:
+        return f"{number(measured)} &le; {number(bound)} {verdict_tag(verdict, reason)}"
+
+    rows = []
+    shown, which = _rows_shown(summary)
+    for k in shown:
+        d, s = design.agents[k], summary.agents[k]
+        rows.append(
+            [
+                number(d["label"]),
+                number(d["estimators"]),
+                number(d["M_eigmin"]),
+                number(d["M_eigmax"]),
+                pair(d["omega"], "&ge;", d["omega_min"], strict=False),
+                pair(d["theta"], "&gt;", d["theta_min"], strict=True),
+                pair(d["pi"], "&gt;", d["pi_min"], strict=True),
+                timed(
+                    s["state_converged_at"],
+                    s["Txu_bound"] if s["state_bound"] == "Txu" else s["Tx_bound"],
+                    s["state_verdict"],
+                    s["state_verdict_reason"],
+                )
+                + (" (T<sub>u</sub> + T<sub>x</sub>)" if s["state_bound"] == "Txu" else ""),
+                timed(
+                    s["input_converged_at"],
+                    s["Tu_bound"],
+                    s["input_verdict"],
+                    s["input_verdict_reason"],
+                ),
+            ]
+        )
+    header = [
+        "agent l",
+        "|K<sub>l</sub>|",
+        "&lambda;<sub>min</sub>(M<sub>l</sub>)",
+        "&lambda;<sub>max</sub>(M<sub>l</sub>)",
+        "&omega;<sub>l</sub> vs bound",
+        "&theta;<sub>l</sub> vs bound",
+        "&pi;<sub>l</sub> vs bound",
+        "x&#771; converged at [s] vs T<sub>x,l</sub>",
+        "u&#771; converged at [s] vs T<sub>u,l</sub>",
+    ]
+    g = design["G"]
+    g_text = number(g[0][0]) + " I" if _is_scalar_identity(g) else escape(g)
+    # The explicit-Euler bound concerns only the explicit method.
+    dt_ok = (
+        (design["euler_dt_max"] is None or design["dt"] < design["euler_dt_max"])
+        if design["method"] == "euler"
+        else None
+    )
+    notes = (
+        f"<p>G = {g_text}; largest eigenvalue of G<sup>T</sup>A + A<sup>T</sup>G &minus; "
+        f"2G<sup>T</sup>G: {number(design['G_condition'])} (&lt; 0 required: "
+        f"{verdict_tag(design['G_condition'] < 0)}). "
+        f"l<sub>f</sub> = {number(design['lipschitz'])}, "
+        f"d<sub>&#361;</sub> = {number(design['input_bound'])}, "
+        f"d<sub>u&#775;</sub> = {number(design['input_rate_bound'])}. "
+        f"Step: dt = {number(design['dt'])} ({escape(design['method'])}), explicit-Euler bound "
+        f"{number(design['euler_dt_max'])}: {verdict_tag(dt_ok)}. Convergence is measured to the "
+        f"tolerance {number(summary['tolerance'])}; &ndash; means not converged by the end "
+        "(or no bound).</p>"
+    )
+    floor_note = ""
+    unreached = any(
+        a[bound] is not None and a[f"{side}_converged_at"] is None
+        for a in summary.agents
+        for side, bound in (("input", "Tu_bound"), ("state", "Tx_bound"))
+    )
+    if unreached and design["method"] == "euler":
+        floor_note = (
+            "<p>Forward Euler on the sign terms leaves a chattering floor of order "
+            "&theta; dt (state) and &pi; dt (input): an error that stays above the tolerance "
+            "here may be that floor rather than a failed theorem. The implicit method "
+            '(method = "implicit") removes it; the recommended Euler step is '
+            f"{number(design['recommended_dt']['euler'])}.</p>"
+        )
+    warnings = ""
+    if design.get("warnings"):
+        items = "".join(f"<li>{escape(w)}</li>" for w in design["warnings"])
+        warnings = f'<ul class="warn">{items}</ul>'
+    return which + html_table(header, rows) + notes + floor_note + warnings
+
+
+def premises_table(summary: RunSummary) -> str:
+    """Per target: each theorem's premise, the bound beside the supremum measured at every step."""
+    euler = summary["method"] == "euler"
+
+    def measured(value, bound, at, premise, excess=None) -> str:
+        if premise is None:
+            return '<span class="na">n/a</span>'
+        allowance = "" if excess is None else f" + {number(excess)} (Euler)"
+        when = "" if at is None else f" at t = {number(at)}"
+        return (
+            f"{number(value)} &le; {number(bound)}{allowance}{when} {verdict_tag(premise)}"
+        )
+
+    rows = []
+    shown, which = _rows_shown(summary)
+    for k in shown:
+        a = summary.agents[k]
+        row = [
+            number(a["label"]),
+            measured(a["input_error_sup"], a["input_bound"], a["input_error_sup_at"],
+                     a["theorem1_premise"]),
+            measured(a["input_rate_sup"], a["input_rate_bound"], a["input_rate_sup_at"],
+                     a["theorem2_premise"], a["input_rate_euler_excess"]),
+            f"{number(a['box_excess'])} {verdict_tag(a['box_premise'])}",
+            f"{number(a['input_sup'])} &le; {number(a['input_box_bound'])}",
+            escape(a["state_bound"] or "-"),
+        ]  # fmt: skip
+        if euler:
+            row.append(f"{number(a['state_euler_floor'])} / {number(a['input_euler_floor'])}")
+        rows.append(row)
+    header = [
+        "agent l",
+        "sup |u&#771;<sub>l</sub>| vs d<sub>&#361;</sub> (Theorem 1)",
+        "sup |u&#775;<sub>l</sub>| vs d<sub>u&#775;</sub> (Theorem 2)",
+        "outside the box",
+        "sup |u<sub>l</sub>| vs box bound",
+        "state judged against",
+    ] + (["Euler floor x&#771; / u&#771;"] if euler else [])
+    p = summary["premises"]
+    lo, hi = (", ".join(number(v) for v in p[key]) for key in ("box_lo", "box_hi"))
+    note = (
+        f"<p>Measured at {escape(p['measured'])} ({p['steps']} steps). A bound whose premise "
+        "is broken is no guarantee: its verdict is open. Where Theorem 1's premise breaks "
+        "and Theorem 2's holds, the state is judged against the Lemma's "
+        "T<sub>u</sub> + T<sub>x</sub> (Txu). The box is [" + lo + "] to [" + hi + "] "
+        "(x(0) and the initial estimates)."
+        + (
+            " Under Euler the measured rate carries the sign terms' chattering: above "
+            "d<sub>u&#775;</sub> but within the stated excess it is unknown; a larger "
+            "&pi; lifts the input error's floor &pi; dt &radic;(N|K<sub>l</sub>|)."
+            if euler
+            else ""
+        )
+        + "</p>"
+    )
+    return which + html_table(header, rows) + note
+
+
+def objective_rows(summary: RunSummary) -> list[list[str]]:
+    """The summary's rows on the objective: lambda_2, the rates, the set-ISS envelope."""
+    o = summary["objective_verdict"]
+    rows = [
+        [
+            "objective verdict",
+            escape(o["kind"]),
+            verdict_tag(o["verdict"], o["reason"])
+            + (f"<br><small>{escape(o['reason'])}</small>" if o["reason"] else ""),
+        ],
+        [
+            "&lambda;<sub>2</sub> of the task graph",
+            number(o["task_lambda2"]),
+            escape(o["lambda2_method"]),
+        ],
+        [
+            "decay rate: predicted, measured",
+            f"{number(o['rate_predicted'])}, {number(o['rate_measured'])}",
+            "",
+        ],
+    ]
+    if o["envelope"] is not None:
+        rows.append(
+            [
+                "set-ISS envelope",
+                f"max ratio {number(o['envelope_ratio_max'])}",
+                verdict_tag(o["envelope"], o["envelope_reason"])
+                + (
+                    f"<br><small>{escape(o['envelope_reason'])}</small>"
+                    if o["envelope_reason"]
+                    else ""
+                ),
+            ]
+        )
+    p = summary["premises"]
+    for key, title in (("theorem1", "Theorem 1's premise"), ("theorem2", "Theorem 2's premise")):
+        c = p[key]
+        worst = p[f"{key}_worst"]
+        why = (
+            ""
+            if worst is None
+            else f"<br><small>worst: agent {escape(worst['label'])}, {number(worst['measured'])}"
+            f" &gt; {number(worst['bound'])} at t = {number(worst['at'])}</small>"
+        )
+        tag = "broken" if c["broken"] else ("unknown" if c["unknown"] else "met")
+        rows.append(
+            [
+                title,
+                f"{c['met']} met, {c['broken']} broken, {c['unknown']} unknown",
+                verdict_tag(tag) + why,
+            ]
+        )
+    return rows
+
+
+def _is_scalar_identity(g) -> bool:
+    return all(
+        (v == g[0][0]) if r == c else (v == 0) for r, row in enumerate(g) for c, v in enumerate(row)
+    )

@@ -1,0 +1,237 @@
+"""``khop design --from-run``: design, run, measure the premises, raise what broke, again.
+
+Theorem 1's bound rests on ``||u~_l|| <= d_utilde,l`` and Theorem 2's on
+``||u'_l|| <= d_udot,l``; a run measures both at every step
+(:mod:`khop.results.premises`).  :func:`verified_design` starts from the
+scenario's bounds (numbers or ``"auto"``), runs the scenario, and where a
+premise is not met raises that agent's bound to ``(1 + margin)`` times the
+measured supremum; the design follows (``theta_l`` from ``d_utilde,l``,
+``pi_l`` from ``d_udot,l``), so the next run differs, and the loop repeats
+until every premise is met or :data:`MAX_ROUNDS` have passed.
+
+It need not converge: a larger ``theta`` moves the estimates faster, so
+``u'`` grows with it; under forward Euler a larger ``pi`` lifts the input
+error's chattering floor (``pi dt sqrt(|K_l| N)``), which a larger
+``d_utilde`` then has to cover.  The outcome says which premise kept
+breaking, and the rounds show the bounds growing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from khop.engines.run import simulate
+from khop.results.contracts import AgentSummary
+from khop.results.summaries import design_report, label
+from khop.scenario.spec import Scenario
+from khop.studies.contracts import DesignRound, VerifiedDesign
+from khop.system import System, build_system
+
+__all__ = ["MARGIN", "MAX_ROUNDS", "verified_design"]
+
+#: A broken bound is raised to ``(1 + MARGIN)`` times what the run measured.
+MARGIN = 0.1
+#: Rounds before :func:`verified_design` gives up.
+MAX_ROUNDS = 6
+
+
+def verified_design(
+    scenario: Scenario,
+    *,
+    rounds: int = MAX_ROUNDS,
+    margin: float = MARGIN,
+    on_round: Callable[[DesignRound], None] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> VerifiedDesign:
+    """Iterate design -> run -> measured premises until both theorems' premises hold.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Run as it is (its method, step and horizon) in every round.
+    rounds : int
+        At most this many runs.
+    margin : float
+        A bound that broke is raised to ``(1 + margin) x`` the measured supremum.
+    on_round : callable, optional
+        Called with each :class:`~khop.studies.contracts.DesignRound` as it ends.
+    progress : callable, optional
+        Each run's ``progress(done, total)``.
+
+    Returns
+    -------
+    VerifiedDesign
+        ``outcome = "met"`` when the last round met every premise, else
+        ``"not met"`` with the reason (the rounds ran out, or Euler's floor
+        on the input error exceeds the bound it must meet: each raise would
+        lift it), or ``"unknown"`` when nothing is broken but some premise
+        could not be told (a rate within Euler's chattering excess).
+    """
+    system = build_system(scenario)
+    labels = [label(v) for v in system.network.labels]
+    history: list[DesignRound] = []
+    outcome, reason = "not met", None
+    for index in range(1, rounds + 1):
+        summary = simulate(system, progress=progress).summary()
+        latest = _round(index, system, summary)
+        history.append(latest)
+        if on_round is not None:
+            on_round(latest)
+        broken = [a for a in summary.agents if "broken" in _premises(a)]
+        unsure = [a for a in summary.agents if "unknown" in _premises(a)]
+        if not broken:
+            outcome = "unknown" if unsure else "met"
+            reason = _why_unknown(unsure, summary) if unsure else None
+            break
+        if len(history) > 1 and all(_chattering(r, scenario) for r in history[-2:]):
+            reason = _why_chattering(latest, scenario)  # raising did not outgrow the floor
+            break
+        if index == rounds:
+            reason = _why_not(broken, rounds)
+            break
+        system = build_system(_raised(scenario, system, summary, labels, margin))
+    final = system.design
+    bounds = {
+        str(lab): float(v) for lab, v in zip(labels, final.input_bound, strict=True)
+        if np.isfinite(v)
+    }  # fmt: skip
+    rates = {
+        str(lab): float(v) for lab, v in zip(labels, final.input_rate_bound, strict=True)
+        if np.isfinite(v)
+    }  # fmt: skip
+    return VerifiedDesign(
+        scenario=scenario.name,
+        method=scenario.simulation.method,
+        margin=margin,
+        outcome=outcome,
+        reason=reason,
+        rounds=tuple(history),
+        input_bound=bounds,
+        input_rate_bound=rates,
+        observer_toml=_observer_toml(bounds, rates),
+        design=design_report(system),
+    )
+
+
+def _premises(agent: AgentSummary) -> tuple:
+    return agent.theorem1_premise, agent.theorem2_premise
+
+
+def _chattering(latest: DesignRound, scenario: Scenario) -> bool:
+    """Whether Euler's floor on the input error exceeds the bound it must meet.
+
+    Two rounds in a row, the second after a raise, mean that each raise (a
+    larger ``theta``, hence ``u'``, hence ``pi``) lifts the very error it bounds.
+    """
+    floor, bound = latest.input_euler_floor_max, latest.input_bound_max
+    return scenario.simulation.method == "euler" and None not in (floor, bound) and floor > bound
+
+
+def _raised(scenario, system: System, summary, labels, margin: float) -> Scenario:
+    """The scenario with every broken bound raised to ``(1 + margin)`` times its measure.
+
+    A premise that is *unknown* (a rate within Euler's chattering excess) is
+    left: raising a bound to the chattering would feed it.
+    """
+    d = system.design
+    bound, rate = d.input_bound.copy(), d.input_rate_bound.copy()
+    for i, a in enumerate(summary.agents):
+        # A supremum that overflowed (None) cannot be raised to: that agent's bound stays.
+        if a.theorem1_premise == "broken" and a.input_error_sup is not None:
+            bound[i] = max(bound[i], (1.0 + margin) * a.input_error_sup)
+        if a.theorem2_premise == "broken" and a.input_rate_sup is not None:
+            rate[i] = max(rate[i], (1.0 + margin) * a.input_rate_sup)
+
+    def table(values):
+        return {str(lab): float(v) for lab, v in zip(labels, values, strict=True) if np.isfinite(v)}
+
+    return scenario.replace(
+        observer={"input_bound": table(bound), "input_rate_bound": table(rate)}
+    )
+
+
+def _largest(values) -> float | None:
+    finite = [v for v in values if v is not None and np.isfinite(v)]
+    return max(finite) if finite else None
+
+
+def _round(index: int, system: System, summary) -> DesignRound:
+    d, rows, p = system.design, summary.agents, summary.premises
+    return DesignRound(
+        round=index,
+        input_bound_max=_largest(d.input_bound),
+        input_rate_bound_max=_largest(d.input_rate_bound),
+        theta_max=float(d.theta.max(initial=0.0)),
+        pi_max=float(d.pi.max(initial=0.0)),
+        input_error_sup_max=_largest(a.input_error_sup for a in rows),
+        input_rate_sup_max=_largest(a.input_rate_sup for a in rows),
+        theorem1=p.theorem1,
+        theorem2=p.theorem2,
+        box=p.box,
+        state_euler_floor_max=_largest(a.state_euler_floor for a in rows),
+        input_euler_floor_max=_largest(a.input_euler_floor for a in rows),
+        objective_error_final=summary.objective_error_final,
+        wall_time=summary.wall_time,
+    )
+
+
+def _why_unknown(unsure, summary) -> str:
+    unmeasured = [a.label for a in unsure if a.input_error_sup is None]
+    if unmeasured:
+        return f"the premises of agents {_few(unmeasured)} were not measured on this run"
+    return (
+        f"no premise is broken, but Theorem 2's for agents {_few([a.label for a in unsure])} "
+        "lies within forward Euler's chattering excess (the measured rate carries the sign "
+        "terms' flips): the run cannot tell; method = 'implicit' settles it"
+    )
+
+
+def _why_chattering(latest: DesignRound, scenario: Scenario) -> str:
+    sim = scenario.simulation
+    return (
+        f"under forward Euler at dt = {sim.dt:g} the gains these bounds need chatter above "
+        f"them: the input error's floor pi dt sqrt(N |K_l|) reached "
+        f"{latest.input_euler_floor_max:.3g} > d_ũ = {latest.input_bound_max:.3g} in round "
+        f"{latest.round} as in the one before, so each raise lifts the error it must bound; "
+        "method = 'implicit' has no floor, or a smaller dt lowers it"
+    )
+
+
+def _why_not(pending, rounds: int) -> str:
+    first = [a.label for a in pending if a.theorem1_premise == "broken"]
+    second = [a.label for a in pending if a.theorem2_premise == "broken"]
+    parts = []
+    if first:
+        parts.append(f"Theorem 1's (sup‖ũ‖ <= d_ũ) for agents {_few(first)}")
+    if second:
+        parts.append(f"Theorem 2's (sup‖u̇‖ <= d_u̇) for agents {_few(second)}")
+    return (
+        f"after {rounds} rounds the premises still break: {' and '.join(parts)}; each raise "
+        "changes the run it is measured on (a larger theta moves the estimates faster, and "
+        "under Euler a larger pi lifts the input error's floor); method = 'implicit', a "
+        "smaller dt or more rounds (--rounds) may settle it"
+    )
+
+
+def _few(labels) -> str:
+    shown = ", ".join(str(v) for v in labels[:6])
+    return shown + (f" and {len(labels) - 6} more" if len(labels) > 6 else "")
+
+
+def _up(value: float) -> str:
+    """Six significant digits, rounded up: a bound written shorter must not shrink."""
+    return f"{value * (1 + 1e-5):.6g}"
+
+
+def _observer_toml(bounds: dict, rates: dict) -> str:
+    """``[observer]`` lines for these bounds: a number when every agent has the same."""
+
+    def value(table: dict) -> str:
+        values = set(table.values())
+        if len(values) == 1:
+            return _up(values.pop())
+        return "{ " + ", ".join(f'"{k}" = {_up(v)}' for k, v in table.items()) + " }"
+
+    return f"input_bound = {value(bounds)}\ninput_rate_bound = {value(rates)}\n"
