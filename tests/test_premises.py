@@ -174,7 +174,8 @@ def test_no_bound_whose_premise_broke_reads_holds(paper):
 
 def test_txu_bound_is_the_lemmas_formula():
     """Theorem 2's premise met (input_rate_bound above what is measured), Theorem 1's broken:
-    the state is judged against t_s + lmax lmax(G) / (theta lmin lmin(G)) ||x~_l(t_s)||."""
+    the state is judged against t_s + lmax lmax(G) / (theta lmin lmin(G)) ||x~_l(t_s)||,
+    t_s the first sample at or after T_u,l once u~_l is zero (the Lemma's u~ = 0)."""
     scenario = builtin_scenario("paper").replace(
         observer={"input_rate_bound": 400.0}, simulation={"method": "implicit", "T": 15.0}
     )
@@ -186,7 +187,8 @@ def test_txu_bound_is_the_lemmas_formula():
     for i, a in enumerate(rows):
         assert a.theorem1_premise == "broken" and a.theorem2_premise == "met"
         assert a.state_bound == "Txu"
-        s = int(np.searchsorted(t, a.Tu_bound))
+        # From the first sample at or after T_u,l and the time u~_l is zero for good.
+        s = int(np.searchsorted(t, max(a.Tu_bound, a.input_zero_at)))
         expected = t[s] + d.eig_max[i] * g[-1] / (d.theta[i] * d.eig_min[i] * g[0]) * ex[s, i]
         assert a.Txu_bound == pytest.approx(expected, rel=1e-12)
         assert a.state_verdict == ("holds" if a.state_converged_at <= a.Txu_bound else "violated")
@@ -265,3 +267,18 @@ def test_the_one_pass_kernel_agrees_with_the_batches(kernel, monkeypatch):
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-13, err_msg=name)
     np.testing.assert_allclose(a.disturbance_interval, b.disturbance_interval, rtol=1e-13)
     assert a.steps == b.steps == steps
+
+
+def test_txu_needs_the_input_error_at_zero_which_euler_never_reaches():
+    """Under Euler u~_l chatters on its floor: the Lemma's u~_l = 0 after T_u,l never holds on
+    the run, so a state whose Theorem 1 premise broke is open, never a plain holds."""
+    scenario = builtin_scenario("paper").replace(
+        observer={"input_bound": "auto", "input_rate_bound": "auto"}, simulation={"T": 3.0}
+    )
+    rows = khop.simulate(scenario).summary().agents
+    combined = [a for a in rows if a.state_bound == "Txu"]
+    assert combined, "auto bounds under Euler: the input floor breaks Theorem 1's premise"
+    for a in combined:
+        assert a.input_zero_at is None and a.Txu_bound is None
+        assert a.state_verdict == "open"
+        assert "needs u~_l = 0" in a.state_verdict_reason

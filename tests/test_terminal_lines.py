@@ -8,6 +8,7 @@ prints a few lines, not one per rounded value.
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 
@@ -182,6 +183,12 @@ def test_a_thirty_agent_euler_formation_prints_each_kind_of_verdict_once(capsys)
     assert counted == sum(
         bool(a[f"{side}_verdict_reason"]) for a in summary.agents for side in ("state", "input")
     )
+    # The floor's line names the concrete step from the design, and its varying floors as a
+    # range; the same step khop design recommends.
+    recommended = khop.design_report(khop.parse_scenario(GEOMETRIC_FORMATION)).recommended_dt
+    floors = [line for line in lines if "Euler floor" in line]
+    assert floors and all(f"use dt ≤ {recommended.euler:g}" in line for line in floors)
+    assert any(re.search(r"= [0-9.e-]+–[0-9.e-]+ above the tolerance", line) for line in floors)
 
 
 @pytest.mark.parametrize(

@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 import khop
 from khop.cli.main import main
-from khop.results.contract_base import from_plain
 from khop.scenario.spec import builtin_scenario, parse_scenario
-from khop.studies.contracts import DesignRound
 from khop.studies.verified import MARGIN, _chattering, verified_design
 
 
@@ -64,25 +63,20 @@ def test_under_euler_a_rate_within_the_chattering_excess_is_unknown_not_raised()
     assert last.theorem1.broken == last.theorem2.broken == 0 and last.theorem2.unknown == 4
 
 
-def _round(index, bound, floor):
-    counts = {"met": 0, "broken": 1, "unknown": 0}
-    return from_plain(
-        {"round": index, "input_bound_max": bound, "input_rate_bound_max": 1.0,
-         "theta_max": 1.0, "pi_max": 1.0, "input_error_sup_max": 1.0,
-         "input_rate_sup_max": 1.0, "theorem1": counts, "theorem2": counts, "box": counts,
-         "state_euler_floor_max": floor, "input_euler_floor_max": floor,
-         "objective_error_final": 0.0, "wall_time": 0.0},
-        DesignRound,
-    )  # fmt: skip
-
-
 @pytest.mark.parametrize(
-    ("method", "floor", "expected"),
-    [("euler", 2.0, True), ("euler", 0.5, False), ("implicit", 2.0, False)],
+    ("method", "floor", "premise", "expected"),
+    [
+        ("euler", 0.25, "broken", True),  # 4 x 0.25 = 1 >= 1 / 1.1: the floor reaches d_ũ
+        ("euler", 0.2, "broken", False),  # 0.8 < 0.909
+        ("euler", 0.25, "met", False),  # nothing to raise
+        ("implicit", 0.25, "broken", False),  # no floor
+    ],
 )
-def test_chattering_is_euler_s_floor_above_the_bound(method, floor, expected):
+def test_chattering_is_euler_s_measured_floor_reaching_the_bound(method, floor, premise, expected):
+    """FLOOR_FACTOR["input"] (4) x the floor estimate against d_ũ,l / (1 + margin)."""
     scenario = builtin_scenario("paper").replace(simulation={"method": method})
-    assert _chattering(_round(1, 1.0, floor), scenario) is expected
+    row = SimpleNamespace(theorem1_premise=premise, input_euler_floor=floor, input_bound=1.0)
+    assert _chattering(SimpleNamespace(agents=[row]), scenario, 0.1) is expected
 
 
 def test_the_cli_prints_each_round_and_the_lines_to_paste(capsys):
@@ -104,3 +98,41 @@ def test_no_rounds_is_refused_in_one_line(capsys):
     assert main(["design", "--from-run", "paper", "--rounds", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--rounds 0" in err[0]
+
+
+WS40 = """
+name = "ws40-formation"
+seed = 4
+[network]
+generator = { type = "small_world", n = 40, degree = 4, p = 0.3, seed = 5 }
+k = 3
+[agents]
+dim = 2
+model = "single_integrator"
+x0 = { uniform = [-5.0, 5.0] }
+[controller]
+type = "formation"
+task = { type = "hops", hops = [2, 3], per_agent = 1, seed = 1 }
+offsets = { shape = "circle", spacing = 1.0 }
+[simulation]
+T = 3.0
+dt = 1e-3
+method = "METHOD"
+"""
+
+
+def test_the_flocking_example_meets_every_premise():
+    result = verified_design(builtin_scenario("flocking").replace(simulation={"T": 4.0}))
+    assert result.outcome == "met", result.reason
+    assert result.rounds[-1].theorem1.met == result.rounds[-1].theorem2.met == 12
+
+
+@pytest.mark.filterwarnings("ignore::khop.errors.KhopWarning")  # a disconnected task graph
+def test_a_watts_strogatz_formation_is_met_under_implicit_and_refused_with_a_reason_under_euler():
+    implicit = verified_design(parse_scenario(WS40.replace("METHOD", "implicit")))
+    assert implicit.outcome == "met", implicit.reason
+    assert implicit.rounds[-1].theorem1.met == implicit.rounds[-1].theorem2.met == 40
+    euler = verified_design(parse_scenario(WS40.replace("METHOD", "euler")))
+    assert euler.outcome == "not met"
+    assert "under forward Euler at dt = 0.001" in euler.reason and "implicit" in euler.reason
+    assert len(euler.rounds) < 6  # stopped on the floor, not on running out of rounds

@@ -24,9 +24,11 @@ __all__ = [
     "VERDICT_ORDER",
     "compare_method",
     "design_round_line",
+    "judged_bound",
     "objective_line",
     "premise_lines",
     "reason_template",
+    "state_verdict_text",
     "verdict_lines",
 ]
 
@@ -184,10 +186,8 @@ def premise_lines(premises) -> list[str]:
         breach = ""
         if worst is not None:
             bound = "" if key == "box" else f" > {worst['bound']:.3g}"
-            breach = (
-                f"; worst agent {worst['label']}: {worst['measured']:.3g}{bound} "
-                f"at t = {worst['at']:g}"
-            )
+            value = "overflowed" if worst["measured"] is None else f"{worst['measured']:.3g}"
+            breach = f"; worst agent {worst['label']}: {value}{bound} at t = {worst['at']:g}"
         lines.append(f"{name}: {counted or 'no agent'}{breach}")
     return lines
 
@@ -232,3 +232,16 @@ def design_round_line(r) -> str:
         f"{g(r['input_error_sup_max'])}, sup‖u̇‖ {g(r['input_rate_sup_max'])}; Theorem 1: "
         f"{counts(r['theorem1'])}; Theorem 2: {counts(r['theorem2'])}{floors}"
     )
+
+
+def judged_bound(a) -> str | float | None:
+    """The state bound a row's verdict judged: ``Tx_bound``, or the Lemma's ``Txu_bound``."""
+    if a.get("state_bound") != "Txu":
+        return a["Tx_bound"]
+    return None if a["Txu_bound"] is None else f"{a['Txu_bound']:.4g} (Txu)"
+
+
+def state_verdict_text(a) -> str | None:
+    """A row's state verdict, marked when it judges the Lemma's T_u + T_x."""
+    verdict = a["state_verdict"]
+    return verdict if verdict is None or a.get("state_bound") != "Txu" else f"{verdict} (Txu)"

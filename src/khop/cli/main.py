@@ -186,9 +186,11 @@ def _design_from_run(args) -> int:
     if args.rounds < 1:
         raise KhopInputError(f"--rounds {args.rounds}: give at least 1")
     scenario = _load(args.scenario)
-    check_run(_build(scenario, args))  # refused before the first run, as khop run would
+    system = _build(scenario, args)
+    check_run(system)  # refused before the first run, as khop run would
     verified = verified_design(
         scenario,
+        system=system,
         rounds=args.rounds,
         on_round=None if args.json else (lambda r: print(design_round_line(r), flush=True)),
     )

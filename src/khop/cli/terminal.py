@@ -215,7 +215,13 @@ def print_run_table(summary: RunSummary) -> None:
     Above :data:`RUN_ROWS` agents, the most telling ones
     (:func:`khop.plotting.selection.telling_agents`) and the verdict counts over all.
     """
-    from khop.cli.lines import objective_line, premise_lines, verdict_lines
+    from khop.cli.lines import (
+        judged_bound,
+        objective_line,
+        premise_lines,
+        state_verdict_text,
+        verdict_lines,
+    )
     from khop.plotting.selection import telling_agents
 
     everyone = summary.agents
@@ -226,8 +232,8 @@ def print_run_table(summary: RunSummary) -> None:
             a["state_error_initial"],
             a["state_error_final"],
             a["state_converged_at"],
-            a["Txu_bound"] if a["state_bound"] == "Txu" else a["Tx_bound"],
-            _verdict(a["state_verdict"], a["state_bound"] == "Txu"),
+            judged_bound(a),
+            state_verdict_text(a),
             a["theorem1_premise"],
             a["input_error_final"],
             a["input_converged_at"],
@@ -274,14 +280,9 @@ def print_run_table(summary: RunSummary) -> None:
     print(f"({summary['steps']} steps in {summary['wall_time']:.2f} s)")
 
 
-def _verdict(verdict: str | None, combined: bool) -> str | None:
-    """A state verdict, marked when it judges the Lemma's T_u + T_x."""
-    return verdict if verdict is None or not combined else f"{verdict} (Txu)"
-
-
 def print_compare_tables(report: ComparisonReport) -> None:
     """A comparison: the method it ran, the three runs side by side, then per target."""
-    from khop.cli.lines import compare_method, premise_lines
+    from khop.cli.lines import compare_method, judged_bound, premise_lines
 
     print(compare_method(report))
     schemes = report["schemes"]
@@ -322,9 +323,9 @@ def print_compare_tables(report: ComparisonReport) -> None:
                 b["M_eigmin"],
                 b["M_eigmax"],
                 a["state_converged_at"],
-                a["Tx_bound"],
+                judged_bound(a),
                 b["state_converged_at"],
-                b["Tx_bound"],
+                judged_bound(b),
             ]
         )
     table(

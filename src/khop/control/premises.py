@@ -102,12 +102,14 @@ def euler_rate_excess(
 
     Once an estimate slides, Euler moves each of its ``N`` components by
     ``theta_j dt`` with a sign that flips from step to step, where the
-    continuous (Filippov) solution slides smoothly; through the law each
-    estimate-fed partner adds up to ``||K|| theta_j sqrt(N)`` to the measured
-    rate.  ``sum_{p in S_i} ||K|| theta_target(p) sqrt(N)``.
+    continuous (Filippov) solution slides with the equivalent value
+    ``s_eq`` in ``[-theta_j, theta_j]``: the measured rate's sign term differs
+    from the continuous one by up to ``2 theta_j`` per component.  Through the
+    law each estimate-fed partner adds up to ``2 ||K|| theta_j sqrt(N)``:
+    ``sum_{p in S_i} 2 ||K|| theta_target(p) sqrt(N)``.
     """
     part = controller.estimate_part.tocoo()
-    per_pair = theta[structure.target[part.col]] * np.sqrt(dim)
+    per_pair = 2.0 * theta[structure.target[part.col]] * np.sqrt(dim)
     out = np.zeros(structure.network.n)
     np.add.at(out, part.row, per_pair)
     return np.linalg.norm(controller.feedback, 2) * out

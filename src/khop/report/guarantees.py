@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 
 from khop.plotting.selection import telling_agents
 from khop.report.html import escape, gain_verdict, html_table, number, verdict_tag
+from khop.results.premise_verdicts import judge_premise
 
 if TYPE_CHECKING:
     from khop.results.contracts import RunSummary
@@ -171,7 +172,8 @@ def premises_table(summary: RunSummary) -> str:
             measured(a["input_rate_sup"], a["input_rate_bound"], a["input_rate_sup_at"],
                      a["theorem2_premise"], a["input_rate_euler_excess"]),
             f"{number(a['box_excess'])} {verdict_tag(a['box_premise'])}",
-            f"{number(a['input_sup'])} &le; {number(a['input_box_bound'])}",
+            f"{number(a['input_sup'])} vs {number(a['input_box_bound'])} "
+            + verdict_tag(_within(a["input_sup"], a["input_box_bound"])),
             escape(a["state_bound"] or "-"),
         ]  # fmt: skip
         if euler:
@@ -249,7 +251,10 @@ def objective_rows(summary: RunSummary) -> list[list[str]]:
             else f"<br><small>worst: agent {escape(worst['label'])}, {number(worst['measured'])}"
             f" &gt; {number(worst['bound'])} at t = {number(worst['at'])}</small>"
         )
-        tag = "broken" if c["broken"] else ("unknown" if c["unknown"] else "met")
+        if not any(c.values()):  # no agent has this premise (nobody is estimated)
+            tag = None
+        else:
+            tag = "broken" if c["broken"] else ("unknown" if c["unknown"] else "met")
         rows.append(
             [
                 title,
@@ -264,3 +269,8 @@ def _is_scalar_identity(g) -> bool:
     return all(
         (v == g[0][0]) if r == c else (v == 0) for r, row in enumerate(g) for c, v in enumerate(row)
     )
+
+
+def _within(value, bound) -> str | None:
+    """Whether a measured supremum stayed within a bound: ``met``, ``broken`` or n/a."""
+    return None if value is None or bound is None else judge_premise(value, bound)

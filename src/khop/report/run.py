@@ -231,6 +231,7 @@ def compare_report(comparison, figures: Mapping | None = None) -> str:
             "slowest input observer [s]",
             "objective error (T)",
             "objective conv. at [s]",
+            "premises broken: Theorem 1 / 2",
         ],
         [
             [
@@ -245,6 +246,7 @@ def compare_report(comparison, figures: Mapping | None = None) -> str:
                 number(s.get("input_converged_max")),
                 number(s["objective_error_final"]),
                 number(s["objective_converged_at"]),
+                _broken(s.get("premises")),
             ]
             for name, s in schemes.items()
         ],
@@ -315,6 +317,16 @@ def compare_report(comparison, figures: Mapping | None = None) -> str:
         ]
     )
     return html_page(f"khop compare: {sc.name}", body)
+
+
+def _broken(premises) -> str:
+    """``"2 / 4 of 4"``: agents whose Theorem 1 / Theorem 2 premise broke; n/a without them."""
+    if premises is None:
+        return verdict_tag(None)
+    counts = [premises[key] for key in ("theorem1", "theorem2")]
+    total = sum(counts[0].values())
+    text = f"{counts[0]['broken']} / {counts[1]['broken']} of {total}"
+    return f"{text} {verdict_tag('broken' if any(c['broken'] for c in counts) else 'met')}"
 
 
 def write_report(text: str, path: str | Path) -> Path:

@@ -107,11 +107,14 @@ class JudgedPremises:
             "theorem1": judge_premise(self._raw("input_error_sup", i), d.input_bound[i])
             if live
             else None,
+            # A rate needs a step: a run stopped at its first sample cannot tell.
             "theorem2": judge_premise(
-                self._raw("input_rate_sup", i), d.input_rate_bound[i], allowance=excess or 0.0
+                self._raw("input_rate_sup", i) if self.measures.steps >= 1 else math.nan,
+                d.input_rate_bound[i],
+                allowance=excess or 0.0,
             )
-            if live
-            else None,
+            if live and self.measures is not None
+            else ("unknown" if live else None),
             "box": judge_premise(self._raw("box_excess", i), self.tolerance),
             "state_error_sup": self._value("state_error_sup", i),
             "input_error_sup": self._value("input_error_sup", i),

@@ -72,7 +72,7 @@ def run_summary(result, *, T_scenario: float | None = None) -> RunSummary:
     interval = sc.simulation.record_every * dt  # how finely a convergence time is known
     modelled = perturbation(system.loop)
     premises = _premises(result)
-    txu = _combined_time_bound(system, t, ex, tu, premises)
+    txu = _combined_time_bound(system, t, ex, tu, zu)
     # The step that keeps Euler's floors under the tolerance, for the floor's reason.
     euler_dt = (
         recommended_steps(d, system.plant_dt_max(), tol, FLOOR_FACTOR)["euler"]
@@ -103,12 +103,18 @@ def run_summary(result, *, T_scenario: float | None = None) -> RunSummary:
         if p["theorem1"] == "broken":
             breach = premises.breach_text(i, "theorem1")
             if combined and math.isnan(txu[i]):
-                why = (
-                    f"the Lemma's T_u + T_x starts at T_u,l = {tu[i]:.4g} s, past the run's "
-                    f"end T = {T:g} s"
-                    if np.isfinite(tu[i])
-                    else "Theorem 2 gives no finite T_u,l to start the Lemma's T_u + T_x from"
-                )
+                if not np.isfinite(tu[i]):
+                    why = "Theorem 2 gives no finite T_u,l to start the Lemma's T_u + T_x from"
+                elif math.isnan(zu[i]):
+                    why = (
+                        f"the Lemma's T_u + T_x needs u~_l = 0 from T_u,l = {tu[i]:.4g} s on, "
+                        f"which this run never reaches (||u~_l(T)|| = {eu[-1, i]:.3g})"
+                    )
+                else:
+                    why = (
+                        f"the Lemma's T_u + T_x starts once u~_l = 0 (t = "
+                        f"{max(tu[i], zu[i]):.4g} s), past the run's last sample"
+                    )
                 state, zero = ("open", f"{breach}; {why}"), (None, zero[1])
             elif not combined:
                 state = _no_guarantee(state, cx[i], bound_x, breach)
@@ -221,20 +227,23 @@ def _premises(result) -> JudgedPremises:
     )
 
 
-def _combined_time_bound(system, t, ex, tu, premises) -> np.ndarray:
+def _combined_time_bound(system, t, ex, tu, zu) -> np.ndarray:
     """The Lemma's ``T_xu,l = t_s + lmax(M_l) lmax(G) / (theta_l lmin(M_l) lmin(G)) ||x~_l(t_s)||``.
 
-    ``t_s`` is the first recorded sample at or after Theorem 2's ``T_u,l``: from
-    then on ``u~_l = 0``, so Theorem 1 holds with ``phi_l`` at ``u~_l = 0`` from
-    the error measured there (an a-posteriori bound).  NaN where ``T_u,l`` is
-    not finite or lies past the last sample, shape (n,).
+    The Lemma needs ``u~_l = 0`` from ``T_u,l`` on (Theorem 2); a discrete run
+    need not reach it (Euler's floor), so ``t_s`` is the first recorded sample
+    at or after both Theorem 2's ``T_u,l`` and the time ``zu`` after which the
+    run's ``||u~_l||`` stays at zero (to round-off).  From ``t_s`` Theorem 1
+    holds with ``phi_l`` at ``u~_l = 0``, from the error measured there (an
+    a-posteriori bound).  NaN where ``T_u,l`` is not finite, the input error
+    never reaches zero, or ``t_s`` lies past the last sample; shape (n,).
     """
     d = system.design
     g = np.linalg.eigvalsh(d.G)
     out = np.full(len(tu), np.nan)
-    finite = np.isfinite(tu)
-    at = np.searchsorted(t, np.where(finite, tu, np.inf), side="left")
-    ok = finite & (at < len(t)) & (d.block_size > 0) & (d.theta > 0)
+    start = np.where(np.isfinite(tu) & ~np.isnan(zu), np.fmax(tu, zu), np.inf)
+    at = np.searchsorted(t, start, side="left")
+    ok = np.isfinite(start) & (at < len(t)) & (d.block_size > 0) & (d.theta > 0)
     rows = at[ok]
     idx = np.flatnonzero(ok)
     phi0 = d.theta[idx] * d.eig_min[idx] * g[0]

@@ -84,7 +84,8 @@ def _gap(x: np.ndarray, reference: np.ndarray, objective: str) -> RunGap:
 _FROM_DESIGN = ("estimators", "M_eigmin", "M_eigmax", "omega", "omega_min", "theta",
                 "theta_min", "pi", "pi_min")  # fmt: skip
 _FROM_SUMMARY = ("Tx_bound", "state_converged_at", "state_verdict", "state_verdict_reason",
-                 "Tu_bound", "input_converged_at", "input_verdict", "input_verdict_reason",
+                 "state_bound", "Txu_bound", "Tu_bound", "input_converged_at", "input_verdict",
+                 "input_verdict_reason",
                  "theorem1_premise", "theorem2_premise", "state_error_final")  # fmt: skip
 
 

@@ -77,6 +77,10 @@ class ObserverAgent(Contract, frozen=True, kw_only=True):
     )
     state_verdict: described(Verdict | None, "holds, violated or open; null without a bound")
     state_verdict_reason: described(str | None, "why, for violated and open")
+    state_bound: described(
+        Literal["Tx", "Txu"] | None, "the bound state_verdict judges (summary.json's key)"
+    )
+    Txu_bound: described(Seconds | None, "the Lemma's T_u + T_x, where it is judged; or null")
     Tu_bound: described(Seconds | None, "Theorem 2's time bound T_u,l, s; or null")
     input_converged_at: described(Seconds | None, "as state_converged_at, for u~_l")
     input_verdict: described(Verdict | None, "as state_verdict, against Tu_bound")

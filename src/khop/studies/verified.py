@@ -24,17 +24,21 @@ import numpy as np
 
 from khop.engines.run import simulate
 from khop.results.contracts import AgentSummary
+from khop.results.metrics import FLOOR_FACTOR
 from khop.results.summaries import design_report, label
 from khop.scenario.spec import Scenario
 from khop.studies.contracts import DesignRound, VerifiedDesign
 from khop.system import System, build_system
 
-__all__ = ["MARGIN", "MAX_ROUNDS", "verified_design"]
+__all__ = ["MARGIN", "MAX_ROUNDS", "RUNAWAY", "verified_design"]
 
 #: A broken bound is raised to ``(1 + MARGIN)`` times what the run measured.
 MARGIN = 0.1
 #: Rounds before :func:`verified_design` gives up.
 MAX_ROUNDS = 6
+#: A round that raises a bound more than this many times while the premises break as often
+#: has run away (the suprema grow with the gains): :func:`verified_design` stops.
+RUNAWAY = 10.0
 
 
 def verified_design(
@@ -44,6 +48,7 @@ def verified_design(
     margin: float = MARGIN,
     on_round: Callable[[DesignRound], None] | None = None,
     progress: Callable[[int, int], None] | None = None,
+    system: System | None = None,
 ) -> VerifiedDesign:
     """Iterate design -> run -> measured premises until both theorems' premises hold.
 
@@ -59,6 +64,8 @@ def verified_design(
         Called with each :class:`~khop.studies.contracts.DesignRound` as it ends.
     progress : callable, optional
         Each run's ``progress(done, total)``.
+    system : System, optional
+        ``scenario`` built already (the first round's design), not built again.
 
     Returns
     -------
@@ -69,14 +76,16 @@ def verified_design(
         lift it), or ``"unknown"`` when nothing is broken but some premise
         could not be told (a rate within Euler's chattering excess).
     """
-    system = build_system(scenario)
+    system = build_system(scenario) if system is None else system
     labels = [label(v) for v in system.network.labels]
     history: list[DesignRound] = []
+    chattered: list[bool] = []
     outcome, reason = "not met", None
     for index in range(1, rounds + 1):
         summary = simulate(system, progress=progress).summary()
         latest = _round(index, system, summary)
         history.append(latest)
+        chattered.append(_chattering(summary, scenario, margin))
         if on_round is not None:
             on_round(latest)
         broken = [a for a in summary.agents if "broken" in _premises(a)]
@@ -85,8 +94,11 @@ def verified_design(
             outcome = "unknown" if unsure else "met"
             reason = _why_unknown(unsure, summary) if unsure else None
             break
-        if len(history) > 1 and all(_chattering(r, scenario) for r in history[-2:]):
-            reason = _why_chattering(latest, scenario)  # raising did not outgrow the floor
+        if chattered[-2:] == [True, True]:  # raising did not outgrow Euler's floor
+            reason = _why_chattering(latest, scenario)
+            break
+        if len(history) > 1 and _runaway(history[-2], latest):
+            reason = _why_runaway(latest, scenario)
             break
         if index == rounds:
             reason = _why_not(broken, rounds)
@@ -119,34 +131,64 @@ def _premises(agent: AgentSummary) -> tuple:
     return agent.theorem1_premise, agent.theorem2_premise
 
 
-def _chattering(latest: DesignRound, scenario: Scenario) -> bool:
-    """Whether Euler's floor on the input error exceeds the bound it must meet.
+def _chattering(summary, scenario: Scenario, margin: float) -> bool:
+    """Whether Euler's floor on some agent's input error reaches the bound it must meet.
 
-    Two rounds in a row, the second after a raise, mean that each raise (a
-    larger ``theta``, hence ``u'``, hence ``pi``) lifts the very error it bounds.
+    The floor, ``FLOOR_FACTOR["input"] pi_l dt sqrt(|K_l| N)`` (what the
+    measured floors reach), at or above ``d_utilde,l / (1 + margin)`` for an
+    agent whose Theorem 1 premise broke: raising ``d_utilde,l`` raises
+    ``theta``, hence ``u'``, hence ``pi`` and the floor with it.  Two rounds in
+    a row, the second after a raise, stop the iteration.
     """
-    floor, bound = latest.input_euler_floor_max, latest.input_bound_max
-    return scenario.simulation.method == "euler" and None not in (floor, bound) and floor > bound
+    if scenario.simulation.method != "euler":
+        return False
+    factor = FLOOR_FACTOR["input"]
+    return any(
+        a.theorem1_premise == "broken"
+        and a.input_euler_floor is not None
+        and factor * a.input_euler_floor >= a.input_bound / (1.0 + margin)
+        for a in summary.agents
+    )
+
+
+def _runaway(before: DesignRound, after: DesignRound) -> bool:
+    """A round that raised a bound more than :data:`RUNAWAY` times without fewer breaks."""
+
+    def growth(name):
+        a, b = getattr(before, name), getattr(after, name)
+        return b / a if a and b else 1.0
+
+    raised = max(growth("input_bound_max"), growth("input_rate_bound_max"))
+    breaks = before.theorem1.broken + before.theorem2.broken
+    return raised > RUNAWAY and after.theorem1.broken + after.theorem2.broken >= breaks
 
 
 def _raised(scenario, system: System, summary, labels, margin: float) -> Scenario:
     """The scenario with every broken bound raised to ``(1 + margin)`` times its measure.
 
     A premise that is *unknown* (a rate within Euler's chattering excess) is
-    left: raising a bound to the chattering would feed it.
+    left: raising a bound to the chattering would feed it.  Where the scenario
+    derives ``input_rate_bound = "auto"``, the rate is derived again from the
+    raised ``d_utilde`` (a larger ``theta``, the design's order), and a broken
+    one is raised above that.
     """
     d = system.design
-    bound, rate = d.input_bound.copy(), d.input_rate_bound.copy()
+    bound = d.input_bound.copy()
     for i, a in enumerate(summary.agents):
         # A supremum that overflowed (None) cannot be raised to: that agent's bound stays.
         if a.theorem1_premise == "broken" and a.input_error_sup is not None:
             bound[i] = max(bound[i], (1.0 + margin) * a.input_error_sup)
-        if a.theorem2_premise == "broken" and a.input_rate_sup is not None:
-            rate[i] = max(rate[i], (1.0 + margin) * a.input_rate_sup)
 
     def table(values):
         return {str(lab): float(v) for lab, v in zip(labels, values, strict=True) if np.isfinite(v)}
 
+    rate = d.input_rate_bound.copy()
+    if scenario.observer.input_rate_bound == "auto":
+        derived = build_system(scenario.replace(observer={"input_bound": table(bound)}))
+        rate = np.fmax(rate, derived.design.input_rate_bound)
+    for i, a in enumerate(summary.agents):
+        if a.theorem2_premise == "broken" and a.input_rate_sup is not None:
+            rate[i] = max(rate[i], (1.0 + margin) * a.input_rate_sup)
     return scenario.replace(
         observer={"input_bound": table(bound), "input_rate_bound": table(rate)}
     )
@@ -188,12 +230,28 @@ def _why_unknown(unsure, summary) -> str:
     )
 
 
+def _why_runaway(latest: DesignRound, scenario: Scenario) -> str:
+    sim = scenario.simulation
+    why = (
+        f"under forward Euler at dt = {sim.dt:g} the suprema grow with the gains (the sign "
+        "terms chatter at theta dt and pi dt); method = 'implicit' has no floor, or a smaller "
+        "dt lowers it"
+        if sim.method == "euler"
+        else "the run's suprema grow with the gains they set"
+    )
+    return (
+        f"the bounds ran away: round {latest.round} raised them more than {RUNAWAY:g} times "
+        f"(d_ũ up to {latest.input_bound_max:.3g}, d_u̇ up to "
+        f"{latest.input_rate_bound_max:.3g}) and the premises broke as often; {why}"
+    )
+
+
 def _why_chattering(latest: DesignRound, scenario: Scenario) -> str:
     sim = scenario.simulation
     return (
         f"under forward Euler at dt = {sim.dt:g} the gains these bounds need chatter above "
-        f"them: the input error's floor pi dt sqrt(N |K_l|) reached "
-        f"{latest.input_euler_floor_max:.3g} > d_ũ = {latest.input_bound_max:.3g} in round "
+        f"them: the input error's floor pi dt sqrt(N |K_l|) (up to "
+        f"{latest.input_euler_floor_max:.3g}) reached d_ũ,l for some agent in round "
         f"{latest.round} as in the one before, so each raise lifts the error it must bound; "
         "method = 'implicit' has no floor, or a smaller dt lowers it"
     )
@@ -210,8 +268,8 @@ def _why_not(pending, rounds: int) -> str:
     return (
         f"after {rounds} rounds the premises still break: {' and '.join(parts)}; each raise "
         "changes the run it is measured on (a larger theta moves the estimates faster, and "
-        "under Euler a larger pi lifts the input error's floor); method = 'implicit', a "
-        "smaller dt or more rounds (--rounds) may settle it"
+        "under Euler a larger pi lifts the input error's floor); more rounds (--rounds) may "
+        "settle it"
     )
 
 
