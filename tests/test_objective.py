@@ -338,3 +338,58 @@ def test_the_verdict_is_json_ready(paper_run):
     plain = objective_verdict(paper_run, input_rate_premises=met(paper_run)).to_dict()
     assert set(plain) == set(ObjectiveVerdict.__struct_fields__)
     assert all(not isinstance(v, float) or math.isfinite(v) for v in plain.values())
+
+
+def test_converged_without_a_decay_rate_is_open_not_holds():
+    """A drift stronger than g lambda_2 (l_f = 6 > 2.44): set-ISS is not shown, so even a run
+    whose error came below the tolerance is no guarantee of Theorem 3."""
+    text = example_text("nonlinear-consensus").replace("amplitude = 1.0", "amplitude = 6.0")
+    result = khop.simulate(parse_scenario(text))
+    v = objective_verdict(result, input_rate_premises=["met"] * 10)
+    assert v.rate_predicted is not None and v.rate_predicted <= 0
+    assert v.verdict == "open" and "no decay rate" in v.reason
+
+
+def test_a_larger_gain_scales_the_rate_and_the_envelope():
+    """gain 2.5 on the paper's path complement: r = 2.5 lambda_2, ||K|| = 2.5 in the envelope;
+    the envelope holds and the measured rate is within 5% of the predicted one."""
+    scenario = parse_scenario(example_text("paper")).replace(
+        controller={"gain": 2.5},
+        observer={"input_bound": "auto", "input_rate_bound": "auto"},
+        simulation={"method": "implicit", "T": 8.0},
+    )
+    result = khop.simulate(scenario)
+    v = objective_verdict(result, input_rate_premises=["met"] * 4)
+    assert v.rate_predicted == pytest.approx(2.5 * v.task_lambda2, rel=1e-12)
+    assert v.envelope == "holds" and v.envelope_ratio_max <= 1.0
+    assert v.rate_measured == pytest.approx(v.rate_predicted, rel=0.05)
+    assert v.verdict == "holds"
+
+
+@pytest.mark.parametrize(
+    ("engine", "words"),
+    [({"name": "deploy", "mode": "async"}, "asynchronously"),
+     ({"name": "deploy", "mode": "sync", "outcome": "degraded"}, "lost agents")],
+)  # fmt: skip
+def test_an_async_or_degraded_deployment_is_open_whatever_the_objective_did(
+    paper_run, engine, words
+):
+    moved = dataclasses.replace(paper_run.trajectory, engine=engine)
+    result = dataclasses.replace(paper_run, trajectory=moved)
+    v = objective_verdict(result, input_rate_premises=["met"] * 4)
+    assert v.verdict == "open" and words in v.reason
+
+
+def test_a_factorisation_predicted_past_the_budget_is_not_started(monkeypatch):
+    """SuperLU cannot be interrupted: a factorisation whose predicted time (n b^2 / BAND_RATE,
+    nnz sqrt(n) / FACTOR_RATE) exceeds what is left of the budget is never started."""
+    from khop.results import spectrum
+
+    started = []
+    monkeypatch.setattr(spectrum, "_lambda2_factored", lambda *a: started.append(a) or 1.0)
+    thick = graph([(i, j) for i in range(3000) for j in range(i + 1, min(i + 40, 3000))], 3000)
+    value, how = task_lambda2(thick, dense_limit=10, budget_seconds=1e-3)
+    assert not started  # 3000 x 39^2 = 4.6e6 floats of work: 0.06 s, past 1 ms
+    assert how in ("sparse", "not computed")
+    task_lambda2(thick, dense_limit=10, budget_seconds=30.0)
+    assert started  # with the time it is the route taken

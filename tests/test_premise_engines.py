@@ -308,3 +308,43 @@ def test_a_sync_deploy_measures_the_premises_of_the_agents_engine(tmp_path):
     assert got.trajectory.engine["outcome"] == "complete"
     same_measures(got.trajectory.premises, want.trajectory.premises)
     assert premise_fields(got.summary()) == premise_fields(want.summary())
+
+
+def test_a_signal_after_the_last_step_is_held_until_every_rank_left_the_collectives(system):
+    """Rank 0 asked to stop once the loop has ended (in settle or the premise gather): the
+    others are not left waiting in a collective; rank 0 then unwinds, its record incomplete."""
+    pytest.importorskip("pymetis")
+    pytest.importorskip("mpi4py")
+    from khop.engines.mpi import RankFailure
+    from khop.engines.mpi.engine import prepare_rank, run_rank
+    from khop.engines.mpi.loop import StopRequest
+    from tests.test_mpi import ThreadTransport
+
+    stop, recorder = StopRequest(), recorder_for(system)
+
+    def ask(done, total):  # the progress call after the very last step
+        if done == total:
+            stop.signum = 15
+
+    hub = {"size": 3, "slots": [None] * 3, "barrier": threading.Barrier(3, timeout=60)}
+    out: list = ["unset"] * 3
+
+    def rank_main(r):
+        transport = ThreadTransport(hub, r)
+        try:
+            setup = prepare_rank(system, transport)
+            extra = {"recorder": recorder, "progress": ask, "stop": stop} if r == 0 else {}
+            out[r] = run_rank(system, transport, setup, **extra)
+        except BaseException as exc:
+            out[r] = exc
+
+    threads = [threading.Thread(target=rank_main, args=(r,)) for r in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not any(t.is_alive() for t in threads) and "mismatch" not in hub
+    assert isinstance(out[0], RankFailure) and out[0].kind == "interrupted"
+    assert out[0].message == "15" and out[1] is None and out[2] is None
+    total = int(round(system.scenario.simulation.T / system.scenario.simulation.dt))
+    assert recorder.premises is not None and recorder.premises.steps == total

@@ -282,3 +282,11 @@ def test_txu_needs_the_input_error_at_zero_which_euler_never_reaches():
         assert a.input_zero_at is None and a.Txu_bound is None
         assert a.state_verdict == "open"
         assert "needs u~_l = 0" in a.state_verdict_reason
+
+
+def test_a_running_supremum_is_unbounded_from_the_first_unmeasured_interval_on():
+    from khop.results.premises import running_sup
+
+    got = running_sup(np.array([1.0, 3.0, 2.0, np.nan, 0.5, 9.0]))
+    np.testing.assert_array_equal(got[:3], [1.0, 3.0, 3.0])
+    assert np.isnan(got[3:]).all()  # not 3.0, 3.0, 9.0: a gap bounds nothing after it

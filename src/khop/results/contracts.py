@@ -282,7 +282,8 @@ class ObjectiveVerdict(Contract, frozen=True, kw_only=True):
     verdict: described(
         Verdict,
         "holds: the objective error came below the tolerance for good, the envelope is not "
-        "violated and the premise is met (or not needed: true states, no estimate read); "
+        "violated, a positive decay rate is known and the premise is met (or not needed: "
+        "true states, no estimate read); "
         "violated: the envelope failed, or the premise is met and the envelope (restarted at "
         "a sample, with the measured ||v||) reaches the tolerance by T but the error is not "
         "below it; open: the run cannot say",

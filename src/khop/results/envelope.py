@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from khop.results.premises import running_sup
+
 __all__ = [
     "CHUNK_BYTES",
     "ENVELOPE_ATOL",
@@ -358,10 +360,7 @@ def disturbance_intervals(result, n_samples: int) -> np.ndarray | None:
 def disturbance_sup(result, n_samples: int) -> np.ndarray | None:
     """``sup_{tau <= t_s} ||v(tau)||`` per sample, shape (n_samples,); None if not measured."""
     intervals = disturbance_intervals(result, n_samples)
-    if intervals is None:
-        return None
-    v = np.nan_to_num(intervals, nan=-np.inf)
-    return np.where(np.isnan(intervals), np.nan, np.maximum.accumulate(v))
+    return None if intervals is None else running_sup(intervals)
 
 
 def suffix_max(intervals: np.ndarray | None) -> np.ndarray:

@@ -140,7 +140,18 @@ def objective_verdict(
     stays = first_stay_below(t, error, tolerance)
     converged = stays is not None
     full = tr.agents is None
-    modelled = bool(getattr(system.loop, "perturbed", False))
+    # A channel or disturbance, and the deployments whose laws read what the ideal loop does
+    # not (async: stale neighbours; degraded: a lost agent frozen): outside Theorem 3's world.
+    engine = result.trajectory.engine or {}
+    if getattr(system.loop, "perturbed", False):
+        outside = "models a channel or a disturbance"
+    elif engine.get("mode") == "async":
+        outside = "ran asynchronously (its laws read stale neighbour values)"
+    elif engine.get("outcome") == "degraded":
+        outside = "lost agents (held at their last values)"
+    else:
+        outside = None
+    modelled = outside is not None
 
     common = {
         "kind": ctrl.kind,
@@ -167,7 +178,7 @@ def objective_verdict(
             converged_text,
             premise,
             premise_ok,
-            modelled,
+            outside,
             full,
         )
 
@@ -180,7 +191,7 @@ def objective_verdict(
         z, scale = disagreement(tr.x, np.asarray(ctrl.offsets, dtype=float))
         slack = ENVELOPE_ATOL * max(scale, 1e-300)
     if modelled:
-        envelope_reason = "the run models a channel or a disturbance, outside the estimate's loop"
+        envelope_reason = f"the run {outside}, outside the estimate's loop"
     elif rates.rate is None:
         envelope_reason = f"no decay rate: {rates.why_none}"
     elif rates.rate <= 0:
@@ -213,12 +224,13 @@ def objective_verdict(
         state = converged_text or _ended(error[-1], tolerance, T)
         return verdict(
             "open",
-            f"{state}, but the run models a channel or a disturbance, where Theorem 3 gives no "
-            "guarantee",
+            f"{state}, but the run {outside}, where Theorem 3 gives no guarantee",
         )
     if envelope == "violated":
         return verdict("violated", f"the set-ISS envelope is violated: {envelope_reason}")
     if converged:
+        if rates.rate is None or rates.rate <= 0:  # set-ISS not established: no guarantee
+            return verdict("open", f"{converged_text}, but there is {envelope_reason}")
         if premise_ok:
             return verdict("holds", None)
         return verdict("open", f"{converged_text}, but {_premise_clause(premise)}")
@@ -286,7 +298,7 @@ def _flocking_verdict(
     converged_text,
     premise,
     premise_ok,
-    modelled,
+    outside,
     full,
 ) -> ObjectiveVerdict:
     """Flocking: the slowest mode's rate, the two errors at ``T``, no envelope."""
@@ -323,15 +335,21 @@ def _flocking_verdict(
         "spacing_error_final": spacing,
     }
     T = float(t[-1])
-    if modelled:
+    if outside is not None:
         state = converged_text or _ended(error[-1], tolerance, T)
         return ObjectiveVerdict(
             **head,
             verdict="open",
-            reason=f"{state}, but the run models a channel or a disturbance, where Theorem 3 "
-            "gives no guarantee",
+            reason=f"{state}, but the run {outside}, where Theorem 3 gives no guarantee",
         )
     if converged:
+        if rate is None or rate <= 0:  # no decaying modes shown: Theorem 3 is not established
+            return ObjectiveVerdict(
+                **head,
+                verdict="open",
+                reason=f"{converged_text}, but khop finds no decay rate for this flock "
+                "(its modes are not shown to decay), so Theorem 3 is not established",
+            )
         if premise_ok:
             return ObjectiveVerdict(**head, verdict="holds", reason=None)
         return ObjectiveVerdict(

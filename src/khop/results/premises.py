@@ -45,6 +45,7 @@ __all__ = [
     "PremiseMeasures",
     "PremiseMonitor",
     "monitor_for",
+    "running_sup",
     "premise_box",
 ]
 
@@ -60,6 +61,16 @@ PREMISE_RTOL = 1e-9
 BATCH_BYTES = 4 << 20
 #: At most this many steps in one batch.
 BATCH_STEPS = 256
+
+
+def running_sup(intervals: np.ndarray) -> np.ndarray:
+    """``max(intervals[:s + 1])`` per sample ``s``, shape (n_samples,).
+
+    NaN from the first unmeasured interval on: a supremum that skipped an
+    interval would bound nothing.
+    """
+    values = np.maximum.accumulate(np.nan_to_num(intervals, nan=-np.inf))
+    return np.where(np.maximum.accumulate(np.isnan(intervals)), np.nan, values)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -112,8 +123,7 @@ class PremiseMeasures:
 
     def disturbance_sup(self) -> np.ndarray:
         """``sup_{tau <= t_s} ||v(tau)||`` bound at each recorded sample, shape (n_samples,)."""
-        v = np.nan_to_num(self.disturbance_interval, nan=-np.inf)
-        return np.where(np.isnan(self.disturbance_interval), np.nan, np.maximum.accumulate(v))
+        return running_sup(self.disturbance_interval)
 
     @classmethod
     def combine(cls, parts, n: int) -> PremiseMeasures:

@@ -33,13 +33,17 @@ DENSE_LIMIT = 2000
 #: Seconds the sparse eigensolver may take by default (:func:`task_lambda2`).
 LAMBDA2_BUDGET = 2.0
 #: The banded factorisation is tried if its cost (after reverse Cuthill-McKee,
-#: bandwidth ``b``) ``n b^2`` and fill ``n b`` stay below these.
+#: bandwidth ``b``) ``n b^2`` and fill ``n b`` stay below these, and its predicted time
+#: ``n b^2 / BAND_RATE`` s (measured: 6 s for ``n b^2 = 5e8``) fits what is left of the
+#: budget: SuperLU cannot be interrupted, so its time is predicted, not timed.
 FACTOR_WORK = 5e8
 FACTOR_FILL = 2e7
+BAND_RATE = 8e7
 #: A graph whose bandwidth is at most this many ``sqrt(n)`` is 2-D-like: a
 #: minimum-degree factorisation costs about ``nnz sqrt(n) / FACTOR_RATE`` s
 #: (measured: grids, random geometric graphs), tried only if that fits the budget.
-PLANAR_BAND = 6.0
+#: At 6 a 40^3 grid passed as 2-D and took 9 s to factor against a 0.4 s prediction.
+PLANAR_BAND = 3.0
 FACTOR_RATE = 3e8
 #: Relative tolerance of the Lanczos solves through a factorisation (``1 / lambda_2``).
 SPARSE_TOL = 1e-10
@@ -213,7 +217,9 @@ def _lambda2_sparse(laplacian, start: float, budget: float) -> float | None:
     n = laplacian.shape[0]
     deadline = start + budget
     ordered, band = _band(laplacian)
-    if n * band * band <= FACTOR_WORK and n * band <= FACTOR_FILL:
+    left = deadline - time.perf_counter()
+    work = n * band * band
+    if work <= FACTOR_WORK and n * band <= FACTOR_FILL and work <= BAND_RATE * left:
         try:
             return _lambda2_factored(ordered, deadline, "NATURAL")
         except failures:

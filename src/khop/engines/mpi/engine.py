@@ -261,25 +261,38 @@ def run_rank(
         setup.monitor,
     )
     start = time.perf_counter()
-    failure = run.steps(setup.initial, samples, progress)
-    wall = time.perf_counter() - start
+    held = stop if transport.rank == 0 else None
+    if held is not None:  # from here to the last collective a signal is held (StopRequest)
+        held.armed = True
     try:
-        settle(transport, failure)
-    except RankFailure as exc:
-        premises = _gather_premises(setup)  # every rank is here: each one's steps so far
-        if samples is not None:  # the recorder keeps what it has, as on one process
-            try:
-                samples.premises = premises
-                samples.close(run.done, wall, False)
-            except Exception:
-                pass  # the run's own failure says more than a recorder failing after it
-        source = system.scenario.source
-        if exc.kind == "input" and not exc.message.startswith(source):  # as simulate() says it
-            raise RankFailure(exc.kind, f"{source}: {exc.message}", exc.rank) from None
-        raise
-    premises = _gather_premises(setup)
+        failure = run.steps(setup.initial, samples, progress)
+        wall = time.perf_counter() - start
+        try:
+            settle(transport, failure)
+        except RankFailure as exc:
+            premises = _gather_premises(setup)  # every rank is here: each one's steps so far
+            if samples is not None:  # the recorder keeps what it has, as on one process
+                try:
+                    samples.premises = premises
+                    samples.close(run.done, wall, False)
+                except Exception:
+                    pass  # the run's own failure says more than a recorder failing after it
+            source = system.scenario.source
+            if exc.kind == "input" and not exc.message.startswith(source):  # as simulate() says
+                raise RankFailure(exc.kind, f"{source}: {exc.message}", exc.rank) from None
+            raise
+        premises = _gather_premises(setup)
+    finally:
+        if held is not None:
+            held.armed = False
     if samples is None:
         return None
+    if held is not None and held.signum is not None:
+        # Asked to stop after the last step, while the collectives ran: every rank is past
+        # them now, so rank 0 unwinds as one process would, its record kept incomplete.
+        samples.premises = premises
+        samples.close(run.done, wall, False)
+        raise RankFailure("interrupted", str(held.signum), 0)
     if progress is not None:
         progress(total, total)
     samples.premises = premises

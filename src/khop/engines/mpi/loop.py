@@ -69,14 +69,13 @@ class StepLoop:
     done: int = 0  # steps taken
 
     def steps(self, state, samples, progress):
-        """Step to the end; ``None``, or this rank's failure ``(kind, message, rank)``."""
-        if self.stop is None:
-            return self._steps(state, samples, progress)
-        self.stop.armed = True
-        try:
-            return self._steps(state, samples, progress)
-        finally:
-            self.stop.armed = False
+        """Step to the end; ``None``, or this rank's failure ``(kind, message, rank)``.
+
+        The caller arms ``stop`` around this and the collectives after it
+        (:func:`khop.engines.mpi.engine.run_rank`): a signal there is held,
+        not raised on rank 0 alone while the others wait in a collective.
+        """
+        return self._steps(state, samples, progress)
 
     def _steps(self, state, samples, progress):
         in_step, sets_u = STEP_EXCHANGES[self.method]

@@ -143,11 +143,14 @@ class PremiseGather:
         """Send this rank's measures (None: none); the run's on rank 0, None elsewhere."""
         send = np.zeros(int(self.counts[self.transport.rank]))
         if measures is not None:
-            send[0], send[1] = 1.0, measures.steps
-            values = [getattr(measures, name) for name in PremiseMeasures.PER_AGENT]
-            n_own = len(self.agents[self.transport.rank])
-            send[2 : 2 + len(values) * n_own] = np.concatenate(values) if n_own else []
-            send[2 + len(values) * n_own :] = measures.disturbance_interval
+            try:
+                send[0], send[1] = 1.0, measures.steps
+                values = [getattr(measures, name) for name in PremiseMeasures.PER_AGENT]
+                n_own = len(self.agents[self.transport.rank])
+                send[2 : 2 + len(values) * n_own] = np.concatenate(values) if n_own else []
+                send[2 + len(values) * n_own :] = measures.disturbance_interval
+            except Exception:  # whatever went wrong, the collective is joined: flag 0
+                send[:] = 0.0
         self.transport.gatherv(send, self.recv, self.counts)
         if self.recv is None:
             return None
