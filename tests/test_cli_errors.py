@@ -536,12 +536,13 @@ def test_example_paper_is_the_builtin(capsys):
 def test_schema_prints_the_scenarios_or_an_outputs_schema(capsys):
     from khop.results.contracts import summary_schema
     from khop.scenario.schema import json_schema
-    from khop.studies.contracts import compare_schema
+    from khop.studies.contracts import compare_schema, verified_schema
 
     for argv, want in [
         (["schema"], json_schema()),
         (["schema", "--output", "summary"], summary_schema()),
         (["schema", "--output", "compare"], compare_schema()),
+        (["schema", "--output", "design-from-run"], verified_schema()),
     ]:
         rc, out, err = call(argv, capsys)
         assert rc == 0 and err == "", err

@@ -136,3 +136,10 @@ def test_a_watts_strogatz_formation_is_met_under_implicit_and_refused_with_a_rea
     assert euler.outcome == "not met"
     assert "under forward Euler at dt = 0.001" in euler.reason and "implicit" in euler.reason
     assert len(euler.rounds) < 6  # stopped on the floor, not on running out of rounds
+
+
+def test_the_json_validates_against_its_schema(verified):
+    jsonschema = pytest.importorskip("jsonschema")
+    from khop.studies.contracts import verified_schema
+
+    jsonschema.validate(json.loads(json.dumps(verified.to_dict())), verified_schema())

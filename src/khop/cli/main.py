@@ -242,6 +242,8 @@ def _cmd_schema(args) -> int:
         from khop.results.contracts import summary_schema as schema
     elif args.output == "compare":
         from khop.studies.contracts import compare_schema as schema
+    elif args.output == "design-from-run":
+        from khop.studies.contracts import verified_schema as schema
     else:
         from khop.scenario.schema import json_schema as schema
     print(json.dumps(schema(), indent=2))

@@ -32,7 +32,11 @@ TABLE_AGENTS = 100
 COMPARE_FOLDER = "compare"
 
 #: ``khop schema --output``: the output files whose JSON Schema it prints instead.
-SCHEMA_OUTPUTS = {"summary": SUMMARY_FILE, "compare": COMPARE_JSON}
+SCHEMA_OUTPUTS = {
+    "summary": SUMMARY_FILE,
+    "compare": COMPARE_JSON,
+    "design-from-run": "khop design --from-run --json",
+}
 
 #: The help line of each sweep (``khop study <sweep>``), one for each of
 #: :data:`~khop.studies.catalogue.SWEEPS`.
