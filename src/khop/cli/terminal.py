@@ -66,8 +66,10 @@ def print_design_table(report: DesignReport) -> None:
             a["estimators"],
             a["omega"],
             a["omega_min"],
+            a["input_bound"],
             a["theta"],
             a["theta_min"],
+            a["input_rate_bound"],
             a["pi"],
             a["pi_min"],
             a["Tx_bound"],
@@ -75,12 +77,13 @@ def print_design_table(report: DesignReport) -> None:
         ]
         for a in report["agents"]
     ]
+    header = ["agent", "|K|", "omega", ">=", "d_ũ", "theta", ">", "d_u̇", "pi", ">", "Tx bound"]
     if rows:
-        table(
-            f"Observer design ({report['scenario']}, scheme {report['scheme']})",
-            ["agent", "|K|", "omega", ">=", "theta", ">", "pi", ">", "Tx bound", "Tu bound"],
-            rows,
-        )
+        title = f"Observer design ({report['scenario']}, scheme {report['scheme']})"
+        table(title, [*header, "Tu bound"], rows)
+    auto = [n for n in ("input_bound", "input_rate_bound") if report[f"{n}_auto"]]
+    if auto:  # the premises' bounds khop derived (docs/design-notes.md, "The premises")
+        print(f"{' and '.join(auto)} = 'auto': derived before the run from x(0) and the gains")
     g = report["G"]
     print(
         f"G = {g if len(g) > 1 else g[0]}; G^T A + A^T G - 2 G^T G: largest eigenvalue "
