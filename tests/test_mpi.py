@@ -114,14 +114,16 @@ class ThreadTransport:
         raise AssertionError("abort")
 
 
-def on_threads(system, ranks: int, per_rank: dict | None = None) -> list:
-    """``simulate_mpi`` on ``ranks`` threads: each rank's result, or the exception it raised."""
+def ranks_as_threads(ranks: int, body) -> list:
+    """``body(rank, transport)`` on ``ranks`` threads sharing a :class:`ThreadTransport` hub:
+    each rank's return value, or the exception it raised.  Fails if a rank hangs or the
+    ranks called different collectives."""
     hub = {"size": ranks, "slots": [None] * ranks, "barrier": threading.Barrier(ranks, timeout=60)}
     out: list = [None] * ranks
 
     def rank_main(r):
         try:
-            out[r] = simulate_mpi(system, ThreadTransport(hub, r), **(per_rank or {}).get(r, {}))
+            out[r] = body(r, ThreadTransport(hub, r))
         except BaseException as exc:  # the test inspects it
             out[r] = exc
 
@@ -133,6 +135,14 @@ def on_threads(system, ranks: int, per_rank: dict | None = None) -> list:
     assert not any(t.is_alive() for t in threads), "a rank hung"
     assert "mismatch" not in hub, hub.get("mismatch")
     return out
+
+
+def on_threads(system, ranks: int, per_rank: dict | None = None) -> list:
+    """``simulate_mpi`` on ``ranks`` threads: each rank's result, or the exception it raised."""
+    return ranks_as_threads(
+        ranks,
+        lambda r, transport: simulate_mpi(system, transport, **(per_rank or {}).get(r, {})),
+    )
 
 
 def same_trajectory(a, b, *, bitwise: bool) -> None:
@@ -278,26 +288,14 @@ def test_a_failure_in_rank_0s_progress_reaches_every_rank(small):
 def test_rank_0_failing_before_the_steps_releases_the_others(small):
     from khop.engines.mpi.engine import abandon, prepare_rank, run_rank
 
-    hub = {"size": 3, "slots": [None] * 3, "barrier": threading.Barrier(3, timeout=60)}
-    out: list = [None] * 3
+    def rank_main(r, transport):
+        setup = prepare_rank(small, transport)
+        if r == 0:  # e.g. its output folder cannot be written
+            abandon(transport, setup, khop.KhopInputError("cannot write there"))
+        else:
+            run_rank(small, transport, setup)
 
-    def rank_main(r):
-        transport = ThreadTransport(hub, r)
-        try:
-            setup = prepare_rank(small, transport)
-            if r == 0:  # e.g. its output folder cannot be written
-                abandon(transport, setup, khop.KhopInputError("cannot write there"))
-            else:
-                run_rank(small, transport, setup)
-        except BaseException as exc:
-            out[r] = exc
-
-    threads = [threading.Thread(target=rank_main, args=(r,)) for r in range(3)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(120)
-    assert not any(t.is_alive() for t in threads)
+    out = ranks_as_threads(3, rank_main)
     assert all(isinstance(e, RankFailure) and e.message.endswith("cannot write there") for e in out)
 
 

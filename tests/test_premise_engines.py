@@ -163,7 +163,7 @@ def test_an_mpi_run_stopped_by_a_signal_keeps_the_premises_of_one_process_stoppe
     from khop.engines.mpi import RankFailure
     from khop.engines.mpi.engine import prepare_rank, run_rank
     from khop.engines.mpi.loop import StopRequest
-    from tests.test_mpi import ThreadTransport
+    from tests.test_mpi import ranks_as_threads
 
     def interrupt(done, total):
         if done >= 100:
@@ -178,24 +178,12 @@ def test_an_mpi_run_stopped_by_a_signal_keeps_the_premises_of_one_process_stoppe
         if done >= 100:
             stop.signum = 2
 
-    hub = {"size": 3, "slots": [None] * 3, "barrier": threading.Barrier(3, timeout=60)}
-    out: list = [None] * 3
+    def rank_main(r, transport):
+        setup = prepare_rank(system, transport)
+        extra = {"recorder": recorder, "progress": ask, "stop": stop} if r == 0 else {}
+        return run_rank(system, transport, setup, **extra)
 
-    def rank_main(r):
-        transport = ThreadTransport(hub, r)
-        try:
-            setup = prepare_rank(system, transport)
-            extra = {"recorder": recorder, "progress": ask, "stop": stop} if r == 0 else {}
-            run_rank(system, transport, setup, **extra)
-        except BaseException as exc:
-            out[r] = exc
-
-    threads = [threading.Thread(target=rank_main, args=(r,)) for r in range(3)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(120)
-    assert not any(t.is_alive() for t in threads) and "mismatch" not in hub
+    out = ranks_as_threads(3, rank_main)  # fails if a rank hangs or the collectives differ
     assert all(isinstance(e, RankFailure) and e.kind == "interrupted" for e in out)
     assert recorder.premises.steps == one.premises.steps == 99
     same_measures(recorder.premises, one.premises, PremiseMeasures.PER_AGENT)
@@ -318,7 +306,7 @@ def test_a_signal_after_the_last_step_is_held_until_every_rank_left_the_collecti
     from khop.engines.mpi import RankFailure
     from khop.engines.mpi.engine import prepare_rank, run_rank
     from khop.engines.mpi.loop import StopRequest
-    from tests.test_mpi import ThreadTransport
+    from tests.test_mpi import ranks_as_threads
 
     stop, recorder = StopRequest(), recorder_for(system)
 
@@ -326,24 +314,12 @@ def test_a_signal_after_the_last_step_is_held_until_every_rank_left_the_collecti
         if done == total:
             stop.signum = 15
 
-    hub = {"size": 3, "slots": [None] * 3, "barrier": threading.Barrier(3, timeout=60)}
-    out: list = ["unset"] * 3
+    def rank_main(r, transport):
+        setup = prepare_rank(system, transport)
+        extra = {"recorder": recorder, "progress": ask, "stop": stop} if r == 0 else {}
+        return run_rank(system, transport, setup, **extra)
 
-    def rank_main(r):
-        transport = ThreadTransport(hub, r)
-        try:
-            setup = prepare_rank(system, transport)
-            extra = {"recorder": recorder, "progress": ask, "stop": stop} if r == 0 else {}
-            out[r] = run_rank(system, transport, setup, **extra)
-        except BaseException as exc:
-            out[r] = exc
-
-    threads = [threading.Thread(target=rank_main, args=(r,)) for r in range(3)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(120)
-    assert not any(t.is_alive() for t in threads) and "mismatch" not in hub
+    out = ranks_as_threads(3, rank_main)  # fails if a rank hangs or the collectives differ
     assert isinstance(out[0], RankFailure) and out[0].kind == "interrupted"
     assert out[0].message == "15" and out[1] is None and out[2] is None
     total = int(round(system.scenario.simulation.T / system.scenario.simulation.dt))
