@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from khop.results.contracts import PremiseBreach, PremiseCounts, PremiseSummary
 from khop.results.premises import PREMISE_RTOL, PREMISES, PremiseMeasures
 
 __all__ = ["JudgedPremises", "judge_premise"]
@@ -142,11 +143,13 @@ class JudgedPremises:
             f"at t = {at:g}"
         )
 
-    def summary(self):
-        """The :class:`~khop.results.contracts.PremiseSummary` over every agent."""
-        from khop.results.contracts import PremiseBreach, PremiseCounts, PremiseSummary
+    def summary(self, rows: list[dict] | None = None):
+        """The :class:`~khop.results.contracts.PremiseSummary` over every agent.
 
-        rows = [self.agent(i) for i in range(len(self.labels))]
+        ``rows``: every agent's :meth:`agent`, in order, if the caller has them already.
+        """
+        if rows is None:
+            rows = [self.agent(i) for i in range(len(self.labels))]
         d = self.design
 
         def counts(key):

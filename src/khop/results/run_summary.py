@@ -79,10 +79,11 @@ def run_summary(result, *, T_scenario: float | None = None) -> RunSummary:
         if method == "euler"
         else None
     )
-    agents = []
+    agents, judged = [], []  # the summary rows, and each agent's judged premises
     for i in range(len(labels)):
         size = int(d.block_size[i])
         p = premises.agent(i)
+        judged.append(p)
         floors = (
             (euler_floor(d.theta[i], dt, size, dim), euler_floor(d.pi[i], dt, size, dim))
             if method == "euler"
@@ -191,7 +192,7 @@ def run_summary(result, *, T_scenario: float | None = None) -> RunSummary:
         objective_verdict=objective_verdict(
             result, input_rate_premises=[a.theorem2_premise for a in agents]
         ),
-        premises=premises.summary(),
+        premises=premises.summary(judged),
         warnings=tuple(system.warnings),
         modelled=None if modelled is None else from_plain(modelled, Modelled),
         khop_version=__version__,
