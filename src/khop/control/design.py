@@ -266,7 +266,10 @@ def design_observer(
     """
     network = structure.network
     empty = structure.block_sizes() == 0
-    checked_bound("margin", margin, empty)
+    if not np.isfinite(margin):
+        raise KhopInputError("observer.margin is NaN or infinity")
+    if margin < 0:
+        raise KhopInputError(f"observer.margin = {margin} is negative; it must be >= 0")
     input_bound = checked_bound("input_bound", input_bound, empty)
     if not callable(input_rate_bound):
         input_rate_bound = checked_bound("input_rate_bound", input_rate_bound, empty)

@@ -280,21 +280,32 @@ def _bound_values(name: str, spec, labels, default: float):
     return values
 
 
-def checked_bound(name: str, value, empty: np.ndarray):
-    """``margin`` (a float) or a bound (a float or one value per agent) checked; a bound as
-    an array over targets, NaN where nobody estimates."""
+def checked_bound(name: str, value, empty: np.ndarray) -> np.ndarray:
+    """A premise's bound (a number or one value per agent) checked, as an array over targets.
+
+    Parameters
+    ----------
+    name : str
+        ``"input_bound"`` or ``"input_rate_bound"``, for the messages.
+    value : float or array_like of shape (n,)
+    empty : ndarray of bool, shape (n,)
+        Targets nobody estimates: their bound is NaN and not checked.
+
+    Raises
+    ------
+    KhopInputError
+        For a wrong length, NaN or infinity, or a negative value.
+    """
     values = np.asarray(value, dtype=float)
-    if name != "margin" and values.ndim and values.shape != empty.shape:
+    if values.ndim and values.shape != empty.shape:
         raise KhopInputError(
             f"observer.{name} lists {values.size} values for {empty.size} agents"
         )
-    live = values if values.ndim == 0 or name == "margin" else values[~empty]
+    live = values if values.ndim == 0 else values[~empty]
     if not np.all(np.isfinite(live)):
         raise KhopInputError(f"observer.{name} is NaN or infinity")
     if np.any(live < 0):
         raise KhopInputError(
             f"observer.{name} = {float(np.min(live))} is negative; it must be >= 0"
         )
-    if name == "margin":
-        return float(values)
     return np.where(empty, np.nan, np.broadcast_to(values, empty.shape)).astype(float)
