@@ -33,6 +33,7 @@ from khop import __version__
 from khop.errors import KhopInputError
 from khop.network.pairs import error_norms
 from khop.results.files import StoredArray, create_netcdf
+from khop.results.summaries import largest
 from khop.results.trajectory import (
     FLOAT_BYTES,
     RecordingPlan,
@@ -160,8 +161,8 @@ def dataset_layout(system, agents=None, pairs=None, *, centralised=False) -> Lay
         "G": d.G.ravel(),
         "G_shape": np.array(d.G.shape),
         # The largest over agents (each agent's is in summary.json); NaN: nobody estimates.
-        "input_bound": _largest(d.input_bound),
-        "input_rate_bound": _largest(d.input_rate_bound),
+        "input_bound": _or_nan(largest(d.input_bound)),
+        "input_rate_bound": _or_nan(largest(d.input_rate_bound)),
         "euler_dt_max": d.euler_dt_max,
         "recorded_agents": st.network.n if agents is None else len(agents),
         "engine": "local",
@@ -346,7 +347,6 @@ def relocated(trajectory: Trajectory, path: Path) -> Trajectory:
     return dataclasses.replace(trajectory, source=Path(path), **arrays)
 
 
-def _largest(values: np.ndarray) -> float:
-    """The largest finite value, NaN if none."""
-    finite = values[np.isfinite(values)]
-    return float(finite.max()) if finite.size else float("nan")
+def _or_nan(value: float | None) -> float:
+    """A NetCDF attribute holds NaN where JSON holds null."""
+    return float("nan") if value is None else value

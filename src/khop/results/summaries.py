@@ -37,6 +37,7 @@ __all__ = [
     "design_report",
     "distribution",
     "label",
+    "largest",
     "number",
     "select_agents",
 ]
@@ -55,8 +56,13 @@ def number(v) -> float | None:
     return v if math.isfinite(v) else None
 
 
-def _largest(values: np.ndarray) -> float | None:
-    """The largest finite value, None if none (nobody estimates anyone)."""
+def largest(values) -> float | None:
+    """The largest finite value, None if none (nobody estimates anyone).
+
+    ``values``: an array, or any iterable of numbers and Nones (a column of rows).
+    """
+    if not isinstance(values, np.ndarray):
+        values = np.array([np.nan if v is None else v for v in values], dtype=float)
     finite = values[np.isfinite(values)]
     return float(finite.max()) if finite.size else None
 
@@ -231,8 +237,8 @@ def design_report(target: Scenario | System, agents=None) -> DesignReport:
         G=tuple(tuple(row) for row in d.G.tolist()),
         G_condition=float(d.g_condition),
         lipschitz=float(d.lipschitz),
-        input_bound=_largest(d.input_bound),
-        input_rate_bound=_largest(d.input_rate_bound),
+        input_bound=largest(d.input_bound),
+        input_rate_bound=largest(d.input_rate_bound),
         input_bound_auto=scenario.observer.input_bound == "auto",
         input_rate_bound_auto=scenario.observer.input_rate_bound == "auto",
         euler_dt_max=number(d.euler_dt_max),

@@ -25,7 +25,7 @@ import numpy as np
 from khop.engines.run import simulate
 from khop.results.contracts import AgentSummary
 from khop.results.metrics import FLOOR_FACTOR
-from khop.results.summaries import design_report, label
+from khop.results.summaries import design_report, label, largest
 from khop.scenario.spec import Scenario
 from khop.studies.contracts import DesignRound, VerifiedDesign
 from khop.system import System, build_system
@@ -194,26 +194,21 @@ def _raised(scenario, system: System, summary, labels, margin: float) -> Scenari
     )
 
 
-def _largest(values) -> float | None:
-    finite = [v for v in values if v is not None and np.isfinite(v)]
-    return max(finite) if finite else None
-
-
 def _round(index: int, system: System, summary) -> DesignRound:
     d, rows, p = system.design, summary.agents, summary.premises
     return DesignRound(
         round=index,
-        input_bound_max=_largest(d.input_bound),
-        input_rate_bound_max=_largest(d.input_rate_bound),
+        input_bound_max=largest(d.input_bound),
+        input_rate_bound_max=largest(d.input_rate_bound),
         theta_max=float(d.theta.max(initial=0.0)),
         pi_max=float(d.pi.max(initial=0.0)),
-        input_error_sup_max=_largest(a.input_error_sup for a in rows),
-        input_rate_sup_max=_largest(a.input_rate_sup for a in rows),
+        input_error_sup_max=largest(a.input_error_sup for a in rows),
+        input_rate_sup_max=largest(a.input_rate_sup for a in rows),
         theorem1=p.theorem1,
         theorem2=p.theorem2,
         box=p.box,
-        state_euler_floor_max=_largest(a.state_euler_floor for a in rows),
-        input_euler_floor_max=_largest(a.input_euler_floor for a in rows),
+        state_euler_floor_max=largest(a.state_euler_floor for a in rows),
+        input_euler_floor_max=largest(a.input_euler_floor for a in rows),
         objective_error_final=summary.objective_error_final,
         wall_time=summary.wall_time,
     )
