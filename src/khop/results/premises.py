@@ -210,6 +210,7 @@ class PremiseMonitor:
         self._has_previous = False
         if self.kernel == "numba":
             self._pass = compiled_pass()
+            self._slot = 0  # the recorded interval the current step falls in
             self._lo, self._hi = self.box if self.box is not None else (np.zeros(dim),) * 2
             return
         per_step = (2 * n + 2 * p) * dim * 8
@@ -236,7 +237,12 @@ class PremiseMonitor:
             )  # fmt: skip
             self._has_previous = True
             if self.measures_v:
-                slot = int(np.searchsorted(self.record_at, k))
+                # Steps come in order: the interval (record_at[s-1], record_at[s]] of step k
+                # only moves on, no search per step.
+                slot, ends = self._slot, self.record_at
+                while slot < len(ends) and ends[slot] < k:
+                    slot += 1
+                self._slot = slot
                 if slot < len(self.interval) and not v2**0.5 <= self.interval[slot]:
                     self.interval[slot] = v2**0.5
             self.last_step = k
