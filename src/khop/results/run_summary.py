@@ -104,19 +104,8 @@ def run_summary(result, *, T_scenario: float | None = None) -> RunSummary:
         if p["theorem1"] == "broken":
             breach = premises.breach_text(i, "theorem1")
             if combined and math.isnan(txu[i]):
-                if not np.isfinite(tu[i]):
-                    why = "Theorem 2 gives no finite T_u,l to start the Lemma's T_u + T_x from"
-                elif math.isnan(zu[i]):
-                    why = (
-                        f"the Lemma's T_u + T_x needs u~_l = 0 from T_u,l = {tu[i]:.4g} s on, "
-                        f"which this run never reaches (||u~_l(T)|| = {eu[-1, i]:.3g})"
-                    )
-                else:
-                    why = (
-                        f"the Lemma's T_u + T_x starts once u~_l = 0 (t = "
-                        f"{max(tu[i], zu[i]):.4g} s), past the run's last sample"
-                    )
-                state, zero = ("open", f"{breach}; {why}"), (None, zero[1])
+                state = ("open", f"{breach}; {_why_no_txu(tu[i], zu[i], eu[-1, i])}")
+                zero = (None, zero[1])
             elif not combined:
                 state = _no_guarantee(state, cx[i], bound_x, breach)
                 zero = (None if zero[0] is None else "open", zero[1])
@@ -250,6 +239,21 @@ def _combined_time_bound(system, t, ex, tu, zu) -> np.ndarray:
     phi0 = d.theta[idx] * d.eig_min[idx] * g[0]
     out[idx] = t[rows] + d.eig_max[idx] * g[-1] / phi0 * ex[rows, idx]
     return out
+
+
+def _why_no_txu(tu: float, zu: float, final: float) -> str:
+    """Why the Lemma's ``T_u + T_x`` cannot be judged (:func:`_combined_time_bound` is NaN)."""
+    if not np.isfinite(tu):
+        return "Theorem 2 gives no finite T_u,l to start the Lemma's T_u + T_x from"
+    if math.isnan(zu):
+        return (
+            f"the Lemma's T_u + T_x needs u~_l = 0 from T_u,l = {tu:.4g} s on, which this "
+            f"run never reaches (||u~_l(T)|| = {final:.3g})"
+        )
+    return (
+        f"the Lemma's T_u + T_x starts once u~_l = 0 (t = {max(tu, zu):.4g} s), past the "
+        "run's last sample"
+    )
 
 
 def _no_guarantee(verdict, measured: float, bound: float, breach: str):
