@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,fast,mpi,deploy]'
+	$(PY) -m pip install --quiet -e '.[test,fast,mpi,deploy,control]'
 	touch $(STAMP)
 
 demo: $(STAMP)

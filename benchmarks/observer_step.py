@@ -22,6 +22,16 @@ source row and its index, ``2N x 8 + 8``.  It also prints what choosing numba
 costs once per process (``import numba`` and loading the cached kernel), the
 cost that ``khop.stepping.kernels.NUMBA_MIN_PAIRS`` weighs.
 
+Part 3 (``--teams``).  A heterogeneous team against a homogeneous one on the
+same graph (``--team-size`` agents, 10^4 by default, so the same pairs):
+planar double integrators ``x = [p, v]`` (N = 4) pushed through their
+velocities, ``B = [0; I / m]`` (m = 2 inputs).  Homogeneous: one mass and
+damping; heterogeneous: three groups of three masses and dampings (each
+agent's plant and every estimate of it with its own ``A_l``, ``B_l``).  Both
+with a linear law ``u_i = K_i e_i``.  It prints the median whole Euler step of
+each team on the numpy path and with the fused kernel, and the ratios
+heterogeneous / homogeneous.
+
 Every number is a median over ``--repeats`` repeats in this one run, after a
 warm-up; the paths and the triad take turns within each repeat, so that load
 from other processes falls on all of them alike.
@@ -29,7 +39,7 @@ from other processes falls on all of them alike.
 Usage::
 
     python benchmarks/observer_step.py [--repeats 15] [--quick]
-        [--sizes 1000 10000 100000]
+        [--sizes 1000 10000 100000] [--teams [--team-size 10000]]
 """
 
 from __future__ import annotations
@@ -181,8 +191,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--sizes", type=int, nargs="+", default=None, help="agents in part 2 (1000 10000 100000)"
     )
+    parser.add_argument(
+        "--teams", action="store_true", help="only part 3: heterogeneous against homogeneous"
+    )
+    parser.add_argument("--team-size", type=int, default=10_000, help="agents in part 3")
     args = parser.parse_args(argv)
     repeats = 3 if args.quick else max(1, args.repeats)
+    if args.teams:
+        teams_part(args.team_size, repeats)
+        return 0
     min_time = 0.002 if args.quick else 0.02
 
     cases = []
@@ -323,6 +340,84 @@ def fused_row(system, repeats: int) -> str:
         f" {t_np / t_nb:>6.1f}x {'yes' if same else 'NO':>5} {t_tri / t_np:>9.0%}"
         f" {t_tri / t_nb:>9.0%}"
     )
+
+
+#: (mass, damping) of the groups of part 3; the homogeneous team is the first group's.
+TEAM_GROUPS = ((1.0, 0.5), (2.0, 0.4), (4.0, 0.2))
+
+
+def _double_integrator(mass: float, damping: float) -> str:
+    """The TOML keys of a planar double integrator ``m v' = u - d v``."""
+    c, b = damping / mass, 1.0 / mass
+    return (
+        f'model = "linear"\nA = [[0, 0, 1, 0], [0, 0, 0, 1], [0, 0, {-c}, 0], [0, 0, 0, {-c}]]\n'
+        f"B = [[0, 0], [0, 0], [{b}, 0], [0, {b}]]\n"
+    )
+
+
+def team_system(n: int, groups: int):
+    """Part 3's team of about ``n`` agents: the first ``groups`` of :data:`TEAM_GROUPS`."""
+    head = f"""
+name = "team-{n}"
+seed = 1
+[network]
+k = {K}
+generator = {{type = "random_geometric", n = {n}, mean_degree = 8, seed = 1}}
+[agents]
+dim = 4
+x0 = {{ uniform = [-1.0, 1.0] }}
+"""
+    first = _double_integrator(*TEAM_GROUPS[0])
+    tables = "".join(
+        f"[[agents.group]]\nagents = {list(range(g, n, groups))}\n{_double_integrator(*mg)}"
+        for g, mg in enumerate(TEAM_GROUPS[:groups])
+    )
+    tail = f"""
+[controller]
+type = "linear"
+task = {{ type = "hops", hops = [2, 3], per_agent = 1, seed = 1 }}
+feedback = [[1.0, 0.0, 1.5, 0.0], [0.0, 1.0, 0.0, 1.5]]
+[simulation]
+T = 0.05
+dt = {DT}
+"""
+    text = head + (first if groups == 1 else "") + (tables if groups > 1 else "") + tail
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", khop.KhopWarning)
+        return khop.build_system(khop.parse_scenario(text))
+
+
+def teams_part(n: int, repeats: int) -> None:
+    os.environ["KHOP_KERNEL"] = "numba"
+    systems = {"homogeneous": team_system(n, 1), "heterogeneous": team_system(n, 3)}
+    pairs = {name: s.structure.n_pairs for name, s in systems.items()}
+    assert len(set(pairs.values())) == 1, pairs
+    steps, states = {}, {}
+    for name, system in systems.items():
+        loop = system.loop
+        rng = np.random.default_rng(0)
+        s0 = system.initial_state()
+        s0 = LoopState(s0.x, s0.xhat + 0.1 * rng.standard_normal(s0.xhat.shape),
+                       s0.uhat + 0.1 * rng.standard_normal(s0.uhat.shape))  # fmt: skip
+        u = loop.input(s0.x, s0.xhat)
+        aux = euler_init(loop, DT)
+        states[name] = s0
+        steps[f"{name} numpy"] = (lambda lp, uu: lambda s: euler_step(lp, None, s, DT, uu))(loop, u)
+        steps[f"{name} numba"] = (lambda lp, a, uu: lambda s: euler_step(lp, a, s, DT, uu))(
+            loop, aux, u
+        )
+    # One state for all (same shapes): each path is fed its own outputs from there.
+    times = interleaved(steps, states["homogeneous"], repeats, min_time=0.02)
+    print(
+        f"\nteams: N = 4, m = 2, n = {systems['homogeneous'].network.n}, pairs = "
+        f"{pairs['homogeneous']}, k = {K}, median of {repeats} repeats (ms per Euler step)"
+    )
+    for path in ("numpy", "numba"):
+        homo, hetero = times[f"homogeneous {path}"], times[f"heterogeneous {path}"]
+        print(
+            f"{path:>6}: homogeneous {1e3 * homo:8.3f}  heterogeneous (3 groups) "
+            f"{1e3 * hetero:8.3f}  ratio {hetero / homo:5.2f}x"
+        )
 
 
 def interleaved(steps: dict, state, repeats: int, min_time: float) -> dict[str, float]:

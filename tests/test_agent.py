@@ -16,6 +16,7 @@ from khop.control.observer import (
     rates_from_innovations,
 )
 from khop.control.task_terms import agent_input
+from khop.control.team import RowModels, Team
 from khop.network.graph import Network, pair_structure
 
 
@@ -52,8 +53,9 @@ def test_per_agent_rates_equal_vectorised_bit_for_bit(case, graph, k, dim, schem
     design = design_observer(st, model, G)
     n = st.network.n
     x, u, xhat, uhat = _inputs(rng, st, dim, agree)
+    team = Team.homogeneous(model, n)
     want_x, want_u = observer_rates(
-        st, model, ObserverGains.from_design(st, design), x, u, xhat, uhat
+        st, team.rows(st.target), ObserverGains.from_design(st, design), x, u, xhat, uhat
     )
 
     inbox = {i: [] for i in range(n)}
@@ -63,7 +65,7 @@ def test_per_agent_rates_equal_vectorised_bit_for_bit(case, graph, k, dim, schem
     floats = sum(m.floats() for box in inbox.values() for m in box)
     assert floats == communication_load(st, dim).floats_total
 
-    for agent in agent_observers(st, design, model):
+    for agent in agent_observers(st, design, team):
         rows = [st.pair_index(agent.index, l) for l in agent.targets]
         box = inbox[agent.index]
         rng.shuffle(box)  # arrival order must not matter
@@ -91,7 +93,8 @@ def test_a_row_does_not_depend_on_the_rows_computed_with_it(kind, dim):
     omega, theta, pi = (rng.uniform(0.5, 3, size=(m, 1)) for _ in range(3))
     B = rng.normal(size=(dim, dim))
     G = B @ B.T + np.eye(dim)
-    full = rates_from_innovations(xi, rho, omega, theta, pi, G, model, xhat, uhat)
+    rows_models = RowModels(((model, None),))  # every row with this model
+    full = rates_from_innovations(xi, rho, omega, theta, pi, G, rows_models, xhat, uhat)
     for start, stop in [(0, 1), (5, 6), (3, 40), (100, 400), (0, 300), (699, 700)]:
         rows = slice(start, stop)
         part = rates_from_innovations(
@@ -101,7 +104,7 @@ def test_a_row_does_not_depend_on_the_rows_computed_with_it(kind, dim):
             theta[rows],
             pi[rows],
             G,
-            model,
+            rows_models,
             xhat[rows],
             uhat[rows],
         )

@@ -12,7 +12,6 @@ from __future__ import annotations
 import subprocess
 import sys
 import warnings
-from types import SimpleNamespace
 
 import networkx as nx
 import numpy as np
@@ -23,12 +22,20 @@ from khop.control.agent import agent_observers, messages_from
 from khop.control.design import design_observer
 from khop.control.dynamics import make_model
 from khop.control.observer import ObserverGains, observer_rates
+from khop.control.team import Team
 from khop.network.generators import generated_network
 from khop.network.graph import Network, pair_structure
 from khop.scenario.schema import GeneratorSpec
 from khop.stepping import kernels, methods
 from khop.stepping.kernels import EulerKernel, pair_terms
-from khop.stepping.methods import METHODS, LoopState, euler_init, euler_step, kernel_choice
+from khop.stepping.methods import (
+    METHODS,
+    ClosedLoop,
+    LoopState,
+    euler_init,
+    euler_step,
+    kernel_choice,
+)
 
 DT = 1e-3
 
@@ -76,7 +83,8 @@ def _state(st, dim, rng, agree):
 
 
 def _numpy_step(st, model, gains, x, u, xhat, uhat):
-    xd, ud = observer_rates(st, model, gains, x, u, xhat, uhat)
+    targets = Team.homogeneous(model, st.network.n).rows(st.target)
+    xd, ud = observer_rates(st, targets, gains, x, u, xhat, uhat)
     return xhat + DT * xd, uhat + DT * ud
 
 
@@ -169,7 +177,7 @@ def test_kernel_step_equals_the_per_agent_update():
     for sender in range(network.n):
         for message in messages_from(st, sender, x, u, xhat, uhat):
             inbox[message.receiver].append(message)
-    for agent in agent_observers(st, design, model):
+    for agent in agent_observers(st, design, Team.homogeneous(model, network.n)):
         rows = [st.pair_index(agent.index, l) for l in agent.targets]
         xd, ud = agent.rates(
             x[agent.index], u[agent.index], xhat[rows], uhat[rows], inbox[agent.index]
@@ -240,7 +248,8 @@ def test_a_diverging_run_is_reported_the_same_way_by_both_kernels(monkeypatch):
     st, model, gains, rng = _loop()
     x, u, xhat, uhat = _state(st, 2, rng, False)
     monkeypatch.setenv("KHOP_KERNEL", "numba")
-    loop = SimpleNamespace(structure=st, model=model, gains=gains)  # a step needs no controller
+    team = Team.homogeneous(model, st.network.n)
+    loop = ClosedLoop(st, team, None, gains)  # a step needs no controller
     aux = euler_init(loop, DT)
     assert aux is not None
     huge = np.finfo(float).max
@@ -255,6 +264,221 @@ def test_a_diverging_run_is_reported_the_same_way_by_both_kernels(monkeypatch):
         for a in (aux, None):
             with np.errstate(over="raise", invalid="raise"), pytest.raises(FloatingPointError):
                 euler_step(loop, a, state, DT, uu)
+
+
+# Heterogeneous teams: each target's own A_l, B_l (N x m, m <= N) and drift.
+
+#: (N, m, models): every branch of the kernel's passes over the terms (two
+#: state and two input components, an odd last input with two or one state
+#: components, state components beyond the inputs, two or one), linear drifts
+#: computed in the kernel and nonlinear ones passed in, B = I next to a B,
+#: and teams without input matrices.
+HETERO = [
+    (4, 2, ("linear", "linear", "single_integrator")),
+    (3, 2, ("sinusoidal", "saturated", "linear")),
+    (2, 1, ("linear", "single_integrator")),
+    (4, 3, ("single_integrator", "linear", "sinusoidal")),
+    (3, 1, ("linear", "linear", "linear")),
+    (5, 2, ("saturated", "single_integrator")),
+    (2, 2, ("single_integrator", "linear", "identity-linear")),
+    (3, 3, ("identity-linear", "identity-linear", "identity-single_integrator")),
+    (1, 1, ("identity-sinusoidal", "identity-saturated")),
+]
+
+
+def _hetero_team(n, dim, idim, kinds, rng):
+    """A team of ``len(kinds)`` models, each agent's drawn at random (every model used).
+
+    ``identity-`` kinds have no input matrix (``m = N``); the others a random
+    full-column-rank ``B``.  Nonlinear models get a per-component amplitude.
+    """
+    models = []
+    for kind in kinds:
+        identity = kind.startswith("identity-")
+        name = kind.removeprefix("identity-")
+        A = None if name == "single_integrator" else 0.4 * rng.normal(size=(dim, dim))
+        amplitude = rng.uniform(-1, 1, dim) if name in ("sinusoidal", "saturated") else None
+        B = None if identity else rng.normal(size=(dim, idim))
+        models.append(make_model(name, dim, A=A, amplitude=amplitude, B=B))
+    group = rng.permutation(np.arange(n) % len(models))
+    team = Team(models=tuple(models), group=group, names=tuple("abc"[: len(models)]))
+    assert (team.dim, team.input_dim) == (dim, idim)
+    return team
+
+
+def _hetero_case(network, k, scheme, dim, idim, kinds, rng):
+    st = pair_structure(network, k, scheme)
+    team = _hetero_team(network.n, dim, idim, kinds, rng)
+    _, _, gains = _case(network, k, scheme, dim, "single_integrator", rng)
+    return st, team, gains
+
+
+def _hetero_state(st, dim, idim, rng, agree):
+    n = st.network.n
+    x, u = rng.normal(size=(n, dim)), rng.normal(size=(n, idim))
+    if agree:
+        return x, u, x[st.target], u[st.target]
+    return x, u, rng.normal(size=(st.n_pairs, dim)), rng.normal(size=(st.n_pairs, idim))
+
+
+def _team_kernel(st, team, gains, compiled):
+    """:func:`euler_init`'s kernel for ``team``, compiled or not."""
+    models = team.models
+    linear = None
+    if not any(m.nonlinearity for m in models) and any(np.any(m.A) for m in models):
+        linear = np.stack([m.A for m in models])
+    B = np.stack([m.input_matrix for m in models]) if team.has_input_matrix else None
+    return EulerKernel.build(
+        st, gains.G, linear, *gains.per_target(st), B=B, block_model=team.group, compiled=compiled
+    )
+
+
+def _hetero_steps(st, team, gains, state, compiled):
+    """(numpy, kernel) next estimates of one step from ``state``."""
+    x, u, xhat, uhat = state
+    targets = team.rows(st.target)
+    xd, ud = observer_rates(st, targets, gains, x, u, xhat, uhat)
+    want = xhat + DT * xd, uhat + DT * ud
+    kernel = _team_kernel(st, team, gains, compiled)
+    drift = targets.drift(xhat) if any(m.nonlinearity for m in team.models) else None
+    got = kernel.advance(x, u, xhat, uhat, DT, drift)
+    assert got is not None
+    return want, got
+
+
+@pytest.mark.parametrize("agree", [False, True], ids=["random", "agreement"])
+@pytest.mark.parametrize(
+    ("dim", "idim", "kinds"), HETERO, ids=[f"N{d}m{i}-{len(k)}models" for d, i, k in HETERO]
+)
+def test_python_kernel_equals_numpy_step_on_heterogeneous_teams(dim, idim, kinds, agree):
+    """Different A_l, B_l (m <= N) and drifts per group, the kernel run as Python."""
+    rng = np.random.default_rng([dim, idim, len(kinds), agree])
+    for (_, network, k), scheme in zip(_graphs()[:4], ("khop", "predecessor") * 2, strict=True):
+        st, team, gains = _hetero_case(network, k, scheme, dim, idim, kinds, rng)
+        state = _hetero_state(st, dim, idim, rng, agree)
+        want, got = _hetero_steps(st, team, gains, state, False)
+        assert got[0].shape == (st.n_pairs, dim) and got[1].shape == (st.n_pairs, idim)
+        _assert_identical(got, want)
+
+
+@pytest.mark.parametrize("agree", [False, True], ids=["random", "agreement"])
+@pytest.mark.parametrize("scheme", ["khop", "predecessor"])
+@pytest.mark.parametrize(
+    ("dim", "idim", "kinds"), HETERO, ids=[f"N{d}m{i}-{len(k)}models" for d, i, k in HETERO]
+)
+def test_numba_kernel_equals_numpy_step_on_heterogeneous_teams(dim, idim, kinds, scheme, agree):
+    pytest.importorskip("numba")
+    rng = np.random.default_rng([dim, idim, len(kinds), agree, scheme == "khop"])
+    for _, network, k in _graphs():
+        st, team, gains = _hetero_case(network, k, scheme, dim, idim, kinds, rng)
+        state = _hetero_state(st, dim, idim, rng, agree)
+        want, got = _hetero_steps(st, team, gains, state, True)
+        _assert_identical(got, want)
+        if agree:  # sign(0) = +1 on every one of the m input components
+            assert not np.any(np.signbit(want[1] - state[3]))
+
+
+def test_numba_kernel_equals_numpy_on_a_heterogeneous_geometric_graph():
+    """Many rows: numpy's long-array branches in every group's drift and B uhat."""
+    pytest.importorskip("numba")
+    network = _geometric(2500)
+    rng = np.random.default_rng(11)
+    for dim, idim, kinds in HETERO[:2]:
+        st, team, gains = _hetero_case(network, 3, "khop", dim, idim, kinds, rng)
+        state = _hetero_state(st, dim, idim, rng, False)
+        want, got = _hetero_steps(st, team, gains, state, True)
+        _assert_identical(got, want)
+
+
+@pytest.mark.parametrize(
+    ("dim", "idim", "kinds"), HETERO[:3], ids=[f"N{d}m{i}" for d, i, _ in HETERO[:3]]
+)
+def test_euler_steps_of_a_heterogeneous_loop_equal_numpys(monkeypatch, dim, idim, kinds):
+    """Through euler_init and euler_step, fed their own outputs: the numpy run exactly."""
+    pytest.importorskip("numba")
+    monkeypatch.setenv("KHOP_KERNEL", "numba")
+    rng = np.random.default_rng([dim, idim, 3])
+    _, network, k = _graphs()[1]
+    st, team, gains = _hetero_case(network, k, "khop", dim, idim, kinds, rng)
+    loop = ClosedLoop(st, team, None, gains)  # a step needs no controller
+    aux = euler_init(loop, DT)
+    assert isinstance(aux, EulerKernel) and aux.input_dim == idim
+    x, _, xhat, uhat = _hetero_state(st, dim, idim, rng, False)
+    fused = plain = LoopState(x, xhat, uhat)
+    for _ in range(6):
+        u = rng.normal(size=(network.n, idim))
+        fused = euler_step(loop, aux, fused, DT, u)
+        plain = euler_step(loop, None, plain, DT, u)
+        _assert_identical((fused.x, fused.xhat, fused.uhat), (plain.x, plain.xhat, plain.uhat))
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["python", "numba"])
+def test_an_overflow_in_any_input_component_hands_the_step_to_numpy(compiled):
+    """``bad`` covers all m components of rho (m < N) and all N of the state."""
+    if compiled:
+        pytest.importorskip("numba")
+    rng = np.random.default_rng(2)
+    _, network, k = _graphs()[0]
+    dim, idim = 4, 3
+    st, team, gains = _hetero_case(network, k, "khop", dim, idim, ("linear", "linear"), rng)
+    kernel = _team_kernel(st, team, gains, compiled)
+    x, u, xhat, uhat = _hetero_state(st, dim, idim, rng, False)
+    assert kernel.advance(x, u, xhat, uhat, DT) is not None
+    huge = np.finfo(float).max
+    with np.errstate(all="ignore"):  # the Python form computes with numpy scalars
+        for c in range(idim):  # only u - uhat overflows; copysign would hide it
+            uu, uh = u.copy(), uhat.copy()
+            uu[:, c], uh[:, c] = huge, -huge
+            assert kernel.advance(x, uu, xhat, uh, DT) is None
+        for c in range(dim):
+            xh = xhat.copy()
+            xh[:, c] = np.inf
+            assert kernel.advance(x, u, xh, uhat, DT) is None
+
+
+def test_one_A_for_every_target_equals_it_stacked_per_model():
+    rng = np.random.default_rng(4)
+    _, network, k = _graphs()[0]
+    st, model, gains = _case(network, k, "khop", 2, "linear", rng)
+    x, u, xhat, uhat = _state(st, 2, rng, False)
+    group = np.arange(network.n) % 3
+    one = EulerKernel.build(st, gains.G, model.A, *gains.per_target(st), compiled=False)
+    many = EulerKernel.build(
+        st, gains.G, np.stack([model.A] * 3), *gains.per_target(st), block_model=group,
+        compiled=False,
+    )  # fmt: skip
+    _assert_identical(
+        [a.copy() for a in one.advance(x, u, xhat, uhat, DT)],
+        many.advance(x, u, xhat, uhat, DT),
+    )
+
+
+def test_kernel_build_refuses_shapes_and_model_indices_that_do_not_fit():
+    rng = np.random.default_rng(5)
+    _, network, k = _graphs()[0]
+    st, model, gains = _case(network, k, "khop", 3, "linear", rng)
+    per_target = gains.per_target(st)
+    n = network.n
+    group = np.arange(n) % 2
+
+    def build(**kwargs):
+        return EulerKernel.build(st, gains.G, kwargs.pop("A", None), *per_target, **kwargs,
+                                 compiled=False)  # fmt: skip
+
+    built = build(B=rng.normal(size=(2, 3, 2)), block_model=group)
+    assert (built.dim, built.input_dim) == (3, 2)
+    assert built.scratch[1].shape == (2,) and built.views[0][1].shape == (st.n_pairs, 2)
+    for kwargs in (
+        {"A": rng.normal(size=(1, 3, 3)), "block_model": group},  # model 1 has no A
+        {"A": rng.normal(size=(2, 2, 2)), "block_model": group},
+        {"B": rng.normal(size=(1, 3, 2)), "block_model": group},
+        {"B": rng.normal(size=(2, 3, 4)), "block_model": group},  # m > N
+        {"B": rng.normal(size=(3, 2)), "block_model": group},
+        {"block_model": group[:-1]},
+        {"block_model": group - 1},
+    ):
+        with pytest.raises(ValueError):
+            build(**kwargs)
 
 
 def test_kernel_choice(monkeypatch):
@@ -315,5 +539,5 @@ def test_per_target_gains_are_the_designs_and_varying_ones_keep_numpy(monkeypatc
     assert varying.per_target(st) is None
     monkeypatch.setenv("KHOP_KERNEL", "numba")
     monkeypatch.setattr(methods, "numba_installed", lambda: True)  # not imported: not needed
-    loop = SimpleNamespace(structure=st, model=model, gains=varying)
+    loop = ClosedLoop(st, Team.homogeneous(model, network.n), None, varying)
     assert euler_init(loop, DT) is None

@@ -39,6 +39,7 @@ _EXPORTS = {
     "Scenario": "khop.scenario.spec",
     "SimulationResult": "khop.results.result",
     "System": "khop.system",
+    "Team": "khop.control.team",
     "analyze_report": "khop.results.summaries",
     "build_system": "khop.system",
     "builtin_scenario": "khop.scenario.spec",

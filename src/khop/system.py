@@ -28,10 +28,12 @@ import numpy as np
 
 from khop.control.controllers import TaskController, make_controller
 from khop.control.design import ObserverDesign, design_observer
-from khop.control.dynamics import AgentModel, make_model
+from khop.control.dynamics import AgentModel
 from khop.control.observer import ObserverGains
 from khop.control.premises import premise_bounds
 from khop.control.stability import NominalSpectrum, nominal_spectrum, plant_dt_max, round_down
+from khop.control.team import Team
+from khop.control.team_spec import team_from_spec
 from khop.errors import KhopInputError, KhopWarning
 from khop.network.generators import generated_network
 from khop.network.graph import Network, PairStructure, pair_structure
@@ -70,7 +72,8 @@ class System:
     structure : PairStructure
         The pair structure of the scheme it was built for; ``structure.network``
         is the communication graph.
-    model : AgentModel
+    team : Team
+        Every agent's model (one group for the paper's identical agents).
     controller : TaskController
     design : ObserverDesign
     loop : ClosedLoop
@@ -85,7 +88,7 @@ class System:
 
     scenario: Scenario
     structure: PairStructure
-    model: AgentModel
+    team: Team
     controller: TaskController
     design: ObserverDesign
     loop: ClosedLoop
@@ -99,6 +102,11 @@ class System:
     def network(self) -> Network:
         """The communication graph."""
         return self.structure.network
+
+    @property
+    def model(self) -> AgentModel:
+        """The agents' one model (:attr:`team` ``.model``; a mixed team has several)."""
+        return self.team.model
 
     def nominal_spectrum(self) -> NominalSpectrum:
         """:func:`khop.control.stability.nominal_spectrum` of this closed loop, computed once."""
@@ -154,19 +162,19 @@ class System:
         if disturbance is not None:
             changes["agents"] = {"disturbance": disturbance}
         scenario = self.scenario.replace(**changes)
-        perturbations = perturbations_of(scenario, self.network.labels, self.model.dim)
+        perturbations = perturbations_of(scenario, self.network.labels, self.team.dim)
         loop = dataclasses.replace(self.loop, **perturbations)
         # The plant's bound and the spectrum are the nominal loop's, channel and d aside.
         return replace_cached(self, scenario=scenario, loop=loop)
 
     def initial_state(self) -> LoopState:
         """The run's initial state: ``x0`` and the estimates' starting values."""
-        shape = (self.structure.n_pairs, self.model.dim)
+        n_pairs = self.structure.n_pairs
         spec = self.scenario.observer
         return LoopState(
             x=self.x0.copy(),
-            xhat=np.full(shape, float(spec.xhat0)),
-            uhat=np.full(shape, float(spec.uhat0)),
+            xhat=np.full((n_pairs, self.team.dim), float(spec.xhat0)),
+            uhat=np.full((n_pairs, self.team.input_dim), float(spec.uhat0)),
         )
 
     def check_step(self) -> None:
@@ -264,12 +272,7 @@ def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None])
             network = Network.from_edges(list(net.edges), nodes=net.nodes)
         except KhopInputError as exc:
             raise KhopInputError(f"[network] {exc}") from None
-    model = make_model(
-        agents.model,
-        agents.dim,
-        A=None if agents.A is None else np.asarray(agents.A, dtype=float),
-        amplitude=agents.amplitude,
-    )
+    team = team_from_spec(agents, network.labels)
     structure = pair_structure(network, net.k, scheme or obs.scheme, phase=phase)
     farthest = int(structure.hops.data.max(initial=0))
     if network.n > 1 and farthest < net.k:
@@ -285,9 +288,12 @@ def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None])
         controller = make_controller(
             structure,
             ctrl.type,
-            dim=model.dim,
-            offsets=_offsets(ctrl, network.n, model),
+            dim=team.dim,
+            offsets=_offsets(ctrl, network.n, team.dim),
             gain=_controller_gain(ctrl.gain),
+            team=team,
+            feedback=_matrices(ctrl.feedback),
+            damping=_matrices(ctrl.damping),
             **_task_edges(ctrl, structure),
         )
     except KhopInputError as exc:
@@ -299,7 +305,7 @@ def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None])
     phase("observer design")
     with np.errstate(over="raise", invalid="raise", divide="raise"):
         try:
-            design = _design(structure, model, obs, controller, x0)
+            design = _design(structure, team, obs, controller, x0)
         except FloatingPointError as exc:
             raise KhopInputError(
                 f"[observer] the design's arithmetic leaves floating point ({exc}): G or a "
@@ -308,15 +314,15 @@ def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None])
             ) from None
     loop = ClosedLoop(
         structure,
-        model,
+        team,
         controller,
         ObserverGains.from_design(structure, design),
-        **_perturbations(scenario, network.labels, model.dim),
+        **_perturbations(scenario, network.labels, team.dim),
     )
     system = System(
         scenario=scenario,
         structure=structure,
-        model=model,
+        team=team,
         controller=controller,
         design=design,
         loop=loop,
@@ -363,14 +369,14 @@ def _complex(mu: complex) -> str:
 
 
 def _design(
-    structure: PairStructure, model: AgentModel, obs, controller: TaskController, x0: np.ndarray
+    structure: PairStructure, team: Team, obs, controller: TaskController, x0: np.ndarray
 ) -> ObserverDesign:
     """The observer design, the premises' bounds resolved (``"auto"`` derived in the design's
     order: :func:`khop.control.premises.premise_bounds`)."""
-    input_bound, input_rate_bound = premise_bounds(structure, model, obs, controller, x0)
+    input_bound, input_rate_bound = premise_bounds(structure, team, obs, controller, x0)
     return design_observer(
         structure,
-        model,
+        team,
         _array_or_value(obs.G),
         omega=_gain(obs.omega),
         theta=_gain(obs.theta),
@@ -389,12 +395,13 @@ def _task_edges(ctrl, structure: PairStructure) -> dict:
     return {"task_edges": [list(e) for e in ctrl.task_edges]}
 
 
-def _offsets(ctrl, n: int, model: AgentModel) -> np.ndarray | None:
+def _offsets(ctrl, n: int, dim: int) -> np.ndarray | None:
     if ctrl.offsets is None:
         return None
     if isinstance(ctrl.offsets, OffsetsSpec):
         # A flock's offsets are positions only: the first half of the state.
-        width = model.dim // 2 if ctrl.type == "flocking" else model.dim
+        second_order = ctrl.type == "flocking" or isinstance(ctrl.gain, FlockingGain)
+        width = dim // 2 if second_order else dim
         return offsets_of(ctrl.offsets, n, width)
     return np.asarray(ctrl.offsets, dtype=float)
 
@@ -417,6 +424,13 @@ def _gain(value):
     if isinstance(value, tuple):
         return list(value)
     return dict(value) if isinstance(value, Mapping) else value
+
+
+def _matrices(spec):
+    """``[controller] feedback`` or ``damping``: a matrix for all, or a table {group = matrix}."""
+    if spec is None or not isinstance(spec, Mapping):
+        return spec
+    return dict(spec)
 
 
 def _controller_gain(gain):

@@ -315,7 +315,7 @@ def reference_init(loop, dt: float) -> tuple[BlockLassoSet, BlockLassoSet]:
     has = st.block_sizes() > 0
     first = st.target_ptr[:-1][has]
     omega[has], theta[has], pi[has] = g.omega[first, 0], g.theta[first, 0], g.pi[first, 0]
-    dim = loop.model.dim
+    dim = loop.team.model.dim  # the reference: one model, B = I
     return (
         BlockLassoSet.build(st, dim, g.G, dt * omega, dt * theta),
         BlockLassoSet.build(st, dim, None, np.zeros(n), dt * pi),
@@ -333,7 +333,7 @@ def reference_step(loop, blocks, state, dt: float, u: np.ndarray):
     4. Input observer: with ``r = u_l+ - uhat``, solve for ``(M ⊗ I) u~+``
        and set ``uhat+ = u_l+ - u~+``.
     """
-    st, model = loop.structure, loop.model
+    st, model = loop.structure, loop.team.model
     drift = None if model.is_zero else model.drift
     x_next = state.x + dt * (u if drift is None else drift(state.x) + u)
     explicit = state.uhat if drift is None else drift(state.xhat) + state.uhat

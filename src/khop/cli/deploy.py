@@ -31,15 +31,14 @@ def _options(args, scenario):
 
 def agent_command(args, hooks: CliHooks) -> int:
     """``khop agent``: one agent of the scenario, until the run ends."""
-    import pickle
-
     from khop.engines.deploy.node import NodeOptions, main_entry, require_zenoh
+    from khop.engines.deploy.plan import read_plan
 
     require_zenoh()
     scenario = hooks.load(args.scenario)
     mode, timeout, on_loss = _options(args, scenario)
     if args.plan is not None:  # the launcher built every plan once
-        plan = pickle.loads(args.plan.read_bytes())
+        plan = read_plan(args.plan)
         if str(plan.label) != args.id:
             raise KhopInputError(f"--plan {args.plan} is agent {plan.label!r}, not {args.id!r}")
     else:

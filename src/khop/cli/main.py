@@ -59,7 +59,7 @@ def _build(scenario, args):
     if getattr(args, "animate", False):
         from khop.plotting.animation import position_components
 
-        position_components(system.model)  # refuse before any work, on every engine
+        position_components(system.team)  # refuse before any work, on every engine
     return system
 
 

@@ -12,15 +12,16 @@ the vectorised law.
 
 Communication accounting
 ------------------------
-Per step, agent ``i`` sends to each communication neighbour ``j``:
+Per step, agent ``i`` sends to each communication neighbour ``j`` (``N``
+state and ``m`` input floats per item; ``m = N`` without an input matrix):
 
-* its own state and input: ``2N`` floats;
+* its own state and input: ``N + m`` floats;
 * (k-hop scheme only) the true state and input of each of its neighbours
-  ``m != j`` that ``j`` estimates: ``2N`` each.  This is the relay of the
+  ``m' != j`` that ``j`` estimates: ``N + m`` each.  This is the relay of the
   paper's Assumption 3: ``i`` is a common neighbour of ``j`` and ``m``, one of
   the ``h_j[m] = |N_j ∩ N_m|`` that pin ``j``'s estimate of ``m``;
 * its own state and input estimates of every target ``l`` that ``j`` also
-  estimates: ``2N`` each (the off-diagonal couplings of ``M_l``).
+  estimates: ``N + m`` each (the off-diagonal couplings of ``M_l``).
 
 The predecessor follows the same rule on its own estimator sets (balls of
 radius k).  Only the target is pinned, by itself, so nothing is relayed.
@@ -65,8 +66,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from khop.control.design import ObserverDesign
-from khop.control.dynamics import AgentModel
 from khop.control.observer import rates_from_innovations
+from khop.control.team import RowModels, Team
 from khop.network.graph import PairStructure
 
 __all__ = [
@@ -82,10 +83,11 @@ __all__ = [
 
 #: One sentence per accounting rule, stored in ``compare.json`` beside the counts.
 COMMUNICATION_RULE = (
-    "per step, agent i sends to each neighbour j: its own state and input (2N floats); "
-    "(khop only) the true state and input of each neighbour m != j of i that j estimates "
-    "(2N each, the relay of Assumption 3); its state and input estimates of every target "
-    "that j also estimates (2N each). Predecessor: the same rule on its ball-shaped "
+    "per step, agent i sends to each neighbour j: its own state and input (N + m floats, "
+    "N states and m inputs); (khop only) the true state and input of each neighbour "
+    "m' != j of i that j estimates (N + m each, the relay of Assumption 3); its state and "
+    "input estimates of every target that j also estimates (N + m each). Predecessor: the "
+    "same rule on its ball-shaped "
     "estimator sets, so no relays, and each target also sends its estimate of itself. "
     "Centralised: each agent receives the true state (N floats) of each task neighbour "
     "over a direct link."
@@ -100,7 +102,8 @@ class Message:
     ----------
     sender, receiver : int
         Agent indices.
-    state, input : ndarray, shape (N,)
+    state : ndarray, shape (N,)
+    input : ndarray, shape (m,)
         The sender's own.
     relayed : dict of int to (ndarray, ndarray)
         Target ``m`` -> (``x_m``, ``u_m``), for the sender's neighbours that
@@ -117,13 +120,13 @@ class Message:
     estimates: dict = field(default_factory=dict)
 
     def floats(self) -> int:
-        """Number of floats on the wire: ``2N (1 + relays + estimates)``."""
-        return 2 * self.state.size * (1 + len(self.relayed) + len(self.estimates))
+        """Number of floats on the wire: ``(N + m) (1 + relays + estimates)``."""
+        return (self.state.size + self.input.size) * (1 + len(self.relayed) + len(self.estimates))
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class AgentObserver:
-    """Agent ``index``'s two observers: its targets, their gains and the shared model.
+    """Agent ``index``'s two observers: its targets, their gains and their models.
 
     Attributes
     ----------
@@ -133,7 +136,8 @@ class AgentObserver:
     omega, theta, pi : ndarray, shape (eta, 1)
         The gains of each target (indexed by the estimated agent).
     G : ndarray, shape (N, N)
-    model : AgentModel
+    models : RowModels
+        Each target's own model, in ``targets`` order.
     """
 
     index: int
@@ -142,7 +146,7 @@ class AgentObserver:
     theta: np.ndarray
     pi: np.ndarray
     G: np.ndarray
-    model: AgentModel
+    models: RowModels
 
     def innovations(
         self,
@@ -156,16 +160,19 @@ class AgentObserver:
 
         Parameters
         ----------
-        state, input : ndarray, shape (N,)
+        state : ndarray, shape (N,)
+        input : ndarray, shape (m,)
             The agent's own.
-        xhat, uhat : ndarray, shape (eta, N)
+        xhat : ndarray, shape (eta, N)
+        uhat : ndarray, shape (eta, m)
             Its estimates, one row per target in ``targets`` order.
         received : iterable of Message
             This step's messages addressed to it.
 
         Returns
         -------
-        xi, rho : ndarray, shape (eta, N)
+        xi : ndarray, shape (eta, N)
+        rho : ndarray, shape (eta, m)
         """
         row = {int(l): r for r, l in enumerate(self.targets)}
         xi = np.zeros_like(xhat)
@@ -186,25 +193,26 @@ class AgentObserver:
         return xi, rho
 
     def rates(self, state, input, xhat, uhat, received) -> tuple[np.ndarray, np.ndarray]:
-        """The paper's observer right-hand sides for this agent alone, shapes (eta, N)."""
+        """The paper's observer right-hand sides for this agent alone, shapes (eta, N) and
+        (eta, m)."""
         xi, rho = self.innovations(state, input, xhat, uhat, received)
         return rates_from_innovations(
-            xi, rho, self.omega, self.theta, self.pi, self.G, self.model, xhat, uhat
+            xi, rho, self.omega, self.theta, self.pi, self.G, self.models, xhat, uhat
         )
 
 
 def agent_observers(
-    structure: PairStructure, design: ObserverDesign, model: AgentModel
+    structure: PairStructure, design: ObserverDesign, team: Team
 ) -> list[AgentObserver]:
     """Every agent's observer, in agent order."""
     return [
-        agent_observer(i, structure.targets_of(i), design, model)
+        agent_observer(i, structure.targets_of(i), design, team)
         for i in range(structure.network.n)
     ]
 
 
 def agent_observer(
-    index: int, targets: np.ndarray, design: ObserverDesign, model: AgentModel
+    index: int, targets: np.ndarray, design: ObserverDesign, team: Team
 ) -> AgentObserver:
     """Agent ``index``'s observer for its ``targets`` (ascending), gains from ``design``."""
     return AgentObserver(
@@ -214,7 +222,7 @@ def agent_observer(
         theta=design.theta[targets][:, None],
         pi=design.pi[targets][:, None],
         G=design.G,
-        model=model,
+        models=team.rows(targets),
     )
 
 
@@ -236,8 +244,10 @@ def messages_from(
     ----------
     structure : PairStructure
     sender : int
-    x, u : ndarray, shape (n, N)
-    xhat, uhat : ndarray, shape (n_pairs, N)
+    x : ndarray, shape (n, N)
+    u : ndarray, shape (n, m)
+    xhat : ndarray, shape (n_pairs, N)
+    uhat : ndarray, shape (n_pairs, m)
 
     Returns
     -------
@@ -275,6 +285,8 @@ class CommunicationLoad:
     ----------
     dim : int
         State dimension ``N``.
+    input_dim : int
+        Input dimension ``m``.
     sender, receiver : ndarray of int, shape (n_links,)
         Agent indices of each directed link.
     relayed : ndarray of int, shape (n_links,)
@@ -286,6 +298,7 @@ class CommunicationLoad:
     """
 
     dim: int
+    input_dim: int
     sender: np.ndarray
     receiver: np.ndarray
     relayed: np.ndarray
@@ -295,7 +308,7 @@ class CommunicationLoad:
     @property
     def floats(self) -> np.ndarray:
         """Floats sent per step on each directed link, shape (n_links,)."""
-        return 2 * self.dim * (1 + self.relayed + self.shared_estimates)
+        return (self.dim + self.input_dim) * (1 + self.relayed + self.shared_estimates)
 
     def floats_sent(self) -> np.ndarray:
         """Floats each agent sends per step to all its neighbours, shape (n,)."""
@@ -313,7 +326,9 @@ class CommunicationLoad:
         return int(self.estimates_stored.sum())
 
 
-def communication_load(structure: PairStructure, dim: int) -> CommunicationLoad:
+def communication_load(
+    structure: PairStructure, dim: int, input_dim: int | None = None
+) -> CommunicationLoad:
     """Count stored estimates and per-step floats for a pair structure.
 
     Parameters
@@ -321,7 +336,9 @@ def communication_load(structure: PairStructure, dim: int) -> CommunicationLoad:
     structure : PairStructure
         The ``"khop"`` or ``"predecessor"`` pair structure.
     dim : int
-        State dimension ``N`` (inputs have the same dimension).
+        State dimension ``N``.
+    input_dim : int, optional
+        Input dimension ``m`` (default ``N``, the paper's ``B = I``).
 
     Returns
     -------
@@ -345,6 +362,7 @@ def communication_load(structure: PairStructure, dim: int) -> CommunicationLoad:
     stored = np.bincount(structure.estimator, minlength=n)
     return CommunicationLoad(
         dim=int(dim),
+        input_dim=int(dim if input_dim is None else input_dim),
         sender=sender.astype(np.intp),
         receiver=receiver.astype(np.intp),
         relayed=relayed.astype(int),

@@ -22,17 +22,17 @@ at agreement ``u`` is exactly ``+0.0``, and the per-agent law
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
 
+from khop.control.input_gains import TeamGains, group_matrices, realised_gains
 from khop.control.objectives import flocking_error, objective_error
+from khop.control.task_edges import task_edge_indices, warn_if_disconnected, within_k
 from khop.control.task_terms import FeedbackGains, TermSum, central_parts
-from khop.errors import KhopInputError, KhopWarning, closest
+from khop.errors import KhopInputError, closest
 from khop.network.graph import PairStructure
 from khop.network.pairs import entries
 
@@ -46,9 +46,12 @@ __all__ = [
 
 CONTROLLERS = {
     "consensus": "u_i = sum over task neighbours j of (y_ij - x_i)",
-    "formation": "u_i = sum over task neighbours j of ((y_ij - c_j) - (x_i - c_i)), offsets c",
+    "formation": "u_i = sum over task neighbours j of ((y_ij - c_j) - (x_i - c_i)), offsets c; "
+    "with gain = {position, velocity, damping}, double integrators' second-order law",
     "flocking": "double integrators x = [p, v]: a_i = sum over task neighbours j of "
     "(-k_p ((p_i - p_j) - (c_i - c_j)) - k_v (v_i - v_j)) - k_d v_i",
+    "linear": "u_i = K_i sum over task neighbours j of ((y_ij - c_j) - (x_i - c_i)) - D_i x_i, "
+    "K_i and D_i (m x N) per group, offsets c optional",
 }
 
 #: Keys of a flocking ``gain`` table and their defaults: ``k_p``, ``k_v``, ``k_d``.
@@ -105,10 +108,11 @@ class TaskController:
     kind : str
     task_edges : ndarray of int, shape (m, 2)
         Undirected task edges as agent indices, ``i < j``.
-    feedback : ndarray, shape (N, N)
-        ``K``.
-    damping : ndarray, shape (N, N)
-        ``K_d`` (zero except for a damped flock).
+    feedback : ndarray, shape (N, N), or None
+        ``K``, the law in state-derivative coordinates (None for ``kind =
+        "linear"``, whose gains are given per agent).
+    damping : ndarray, shape (N, N), or None
+        ``K_d`` (zero except for a damped flock or second-order formation).
     true_part : scipy.sparse.csr_array, shape (n, n)
         ``C_true[i, j] = 1`` for task edges served by the true ``x_j``.
     estimate_part : scipy.sparse.csr_array, shape (n, n_pairs)
@@ -124,6 +128,9 @@ class TaskController:
     offsets : ndarray, shape (n, N)
         Offsets ``c`` in state coordinates (zero for consensus; for flocking
         the position offsets, with zero velocity offsets).
+    input_gains : TeamGains, optional
+        Each agent's ``K_i, D_i`` (``m x N``), the law through its own ``B_i``
+        (:mod:`khop.control.input_gains`); None: ``K`` and ``K_d`` for every agent.
     """
 
     kind: str
@@ -136,14 +143,19 @@ class TaskController:
     degree: np.ndarray
     bias: np.ndarray
     offsets: np.ndarray
-    _gains: FeedbackGains = field(init=False, repr=False)
+    input_gains: TeamGains | None = None
+    _gains: TeamGains = field(init=False, repr=False)
     _biased: bool = field(init=False, repr=False)
     # The sums' layouts: observer-fed (true_part, estimate_part), centralised.
     _law: TermSum = field(init=False, repr=False)
     _central: TermSum = field(init=False, repr=False)
 
     def __post_init__(self):
-        object.__setattr__(self, "_gains", FeedbackGains(self.feedback, self.damping))
+        gains = self.input_gains
+        if gains is None:  # the paper's B = I: one K for every agent
+            n = self.true_part.shape[0]
+            gains = TeamGains((FeedbackGains(self.feedback, self.damping),), np.zeros(n, int))
+        object.__setattr__(self, "_gains", gains)
         object.__setattr__(self, "_biased", bool(np.any(self.bias)))
         true_part, estimate_part = sp.csr_array(self.true_part), sp.csr_array(self.estimate_part)
         object.__setattr__(self, "_law", TermSum.of((true_part, estimate_part)))
@@ -160,12 +172,12 @@ class TaskController:
 
         Returns
         -------
-        ndarray, shape (n, N)
+        ndarray, shape (n, m)
         """
         return self._input(self._law(x, (x, xhat)), x)
 
     def input_received(self, neighbours: np.ndarray, x: np.ndarray, xhat: np.ndarray):
-        """Control inputs with the 1-hop terms as received, shape (n, N).
+        """Control inputs with the 1-hop terms as received, shape (n, m).
 
         ``neighbours``, shape (nnz(true_part), N): what each agent holds of
         each 1-hop task partner's state, one row per entry of ``true_part``
@@ -179,7 +191,7 @@ class TaskController:
         return self._input(self._law(x, (neighbours, xhat), by_entry=(True, False)), x)
 
     def centralised_input(self, x: np.ndarray) -> np.ndarray:
-        """The same law with true states everywhere (the reference controller), shape (n, N)."""
+        """The same law with true states everywhere (the reference controller), shape (n, m)."""
         return self._input(self._central(x, (x, x)), x)
 
     def _input(self, summed: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -189,9 +201,15 @@ class TaskController:
         return self._gains(summed, x)
 
     @property
-    def gains(self) -> FeedbackGains:
-        """``K`` and ``K_d``, applied row by row (what :func:`agent_input` takes)."""
+    def gains(self) -> TeamGains:
+        """Every agent's ``K_i`` and ``D_i``, applied row by row (``gains.of(i)`` is what
+        :func:`agent_input` takes)."""
         return self._gains
+
+    @property
+    def input_dim(self) -> int:
+        """``m``, the width of every agent's input."""
+        return self._gains.input_dim
 
     def objective_error(self, x: np.ndarray) -> np.ndarray:
         """The objective error (docs/design-notes.md), shape ``(...,)`` for ``x`` of shape
@@ -203,7 +221,7 @@ class TaskController:
         if self.kind == "flocking":
             half = self.offsets.shape[-1] // 2
             return flocking_error(x, self.offsets[:, :half])
-        return objective_error(x, self.offsets if self.kind == "formation" else None)
+        return objective_error(x, None if self.kind == "consensus" else self.offsets)
 
 
 def flocking_gains(gain) -> tuple[float, float, float]:
@@ -252,6 +270,9 @@ def make_controller(
     offsets=None,
     gain=1.0,
     task_index: np.ndarray | None = None,
+    team=None,
+    feedback=None,
+    damping=None,
 ) -> TaskController:
     """Build a task-graph controller served by the observer of ``structure``.
 
@@ -275,6 +296,11 @@ def make_controller(
     task_index : ndarray of int, shape (m, 2), optional
         The task edges as agent index pairs instead of labels (what
         :func:`khop.network.tasks.task_edges_of` generates): no lookup per edge.
+    team : khop.control.team.Team, optional
+        The agents' models: with input matrices each agent applies the law
+        through its own ``B_i`` (:func:`~khop.control.input_gains.realised_gains`).
+    feedback, damping : array_like of shape (m, N), or mapping of group name to one
+        ``K_i`` and ``D_i`` of ``kind = "linear"`` (``damping`` optional, zero).
 
     Raises
     ------
@@ -290,11 +316,16 @@ def make_controller(
         )
     network = structure.network
     n = network.n
-    if kind == "flocking":
+    second_order = kind == "flocking" or (kind == "formation" and isinstance(gain, Mapping))
+    input_gains = None
+    if kind == "linear":
+        input_gains = _linear_gains(team, dim, n, feedback, damping)
+        feedback = damping = None
+    elif second_order:
         if dim % 2:
             raise KhopInputError(
-                f"a flocking controller needs an even state dimension (positions, then "
-                f"velocities), got dim = {dim}"
+                f"a {kind} controller with gains {{position, velocity}} needs an even state "
+                f"dimension (positions, then velocities), got dim = {dim}"
             )
         k_p, k_v, k_d = flocking_gains(gain)
         half = dim // 2
@@ -306,18 +337,20 @@ def make_controller(
     else:
         if isinstance(gain, Mapping):
             raise KhopInputError(
-                f"controller.gain is a table; a table of gains is for flocking, {kind} takes "
-                "one positive number"
+                f"controller.gain is a table; a table of gains is for flocking or a "
+                f"formation, {kind} takes one positive number"
             )
         feedback = _gain_value("controller.gain", gain, positive=True) * np.eye(dim)
         damping = np.zeros((dim, dim))
+    if team is not None and team.has_input_matrix and input_gains is None:
+        input_gains = realised_gains(team, feedback, damping)
     if task_index is not None:
         ends = np.asarray(task_index, dtype=np.intp).reshape(-1, 2)
         if np.any((ends < 0) | (ends >= n)) or np.any(ends[:, 0] == ends[:, 1]):
             raise KhopInputError("task edge index pairs must name two different agents 0..n-1")
-        edges = _within_k(structure, ends)
+        edges = within_k(structure, ends)
     else:
-        edges = _task_edges(structure, task_edges)
+        edges = task_edge_indices(structure, task_edges)
     directed = np.r_[edges, edges[:, ::-1]]
     rows, cols = directed[:, 0], directed[:, 1]
     adjacent = entries(structure.hops, rows, cols) == 1
@@ -332,8 +365,8 @@ def make_controller(
         (np.ones(far.sum()), (rows[far], pair_idx)), shape=(n, structure.n_pairs)
     )
     degree = np.bincount(rows, minlength=n).astype(float)[:, None]
-    _warn_if_disconnected(structure, edges)
-    c = _offsets(kind, offsets, n, dim)
+    warn_if_disconnected(structure, edges)
+    c = _offsets(kind, offsets, n, dim, second_order)
     adjacency = sp.csr_array((np.ones(len(rows)), (rows, cols)), shape=(n, n))
     # L_T c as 0 - sum_j (c_j - c_i) in the laws' partner order: at a formation
     # the law's sum of fl(x_j - x_i) = fl(c_j - c_i) cancels it exactly.
@@ -350,71 +383,26 @@ def make_controller(
         degree=degree,
         bias=bias,
         offsets=c,
+        input_gains=input_gains,
     )
 
 
-def _task_edges(structure: PairStructure, task_edges) -> np.ndarray:
-    """Task edges as sorted index pairs, each checked against the network and ``k``."""
-    network = structure.network
-    index = {v: i for i, v in enumerate(network.labels)}
-    ends = []
-    for edge in task_edges:
-        edge = tuple(edge)
-        if len(edge) != 2:
-            raise KhopInputError(f"task edge {list(edge)!r} is not a pair of agent labels")
-        a, b = edge
-        for v in (a, b):
-            if v not in index:
-                raise KhopInputError(
-                    f"task edge {[a, b]!r} names unknown agent {v!r}; "
-                    f"agents are {list(network.labels)!r}"
-                )
-        if index[a] == index[b]:
-            raise KhopInputError(f"task edge {[a, b]!r} is a self-loop")
-        ends.append((index[a], index[b]))
-    return _within_k(structure, np.array(ends, dtype=np.intp).reshape(-1, 2))
+def _linear_gains(team, dim: int, n: int, feedback, damping) -> TeamGains:
+    """``K_i, D_i`` of ``type = "linear"``, per group of ``team`` (one group without one)."""
+    if team is None:
+        from khop.control.dynamics import make_model  # a team of one model, B = I
+        from khop.control.team import Team
+
+        team = Team.homogeneous(make_model("single_integrator", dim), n)
+    shape = (team.input_dim, dim)
+    Ks = group_matrices("feedback", feedback, team, shape, required=True)
+    Ds = group_matrices("damping", damping, team, shape, required=False)
+    return TeamGains(
+        tuple(FeedbackGains(K, D) for K, D in zip(Ks, Ds, strict=True)), team.group
+    )
 
 
-def _within_k(structure: PairStructure, ends: np.ndarray) -> np.ndarray:
-    """``ends``, shape (m, 2), sorted and unique, once every edge is checked to be within k."""
-    network = structure.network
-    if not len(ends):
-        raise KhopInputError("controller.task_edges is empty; give at least one task edge")
-    # Within k hops is what the sparse hop matrix holds; the first edge beyond is named.
-    beyond = np.flatnonzero(entries(structure.hops, ends[:, 0], ends[:, 1]) == 0)
-    if beyond.size:
-        i, j = ends[beyond[0]]
-        d = structure.distance(int(i), int(j))
-        a, b = network.labels[i], network.labels[j]
-        raise KhopInputError(
-            f"task edge {[a, b]!r} joins agents {d} hops apart, beyond k = {structure.k}; "
-            f"raise k to at least {d} or drop the edge"
-        )
-    return np.unique(np.sort(ends, axis=1), axis=0)
-
-
-def _warn_if_disconnected(structure: PairStructure, edges: np.ndarray) -> None:
-    """The set-ISS arguments need a connected task graph; say so when it is not."""
-    n = structure.network.n
-    task = sp.csr_array((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
-    count, label = connected_components(task, directed=False)
-    if count > 1:
-        labels = structure.network.labels
-        groups = [[labels[i] for i in np.flatnonzero(label == c)] for c in range(min(count, 4))]
-        shown = "; ".join(
-            "{" + ", ".join(repr(v) for v in g[:6]) + (", ..." if len(g) > 6 else "") + "}"
-            for g in groups
-        )
-        warnings.warn(
-            f"the task graph is disconnected ({count} components: {shown}"
-            f"{'; ...' if count > 4 else ''}); the objective is reached within each component "
-            "only",
-            KhopWarning,
-            stacklevel=3,
-        )
-
-
-def _offsets(kind: str, offsets, n: int, dim: int) -> np.ndarray:
+def _offsets(kind: str, offsets, n: int, dim: int, second_order: bool) -> np.ndarray:
     """Offsets in state coordinates, shape (n, dim): zero, as given, or positions padded."""
     if kind == "consensus":
         if offsets is not None:
@@ -422,13 +410,13 @@ def _offsets(kind: str, offsets, n: int, dim: int) -> np.ndarray:
                 "controller.offsets is set for consensus; offsets are for a formation or flocking"
             )
         return np.zeros((n, dim))
-    if kind == "flocking" and offsets is None:
+    if kind in ("flocking", "linear") and offsets is None:
         return np.zeros((n, dim))
     if offsets is None:
         raise KhopInputError("controller.offsets is required for a formation")
     c = np.asarray(offsets, dtype=float)
-    width = dim // 2 if kind == "flocking" else dim
-    what = "position offset" if kind == "flocking" else "offset"
+    width = dim // 2 if second_order else dim
+    what = "position offset" if second_order else "offset"
     if c.shape != (n, width):
         raise KhopInputError(
             f"controller.offsets has shape {c.shape}, expected ({n}, {width}): one {what} row "
@@ -436,6 +424,6 @@ def _offsets(kind: str, offsets, n: int, dim: int) -> np.ndarray:
         )
     if not np.all(np.isfinite(c)):
         raise KhopInputError("controller.offsets contains NaN or infinity")
-    if kind == "flocking":  # positions only: a velocity offset has no steady flock
+    if second_order:  # positions only: a velocity offset has no steady flock
         c = np.concatenate([c, np.zeros((n, dim - width))], axis=1)
     return c

@@ -1,16 +1,25 @@
 """Observer design from the paper's Lemma 3 and Theorems 1 and 2.
 
-Per target ``l`` with ``lmin, lmax`` the extreme eigenvalues of ``M_l``:
+Per target ``l``, with its own model ``x_l' = f_l(x_l) + A_l x_l + B_l u_l``
+(:class:`khop.control.team.Team`), ``lmin, lmax`` the extreme eigenvalues of
+``M_l`` and ``sigma_l = sigma_max(B_l)`` (1 without an input matrix):
 
-* ``G``: symmetric positive definite with ``G^T A + A^T G - 2 G^T G < 0``
-  (condition (26)); ``G = g I`` passes iff ``g > lambda_max((A + A^T) / 2)``.
-* ``omega_l >= (1/lmin) (1 + l_f ||M_l ⊗ G|| / (lmin lambda_min(G^T G)))`` (25).
-* ``theta_l > lmax lambda_max(G) / (lmin lambda_min(G)) d_utilde`` (34).
-* ``pi_l > lmax / lmin sqrt(|K_l|) d_udot`` (Theorem 2).
+* ``G``: one for the team, symmetric positive definite with ``G^T A_l +
+  A_l^T G - 2 G^T G < 0`` for every ``A_l`` (condition (26),
+  :mod:`khop.control.g_matrix`); ``G = g I`` passes iff ``g > max_l
+  lambda_max((A_l + A_l^T) / 2)``.
+* ``omega_l >= (1/lmin) (1 + l_f,l ||M_l ⊗ G|| / (lmin lambda_min(G^T G)))`` (25).
+* ``theta_l > lmax lambda_max(G) / (lmin lambda_min(G)) sigma_l d_utilde`` (34).
+* ``pi_l > lmax / lmin sqrt(|K_l|) d_udot`` (Theorem 2, ``u`` in ``R^m``).
 * ``T_x,l <= lmax lambda_max(G) / phi_l ||x~_l(0)||``,
-  ``phi_l = theta_l lmin lambda_min(G) - ||M_l ⊗ G|| d_utilde`` (35, 36).
+  ``phi_l = theta_l lmin lambda_min(G) - ||M_l ⊗ G|| sigma_l d_utilde`` (35, 36).
 * ``T_u,l <= lmax / psi_l ||u~_l(0)||``,
   ``psi_l = pi_l lmin - ||M_l ⊗ I|| sqrt(|K_l|) d_udot`` (46).
+
+The input enters target ``l``'s state error as ``(I ⊗ B_l) u~_l``, whence
+``sigma_l`` (docs/design-notes.md, "Heterogeneous teams and input
+matrices").  For a team of one model without input matrix every float is
+the paper's: ``sigma_l = 1`` multiplies exactly.
 
 Equation numbers are those of the paper's source as it compiles.
 
@@ -44,7 +53,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from khop.control.dynamics import AgentModel
-from khop.control.premises import checked_bound
+from khop.control.g_matrix import g_condition, make_G
+from khop.control.premises import as_team, checked_bound
+from khop.control.team import Team
 from khop.errors import KhopInputError, KhopWarning
 from khop.network.graph import PairStructure
 
@@ -55,6 +66,7 @@ __all__ = [
     "ObserverDesign",
     "design_observer",
     "euler_dt_max",
+    "euler_dt_max_per_target",
     "g_condition",
     "make_G",
 ]
@@ -70,80 +82,6 @@ AUTO_STEP = float(np.sqrt(_EPS))
 #: step bounds ``2 |Re mu| / |mu|^2`` stay above ``2 / ||J||`` once ``|Re mu|``
 #: exceeds ``eps^(2/m) ||J||``): 1e-9 covers blocks up to m = 3.
 MARGINAL_RTOL = 1e-9
-
-
-def make_G(G, A: np.ndarray) -> np.ndarray:
-    """Turn a scalar ``g`` or an ``N x N`` matrix into ``G`` and check it.
-
-    Parameters
-    ----------
-    G : float or array_like, shape (N, N) or "auto"
-        ``"auto"`` picks ``g = max(1, 2 lambda_max((A + A^T) / 2))``.
-    A : ndarray, shape (N, N)
-
-    Returns
-    -------
-    ndarray, shape (N, N)
-
-    Raises
-    ------
-    KhopInputError
-        If ``G`` is not symmetric positive definite or fails condition (26).
-    """
-    dim = A.shape[0]
-    sym_a_max = float(np.linalg.eigvalsh((A + A.T) / 2)[-1])
-    if isinstance(G, str):
-        if G != "auto":
-            raise KhopInputError(
-                f"observer.G = {G!r}; give a number g (G = g I), a matrix or 'auto'"
-            )
-        G = max(1.0, 2.0 * sym_a_max)
-    if isinstance(G, bool):
-        raise KhopInputError(f"observer.G = {G!r}; give a number g (G = g I), a matrix or 'auto'")
-    try:
-        G = G if np.ndim(G) == 0 else np.asarray(G, dtype=float)
-    except (TypeError, ValueError):
-        raise KhopInputError(
-            f"observer.G is not a number or a {dim} x {dim} numeric matrix"
-        ) from None
-    if np.ndim(G) == 0:
-        g = float(G)
-        if not np.isfinite(g):
-            raise KhopInputError("observer.G is NaN or infinity")
-        if g <= 0:
-            raise KhopInputError(f"observer.G = {g} is not positive; G = g I needs g > 0")
-        matrix = g * np.eye(dim)
-    else:
-        matrix = np.asarray(G, dtype=float)
-        if matrix.shape != (dim, dim):
-            raise KhopInputError(f"observer.G has shape {matrix.shape}, expected ({dim}, {dim})")
-        if not np.all(np.isfinite(matrix)):
-            raise KhopInputError("observer.G contains NaN or infinity")
-        if not np.allclose(matrix, matrix.T, rtol=0, atol=1e-12 * max(1.0, np.abs(matrix).max())):
-            raise KhopInputError(
-                "observer.G is not symmetric; G must be symmetric positive definite"
-            )
-        # Exactly symmetric from here on: the observers compute G xi_p from G's
-        # columns, and the design and the implicit step assume G = G^T.
-        matrix = (matrix + matrix.T) / 2
-        if np.linalg.eigvalsh(matrix)[0] <= 0:
-            raise KhopInputError(
-                "observer.G is not positive definite (smallest eigenvalue "
-                f"{np.linalg.eigvalsh(matrix)[0]:.4g}); G must be symmetric positive definite"
-            )
-    worst = g_condition(matrix, A)
-    if worst >= 0:
-        raise KhopInputError(
-            "observer.G fails the condition G^T A + A^T G - 2 G^T G < 0 (largest eigenvalue "
-            f"{worst:.4g}); G = g I passes for any g > {max(sym_a_max, 0.0):.4g}"
-        )
-    return matrix
-
-
-def g_condition(G: np.ndarray, A: np.ndarray) -> float:
-    """Largest eigenvalue of ``G^T A + A^T G - 2 G^T G``; negative means (26) holds."""
-    lhs = G.T @ A + A.T @ G - 2.0 * G.T @ G
-    return float(np.linalg.eigvalsh((lhs + lhs.T) / 2)[-1])
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -170,12 +108,18 @@ class ObserverDesign:
     input_bound, input_rate_bound : ndarray
         ``d_utilde,l`` and ``d_udot,l`` per target (the scenario's number for
         every agent, or derived: :mod:`khop.control.premises`).
-    lipschitz : float
-        ``l_f``.
+    lipschitz : float or ndarray
+        ``l_f``: a float for a team of one model, else ``l_f,l`` per target, shape (n,).
+    input_gain : ndarray
+        ``sigma_max(B_l)`` per target (1 without an input matrix).
     g_condition : float
-        Largest eigenvalue of ``G^T A + A^T G - 2 G^T G`` (negative).
+        Largest eigenvalue of ``G^T A_l + A_l^T G - 2 G^T G`` over the team's
+        models (negative).
     euler_dt_max : float
-        Largest stable forward-Euler step of the observers' linear part.
+        Largest stable forward-Euler step of the observers' linear part: the
+        smallest of ``euler_dt_max_per_target``.
+    euler_dt_max_per_target : ndarray
+        That bound per target, with its own ``A_l`` (``inf`` where it sets none).
     warnings : tuple of str
         Gains below their bounds.
     """
@@ -194,9 +138,11 @@ class ObserverDesign:
     block_size: np.ndarray
     input_bound: np.ndarray
     input_rate_bound: np.ndarray
-    lipschitz: float
+    lipschitz: float | np.ndarray
+    input_gain: np.ndarray
     g_condition: float
     euler_dt_max: float
+    euler_dt_max_per_target: np.ndarray
     warnings: tuple[str, ...] = ()
 
     def state_time_bound(self, initial_error: np.ndarray) -> np.ndarray:
@@ -224,7 +170,7 @@ def _time_bound(scale: np.ndarray, rate: np.ndarray, initial_error: np.ndarray) 
 
 def design_observer(
     structure: PairStructure,
-    model: AgentModel,
+    team: Team | AgentModel,
     G=20.0,
     *,
     omega="auto",
@@ -234,20 +180,28 @@ def design_observer(
     input_bound=0.5,
     input_rate_bound=1.0,
 ) -> ObserverDesign:
-    """Design the observer gains for a pair structure and agent model.
+    """Design the observer gains for a pair structure and a team of agents.
+
+    Each target ``l`` is designed with its own model: ``l_f,l`` in omega's
+    bound, ``sigma_max(B_l)`` in theta's and in ``phi_l``, ``A_l`` in the
+    Euler bound; one ``G`` serves the team (condition (26) for every ``A_l``).
 
     Parameters
     ----------
     structure : PairStructure
-    model : AgentModel
+    team : Team or AgentModel
+        The agents' models; one bare model is every agent's
+        (``Team.homogeneous``).
     G : float, array_like of shape (N, N), or "auto"
-        ``g`` for ``G = g I``, or the matrix.
+        ``g`` for ``G = g I``, or the matrix; ``"auto"`` takes ``g = max(1,
+        2 max_l lambda_max((A_l + A_l^T) / 2))`` (:func:`make_G`).
     omega, theta, pi : "auto", float, mapping of label to float, or array_like of shape (n,)
         A mapping may omit agents; those get the automatic value.
     margin : float
         ``"auto"`` gain = ``margin`` x lower bound; at least 1.
     input_bound : float or array_like of shape (n,)
-        ``d_utilde,l``, the bound on the input estimation error (theta's bound).
+        ``d_utilde,l``, the bound on the input estimation error ``||u~_l||``,
+        ``u~_l`` in ``R^(m |K_l|)`` (theta's bound).
     input_rate_bound : float, array_like of shape (n,), or callable
         ``d_udot,l``, the bound on the input rate (pi's bound).  A callable is
         called as ``input_rate_bound(omega=..., theta=..., G=...)`` once those
@@ -263,8 +217,15 @@ def design_observer(
     -----
     KhopWarning
         For each gain below its bound, naming the bound.
+
+    Raises
+    ------
+    KhopInputError
+        For a bad gain, margin or bound, or a ``G`` that fails (26) for some
+        group's ``A`` (naming the group).
     """
     network = structure.network
+    team = as_team(team, network.n)
     empty = structure.block_sizes() == 0
     if not np.isfinite(margin):
         raise KhopInputError("observer.margin is NaN or infinity")
@@ -275,17 +236,20 @@ def design_observer(
         input_rate_bound = checked_bound("input_rate_bound", input_rate_bound, empty)
     if margin < 1:
         raise KhopInputError(f"observer.margin = {margin} is below 1; auto gains need margin >= 1")
-    Gm = make_G(G, model.A)
+    drifts = [m.A for m in team.models]
+    Gm = make_G(G, drifts, team.names)
     g_eig = np.linalg.eigvalsh(Gm)
     g_min, g_max = g_eig[0], g_eig[-1]
     gtg_min = np.linalg.eigvalsh(Gm.T @ Gm)[0]
     lmin, lmax = structure.eig_min, structure.eig_max
     size = structure.block_sizes()
     norm_MG = lmax * g_max  # ||M ⊗ G||_2 for symmetric PD factors
-    l_f = model.lipschitz
+    # Each target's own model: l_f,l and sigma_l = sigma_max(B_l) (1.0 for B = I, exact).
+    l_f = team.model.lipschitz if team.is_homogeneous else team.per_agent(lambda m: m.lipschitz)
+    sigma = team.per_agent(lambda m: m.input_gain)
     with np.errstate(invalid="ignore"):
         omega_min = (1.0 / lmin) * (1.0 + l_f * norm_MG / (lmin * gtg_min))
-        theta_min = lmax * g_max / (lmin * g_min) * input_bound
+        theta_min = lmax * g_max / (lmin * g_min) * sigma * input_bound
 
     found: list[str] = []
     omega_v = _gain("omega", omega, omega_min, margin, network.labels, empty, found, strict=False)
@@ -297,13 +261,14 @@ def design_observer(
         pi_min = lmax / lmin * np.sqrt(size) * input_rate_bound
     pi_v = _gain("pi", pi, pi_min, margin, network.labels, empty, found, strict=True)
     with np.errstate(invalid="ignore"):
-        phi = theta_v * lmin * g_min - norm_MG * input_bound
+        phi = theta_v * lmin * g_min - norm_MG * sigma * input_bound
         psi = pi_v * lmin - lmax * np.sqrt(size) * input_rate_bound
         # Not strictly above its bound (to round-off): no positive rate, no finite time.
         phi = np.where(_strictly_above(theta_v, theta_min), phi, np.minimum(phi, 0.0))
         psi = np.where(_strictly_above(pi_v, pi_min), psi, np.minimum(psi, 0.0))
     for message in found:
         warnings.warn(message, KhopWarning, stacklevel=2)
+    per_target = euler_dt_max_per_target(structure, team, Gm, omega_v)
     return ObserverDesign(
         G=Gm,
         omega=omega_v,
@@ -320,8 +285,10 @@ def design_observer(
         input_bound=input_bound,
         input_rate_bound=input_rate_bound,
         lipschitz=l_f,
-        g_condition=g_condition(Gm, model.A),
-        euler_dt_max=euler_dt_max(structure, model.A, Gm, omega_v),
+        input_gain=sigma,
+        g_condition=g_condition(Gm, drifts),
+        euler_dt_max=float(np.min(per_target, initial=np.inf)),
+        euler_dt_max_per_target=per_target,
         warnings=tuple(found),
     )
 
@@ -403,42 +370,77 @@ def _number(name: str, value) -> float:
 _MODES_AT_ONCE = 2**18
 
 
-def euler_dt_max(
-    structure: PairStructure, A: np.ndarray, G: np.ndarray, omega: np.ndarray
-) -> float:
+def euler_dt_max(structure: PairStructure, A, G: np.ndarray, omega: np.ndarray) -> float:
     """Largest step for which forward Euler is stable on the observers' linear part.
 
+    The smallest of :func:`euler_dt_max_per_target` (same arguments): ``inf``
+    when there are no pairs or no decaying mode, 0 if some mode grows.
+    """
+    return float(np.min(euler_dt_max_per_target(structure, A, G, omega), initial=np.inf))
+
+
+def euler_dt_max_per_target(
+    structure: PairStructure, A, G: np.ndarray, omega: np.ndarray
+) -> np.ndarray:
+    """Forward Euler's stability bound on each target's observer linear part, shape (n,).
+
     The linear part of the state-error dynamics of target ``l`` is
-    ``I ⊗ A - omega_l (M_l ⊗ G)``; with ``M_l = T diag(lambda_j) T^T`` it
-    splits into the ``N x N`` blocks ``A - omega_l lambda_j G``.  Euler is
-    stable iff ``|1 + dt mu| < 1`` for every eigenvalue ``mu`` of every block,
-    i.e. ``dt < -2 Re(mu) / |mu|^2``.
+    ``I ⊗ A_l - omega_l (M_l ⊗ G)``, with ``A_l`` that target's own;
+    with ``M_l = T diag(lambda_j) T^T`` it splits into the ``N x N`` blocks
+    ``A_l - omega_l lambda_j G``.  Euler is stable iff ``|1 + dt mu| < 1``
+    for every eigenvalue ``mu`` of every block, i.e. ``dt < -2 Re(mu) /
+    |mu|^2``.
 
     Modes with ``|Re mu| <= MARGINAL_RTOL ||block||_F`` are marginal: zero
-    modes (``omega_l = 0`` with a singular ``A``) and rotations, along which
+    modes (``omega_l = 0`` with a singular ``A_l``) and rotations, along which
     the continuous error does not decay either and no step size helps; they
     set no bound.  Exact ``>= 0`` tests would let round-off (``Re mu =
     +-1e-17``) decide between ``0``, a spurious tiny bound and ``inf``.
 
+    Parameters
+    ----------
+    structure : PairStructure
+    A : ndarray of shape (N, N), Team or AgentModel
+        One ``A`` for every target, or the team (each target its own model's).
+    G : ndarray, shape (N, N)
+    omega : ndarray, shape (n,)
+
     Returns
     -------
-    float
-        The bound (``inf`` when there are no pairs or no decaying mode; 0 if
+    ndarray, shape (n,)
+        ``inf`` where the target has no pairs or no decaying mode; 0 where
         some mode grows, ``Re mu > MARGINAL_RTOL ||block||_F``, so that no
-        step is stable).
+        step is stable.
     """
-    c = np.repeat(omega, structure.block_sizes()) * structure.eigenvalues
-    bound = float("inf")
+    n = structure.network.n
+    sizes = structure.block_sizes()
+    c = np.repeat(omega, sizes) * structure.eigenvalues
+    target = np.repeat(np.arange(n), sizes)  # each mode's target
+    single, stacked, group = _drift_of_targets(A, n)
+    bound = np.full(n, np.inf)
     # In chunks of modes: the N x N blocks of 10^7 modes would take gigabytes at once.
     for start in range(0, c.size, _MODES_AT_ONCE):
         chunk = c[start : start + _MODES_AT_ONCE]
-        blocks = A[None, :, :] - chunk[:, None, None] * G[None, :, :]
+        owner = target[start : start + _MODES_AT_ONCE]
+        drift = single[None, :, :] if single is not None else stacked[group[owner]]
+        blocks = drift - chunk[:, None, None] * G[None, :, :]
         mu = np.linalg.eigvals(blocks)
         # Each block's round-off scale: its own norm (see MARGINAL_RTOL).
         tol = MARGINAL_RTOL * np.linalg.norm(blocks, axis=(1, 2))[:, None]
-        if np.any(mu.real > tol):
-            return 0.0
-        decaying = mu[mu.real < -tol]
+        np.minimum.at(bound, owner[np.any(mu.real > tol, axis=1)], 0.0)
+        mask = mu.real < -tol
+        decaying = mu[mask]
         if decaying.size:
-            bound = min(bound, float(np.min(-2.0 * decaying.real / np.abs(decaying) ** 2)))
+            rows = np.nonzero(mask)[0]  # the block of each decaying mode, in mu[mask]'s order
+            np.minimum.at(bound, owner[rows], -2.0 * decaying.real / np.abs(decaying) ** 2)
     return bound
+
+
+def _drift_of_targets(A, n: int):
+    """``(A, None, None)`` for one ``A``, or ``(None, stacked A_g, group)`` for a team."""
+    if isinstance(A, (Team, AgentModel)):
+        team = as_team(A, n)
+        if team.is_homogeneous:
+            return team.model.A, None, None
+        return None, np.stack([m.A for m in team.models]), team.group
+    return np.asarray(A, dtype=float), None, None

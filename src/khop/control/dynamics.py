@@ -1,8 +1,13 @@
-"""Agent models ``x' = f(x) + A x + u`` (the paper's equation (1)).
+"""Agent models ``x' = f(x) + A x + B u`` (the paper's equation (1), with an input matrix).
 
-One model serves the plant and the observers: the state observer propagates
-each estimate through the same ``f(xhat) + A xhat``.  ``f`` is Lipschitz with
-constant ``l_f``, which feeds the design bound on ``omega``.
+A model serves its agent's plant and every observer of that agent: the
+state observer propagates an estimate of agent ``l`` through ``l``'s own
+``f_l(xhat) + A_l xhat + B_l uhat``.  ``f`` is Lipschitz with constant
+``l_f``, which feeds the design bound on ``omega``.  ``B`` is ``N x m`` with
+full column rank; ``B = None`` is the paper's ``B = I`` (``m = N``), which
+the arithmetic skips, so a team without input matrices computes exactly the
+floats of the paper's model.  A team of possibly different models is a
+:class:`khop.control.team.Team`.
 """
 
 from __future__ import annotations
@@ -15,6 +20,10 @@ from khop.errors import KhopInputError, closest
 
 __all__ = ["FEW_ROWS", "MODELS", "AgentModel", "apply_rows", "make_model"]
 
+#: ``B`` is refused below this reciprocal condition number (``sigma_min / sigma_max``):
+#: numerically it has no full column rank.
+RANK_RTOL = 1e-10
+
 #: Below this many rows numpy's per-call overhead dominates (measured crossover,
 #: ``benchmarks/observer_step.py``); the branches it selects compute the same floats.
 FEW_ROWS = 256
@@ -24,14 +33,16 @@ MODELS = {
     "single_integrator": "x' = u",
     "double_integrator": "x = [position, velocity], x' = [[0, I], [0, 0]] x + u",
     "linear": "x' = A x + u, A given",
-    "sinusoidal": "x' = a sin(x) + A x + u, componentwise, l_f = |a|",
-    "saturated": "x' = a tanh(x) + A x + u, componentwise, l_f = |a|",
+    "sinusoidal": "x' = a sin(x) + A x + u, componentwise (a one number or one per "
+    "component), l_f = max |a|",
+    "saturated": "x' = a tanh(x) + A x + u, componentwise (a one number or one per "
+    "component), l_f = max |a|",
 }
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class AgentModel:
-    """Identical agent dynamics ``x' = f(x) + A x + u``.
+    """One agent's dynamics ``x' = f(x) + A x + B u``.
 
     Attributes
     ----------
@@ -41,14 +52,18 @@ class AgentModel:
         The linear part.
     nonlinearity : {None, "sin", "tanh"}
         The drift ``f``: ``a * sin(x)`` or ``a * tanh(x)`` componentwise.
-    amplitude : float
-        ``a`` in the drift.
+    amplitude : float or ndarray, shape (dim,)
+        ``a`` in the drift: one number, or one per component (0 where ``f``
+        does not act, e.g. a drag on the velocities only).
+    B : ndarray, shape (dim, input_dim), or None
+        The input matrix, full column rank; ``None`` is ``B = I``.
     """
 
     name: str
     A: np.ndarray
     nonlinearity: str | None = None
-    amplitude: float = 0.0
+    amplitude: float | np.ndarray = 0.0
+    B: np.ndarray | None = None
 
     @property
     def dim(self) -> int:
@@ -56,14 +71,66 @@ class AgentModel:
         return self.A.shape[0]
 
     @property
+    def input_dim(self) -> int:
+        """Input dimension ``m`` (``N`` without an input matrix)."""
+        return self.dim if self.B is None else self.B.shape[1]
+
+    @property
+    def input_matrix(self) -> np.ndarray:
+        """``B``, shape (N, m): the identity when the model has none."""
+        return np.eye(self.dim) if self.B is None else self.B
+
+    @property
+    def input_gain(self) -> float:
+        """``sigma_max(B)``, the spectral norm of the input matrix (1 for ``B = I``)."""
+        return 1.0 if self.B is None else float(np.linalg.norm(self.B, 2))
+
+    @property
     def lipschitz(self) -> float:
-        """Lipschitz constant ``l_f`` of ``f`` (0 for a linear model)."""
-        return abs(self.amplitude) if self.nonlinearity else 0.0
+        """Lipschitz constant ``l_f = max_c |a_c|`` of ``f`` (0 for a linear model)."""
+        return float(np.max(np.abs(self.amplitude))) if self.nonlinearity else 0.0
 
     @property
     def is_zero(self) -> bool:
         """True when ``f + A`` vanishes (single integrators): drift terms can be skipped."""
         return self.nonlinearity is None and not np.any(self.A)
+
+    @property
+    def positions(self) -> int:
+        """Position components: ``N / 2`` for a second-order model (:attr:`second_order`), else
+        ``N``."""
+        return self.dim // 2 if self.second_order else self.dim
+
+    @property
+    def second_order(self) -> bool:
+        """True when ``x = [p, v]`` with ``p' = v``: ``A``'s top rows ``[0, I]``, no drift on
+        ``p`` and (with an input matrix) no input on ``p``."""
+        if self.dim % 2:
+            return False
+        half = self.dim // 2
+        top = np.zeros((half, self.dim))
+        top[:, half:] = np.eye(half)
+        if not np.array_equal(self.A[:half], top):
+            return False
+        if self.nonlinearity and np.any(np.broadcast_to(self.amplitude, (self.dim,))[:half]):
+            return False
+        pushed_on_velocities = self.B is not None and not np.any(self.B[:half])
+        return self.name == "double_integrator" or pushed_on_velocities
+
+    def input(self, u: np.ndarray) -> np.ndarray:
+        """``B u`` for every row, shape (rows, N); ``u`` itself when ``B = I``.
+
+        Parameters
+        ----------
+        u : ndarray, shape (rows, input_dim)
+        """
+        return u if self.B is None else apply_rows(self.B, u)
+
+    def rate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``f(x) + A x + B u`` for every row, shape (rows, N) (fresh unless ``f + A = 0``
+        and ``B = I``, when it is ``u`` itself)."""
+        pushed = self.input(u)
+        return pushed if self.is_zero else self.drift(x) + pushed
 
     def drift(self, x: np.ndarray) -> np.ndarray:
         """``f(x) + A x`` for every row.
@@ -86,7 +153,7 @@ class AgentModel:
         return out
 
 
-def make_model(name: str, dim: int, A=None, amplitude: float | None = None) -> AgentModel:
+def make_model(name: str, dim: int, A=None, amplitude=None, B=None) -> AgentModel:
     """Build a named model.
 
     Parameters
@@ -97,9 +164,50 @@ def make_model(name: str, dim: int, A=None, amplitude: float | None = None) -> A
         State dimension ``N`` (even for ``double_integrator``: positions then velocities).
     A : array_like, shape (dim, dim), optional
         Required for ``"linear"``; optional linear part for the nonlinear models.
-    amplitude : float, optional
-        Drift amplitude ``a`` of the nonlinear models (default 1).
+    amplitude : float or array_like of shape (dim,), optional
+        Drift amplitude ``a`` of the nonlinear models (default 1), one number
+        or one per component.
+    B : array_like, shape (dim, m), optional
+        The input matrix, ``m <= dim``, full column rank (default ``I``).
     """
+    model = _named_model(name, dim, A, amplitude)
+    if B is None:
+        return model
+    B = input_matrix(B, dim)
+    return AgentModel(model.name, model.A, model.nonlinearity, model.amplitude, B)
+
+
+def input_matrix(B, dim: int, where: str = "agents.B") -> np.ndarray:
+    """Check an input matrix: ``dim x m``, ``1 <= m <= dim``, finite, full column rank.
+
+    Returns
+    -------
+    ndarray, shape (dim, m)
+    """
+    try:
+        B = np.array(B, dtype=float)
+    except (TypeError, ValueError):
+        raise KhopInputError(f"{where} is not a numeric matrix") from None
+    if B.ndim != 2 or B.shape[0] != dim or not 1 <= B.shape[1] <= dim:
+        raise KhopInputError(
+            f"{where} has shape {B.shape}, expected ({dim}, m) with 1 <= m <= {dim} "
+            f"for dim = {dim}"
+        )
+    if not np.all(np.isfinite(B)):
+        raise KhopInputError(f"{where} contains NaN or infinity")
+    sv = np.linalg.svd(B, compute_uv=False)
+    if not sv[-1] > RANK_RTOL * sv[0]:
+        rank = int(np.sum(sv > RANK_RTOL * sv[0])) if sv[0] > 0 else 0
+        raise KhopInputError(
+            f"{where} ({dim} x {B.shape[1]}) has rank {rank}, not full column rank "
+            f"{B.shape[1]}: some input direction moves nothing"
+        )
+    B.setflags(write=False)
+    return B
+
+
+def _named_model(name: str, dim: int, A, amplitude) -> AgentModel:
+    """:func:`make_model` without the input matrix."""
     if name not in MODELS:
         raise KhopInputError(
             f"unknown agent model {name!r}{closest(name, MODELS)}; valid: {', '.join(MODELS)}"
@@ -141,11 +249,27 @@ def make_model(name: str, dim: int, A=None, amplitude: float | None = None) -> A
         if A is None:
             raise KhopInputError("agents.A is required for model = 'linear'")
         return AgentModel(name, A)
-    amp = 1.0 if amplitude is None else float(amplitude)
-    if not np.isfinite(amp):
+    amp = _amplitude(amplitude, dim)
+    if not np.all(np.isfinite(amp)):
         raise KhopInputError("agents.amplitude is NaN or infinity")
     kind = "sin" if name == "sinusoidal" else "tanh"
     return AgentModel(name, zero if A is None else A, kind, amp)
+
+
+def _amplitude(amplitude, dim: int):
+    """``a``: a float (one for every component, the paper's case) or an (dim,) array."""
+    if amplitude is None:
+        return 1.0
+    if np.ndim(amplitude) == 0:
+        return float(amplitude)
+    amp = np.array(amplitude, dtype=float)
+    if amp.shape != (dim,):
+        raise KhopInputError(
+            f"agents.amplitude lists {amp.size} values for dim = {dim}; give one number "
+            f"or one per component"
+        )
+    amp.setflags(write=False)
+    return amp
 
 
 def apply_rows(B: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -156,12 +280,12 @@ def apply_rows(B: np.ndarray, v: np.ndarray) -> np.ndarray:
 
     Parameters
     ----------
-    B : ndarray, shape (N, N)
-    v : ndarray, shape (m, N)
+    B : ndarray, shape (R, C)
+    v : ndarray, shape (m, C)
 
     Returns
     -------
-    ndarray, shape (m, N)
+    ndarray, shape (m, R)
     """
     m, dim = v.shape
     if m < FEW_ROWS:

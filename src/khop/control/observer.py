@@ -3,9 +3,13 @@
 For every pair ``p = (i, l)`` (estimator ``i``, target ``l``)::
 
     xi_p    = h_p x_l - sum_q M[p, q] xhat_q          (state innovation)
-    xhat_p' = f(xhat_p) + A xhat_p + omega_l G xi_p + theta_l sign(G xi_p) + uhat_p
+    xhat_p' = f_l(xhat_p) + A_l xhat_p + B_l uhat_p + omega_l G xi_p + theta_l sign(G xi_p)
     rho_p   = h_p u_l - sum_q M[p, q] uhat_q          (input innovation)
     uhat_p' = pi_l sign(rho_p)
+
+with target ``l``'s own model ``f_l, A_l, B_l`` (:class:`khop.control.team.Team`;
+the paper's identical agents with ``B = I`` are a team of one model) and
+``uhat_p`` in ``R^m``.
 
 with ``sign(v) = +1`` for ``v >= 0`` and ``-1`` otherwise, as the paper
 defines it.  ``M`` couples only pairs with the same target whose estimators
@@ -38,6 +42,7 @@ import numpy as np
 
 from khop.control.design import ObserverDesign
 from khop.control.dynamics import FEW_ROWS, AgentModel, apply_rows
+from khop.control.team import RowModels
 from khop.network.graph import PairStructure
 from khop.network.pairs import InnovationTerms
 
@@ -179,7 +184,7 @@ def summed_received(terms: InnovationTerms, received: np.ndarray, estimate: np.n
 
 def observer_rates(
     structure: PairStructure,
-    model: AgentModel,
+    targets: RowModels,
     gains: ObserverGains,
     x: np.ndarray,
     u: np.ndarray,
@@ -190,14 +195,20 @@ def observer_rates(
 
     Parameters
     ----------
-    x, u : ndarray, shape (n, N)
+    targets : RowModels or AgentModel
+        Each pair's target's model (:attr:`khop.stepping.methods.ClosedLoop.targets`;
+        one model: everyone's).
+    x : ndarray, shape (n, N)
+    u : ndarray, shape (n, m)
         True states and inputs.
-    xhat, uhat : ndarray, shape (n_pairs, N)
+    xhat : ndarray, shape (n_pairs, N)
+    uhat : ndarray, shape (n_pairs, m)
         State and input estimates.
 
     Returns
     -------
-    xhat_dot, uhat_dot : ndarray, shape (n_pairs, N)
+    xhat_dot : ndarray, shape (n_pairs, N)
+    uhat_dot : ndarray, shape (n_pairs, m)
     """
     n_pairs, dim = xhat.shape
     if n_pairs >= FEW_ROWS:
@@ -208,20 +219,21 @@ def observer_rates(
     else:
         # Few rows: per-call overhead dominates, so one pass over [states | inputs].
         # Columns are independent, so both branches give the same floats.
-        stacked = np.empty((n_pairs + len(x), 2 * dim))
+        stacked = np.empty((n_pairs + len(x), dim + uhat.shape[1]))
         stacked[:n_pairs, :dim], stacked[:n_pairs, dim:] = xhat, uhat
         stacked[n_pairs:, :dim], stacked[n_pairs:, dim:] = x, u
         both = _summed_differences(structure.terms, stacked)
         xi, rho = both[:, :dim], both[:, dim:]
     return rates_from_innovations(
-        xi, rho, gains.omega, gains.theta, gains.pi, gains.G, model, xhat, uhat
+        xi, rho, gains.omega, gains.theta, gains.pi, gains.G, targets, xhat, uhat
     )
 
 
-def rates_from_innovations(xi, rho, omega, theta, pi, G, model, xhat, uhat):
+def rates_from_innovations(xi, rho, omega, theta, pi, G, targets, xhat, uhat):
     """Both observers' right-hand sides from their innovations, for any set of rows.
 
-    ``xhat' = f(xhat) + A xhat + omega G xi + theta sign(G xi) + uhat`` and
+    ``xhat' = omega G xi + theta sign(G xi) + B_l uhat + (f_l(xhat) + A_l xhat)``,
+    added in that order, and
     ``uhat' = pi sign(rho)``: the one formula that the vectorised observer and
     the per-agent view (:mod:`khop.control.agent`) share.  Each row's result depends
     on that row alone, bit for bit (no BLAS, whose rounding depends on how
@@ -229,20 +241,25 @@ def rates_from_innovations(xi, rho, omega, theta, pi, G, model, xhat, uhat):
 
     Parameters
     ----------
-    xi, rho, xhat, uhat : ndarray, shape (m, N)
-    omega, theta, pi : ndarray, shape (m, 1)
+    xi, xhat : ndarray, shape (rows, N)
+    rho, uhat : ndarray, shape (rows, m)
+    omega, theta, pi : ndarray, shape (rows, 1)
         Each row's gains (those of its target).
     G : ndarray, shape (N, N)
-    model : AgentModel
+    targets : RowModels or AgentModel
+        Each row's target's model (one model: everyone's).
 
     Returns
     -------
-    xhat_dot, uhat_dot : ndarray, shape (m, N)
+    xhat_dot : ndarray, shape (rows, N)
+    uhat_dot : ndarray, shape (rows, m)
     """
+    if isinstance(targets, AgentModel):  # one model for every row (the paper's team)
+        targets = RowModels(((targets, None),))
     g_xi = apply_rows(G, xi)
     xhat_dot = omega * g_xi
     xhat_dot += signed(theta, g_xi)
-    xhat_dot += uhat
-    if not model.is_zero:
-        xhat_dot += model.drift(xhat)
+    xhat_dot += targets.input(uhat, xhat.shape[1])
+    if not targets.is_zero:
+        xhat_dot += targets.drift(xhat)
     return xhat_dot, signed(pi, rho)

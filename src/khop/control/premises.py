@@ -9,10 +9,15 @@ derive them in the design's order ``d_utilde -> theta -> d_udot -> pi``
   (M_l ⊗ I) u~_l`` does not increase, so ``||u~_l(t)|| <= sqrt(lmax / lmin)
   ||u~_l(0)||``, and ``u~_l(0)`` is known at ``t = 0``;
 * :func:`auto_input_rate_bound`: the controller is linear in what it reads,
-  ``u_i = K (sum_j (y_ij - x_i) + (L_T c)_i) - K_d x_i``, so ``u'_i`` is
+  ``u_i = K_i (sum_j (y_ij - x_i) + (L_T c)_i) - D_i x_i``, so ``u'_i`` is
   bounded by the rates of the states and estimates it reads; an estimate's
-  rate contains ``omega G xi``, ``theta sign(G xi)`` and ``uhat``, so the
+  rate contains ``omega G xi``, ``theta sign(G xi)`` and ``B_j uhat``, so the
   bound grows with ``theta`` and ``omega``, and a state box bounds the rest.
+
+Every agent is bounded with its own model (``f_i``, ``A_i``, ``B_i``) and its
+own gains ``K_i, D_i`` (``controller.gains``); for a team of one model
+without input matrix the floats are the paper's (docs/design-notes.md,
+"Heterogeneous teams and input matrices").
 
 The box (:func:`state_box`) is a premise too: the case study's ``||u_i|| <=
 |N^T_i| d_max`` and the rate bound assume the states and their estimates stay
@@ -28,12 +33,14 @@ import numpy as np
 
 from khop.control.controllers import TaskController
 from khop.control.dynamics import AgentModel
+from khop.control.team import Team
 from khop.errors import KhopInputError
 from khop.network.graph import PairStructure
 from khop.network.pairs import error_norms
 
 __all__ = [
     "AUTO_INPUT_FLOOR",
+    "as_team",
     "auto_input_bound",
     "auto_input_rate_bound",
     "checked_bound",
@@ -44,6 +51,21 @@ __all__ = [
     "premise_bounds",
     "state_box",
 ]
+
+
+def as_team(team: Team | AgentModel, n: int) -> Team:
+    """``team``, or a bare model as every one of ``n`` agents' (``Team.homogeneous``).
+
+    Raises
+    ------
+    KhopInputError
+        For a team of another size than ``n``.
+    """
+    if isinstance(team, AgentModel):
+        return Team.homogeneous(team, n)
+    if team.n != n:
+        raise KhopInputError(f"the team has {team.n} agents, the network {n}")
+    return team
 
 
 def state_box(x0: np.ndarray, xhat0: np.ndarray, offsets: np.ndarray | None = None):
@@ -104,15 +126,17 @@ def euler_rate_excess(
     ``theta_j dt`` with a sign that flips from step to step, where the
     continuous (Filippov) solution slides with the equivalent value
     ``s_eq`` in ``[-theta_j, theta_j]``: the measured rate's sign term differs
-    from the continuous one by up to ``2 theta_j`` per component.  Through the
-    law each estimate-fed partner adds up to ``2 ||K|| theta_j sqrt(N)``:
-    ``sum_{p in S_i} 2 ||K|| theta_target(p) sqrt(N)``.
+    from the continuous one by up to ``2 theta_j`` per component (the ``N``
+    of the estimate's state; ``B_j`` does not enter the sign term).  Through
+    agent ``i``'s law each estimate-fed partner adds up to ``2 ||K_i||
+    theta_j sqrt(N)``: ``sum_{p in S_i} 2 ||K_i|| theta_target(p) sqrt(N)``.
     """
     part = controller.estimate_part.tocoo()
     per_pair = 2.0 * theta[structure.target[part.col]] * np.sqrt(dim)
     out = np.zeros(structure.network.n)
     np.add.at(out, part.row, per_pair)
-    return np.linalg.norm(controller.feedback, 2) * out
+    k_norm, _ = controller.gains.norms()
+    return k_norm * out
 
 
 def auto_input_bound(
@@ -122,6 +146,13 @@ def auto_input_bound(
 
     NaN where nobody estimates ``l``.  The floor keeps ``theta_l`` positive
     (a finite-time bound) where ``u~_l(0) = 0``.
+
+    Parameters
+    ----------
+    u0 : ndarray, shape (n, m)
+        The inputs at ``t = 0``.
+    uhat0 : ndarray, shape (n_pairs, m)
+        Their estimates: ``u~`` is ``u0[target] - uhat0``, in ``R^m`` per pair.
     """
     err2 = np.zeros(structure.network.n)
     np.add.at(err2, structure.target, ((u0[structure.target] - uhat0) ** 2).sum(axis=1))
@@ -135,23 +166,23 @@ def input_box_bound(
 ) -> np.ndarray:
     """``U_i >= ||u_i||`` while every state and estimate stays in ``box``, shape (n,).
 
-    ``||K|| (|N^T_i| d_max + ||(L_T c)_i||) + ||K_d|| r_max``, with ``d_max
-    = ||hi - lo||`` the box's diameter and ``r_max`` its largest norm: for
+    ``||K_i|| (|N^T_i| d_max + ||(L_T c)_i||) + ||D_i|| r_max``, with ``d_max
+    = ||hi - lo||`` the box's diameter, ``r_max`` its largest norm and
+    ``K_i, D_i`` agent ``i``'s own gains (``controller.gains``): for
     consensus with ``K = I`` the case study's ``|N^T_i| d_max``.
     """
     lo, hi = box
     d_max = float(np.linalg.norm(hi - lo))
     r_max = float(np.linalg.norm(np.maximum(np.abs(lo), np.abs(hi))))
     degree = np.asarray(controller.degree, dtype=float).ravel()
-    k_norm = np.linalg.norm(controller.feedback, 2)
-    kd_norm = np.linalg.norm(controller.damping, 2)
+    k_norm, kd_norm = controller.gains.norms()
     bias = np.linalg.norm(controller.bias, axis=1)
     return k_norm * (degree * d_max + bias) + kd_norm * r_max
 
 
 def auto_input_rate_bound(
     structure: PairStructure,
-    model: AgentModel,
+    team: Team | AgentModel,
     controller: TaskController,
     box: tuple[np.ndarray, np.ndarray],
     *,
@@ -163,18 +194,22 @@ def auto_input_rate_bound(
 ) -> np.ndarray:
     """``d_udot,i`` from the law, the box and the observer's gains, shape (n,).
 
-    With ``F >= ||f(z) + A z||`` and ``U_j >= ||u_j||`` on the box
-    (:func:`input_box_bound`), a true partner moves at ``||x'_j|| <= F +
-    U_j`` and an estimate at ``||xhat'^i_j|| <= F + omega_j lmax(G)
-    lmax(M_j) X_j + theta_j sqrt(N) + U_j + d_utilde,j``, with ``X_j`` bounding
-    ``||x~_j||``: the smaller of ``sqrt(|K_j|) d_max`` (the box) and
-    ``sqrt(kappa(M_j) kappa(G)) ||x~_j(0)||`` (Theorem 1's Lyapunov function).
-    Then ``u'_i = K sum_j (y'_ij - x'_i) - K_d x'_i`` gives
+    With ``F_j >= ||f_j(z) + A_j z||`` (agent ``j``'s own model), ``U_j >=
+    ||u_j||`` on the box (:func:`input_box_bound`) and ``sigma_j =
+    sigma_max(B_j)``, a true partner moves at ``||x'_j|| <= F_j + sigma_j
+    U_j`` and an estimate, ``xhat' = f_j(xhat) + A_j xhat + omega_j G xi +
+    theta_j sign(G xi) + B_j uhat``, at ``||xhat'^i_j|| <= F_j + omega_j
+    lmax(G) lmax(M_j) X_j + theta_j sqrt(N) + sigma_j (U_j + d_utilde,j)``,
+    with ``X_j`` bounding ``||x~_j||``: the smaller of ``sqrt(|K_j|) d_max``
+    (the box) and ``sqrt(kappa(M_j) kappa(G)) ||x~_j(0)||`` (Theorem 1's
+    Lyapunov function).  Then ``u'_i = K_i sum_j (y'_ij - x'_i) - D_i x'_i`` gives
 
-        ``d_udot,i = ||K|| (sum_j ||y'_ij|| + |N^T_i| ||x'_i||) + ||K_d|| ||x'_i||``.
+        ``d_udot,i = ||K_i|| (sum_j ||y'_ij|| + |N^T_i| ||x'_i||) + ||D_i|| ||x'_i||``.
 
     Parameters
     ----------
+    team : Team or AgentModel
+        The agents' models (a bare model is every agent's).
     box : (lo, hi)
     G : ndarray, shape (N, N)
     omega, theta, input_bound : ndarray, shape (n,)
@@ -182,14 +217,20 @@ def auto_input_rate_bound(
     state_error0 : ndarray, shape (n,)
         ``||x~_l(0)||``.
     """
+    team = as_team(team, structure.network.n)
     lo, hi = box
-    dim = model.dim
+    dim = team.dim
     d_max = float(np.linalg.norm(hi - lo))
     centre = (lo + hi) / 2
-    drift_at_centre = float(np.linalg.norm(model.drift(centre[None])[0]))
-    F = drift_at_centre + (model.lipschitz + np.linalg.norm(model.A, 2)) * d_max / 2
+
+    def drift_bound(model: AgentModel) -> float:  # F >= ||f(z) + A z|| on the box
+        drift_at_centre = float(np.linalg.norm(model.drift(centre[None])[0]))
+        return drift_at_centre + (model.lipschitz + np.linalg.norm(model.A, 2)) * d_max / 2
+
+    F = team.per_agent(drift_bound)
+    sigma = team.per_agent(lambda model: model.input_gain)  # 1.0 for B = I: exact
     U = input_box_bound(controller, box)
-    moves = F + U  # ||x'_j||
+    moves = F + sigma * U  # ||x'_j||
     g_eig = np.linalg.eigvalsh(G)
     sizes = structure.block_sizes()
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -197,7 +238,11 @@ def auto_input_rate_bound(
         from_lyapunov = np.sqrt(kappa) * state_error0
     X = np.fmin(np.sqrt(sizes) * d_max, from_lyapunov)
     est_rate = np.nan_to_num(
-        F + omega * g_eig[-1] * structure.eig_max * X + theta * np.sqrt(dim) + U + input_bound
+        F
+        + omega * g_eig[-1] * structure.eig_max * X
+        + theta * np.sqrt(dim)
+        + sigma * U
+        + sigma * input_bound
     )
     true_part = controller.true_part.tocoo()
     est_part = controller.estimate_part.tocoo()
@@ -205,8 +250,7 @@ def auto_input_rate_bound(
     np.add.at(partners, true_part.row, moves[true_part.col])
     np.add.at(partners, est_part.row, est_rate[structure.target[est_part.col]])
     degree = np.asarray(controller.degree, dtype=float).ravel()
-    k_norm = np.linalg.norm(controller.feedback, 2)
-    kd_norm = np.linalg.norm(controller.damping, 2)
+    k_norm, kd_norm = controller.gains.norms()
     return k_norm * (partners + degree * moves) + kd_norm * moves
 
 
@@ -216,7 +260,11 @@ AUTO_INPUT_FLOOR = 1e-6
 
 
 def premise_bounds(
-    structure: PairStructure, model: AgentModel, obs, controller: TaskController, x0: np.ndarray
+    structure: PairStructure,
+    team: Team | AgentModel,
+    obs,
+    controller: TaskController,
+    x0: np.ndarray,
 ):
     """The ``[observer]`` bounds as :func:`khop.control.design.design_observer` takes them.
 
@@ -229,9 +277,11 @@ def premise_bounds(
     Parameters
     ----------
     structure : PairStructure
-    model : AgentModel
+    team : Team or AgentModel
+        The agents' models (a bare model is every agent's).
     obs : ObserverSpec
-        ``input_bound``, ``input_rate_bound``, ``xhat0``, ``uhat0``.
+        ``input_bound``, ``input_rate_bound``, ``xhat0``, ``uhat0`` (the
+        estimates start at ``xhat0`` in ``R^N`` and ``uhat0`` in ``R^m``).
     controller : TaskController
     x0 : ndarray, shape (n, N)
 
@@ -240,9 +290,10 @@ def premise_bounds(
     input_bound : float or ndarray, shape (n,)
     input_rate_bound : float, ndarray of shape (n,), or callable
     """
+    team = as_team(team, structure.network.n)
     labels = structure.network.labels
-    shape = (structure.n_pairs, model.dim)
-    xhat0, uhat0 = np.full(shape, float(obs.xhat0)), np.full(shape, float(obs.uhat0))
+    xhat0 = np.full((structure.n_pairs, team.dim), float(obs.xhat0))
+    uhat0 = np.full((structure.n_pairs, team.input_dim), float(obs.uhat0))
     input_bound = _bound_values("input_bound", obs.input_bound, labels, 0.5)
     if isinstance(input_bound, str):
         u0 = controller.input(x0, xhat0)
@@ -253,7 +304,7 @@ def premise_bounds(
         rate = functools.partial(
             auto_input_rate_bound,
             structure,
-            model,
+            team,
             controller,
             state_box(x0, xhat0, controller.offsets),
             input_bound=np.nan_to_num(np.broadcast_to(input_bound, (len(labels),))),

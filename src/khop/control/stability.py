@@ -1,12 +1,14 @@
 """The plant under its nominal controller, its explicit step's bound, and the recommended steps.
 
 Both methods step the plant explicitly, so a run's step must stay below the
-forward-Euler bound of the nominal closed loop ``x' = A x + q(x)`` (the
-controller on true states).  For khop's task laws ``q(x) = -(L_T ⊗ K) x -
-(I ⊗ K_d) x + c``, so with ``L_T = Q Λ Q^T`` (symmetric) the Jacobian is
-similar to ``blockdiag_j(A - λ_j K - K_d)``: its eigenvalues are those of
-``N x N`` blocks, one per eigenvalue of ``L_T``.  Small systems are solved
-densely, exactly as read off the controller; large ones use that structure.
+forward-Euler bound of the nominal closed loop ``x_i' = A_i x_i + B_i q_i(x)``
+(the controller on true states, each agent through its own model).  For a
+team of one model and khop's task laws ``B q(x) = -(L_T ⊗ B K) x - (I ⊗ B D)
+x + c``, so with ``L_T = Q Λ Q^T`` (symmetric) the Jacobian is similar to
+``blockdiag_j(A - λ_j B K - B D)``: its eigenvalues are those of ``N x N``
+blocks, one per eigenvalue of ``L_T``.  Small systems are solved densely,
+exactly as read off the controller; large ones use that structure (for a
+heterogeneous team only as a heuristic, :func:`_sampled_spectrum`).
 
 :func:`recommended_steps` turns these bounds and the observers' into the
 step each method is recommended to run with.
@@ -43,7 +45,7 @@ LAMBDA_SAMPLES = 4001
 
 @dataclass(frozen=True, slots=True, eq=False)
 class NominalSpectrum:
-    """The eigenvalues of the nominal closed loop ``x' = A x + q(x)`` (true states).
+    """The eigenvalues of the nominal closed loop ``x_i' = A_i x_i + B_i q_i(x)`` (true states).
 
     Attributes
     ----------
@@ -70,12 +72,15 @@ class NominalSpectrum:
 def nominal_spectrum(loop) -> NominalSpectrum:
     """Eigenvalues of the plant under its nominal (centralised) controller.
 
-    The nominal closed loop ``x' = A x + q(x)`` is affine for khop's
-    controllers (the Lipschitz drift ``f`` is not included).  Up to
+    The nominal closed loop ``x_i' = A_i x_i + B_i q_i(x)``, every agent with
+    its own ``A_i`` and ``B_i`` (``loop.team``), is affine for khop's
+    controllers (the Lipschitz drifts ``f_i`` are not included).  Up to
     :data:`DENSE_LIMIT` unknowns its Jacobian is read off column by column
-    and its eigenvalues computed densely; above, :func:`_sampled_spectrum`.
+    (``q``'s columns from ``loop.controller.centralised_input``) and its
+    eigenvalues computed densely; above, :func:`_sampled_spectrum`.
     """
-    n, dim = loop.structure.network.n, loop.model.dim
+    team = loop.team
+    n, dim = loop.structure.network.n, team.dim
     if n * dim > DENSE_LIMIT:
         return _sampled_spectrum(loop)
     base = loop.controller.centralised_input(np.zeros((n, dim)))
@@ -85,13 +90,27 @@ def nominal_spectrum(loop) -> NominalSpectrum:
     for col in range(size):
         unit.flat[col] = 1.0
         du = loop.controller.centralised_input(unit) - base
-        jac[:, col] = (unit @ loop.model.A.T + du).ravel()
+        jac[:, col] = _linear_rate(team, unit, du).ravel()
         unit.flat[col] = 0.0
     # ||J||_F scaled by its largest entry first: the plain sum of squares
     # overflows for entries near 1e154 and beyond.
     peak = float(np.abs(jac).max(initial=0.0))
     scale = peak * float(np.linalg.norm(jac / peak)) if peak > 0 else 0.0
     return NominalSpectrum(np.linalg.eigvals(jac), scale)
+
+
+def _linear_rate(team, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``A_i x_i + B_i u_i`` for every agent, shape (n, N): ``x @ A.T + u`` for one
+    model without input matrix (the floats of a team-free loop)."""
+    if team.is_homogeneous:
+        model = team.model
+        return x @ model.A.T + (u if model.B is None else u @ model.B.T)
+    out = np.empty(x.shape)
+    for g, model in enumerate(team.models):
+        rows = team.members(g)
+        pushed = u[rows] if model.B is None else u[rows] @ model.B.T
+        out[rows] = x[rows] @ model.A.T + pushed
+    return out
 
 
 def plant_dt_max(loop, spectrum: NominalSpectrum | None = None) -> float:
@@ -117,18 +136,24 @@ def plant_dt_max(loop, spectrum: NominalSpectrum | None = None) -> float:
 
 
 def _sampled_spectrum(loop) -> NominalSpectrum:
-    """The block eigenvalues ``eig(A - λ K - K_d)`` for ``λ`` across ``[0, λ_max(L_T)]``.
+    """The block eigenvalues ``eig(A - λ B K - B D)`` for ``λ`` across ``[0, λ_max(L_T)]``.
 
     ``λ_max`` comes from a sparse eigensolver (Lanczos); the blocks are
     evaluated at ``λ = 0``, ``λ_max`` and :data:`LAMBDA_SAMPLES` points
     between.  The Laplacian's true eigenvalues lie in that interval, so for
-    the common laws the bound is exact: with ``A = 0`` and ``K = k I`` the
-    blocks are ``-k λ`` and the bound ``2 / (k λ_max)``; in general the grid
-    covers the spectrum to within ``λ_max / 4000``.
+    a team of one model and the common laws the bound is exact: with ``A =
+    0``, ``B = I`` and ``K = k I`` the blocks are ``-k λ`` and the bound ``2 /
+    (k λ_max)``; in general the grid covers the spectrum to within ``λ_max /
+    4000``.
+
+    A heterogeneous team is sampled per group, ``eig(A_g - λ B_g K_g - B_g
+    D_g)`` over the same grid.  That is a heuristic there: the groups are
+    coupled through ``L_T``, so the Jacobian does not split into these
+    blocks, and its eigenvalues need not lie among theirs.
     """
     from scipy.sparse.linalg import eigsh
 
-    ctrl, model = loop.controller, loop.model
+    ctrl, team = loop.controller, loop.team
     laplacian = sp.diags(np.asarray(ctrl.degree).ravel()) - sp.csr_array(ctrl.adjacency)
     top = float(
         eigsh(
@@ -140,12 +165,30 @@ def _sampled_spectrum(loop) -> NominalSpectrum:
         )[0]
     )
     lams = np.linspace(0.0, top, LAMBDA_SAMPLES)
-    A, K, Kd = model.A, ctrl.feedback, ctrl.damping
-    blocks = A[None] - lams[:, None, None] * K[None] - Kd[None]
-    mu = np.linalg.eigvals(blocks).ravel()
-    # ||J||_F of the whole loop, for the marginal test: n copies of the blocks' scale.
-    scale = float(np.sqrt(loop.structure.network.n) * np.linalg.norm(blocks[-1]))
-    return NominalSpectrum(mu, scale)
+    if team.is_homogeneous and len(ctrl.gains.groups) == 1:
+        blocks = _group_blocks(team.model, ctrl.gains.groups[0], lams)
+        mu = np.linalg.eigvals(blocks).ravel()
+        # ||J||_F of the whole loop, for the marginal test: n copies of the blocks' scale.
+        scale = float(np.sqrt(loop.structure.network.n) * np.linalg.norm(blocks[-1]))
+        return NominalSpectrum(mu, scale)
+    # One (model, gains) pair per set of agents that share both.
+    pairs, counts = np.unique(
+        np.stack([team.group, ctrl.gains.group], axis=1), axis=0, return_counts=True
+    )
+    mus, square = [], 0.0
+    for (g, k), count in zip(pairs, counts, strict=True):
+        blocks = _group_blocks(team.models[g], ctrl.gains.groups[k], lams)
+        mus.append(np.linalg.eigvals(blocks).ravel())
+        square += count * float(np.linalg.norm(blocks[-1])) ** 2
+    return NominalSpectrum(np.concatenate(mus), float(np.sqrt(square)))
+
+
+def _group_blocks(model, gains, lams: np.ndarray) -> np.ndarray:
+    """``A - λ B K - B D`` for every ``λ`` of ``lams``, shape (len(lams), N, N)."""
+    K, D = gains.feedback, gains.damping
+    if model.B is not None:
+        K, D = model.B @ K, model.B @ D
+    return model.A[None] - lams[:, None, None] * K[None] - D[None]
 
 
 def round_down(value: float) -> float | None:

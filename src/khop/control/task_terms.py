@@ -311,7 +311,7 @@ class RowGain:
     @classmethod
     def of(cls, B: np.ndarray) -> RowGain:
         B = np.asarray(B, dtype=float)
-        if np.array_equal(B, B[0, 0] * np.eye(*B.shape)) and B[0, 0] != 0:
+        if B.shape[0] == B.shape[1] and np.array_equal(B, B[0, 0] * np.eye(*B.shape)) and B[0, 0]:
             return cls(B.shape[0], float(B[0, 0]), ())
         rows, cols = np.nonzero(B)
         diagonals = []
@@ -345,8 +345,8 @@ class FeedbackGains:
 
     Attributes
     ----------
-    feedback, damping : ndarray, shape (N, N)
-        ``K`` and ``K_d``.
+    feedback, damping : ndarray, shape (m, N)
+        ``K`` and ``K_d`` (``m = N`` without an input matrix).
     """
 
     feedback: np.ndarray
@@ -360,7 +360,8 @@ class FeedbackGains:
         object.__setattr__(self, "_K_d", RowGain.of(self.damping) if damped else None)
 
     def __call__(self, e: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """``e K^T - x K_d^T``, shapes (m, N); may return ``e`` itself (``K = I``)."""
+        """``e K^T - x K_d^T``, shape (rows, m), for ``e, x`` of shape (rows, N); may return
+        ``e`` itself (``K = I``)."""
         u = self._K(e)
         return u if self._K_d is None else u - self._K_d(x)
 

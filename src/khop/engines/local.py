@@ -86,7 +86,8 @@ def integrate(
     times = step_times(record_at, dt)
     if recorder is None:
         recorder = ArrayRecorder(
-            times, initial.x.shape[0], initial.xhat.shape[0], initial.x.shape[1], total
+            times, initial.x.shape[0], initial.xhat.shape[0], initial.x.shape[1], total,
+            input_dim=initial.uhat.shape[1],
         )
     state = initial
     next_rec = 0

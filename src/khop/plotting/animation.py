@@ -33,7 +33,8 @@ def position_components(model) -> tuple[int, int]:
 
     Parameters
     ----------
-    model : AgentModel
+    model : Team
+        Its ``positions`` (``N / 2`` for second-order agents), ``dim`` and ``name``.
 
     Returns
     -------
@@ -46,7 +47,7 @@ def position_components(model) -> tuple[int, int]:
     KhopInputError
         If the positions have fewer than two components.
     """
-    positions = model.dim // 2 if model.name == "double_integrator" else model.dim
+    positions = model.positions
     if positions < 2:
         what = f"model {model.name} with dim = {model.dim}"
         raise KhopInputError(
@@ -115,7 +116,7 @@ def animate(
         raise KhopInputError(f"{path}: writing MP4 needs ffmpeg on the path; write a .gif instead")
     if not (isinstance(fps, int) and fps > 0) or not duration > 0:
         raise KhopInputError(f"animation fps = {fps!r} and duration = {duration!r} must be > 0")
-    a, b = position_components(result.system.model)
+    a, b = position_components(result.system.team)
     if result.trajectory.agents is not None:
         raise KhopInputError(
             f"an animation draws every agent, but this run recorded the states of "
@@ -142,7 +143,8 @@ def animate(
     ax.set_ylim(lo[1] - pad, hi[1] + pad)
     ax.set_aspect("equal", adjustable="box")
     ax.grid(alpha=0.25)
-    sub = "position" if result.system.model.name == "double_integrator" else "x"
+    team = result.system.team
+    sub = "position" if team.positions < team.dim else "x"
     ax.set_xlabel(f"{sub} component {a + 1}")
     ax.set_ylabel(f"{sub} component {b + 1}")
 

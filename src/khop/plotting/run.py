@@ -219,7 +219,8 @@ def plot_run_inputs(ds):
     fig, axes = _figure(
         max(1, len(rows)), sharex=True, top=0.75, hgap=0.4, right=_LEGEND_MARGIN if wide else 0.2
     )
-    dim = ds.sizes["component"]
+    # Inputs of another width than the states (B_i of shape N x m) lie along input_component.
+    dim = ds.sizes.get("input_component", ds.sizes["component"])
     colors = _colors(dim)
     for row, i in enumerate(rows):
         ax = axes[row, 0]

@@ -70,11 +70,15 @@ def design_table(design: DesignReport, summary: RunSummary) -> str:
 
     rows = []
     shown, which = _rows_shown(summary)
+    # A mixed team: each agent's group beside its label (its own model sets its bounds).
+    grouped = len({a["group"] for a in design["agents"]}) > 1
     for k in shown:
         d, s = design.agents[k], summary.agents[k]
+        group = [escape(d["group"])] if grouped else []
         rows.append(
             [
                 number(d["label"]),
+                *group,
                 number(d["estimators"]),
                 number(d["M_eigmin"]),
                 number(d["M_eigmax"]),
@@ -98,6 +102,7 @@ def design_table(design: DesignReport, summary: RunSummary) -> str:
         )
     header = [
         "agent l",
+        *(["group"] if grouped else []),
         "|K<sub>l</sub>|",
         "&lambda;<sub>min</sub>(M<sub>l</sub>)",
         "&lambda;<sub>max</sub>(M<sub>l</sub>)",

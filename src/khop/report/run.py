@@ -35,6 +35,7 @@ from khop.report.html import (
     number,
     verdict_tag,
 )
+from khop.report.team import team_table
 from khop.results.files import atomic_write
 
 if TYPE_CHECKING:
@@ -124,7 +125,7 @@ def run_report(result, figures: Mapping | None = None, *, summary: RunSummary | 
     meta = (
         f"{escape(sc.description)}<br>scheme {escape(summary['scheme'])}, controller fed by "
         f"{escape(summary['controller_feed'])}; n = {sc.network.n}, k = {sc.k}, "
-        f"model {escape(result.system.model.name)} (N = {result.system.model.dim}), "
+        f"model {escape(result.system.team.name)} (N = {result.system.team.dim}), "
         f"{escape(summary['method'])} "
         f"dt = {number(summary['dt'])}, T = {number(summary['T'])}"
     )
@@ -135,6 +136,7 @@ def run_report(result, figures: Mapping | None = None, *, summary: RunSummary | 
             _incomplete_banner(summary),
             "<h2>Summary</h2>",
             facts,
+            team_table(result.system),
             "<h2>Design and guarantees</h2>",
             "<p>Per target l: gains beside the lower bounds of Lemma 3 and Theorems 1 and 2, "
             "and the measured convergence times beside the bounds T<sub>x,l</sub>, "
@@ -215,7 +217,7 @@ def compare_report(comparison, figures: Mapping | None = None) -> str:
     from khop.results.summaries import design_report
 
     sc = comparison.scenario
-    model = comparison.khop.system.model
+    model = comparison.khop.system.team
     data = comparison.to_dict()
     if figures is None:
         figures = comparison.plot()

@@ -149,6 +149,14 @@ def disagreement(x, offsets: np.ndarray) -> tuple[np.ndarray, float]:
     return out, scale
 
 
+#: Why a team of several models, or one whose inputs act through ``B``, has no predicted rate.
+MIXED_TEAM = (
+    "the agents' models differ or their inputs act through B: the consensus estimate "
+    "(one A, u on every component) does not apply, and khop predicts no rate for this loop "
+    "(docs/design-notes.md, 'Heterogeneous teams')"
+)
+
+
 @dataclass(frozen=True, slots=True)
 class LinearRates:
     """The quantities of the consensus/formation estimate (module docstring)."""
@@ -179,7 +187,11 @@ def linear_rates(system, spectrum) -> LinearRates:
         moves its shape (``l_f > 0`` or ``A (c_i - c_j) != 0``: the formation
         is then no equilibrium of the law) or without ``lambda_2``.
     """
-    ctrl, model = system.controller, system.model
+    ctrl, team = system.controller, system.team
+    if ctrl.feedback is None or not team.is_homogeneous or team.has_input_matrix:
+        nan = float("nan")
+        return LinearRates(nan, nan, nan, None, None, MIXED_TEAM)
+    model = team.model
     K = np.asarray(ctrl.feedback, dtype=float)
     A = np.asarray(model.A, dtype=float)
     gain = float(np.linalg.eigvalsh((K + K.T) / 2.0)[0])

@@ -303,7 +303,7 @@ def _flocking_verdict(
 ) -> ObjectiveVerdict:
     """Flocking: the slowest mode's rate, the two errors at ``T``, no envelope."""
     system = result.system
-    ctrl, model = system.controller, system.model
+    ctrl, team = system.controller, system.team
     dim = ctrl.feedback.shape[0]
     half = dim // 2
     k_p, k_v = float(ctrl.feedback[half, 0]), float(ctrl.feedback[half, half])
@@ -311,7 +311,9 @@ def _flocking_verdict(
     double = np.zeros((dim, dim))
     double[:half, half:] = np.eye(half)
     rate = None
-    if model.lipschitz == 0 and np.array_equal(np.asarray(model.A), double):
+    # The modal rate is the identical double integrators' (u on the velocities, B = I).
+    plain = team.is_homogeneous and not team.has_input_matrix
+    if plain and team.model.lipschitz == 0 and np.array_equal(team.model.A, double):
         if spectrum.components > 1:
             rate = 0.0
         elif spectrum.nonzero is not None:

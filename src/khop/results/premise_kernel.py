@@ -28,6 +28,7 @@ def premise_pass(k, x, u, xhat, uhat, ptr, previous, has_previous, lo, hi, box_o
     numpy batches do; the two agree to round-off.
     """
     n, dim = x.shape
+    width = u.shape[1]  # m, the inputs' dimension (N without an input matrix)
     v2 = 0.0
     for ell in range(n):
         ex = 0.0
@@ -42,15 +43,16 @@ def premise_pass(k, x, u, xhat, uhat, ptr, previous, has_previous, lo, hi, box_o
             for c in range(dim):
                 d = xhat[p, c] - x[ell, c]
                 sx += d * d
-                e = uhat[p, c] - u[ell, c]
-                su += e * e
                 if box_on:
                     outside = max(outside, lo[c] - xhat[p, c], xhat[p, c] - hi[c])
+            for c in range(width):
+                e = uhat[p, c] - u[ell, c]
+                su += e * e
             ex += sx
             eu += su
         rate = 0.0
         size = 0.0
-        for c in range(dim):
+        for c in range(width):
             size += u[ell, c] * u[ell, c]
             if has_previous:
                 d = u[ell, c] - previous[ell, c]

@@ -172,6 +172,7 @@ class PremiseMonitor:
     target_ptr : ndarray of int, shape (n + 1,)
         Target ``l``'s pairs are ``target_ptr[l]:target_ptr[l + 1]``.
     dim : int
+        ``N``, the states' dimension.
     dt : float
     record_at : ndarray of int, shape (n_samples,)
         The recorded steps, for the per-interval ``||v||`` bound.
@@ -184,10 +185,13 @@ class PremiseMonitor:
     kernel : {"numpy", "numba"}, optional
         ``numba`` measures each step in one compiled pass (:func:`premise_pass`),
         ``numpy`` in batches; by default :func:`monitor_kernel`.
+    input_dim : int, optional
+        ``m``, the inputs' dimension (default ``N``).
     """
 
     def __init__(
-        self, target, target_ptr, dim, dt, record_at, *, box=None, weights=None, kernel=None
+        self, target, target_ptr, dim, dt, record_at, *, box=None, weights=None, kernel=None,
+        input_dim=None,
     ):
         self.target = np.asarray(target, dtype=np.intp)
         self.ptr = np.asarray(target_ptr, dtype=np.int64)
@@ -206,25 +210,27 @@ class PremiseMonitor:
         self.interval = np.full(len(self.record_at), np.nan)
         self.last_step = -1
         self.fill = 0
-        self._previous_u = np.zeros((n, dim))
+        width = dim if input_dim is None else int(input_dim)
+        self._previous_u = np.zeros((n, width))
         self._has_previous = False
         if self.kernel == "numba":
             self._pass = compiled_pass()
             self._slot = 0  # the recorded interval the current step falls in
             self._lo, self._hi = self.box if self.box is not None else (np.zeros(dim),) * 2
             return
-        per_step = (2 * n + 2 * p) * dim * 8
+        per_step = (n + p) * (dim + width) * 8
         self.capacity = int(max(1, min(BATCH_STEPS, BATCH_BYTES // max(per_step, 1))))
         c = self.capacity
-        self._x, self._u = np.empty((c, n, dim)), np.empty((c, n, dim))
-        self._xhat, self._uhat = np.empty((c, p, dim)), np.empty((c, p, dim))
+        self._x, self._u = np.empty((c, n, dim)), np.empty((c, n, width))
+        self._xhat, self._uhat = np.empty((c, p, dim)), np.empty((c, p, width))
         self._k = np.empty(c, dtype=np.int64)
         # Nonempty blocks, for per-target sums over pairs (reduceat needs them).
         self._live = np.flatnonzero(np.diff(self.ptr) > 0)
         self._starts = self.ptr[self._live]
 
     def update(self, k: int, x, u, xhat, uhat) -> None:
-        """Step ``k``'s arrays (``x, u`` shape (n, N), ``xhat, uhat`` shape (n_pairs, N)).
+        """Step ``k``'s arrays (``x`` (n, N), ``u`` (n, m), ``xhat`` (n_pairs, N), ``uhat``
+        (n_pairs, m)).
 
         Read now (numba) or copied (numpy): the caller may reuse its buffers.
         Steps must come in order.
@@ -378,9 +384,10 @@ def monitor_for(system, record_at: np.ndarray, *, part=None) -> PremiseMonitor:
     return PremiseMonitor(
         structure.target,
         structure.target_ptr,
-        system.model.dim,
+        system.team.dim,
         system.scenario.simulation.dt,
         record_at,
         box=premise_box(system),
         weights=weights,
+        input_dim=system.team.input_dim,
     )

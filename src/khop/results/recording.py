@@ -110,15 +110,23 @@ def dataset_layout(system, agents=None, pairs=None, *, centralised=False) -> Lay
     With every array recorded (``agents`` and ``pairs`` None) the layout is
     khop's since its first version: ``x, u (time, agent, component)``,
     ``xhat, uhat (time, pair, component)`` with coords ``estimator(pair)``,
-    ``target(pair)``.  With some agents recorded, ``x, u`` lie along
+    ``target(pair)``.  A team with inputs of another width than its
+    states (``B_i`` of shape ``N x m``, ``m < N``) has ``u, uhat`` along
+    ``input_component`` (``m``) instead, and a mixed team stores each agent's
+    ``group`` (its model's group name).  With some agents recorded, ``x, u`` lie along
     ``recorded_agent`` (their labels) and ``xhat, uhat`` along
     ``recorded_pair`` (the pairs' indices), with ``estimator`` and
     ``target`` along it.  The measures are always over ``agent`` or ``time``.
     """
     st, d, sc = system.structure, system.design, system.scenario
     labels = _coord_labels(st.network.labels)
-    dim = system.model.dim
+    team = system.team
+    dim, input_dim = team.dim, team.input_dim
     coords = {"agent": (("agent",), labels), "component": (("component",), np.arange(dim))}
+    inputs = "component"
+    if input_dim != dim:
+        inputs = "input_component"
+        coords[inputs] = ((inputs,), np.arange(input_dim))
     if agents is None:
         along, pair_dim = "agent", "pair"
         coords["pair"] = (("pair",), np.arange(st.n_pairs))
@@ -137,9 +145,9 @@ def dataset_layout(system, agents=None, pairs=None, *, centralised=False) -> Lay
     }
     series = {
         "x": (along, "component"),
-        "u": (along, "component"),
+        "u": (along, inputs),
         "xhat": (pair_dim, "component"),
-        "uhat": (pair_dim, "component"),
+        "uhat": (pair_dim, inputs),
         "state_error": ("agent",),
         "input_error": ("agent",),
         "objective_error": (),
@@ -217,10 +225,10 @@ class SampleRecorder:
     ):
         self.system, self.plan = system, plan
         self.path = None if path is None else Path(path)
-        n, dim = system.network.n, system.model.dim
+        n, dim, width = system.network.n, system.team.dim, system.team.input_dim
         m = n if plan.full else len(plan.agents)
         p = system.structure.n_pairs if plan.full else len(plan.pairs)
-        shapes = {"x": (m, dim), "u": (m, dim), "xhat": (p, dim), "uhat": (p, dim),
+        shapes = {"x": (m, dim), "u": (m, width), "xhat": (p, dim), "uhat": (p, width),
                   "state_error": (n,), "input_error": (n,), "objective_error": (),
                   "state_scale": (), "input_scale": ()}  # fmt: skip
         per_sample = sum(int(np.prod(s)) for s in shapes.values()) * FLOAT_BYTES + FLOAT_BYTES

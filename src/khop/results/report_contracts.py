@@ -34,6 +34,9 @@ class DesignAgent(Contract, frozen=True, kw_only=True):
     """
 
     label: described(Label, "the agent's label")
+    group: described(str, "the group of agents sharing l's model ('all' for one model)")
+    lipschitz: described(float, "l_f,l, the Lipschitz constant of l's own drift")
+    input_gain: described(float, "sigma_max(B_l), 1 without an input matrix")
     estimators: described(int, "|K_l|")
     M_eigmin: described(float | None, "lambda_min(M_l); null when nobody estimates l")
     M_eigmax: described(float | None, "lambda_max(M_l); null as M_eigmin")
@@ -84,7 +87,7 @@ class DesignReport(Contract, frozen=True, kw_only=True):
     n: described(int, "agents")
     G: described(tuple[tuple[float, ...], ...], "the N x N matrix G of the observers")
     G_condition: described(float, "largest eigenvalue of G^T A + A^T G - 2 G^T G (< 0 needed)")
-    lipschitz: described(float, "l_f, the drift's Lipschitz constant")
+    lipschitz: described(float, "l_f, the drift's Lipschitz constant (the largest over groups)")
     input_bound: described(
         float | None,
         "d_utilde, the bound on the input estimation error: the largest over agents (each "

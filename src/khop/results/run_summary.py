@@ -68,7 +68,7 @@ def run_summary(result, *, T_scenario: float | None = None) -> RunSummary:
     zx = converged_at(t, ex, EXACT_RTOL * max(result.state_scale(), 1e-300))
     zu = converged_at(t, eu, EXACT_RTOL * max(result.input_scale(), 1e-300))
     labels = system.structure.network.labels
-    T, dt, dim, method = sc.simulation.T, sc.simulation.dt, system.model.dim, sc.simulation.method
+    T, dt, dim, method = sc.simulation.T, sc.simulation.dt, system.team.dim, sc.simulation.method
     interval = sc.simulation.record_every * dt  # how finely a convergence time is known
     modelled = perturbation(system.loop)
     premises = _premises(result)
@@ -85,7 +85,10 @@ def run_summary(result, *, T_scenario: float | None = None) -> RunSummary:
         p = premises.agent(i)
         judged.append(p)
         floors = (
-            (euler_floor(d.theta[i], dt, size, dim), euler_floor(d.pi[i], dt, size, dim))
+            (
+                euler_floor(d.theta[i], dt, size, dim),
+                euler_floor(d.pi[i], dt, size, system.team.input_dim),
+            )
             if method == "euler"
             else (None, None)
         )
@@ -200,7 +203,7 @@ def _premises(result) -> JudgedPremises:
     sim = system.scenario.simulation
     excess = (
         euler_rate_excess(system.controller, system.structure, system.design.theta,
-                          system.model.dim)
+                          system.team.dim)
         if sim.method == "euler"
         else None
     )  # fmt: skip

@@ -222,6 +222,9 @@ def design_report(target: Scenario | System, agents=None) -> DesignReport:
         "Tu_bound": tu,
     }
     always_finite = {"omega", "theta", "pi"}
+    team = system.team
+    lipschitz = team.per_agent(lambda m: m.lipschitz)
+    input_gain = team.per_agent(lambda m: m.input_gain)
     rows = []
     for i in select_agents(system, agents).tolist():
         row = {
@@ -229,14 +232,23 @@ def design_report(target: Scenario | System, agents=None) -> DesignReport:
             for key, values in columns.items()
             if key != "estimators"
         }
-        rows.append(DesignAgent(label=label(labels[i]), estimators=int(d.block_size[i]), **row))
+        rows.append(
+            DesignAgent(
+                label=label(labels[i]),
+                group=team.names[int(team.group[i])],
+                lipschitz=float(lipschitz[i]),
+                input_gain=float(input_gain[i]),
+                estimators=int(d.block_size[i]),
+                **row,
+            )
+        )
     return DesignReport(
         scenario=scenario.name,
         scheme=st.scheme,
         n=int(st.network.n),
         G=tuple(tuple(row) for row in d.G.tolist()),
         G_condition=float(d.g_condition),
-        lipschitz=float(d.lipschitz),
+        lipschitz=float(np.max(lipschitz, initial=0.0)),
         input_bound=largest(d.input_bound),
         input_rate_bound=largest(d.input_rate_bound),
         input_bound_auto=scenario.observer.input_bound == "auto",

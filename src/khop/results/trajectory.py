@@ -64,7 +64,9 @@ def recorded_steps(total: int, record_every: int) -> np.ndarray:
     return at if at[-1] == total else np.append(at, total)
 
 
-def agent_sample_bytes(block_sizes: np.ndarray, dim: int) -> np.ndarray:
+def agent_sample_bytes(
+    block_sizes: np.ndarray, dim: int, input_dim: int | None = None
+) -> np.ndarray:
     """Bytes one sample of each agent's full arrays takes: ``x_l, u_l`` and its estimates.
 
     Parameters
@@ -72,13 +74,17 @@ def agent_sample_bytes(block_sizes: np.ndarray, dim: int) -> np.ndarray:
     block_sizes : ndarray of int, shape (n,)
         ``|K_l|``, the estimators of each agent (:meth:`PairStructure.block_sizes`).
     dim : int
+        ``N``.
+    input_dim : int, optional
+        ``m`` (default ``N``).
 
     Returns
     -------
     ndarray of int, shape (n,)
-        ``2 N (1 + |K_l|)`` values of :data:`FLOAT_BYTES` each.
+        ``(N + m) (1 + |K_l|)`` values of :data:`FLOAT_BYTES` each.
     """
-    return 2 * dim * (1 + np.asarray(block_sizes, dtype=np.int64)) * FLOAT_BYTES
+    width = dim + (dim if input_dim is None else input_dim)
+    return width * (1 + np.asarray(block_sizes, dtype=np.int64)) * FLOAT_BYTES
 
 
 def measures_sample_bytes(n: int) -> int:
@@ -196,15 +202,21 @@ class ArrayRecorder:
         The times that will be recorded.
     n, n_pairs, dim : int
     steps_total : int
+    input_dim : int, optional
+        ``m``, the width of ``u`` and ``uhat`` (default ``N``).
     """
 
-    def __init__(self, t: np.ndarray, n: int, n_pairs: int, dim: int, steps_total: int):
+    def __init__(
+        self, t: np.ndarray, n: int, n_pairs: int, dim: int, steps_total: int,
+        input_dim: int | None = None,
+    ):  # fmt: skip
         self.t = t
         self.steps_total = steps_total
+        width = dim if input_dim is None else input_dim
         self.x = np.empty((len(t), n, dim))
-        self.u = np.empty_like(self.x)
+        self.u = np.empty((len(t), n, width))
         self.xhat = np.empty((len(t), n_pairs, dim))
-        self.uhat = np.empty_like(self.xhat)
+        self.uhat = np.empty((len(t), n_pairs, width))
         self.count = 0
         self.engine_info: dict | None = None  # set by an engine before close
         self.premises = None  # a PremiseMeasures, set by an engine before close
@@ -312,11 +324,11 @@ def check_recording(system) -> None:
     machine's available memory (:func:`available_memory`);
     where that is unknown, nothing is refused.
     """
-    sim, st, dim = system.scenario.simulation, system.structure, system.model.dim
+    sim, st, dim = system.scenario.simulation, system.structure, system.team.dim
     out = system.scenario.output
     n = st.network.n
     samples = len(run_length(sim.T, sim.dt, sim.record_every)[1])
-    per_agent = samples * agent_sample_bytes(st.block_sizes(), dim)
+    per_agent = samples * agent_sample_bytes(st.block_sizes(), dim, system.team.input_dim)
     base = samples * measures_sample_bytes(n)
     full = base + int(per_agent.sum())
     index = {lab: i for i, lab in enumerate(st.network.labels)}
@@ -368,7 +380,8 @@ def plan_recording(system) -> RecordingPlan:
     total, at = run_length(sim.T, sim.dt, sim.record_every)
     times = step_times(at, sim.dt)
     n = st.network.n
-    per_agent = len(times) * agent_sample_bytes(st.block_sizes(), system.model.dim)
+    team = system.team
+    per_agent = len(times) * agent_sample_bytes(st.block_sizes(), team.dim, team.input_dim)
     base = len(times) * measures_sample_bytes(n)
     if base + int(per_agent.sum()) <= out.max_bytes:
         return RecordingPlan(times, total, None, None, base + int(per_agent.sum()))

@@ -20,17 +20,16 @@ from khop.scenario.schema import (
     CONTROLLER_NAMES,
     DISTURBANCE_TYPES,
     METHOD_NAMES,
-    MODEL_NAMES,
     SCHEME_NAMES,
     AgentsSpec,
     CommunicationSpec,
     DisturbanceSpec,
-    FlockingGain,
     NetworkSpec,
     ScenarioSpec,
     SimulationSpec,
     Uniform,
 )
+from khop.scenario.team_checks import check_team
 
 __all__ = ["MAX_STEPS", "check_values", "delay_steps", "network_source"]
 
@@ -77,16 +76,11 @@ def check_values(spec: ScenarioSpec) -> None:
                 "as text; relabel the agents (e.g. nx.convert_node_labels_to_integers)"
             )
         seen[str(lab)] = lab
-    _check_name(agents.model, MODEL_NAMES, "[agents] model")
     _check_name(ctrl.type, CONTROLLER_NAMES, "[controller] type")
     _check_name(obs.scheme, SCHEME_NAMES, "[observer] scheme")
     _check_name(sim.method, METHOD_NAMES, "[simulation] method")
     _check_name(spec.deploy.mode, ("sync", "async"), "[deploy] mode")
     _check_name(spec.deploy.on_loss, ("stop", "continue"), "[deploy] on_loss")
-    if agents.A is not None:
-        _check_shape(agents.A, (dim, dim), "[agents] A", f"a {dim} x {dim} matrix for dim = {dim}")
-    elif agents.model == "linear":
-        raise KhopInputError("[agents] A is required for model = 'linear'; give an N x N matrix")
     gen = spec.network.generator
     if gen is not None and gen.component == "largest":
         per_agent = [
@@ -110,19 +104,7 @@ def check_values(spec: ScenarioSpec) -> None:
         _check_shape(
             agents.x0, (n, dim), "[agents] x0", f"one row of {dim} numbers per agent ({n} agents)"
         )
-    if ctrl.type == "flocking" and agents.model != "double_integrator":
-        raise KhopInputError(
-            "[controller] type = 'flocking' needs [agents] model = 'double_integrator' "
-            f"(x = [position, velocity]), got {agents.model!r}"
-        )
-    if isinstance(ctrl.gain, FlockingGain) and ctrl.type != "flocking":
-        raise KhopInputError(
-            "[controller] gain is a table, which only flocking takes; give one number > 0"
-        )
-    if isinstance(ctrl.gain, float) and not ctrl.gain > 0:
-        raise KhopInputError(
-            f"[controller] gain = {ctrl.gain!r} is not a positive number; it must be > 0"
-        )
+    check_team(agents, ctrl, None if spec.network.generator is not None else spec.network.labels)
     if (ctrl.task_edges is None) == (ctrl.task is None):
         raise KhopInputError(
             "[controller] give the task graph one way: task_edges = [[a, b], ...] or "
@@ -137,8 +119,11 @@ def check_values(spec: ScenarioSpec) -> None:
             )
     if isinstance(ctrl.offsets, tuple):
         # A flock's offsets are positions only: the first half of the state.
-        width = dim // 2 if ctrl.type == "flocking" else dim
-        positions = "positions " if ctrl.type == "flocking" else ""
+        second_order = ctrl.type == "flocking" or (
+            ctrl.type == "formation" and not isinstance(ctrl.gain, (int, float, type(None)))
+        )
+        width = dim // 2 if second_order else dim
+        positions = "positions " if second_order else ""
         _check_shape(
             ctrl.offsets,
             (n, width),

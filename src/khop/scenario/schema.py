@@ -20,6 +20,7 @@ __all__ = [
     "MODEL_NAMES",
     "SCHEME_NAMES",
     "AgentsSpec",
+    "GroupSpec",
     "ControllerSpec",
     "FlockingGain",
     "COMPONENT_NAMES",
@@ -46,7 +47,7 @@ __all__ = [
 # Names the numeric layers implement; tests check that each list equals its
 # registry (khop.control.dynamics.MODELS, ...), which this layer cannot import.
 MODEL_NAMES = ("single_integrator", "double_integrator", "linear", "sinusoidal", "saturated")
-CONTROLLER_NAMES = ("consensus", "formation", "flocking")
+CONTROLLER_NAMES = ("consensus", "formation", "flocking", "linear")
 SCHEME_NAMES = ("khop", "predecessor")
 METHOD_NAMES = ("euler", "implicit")
 
@@ -180,24 +181,55 @@ class DisturbanceSpec(_Spec, kw_only=True):
     agents: _described(tuple[Label, ...] | None, "the agents it acts on (default: all)") = None
 
 
+Amplitude = Annotated[
+    float | tuple[float, ...] | None,
+    Meta(
+        description="drift amplitude a of the nonlinear models (l_f = max |a|): one number, "
+        "or one per component (negative for a drag, 0 where the drift does not act)"
+    ),
+]
+
+
+class GroupSpec(_Spec, kw_only=True):
+    """``[[agents.group]]``: agents that share a model (any key left out is the top level's)."""
+
+    name: _described(str | None, "the group's name, in reports (default 'group 1', ...)") = None
+    agents: _described(tuple[Label, ...], "the agents in the group, by label")
+    model: _optional(str, "the group's model, one of " + ", ".join(MODEL_NAMES)) = None
+    A: _described(Matrix | None, "N x N matrix of x' = f(x) + A x + B u") = None
+    B: _described(Matrix | None, "N x m input matrix, full column rank (default I)") = None
+    amplitude: Amplitude = None
+
+
 class AgentsSpec(_Spec, kw_only=True):
-    """``[agents]``: the agents' model and initial states."""
+    """``[agents]``: the agents' model(s) and initial states."""
 
     dim: _described(int, "N, the state dimension, an integer 1..1000", gt=0, le=1000) = 2
-    model: _named("the agent model", MODEL_NAMES) = "single_integrator"
-    A: _described(Matrix | None, "N x N matrix of x' = f(x) + A x + u") = None
-    amplitude: Annotated[
-        Annotated[float, Meta(ge=0)] | None,
-        Meta(description="drift amplitude a of the nonlinear models (l_f = |a|), >= 0"),
-    ] = None
+    model: _optional(
+        str,
+        "the agent model, one of " + ", ".join(MODEL_NAMES) + " (default single_integrator; "
+        "with groups, the model of the agents in none, if given)",
+    ) = None
+    A: _described(Matrix | None, "N x N matrix of x' = f(x) + A x + B u") = None
+    B: _described(Matrix | None, "N x m input matrix, full column rank (default I)") = None
+    amplitude: Amplitude = None
+    group: _described(
+        tuple[GroupSpec, ...] | None,
+        "[[agents.group]] tables: groups of agents with their own model, A, B, amplitude",
+    ) = None
     x0: _described(Matrix | Uniform, "one row of N numbers per agent, or {uniform = [lo, hi]}") = (
         msgspec.field(default_factory=lambda: Uniform(uniform=(-5.0, 5.0)))
     )
     disturbance: _described(
         DisturbanceSpec | tuple[DisturbanceSpec, ...] | None,
-        "d_i(t) added to the plant, x' = f(x) + A x + u + d: a table {type = ...}, or a list "
+        "d_i(t) added to the plant, x' = f(x) + A x + B u + d: a table {type = ...}, or a list "
         "of them (summed); the observers know nothing of it",
     ) = None
+
+    @property
+    def model_name(self) -> str:
+        """The top-level model, ``single_integrator`` when none is given."""
+        return "single_integrator" if self.model is None else self.model
 
 
 class TaskSpec(_Spec, kw_only=True):
@@ -231,7 +263,19 @@ class ControllerSpec(_Spec, kw_only=True):
         Matrix | OffsetsSpec | None,
         "formation or flocking offsets: one row per agent, or {shape = ...}",
     ) = None
-    gain: _described(float | FlockingGain | None, "controller gain, > 0") = None
+    gain: _described(
+        float | FlockingGain | None,
+        "controller gain, > 0; a table {position, velocity, damping} for flocking or a "
+        "second-order formation",
+    ) = None
+    feedback: _described(
+        Matrix | dict[str, Matrix] | None,
+        "type = 'linear': K_i, an m x N matrix for every agent or a table {group = matrix}",
+    ) = None
+    damping: _described(
+        Matrix | dict[str, Matrix] | None,
+        "type = 'linear': D_i, an m x N matrix or a table {group = matrix} (default 0)",
+    ) = None
 
 
 Gain = _described(

@@ -46,6 +46,7 @@ from khop.scenario.schema import (
     ScenarioSpec,
     SimulationSpec,
 )
+from khop.scenario.state_space import model_groups
 
 __all__ = [
     "Scenario",
@@ -120,8 +121,12 @@ class Scenario:
         A=None,
         dim: int | None = None,
         amplitude: float | None = None,
+        models=None,
+        B=None,
         offsets=None,
         gain=None,
+        feedback=None,
+        damping=None,
         observer: Mapping[str, Any] | None = None,
         simulation: Mapping[str, Any] | None = None,
         communication: Mapping[str, Any] | None = None,
@@ -148,10 +153,23 @@ class Scenario:
         dim : int, optional
             ``N``; read from ``x0`` when it is an array, else 2 (4 for a
             double integrator).
-        amplitude : float, optional
-            Drift amplitude of the nonlinear models.
+        amplitude : float or sequence of float, optional
+            Drift amplitude of the nonlinear models (one, or one per component).
+        models : mapping of label to model, or sequence of models, optional
+            Each agent's own model (agents it omits take ``model``): a
+            ``control.StateSpace`` (anything with ``.A``, ``.B`` and a
+            continuous ``.dt``; ``.C`` and ``.D`` are ignored) or a
+            :class:`khop.control.dynamics.AgentModel`.  Agents sharing one
+            model object form one ``[[agents.group]]``
+            (:mod:`khop.scenario.state_space`).
+        B : array_like, shape (N, m), optional
+            The input matrix of ``model`` (default ``I``).
         gain : float or mapping, optional
-            ``[controller] gain`` (a table ``{position, velocity, damping}`` for flocking).
+            ``[controller] gain`` (a table ``{position, velocity, damping}`` for flocking or a
+            second-order formation).
+        feedback, damping : array_like of shape (m, N), or mapping of group name to one
+            ``K_i`` and ``D_i`` of ``controller = "linear"`` (groups of ``models`` are named
+            ``group 1``, ``group 2``, ... in first-use order).
         observer, simulation, communication : mapping, optional
             Keys of the ``[observer]``, ``[simulation]`` and ``[communication]`` tables.
         disturbance : mapping or sequence of mappings, optional
@@ -192,6 +210,13 @@ class Scenario:
             agents["A"] = A
         if amplitude is not None:
             agents["amplitude"] = amplitude
+        if B is not None:
+            agents["B"] = B
+        if models is not None:
+            agents["group"] = model_groups(models, list(graph.nodes()), key)
+            covered = sum(len(g["agents"]) for g in agents["group"])
+            if covered == graph.number_of_nodes() and model == "single_integrator":
+                del agents["model"]  # every agent has its own: no default model for the rest
         if disturbance is not None:
             agents["disturbance"] = _relabelled(disturbance, key)
         ctrl: dict[str, Any] = {"type": controller, "task_edges": task_edges}
@@ -199,6 +224,9 @@ class Scenario:
             ctrl["offsets"] = offsets
         if gain is not None:
             ctrl["gain"] = dict(gain) if isinstance(gain, Mapping) else gain
+        for which, value in (("feedback", feedback), ("damping", damping)):
+            if value is not None:
+                ctrl[which] = dict(value) if isinstance(value, Mapping) else value
         data = {
             "name": name,
             "seed": seed,

@@ -266,6 +266,9 @@ class ChannelRuntime:
         relayed = source >= n_pairs
         own = relayed & (st.estimator[pair] == st.target[pair])
         self.estimate_at = np.flatnonzero(~relayed)
+        # Whose estimate each estimate term carries (a pair's target): its model advances it.
+        self.estimate_targets = st.target[source[self.estimate_at]]
+        self.estimate_models = None  # khop.control.team.RowModels, set by the first use
         self.relay_at = np.flatnonzero(relayed & ~own)
         self.own_at = np.flatnonzero(own)
         self.own_source = source[self.own_at] - n_pairs

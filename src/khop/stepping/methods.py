@@ -34,6 +34,7 @@ import numpy as np
 from khop.control.controllers import TaskController
 from khop.control.dynamics import AgentModel
 from khop.control.observer import ObserverGains, observer_rates
+from khop.control.team import RowModels, Team
 from khop.errors import KhopInputError
 from khop.network.graph import PairStructure
 from khop.scenario.schema import CommunicationSpec
@@ -63,7 +64,12 @@ __all__ = [
 
 @dataclass(frozen=True, slots=True, eq=False)
 class ClosedLoop:
-    """Everything a step needs: the pair structure, the model, the controller, the gains.
+    """Everything a step needs: the pair structure, the team, the controller, the gains.
+
+    ``team`` is every agent's model (:class:`~khop.control.team.Team`; an
+    :class:`~khop.control.dynamics.AgentModel` is taken as everyone's); the
+    loop keeps the models of its rows: ``plants`` (one row per agent) and
+    ``targets`` (one row per pair, its target's model).
 
     With ``centralised=True`` the controller is fed true states everywhere (the
     reference that the observers are compared against); the observers still
@@ -74,12 +80,20 @@ class ClosedLoop:
     """
 
     structure: PairStructure
-    model: AgentModel
+    team: Team
     controller: TaskController
     gains: ObserverGains
     centralised: bool = False
     communication: CommunicationSpec | None = None
     disturbance: Disturbances | None = None
+    plants: RowModels = field(init=False, repr=False)
+    targets: RowModels = field(init=False, repr=False)
+
+    def __post_init__(self):
+        if isinstance(self.team, AgentModel):  # the paper's team: one model for everyone
+            object.__setattr__(self, "team", Team.homogeneous(self.team, self.structure.network.n))
+        object.__setattr__(self, "plants", self.team.agents)
+        object.__setattr__(self, "targets", self.team.rows(self.structure.target))
 
     @property
     def perturbed(self) -> bool:
@@ -88,7 +102,7 @@ class ClosedLoop:
         return self.communication is not None or self.disturbance is not None
 
     def input(self, x: np.ndarray, xhat: np.ndarray) -> np.ndarray:
-        """Control inputs from true neighbour states and estimates, shape (n, N)."""
+        """Control inputs from true neighbour states and estimates, shape (n, m)."""
         if self.centralised:
             return self.controller.centralised_input(x)
         return self.controller.input(x, xhat)
@@ -104,13 +118,14 @@ class LoopState:
     Attributes
     ----------
     x : ndarray, shape (n, N)
-    xhat, uhat : ndarray, shape (n_pairs, N)
+    xhat : ndarray, shape (n_pairs, N)
+    uhat : ndarray, shape (n_pairs, m)
     warm : tuple of ActiveSets, optional
         The implicit method's warm start (state observer, input observer):
         solver bookkeeping, not part of the dynamics.
     resolved : int
         Blocks the implicit step had to re-solve (0 once every error slides).
-    u : ndarray, shape (n, N), optional
+    u : ndarray, shape (n, m), optional
         The control input at this state, when the step that made it had to
         compute it anyway (the implicit input observer needs ``u(t+h)``).
     k : int
@@ -170,24 +185,32 @@ def euler_init(loop: ClosedLoop, dt: float) -> EulerKernel | None:
     """The fused kernel's layout and buffers for this run, or ``None`` for the numpy path.
 
     :func:`kernel_choice` decides (numba for large runs, or
-    ``KHOP_KERNEL``).  The kernel computes a linear drift ``A xhat`` itself;
-    a nonlinear model's drift is computed with numpy and passed in.
+    ``KHOP_KERNEL``).  The kernel computes a linear drift ``A_l xhat`` and the
+    input term ``B_l uhat`` itself, with each target's model; a nonlinear
+    model's drift is computed with numpy and passed in.
     """
-    st, model = loop.structure, loop.model
+    st, team = loop.structure, loop.team
     if kernel_choice(st.n_pairs) == "numpy":
         return None
     gains = loop.gains.per_target(st)
     if gains is None:  # gains that vary within a block: only numpy handles them
         return None
-    linear = None if model.is_zero or model.nonlinearity else model.A
-    return EulerKernel.build(st, loop.gains.G, linear, *gains)
+    models = team.models
+    linear = None
+    if not any(m.nonlinearity for m in models) and any(np.any(m.A) for m in models):
+        linear = np.stack([m.A for m in models])
+    B = np.stack([m.input_matrix for m in models]) if team.has_input_matrix else None
+    return EulerKernel.build(st, loop.gains.G, linear, *gains, B=B, block_model=team.group)
 
 
 def plant_step(
-    model: AgentModel, x: np.ndarray, u: np.ndarray, dt: float, disturbance: np.ndarray | None
+    plants: RowModels, x: np.ndarray, u: np.ndarray, dt: float, disturbance: np.ndarray | None
 ) -> np.ndarray:
-    """``x + dt (f(x) + A x + u + d)``, the explicit plant step of both methods, (n, N)."""
-    x_dot = u if model.is_zero else model.drift(x) + u
+    """``x + dt (f_i(x) + A_i x + B_i u + d)``, the explicit plant step of both methods, (n, N).
+
+    ``plants`` gives each row's model (:attr:`ClosedLoop.plants`).
+    """
+    x_dot = plants.rate(x, u)
     if disturbance is not None:
         x_dot = x_dot + disturbance
     return x + dt * x_dot
@@ -206,19 +229,19 @@ def euler_step(
     With ``aux`` from :func:`euler_init` the observers take the fused kernel
     (the same floats); the returned estimates then live in ``aux``'s buffers
     and are overwritten two steps later (:class:`Method`, "Buffer
-    lifetimes").  ``disturbance``, shape (n, N), enters the plant only.
+    lifetimes").  ``u``, shape (n, m); ``disturbance``, shape (n, N), enters the plant only.
     """
-    model = loop.model
     fused = None
     if aux is not None:
-        drift = model.drift(state.xhat) if model.nonlinearity else None
+        nonlinear = any(m.nonlinearity for m in loop.team.models)
+        drift = loop.targets.drift(state.xhat) if nonlinear else None
         fused = aux.advance(state.x, u, state.xhat, state.uhat, dt, drift)
     if fused is None:  # the numpy path, or a non-finite value for numpy to report
         xhat_dot, uhat_dot = observer_rates(
-            loop.structure, model, loop.gains, state.x, u, state.xhat, state.uhat
+            loop.structure, loop.targets, loop.gains, state.x, u, state.xhat, state.uhat
         )
         fused = state.xhat + dt * xhat_dot, state.uhat + dt * uhat_dot
-    x_next = plant_step(model, state.x, u, dt, disturbance)
+    x_next = plant_step(loop.plants, state.x, u, dt, disturbance)
     return LoopState(x=x_next, xhat=fused[0], uhat=fused[1], k=state.k + 1)
 
 
@@ -252,11 +275,13 @@ def implicit_init(loop: ClosedLoop, dt: float, coupling=None) -> ImplicitBlocks:
     st, g = loop.structure, loop.gains
     coupling = st if coupling is None else coupling
     omega, theta, pi = g.by_target(st)
-    dim = loop.model.dim
+    dim, input_dim = loop.team.dim, loop.team.input_dim
     pieces = Pieces.of(coupling)  # both observers solve per piece of the same M_l
     return ImplicitBlocks(
         state=BlockLassoSet.build(coupling, dim, g.G, dt * omega, dt * theta, pieces),
-        input=BlockLassoSet.build(coupling, dim, None, np.zeros(len(omega)), dt * pi, pieces),
+        input=BlockLassoSet.build(
+            coupling, input_dim, None, np.zeros(len(omega)), dt * pi, pieces
+        ),
     )
 
 
@@ -270,18 +295,17 @@ def implicit_step(
 ) -> LoopState:
     """One semi-implicit step: explicit plant, implicit sign terms in both observers.
 
-    1. ``x+ = x + h (f(x) + A x + u + d)`` (``d`` the ``disturbance``, if any).
-    2. State observer: with ``r = x_l+ - xhat - h (f(xhat) + A xhat + uhat)``
+    1. ``x+ = x + h (f_i(x) + A_i x + B_i u + d)`` (``d`` the ``disturbance``, if any).
+    2. State observer: with ``r = x_l+ - xhat - h (f_l(xhat) + A_l xhat + B_l uhat)``
        per pair, solve each target's lasso for ``w = (M ⊗ G) x~+`` and set
        ``xhat+ = x_l+ - x~+``.
     3. ``u+ = q(x+, xhat+)``, the input the agents apply next.
     4. Input observer: with ``r = u_l+ - uhat``, solve for ``(M ⊗ I) u~+``
        and set ``uhat+ = u_l+ - u~+``.
     """
-    st, model = loop.structure, loop.model
-    drift = None if model.is_zero else model.drift
-    x_next = plant_step(model, state.x, u, dt, disturbance)
-    explicit = state.uhat if drift is None else drift(state.xhat) + state.uhat
+    st = loop.structure
+    x_next = plant_step(loop.plants, state.x, u, dt, disturbance)
+    explicit = loop.targets.explicit(state.xhat, state.uhat)
     true_next = np.take(x_next, st.target, axis=0)
     r, scaled = blocks.work(true_next.shape)  # r is read only within this step
     np.subtract(true_next, state.xhat, out=r)
@@ -294,7 +318,9 @@ def implicit_step(
 
     u_next = loop.input(x_next, xhat_next)
     u_true = np.take(u_next, st.target, axis=0)
-    r_u = np.subtract(u_true, state.uhat, out=scaled).ravel()
+    # The input estimates are (n_pairs, m): the work array fits them only when m = N.
+    into = scaled if u_true.shape == scaled.shape else None
+    r_u = np.subtract(u_true, state.uhat, out=into).ravel()
     warm_u = blocks.input.cold_start(r_u) if state.warm is None else state.warm[1]
     err_u, warm_u, bad_u = blocks.input.step(r_u, warm_u)
     uhat_next = u_true if err_u is None else u_true - err_u.reshape(u_true.shape)

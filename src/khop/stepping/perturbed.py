@@ -293,20 +293,20 @@ def _euler_channel(loop: ClosedLoop, aux: PerturbedAux, state: LoopState, dt, u,
     xi = summed_received(ch.terms, ch.received("x", state.x, k, k), state.xhat)
     rho = summed_received(ch.terms, ch.received("u", u, k, k), state.uhat)
     xhat_dot, uhat_dot = rates_from_innovations(
-        xi, rho, g.omega, g.theta, g.pi, g.G, loop.model, state.xhat, state.uhat
+        xi, rho, g.omega, g.theta, g.pi, g.G, loop.targets, state.xhat, state.uhat
     )
-    x_next = plant_step(loop.model, state.x, u, dt, d)
+    x_next = plant_step(loop.plants, state.x, u, dt, d)
     return LoopState(x_next, state.xhat + dt * xhat_dot, state.uhat + dt * uhat_dot, k=k + 1)
 
 
 def _implicit_channel(loop, aux: PerturbedAux, state: LoopState, dt, u, d) -> LoopState:
     """One implicit step through the channel, joint or per pair (module docstring)."""
-    ch, k, model = aux.channel, state.k, loop.model
+    ch, k = aux.channel, state.k
     joint = isinstance(aux.inner, _Joint)
     blocks = aux.inner.blocks if joint else aux.inner
-    x_next = plant_step(model, state.x, u, dt, d)
+    x_next = plant_step(loop.plants, state.x, u, dt, d)
     ch.push("x", k + 1, x_next)
-    explicit = state.uhat if model.is_zero else model.drift(state.xhat) + state.uhat
+    explicit = loop.targets.explicit(state.xhat, state.uhat)
     warm = state.warm
     solved = []
     u_next = None
@@ -343,14 +343,17 @@ def _joint_target(loop, aux: PerturbedAux, k: int, kind, own, dt):
 
 def _own_target(loop, aux: PerturbedAux, k: int, kind, own, dt):
     """``c_p``, the mean of what pair ``p`` received, where the true value stood; no shift."""
-    ch, model = aux.channel, loop.model
+    ch = aux.channel
     received = ch.received(kind, own, k, k + 1)
     if kind == "x":
         # A neighbour's estimate of step k, advanced by the explicit part of its own
-        # update (f(E) + A E + Uhat, all in its messages): what it will be at k + 1
-        # once it agrees, so that the step's lag leaves no floor of its own.
+        # update (f_l(E) + A_l E + B_l Uhat, all in its messages, l the estimate's
+        # target): what it will be at k + 1 once it agrees, so that the step's lag
+        # leaves no floor of its own.
         est, u_est = ch.estimates("x", k), ch.estimates("u", k)
-        ahead = u_est if model.is_zero else model.drift(est) + u_est
+        if ch.estimate_models is None:
+            ch.estimate_models = loop.team.rows(ch.estimate_targets)
+        ahead = ch.estimate_models.explicit(est, u_est)
         received[ch.estimate_at] += dt * ahead
     mean = summed_received(ch.terms, received, np.zeros((len(ch.terms.order), own.shape[1])))
     mean /= loop.structure.M.diagonal()[:, None]

@@ -127,7 +127,8 @@ class Comparison:
         if scheme not in ("khop", "predecessor"):
             raise KhopInputError(f"no observer communication for {scheme!r}")
         result = getattr(self, scheme)
-        return communication_load(result.system.structure, result.system.model.dim)
+        team = result.system.team
+        return communication_load(result.system.structure, team.dim, team.input_dim)
 
     def final_gap(self) -> FinalGap:
         """Final configurations of the observer-fed runs against the centralised one.
@@ -192,8 +193,9 @@ class Comparison:
             objective=sc.controller.type,
             n=int(sc.network.n),
             k=int(sc.k),
-            dim=int(self.khop.system.model.dim),
-            model=self.khop.system.model.name,
+            dim=int(self.khop.system.team.dim),
+            input_dim=int(self.khop.system.team.input_dim),
+            model=self.khop.system.team.name,
             method=sc.simulation.method,
             scenario_method=self.scenario_method or sc.simulation.method,
             dt=sc.simulation.dt,
@@ -220,7 +222,7 @@ class Comparison:
         load = self.communication(name)
         labels = result.system.structure.network.labels
         sent = load.floats_sent()
-        N = load.dim
+        item = load.dim + load.input_dim  # a state and an input: N + m floats
         agents = []
         rows = zip(summary.agents, des.agents, distances, strict=True)
         for i, (s, d, distance) in enumerate(rows):
@@ -236,9 +238,9 @@ class Comparison:
                         Send(
                             to=label(labels[load.receiver[e]]),
                             floats=int(load.floats[e]),
-                            own=2 * N,
-                            relayed=2 * N * int(load.relayed[e]),
-                            estimates=2 * N * int(load.shared_estimates[e]),
+                            own=item,
+                            relayed=item * int(load.relayed[e]),
+                            estimates=item * int(load.shared_estimates[e]),
                         )
                         for e in links
                     ),
@@ -277,7 +279,7 @@ class Comparison:
         result = self.centralised
         summary = result.summary()
         labels = result.system.structure.network.labels
-        N = result.system.model.dim
+        N = result.system.team.dim
         src, dst = _centralised_links(result)
         agents = []
         for i, s in enumerate(summary.agents):

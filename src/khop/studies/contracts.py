@@ -195,7 +195,8 @@ class ComparisonReport(Contract, frozen=True, kw_only=True):
     n: described(int, "agents")
     k: described(int, "the hop radius")
     dim: described(int, "N, the state dimension")
-    model: described(str, "the agent model")
+    input_dim: described(int, "m, the input dimension (N without input matrices)")
+    model: described(str, "the agent model ('mixed: ...' with each group's for a mixed team)")
     method: described(Literal[METHOD_NAMES], "the time-stepping method of all three runs")
     scenario_method: described(
         Literal[METHOD_NAMES], "the scenario's own method (compare runs implicit unless asked)"

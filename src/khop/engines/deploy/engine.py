@@ -120,11 +120,15 @@ def spread(values) -> dict:
     return {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max())}
 
 
-def gather_sample(plans, rows, n_pairs: int, dim: int):
-    """Full ``x, u, xhat, uhat`` of one sample from each agent's ``(x, u, xhat, uhat)`` rows."""
-    n = len(plans)
-    x, u = np.empty((n, dim)), np.empty((n, dim))
-    xhat, uhat = np.empty((n_pairs, dim)), np.empty((n_pairs, dim))
+def gather_sample(plans, rows, n_pairs: int, dim: int, input_dim: int | None = None):
+    """Full ``x, u, xhat, uhat`` of one sample from each agent's ``(x, u, xhat, uhat)`` rows.
+
+    ``dim`` is ``N`` (the width of ``x`` and ``xhat``), ``input_dim`` is ``m``
+    (of ``u`` and ``uhat``; default ``N``).
+    """
+    n, m = len(plans), dim if input_dim is None else input_dim
+    x, u = np.empty((n, dim)), np.empty((n, m))
+    xhat, uhat = np.empty((n_pairs, dim)), np.empty((n_pairs, m))
     for plan, (xi, ui, xh, uh) in zip(plans, rows, strict=True):
         x[plan.index], u[plan.index] = xi, ui
         xhat[plan.pair_rows], uhat[plan.pair_rows] = xh, uh
@@ -156,7 +160,7 @@ def simulate_agents(system, recorder, progress=None, *, wire: WireCount | None =
     wire = WireCount(len(plans)) if wire is None else wire
     total, record_at = plans[0].steps_total, plans[0].record_at
     times = step_times(record_at, system.scenario.simulation.dt)
-    n_pairs, dim = system.structure.n_pairs, system.model.dim
+    n_pairs, dim, m = system.structure.n_pairs, system.team.dim, system.team.input_dim
     monitor = monitor_for(system, record_at)
 
     def exchange(kind: Kind, r: int) -> None:
@@ -190,7 +194,7 @@ def simulate_agents(system, recorder, progress=None, *, wire: WireCount | None =
                     agent.after_states(r)
                 # Every round: the premises are measured at every step, as on one process.
                 rows = [(a.x, a.u, a.xhat, a.uhat) for a in agents]
-                sample = gather_sample(plans, rows, n_pairs, dim)
+                sample = gather_sample(plans, rows, n_pairs, dim, m)
                 monitor.update(r, *sample)
                 if r == record_at[next_rec]:
                     recorder.record(next_rec, times[next_rec], *sample)

@@ -23,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import pickle
 import queue
 import shutil
 import signal
@@ -48,7 +47,7 @@ from khop.engines.deploy.parts import (
     split_rows,
     steps_written,
 )
-from khop.engines.deploy.plan import agent_plans
+from khop.engines.deploy.plan import agent_plans, write_plan
 from khop.results.premises import BATCH_BYTES, monitor_for
 from khop.results.trajectory import check_run, step_times
 
@@ -140,7 +139,7 @@ class DeployEngine:
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         for plan in plans:
             path = folder / f"plan-{plan.index}.pickle"
-            path.write_bytes(pickle.dumps(plan))
+            write_plan(plan, path)
             connect = [f"tcp/127.0.0.1:{ports[j]}" for j in plan.neighbours if j < plan.index]
             cmd = [sys.executable, "-m", "khop", "agent", self.scenario_arg,
                    "--id", str(plan.label), "--plan", str(path), "--run", f"{run:08x}",
@@ -250,13 +249,13 @@ class DeployEngine:
         count = int(have[alive].min()) if alive else 0
         complete = self.outcome in ("complete", "degraded") and count == len(record_at)
         times = step_times(record_at, system.scenario.simulation.dt)
-        n_pairs, dim = system.structure.n_pairs, system.model.dim
+        n_pairs, dim, m = system.structure.n_pairs, system.team.dim, system.team.input_dim
         for s in range(count):
             rows = []
             for part in parts:
                 at = min(s, len(part.steps) - 1)
                 rows.append((part.x[at], part.u[at], part.xhat[at], part.uhat[at]))
-            recorder.record(s, times[s], *gather_sample(plans, rows, n_pairs, dim))
+            recorder.record(s, times[s], *gather_sample(plans, rows, n_pairs, dim, m))
         steps = int(record_at[count - 1]) if count else 0
         recorder.engine_info = self._info(plans, parts, rounds, wall, steps)
         recorder.premises = _premises(system, plans, folder, held)
@@ -311,7 +310,7 @@ def _premises(system, plans, folder: Path, held: set):
     sample), a chunk at a time; an agent in ``held`` (lost in a degraded
     run) is held at its last step, as its samples are.
     """
-    n_pairs, dim = system.structure.n_pairs, system.model.dim
+    n_pairs, dim, width_u = system.structure.n_pairs, system.team.dim, system.team.input_dim
     have = np.array([steps_written(folder, plan) for plan in plans])
     alive = [i for i in range(len(plans)) if i not in held]
     count = int(have[alive].min()) if alive else 0
@@ -324,8 +323,8 @@ def _premises(system, plans, folder: Path, held: set):
     for start in range(0, count, chunk):
         stop = min(start + chunk, count)
         m = stop - start
-        x, u = np.empty((m, n, dim)), np.empty((m, n, dim))
-        xhat, uhat = np.empty((m, n_pairs, dim)), np.empty((m, n_pairs, dim))
+        x, u = np.empty((m, n, dim)), np.empty((m, n, width_u))
+        xhat, uhat = np.empty((m, n_pairs, dim)), np.empty((m, n_pairs, width_u))
         for plan, written in zip(plans, have, strict=True):
             if stop <= written:
                 rows = read_steps(folder, plan, start, stop)

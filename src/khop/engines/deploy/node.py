@@ -170,7 +170,9 @@ class _Links:
         try:
             packet = decode(data, run=self.options.run, receiver=plan.index,
                             sender=int(plan.neighbours[p]))  # fmt: skip
-            expected = plan.links[p].floats(packet.kind, packet.round, plan.dim, incoming=True)
+            expected = plan.links[p].floats(
+                packet.kind, packet.round, plan.dim, plan.input_dim, incoming=True
+            )
             if len(packet.values) != expected:
                 raise WireError("size", f"{len(packet.values)} floats, the link carries {expected}")
         except WireError as exc:

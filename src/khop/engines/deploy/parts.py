@@ -1,7 +1,8 @@
 """What each deployed agent leaves behind: its samples, its steps, its wire measures, its log.
 
 An agent appends each recorded sample to ``<label>.samples`` as it goes
-(float64: the step, ``x_i``, ``u_i``, its ``xhat`` and ``uhat`` rows), so
+(float64: the step, ``x_i`` (N), ``u_i`` (m), its ``xhat`` rows (N each) and its
+``uhat`` rows (m each)), so
 that an agent killed mid-run leaves every sample it finished; at its end it
 writes ``<label>.json`` (counts, losses) and ``<label>.delays`` (float64
 link delays, then message ages).  :func:`read_part` reads them back, a
@@ -10,7 +11,7 @@ merges the parts into one run.
 
 Every step (not only the recorded ones) also goes to ``<label>.steps``, in
 the layout of ``.samples``, for the premises measured at every step
-(:mod:`khop.results.premises`): ``8 (1 + 2 N + 2 eta N)`` bytes per step per
+(:mod:`khop.results.premises`): ``8 (1 + (1 + eta) (N + m))`` bytes per step per
 agent (``eta`` its targets), so a long run's stream is as large as the
 record of every step.  It is buffered, and flushed at each recorded sample,
 so it always reaches at least as far as ``.samples``; a killed agent loses
@@ -41,8 +42,8 @@ __all__ = [
 
 
 def sample_width(plan: AgentPlan) -> int:
-    """Floats per recorded sample: ``1 + 2 N + 2 eta N``."""
-    return 1 + 2 * plan.dim + 2 * len(plan.targets) * plan.dim
+    """Floats per recorded sample: ``1 + (1 + eta) (N + m)``."""
+    return 1 + (1 + len(plan.targets)) * (plan.dim + plan.input_dim)
 
 
 #: Bytes of ``.steps`` an agent buffers between writes (flushed at each sample too).
@@ -50,14 +51,14 @@ STEPS_BUFFER = 1 << 16
 
 
 def split_rows(rows: np.ndarray, plan: AgentPlan):
-    """``x, u`` (shape (s, N)) and ``xhat, uhat`` (shape (s, eta, N)) of rows of ``.samples``
-    or ``.steps`` (shape (s, width); column 0 is the step)."""
-    dim, eta, s = plan.dim, len(plan.targets), len(rows)
+    """``x`` (shape (s, N)), ``u`` (s, m), ``xhat`` (s, eta, N) and ``uhat`` (s, eta, m) of
+    rows of ``.samples`` or ``.steps`` (shape (s, width); column 0 is the step)."""
+    dim, m, eta, s = plan.dim, plan.input_dim, len(plan.targets), len(rows)
     x = rows[:, 1 : 1 + dim]
-    u = rows[:, 1 + dim : 1 + 2 * dim]
-    est = rows[:, 1 + 2 * dim :]
+    u = rows[:, 1 + dim : 1 + dim + m]
+    est = rows[:, 1 + dim + m :]
     xhat = est[:, : eta * dim].reshape(s, eta, dim)
-    uhat = est[:, eta * dim :].reshape(s, eta, dim)
+    uhat = est[:, eta * dim :].reshape(s, eta, m)
     return x, u, xhat, uhat
 
 
@@ -72,9 +73,9 @@ class PartWriter:
         self.stem = _stem(folder, plan.index)
         self._file = open(self.stem.with_suffix(".samples"), "wb", buffering=0)  # noqa: SIM115
         self._steps = open(self.stem.with_suffix(".steps"), "wb", buffering=STEPS_BUFFER)  # noqa: SIM115
-        dim, eta = plan.dim, len(plan.targets)
+        dim, m, eta = plan.dim, plan.input_dim, len(plan.targets)
         self._row = np.empty(sample_width(plan), dtype="<f8")
-        self._cut = np.cumsum([1, dim, dim, eta * dim])  # where x, u, xhat, uhat end
+        self._cut = np.cumsum([1, dim, m, eta * dim])  # where x, u, xhat, uhat end
 
     def _fill(self, step: int, x, u, xhat, uhat) -> bytes:
         row, (a, b, c, d) = self._row, self._cut
@@ -113,8 +114,10 @@ class AgentPart:
     Attributes
     ----------
     steps : ndarray of int, shape (s,)
-    x, u : ndarray, shape (s, N)
-    xhat, uhat : ndarray, shape (s, eta, N)
+    x : ndarray, shape (s, N)
+    u : ndarray, shape (s, m)
+    xhat : ndarray, shape (s, eta, N)
+    uhat : ndarray, shape (s, eta, m)
     info : dict or None
         None when the agent did not finish (killed).
     delays, ages : ndarray

@@ -12,26 +12,42 @@ What flows on a link
 A synchronous round ``r`` is two exchanges on every directed link ``i -> j``
 (:class:`~khop.engines.deploy.wire.Kind`):
 
-* ``STATE``: ``x_i(r)``, then the relayed inputs ``u_m(r - 1)`` of the
-  agents ``m`` that ``i`` relays to ``j`` (none in round 0);
-* ``INPUT``: ``u_i(r)``, the relayed states ``x_m(r)``, then ``i``'s
+* ``STATE``: ``x_i(r)``, then the relayed inputs ``u_a(r - 1)`` of the
+  agents ``a`` that ``i`` relays to ``j`` (none in round 0);
+* ``INPUT``: ``u_i(r)``, the relayed states ``x_a(r)``, then ``i``'s
   estimates ``xhat^i_l(r)`` and ``uhat^i_l(r)`` of the targets ``l`` both
   estimate.
+
+A state (or state estimate) is ``N`` floats, an input (or input estimate)
+``m`` (:attr:`AgentModel.input_dim`, the same for every agent; ``m = N``
+without an input matrix).
 
 Two exchanges are the fewest that serve the paper's step: ``u_i(r)`` needs
 the neighbours' ``x_j(r)``, so it can only be sent after them, and a relay
 of ``u_m(r)`` can only follow ``m``'s ``INPUT``; it rides on the next
 round's ``STATE``, which is why the observers' update of round ``r``
 completes when round ``r + 1``'s states arrive.  A round carries exactly
-the floats of :class:`khop.control.agent.Message`, ``2N (1 + relays + estimates)``
-per link.  The asynchronous mode sends all of them in one ``FULL`` message
+the floats of :class:`khop.control.agent.Message`, ``(N + m) (1 + relays +
+estimates)`` per link.  The asynchronous mode sends all of them in one ``FULL`` message
 per step, in the order ``x_i, u_i``, relayed states, relayed inputs,
 estimated states, estimated inputs.
+
+Models
+------
+A team may mix models (:class:`khop.control.team.Team`): a plan holds the
+agent's own :class:`~khop.control.dynamics.AgentModel` (its plant) and,
+in its observer, each target's (:attr:`AgentPlan.target_models`: ``A_l``,
+``B_l``, the drift's kind and amplitude), the objects of the system it was
+made from.  The launcher hands a plan to its agent as a pickle file
+(:func:`write_plan`, :func:`read_plan`): every array travels as its
+float64 bytes, so the agent rebuilds the very same models.
 """
 
 from __future__ import annotations
 
+import pickle
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -39,9 +55,10 @@ from khop.control.agent import AgentObserver, agent_observer
 from khop.control.dynamics import AgentModel
 from khop.control.task_terms import FeedbackGains, agent_input
 from khop.engines.deploy.wire import Kind
+from khop.errors import KhopInputError
 from khop.results.trajectory import run_length
 
-__all__ = ["AgentLaw", "AgentPlan", "Link", "agent_plans"]
+__all__ = ["AgentLaw", "AgentPlan", "Link", "agent_plans", "read_plan", "write_plan"]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -69,15 +86,24 @@ class Link:
     shared: np.ndarray
     shared_rows: np.ndarray
 
-    def floats(self, kind: Kind, round: int, dim: int, *, incoming: bool = False) -> int:
-        """Values in one message of ``kind`` on this link (sent, or ``incoming``)."""
+    def floats(
+        self, kind: Kind, round: int, dim: int, input_dim: int | None = None, *,
+        incoming: bool = False,
+    ) -> int:  # fmt: skip
+        """Values in one message of ``kind`` on this link (sent, or ``incoming``).
+
+        ``dim`` is ``N``, the floats of a state; ``input_dim`` is ``m``, those
+        of an input (default ``N``).
+        """
+        m = dim if input_dim is None else input_dim
         relays = len(self.relay_in if incoming else self.relay_out)
-        if kind == Kind.STATE:
-            return dim * (1 + (relays if round > 0 else 0))
-        if kind == Kind.INPUT:
-            return dim * (1 + relays + 2 * len(self.shared))
+        shared = len(self.shared)
+        if kind == Kind.STATE:  # x_i, then the relayed inputs of the round before
+            return dim + m * (relays if round > 0 else 0)
+        if kind == Kind.INPUT:  # u_i, relayed states, estimated states and inputs
+            return m + dim * relays + (dim + m) * shared
         if kind == Kind.FULL:
-            return 2 * dim * (1 + relays + len(self.shared))
+            return (dim + m) * (1 + relays + shared)
         return 0
 
 
@@ -97,7 +123,8 @@ class AgentLaw:
         Its estimate rows of the task neighbours 2..k hops away.
     bias : ndarray, shape (N,)
     gains : FeedbackGains
-        ``K`` and ``K_d`` (:attr:`TaskController.gains`).
+        The agent's own ``K_i`` and ``D_i``, shape (m, N) each
+        (``TaskController.gains.of(i)``).
     """
 
     true_neighbours: np.ndarray
@@ -106,7 +133,7 @@ class AgentLaw:
     gains: FeedbackGains
 
     def input(self, x: np.ndarray, neighbour_x: np.ndarray, xhat: np.ndarray) -> np.ndarray:
-        """``u_i``, shape (N,), from ``x_i`` (N,), the neighbours' states (d, N), its estimates."""
+        """``u_i``, shape (m,), from ``x_i`` (N,), the neighbours' states (d, N), its estimates."""
         received = np.concatenate([neighbour_x[self.true_neighbours], xhat[self.estimate_rows]])
         return agent_input(x, received, self.bias, self.gains)
 
@@ -122,6 +149,9 @@ class AgentPlan:
     n : int
         Agents in the team (for the wire's bounds only).
     dim : int
+        ``N``, the floats of a state.
+    input_dim : int
+        ``m``, the floats of an input.
     dt : float
     steps_total : int
     record_at : ndarray of int
@@ -131,11 +161,13 @@ class AgentPlan:
     links : tuple of Link
         One per neighbour, in that order.
     observer : AgentObserver
-        Its targets, their gains, ``G`` and the model.
+        Its targets, their gains, ``G`` and their models.
     law : AgentLaw
     model : AgentModel
+        Its own (its plant's).
     x0 : ndarray, shape (N,)
-    xhat0, uhat0 : ndarray, shape (eta, N)
+    xhat0 : ndarray, shape (eta, N)
+    uhat0 : ndarray, shape (eta, m)
         Initial estimates, one row per target.
     pair_rows : ndarray of int, shape (eta,)
         The global pair index of each estimate row (to merge the parts).
@@ -145,6 +177,7 @@ class AgentPlan:
     label: object
     n: int
     dim: int
+    input_dim: int
     dt: float
     steps_total: int
     record_at: np.ndarray
@@ -162,6 +195,15 @@ class AgentPlan:
     def targets(self) -> np.ndarray:
         return self.observer.targets
 
+    @property
+    def target_models(self) -> tuple[AgentModel, ...]:
+        """Each target's model, in :attr:`targets` order (what its observer propagates)."""
+        models: list[AgentModel | None] = [None] * len(self.targets)
+        for model, rows in self.observer.models.parts:
+            for r in range(len(models)) if rows is None else rows.tolist():
+                models[r] = model
+        return tuple(models)
+
     def position(self, peer: int) -> int:
         """Where ``peer`` sits in :attr:`neighbours` (``-1`` if it is no neighbour)."""
         at = int(np.searchsorted(self.neighbours, peer))
@@ -170,7 +212,7 @@ class AgentPlan:
     def round_floats(self, *, incoming: bool = False) -> int:
         """Values sent (or received) per synchronous round, after round 0, over all links."""
         return sum(
-            link.floats(kind, 1, self.dim, incoming=incoming)
+            link.floats(kind, 1, self.dim, self.input_dim, incoming=incoming)
             for link in self.links
             for kind in (Kind.STATE, Kind.INPUT)
         )
@@ -179,9 +221,10 @@ class AgentPlan:
 def agent_plans(system, agents=None) -> list[AgentPlan]:
     """The plans of ``agents`` (indices; default every agent), from a built, checked system.
 
-    Each target's gains come from the design, shared by all its estimators.
+    Each target's gains come from the design, shared by all its estimators; each
+    agent gets its own model and gains, and its targets' models.
     """
-    st, model = system.structure, system.model
+    st, team = system.structure, system.team
     sim = system.scenario.simulation
     steps_total, record_at = run_length(sim.T, sim.dt, sim.record_every)
     initial = system.initial_state()
@@ -211,15 +254,16 @@ def agent_plans(system, agents=None) -> list[AgentPlan]:
             true_neighbours=np.searchsorted(neighbours, ctrl.true_part.indices[true_lo:true_hi]),
             estimate_rows=np.array([row[int(st.target[p])] for p in est_pairs], dtype=np.intp),
             bias=ctrl.bias[i].copy(),
-            gains=ctrl.gains,
+            gains=ctrl.gains.of(i),
         )
-        observer = agent_observer(i, mine, design, model)
+        observer = agent_observer(i, mine, design, team)
         plans.append(
             AgentPlan(
                 index=i,
                 label=st.network.labels[i],
                 n=st.network.n,
-                dim=model.dim,
+                dim=team.dim,
+                input_dim=team.input_dim,
                 dt=sim.dt,
                 steps_total=steps_total,
                 record_at=record_at,
@@ -227,7 +271,7 @@ def agent_plans(system, agents=None) -> list[AgentPlan]:
                 links=links,
                 observer=observer,
                 law=law,
-                model=model,
+                model=team.model_of(i),
                 x0=initial.x[i].copy(),
                 xhat0=initial.xhat[rows_of[i]].copy(),
                 uhat0=initial.uhat[rows_of[i]].copy(),
@@ -252,3 +296,21 @@ def _link(scheme, i, j, neighbours, peer_neighbours, mine, theirs) -> Link:
         shared=shared,
         shared_rows=rows.astype(np.intp),
     )
+
+
+def write_plan(plan: AgentPlan, path: Path) -> None:
+    """Write ``plan`` to ``path``, the file ``khop agent --plan`` reads (:func:`read_plan`).
+
+    A pickle: every array (the models' ``A``, ``B`` and amplitudes, the gains,
+    the initial values) keeps its float64 bytes, so the agent holds the very
+    floats of the system the plan was made from.
+    """
+    Path(path).write_bytes(pickle.dumps(plan, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def read_plan(path: Path) -> AgentPlan:
+    """The plan :func:`write_plan` wrote to ``path``."""
+    plan = pickle.loads(Path(path).read_bytes())
+    if not isinstance(plan, AgentPlan):
+        raise KhopInputError(f"--plan {path} holds a {type(plan).__name__}, not an agent plan")
+    return plan

@@ -37,15 +37,18 @@ class AgentRuntime:
 
     Attributes
     ----------
-    x, u : ndarray, shape (N,)
-        Its state and its input (``u`` is None until the first ``control``).
-    xhat, uhat : ndarray, shape (eta, N)
+    x : ndarray, shape (N,)
+        Its state.
+    u : ndarray, shape (m,)
+        Its input (None until the first ``control``).
+    xhat : ndarray, shape (eta, N)
+    uhat : ndarray, shape (eta, m)
         Its estimates, one row per target of ``plan.targets``.
     """
 
     def __init__(self, plan: AgentPlan):
         self.plan = plan
-        dim = plan.dim
+        dim, m = plan.dim, plan.input_dim
         d = len(plan.links)
         self.x = plan.x0.copy()
         self.u: np.ndarray | None = None
@@ -54,11 +57,11 @@ class AgentRuntime:
         self._prev: tuple[np.ndarray, np.ndarray] | None = None  # x_i, u_i of round r - 1
         # The last values each neighbour sent, by position in plan.neighbours.
         self.peer_x = np.zeros((d, dim))
-        self.peer_u = np.zeros((d, dim))
+        self.peer_u = np.zeros((d, m))
         self.relay_x = [np.zeros((len(k.relay_in), dim)) for k in plan.links]
-        self.relay_u = [np.zeros((len(k.relay_in), dim)) for k in plan.links]
+        self.relay_u = [np.zeros((len(k.relay_in), m)) for k in plan.links]
         self.est_x = [np.zeros((len(k.shared), dim)) for k in plan.links]
-        self.est_u = [np.zeros((len(k.shared), dim)) for k in plan.links]
+        self.est_u = [np.zeros((len(k.shared), m)) for k in plan.links]
 
     # ------------------------------------------------------------ out
     def state_values(self, round: int) -> list[np.ndarray]:
@@ -94,26 +97,28 @@ class AgentRuntime:
         ``values`` must have the link's size for ``kind`` and ``round``
         (:meth:`Link.floats` with ``incoming=True``; the receiver checks).
         """
-        dim, link = self.plan.dim, self.plan.links[position]
-        r, s = len(link.relay_in) * dim, len(link.shared) * dim
+        dim, m, link = self.plan.dim, self.plan.input_dim, self.plan.links[position]
+        relays, shared = len(link.relay_in), len(link.shared)
         if kind == Kind.STATE:
             self.peer_x[position] = values[:dim]
             if round > 0:
-                self.relay_u[position] = values[dim:].reshape(-1, dim)
+                self.relay_u[position] = values[dim:].reshape(-1, m)
         elif kind == Kind.INPUT:
-            self.peer_u[position] = values[:dim]
-            self.relay_x[position] = values[dim : dim + r].reshape(-1, dim)
-            self.est_x[position] = values[dim + r : dim + r + s].reshape(-1, dim)
-            self.est_u[position] = values[dim + r + s :].reshape(-1, dim)
+            self.peer_u[position] = values[:m]
+            at = m + relays * dim
+            self.relay_x[position] = values[m:at].reshape(-1, dim)
+            self.est_x[position] = values[at : at + shared * dim].reshape(-1, dim)
+            self.est_u[position] = values[at + shared * dim :].reshape(-1, m)
         elif kind == Kind.FULL:
             self.peer_x[position] = values[:dim]
-            self.peer_u[position] = values[dim : 2 * dim]
-            at = 2 * dim
-            self.relay_x[position] = values[at : at + r].reshape(-1, dim)
-            self.relay_u[position] = values[at + r : at + 2 * r].reshape(-1, dim)
-            at += 2 * r
-            self.est_x[position] = values[at : at + s].reshape(-1, dim)
-            self.est_u[position] = values[at + s :].reshape(-1, dim)
+            self.peer_u[position] = values[dim : dim + m]
+            at = dim + m
+            self.relay_x[position] = values[at : at + relays * dim].reshape(-1, dim)
+            at += relays * dim
+            self.relay_u[position] = values[at : at + relays * m].reshape(-1, m)
+            at += relays * m
+            self.est_x[position] = values[at : at + shared * dim].reshape(-1, dim)
+            self.est_u[position] = values[at + shared * dim :].reshape(-1, m)
 
     # ---------------------------------------------------------- steps
     def after_states(self, round: int) -> None:
@@ -137,8 +142,8 @@ class AgentRuntime:
         self.x = self._plant_step()
 
     def _plant_step(self) -> np.ndarray:
-        model, u = self.plan.model, self.u
-        x_dot = u if model.is_zero else model.drift(self.x[None])[0] + u
+        """``x_i + dt (f_i(x_i) + A_i x_i + B_i u_i)`` with its own model, shape (N,)."""
+        x_dot = self.plan.model.rate(self.x[None], self.u[None])[0]
         return self.x + self.plan.dt * x_dot
 
     def _observe(self, x: np.ndarray, u: np.ndarray) -> None:

@@ -11,14 +11,16 @@ Layout (little-endian, :data:`HEADER`)::
     12      4     receiver     (agent index)
     16      8     round        (the sender's round or step)
     24      8     sent_at      (the sender's clock at sending, seconds since the epoch)
-    32      8 m   m float64 values, in the order of :mod:`khop.engines.deploy.plan`
+    32      8 v   v float64 values, in the order of :mod:`khop.engines.deploy.plan`
 
 Both ends know from the scenario (the paper's Assumption 2) which agents a
 message relays and which targets it carries estimates of, so the payload is
-the values alone: a message of ``m`` floats costs exactly ``32 + 8 m``
-bytes.  Raw float64 bytes (not text, not a schema'd encoding) keep every
-value bit for bit, so a deployed run can equal the in-process reference
-exactly.
+the values alone: a message of ``v`` floats costs exactly ``32 + 8 v``
+bytes.  A state is ``N`` floats and an input ``m`` (the team's input
+dimension; ``m = N`` without an input matrix): the receiver knows both, and
+the link's size for each kind (:meth:`khop.engines.deploy.plan.Link.floats`).
+Raw float64 bytes (not text, not a schema'd encoding) keep every value bit
+for bit, so a deployed run can equal the in-process reference exactly.
 
 :func:`decode` checks everything a receiver can check before using a
 value (length, version, run, addressee, sender, kind, size); a message that
@@ -65,7 +67,7 @@ class WireError(ValueError):
 
 @dataclass(frozen=True, slots=True)
 class Packet:
-    """A decoded message: header fields and the values, shape (m,)."""
+    """A decoded message: header fields and the values, shape (v,)."""
 
     kind: Kind
     run: int

@@ -80,7 +80,6 @@ __all__ = [
 ]
 
 
-
 def partition(transport: Transport, system: System) -> np.ndarray:
     """Rank 0 partitions the agents (METIS), every rank receives the same membership."""
     n = system.network.n
@@ -135,7 +134,7 @@ def prepare_rank(system: System, transport: Transport) -> RankSetup:
 
     def share() -> RankSetup:
         part = local_part(system, membership, transport.rank, transport.size)
-        exchange = Exchange(transport, part, system.model.dim)
+        exchange = Exchange(transport, part, system.team.dim)
         loop = dataclasses.replace(
             part.loop, controller=HaloController(part.controller, exchange, part.n_own)
         )
@@ -237,15 +236,16 @@ def run_rank(
     RankFailure
         On every rank, when any rank failed.
     """
-    sim, st, dim = system.scenario.simulation, system.structure, system.model.dim
+    sim, st = system.scenario.simulation, system.structure
+    dim, input_dim = system.team.dim, system.team.input_dim
     membership = setup.membership
     pairs_of = [np.flatnonzero(membership[st.target] == r) for r in range(transport.size)]
-    gather = Gather(transport, membership, pairs_of, st.n_pairs, dim)
+    gather = Gather(transport, membership, pairs_of, st.n_pairs, dim, input_dim)
     total, record_at = run_length(sim.T, sim.dt, sim.record_every)
     samples = None
     if transport.rank == 0:
         times = step_times(record_at, sim.dt)
-        samples = recorder or ArrayRecorder(times, st.network.n, st.n_pairs, dim, total)
+        samples = recorder or ArrayRecorder(times, st.network.n, st.n_pairs, dim, total, input_dim)
         samples.engine_info = {"name": "mpi", "ranks": transport.size}  # in results.nc
     run = StepLoop(
         transport,

@@ -50,7 +50,6 @@ class StopRequest:
     armed: bool = False
 
 
-
 @dataclasses.dataclass(eq=False)
 class StepLoop:
     """The step loop and its failure protocol (:mod:`khop.engines.mpi.engine`'s docstring)."""

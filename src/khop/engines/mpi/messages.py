@@ -23,6 +23,9 @@ __all__ = ["Exchange", "Gather", "PremiseGather"]
 class Exchange:
     """The halo exchange: one ``alltoallv`` of the controller's remote rows and a flag.
 
+    The controllers read states alone (true ``x_j`` and estimates ``xhat^i_j``),
+    so every row is ``dim = N`` floats, whatever the input dimension.
+
     Called as ``exchange(x, xhat) -> (x_ext, e_ext)`` (see
     :class:`~khop.engines.mpi.partition.LocalPart`); raises :class:`PeerFailure` when
     another rank flagged a failure.  :meth:`signal` sends the flag instead.
@@ -80,14 +83,23 @@ class Exchange:
 
 
 class Gather:
-    """A recorded sample's rows gathered to rank 0 and put in the 1-process order."""
+    """A recorded sample's rows gathered to rank 0 and put in the 1-process order.
 
-    def __init__(self, transport: Transport, membership: np.ndarray, pairs_of, n_pairs, dim):
+    Each rank sends its ``x`` (N floats a row), ``u`` (m), ``xhat`` (N) and
+    ``uhat`` (m), in that order; ``input_dim`` is ``m`` (default ``N``).
+    """
+
+    def __init__(
+        self, transport: Transport, membership: np.ndarray, pairs_of, n_pairs, dim,
+        input_dim: int | None = None,
+    ):  # fmt: skip
         self.transport, self.dim = transport, dim
+        self.input_dim = dim if input_dim is None else input_dim
         self.agents = [np.flatnonzero(membership == r) for r in range(transport.size)]
         self.pairs = pairs_of
+        width = dim + self.input_dim
         self.counts = np.array(
-            [2 * (len(a) + len(p)) * dim for a, p in zip(self.agents, self.pairs, strict=True)],
+            [(len(a) + len(p)) * width for a, p in zip(self.agents, self.pairs, strict=True)],
             dtype=np.int64,
         )
         self.shape = (len(membership), n_pairs)
@@ -95,7 +107,8 @@ class Gather:
         self.recv = np.empty(int(self.counts.sum())) if root else None
 
     def __call__(self, x, u, xhat, uhat):
-        """``(x, u, xhat, uhat)`` in full on rank 0, shapes (n, N) and (n_pairs, N); else None."""
+        """``(x, u, xhat, uhat)`` in full on rank 0, shapes (n, N), (n, m), (n_pairs, N) and
+        (n_pairs, m); else None."""
         send = np.concatenate([x.ravel(), u.ravel(), xhat.ravel(), uhat.ravel()])
         return self._collective(send)
 
@@ -107,14 +120,15 @@ class Gather:
         self.transport.gatherv(send, self.recv, self.counts)
         if self.recv is None:
             return None
-        (n, n_pairs), dim = self.shape, self.dim
-        out = [np.empty((n, dim)), np.empty((n, dim))]
-        out += [np.empty((n_pairs, dim)), np.empty((n_pairs, dim))]
+        (n, n_pairs), dim, m = self.shape, self.dim, self.input_dim
+        out = [np.empty((n, dim)), np.empty((n, m))]
+        out += [np.empty((n_pairs, dim)), np.empty((n_pairs, m))]
         off = 0
         for agents, pairs in zip(self.agents, self.pairs, strict=True):
             for arr, rows in zip(out, (agents, agents, pairs, pairs), strict=True):
-                size = len(rows) * dim
-                arr[rows] = self.recv[off : off + size].reshape(-1, dim)
+                width = arr.shape[1]
+                size = len(rows) * width
+                arr[rows] = self.recv[off : off + size].reshape(-1, width)
                 off += size
         return tuple(out)
 

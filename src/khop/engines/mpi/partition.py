@@ -26,7 +26,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from khop.control.controllers import TaskController
+from khop.control.input_gains import TeamGains
 from khop.control.observer import ObserverGains
+from khop.control.team import Team
 from khop.errors import KhopInputError
 from khop.network.graph import Network, PairStructure
 from khop.network.pairs import InnovationTerms
@@ -39,6 +41,7 @@ __all__ = [
     "block_work",
     "check_ranks",
     "local_part",
+    "local_team",
     "owned_pairs",
     "partition_agents",
 ]
@@ -123,8 +126,9 @@ class LocalPart:
     pairs : ndarray of int, shape (n_own_pairs,)
         Global indices of the rank's pairs.
     loop : ClosedLoop
-        Local pair structure, model and gains; its controller is a
-        placeholder until the engine wraps :attr:`controller` with an exchange.
+        Local pair structure, team (the local agents' models, :func:`local_team`)
+        and gains; its controller is a placeholder until the engine wraps
+        :attr:`controller` with an exchange.
     controller : TaskController
         The owned agents' control law over ``x_ext`` rows (rows past
         ``n_own`` are the halo's, empty) and ``e_ext`` columns.
@@ -176,7 +180,7 @@ class HaloController:
     n_own: int
 
     def input(self, x: np.ndarray, xhat: np.ndarray) -> np.ndarray:
-        """The owned agents' inputs, shape (n_own, N)."""
+        """The owned agents' inputs, shape (n_own, m)."""
         x_ext, e_ext = self.exchange(x, xhat)
         return self.controller.input(x_ext, e_ext)[: self.n_own]
 
@@ -226,7 +230,7 @@ def local_part(system: System, membership: np.ndarray, rank: int, ranks: int) ->
     structure = _local_structure(st, agents, pairs, agent_local, pair_local)
     g = system.loop.gains
     gains = ObserverGains(G=g.G, omega=g.omega[pairs], theta=g.theta[pairs], pi=g.pi[pairs])
-    loop = ClosedLoop(structure, system.model, controller, gains)
+    loop = ClosedLoop(structure, local_team(system.team, agents), controller, gains)
     return LocalPart(
         rank=rank,
         ranks=ranks,
@@ -259,13 +263,32 @@ def _rows(matrix: sp.csr_array, rows: np.ndarray, column_map: np.ndarray, shape)
     return sp.csr_array((matrix.data[take], indices.astype(np.intp), indptr), shape=shape)
 
 
+def local_team(team: Team, agents: np.ndarray) -> Team:
+    """The team of a rank's agents, local agent ``a`` being global ``agents[a]``.
+
+    The same model objects and group names, each local agent in its global
+    agent's group, so the local plants (one row per local agent) and the
+    local pairs' targets (local indices) take their global agents' models.
+    """
+    return Team(team.models, team.group[np.asarray(agents, dtype=np.intp)], team.names)
+
+
 def _local_controller(ctrl, agents, n_ext, x_ext, e_ext, n_est) -> TaskController:
-    """The owned rows of the control law; the halo's rows are empty (zero degree and bias)."""
+    """The owned rows of the control law; the halo's rows are empty (zero degree and bias).
+
+    Each owned row keeps its agent's gains ``K_i, D_i``; the halo's rows (whose
+    inputs are never used) take group 0's.
+    """
     dim = ctrl.bias.shape[1]
     padded = np.zeros((n_ext, 1)), np.zeros((n_ext, dim)), np.zeros((n_ext, ctrl.offsets.shape[1]))
     degree, bias, offsets = padded
     degree[: len(agents)], bias[: len(agents)] = ctrl.degree[agents], ctrl.bias[agents]
     offsets[: len(agents)] = ctrl.offsets[agents]
+    input_gains = ctrl.input_gains
+    if input_gains is not None:
+        group = np.zeros(n_ext, dtype=np.int64)
+        group[: len(agents)] = input_gains.group[agents]
+        input_gains = TeamGains(input_gains.groups, group)
     return TaskController(
         kind=ctrl.kind,
         task_edges=ctrl.task_edges,
@@ -277,6 +300,7 @@ def _local_controller(ctrl, agents, n_ext, x_ext, e_ext, n_est) -> TaskControlle
         degree=degree,
         bias=bias,
         offsets=offsets,
+        input_gains=input_gains,
     )
 
 
