@@ -355,21 +355,26 @@ def _double_integrator(mass: float, damping: float) -> str:
     )
 
 
-def team_system(n: int, groups: int):
-    """Part 3's team of about ``n`` agents: the first ``groups`` of :data:`TEAM_GROUPS`."""
+def team_system(n: int, groups: int, agents: int | None = None):
+    """Part 3's team of about ``n`` agents: the first ``groups`` of :data:`TEAM_GROUPS`.
+
+    ``agents``: how many the generated graph's largest component has (known
+    once the one-group team is built), over which the groups are dealt out.
+    """
     head = f"""
 name = "team-{n}"
 seed = 1
 [network]
 k = {K}
-generator = {{type = "random_geometric", n = {n}, mean_degree = 8, seed = 1}}
+generator = {{type = "random_geometric", n = {n}, mean_degree = 8, seed = 1, component = "largest"}}
 [agents]
 dim = 4
 x0 = {{ uniform = [-1.0, 1.0] }}
 """
     first = _double_integrator(*TEAM_GROUPS[0])
     tables = "".join(
-        f"[[agents.group]]\nagents = {list(range(g, n, groups))}\n{_double_integrator(*mg)}"
+        f"[[agents.group]]\nagents = {list(range(g, agents or n, groups))}\n"
+        f"{_double_integrator(*mg)}"
         for g, mg in enumerate(TEAM_GROUPS[:groups])
     )
     tail = f"""
@@ -389,7 +394,11 @@ dt = {DT}
 
 def teams_part(n: int, repeats: int) -> None:
     os.environ["KHOP_KERNEL"] = "numba"
-    systems = {"homogeneous": team_system(n, 1), "heterogeneous": team_system(n, 3)}
+    homogeneous = team_system(n, 1)
+    systems = {
+        "homogeneous": homogeneous,
+        "heterogeneous": team_system(n, 3, homogeneous.network.n),
+    }
     pairs = {name: s.structure.n_pairs for name, s in systems.items()}
     assert len(set(pairs.values())) == 1, pairs
     steps, states = {}, {}

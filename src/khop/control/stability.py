@@ -200,15 +200,20 @@ def round_down(value: float) -> float | None:
 
 
 def recommended_steps(
-    design, plant_bound: float, tolerance: float, floor_factor: Mapping[str, float]
+    design,
+    plant_bound: float,
+    tolerance: float,
+    floor_factor: Mapping[str, float],
+    input_dim: int | None = None,
 ) -> dict[str, float | None]:
     """The step each method is recommended to run with.
 
     * ``euler``: half of the smaller stability bound (observers, plant), and
       small enough that the chattering floors stay below half the tolerance:
-      ``floor_factor[side] * gain_l * dt * sqrt(|K_l| N) <= tolerance / 2``
-      for every target, with ``theta_l`` for the state and ``pi_l`` for the
-      input (the floor of :func:`khop.results.metrics.euler_floor`).
+      ``floor_factor[side] * gain_l * dt * sqrt(|K_l| C) <= tolerance / 2``
+      for every target, with ``theta_l`` and ``C = N`` for the state and
+      ``pi_l`` and ``C = m`` for the input (the floor of
+      :func:`khop.results.metrics.euler_floor`).
     * ``implicit``: the observers impose no bound; a tenth of the plant's
       bound keeps the plant's explicit step accurate.
 
@@ -223,6 +228,8 @@ def recommended_steps(
     floor_factor : mapping
         ``{"state", "input"}`` -> how far above the order-of-magnitude floor
         the measured one lies (:data:`khop.results.metrics.FLOOR_FACTOR`).
+    input_dim : int, optional
+        ``m``, the inputs' dimension (default ``N``).
 
     Returns
     -------
@@ -231,10 +238,12 @@ def recommended_steps(
         digits (:func:`round_down`); None where no positive step results.
     """
     live = design.block_size > 0
-    spread = np.sqrt(design.block_size[live] * design.G.shape[0])
+    dim = design.G.shape[0]
+    widths = {"state": dim, "input": dim if input_dim is None else input_dim}
     euler = min(0.5 * design.euler_dt_max, 0.5 * plant_bound)
     for side, gain in (("state", design.theta), ("input", design.pi)):
         # The floor is linear in dt: the dt at which the worst target's floor is tol / 2.
+        spread = np.sqrt(design.block_size[live] * widths[side])
         per_dt = floor_factor[side] * float(np.max(gain[live] * spread, initial=0.0))
         if per_dt > 0:
             euler = min(euler, tolerance / (2.0 * per_dt))

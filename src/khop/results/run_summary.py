@@ -75,7 +75,9 @@ def run_summary(result, *, T_scenario: float | None = None) -> RunSummary:
     txu = _combined_time_bound(system, t, ex, tu, zu)
     # The step that keeps Euler's floors under the tolerance, for the floor's reason.
     euler_dt = (
-        recommended_steps(d, system.plant_dt_max(), tol, FLOOR_FACTOR)["euler"]
+        recommended_steps(d, system.plant_dt_max(), tol, FLOOR_FACTOR, system.team.input_dim)[
+            "euler"
+        ]
         if method == "euler"
         else None
     )

@@ -202,7 +202,9 @@ def design_report(target: Scenario | System, agents=None) -> DesignReport:
         eu0 = error_norms(st, u0[None], init.uhat[None])[0]
         tx, tu = d.state_time_bound(ex0), d.input_time_bound(eu0)
     plant = system.plant_dt_max()
-    recommended = recommended_steps(d, plant, scenario.simulation.tolerance, FLOOR_FACTOR)
+    recommended = recommended_steps(
+        d, plant, scenario.simulation.tolerance, FLOOR_FACTOR, system.team.input_dim
+    )
     labels = st.network.labels
     columns = {
         "estimators": d.block_size,
