@@ -24,12 +24,14 @@ BLAS, so one agent's input is the same floats alone as among all.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from khop.control.task_terms import FeedbackGains
+from khop.control.team import by_rows, group_rows
 from khop.errors import KhopInputError
+from khop.scenario.team_checks import check_group_names
 
 __all__ = ["RANGE_RTOL", "TeamGains", "group_matrices", "realised_gains"]
 
@@ -51,6 +53,11 @@ class TeamGains:
 
     groups: tuple[FeedbackGains, ...]
     group: np.ndarray
+    _parts: tuple = field(init=False, repr=False)  # (gains, the agents applying them)
+
+    def __post_init__(self):
+        rows = group_rows(np.asarray(self.group), len(self.groups))
+        object.__setattr__(self, "_parts", tuple(zip(self.groups, rows, strict=True)))
 
     @property
     def input_dim(self) -> int:
@@ -61,21 +68,14 @@ class TeamGains:
         """Agent ``i``'s gains (what :func:`~khop.control.task_terms.agent_input` takes)."""
         return self.groups[int(self.group[i])]
 
-    def __call__(self, e: np.ndarray, x: np.ndarray, rows: np.ndarray | None = None):
-        """``e_r K_r^T - x_r D_r^T`` for every row, shape (rows, m).
+    def __call__(self, e: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """``e_i K_i^T - x_i D_i^T`` for every agent ``i``, shape (n, m).
 
-        ``rows`` names each row's agent (default: row ``i`` is agent ``i``).
         One group: its gains on all rows at once, the floats of a team-free law.
         """
         if len(self.groups) == 1:
             return self.groups[0](e, x)
-        owner = self.group if rows is None else self.group[rows]
-        out = np.empty((len(e), self.input_dim))
-        for g, gains in enumerate(self.groups):
-            mine = np.flatnonzero(owner == g)
-            if mine.size:
-                out[mine] = gains(np.take(e, mine, axis=0), np.take(x, mine, axis=0))
-        return out
+        return by_rows(self._parts, self.input_dim, lambda gains, e, x: gains(e, x), e, x)
 
     def norms(self) -> tuple[np.ndarray, np.ndarray]:
         """``||K_i||_2`` and ``||D_i||_2`` per agent, shape (n,) each."""
@@ -135,12 +135,7 @@ def group_matrices(where: str, spec, team, shape: tuple[int, int], *, required: 
             raise KhopInputError(f"[controller] {where} is required for type = 'linear'")
         return [np.zeros(shape) for _ in names]
     if isinstance(spec, Mapping):
-        unknown = [key for key in spec if key not in names]
-        if unknown:
-            raise KhopInputError(
-                f"[controller] {where} names unknown group {unknown[0]!r}; groups are "
-                f"{list(names)!r}"
-            )
+        check_group_names(where, spec, names)
         missing = [name for name in names if name not in spec]
         if missing and required:
             raise KhopInputError(f"[controller] {where} gives no matrix for group {missing[0]!r}")

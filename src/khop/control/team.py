@@ -28,7 +28,30 @@ import numpy as np
 from khop.control.dynamics import AgentModel
 from khop.errors import KhopInputError
 
-__all__ = ["RowModels", "Team"]
+__all__ = ["RowModels", "Team", "by_rows", "group_rows"]
+
+
+def by_rows(parts, width: int, apply, *arrays: np.ndarray) -> np.ndarray:
+    """``apply(key, *those rows of arrays)`` for each ``(key, rows)`` of ``parts``, assembled.
+
+    The one way a team's per-group computations (models, gains) are laid
+    back into one array: each row's floats come from its own group's
+    ``apply`` alone.
+
+    Returns
+    -------
+    ndarray, shape (len(arrays[0]), width)
+    """
+    out = np.empty((len(arrays[0]), width))
+    for key, rows in parts:
+        if rows.size:
+            out[rows] = apply(key, *(np.take(a, rows, axis=0) for a in arrays))
+    return out
+
+
+def group_rows(owned: np.ndarray, groups: int) -> tuple[np.ndarray, ...]:
+    """The rows of each group ``0..groups-1``, ascending, from each row's group ``owned``."""
+    return tuple(np.flatnonzero(owned == g) for g in range(groups))
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -63,11 +86,9 @@ class RowModels:
         one = self.single
         if one is not None:
             return getattr(one, method)(*arrays)
-        out = np.empty((len(arrays[0]), width))
-        for model, rows in self.parts:
-            if rows.size:
-                out[rows] = getattr(model, method)(*(np.take(a, rows, axis=0) for a in arrays))
-        return out
+        return by_rows(
+            self.parts, width, lambda model, *rows: getattr(model, method)(*rows), *arrays
+        )
 
     def drift(self, x: np.ndarray) -> np.ndarray:
         """``f_r(x_r) + A_r x_r`` for every row ``r``, shape (rows, N)."""
@@ -227,7 +248,5 @@ class Team:
         """The models of rows owned by agents ``owner`` (shape (rows,)): a :class:`RowModels`."""
         if self.is_homogeneous:
             return RowModels(((self.models[0], None),))
-        owned = self.group[np.asarray(owner, dtype=np.int64)]
-        return RowModels(
-            tuple((m, np.flatnonzero(owned == g)) for g, m in enumerate(self.models))
-        )
+        rows = group_rows(self.group[np.asarray(owner, dtype=np.int64)], len(self.models))
+        return RowModels(tuple(zip(self.models, rows, strict=True)))

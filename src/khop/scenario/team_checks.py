@@ -13,7 +13,7 @@ from __future__ import annotations
 from khop.errors import KhopInputError, closest
 from khop.scenario.schema import MODEL_NAMES, AgentsSpec, ControllerSpec, FlockingGain
 
-__all__ = ["check_team", "group_names"]
+__all__ = ["check_group_names", "check_team", "group_names"]
 
 
 def group_names(agents: AgentsSpec) -> tuple[str, ...]:
@@ -145,9 +145,14 @@ def _check_controller(agents: AgentsSpec, ctrl: ControllerSpec, names: tuple[str
     for key in ("feedback", "damping"):
         table = getattr(ctrl, key)
         if isinstance(table, dict):
-            unknown = [name for name in table if name not in names]
-            if unknown:
-                raise KhopInputError(
-                    f"[controller] {key} names unknown group {unknown[0]!r}; groups are "
-                    f"{list(names)!r}"
-                )
+            check_group_names(key, table, names)
+
+
+def check_group_names(where: str, table, names) -> None:
+    """A ``[controller]`` table ``{group = matrix}`` names only groups of the team."""
+    unknown = [name for name in table if name not in names]
+    if unknown:
+        raise KhopInputError(
+            f"[controller] {where} names unknown group {unknown[0]!r}; groups are "
+            f"{list(names)!r}"
+        )
