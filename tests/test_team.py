@@ -257,6 +257,31 @@ BAD = {
 }
 
 
+BAD.update(
+    {
+        # 1 and "1" are one agent once written: in two groups, not silently in the second.
+        "two groups by text": (
+            lambda t: t.replace("agents = [2, 5, 8, 11]", 'agents = [2, 5, 8, 11, "1"]'),
+            "in two groups",
+        ),
+        # The second-order law needs x = [p, v] with p' = v in every group.
+        "second order on a first-order group": (
+            lambda t: t.replace(
+                "A = [[0, 0, 1, 0], [0, 0, 0, 1], [0, 0, -0.2, 0], [0, 0, 0, -0.2]]",
+                "A = [[0, 0, 0, 0], [0, 0, 0, 0], [0, 0, -0.2, 0], [0, 0, 0, -0.2]]",
+            ),
+            "group 'medium''s model linear .* is not one",
+        ),
+        "rest named by hand": (
+            lambda t: t.replace('name = "heavy"', 'name = "rest"').replace(
+                "[agents]\ndim = 4", '[agents]\ndim = 4\nmodel = "double_integrator"'
+            ),
+            "'rest' is the group of the agents in no group",
+        ),
+    }
+)
+
+
 @pytest.mark.parametrize("case", sorted(BAD))
 def test_bad_teams_get_one_line_and_exit_2(case, tmp_path, capsys):
     edit, message = BAD[case]
@@ -270,3 +295,49 @@ def test_team_of_different_state_dimensions_is_refused():
     with pytest.raises(khop.KhopInputError, match="same N"):
         Team((make_model("single_integrator", 2), make_model("single_integrator", 3)),
              np.array([0, 1]), ("a", "b"))  # fmt: skip
+
+
+def _first_order_formation(gain):
+    network = Network.from_networkx(nx.cycle_graph(6))
+    st = pair_structure(network, 3, "khop")
+    team = Team.homogeneous(make_model("single_integrator", 4), 6)
+    edges = [(i, (i + 2) % 6) for i in range(6)]
+    return make_controller(st, "formation", edges, 4, offsets=np.zeros((6, 2)), gain=gain,
+                           team=team)  # fmt: skip
+
+
+def test_second_order_law_needs_second_order_agents():
+    """A gain table asks for flocking's law on x = [p, v]; single integrators are refused."""
+    with pytest.raises(khop.KhopInputError, match="the agents' model single_integrator"):
+        _first_order_formation({"position": 1.0, "velocity": 1.0})
+
+
+def test_linear_feedback_for_the_agents_in_no_group(tmp_path):
+    """A top-level model gathers the agents in no group as 'rest', which a table may name."""
+    text = _mixed_text().replace("agents = [3, 6, 9, 12]", "agents = [3, 6, 9]").replace(
+        "[agents]\ndim = 4", '[agents]\ndim = 4\nmodel = "double_integrator"\n'
+        "B = [[0, 0], [0, 0], [1, 0], [0, 1]]",
+    )  # fmt: skip
+    K = [[1.0, 0.0, 1.5, 0.0], [0.0, 1.0, 0.0, 1.5]]
+    table = ", ".join(f'"{g}" = {K}' for g in ("light", "medium", "heavy", "rest"))
+    text = text.replace('type = "formation"', 'type = "linear"').replace(
+        "gain = { position = 1.0, velocity = 1.5, damping = 0.5 }", f"feedback = {{ {table} }}"
+    )
+    text = text.replace('offsets = { shape = "circle", spacing = 1.5 }', "")
+    sc = khop.parse_scenario(text)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", khop.KhopWarning)
+        system = khop.build_system(sc)
+    assert system.team.names == ("light", "medium", "heavy", "rest")
+    assert system.team.names[system.team.group[11]] == "rest"
+    missing = text.replace(f', "rest" = {K}', "")
+    with pytest.raises(khop.KhopInputError, match="no matrix for group 'rest'"):
+        khop.build_system(khop.parse_scenario(missing))
+
+
+def test_from_graph_reads_N_off_the_models():
+    control = pytest.importorskip("control")
+    sys4 = control.ss(np.zeros((4, 4)), np.eye(4), np.eye(4), np.zeros((4, 4)))
+    sc = khop.Scenario.from_graph(nx.path_graph(4), k=2, task_edges=[(0, 2)],
+                                  x0={"uniform": [-1, 1]}, models=[sys4] * 4)  # fmt: skip
+    assert sc.agents.dim == 4

@@ -41,6 +41,7 @@ from khop.network.pairs import PhaseClock
 from khop.network.tasks import offsets_of, task_edges_of
 from khop.scenario.schema import CommunicationSpec, FlockingGain, OffsetsSpec, Uniform
 from khop.scenario.spec import Scenario
+from khop.scenario.team_checks import second_order_law
 from khop.stepping.methods import ClosedLoop, LoopState
 from khop.stepping.perturbed import perturbations_of
 
@@ -400,8 +401,7 @@ def _offsets(ctrl, n: int, dim: int) -> np.ndarray | None:
         return None
     if isinstance(ctrl.offsets, OffsetsSpec):
         # A flock's offsets are positions only: the first half of the state.
-        second_order = ctrl.type == "flocking" or isinstance(ctrl.gain, FlockingGain)
-        width = dim // 2 if second_order else dim
+        width = dim // 2 if second_order_law(ctrl.type, ctrl.gain) else dim
         return offsets_of(ctrl.offsets, n, width)
     return np.asarray(ctrl.offsets, dtype=float)
 

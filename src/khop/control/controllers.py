@@ -35,6 +35,7 @@ from khop.control.task_terms import FeedbackGains, TermSum, central_parts
 from khop.errors import KhopInputError, closest
 from khop.network.graph import PairStructure
 from khop.network.pairs import entries
+from khop.scenario.team_checks import second_order_law
 
 __all__ = [
     "CONTROLLERS",
@@ -131,6 +132,9 @@ class TaskController:
     input_gains : TeamGains, optional
         Each agent's ``K_i, D_i`` (``m x N``), the law through its own ``B_i``
         (:mod:`khop.control.input_gains`); None: ``K`` and ``K_d`` for every agent.
+    second_order : bool
+        The law is flocking's second-order one on ``x = [p, v]`` (flocking, or a
+        formation with a gain table).
     """
 
     kind: str
@@ -144,6 +148,7 @@ class TaskController:
     bias: np.ndarray
     offsets: np.ndarray
     input_gains: TeamGains | None = None
+    second_order: bool = False
     _gains: TeamGains = field(init=False, repr=False)
     _biased: bool = field(init=False, repr=False)
     # The sums' layouts: observer-fed (true_part, estimate_part), centralised.
@@ -316,7 +321,9 @@ def make_controller(
         )
     network = structure.network
     n = network.n
-    second_order = kind == "flocking" or (kind == "formation" and isinstance(gain, Mapping))
+    second_order = second_order_law(kind, gain)
+    if second_order and team is not None:
+        _require_second_order(kind, team)
     input_gains = None
     if kind == "linear":
         input_gains = _linear_gains(team, dim, n, feedback, damping)
@@ -384,7 +391,21 @@ def make_controller(
         bias=bias,
         offsets=c,
         input_gains=input_gains,
+        second_order=second_order,
     )
+
+
+def _require_second_order(kind: str, team) -> None:
+    """The second-order law reads ``x = [p, v]`` with ``p' = v``: every model must be so."""
+    for name, model in zip(team.names, team.models, strict=True):
+        if not model.second_order:
+            whose = "the agents'" if team.is_homogeneous else f"group {name!r}'s"
+            law = "flocking" if kind == "flocking" else "a formation with a gain table"
+            raise KhopInputError(
+                f"[controller] {law} runs the second-order law on x = [p, v] with p' = v "
+                f"(double integrators), but {whose} model {model.name} (N = {model.dim}) is "
+                "not one; give gain one number for the first-order law"
+            )
 
 
 def _linear_gains(team, dim: int, n: int, feedback, damping) -> TeamGains:

@@ -31,7 +31,7 @@ import numpy as np
 from khop.control.task_terms import FeedbackGains
 from khop.control.team import by_rows, group_rows
 from khop.errors import KhopInputError
-from khop.scenario.team_checks import check_group_names
+from khop.scenario.team_checks import REST, check_group_names
 
 __all__ = ["RANGE_RTOL", "TeamGains", "group_matrices", "realised_gains"]
 
@@ -138,7 +138,10 @@ def group_matrices(where: str, spec, team, shape: tuple[int, int], *, required: 
         check_group_names(where, spec, names)
         missing = [name for name in names if name not in spec]
         if missing and required:
-            raise KhopInputError(f"[controller] {where} gives no matrix for group {missing[0]!r}")
+            rest = " (the agents in no [[agents.group]])" if missing[0] == REST else ""
+            raise KhopInputError(
+                f"[controller] {where} gives no matrix for group {missing[0]!r}{rest}"
+            )
         return [
             _matrix(f"{where}.{name}", spec[name], shape) if name in spec else np.zeros(shape)
             for name in names

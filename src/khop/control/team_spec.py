@@ -8,7 +8,7 @@ from khop.control.dynamics import AgentModel, make_model
 from khop.control.team import Team
 from khop.errors import KhopInputError
 from khop.scenario.schema import AgentsSpec
-from khop.scenario.team_checks import group_names
+from khop.scenario.team_checks import REST, group_names
 
 __all__ = ["team_from_spec"]
 
@@ -71,6 +71,11 @@ def team_from_spec(agents: AgentsSpec, labels) -> Team:
                 raise KhopInputError(
                     f"[[agents.group]] {name!r}: {lab!r} is not an agent of the graph"
                 )
+            if group[i] >= 0:
+                raise KhopInputError(
+                    f"agent {labels[i]!r} is in two groups, {names[group[i]]!r} and {name!r}; "
+                    "an agent has one model"
+                )
             group[i] = g
     rest = np.flatnonzero(group < 0)
     if rest.size:
@@ -82,6 +87,6 @@ def team_from_spec(agents: AgentsSpec, labels) -> Team:
         models.append(
             _model(agents.model, dim, agents.A, agents.amplitude, agents.B, "[agents]")
         )
-        names.append("rest")
+        names.append(REST)
         group[rest] = len(models) - 1
     return Team(tuple(models), group, tuple(names))

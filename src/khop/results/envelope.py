@@ -151,9 +151,14 @@ def disagreement(x, offsets: np.ndarray) -> tuple[np.ndarray, float]:
 
 #: Why a team of several models, or one whose inputs act through ``B``, has no predicted rate.
 MIXED_TEAM = (
-    "the agents' models differ or their inputs act through B: the consensus estimate "
-    "(one A, u on every component) does not apply, and khop predicts no rate for this loop "
-    "(docs/design-notes.md, 'Heterogeneous teams')"
+    "the agents' models differ or their inputs act through B: the estimates of one A with u "
+    "on every component do not apply, and khop predicts no rate for this loop "
+    "(docs/design-notes.md, 'Heterogeneous teams and input matrices')"
+)
+#: Why ``type = "linear"`` (gains ``K_i, D_i`` given per group) has no predicted rate.
+LINEAR_LAW = (
+    "type = 'linear' applies K_i and D_i as given: khop derives no decay rate for a generic "
+    "linear law (its nominal loop's eigenvalues are checked at set-up)"
 )
 
 
@@ -190,7 +195,8 @@ def linear_rates(system, spectrum) -> LinearRates:
     ctrl, team = system.controller, system.team
     if ctrl.feedback is None or not team.is_homogeneous or team.has_input_matrix:
         nan = float("nan")
-        return LinearRates(nan, nan, nan, None, None, MIXED_TEAM)
+        return LinearRates(nan, nan, nan, None, None, LINEAR_LAW if ctrl.feedback is None
+                           else MIXED_TEAM)  # fmt: skip
     model = team.model
     K = np.asarray(ctrl.feedback, dtype=float)
     A = np.asarray(model.A, dtype=float)

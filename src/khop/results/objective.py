@@ -26,6 +26,7 @@ from khop.results.contracts import ObjectiveVerdict
 from khop.results.envelope import (
     ENVELOPE_ATOL,
     ENVELOPE_RTOL,
+    MIXED_TEAM,
     disagreement,
     disturbance_intervals,
     disturbance_sup,
@@ -128,7 +129,7 @@ def objective_verdict(
         ctrl,
         dense_limit=dense_limit,
         budget_seconds=budget_seconds,
-        need_max=ctrl.kind == "flocking",
+        need_max=ctrl.second_order,
     )
     premise = combine_premises(input_rate_premises)
     # Theorem 3's premise matters only where a law reads an estimate.
@@ -166,7 +167,7 @@ def objective_verdict(
         else ""
     )
 
-    if ctrl.kind == "flocking":
+    if ctrl.second_order:  # flocking, or a formation with flocking's law
         return _flocking_verdict(
             result,
             spectrum,
@@ -346,12 +347,13 @@ def _flocking_verdict(
         )
     if converged:
         if rate is None or rate <= 0:  # no decaying modes shown: Theorem 3 is not established
-            return ObjectiveVerdict(
-                **head,
-                verdict="open",
-                reason=f"{converged_text}, but khop finds no decay rate for this flock "
-                "(its modes are not shown to decay), so Theorem 3 is not established",
+            why = (
+                f"there is no decay rate: {MIXED_TEAM}"
+                if not plain
+                else "khop finds no decay rate for this flock (its modes are not shown to "
+                "decay), so Theorem 3 is not established"
             )
+            return ObjectiveVerdict(**head, verdict="open", reason=f"{converged_text}, but {why}")
         if premise_ok:
             return ObjectiveVerdict(**head, verdict="holds", reason=None)
         return ObjectiveVerdict(
@@ -366,6 +368,8 @@ def _flocking_verdict(
         why = (
             "the task graph is disconnected"
             if spectrum.components > 1
+            else MIXED_TEAM
+            if not plain
             else "no decay rate is known for this model"
             if rate is None
             else "no decay rate"

@@ -112,8 +112,9 @@ def dataset_layout(system, agents=None, pairs=None, *, centralised=False) -> Lay
     ``xhat, uhat (time, pair, component)`` with coords ``estimator(pair)``,
     ``target(pair)``.  A team with inputs of another width than its
     states (``B_i`` of shape ``N x m``, ``m < N``) has ``u, uhat`` along
-    ``input_component`` (``m``) instead, and a mixed team stores each agent's
-    ``group`` (its model's group name).  With some agents recorded, ``x, u`` lie along
+    ``input_component`` (``m``) instead, and a mixed team has each agent's
+    ``group`` (its model's group name) as a coordinate along ``agent``.  With
+    some agents recorded, ``x, u`` lie along
     ``recorded_agent`` (their labels) and ``xhat, uhat`` along
     ``recorded_pair`` (the pairs' indices), with ``estimator`` and
     ``target`` along it.  The measures are always over ``agent`` or ``time``.
@@ -127,6 +128,8 @@ def dataset_layout(system, agents=None, pairs=None, *, centralised=False) -> Lay
     if input_dim != dim:
         inputs = "input_component"
         coords[inputs] = ((inputs,), np.arange(input_dim))
+    if not team.is_homogeneous:  # each agent's group, by name, as a coordinate along agent
+        coords["group"] = (("agent",), np.array(team.names, dtype=object)[team.group])
     if agents is None:
         along, pair_dim = "agent", "pair"
         coords["pair"] = (("pair",), np.arange(st.n_pairs))

@@ -16,6 +16,7 @@ import msgspec
 
 from khop.errors import KhopInputError, closest
 from khop.scenario.edgefile import read_edges
+from khop.scenario.messages import check_shape
 from khop.scenario.schema import (
     CONTROLLER_NAMES,
     DISTURBANCE_TYPES,
@@ -29,7 +30,7 @@ from khop.scenario.schema import (
     SimulationSpec,
     Uniform,
 )
-from khop.scenario.team_checks import check_team
+from khop.scenario.team_checks import check_team, second_order_law
 
 __all__ = ["MAX_STEPS", "check_values", "delay_steps", "network_source"]
 
@@ -42,17 +43,6 @@ def _check_name(value: str, names: tuple[str, ...], where: str) -> None:
         raise KhopInputError(
             f"{where} = {value!r}{closest(value, names)}; valid: {', '.join(names)}"
         )
-
-
-def _check_shape(rows, shape: tuple[int, int], where: str, what: str) -> None:
-    """A matrix given as rows: ``shape`` (rows, columns), or one line saying what was meant."""
-    got_rows = len(rows)
-    widths = {len(r) for r in rows}
-    if len(widths) > 1:
-        raise KhopInputError(f"{where} is ragged (rows of {sorted(widths)} numbers): {what}")
-    got = (got_rows, widths.pop() if widths else 0)
-    if got != shape:
-        raise KhopInputError(f"{where} has shape {got}, expected {shape}: {what}")
 
 
 def check_values(spec: ScenarioSpec) -> None:
@@ -101,7 +91,7 @@ def check_values(spec: ScenarioSpec) -> None:
                 f"[agents] x0.uniform must be [lo, hi] with lo < hi, got {[lo, hi]}"
             )
     else:
-        _check_shape(
+        check_shape(
             agents.x0, (n, dim), "[agents] x0", f"one row of {dim} numbers per agent ({n} agents)"
         )
     check_team(agents, ctrl, None if spec.network.generator is not None else spec.network.labels)
@@ -119,19 +109,17 @@ def check_values(spec: ScenarioSpec) -> None:
             )
     if isinstance(ctrl.offsets, tuple):
         # A flock's offsets are positions only: the first half of the state.
-        second_order = ctrl.type == "flocking" or (
-            ctrl.type == "formation" and not isinstance(ctrl.gain, (int, float, type(None)))
-        )
+        second_order = second_order_law(ctrl.type, ctrl.gain)
         width = dim // 2 if second_order else dim
         positions = "positions " if second_order else ""
-        _check_shape(
+        check_shape(
             ctrl.offsets,
             (n, width),
             "[controller] offsets",
             f"one row of {width} {positions}per agent",
         )
     if isinstance(obs.G, tuple):
-        _check_shape(obs.G, (dim, dim), "[observer] G", f"a symmetric {dim} x {dim} matrix")
+        check_shape(obs.G, (dim, dim), "[observer] G", f"a symmetric {dim} x {dim} matrix")
     _check_steps(sim)
     _check_agents(spec.output.agents or (), spec.network, "[output] agents")
     _check_disturbances(agents, spec.network)

@@ -21,7 +21,7 @@ from msgspec import Meta, Struct
 from khop.errors import KhopInputError, closest
 from khop.scenario.schema import TABLES, ScenarioSpec
 
-__all__ = ["check_finite", "check_keys", "validation_message"]
+__all__ = ["check_finite", "check_keys", "check_shape", "validation_message"]
 
 
 def _where(tokens: list) -> str:
@@ -161,3 +161,14 @@ def validation_message(exc: msgspec.ValidationError, data: Mapping) -> str:
         message = f"{where}: {text}"
     about = _description(tokens)
     return f"{message} ({about})" if about else message
+
+
+def check_shape(rows, shape: tuple[int, int], where: str, what: str) -> None:
+    """A matrix given as rows: ``shape`` (rows, columns), or one line saying what was meant."""
+    got_rows = len(rows)
+    widths = {len(r) for r in rows}
+    if len(widths) > 1:
+        raise KhopInputError(f"{where} is ragged (rows of {sorted(widths)} numbers): {what}")
+    got = (got_rows, widths.pop() if widths else 0)
+    if got != shape:
+        raise KhopInputError(f"{where} has shape {got}, expected {shape}: {what}")

@@ -46,7 +46,7 @@ from khop.scenario.schema import (
     ScenarioSpec,
     SimulationSpec,
 )
-from khop.scenario.state_space import model_groups
+from khop.scenario.state_space import model_dim, model_groups
 
 __all__ = [
     "Scenario",
@@ -151,8 +151,8 @@ class Scenario:
             A name from :data:`MODEL_NAMES`.
         A, offsets : array_like, optional
         dim : int, optional
-            ``N``; read from ``x0`` when it is an array, else 2 (4 for a
-            double integrator).
+            ``N``; read from ``x0`` when it is an array, else from the first of
+            ``models``, else 2 (4 for a double integrator).
         amplitude : float or sequence of float, optional
             Drift amplitude of the nonlinear models (one, or one per component).
         models : mapping of label to model, or sequence of models, optional
@@ -200,6 +200,8 @@ class Scenario:
         if isinstance(x0, Mapping):
             x0_value: Any = dict(x0)
             x_dim = dim if dim is not None else (4 if model == "double_integrator" else 2)
+            if dim is None and models is not None:  # N from the agents' own models
+                x_dim = model_dim(models) or x_dim
         else:
             x0_value = _plain(x0)
             rows = x0_value if isinstance(x0_value, list) else []

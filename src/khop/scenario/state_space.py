@@ -20,7 +20,14 @@ from typing import Any
 
 from khop.errors import KhopInputError, KhopWarning
 
-__all__ = ["model_groups"]
+__all__ = ["model_dim", "model_groups"]
+
+
+def model_dim(models) -> int | None:
+    """``N`` read off the first model's ``A`` (its number of rows), or None without one."""
+    first = next(iter(models.values() if isinstance(models, Mapping) else models), None)
+    A = getattr(first, "A", None)
+    return None if A is None else len(A)
 
 
 def model_groups(models, nodes: list, key: dict) -> list[dict[str, Any]]:

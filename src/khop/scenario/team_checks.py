@@ -11,9 +11,20 @@ graph's labels once the graph exists when it is generated.
 from __future__ import annotations
 
 from khop.errors import KhopInputError, closest
+from khop.scenario.messages import check_shape
 from khop.scenario.schema import MODEL_NAMES, AgentsSpec, ControllerSpec, FlockingGain
 
-__all__ = ["check_group_names", "check_team", "group_names"]
+__all__ = ["REST", "check_group_names", "check_team", "group_names", "second_order_law"]
+
+#: The group of the agents in no ``[[agents.group]]`` (they take ``[agents] model``).
+REST = "rest"
+
+
+def second_order_law(kind: str, gain) -> bool:
+    """Whether the controller runs the second-order law on ``x = [p, v]``: flocking, or a
+    formation whose ``gain`` is a table ``{position, velocity, damping}``."""
+    table = gain is not None and not isinstance(gain, (int, float))
+    return kind == "flocking" or (kind == "formation" and table)
 
 
 def group_names(agents: AgentsSpec) -> tuple[str, ...]:
@@ -38,21 +49,26 @@ def check_team(agents: AgentsSpec, ctrl: ControllerSpec, labels: tuple | None) -
     if len(set(names)) < len(names):
         twice = next(name for name in names if names.count(name) > 1)
         raise KhopInputError(f"[[agents.group]] name {twice!r} is given to two groups")
-    owner: dict = {}
+    if REST in names and agents.model is not None:
+        raise KhopInputError(
+            f"[[agents.group]] name {REST!r} is the group of the agents in no group (they take "
+            "[agents] model); choose another name"
+        )
+    owner: dict = {}  # by the label as text: 1 and "1" are one agent once written
     for name, group in zip(names, agents.group or (), strict=True):
         where = f"[[agents.group]] {name!r}"
         if not group.agents:
             raise KhopInputError(f"{where} names no agent")
         for lab in group.agents:
-            if lab in owner:
-                other = owner[lab]
+            if str(lab) in owner:
+                other = owner[str(lab)]
                 raise KhopInputError(
                     f"agent {lab!r} is in two groups, {other!r} and {name!r}; an agent has one "
                     "model"
                     if other != name
                     else f"{where} names agent {lab!r} twice"
                 )
-            owner[lab] = name
+            owner[str(lab)] = name
             if labels is not None and lab not in labels:
                 near = closest(str(lab), map(str, labels))
                 raise KhopInputError(f"{where}: {lab!r} is not an agent of [network]{near}")
@@ -60,7 +76,7 @@ def check_team(agents: AgentsSpec, ctrl: ControllerSpec, labels: tuple | None) -
         A = group.A if group.A is not None else (agents.A if group.model is None else None)
         _check_model(model, A, group.B if group.B is not None else agents.B, where, dim, widths)
     if labels is not None and agents.group and agents.model is None:
-        missing = [lab for lab in labels if lab not in owner]
+        missing = [lab for lab in labels if str(lab) not in owner]
         if missing:
             raise KhopInputError(
                 f"agent {missing[0]!r} is in no [[agents.group]] and [agents] gives no model "
@@ -81,33 +97,26 @@ def _check_model(model, A, B, where: str, dim: int, widths: dict, *, top: bool =
             f"{', '.join(MODEL_NAMES)}"
         )
     if A is not None:
-        _rows(A, (dim, dim), f"{where} A", f"a {dim} x {dim} matrix for dim = {dim}")
+        check_shape(A, (dim, dim), f"{where} A", f"a {dim} x {dim} matrix for dim = {dim}")
     elif model == "linear":
         raise KhopInputError(f"{where} A is required for model = 'linear'; give an N x N matrix")
     if B is not None:
         width = len(B[0]) if len(B) else 0
-        _rows(B, (dim, width), f"{where} B", f"an N x m matrix, {dim} rows for dim = {dim}")
         if not 1 <= width <= dim:
             raise KhopInputError(
                 f"{where} B has {width} columns; an input matrix is N x m with 1 <= m <= N = {dim}"
             )
+        check_shape(B, (dim, width), f"{where} B", f"an N x m matrix, {dim} rows for dim = {dim}")
         widths[where] = width
     elif not top:
         widths[where] = dim
 
 
-def _rows(rows, shape: tuple[int, int], where: str, what: str) -> None:
-    widths = {len(r) for r in rows}
-    if len(widths) > 1:
-        raise KhopInputError(f"{where} is ragged (rows of {sorted(widths)} numbers): {what}")
-    got = (len(rows), widths.pop() if widths else 0)
-    if got != shape:
-        raise KhopInputError(f"{where} has shape {got}, expected {shape}: {what}")
-
-
 def _check_controller(agents: AgentsSpec, ctrl: ControllerSpec, names: tuple[str, ...]) -> None:
     models = {agents.model_name} | {g.model for g in agents.group or () if g.model is not None}
-    if ctrl.type == "flocking" and not agents.group and agents.model_name != "double_integrator":
+    # The classic case by name; a team's models (A, B) are checked once built (make_controller).
+    classic = not agents.group and agents.B is None
+    if ctrl.type == "flocking" and classic and agents.model_name != "double_integrator":
         raise KhopInputError(
             "[controller] type = 'flocking' needs [agents] model = 'double_integrator' "
             f"(x = [position, velocity]), got {agents.model_name!r}"
@@ -142,10 +151,12 @@ def _check_controller(agents: AgentsSpec, ctrl: ControllerSpec, names: tuple[str
                 raise KhopInputError(
                     f"[controller] {key} is for type = 'linear'; type = {ctrl.type!r} takes gain"
                 )
+    # The agents in no group form the group "rest" when a top-level model is given.
+    known = (*names, REST) if agents.group and agents.model is not None else names
     for key in ("feedback", "damping"):
         table = getattr(ctrl, key)
         if isinstance(table, dict):
-            check_group_names(key, table, names)
+            check_group_names(key, table, known)
 
 
 def check_group_names(where: str, table, names) -> None:

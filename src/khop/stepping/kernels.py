@@ -178,16 +178,14 @@ def fused_euler_pairs(
                     for k in range(1, idim):
                         push += SU[p, k] * B[mdl, c, k]
                     bu[c] = push
-            else:
-                for c in range(dim):
-                    bu[c] = SU[p, c]
             for c in range(dim):
                 g = xi[0] * G[c, 0]
                 for k in range(1, dim):
                     g += xi[k] * G[c, k]
                 rate = om * g
                 rate += math.copysign(th, g + 0.0)
-                rate += bu[c]
+                # Without input matrices uhat itself (m = N): no copy through bu.
+                rate += bu[c] if has_b else SU[p, c]
                 if has_a:
                     lin = SX[p, 0] * A[mdl, c, 0]
                     for k in range(1, dim):
