@@ -46,6 +46,7 @@ float64 bytes, so the agent rebuilds the very same models.
 from __future__ import annotations
 
 import pickle
+import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -171,6 +172,12 @@ class AgentPlan:
         Initial estimates, one row per target.
     pair_rows : ndarray of int, shape (eta,)
         The global pair index of each estimate row (to merge the parts).
+    plan_set : bytes
+        16 random bytes naming the set of plans made together (one run's team):
+        agents of two plan sets do not talk to each other.
+    secret : bytes
+        32 random bytes shared by the plan set, the key that authenticates every
+        message between its agents.
     """
 
     index: int
@@ -190,6 +197,8 @@ class AgentPlan:
     xhat0: np.ndarray
     uhat0: np.ndarray
     pair_rows: np.ndarray
+    plan_set: bytes = b""
+    secret: bytes = b""
 
     @property
     def targets(self) -> np.ndarray:
@@ -218,12 +227,16 @@ class AgentPlan:
         )
 
 
-def agent_plans(system, agents=None) -> list[AgentPlan]:
+def agent_plans(system, agents=None, *, plan_set=None, secret=None) -> list[AgentPlan]:
     """The plans of ``agents`` (indices; default every agent), from a built, checked system.
 
     Each target's gains come from the design, shared by all its estimators; each
-    agent gets its own model and gains, and its targets' models.
+    agent gets its own model and gains, and its targets' models.  ``plan_set``
+    (16 bytes) and ``secret`` (32 bytes) are drawn fresh (:mod:`secrets`) unless
+    given: plans made in one call belong to one set and share one key.
     """
+    plan_set = secrets.token_bytes(16) if plan_set is None else bytes(plan_set)
+    secret = secrets.token_bytes(32) if secret is None else bytes(secret)
     st, team = system.structure, system.team
     sim = system.scenario.simulation
     steps_total, record_at = run_length(sim.T, sim.dt, sim.record_every)
@@ -276,6 +289,8 @@ def agent_plans(system, agents=None) -> list[AgentPlan]:
                 xhat0=initial.xhat[rows_of[i]].copy(),
                 uhat0=initial.uhat[rows_of[i]].copy(),
                 pair_rows=rows_of[i],
+                plan_set=plan_set,
+                secret=secret,
             )
         )
     return plans
