@@ -17,17 +17,9 @@ if TYPE_CHECKING:
     from khop.results.report_contracts import AnalysisReport, DesignReport
     from khop.studies.contracts import ComparisonReport
 
-__all__ = [
-    "Progress",
-    "SetupProgress",
-    "aggregates",
-    "print_analyze_table",
-    "print_compare_tables",
-    "print_design_table",
-    "print_run_table",
-    "print_study_table",
-    "table",
-]
+__all__ = ["Progress", "SetupProgress", "aggregates", "print_analyze_table",
+           "print_compare_tables", "print_design_table", "print_run_table",
+           "print_study_table", "table"]  # fmt: skip
 
 #: A run table lists every agent up to this many, else the most telling ones.
 RUN_ROWS = 30
@@ -60,9 +52,11 @@ def print_design_table(report: DesignReport) -> None:
         shown=len(report["agents"]),
         total=report["n"],
     )
+    # A mixed team: each agent's group beside its label (its own model sets its bounds).
+    grouped = len({a["group"] for a in report["agents"]}) > 1
     rows = [
         [
-            a["label"],
+            f"{a['label']} ({a['group']})" if grouped else a["label"],
             a["estimators"],
             a["omega"],
             a["omega_min"],
