@@ -15,7 +15,17 @@ from khop.control.agent import communication_load
 from khop.engines.deploy.engine import WireCount, simulate_agents
 from khop.engines.deploy.node import NodeOptions, _Links
 from khop.engines.deploy.plan import agent_plans
-from khop.engines.deploy.wire import HEADER_BYTES, VERSION, Kind, WireError, decode, encode
+from khop.engines.deploy.wire import (
+    FIELDS_BYTES,
+    HEADER_BYTES,
+    TAG_BYTES,
+    UNKEYED,
+    VERSION,
+    Kind,
+    WireError,
+    decode,
+    encode,
+)
 from khop.engines.local import integrate
 from khop.errors import KhopInputError
 from khop.network.graph import Network, pair_structure
@@ -25,21 +35,29 @@ from khop.system import build_system
 
 
 # ------------------------------------------------------------------ the wire
-def test_header_is_32_bytes_and_values_travel_bit_for_bit():
+def test_header_is_32_bytes_and_tag_16_and_values_travel_bit_for_bit():
     values = np.array([0.1, -0.0, np.pi, 1e-300, -5e300])
     data = encode(Kind.INPUT, 0xDEADBEEF, 3, 7, 12345, 1.5, values)
-    assert HEADER_BYTES == 32 and len(data) == 32 + 8 * len(values)
+    assert (FIELDS_BYTES, TAG_BYTES, HEADER_BYTES) == (32, 16, 48)
+    assert len(data) == 32 + 8 * len(values) + 16
     packet = decode(data, run=0xDEADBEEF, receiver=7, sender=3)
     assert (packet.kind, packet.sender, packet.receiver, packet.round) == (Kind.INPUT, 3, 7, 12345)
     assert packet.sent_at == 1.5
     assert np.array_equal(packet.values, values) and np.signbit(packet.values[1])
 
 
-def _with(data: bytes, **fields) -> bytes:
+def _with(data: bytes, key=UNKEYED, **fields) -> bytes:
+    """``data`` with header ``fields`` changed, tagged again with ``key`` (as a holder of
+    the key would: the checks after the tag's)."""
     names = ("version", "kind", "reserved", "run", "sender", "receiver", "round", "sent_at")
     head = dict(zip(names, struct.unpack_from("<BBHIIIQd", data), strict=True))
     head.update(fields)
-    return struct.pack("<BBHIIIQd", *head.values()) + data[HEADER_BYTES:]
+    body = struct.pack("<BBHIIIQd", *head.values()) + data[FIELDS_BYTES:-TAG_BYTES]
+    return body + key.tag(body)
+
+
+def _retag(body: bytes) -> bytes:
+    return body + UNKEYED.tag(body)
 
 
 @pytest.mark.parametrize(
@@ -52,7 +70,8 @@ def _with(data: bytes, **fields) -> bytes:
         (lambda d: _with(d, receiver=4), "receiver"),
         (lambda d: _with(d, sender=5), "sender"),
         (lambda d: _with(d, kind=200), "kind"),
-        (lambda d: d + b"\x00\x01\x02", "size"),
+        (lambda d: _retag(d[:-TAG_BYTES] + b"\x00\x01\x02"), "size"),
+        (lambda d: d + b"\x00\x01\x02", "auth"),
     ],
 )
 def test_a_bad_message_is_refused_with_its_reason(mangle, reason):
@@ -86,18 +105,21 @@ def test_the_agent_drops_and_counts_malformed_or_foreign_messages():
     system = build_system(builtin_scenario("paper"))
     plan = agent_plans(system, [1])[0]  # agent 2 of the path: neighbours 1 and 3
     links = _Links(_FakeSession(), plan, NodeOptions(run=5, listen=(), connect=()))
-    good = encode(Kind.STATE, 5, 0, 1, 0, 0.0, np.ones(plan.dim))
+    good = encode(Kind.STATE, 5, 0, 1, 0, 0.0, np.ones(plan.dim), key=links.key)
     bad = [
-        _with(good, version=9),  # wrong version
-        _with(good, run=6),  # another run
-        good + b"\x00" * 8,  # one float too many for the link
+        _with(good, links.key, version=9),  # wrong version
+        _with(good, links.key, run=6),  # another run
+        _with(good[:-TAG_BYTES] + b"\x00" * 8 + good[-TAG_BYTES:], links.key),  # a float too many
         b"\x01garbage",
-        _with(good, sender=2),  # the key says agent 0 sent it
+        _with(good, links.key, sender=2),  # the Zenoh key says agent 0 sent it
+        encode(Kind.STATE, 5, 0, 1, 0, 0.0, np.ones(plan.dim)),  # not the plan set's key
     ]
     for data in bad:
         links.inbox.put((0, data, 1.0))
         assert links.receive(0.0)
-    assert dict(links.dropped) == {"version": 1, "run": 1, "size": 1, "short": 1, "sender": 1}
+    assert dict(links.dropped) == {
+        "version": 1, "run": 1, "size": 1, "short": 1, "sender": 1, "auth": 1
+    }  # fmt: skip
     assert not links.pending and np.isnan(links.heard).all()
     links.inbox.put((0, good, 2.0))
     links.receive(0.0)
@@ -166,7 +188,7 @@ def test_every_agent_on_its_own_equals_the_vectorised_run(name):
         a, b = getattr(want, field), getattr(got, field)
         assert np.array_equal(a, b), field
     assert got.engine["name"] == "agents"
-    # Every byte is a header or a float: 32 per message, 8 per value.
+    # Every byte is a header (and tag) or a float: 48 per message, 8 per value.
     plans = agent_plans(system)
     floats = sum(
         link.floats(Kind.STATE, r, system.model.dim) + link.floats(Kind.INPUT, r, system.model.dim)

@@ -21,10 +21,13 @@ pytest.importorskip("zenoh")
 PAPER = builtin_scenario("paper").text
 
 
-def _khop(*args, timeout=120, cwd=None) -> subprocess.CompletedProcess:
+def _khop(*args, timeout=120, cwd=None, tmp=None) -> subprocess.CompletedProcess:
+    """``khop *args``; with ``tmp``, the launcher's private folder (and so its agents' plan
+    files, on their command lines) goes under ``tmp``."""
+    env = None if tmp is None else {**os.environ, "TMPDIR": str(tmp)}
     return subprocess.run(
         [sys.executable, "-m", "khop", *map(str, args)],
-        capture_output=True, text=True, timeout=timeout, cwd=cwd,
+        capture_output=True, text=True, timeout=timeout, cwd=cwd, env=env,
     )  # fmt: skip
 
 
@@ -54,7 +57,7 @@ def test_sync_deploy_of_the_paper_scenario_equals_the_agents_engine_bit_for_bit(
     import xarray as xr
 
     path = _scenario(tmp_path, PAPER.replace("T = 15.0", "T = 2.0"))
-    done = _khop("deploy", path, "--out", tmp_path / "d", "--no-figures")
+    done = _khop("deploy", path, "--out", tmp_path / "d", "--no-figures", tmp=tmp_path)
     assert done.returncode == 0, done.stderr
     assert "rounds/s" in done.stdout and "link delay" in done.stdout
     ref = _khop("run", path, "--out", tmp_path / "a", "--no-figures", "-q", "--engine", "agents")
@@ -102,6 +105,7 @@ record_every = 10
         [sys.executable, "-m", "khop", "deploy", str(path), "--out", str(tmp_path / "d"),
          "--timeout", "0.5", "--no-figures"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "TMPDIR": str(tmp_path)},  # the agents' plans: under tmp_path
     )  # fmt: skip
     try:
         deadline = time.time() + 60
@@ -110,7 +114,7 @@ record_every = 10
             time.sleep(0.5)
             for pid in _agents_of(str(tmp_path)):
                 words = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-                if b"--id" in words and words[words.index(b"--id") + 1] == b"3":
+                if any(w.endswith(b"/agent-3.plan") for w in words):  # khop agent PLAN
                     victim = pid
         assert victim is not None, "agent 3 never started"
         time.sleep(4.0)  # well into the run

@@ -55,7 +55,7 @@ def test_the_scenario_is_a_mixed_team_with_fewer_inputs_than_states(system):
 def test_a_plan_file_carries_each_agents_and_each_targets_model_exactly(system, tmp_path):
     team, ctrl = system.team, system.controller
     for plan in agent_plans(system):
-        path = tmp_path / f"plan-{plan.index}.pickle"
+        path = tmp_path / f"plan-{plan.index}.plan"
         write_plan(plan, path)
         back = read_plan(path)
         assert (back.dim, back.input_dim) == (4, 2)

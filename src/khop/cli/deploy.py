@@ -1,11 +1,13 @@
-"""The ``khop agent`` and ``khop deploy`` commands: what they do.
+"""The ``khop agent``, ``khop plan``, ``khop merge`` and ``khop deploy`` commands.
 
 Their options are :mod:`khop.cli.parser`'s.  Nothing here imports numpy or
-Zenoh until a command runs.
+Zenoh until a command runs; ``khop agent PLAN`` reads its plan file and
+nothing else (no scenario, no system), so it starts alike for any team size.
 """
 
 from __future__ import annotations
 
+import re
 import sys
 import zlib
 from pathlib import Path
@@ -13,7 +15,7 @@ from pathlib import Path
 from khop.cli.hooks import CliHooks
 from khop.errors import KhopInputError
 
-__all__ = ["agent_command", "deploy_command"]
+__all__ = ["agent_command", "deploy_command", "merge_command", "plan_command"]
 
 #: Exit status of a deployment that lost an agent and stopped, or whose agent failed.
 EXIT_DEPLOY_FAILED = 1
@@ -30,47 +32,82 @@ def _options(args, scenario):
 
 
 def agent_command(args, hooks: CliHooks) -> int:
-    """``khop agent``: one agent of the scenario, until the run ends."""
-    from khop.engines.deploy.node import NodeOptions, main_entry, require_zenoh
-    from khop.engines.deploy.plan import read_plan
+    """``khop agent``: one agent, from its plan file (or ``--id`` of a scenario), to the end."""
+    from khop.engines.deploy.node import require_zenoh
 
     require_zenoh()
+    if args.id is not None:
+        return _start(_scenario_plan(args, hooks), args)
+    if args.scenario is None:
+        raise KhopInputError(
+            "khop agent needs the agent's plan file (khop plan SCENARIO --out DIR writes them), "
+            "or --id LABEL to start an agent of a scenario"
+        )
+    from khop.engines.deploy.plan_file import read_plan_file
+
+    return _start(read_plan_file(args.scenario), args)
+
+
+def _scenario_plan(args, hooks: CliHooks):
+    """Agent ``--id``'s plan, built here from the whole scenario: its plan set and key are
+    derived from the scenario's text, the run id is its CRC-32, so that agents started from
+    the same file agree."""
+    from khop.engines.deploy.engine import check_per_agent
+    from khop.engines.deploy.plan import agent_plans, scenario_keys
+    from khop.engines.deploy.plan_file import PlanFile, RunParams
+    from khop.results.trajectory import check_run
+
     scenario = hooks.load(args.scenario)
-    mode, timeout, on_loss = _options(args, scenario)
-    if args.plan is not None:  # the launcher built every plan once
-        plan = read_plan(args.plan)
-        if str(plan.label) != args.id:
-            raise KhopInputError(f"--plan {args.plan} is agent {plan.label!r}, not {args.id!r}")
-    else:
-        from khop.engines.deploy.engine import check_per_agent
-        from khop.engines.deploy.plan import agent_plans
-        from khop.results.trajectory import check_run
+    _options(args, scenario)  # a bad --timeout is refused before the build
+    system = hooks.build(scenario)
+    check_per_agent(system, "khop agent")
+    check_run(system)
+    labels = [str(v) for v in system.network.labels]
+    if args.id not in labels:
+        from khop.errors import closest
 
-        system = hooks.build(scenario)
-        check_per_agent(system, "khop agent")
-        check_run(system)
-        labels = [str(v) for v in system.network.labels]
-        if args.id not in labels:
-            from khop.errors import closest
-
-            raise KhopInputError(
-                f"--id {args.id!r} is not an agent of {scenario.source}"
-                f"{closest(args.id, labels)}; agents are {', '.join(labels[:12])}"
-                f"{', ...' if len(labels) > 12 else ''}"
-            )
-        plan = agent_plans(system, [labels.index(args.id)])[0]
-    run = _run_id(args.run, scenario)
-    parts = args.parts or Path("results") / scenario.name / "agents"
-    parts.mkdir(parents=True, exist_ok=True)
-    options = NodeOptions(run=run, listen=(args.listen,), connect=tuple(args.connect),
-                          mode=mode, timeout=timeout, start_timeout=args.start_timeout,
-                          on_loss=on_loss)  # fmt: skip
-    return main_entry(plan, options, parts)
+        raise KhopInputError(
+            f"--id {args.id!r} is not an agent of {scenario.source}"
+            f"{closest(args.id, labels)}; agents are {', '.join(labels[:12])}"
+            f"{', ...' if len(labels) > 12 else ''}"
+        )
+    plan_set, secret = scenario_keys(scenario.text)
+    plan = agent_plans(system, [labels.index(args.id)], plan_set=plan_set, secret=secret)[0]
+    spec = scenario.deploy
+    run = RunParams(zlib.crc32(scenario.text.encode()), spec.mode, spec.timeout, spec.on_loss,
+                    scenario.name)  # fmt: skip
+    names = system.network.labels
+    return PlanFile(plan, run, neighbour_labels=tuple(names[int(j)] for j in plan.neighbours))
 
 
-def _run_id(text: str | None, scenario) -> int:
-    if text is None:
-        return zlib.crc32(scenario.text.encode())
+def _start(started, args) -> int:
+    """Run the agent of ``started`` (a :class:`~khop.engines.deploy.plan_file.PlanFile`), the
+    command line overriding its run's settings and endpoints."""
+    from khop.engines.deploy.node import NodeOptions, main_entry
+
+    r = started.run
+    timeout = r.timeout if args.timeout is None else args.timeout
+    if not timeout > 0:
+        raise KhopInputError(f"--timeout {args.timeout} is not a positive number of seconds")
+    default = Path("results") / (re.sub(r"[^A-Za-z0-9._-]", "_", r.scenario).lstrip(".") or "_")
+    parts = args.parts or default / "agents"
+    try:
+        parts.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise KhopInputError(f"cannot create the parts folder {parts}: {exc.strerror}") from None
+    options = NodeOptions(
+        run=r.run if args.run is None else _run_id(args.run),
+        listen=(args.listen or started.listen or "tcp/127.0.0.1:0",),
+        connect=tuple(started.connect if args.connect is None else args.connect),
+        mode=args.mode or r.mode,
+        timeout=float(timeout),
+        start_timeout=args.start_timeout,
+        on_loss=args.on_loss or r.on_loss,
+    )
+    return main_entry(started.plan, options, parts)
+
+
+def _run_id(text: str) -> int:
     try:
         value = int(text, 16)
     except ValueError:
@@ -78,6 +115,74 @@ def _run_id(text: str | None, scenario) -> int:
     if not 0 <= value < 2**32:
         raise KhopInputError(f"--run {text!r} does not fit in 32 bits")
     return value
+
+
+def plan_command(args, hooks: CliHooks) -> int:
+    """``khop plan``: every agent's plan file and the index, from one plan set."""
+    from khop.engines.deploy.engine import check_per_agent
+    from khop.engines.deploy.launcher import in_a_plan_set, write_plan_set
+    from khop.engines.deploy.plan_file import RunParams
+    from khop.results.folder import check_output_folder
+    from khop.results.trajectory import check_run
+
+    scenario = hooks.load(args.scenario)
+    mode, timeout, on_loss = _options(args, scenario)
+    check_output_folder(Path(args.out), owns=in_a_plan_set)  # before the build
+    system = hooks.build(scenario)
+    check_per_agent(system, "khop plan")
+    check_run(system)
+    run = RunParams(None, mode, timeout, on_loss, scenario.name)
+    written = write_plan_set(system, args.out, run)
+    if not args.quiet:
+        print(f"wrote {len(written) - 1} plan files and {written['index']} "
+              f"({scenario.name}, {mode}); start each with: khop agent PLAN --listen EP "
+              "--connect EP...")  # fmt: skip
+    return 0
+
+
+def merge_command(args, hooks: CliHooks) -> int:
+    """``khop merge``: the agents' parts into a results folder, as ``khop deploy`` writes."""
+    from khop.engines.deploy.launcher import INDEX_FILE, MergeEngine, read_index
+    from khop.engines.run import run_to_folder
+    from khop.results.folder import complete_in
+    from khop.scenario.spec import parse_scenario
+
+    plans = args.plans
+    if plans is None and (Path(args.parts) / INDEX_FILE).is_file():
+        plans = Path(args.parts)
+    index = read_index(plans) if plans is not None else None
+    if args.scenario is not None:
+        scenario = hooks.load(args.scenario)
+    elif index is not None:
+        text = index.get("scenario", {}).get("text")
+        if not isinstance(text, str):
+            raise KhopInputError(f"{Path(plans) / INDEX_FILE} holds no scenario; give --scenario")
+        scenario = parse_scenario(text, source=f"{Path(plans) / INDEX_FILE}")
+    else:
+        raise KhopInputError(
+            "khop merge needs the scenario the plans were made from: --scenario FILE, or "
+            f"--plans DIR (the plan set's folder, holding {INDEX_FILE})"
+        )
+    spec = scenario.deploy
+    run = index or {"mode": spec.mode, "timeout": spec.timeout, "on_loss": spec.on_loss}
+    engine = MergeEngine(Path(args.parts), run["mode"], float(run["timeout"]), run["on_loss"],
+                         plan_set=None if index is None else index.get("plan_set"))  # fmt: skip
+    system = hooks.build(scenario)
+    out = hooks.output_folder(scenario)
+    with hooks.progress(f"{scenario.name} (merge)") as progress:
+        result, written = run_to_folder(
+            system, out, progress=progress, figures=not args.no_figures, engine=engine
+        )
+    with complete_in(out):
+        summary = result.summary()
+        status = hooks.finish(summary, written)
+    info = summary["engine"]
+    if not (args.quiet or args.json):
+        print(deploy_line(info))
+    if info["outcome"] in ("lost", "failed"):
+        print(f"khop: the merged run stopped: {stop_reason(info)}; wrote {out} (complete = 0)",
+              file=sys.stderr)  # fmt: skip
+    return status
 
 
 def deploy_command(args, hooks: CliHooks) -> int:

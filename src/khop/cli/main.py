@@ -146,10 +146,15 @@ def _hooks(args):
 
 
 def _cmd_agents(args) -> int:
-    """``khop agent`` and ``khop deploy`` (:mod:`khop.cli.deploy`)."""
+    """``khop agent``, ``plan``, ``merge`` and ``deploy`` (:mod:`khop.cli.deploy`)."""
     from khop.cli import deploy as command
 
-    chosen = command.agent_command if args.command == "agent" else command.deploy_command
+    chosen = {
+        "agent": command.agent_command,
+        "plan": command.plan_command,
+        "merge": command.merge_command,
+        "deploy": command.deploy_command,
+    }[args.command]
     return chosen(args, _hooks(args))
 
 
@@ -312,6 +317,8 @@ COMMANDS = {
     "example": _cmd_example,
     "schema": _cmd_schema,
     "agent": _cmd_agents,
+    "plan": _cmd_agents,
+    "merge": _cmd_agents,
     "deploy": _cmd_agents,
 }
 

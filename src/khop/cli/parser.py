@@ -222,36 +222,65 @@ def _add_studies(sub) -> None:
 
 
 def _add_agent_and_deploy(sub) -> None:
-    """``agent`` and ``deploy`` (:mod:`khop.cli.deploy`); options left unset fall back to
-    the scenario's ``[deploy]`` table."""
+    """``agent``, ``plan``, ``merge`` and ``deploy`` (:mod:`khop.cli.deploy`); options left
+    unset fall back to the plan's, or the scenario's ``[deploy]`` table."""
 
-    def runtime_options(p: argparse.ArgumentParser) -> None:
+    def runtime_options(p: argparse.ArgumentParser, plan: bool = False) -> None:
+        where = "the plan's, or with --id the scenario's" if plan else "the scenario's"
         p.add_argument("--mode", choices=("sync", "async"),
                        help="sync: rounds; async: each agent on its own clock "
-                       "(default: the scenario's [deploy] mode)")  # fmt: skip
+                       f"(default: {where} [deploy] mode)")  # fmt: skip
         p.add_argument("--timeout", type=float, metavar="S",
                        help="seconds of silence after which a neighbour is lost "
-                       "(default: [deploy] timeout)")  # fmt: skip
+                       f"(default: {where} [deploy] timeout)")  # fmt: skip
         p.add_argument("--on-loss", choices=("stop", "continue"),
                        help="what the others do when an agent is lost "
-                       "(default: [deploy] on_loss)")  # fmt: skip
+                       f"(default: {where} [deploy] on_loss)")  # fmt: skip
 
     agent = sub.add_parser(
         "agent", help="run one agent as this process, over Zenoh, with its 1-hop neighbours"
     )
-    _scenario_arg(agent)
-    agent.add_argument("--id", required=True, metavar="LABEL", help="the agent's label")
-    agent.add_argument("--listen", metavar="ENDPOINT", default="tcp/127.0.0.1:0",
-                       help="Zenoh endpoint to listen on (default tcp/127.0.0.1:0)")  # fmt: skip
-    agent.add_argument("--connect", nargs="+", metavar="ENDPOINT", default=[],
-                       help="neighbours' endpoints to connect to")  # fmt: skip
+    agent.add_argument("scenario", nargs="?", metavar="PLAN",
+                       help="the agent's plan file (khop plan); with --id, a scenario TOML "
+                       "file or a built-in example's name (default: the paper's)")  # fmt: skip
+    agent.add_argument("--id", metavar="LABEL",
+                       help="start agent LABEL of the scenario (built here), not a plan")
+    agent.add_argument("--listen", metavar="ENDPOINT",
+                       help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7441 (default: the "
+                       "plan's, else tcp/127.0.0.1:0)")  # fmt: skip
+    agent.add_argument("--connect", nargs="+", metavar="ENDPOINT", default=None,
+                       help="neighbours' endpoints to dial (default: the plan's)")  # fmt: skip
     agent.add_argument("--parts", type=Path, help="folder for its samples and measures "
                        "(default: results/<scenario name>/agents)")  # fmt: skip
     agent.add_argument("--run", metavar="HEX", help="run id shared by the agents "
-                       "(default: from the scenario's text)")  # fmt: skip
-    runtime_options(agent)
-    agent.add_argument("--plan", type=Path, help=argparse.SUPPRESS)  # the launcher's
+                       "(default: the plan's; with --id, from the scenario's text)")  # fmt: skip
+    runtime_options(agent, plan=True)
     agent.add_argument("--start-timeout", type=float, default=120.0, help=argparse.SUPPRESS)
+
+    plan = sub.add_parser(
+        "plan", help="write every agent's plan file, for khop agent PLAN on any machine"
+    )
+    _scenario_arg(plan)
+    plan.add_argument("--out", type=Path, required=True,
+                      help="folder for the plan files and index.json (new, or a previous plan "
+                      "set's, which is replaced)")  # fmt: skip
+    runtime_options(plan)
+    plan.add_argument("--quiet", "-q", action="store_true", help="print nothing")
+
+    merge = sub.add_parser(
+        "merge", help="merge the agents' part files into a results folder, as khop deploy does"
+    )
+    merge.add_argument("parts", type=Path, help="folder of the agents' parts (agent-<index>.*)")
+    merge.add_argument("--scenario", metavar="SCENARIO",
+                       help="the scenario the plans were made from (default: the one in "
+                       "--plans' index.json)")  # fmt: skip
+    merge.add_argument("--plans", type=Path, metavar="DIR",
+                       help="the plan set's folder (khop plan --out; default: PARTS, if it holds "
+                       "index.json)")  # fmt: skip
+    merge.add_argument("--out", type=Path, help="output folder (default: results/<scenario name>)")
+    merge.add_argument("--quiet", "-q", action="store_true", help="no table")
+    merge.add_argument("--json", action="store_true", help="print the summary as JSON")
+    merge.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
     dep = sub.add_parser(
         "deploy", help="run every agent as its own process over Zenoh on this machine"

@@ -76,7 +76,7 @@ class PerRound(Contract, frozen=True, kw_only=True):
 class WireSummary(Contract, frozen=True, kw_only=True):
     """What went on the wire (the agents and deploy engines)."""
 
-    header_bytes: described(int, "bytes of each message's header")
+    header_bytes: described(int, "bytes of each message besides its floats: header and tag")
     messages_sent: described(int, "data messages sent, every agent together")
     bytes_sent: described(int, "bytes sent")
     floats_sent: described(int, "floats sent")

@@ -1,6 +1,9 @@
 """Every agent its own process, talking only to its 1-hop neighbours over Zenoh.
 
-* :mod:`khop.engines.deploy.wire`: the bytes of a message (a 32-byte header, float64 values).
+* :mod:`khop.engines.deploy.wire`: the bytes of a message (a 32-byte header, float64
+  values, a 16-byte HMAC tag).
+* :mod:`khop.engines.deploy.plan_file`: one agent's plan as a self-describing file
+  (JSON header, binary arrays, no pickle).
 * :mod:`khop.engines.deploy.plan`: what one agent knows before the run (Assumption 2)
   and what flows on each link.
 * :mod:`khop.engines.deploy.runtime`: one agent's closed loop, stepped from messages.

@@ -21,7 +21,7 @@ import numpy as np
 
 from khop.engines.deploy.plan import AgentPlan, agent_plans
 from khop.engines.deploy.runtime import AgentRuntime
-from khop.engines.deploy.wire import HEADER_BYTES, Kind, WireError, decode, encode
+from khop.engines.deploy.wire import HEADER_BYTES, Kind, WireError, WireKey, decode, encode
 from khop.engines.local import diverged
 from khop.errors import KhopInputError
 from khop.results.premises import monitor_for
@@ -163,16 +163,19 @@ def simulate_agents(system, recorder, progress=None, *, wire: WireCount | None =
     n_pairs, dim, m = system.structure.n_pairs, system.team.dim, system.team.input_dim
     monitor = monitor_for(system, record_at)
 
+    # Signed and checked as a deployment's are, with the plan set's own key.
+    key = WireKey(plans[0].secret, plans[0].plan_set)
+
     def exchange(kind: Kind, r: int) -> None:
         for plan, agent in zip(plans, agents, strict=True):
             values = agent.state_values(r) if kind == Kind.STATE else agent.input_values(r)
             for link, out in zip(plan.links, values, strict=True):
-                data = encode(kind, 0, plan.index, link.peer, r, 0.0, out)
+                data = encode(kind, 0, plan.index, link.peer, r, 0.0, out, key=key)
                 wire.sent_messages[plan.index] += 1
                 wire.sent_bytes[plan.index] += len(data)
                 wire.sent_floats[plan.index] += out.size
                 try:
-                    packet = decode(data, run=0, receiver=link.peer, sender=plan.index)
+                    packet = decode(data, run=0, receiver=link.peer, sender=plan.index, key=key)
                 except WireError as exc:  # the encoder and decoder disagree: a bug
                     raise AssertionError(f"the agents engine made a bad message: {exc}") from exc
                 agents[link.peer].take(kind, position[link.peer][plan.index], r, packet.values)

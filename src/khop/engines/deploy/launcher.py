@@ -1,17 +1,19 @@
 """``khop deploy``: one ``khop agent`` process per agent on this machine, merged into one run.
 
-The launcher builds the scenario once, hands each agent its own
-:class:`~khop.engines.deploy.plan.AgentPlan` (a file in a private folder: the static
-facts the agent would otherwise derive from the scenario itself), picks a
-free TCP port on 127.0.0.1 for each, and starts the agents, each linked
-only to its neighbours (agent ``i`` listens on its port and connects to the
-ports of its lower-numbered neighbours).  It reads their events (progress,
+The launcher builds the scenario once, picks a free TCP port on 127.0.0.1
+for each agent, writes every agent's plan file (:func:`write_plan_set`, as
+``khop plan`` does, with the endpoints filled in) into a private folder and
+starts ``khop agent PLAN --listen EP --connect EP...`` per agent, each
+linked only to its neighbours (agent ``i`` listens on its port and connects
+to the ports of its lower-numbered neighbours).  It reads their events (progress,
 losses) from their stdout, and when they end merges their parts into the
 samples of one run, fed to the same recorder as ``khop run``'s, so the
 folder (``results.nc`` with ``engine = "deploy"``, ``summary.json``,
 figures, report) is the same; the steps every agent wrote (``.steps``,
 :mod:`khop.engines.deploy.parts`) are replayed through a premise monitor,
 so the premises are measured at every step as on one process.
+:class:`MergeEngine` (``khop merge``) does that merge alone, on parts
+collected from agents started anywhere.
 
 Every agent is started in its own session with ``PR_SET_PDEATHSIG`` (it
 dies with the launcher), and the launcher ends every agent it started
@@ -24,6 +26,7 @@ import contextlib
 import json
 import os
 import queue
+import re
 import shutil
 import signal
 import socket
@@ -32,26 +35,46 @@ import sys
 import tempfile
 import threading
 import time
-from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from khop.engines.deploy.engine import check_per_agent, gather_sample, wire_summary
+from khop.engines.deploy.engine import check_per_agent
 from khop.engines.deploy.node import EXIT_LOST, require_zenoh
 from khop.engines.deploy.parts import (
+    RunFacts,
+    common_samples,
+    facts_of_parts,
+    merge_parts,
+    part_meta,
+    premises_of_steps,
     read_part,
-    read_steps,
     sample_width,
-    split_rows,
-    steps_written,
 )
-from khop.engines.deploy.plan import agent_plans, write_plan
-from khop.results.premises import BATCH_BYTES, monitor_for
-from khop.results.trajectory import check_run, step_times
+from khop.engines.deploy.plan import agent_plans
+from khop.engines.deploy.plan_file import RunParams, run_of, write_plan
+from khop.errors import KhopInputError
+from khop.results.premises import BATCH_BYTES
+from khop.results.result import MIN_PARTIAL_SAMPLES
+from khop.results.trajectory import check_run
 
-__all__ = ["DeployEngine", "DeployOptions", "free_ports"]
+__all__ = [
+    "INDEX_FILE",
+    "DeployEngine",
+    "DeployOptions",
+    "MergeEngine",
+    "free_ports",
+    "in_a_plan_set",
+    "plan_file_names",
+    "read_index",
+    "write_plan_set",
+]
+
+#: The index of a plan set (``khop plan``): its agents, their files and neighbours.
+INDEX_FILE = "index.json"
+#: A plan file's suffix.
+PLAN_SUFFIX = ".plan"
 
 
 def free_ports(count: int) -> list[int]:
@@ -95,7 +118,7 @@ class DeployEngine:
     ``lost`` lists ``{"agent", "round", "noticed_by", "after"}`` per lost agent.
     """
 
-    scenario_arg: str
+    scenario_arg: str  # the scenario as given (the agents read their plan files instead)
     options: DeployOptions
     on_event: object = None  # callable(dict) for each agent event, or None
     outcome: str = "complete"
@@ -117,7 +140,7 @@ class DeployEngine:
         began = time.time()
         rounds = np.zeros(len(plans), dtype=np.int64)
         try:
-            self._launch(plans, folder)
+            self._launch(system, plans, folder)
             self._watch(plans, progress, rounds)
             return self._merge(system, plans, folder, recorder, rounds, time.time() - began)
         except BaseException:  # Ctrl-C, SIGTERM: end the agents, keep what they wrote
@@ -133,19 +156,17 @@ class DeployEngine:
                 shutil.rmtree(folder, ignore_errors=True)
 
     # ------------------------------------------------------------ launch
-    def _launch(self, plans, folder: Path) -> None:
-        ports = free_ports(len(plans))
-        run = int.from_bytes(os.urandom(4), "little")
+    def _launch(self, system, plans, folder: Path) -> None:
+        """Write the plan set into ``folder/plans`` with the endpoints, start one agent each."""
+        endpoints = [f"tcp/127.0.0.1:{port}" for port in free_ports(len(plans))]
+        run = RunParams(None, self.options.mode, self.options.timeout, self.options.on_loss,
+                        system.scenario.name)  # fmt: skip
+        files = write_plan_set(system, folder / "plans", run, plans=plans, endpoints=endpoints)
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         for plan in plans:
-            path = folder / f"plan-{plan.index}.pickle"
-            write_plan(plan, path)
-            connect = [f"tcp/127.0.0.1:{ports[j]}" for j in plan.neighbours if j < plan.index]
-            cmd = [sys.executable, "-m", "khop", "agent", self.scenario_arg,
-                   "--id", str(plan.label), "--plan", str(path), "--run", f"{run:08x}",
-                   "--listen", f"tcp/127.0.0.1:{ports[plan.index]}",
-                   "--mode", self.options.mode, "--timeout", repr(self.options.timeout),
-                   "--on-loss", self.options.on_loss, "--parts", str(folder),
+            connect = [endpoints[j] for j in plan.neighbours if j < plan.index]
+            cmd = [sys.executable, "-m", "khop", "agent", str(files[plan.index]),
+                   "--listen", endpoints[plan.index], "--parts", str(folder),
                    "--start-timeout", repr(self.options.start_timeout)]  # fmt: skip
             if connect:
                 cmd += ["--connect", *connect]
@@ -239,114 +260,177 @@ class DeployEngine:
 
     # ------------------------------------------------------------- merge
     def _merge(self, system, plans, folder, recorder, rounds, wall):
-        parts = [read_part(folder, plan) for plan in plans]
-        record_at = plans[0].record_at
-        have = np.array([len(p.steps) for p in parts])
-        held = {e["index"] for e in self.lost} if self.outcome == "degraded" else set()
-        # A run that stopped keeps the samples every agent reached; a degraded one
-        # holds each lost agent at its last sample (what its neighbours used).
-        alive = [i for i in range(len(plans)) if i not in held]
-        count = int(have[alive].min()) if alive else 0
-        complete = self.outcome in ("complete", "degraded") and count == len(record_at)
-        times = step_times(record_at, system.scenario.simulation.dt)
-        n_pairs, dim, m = system.structure.n_pairs, system.team.dim, system.team.input_dim
-        for s in range(count):
-            rows = []
-            for part in parts:
-                at = min(s, len(part.steps) - 1)
-                rows.append((part.x[at], part.u[at], part.xhat[at], part.uhat[at]))
-            recorder.record(s, times[s], *gather_sample(plans, rows, n_pairs, dim, m))
-        steps = int(record_at[count - 1]) if count else 0
-        recorder.engine_info = self._info(plans, parts, rounds, wall, steps)
-        recorder.premises = _premises(system, plans, folder, held)
-        return recorder.close(steps, wall, complete)
-
-    def _info(self, plans, parts, rounds, wall, steps) -> dict:
-        infos = [p.info or {} for p in parts]
-        delays = np.concatenate([p.delays for p in parts]) if parts else np.empty(0)
-        ages = np.concatenate([p.ages for p in parts]) if parts else np.empty(0)
-        stepping = [i.get("wall_time", np.nan) for i in infos]
-        slowest = (
-            int(np.argmin(rounds)) if self.outcome != "complete" else int(np.nanargmax(stepping))
-        )
-        dropped: Counter = Counter()
-        for i in infos:
-            dropped.update(i.get("dropped", {}))
-        span = wall if self.ready_at is None else max(time.time() - self.ready_at, 1e-9)
-        return {
-            "name": "deploy",
-            "mode": self.options.mode,
-            "agents": len(plans),
-            "processes": len(self.processes),
-            "outcome": self.outcome,
-            "degraded": self.outcome == "degraded",
-            "lost": [{k: v for k, v in e.items() if k != "index"} for e in self.lost],
-            "failure": getattr(self, "failure", None),
-            "timeout": self.options.timeout,
-            "on_loss": self.options.on_loss,
-            "rounds_per_second": float(steps / span) if steps else 0.0,
-            "slowest_agent": plans[slowest].label,
-            "wire": wire_summary(
-                plans,
-                steps,
-                *(
-                    [i.get(name, 0) for i in infos]
-                    for name in ("sent_messages", "sent_bytes", "sent_floats")
-                ),
-                heartbeats=sum(i.get("heartbeat_messages", 0) for i in infos),
-                dropped=dropped,
-            ),
-            "link_delay_s": _quantiles(delays),
-            "message_age_s": _quantiles(ages) if len(ages) else None,
-        }
+        ready_at = getattr(self, "ready_at", None)  # None: not every agent got ready
+        span = None if ready_at is None else max(time.time() - ready_at, 1e-9)
+        facts = RunFacts(
+            mode=self.options.mode, timeout=self.options.timeout, on_loss=self.options.on_loss,
+            outcome=self.outcome, lost=self.lost, failure=getattr(self, "failure", None),
+            processes=len(self.processes), rounds=rounds, wall=wall, span=span,
+        )  # fmt: skip
+        return merge_parts(system, plans, folder, recorder, facts)
 
 
 def _premises(system, plans, folder: Path, held: set):
-    """The premises measured over the steps every agent wrote (``.steps``), or None if none.
+    """:func:`~khop.engines.deploy.parts.premises_of_steps` in chunks of :data:`BATCH_BYTES`."""
+    return premises_of_steps(system, plans, folder, held, batch=BATCH_BYTES)
 
-    The steps ``0 .. m - 1``, ``m`` the fewest any agent not in ``held``
-    wrote, are replayed through a :func:`~khop.results.premises.monitor_for`
-    monitor in the 1-process layout (as :func:`gather_sample` lays out a
-    sample), a chunk at a time; an agent in ``held`` (lost in a degraded
-    run) is held at its last step, as its samples are.
+
+# ------------------------------------------------------------------ plan sets
+def plan_file_names(labels) -> list[str]:
+    """One file name per agent, ``agent-<label>.plan``: the label with every character but
+    letters, digits, ``.``, ``_`` and ``-`` made ``_``, and ``-<index>`` added where two would
+    meet (case aside)."""
+    names, used = [], set()
+    for i, label in enumerate(labels):
+        stem = "agent-" + re.sub(r"[^A-Za-z0-9._-]", "_", str(label))[:100]
+        while stem.lower() in used:
+            stem += f"-{i}"
+        used.add(stem.lower())
+        names.append(stem + PLAN_SUFFIX)
+    return names
+
+
+def in_a_plan_set(name: str) -> bool:
+    """Whether ``name`` is an entry of a plan set's folder (a plan file, the index)."""
+    return name == INDEX_FILE or name.endswith(PLAN_SUFFIX)
+
+
+def write_plan_set(system, folder: Path, run: RunParams, *, plans=None, endpoints=None) -> dict:
+    """Every agent's plan file, from one :func:`agent_plans` call, and :data:`INDEX_FILE`.
+
+    ``run``'s ``run`` ``None`` is the plan set's own id (its first 4 bytes).
+    ``endpoints`` (one per agent, optional) fills each plan's ``listen``, its
+    neighbours' endpoints and its ``connect`` (its lower-numbered
+    neighbours'); without, they are left to ``khop agent --listen
+    --connect``.  The folder is written fresh and swapped in
+    (:func:`khop.results.folder.write_folder`): an existing one is replaced
+    only if it holds nothing but a plan set (``*.plan``, ``index.json``).
+
+    Returns
+    -------
+    dict
+        ``{"index": path, 0: path, 1: path, ...}``: the index, and each agent's plan by index.
     """
-    n_pairs, dim, width_u = system.structure.n_pairs, system.team.dim, system.team.input_dim
-    have = np.array([steps_written(folder, plan) for plan in plans])
-    alive = [i for i in range(len(plans)) if i not in held]
-    count = int(have[alive].min()) if alive else 0
-    if count == 0 or (held and have[sorted(held)].min() == 0):
-        return None  # nothing measured (or a lost agent left no step to hold)
-    monitor = monitor_for(system, plans[0].record_at)
-    width = sum(sample_width(plan) for plan in plans)
-    chunk = int(max(64, BATCH_BYTES // (8 * width)))
-    n = len(plans)
-    for start in range(0, count, chunk):
-        stop = min(start + chunk, count)
-        m = stop - start
-        x, u = np.empty((m, n, dim)), np.empty((m, n, width_u))
-        xhat, uhat = np.empty((m, n_pairs, dim)), np.empty((m, n_pairs, width_u))
-        for plan, written in zip(plans, have, strict=True):
-            if stop <= written:
-                rows = read_steps(folder, plan, start, stop)
-            else:  # a lost agent past its last step: hold its last row
-                last = int(written) - 1
-                rows = read_steps(folder, plan, min(start, last), stop)
-                rows = rows[np.minimum(np.arange(start, stop), last) - min(start, last)]
-            px, pu, pxhat, puhat = split_rows(rows, plan)
-            x[:, plan.index], u[:, plan.index] = px, pu
-            xhat[:, plan.pair_rows], uhat[:, plan.pair_rows] = pxhat, puhat
-        for j in range(m):
-            monitor.update(start + j, x[j], u[j], xhat[j], uhat[j])
-    return monitor.finish()
+    from khop.results.files import write_json
+    from khop.results.folder import write_folder
+
+    plans = agent_plans(system) if plans is None else plans
+    labels = list(system.network.labels)
+    files = plan_file_names(labels)
+    run = replace(run, run=run_of(plans[0].plan_set) if run.run is None else run.run)
+
+    def lower(plan) -> list[int]:  # whom an agent dials: its lower-numbered neighbours
+        return [int(j) for j in plan.neighbours if j < plan.index]
+
+    def write_all(tmp: Path) -> dict:
+        out = {}
+        for plan, name in zip(plans, files, strict=True):
+            where = {}
+            if endpoints is not None:
+                where = {"listen": endpoints[plan.index],
+                         "connect": [endpoints[j] for j in lower(plan)],
+                         "endpoints": [endpoints[int(j)] for j in plan.neighbours]}  # fmt: skip
+            out[plan.index] = write_plan(plan, tmp / name, labels=labels, run=run, **where)
+        sc = system.scenario
+        index = {
+            "format": "khop plan set",
+            "version": 1,
+            "plan_set": plans[0].plan_set.hex(),
+            "run": f"{run.run:08x}",
+            "mode": run.mode,
+            "timeout": run.timeout,
+            "on_loss": run.on_loss,
+            "scenario": {"name": sc.name, "source": sc.source, "text": sc.text},
+            "agents": [
+                {"index": p.index, "label": p.label, "file": name,
+                 "neighbours": [labels[int(j)] for j in p.neighbours],
+                 "connect": [labels[j] for j in lower(p)]}
+                for p, name in zip(plans, files, strict=True)
+            ],  # fmt: skip
+        }
+        return {"index": write_json(tmp / INDEX_FILE, index), **out}
+
+    return write_folder(folder, write_all, owns=in_a_plan_set)
 
 
-def _quantiles(values) -> dict:
-    v = np.asarray(values, dtype=float)
-    if not len(v):
-        return {"median": None, "p99": None, "max": None, "count": 0}
-    return {
-        "median": float(np.median(v)),
-        "p99": float(np.quantile(v, 0.99)),
-        "max": float(v.max()),
-        "count": int(len(v)),
-    }
+def read_index(folder: Path) -> dict:
+    """The :data:`INDEX_FILE` of a plan set's folder (``khop plan``); one line if it is none."""
+    path = Path(folder) / INDEX_FILE
+    try:
+        index = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise KhopInputError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except ValueError as exc:
+        raise KhopInputError(f"{path} is not JSON: {exc}") from None
+    if not isinstance(index, dict) or index.get("format") != "khop plan set":
+        raise KhopInputError(f"{path} is not the index of a plan set (khop plan)")
+    if index.get("version") != 1:
+        raise KhopInputError(f"{path} is a plan set of version {index.get('version')}; "
+                             "this khop reads version 1")  # fmt: skip
+    return index
+
+
+# ------------------------------------------------------------------ khop merge
+@dataclass
+class MergeEngine:
+    """The engine of ``khop merge``: the parts in ``parts`` merged as ``khop deploy`` would.
+
+    The system is the one the plans were made from (built from the same
+    scenario); ``plan_set`` (hex), when known from the plan set's index, is
+    what every part's ``.meta`` must name.  ``mode``, ``timeout`` and
+    ``on_loss`` are the run's (the plan set's, or the scenario's ``[deploy]``).
+    """
+
+    parts: Path
+    mode: str = "sync"
+    timeout: float = 2.0
+    on_loss: str = "stop"
+    plan_set: str | None = None
+
+    name = "deploy"
+
+    def check(self, system) -> None:
+        """Refuse a system no agent could run, and parts missing or of another plan set."""
+        check_per_agent(system, "khop merge")
+        check_run(system)
+        folder, labels = Path(self.parts), system.network.labels
+        if not folder.is_dir():
+            raise KhopInputError(f"parts folder {folder} is not a folder")
+        missing = [repr(labels[i]) for i in range(len(labels))
+                   if not (folder / f"agent-{i}.samples").exists()]  # fmt: skip
+        if missing:
+            raise KhopInputError(
+                f"{folder} holds no part of agent {', '.join(missing[:8])}"
+                f"{', ...' if len(missing) > 8 else ''} (agent-<index>.samples, index from 0)"
+            )
+        metas = [part_meta(folder, i) for i in range(len(labels))]
+        sets = {m.get("plan_set") for m in metas if m is not None}
+        if self.plan_set is not None:
+            sets.add(self.plan_set)
+        if len(sets) > 1:
+            raise KhopInputError(f"the parts in {folder} come from {len(sets)} plan sets, not one "
+                                 "(agent-<index>.meta; the plan set's index.json)")  # fmt: skip
+        self._plans = agent_plans(system)
+        for plan, m in zip(self._plans, metas, strict=True):
+            want = {"index": plan.index, "label": plan.label, "width": sample_width(plan),
+                    "steps_total": plan.steps_total}  # fmt: skip
+            if m is not None and {k: m.get(k) for k in want} != want:
+                raise KhopInputError(
+                    f"{folder}: agent-{plan.index}.meta is not agent {plan.label!r} of "
+                    f"{system.scenario.source} (another scenario's part?)"
+                )
+
+        self._parts = [read_part(folder, plan) for plan in self._plans]
+        self._facts = facts_of_parts(self._plans, self._parts, self.mode, self.timeout,
+                                     self.on_loss)  # fmt: skip
+        count, held = common_samples(self._parts, self._facts)
+        if count < MIN_PARTIAL_SAMPLES or any(len(self._parts[i].steps) == 0 for i in held):
+            fewest = min(range(len(labels)), key=lambda i: len(self._parts[i].steps))
+            raise KhopInputError(
+                f"the parts in {folder} hold {count} samples every agent reached (agent "
+                f"{labels[fewest]!r} wrote {len(self._parts[fewest].steps)}): nothing to merge"
+            )
+
+    def run(self, system, recorder, progress):
+        return merge_parts(system, self._plans, self.parts, recorder, self._facts,
+                           parts=self._parts)  # fmt: skip

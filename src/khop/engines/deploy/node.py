@@ -18,8 +18,23 @@ timeout, so a neighbour that is waiting too is never taken for a lost one.
 A neighbour that sends nothing at all for ``timeout`` seconds is lost: the
 agent prints a ``lost`` event and, with ``on_loss = "stop"``, ends (exit
 :data:`EXIT_LOST`); with ``"continue"`` it goes on with that neighbour's
-last values.  Every message is checked (:func:`khop.engines.deploy.wire.decode`
-and the link's expected size); a bad one is dropped and counted.
+last values.  Every message is checked (:func:`khop.engines.deploy.wire.decode`:
+its tag under the plan set's key, then its fields; and the link's expected
+size); a bad one is dropped and counted, never used.
+
+Replays.  An authentic message sent again (by anyone who recorded it) would
+pass the tag, and asynchronous mode uses the newest value it holds, so each
+agent keeps, per neighbour and kind, the newest round it accepted and drops
+(as ``"replay"``) a ``STATE``, ``INPUT`` or ``FULL`` message whose round is
+not newer; in synchronous mode one older than the round being gathered is
+dropped too (``"late"``: it can no longer be used).  A message may be ahead
+(a neighbour's ``STATE`` of the next round while this agent still gathers
+``INPUT``): only a holder of the key can make one.  A ``HEARTBEAT`` repeats its
+round while its sender waits, so it is held to its ``sent_at`` instead, which
+each sender makes strictly increasing: a replayed heartbeat (not newer than
+the last accepted) is dropped, and cannot keep a silent neighbour alive.
+The drop counts go to the part's ``dropped`` (hence the run's summary,
+``engine.wire.dropped``) and to the ``done`` event.
 
 Events go to stdout, one JSON object a line (``ready``, ``progress``,
 ``lost``, ``done``), for the launcher; every step's rows (for the premises),
@@ -30,6 +45,7 @@ the samples and the measures go to the part files
 from __future__ import annotations
 
 import json
+import math
 import queue
 import sys
 import time
@@ -41,7 +57,7 @@ import numpy as np
 from khop.engines.deploy.parts import PartWriter
 from khop.engines.deploy.plan import AgentPlan
 from khop.engines.deploy.runtime import AgentRuntime
-from khop.engines.deploy.wire import Kind, WireError, decode, encode
+from khop.engines.deploy.wire import Kind, WireError, WireKey, decode, encode
 from khop.errors import KhopInputError
 
 __all__ = [
@@ -123,11 +139,18 @@ class _Links:
         import zenoh
 
         self.plan, self.options = plan, options
+        self.key = plan_key(plan)
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.pending: dict = {}  # (kind, round, position) -> (values, sent_at)
         self.heard = np.full(len(plan.neighbours), np.nan)  # last time anything came
         self.lost: dict[int, int] = {}  # position -> round it was noticed in
         self.dropped: Counter = Counter()
+        # Replays: the newest round accepted per (position, kind), the newest heartbeat's
+        # sent_at per position, the round being gathered (sync), this agent's last sent_at.
+        self.newest: dict[tuple[int, Kind], int] = {}
+        self.beat_at = np.full(len(plan.neighbours), -np.inf)
+        self.floor = 0
+        self.stamp = 0.0
         self.delays: list[float] = []
         self.counts = Counter()
         self.pubs = []
@@ -149,9 +172,12 @@ class _Links:
 
     def send(self, kind: Kind, round: int, values: list[np.ndarray] | None) -> None:
         now = time.time()
+        # Strictly increasing, even if the clock steps back: a receiver tells a
+        # replayed heartbeat by it.
+        self.stamp = max(now, math.nextafter(self.stamp, math.inf))
         for p, (link, pub) in enumerate(zip(self.plan.links, self.pubs, strict=True)):
-            data = encode(kind, self.options.run, self.plan.index, link.peer, round, now,
-                          None if values is None else values[p])  # fmt: skip
+            data = encode(kind, self.options.run, self.plan.index, link.peer, round, self.stamp,
+                          None if values is None else values[p], key=self.key)  # fmt: skip
             pub.put(data)
             name = "heartbeat" if kind == Kind.HEARTBEAT else "sent"
             self.counts[f"{name}_messages"] += 1
@@ -169,12 +195,13 @@ class _Links:
         plan = self.plan
         try:
             packet = decode(data, run=self.options.run, receiver=plan.index,
-                            sender=int(plan.neighbours[p]))  # fmt: skip
+                            sender=int(plan.neighbours[p]), key=self.key)  # fmt: skip
             expected = plan.links[p].floats(
                 packet.kind, packet.round, plan.dim, plan.input_dim, incoming=True
             )
             if len(packet.values) != expected:
                 raise WireError("size", f"{len(packet.values)} floats, the link carries {expected}")
+            self._fresh(p, packet)
         except WireError as exc:
             self.dropped[exc.reason] += 1
             return True
@@ -185,6 +212,21 @@ class _Links:
         if packet.kind != Kind.HEARTBEAT:
             self.pending[(packet.kind, packet.round, p)] = (packet.values, packet.sent_at)
         return True
+
+    def _fresh(self, p: int, packet) -> None:
+        """Accept ``packet`` from position ``p`` as new, or raise ``replay`` (or ``late``)."""
+        if packet.kind == Kind.HEARTBEAT:
+            if not packet.sent_at > self.beat_at[p]:
+                raise WireError("replay", f"a heartbeat sent at {packet.sent_at}, not newer")
+            self.beat_at[p] = packet.sent_at
+            return
+        newest = self.newest.get((p, packet.kind), -1)
+        if packet.round <= newest:
+            raise WireError("replay", f"{packet.kind.name} of round {packet.round}, "
+                                      f"round {newest} was accepted")  # fmt: skip
+        if self.options.mode == "sync" and packet.round < self.floor:
+            raise WireError("late", f"round {packet.round}, gathering round {self.floor}")
+        self.newest[(p, packet.kind)] = packet.round
 
     def check_silence(self, round: int) -> None:
         """Mark (or, with ``on_loss = "stop"``, raise for) neighbours silent past the timeout."""
@@ -203,6 +245,7 @@ class _Links:
         """Wait until every live neighbour's ``kind`` message of ``round`` is in, handing each
         to ``take(kind, position, round, values)``."""
         beat = self.options.timeout / 4
+        self.floor = round
         needed = {p for p in range(len(self.plan.neighbours)) if p not in self.lost}
         while True:
             for p in list(needed):
@@ -217,6 +260,18 @@ class _Links:
                 self.send(Kind.HEARTBEAT, round, None)
             self.receive(beat)
             self.check_silence(round)
+
+
+def plan_key(plan: AgentPlan) -> WireKey:
+    """The key of ``plan``'s plan set; refuses a plan without a secret (no message could
+    be authenticated)."""
+    secret, plan_set = getattr(plan, "secret", b""), getattr(plan, "plan_set", b"")
+    if len(secret) < 16 or len(plan_set) < 16:
+        raise KhopInputError(
+            f"agent {plan.label!r}: its plan holds no secret key (or no plan-set id), so its "
+            "messages cannot be authenticated; make the plans again (agent_plans)"
+        )
+    return WireKey(secret, plan_set)
 
 
 def round_to(x: float) -> float:
@@ -248,6 +303,7 @@ def run_node(plan: AgentPlan, options: NodeOptions, parts) -> int:
     require_zenoh()
     import zenoh
 
+    plan_key(plan)  # refuse a plan without a key before opening anything
     runtime = AgentRuntime(plan)
     writer = PartWriter(parts, plan)
     ages: list[float] = []
@@ -283,7 +339,7 @@ def run_node(plan: AgentPlan, options: NodeOptions, parts) -> int:
         }
         writer.finish(info, links.delays, ages)
         session.close()
-    _event(event="done", agent=plan.index, status=status)
+    _event(event="done", agent=plan.index, status=status, dropped=dict(links.dropped))
     return status
 
 

@@ -38,14 +38,20 @@ A team may mix models (:class:`khop.control.team.Team`): a plan holds the
 agent's own :class:`~khop.control.dynamics.AgentModel` (its plant) and,
 in its observer, each target's (:attr:`AgentPlan.target_models`: ``A_l``,
 ``B_l``, the drift's kind and amplitude), the objects of the system it was
-made from.  The launcher hands a plan to its agent as a pickle file
-(:func:`write_plan`, :func:`read_plan`): every array travels as its
-float64 bytes, so the agent rebuilds the very same models.
+made from.
+
+Files
+-----
+:func:`write_plan` and :func:`read_plan` write and read one plan as a
+self-describing file (:mod:`khop.engines.deploy.plan_file`: a JSON header,
+raw float64 and int64 arrays), every float kept bit for bit;
+:func:`khop.engines.deploy.launcher.write_plan_set` writes a whole team's
+(``khop plan``) with an index.
 """
 
 from __future__ import annotations
 
-import pickle
+import hashlib
 import secrets
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,10 +62,17 @@ from khop.control.agent import AgentObserver, agent_observer
 from khop.control.dynamics import AgentModel
 from khop.control.task_terms import FeedbackGains, agent_input
 from khop.engines.deploy.wire import Kind
-from khop.errors import KhopInputError
 from khop.results.trajectory import run_length
 
-__all__ = ["AgentLaw", "AgentPlan", "Link", "agent_plans", "read_plan", "write_plan"]
+__all__ = [
+    "AgentLaw",
+    "AgentPlan",
+    "Link",
+    "agent_plans",
+    "read_plan",
+    "scenario_keys",
+    "write_plan",
+]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -313,19 +326,25 @@ def _link(scheme, i, j, neighbours, peer_neighbours, mine, theirs) -> Link:
     )
 
 
-def write_plan(plan: AgentPlan, path: Path) -> None:
-    """Write ``plan`` to ``path``, the file ``khop agent --plan`` reads (:func:`read_plan`).
+def write_plan(plan: AgentPlan, path: Path, **where) -> Path:
+    """Write ``plan``'s file to ``path`` (mode 0600, atomically), the file ``khop agent PLAN``
+    reads; ``where`` (labels, run, endpoints) as
+    :func:`khop.engines.deploy.plan_file.encode_plan`."""
+    from khop.engines.deploy.plan_file import write_plan as write
 
-    A pickle: every array (the models' ``A``, ``B`` and amplitudes, the gains,
-    the initial values) keeps its float64 bytes, so the agent holds the very
-    floats of the system the plan was made from.
-    """
-    Path(path).write_bytes(pickle.dumps(plan, protocol=pickle.HIGHEST_PROTOCOL))
+    return write(plan, path, **where)
 
 
 def read_plan(path: Path) -> AgentPlan:
-    """The plan :func:`write_plan` wrote to ``path``."""
-    plan = pickle.loads(Path(path).read_bytes())
-    if not isinstance(plan, AgentPlan):
-        raise KhopInputError(f"--plan {path} holds a {type(plan).__name__}, not an agent plan")
-    return plan
+    """The plan of the file at ``path`` (:func:`write_plan`); one line if it is none."""
+    from khop.engines.deploy.plan_file import read_plan_file
+
+    return read_plan_file(path).plan
+
+
+def scenario_keys(text: str) -> tuple[bytes, bytes]:
+    """The plan set id (16 bytes) and key (32 bytes) of the agents started from a scenario's
+    text (``khop agent SCENARIO --id``): derived from it, so that agents started from the same
+    file agree.  Only as secret as the file; ``khop plan`` draws them at random."""
+    digest = hashlib.blake2b(text.encode(), digest_size=48, person=b"khop plan set").digest()
+    return digest[:16], digest[16:]
