@@ -143,8 +143,6 @@ def plan_command(args, hooks: CliHooks) -> int:
 def merge_command(args, hooks: CliHooks) -> int:
     """``khop merge``: the agents' parts into a results folder, as ``khop deploy`` writes."""
     from khop.engines.deploy.launcher import INDEX_FILE, MergeEngine, read_index
-    from khop.engines.run import run_to_folder
-    from khop.results.folder import complete_in
     from khop.scenario.spec import parse_scenario
 
     plans = args.plans
@@ -168,8 +166,19 @@ def merge_command(args, hooks: CliHooks) -> int:
     engine = MergeEngine(Path(args.parts), run["mode"], float(run["timeout"]), run["on_loss"],
                          plan_set=None if index is None else index.get("plan_set"))  # fmt: skip
     system = hooks.build(scenario)
-    out = hooks.output_folder(scenario)
-    with hooks.progress(f"{scenario.name} (merge)") as progress:
+    label = f"{scenario.name} (merge)"
+    status, _ = _run_to_folder(args, hooks, system, engine, label, "the merged run")
+    return status
+
+
+def _run_to_folder(args, hooks: CliHooks, system, engine, label: str, what: str):
+    """Run ``engine`` into the scenario's output folder, print the runtime's line, say why it
+    stopped; ``(status, stopped)``, ``stopped`` when an agent was lost or failed."""
+    from khop.engines.run import run_to_folder
+    from khop.results.folder import complete_in
+
+    out = hooks.output_folder(system.scenario)
+    with hooks.progress(label) as progress:
         result, written = run_to_folder(
             system, out, progress=progress, figures=not args.no_figures, engine=engine
         )
@@ -179,10 +188,11 @@ def merge_command(args, hooks: CliHooks) -> int:
     info = summary["engine"]
     if not (args.quiet or args.json):
         print(deploy_line(info))
-    if info["outcome"] in ("lost", "failed"):
-        print(f"khop: the merged run stopped: {stop_reason(info)}; wrote {out} (complete = 0)",
+    stopped = info["outcome"] in ("lost", "failed")
+    if stopped:
+        print(f"khop: {what} stopped: {stop_reason(info)}; wrote {out} (complete = 0)",
               file=sys.stderr)  # fmt: skip
-    return status
+    return status, stopped
 
 
 def deploy_command(args, hooks: CliHooks) -> int:
@@ -190,15 +200,11 @@ def deploy_command(args, hooks: CliHooks) -> int:
     run stopped, or an agent failed."""
     from khop.engines.deploy.launcher import DeployEngine, DeployOptions
     from khop.engines.deploy.node import require_zenoh
-    from khop.engines.run import run_to_folder
-    from khop.results.folder import complete_in
 
     scenario = hooks.load(args.scenario)
     mode, timeout, on_loss = _options(args, scenario)
     require_zenoh()
     system = hooks.build(scenario)
-    out = hooks.output_folder(scenario)
-    quiet = args.quiet or args.json
 
     def on_event(ev: dict) -> None:
         if ev.get("event") == "lost" and not args.json:
@@ -210,21 +216,9 @@ def deploy_command(args, hooks: CliHooks) -> int:
     engine = DeployEngine(
         args.scenario or "paper", DeployOptions(mode, timeout, on_loss), on_event=on_event
     )
-    with hooks.progress(f"{scenario.name} ({system.network.n} agents, {mode})") as progress:
-        result, written = run_to_folder(
-            system, out, progress=progress, figures=not args.no_figures, engine=engine
-        )
-    with complete_in(out):
-        summary = result.summary()
-        status = hooks.finish(summary, written)
-    info = summary["engine"]
-    if not quiet:
-        print(deploy_line(info))
-    if info["outcome"] in ("lost", "failed"):
-        print(f"khop: deploy stopped: {stop_reason(info)}; wrote {out} (complete = 0)",
-              file=sys.stderr)  # fmt: skip
-        return EXIT_DEPLOY_FAILED
-    return status
+    label = f"{scenario.name} ({system.network.n} agents, {mode})"
+    status, stopped = _run_to_folder(args, hooks, system, engine, label, "deploy")
+    return EXIT_DEPLOY_FAILED if stopped else status
 
 
 def deploy_line(info: dict) -> str:
