@@ -330,7 +330,16 @@ class RunSummary(Contract, frozen=True, kw_only=True):
         "verdicts are open, the bounds no guarantee)",
     )
     khop_version: described(str, "the khop that wrote it")
-    agents: described(tuple[AgentSummary, ...], "one row per agent, in the scenario's order")
+    agents: described(
+        tuple[AgentSummary, ...],
+        "one row per agent, in the scenario's order (empty in a summary.json whose rows are "
+        "in agents_file)",
+    )
+    agents_file: maybe(
+        str,
+        "only where the rows would make summary.json larger than 1 MB: the CSV file beside it "
+        "that holds them, one line per agent (agents is then empty)",
+    ) = UNSET
     complete: described(bool, "whether the run reached the scenario's T")
     steps_total: described(int, "steps the scenario plans")
     recorded_agents: described(int, "agents whose full x, u and estimates results.nc holds")

@@ -234,3 +234,57 @@ class StoredArray:
 
     def __repr__(self) -> str:
         return f"StoredArray({str(self.path)!r}, {self.name!r}, shape={self.shape})"
+
+
+#: ``summary.json`` keeps its per-agent rows while the file stays under this many bytes.
+SUMMARY_MAX_BYTES = 1_000_000
+
+
+def write_summary(path: Path, data: dict, rows_path: Path) -> dict[str, Path]:
+    """Write a run's summary: its rows inside while it stays under :data:`SUMMARY_MAX_BYTES`.
+
+    Above, the rows (``data["agents"]``) go to ``rows_path`` as CSV, one line per
+    agent, its columns the rows' keys (a value that is not a number, text or
+    null as JSON), and the summary names that file in ``agents_file`` with an
+    empty ``agents``: a summary that any reader opens at once, at any n.
+
+    Returns
+    -------
+    dict
+        ``{"summary": path}``, and ``"agents": rows_path`` when the rows went there.
+    """
+    rows = data.get("agents") or []
+    # The size from the first rows: encoding every row of 10^5 agents only to measure it
+    # would cost seconds.
+    sample = rows[:64]
+    per_row = len(json.dumps(sample, allow_nan=False)) / max(1, len(sample))
+    if per_row * len(rows) <= SUMMARY_MAX_BYTES:
+        return {"summary": write_json(path, data)}
+    write_rows_csv(rows_path, rows)
+    trimmed = {**data, "agents": [], "agents_file": rows_path.name}
+    return {"summary": write_json(path, trimmed), "agents": rows_path}
+
+
+def write_rows_csv(path: Path, rows: list[dict]) -> Path:
+    """``rows`` (dicts with the same keys) as CSV with a header line, atomically."""
+    import csv
+    import io
+
+    columns = list(rows[0]) if rows else []
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow([_cell(row.get(key)) for key in columns])
+    text = buffer.getvalue()
+    atomic_write(path, lambda p: p.write_text(text, encoding="utf-8"))
+    return path
+
+
+def _cell(value):
+    """A CSV cell: a number or text as it is, null as empty, anything else as JSON."""
+    if value is None:
+        return ""
+    if isinstance(value, (bool, dict, list, tuple)):
+        return json.dumps(value, allow_nan=False)
+    return value

@@ -43,6 +43,7 @@ __all__ = [
     "RESULTS_FILE",
     "RUN_NAMES",
     "SUMMARY_FILE",
+    "AGENTS_FILE",
     "check_output_folder",
     "names_another_output",
     "written_by_khop",
@@ -53,13 +54,16 @@ __all__ = [
 #: A run's folder: its samples (NetCDF), its summary, its figures, its report, its animation.
 RESULTS_FILE = "results.nc"
 SUMMARY_FILE = "summary.json"
+#: The per-agent rows of a summary too large to hold them (khop.results.files.write_summary).
+AGENTS_FILE = "agents.csv"
 FIGURES_FOLDER = "figures"
 REPORT_FILE = "report.html"
 ANIMATION_FILE = "animation.gif"
 #: Every name of a run's folder; ``animation.mp4`` is the animation's other
 #: format (:func:`khop.plotting.animation.animate`), for a folder animated from the API.
 RUN_NAMES = frozenset(
-    {RESULTS_FILE, SUMMARY_FILE, FIGURES_FOLDER, REPORT_FILE, ANIMATION_FILE, "animation.mp4"}
+    {RESULTS_FILE, SUMMARY_FILE, AGENTS_FILE, FIGURES_FOLDER, REPORT_FILE, ANIMATION_FILE,
+     "animation.mp4"}  # fmt: skip
 )
 
 #: The other outputs' names: their word, then ``-what`` for a default folder

@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from khop.results.contracts import RunSummary
-from khop.results.files import atomic_write, write_json
+from khop.results.files import atomic_write, write_summary
 from khop.results.folder import (
+    AGENTS_FILE,
     ANIMATION_FILE,
     FIGURES_FOLDER,
     REPORT_FILE,
@@ -216,7 +217,9 @@ class SimulationResult:
         from khop.report.run import run_report, write_report
 
         summary = self.summary()
-        written: dict[str, Path] = {"summary": write_json(out / SUMMARY_FILE, summary.to_dict())}
+        written: dict[str, Path] = write_summary(
+            out / SUMMARY_FILE, summary.to_dict(), out / AGENTS_FILE
+        )
         pngs: dict[str, Path] = {}
         if figures and self.complete:
             from khop.plotting import plot_run, save_figures
