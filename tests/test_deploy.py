@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import struct
+import time
 
 import networkx as nx
 import numpy as np
@@ -105,14 +106,15 @@ def test_the_agent_drops_and_counts_malformed_or_foreign_messages():
     system = build_system(builtin_scenario("paper"))
     plan = agent_plans(system, [1])[0]  # agent 2 of the path: neighbours 1 and 3
     links = _Links(_FakeSession(), plan, NodeOptions(run=5, listen=(), connect=()))
-    good = encode(Kind.STATE, 5, 0, 1, 0, 0.0, np.ones(plan.dim), key=links.key)
+    now = time.time()  # stamped in this run: an older stamp is an earlier run's (a replay)
+    good = encode(Kind.STATE, 5, 0, 1, 0, now, np.ones(plan.dim), key=links.key)
     bad = [
         _with(good, links.key, version=9),  # wrong version
         _with(good, links.key, run=6),  # another run
         _with(good[:-TAG_BYTES] + b"\x00" * 8 + good[-TAG_BYTES:], links.key),  # a float too many
         b"\x01garbage",
         _with(good, links.key, sender=2),  # the Zenoh key says agent 0 sent it
-        encode(Kind.STATE, 5, 0, 1, 0, 0.0, np.ones(plan.dim)),  # not the plan set's key
+        encode(Kind.STATE, 5, 0, 1, 0, now, np.ones(plan.dim)),  # not the plan set's key
     ]
     for data in bad:
         links.inbox.put((0, data, 1.0))

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -368,3 +369,22 @@ def test_merge_tells_how_the_run_ended_from_what_the_agents_wrote(paper_system):
     assert facts.outcome == "failed" and facts.failure == "agent 2 left no measures"
     stopped = [part(done(0)), part(done(143)), part(done(0)), part(done(0))]
     assert facts_of_parts(plans, stopped, "sync", 0.5, "stop").outcome == "interrupted"
+
+
+@pytest.mark.parametrize(
+    "change, says",
+    [
+        ({"index": 7}, "agent index 7 of a team of 4"),
+        ({"neighbours": np.array([0, 0])}, "neighbour"),
+        ({"x0": np.zeros(3)}, "x0"),
+        ({"steps_total": 0}, "steps_total = 0"),
+        ({"dt": -1.0}, "dt = -1.0"),
+    ],
+)
+def test_a_plan_whose_parts_do_not_fit_is_refused(change, says, paper_system):
+    """A well-formed file with an index beyond the team, a neighbour that is itself, a
+    state of the wrong size or no steps: one line, before any agent runs on it."""
+    plan = dataclasses.replace(agent_plans(paper_system, [0])[0], **change)
+    with pytest.raises(KhopInputError, match=re.escape(says)) as caught:
+        decode_plan(encode_plan(plan), "bad.plan")
+    assert "\n" not in str(caught.value)

@@ -120,8 +120,13 @@ def _links(plan, mode="sync"):
 
 
 def _from(links, kind, round, sent_at=1.0, *, p=0, wire_key=None, values=None):
-    """A message from the neighbour at position ``p``, of the size its link carries."""
+    """A message from the neighbour at position ``p``, of the size its link carries.
+
+    ``sent_at`` counts seconds from when the links began (a message stamped before
+    that is a recording of an earlier run, dropped whatever its tag).
+    """
     plan = links.plan
+    sent_at = links.since + links.options.timeout + sent_at
     size = plan.links[p].floats(kind, round, plan.dim, plan.input_dim, incoming=True)
     values = np.full(size, float(round)) if values is None else values
     return encode(kind, 5, int(plan.neighbours[p]), plan.index, round, sent_at, values,
@@ -318,3 +323,13 @@ def test_a_foreign_publisher_without_the_secret_is_dropped_and_changes_no_float(
         assert d.attrs["complete"] == 1 and r.attrs["complete"] == 1
         for name in ("x", "u", "xhat", "uhat"):
             assert d[name].values.tobytes() == r[name].values.tobytes(), name
+
+
+def test_a_recording_of_an_earlier_run_is_dropped(plan):
+    """The same plans started again: a message stamped before these links began (less the
+    timeout's allowance for clocks) is from an earlier run, whatever its tag."""
+    links = _links(plan)
+    stale = links.options.timeout + 1.0
+    _feed(links, _from(links, Kind.HEARTBEAT, 0, sent_at=-stale), _from(links, Kind.FULL, 9,
+                                                                      sent_at=-stale))
+    assert dict(links.dropped) == {"replay": 2} and np.isnan(links.heard[0]) and not links.pending

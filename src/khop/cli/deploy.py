@@ -25,10 +25,17 @@ def _options(args, scenario):
     """The scenario's ``[deploy]`` settings, overridden by the command line."""
     spec = scenario.deploy
     mode = args.mode or spec.mode
-    timeout = spec.timeout if args.timeout is None else args.timeout
+    timeout = _timeout(args, spec.timeout, "[deploy] timeout")
+    return mode, timeout, args.on_loss or spec.on_loss
+
+
+def _timeout(args, default: float, where: str) -> float:
+    """``--timeout``, else ``default`` (named ``where``): a positive number of seconds."""
+    timeout = default if args.timeout is None else args.timeout
     if not timeout > 0:
-        raise KhopInputError(f"--timeout {args.timeout} is not a positive number of seconds")
-    return mode, float(timeout), args.on_loss or spec.on_loss
+        given = f"--timeout {args.timeout}" if args.timeout is not None else f"{where} {timeout}"
+        raise KhopInputError(f"{given} is not a positive number of seconds")
+    return float(timeout)
 
 
 def agent_command(args, hooks: CliHooks) -> int:
@@ -71,6 +78,9 @@ def _scenario_plan(args, hooks: CliHooks):
             f"{closest(args.id, labels)}; agents are {', '.join(labels[:12])}"
             f"{', ...' if len(labels) > 12 else ''}"
         )
+    # Agents started apart from one scenario must agree on a key without a plan set: the
+    # scenario's text is all they share, so the key is only as secret as the file
+    # (docs/deploy.md says so: across hosts, agents start from plan files).
     plan_set, secret = scenario_keys(scenario.text)
     plan = agent_plans(system, [labels.index(args.id)], plan_set=plan_set, secret=secret)[0]
     spec = scenario.deploy
@@ -86,9 +96,7 @@ def _start(started, args) -> int:
     from khop.engines.deploy.node import NodeOptions, main_entry
 
     r = started.run
-    timeout = r.timeout if args.timeout is None else args.timeout
-    if not timeout > 0:
-        raise KhopInputError(f"--timeout {args.timeout} is not a positive number of seconds")
+    timeout = _timeout(args, r.timeout, "the plan's timeout")
     default = Path("results") / (re.sub(r"[^A-Za-z0-9._-]", "_", r.scenario).lstrip(".") or "_")
     parts = args.parts or default / "agents"
     try:

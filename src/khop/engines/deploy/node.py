@@ -150,6 +150,10 @@ class _Links:
         self.newest: dict[tuple[int, Kind], int] = {}
         self.beat_at = np.full(len(plan.neighbours), -np.inf)
         self.floor = 0
+        # A plan set may be started again: a message stamped before this process began,
+        # less one timeout for clocks that differ between hosts, is a recording of an
+        # earlier run of the same plans, not this run's.
+        self.since = time.time() - options.timeout
         self.stamp = 0.0
         self.delays: list[float] = []
         self.counts = Counter()
@@ -215,6 +219,8 @@ class _Links:
 
     def _fresh(self, p: int, packet) -> None:
         """Accept ``packet`` from position ``p`` as new, or raise ``replay`` (or ``late``)."""
+        if packet.sent_at < self.since:
+            raise WireError("replay", f"sent at {packet.sent_at}, before this run began")
         if packet.kind == Kind.HEARTBEAT:
             if not packet.sent_at > self.beat_at[p]:
                 raise WireError("replay", f"a heartbeat sent at {packet.sent_at}, not newer")

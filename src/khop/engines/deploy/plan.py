@@ -53,7 +53,7 @@ from __future__ import annotations
 
 import hashlib
 import secrets
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -211,7 +211,7 @@ class AgentPlan:
     uhat0: np.ndarray
     pair_rows: np.ndarray
     plan_set: bytes = b""
-    secret: bytes = b""
+    secret: bytes = field(default=b"", repr=False)  # never printed
 
     @property
     def targets(self) -> np.ndarray:

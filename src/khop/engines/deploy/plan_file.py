@@ -11,7 +11,7 @@ Layout (every integer little-endian)::
     0        8     magic           b"KHOPPLAN"
     8        4     version         uint32, :data:`VERSION`
     12       4     crc32           uint32, zlib CRC-32 of every byte from offset 32 on
-    16       8     header_bytes    uint64, H: the JSON header's length (a multiple of 8 - 32)
+    16       8     header_bytes    uint64, H: the JSON header's length (a multiple of 8)
     24       8     data_bytes      uint64, D: the binary part's length
     32       H     header          UTF-8 JSON (msgspec), padded with spaces
     32 + H   D     binary part     raw little-endian float64 / int64 arrays
@@ -44,6 +44,7 @@ from khop.control.dynamics import AgentModel
 from khop.control.task_terms import FeedbackGains
 from khop.control.team import RowModels
 from khop.engines.deploy.plan import AgentLaw, AgentPlan, Link
+from khop.engines.deploy.plan_checks import check_plan
 from khop.errors import KhopInputError
 
 __all__ = ["FORMAT", "MAGIC", "VERSION", "PlanFile", "RunParams", "read_plan_file", "write_plan"]
@@ -355,7 +356,9 @@ def decode_plan(data: bytes, source: str = "<plan>") -> PlanFile:
         head = msgspec.json.decode(data[PREAMBLE.size : PREAMBLE.size + h], type=Header)
         if head.format != FORMAT or head.version != VERSION:
             raise ValueError(f"format {head.format!r} version {head.version}")
-        return _rebuild(head, bytearray(data[PREAMBLE.size + h :]))
+        read = _rebuild(head, bytearray(data[PREAMBLE.size + h :]))
+        check_plan(read.plan)
+        return read
     except (msgspec.DecodeError, ValueError, IndexError, TypeError) as exc:
         raise KhopInputError(f"{source} is not a valid plan: {exc}") from None
 

@@ -125,8 +125,9 @@ class WireKey:
         return mac.digest()[:TAG_BYTES]
 
 
-#: The key of no plan set (an empty secret): for an in-process run, where no message
-#: crosses a network; a deployed agent refuses a plan without a secret.
+#: The key of no plan set (an empty secret): the default of :func:`encode` and
+#: :func:`decode`, for tests; every engine signs with its plan set's key, and a deployed
+#: agent refuses a plan without a secret.
 UNKEYED = WireKey(b"", b"")
 
 
