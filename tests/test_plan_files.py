@@ -388,3 +388,14 @@ def test_a_plan_whose_parts_do_not_fit_is_refused(change, says, paper_system):
     with pytest.raises(KhopInputError, match=re.escape(says)) as caught:
         decode_plan(encode_plan(plan), "bad.plan")
     assert "\n" not in str(caught.value)
+
+
+@pytest.mark.skipif(os.name != "posix", reason="file modes are POSIX")
+def test_a_plan_others_may_read_is_refused(paper_system, tmp_path):
+    """It holds the plan set's secret: group- or world-readable, it is refused (as ssh
+    refuses such a key), in one line that says how to fix it."""
+    path = write_plan(agent_plans(paper_system, [0])[0], tmp_path / "agent.plan")
+    read_plan(path)  # 0600, as written
+    path.chmod(0o644)
+    with pytest.raises(KhopInputError, match=r"readable by others \(mode 0644\).*chmod 600"):
+        read_plan(path)

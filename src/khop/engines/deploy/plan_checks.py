@@ -10,9 +10,14 @@ invalid plan).
 
 from __future__ import annotations
 
+import os
+import stat
+
 import numpy as np
 
-__all__ = ["check_plan"]
+from khop.errors import KhopInputError
+
+__all__ = ["check_plan", "check_private"]
 
 #: Agent indices travel as uint32 in the wire's header.
 MAX_AGENTS = 2**32
@@ -66,3 +71,22 @@ def check_plan(plan) -> None:
     _shape("bias", plan.law.bias, (N,))
     _shape("K_i", plan.law.gains.feedback, (m, N))
     _shape("D_i", plan.law.gains.damping, (m, N))
+
+
+def check_private(path) -> None:
+    """Refuse a plan file that others may read: it holds its plan set's secret key (as ssh
+    refuses a private key readable by others).
+
+    Raises
+    ------
+    KhopInputError
+        Naming the file's mode and the fix.
+    """
+    if os.name != "posix":
+        return
+    mode = stat.S_IMODE(os.stat(path).st_mode)
+    if mode & 0o077:
+        raise KhopInputError(
+            f"plan {path} is readable by others (mode {mode:04o}) and holds its plan set's "
+            f"secret key; chmod 600 {path}"
+        )

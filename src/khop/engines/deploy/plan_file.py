@@ -21,10 +21,9 @@ by ``{"offset": bytes from the binary part's start, "dtype": "<f8" | "<i8",
 "shape": [...]}`` (C order; shape ``[]`` is a scalar), so each float is its
 own 8 bytes and comes back bit for bit.  The scalars the header holds as
 JSON numbers (``dt``, ``timeout``) are written in their shortest exact
-form, which reads back as the same double.  ``docs/deploy.md`` lists the
-header's fields.  The file holds the plan set's secret key: it is created
-with mode 0600 and written whole beside its place, then renamed into it.
-"""
+form, which reads back as the same double (``docs/deploy.md`` lists the header's
+fields).  The file holds its plan set's secret key: created with mode 0600, written
+whole beside its place and renamed into it, refused when others may read it."""
 
 from __future__ import annotations
 
@@ -44,7 +43,7 @@ from khop.control.dynamics import AgentModel
 from khop.control.task_terms import FeedbackGains
 from khop.control.team import RowModels
 from khop.engines.deploy.plan import AgentLaw, AgentPlan, Link
-from khop.engines.deploy.plan_checks import check_plan
+from khop.engines.deploy.plan_checks import check_plan, check_private
 from khop.errors import KhopInputError
 
 __all__ = ["FORMAT", "MAGIC", "VERSION", "PlanFile", "RunParams", "read_plan_file", "write_plan"]
@@ -319,14 +318,16 @@ def read_plan_file(path: Path) -> PlanFile:
     Raises
     ------
     KhopInputError
-        One line: a file that cannot be read, is not a plan (its magic), is a
-        plan of another format version, is truncated, or is corrupt.
+        One line: a file that cannot be read, is not a plan (its magic), is of another
+        format version, is truncated or corrupt, or is readable by others.
     """
     try:
         data = Path(path).read_bytes()
     except OSError as exc:
         raise KhopInputError(f"cannot read plan {path}: {exc.strerror or exc}") from None
-    return decode_plan(data, str(path))
+    read = decode_plan(data, str(path))
+    check_private(path)  # it holds the secret: refused when others may read it
+    return read
 
 
 def decode_plan(data: bytes, source: str = "<plan>") -> PlanFile:
