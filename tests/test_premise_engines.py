@@ -21,8 +21,13 @@ import pytest
 
 import khop
 from khop.engines.deploy.engine import AgentsEngine
-from khop.engines.deploy.launcher import _premises
-from khop.engines.deploy.parts import PartWriter, read_part, read_steps, sample_width
+from khop.engines.deploy.parts import (
+    PartWriter,
+    premises_of_steps,
+    read_part,
+    read_steps,
+    sample_width,
+)
 from khop.engines.deploy.plan import agent_plans
 from khop.engines.local import LocalEngine
 from khop.results.premises import PremiseMeasures, monitor_for
@@ -229,7 +234,7 @@ def write_parts(folder, system, trajectory, *, upto=None):
     return plans
 
 
-def test_deploys_merge_replays_every_step_in_chunks(system, local, tmp_path, monkeypatch):
+def test_deploys_merge_replays_every_step_in_chunks(system, local, tmp_path):
     every = khop.simulate(system.with_simulation(record_every=1))  # every step's arrays
     plans = write_parts(tmp_path, system, every.trajectory)
     for plan in plans:
@@ -239,19 +244,19 @@ def test_deploys_merge_replays_every_step_in_chunks(system, local, tmp_path, mon
         part = read_part(tmp_path, plan)  # the samples: every 10th step of the same rows
         assert np.array_equal(rows[part.steps], np.fromfile(
             tmp_path / f"agent-{plan.index}.samples").reshape(len(part.steps), -1))  # fmt: skip
-    monkeypatch.setattr("khop.engines.deploy.launcher.BATCH_BYTES", 1)  # 64-step chunks
-    same_measures(_premises(system, plans, tmp_path, set()), local.trajectory.premises)
+    got = premises_of_steps(system, plans, tmp_path, set(), batch=1)  # 64-step chunks
+    same_measures(got, local.trajectory.premises)
 
 
 def test_deploys_merge_stops_at_the_fewest_steps_and_holds_a_lost_agent(system, tmp_path):
     every = khop.simulate(system.with_simulation(record_every=1)).trajectory
     plans = write_parts(tmp_path, system, every, upto={2: 100})
     # Stopped: the steps every agent wrote.
-    got = _premises(system, plans, tmp_path, set())
+    got = premises_of_steps(system, plans, tmp_path, set())
     want = khop.simulate(system.with_simulation(T=0.099)).trajectory.premises
     same_measures(got, want, PremiseMeasures.PER_AGENT)
     # Degraded: agent 2 lost after step 99 is held there, the others measured to the end.
-    got = _premises(system, plans, tmp_path, {2})
+    got = premises_of_steps(system, plans, tmp_path, {2})
     monitor = monitor_for(system, plans[0].record_at)
     rows = plans[2].pair_rows
     for k in range(len(every.t)):
@@ -263,7 +268,7 @@ def test_deploys_merge_stops_at_the_fewest_steps_and_holds_a_lost_agent(system, 
     same_measures(got, monitor.finish())
     # Nothing written by an agent: not measured.
     (tmp_path / "agent-0.steps").write_bytes(b"")
-    assert _premises(system, plans, tmp_path, set()) is None
+    assert premises_of_steps(system, plans, tmp_path, set()) is None
 
 
 def test_a_buffered_steps_stream_reaches_as_far_as_the_samples(system, tmp_path):

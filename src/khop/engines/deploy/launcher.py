@@ -48,14 +48,12 @@ from khop.engines.deploy.parts import (
     facts_of_parts,
     merge_parts,
     part_meta,
-    premises_of_steps,
     read_part,
     sample_width,
 )
 from khop.engines.deploy.plan import agent_plans
 from khop.engines.deploy.plan_file import RunParams, run_of, write_plan
 from khop.errors import KhopInputError
-from khop.results.premises import BATCH_BYTES
 from khop.results.result import MIN_PARTIAL_SAMPLES
 from khop.results.trajectory import check_run
 
@@ -268,11 +266,6 @@ class DeployEngine:
             processes=len(self.processes), rounds=rounds, wall=wall, span=span,
         )  # fmt: skip
         return merge_parts(system, plans, folder, recorder, facts)
-
-
-def _premises(system, plans, folder: Path, held: set):
-    """:func:`~khop.engines.deploy.parts.premises_of_steps` in chunks of :data:`BATCH_BYTES`."""
-    return premises_of_steps(system, plans, folder, held, batch=BATCH_BYTES)
 
 
 # ------------------------------------------------------------------ plan sets
