@@ -101,17 +101,9 @@ class RowModels:
         return self._per_rows("input", dim, u)
 
     def rate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """``f_r(x_r) + A_r x_r + B_r u_r`` for every row, shape (rows, N)."""
+        """``f_r(x_r) + A_r x_r + B_r u_r`` for every row, shape (rows, N): a plant's rate,
+        and the explicit part of an estimate's (:func:`khop.stepping.methods.implicit_step`)."""
         return self._per_rows("rate", x.shape[1], x, u)
-
-    def explicit(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """The observers' explicit part ``B u + (f(x) + A x)``, in that order of addition.
-
-        The same floats as :meth:`rate` (float addition commutes), skipping the
-        drift where it vanishes.
-        """
-        pushed = self.input(u, x.shape[1])
-        return pushed if self.is_zero else self.drift(x) + pushed
 
 
 @dataclass(frozen=True, slots=True, eq=False)

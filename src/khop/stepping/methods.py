@@ -305,7 +305,7 @@ def implicit_step(
     """
     st = loop.structure
     x_next = plant_step(loop.plants, state.x, u, dt, disturbance)
-    explicit = loop.targets.explicit(state.xhat, state.uhat)
+    explicit = loop.targets.rate(state.xhat, state.uhat)
     true_next = np.take(x_next, st.target, axis=0)
     r, scaled = blocks.work(true_next.shape)  # r is read only within this step
     np.subtract(true_next, state.xhat, out=r)

@@ -306,7 +306,7 @@ def _implicit_channel(loop, aux: PerturbedAux, state: LoopState, dt, u, d) -> Lo
     blocks = aux.inner.blocks if joint else aux.inner
     x_next = plant_step(loop.plants, state.x, u, dt, d)
     ch.push("x", k + 1, x_next)
-    explicit = loop.targets.explicit(state.xhat, state.uhat)
+    explicit = loop.targets.rate(state.xhat, state.uhat)
     warm = state.warm
     solved = []
     u_next = None
@@ -353,7 +353,7 @@ def _own_target(loop, aux: PerturbedAux, k: int, kind, own, dt):
         est, u_est = ch.estimates("x", k), ch.estimates("u", k)
         if ch.estimate_models is None:
             ch.estimate_models = loop.team.rows(ch.estimate_targets)
-        ahead = ch.estimate_models.explicit(est, u_est)
+        ahead = ch.estimate_models.rate(est, u_est)
         received[ch.estimate_at] += dt * ahead
     mean = summed_received(ch.terms, received, np.zeros((len(ch.terms.order), own.shape[1])))
     mean /= loop.structure.M.diagonal()[:, None]
