@@ -435,8 +435,6 @@ def _rebuild(head: Header, data: bytearray) -> PlanFile:
         plan_set=bytes.fromhex(head.plan_set),
         secret=bytes.fromhex(head.secret),
     )
-    if plan.x0.shape != (plan.dim,) or plan.xhat0.shape != (len(plan.targets), plan.dim):
-        raise ValueError(f"x0 {plan.x0.shape}, xhat0 {plan.xhat0.shape} for N = {plan.dim}")
     if not 0 <= head.run.id < 2**32:
         raise ValueError(f"run id {head.run.id} does not fit in 32 bits")
     r = head.run
