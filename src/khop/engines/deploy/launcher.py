@@ -162,7 +162,7 @@ class DeployEngine:
         files = write_plan_set(system, folder / "plans", run, plans=plans, endpoints=endpoints)
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         for plan in plans:
-            connect = [endpoints[j] for j in plan.neighbours if j < plan.index]
+            connect = [endpoints[j] for j in dialled(plan)]
             cmd = [sys.executable, "-m", "khop", "agent", str(files[plan.index]),
                    "--listen", endpoints[plan.index], "--parts", str(folder),
                    "--start-timeout", repr(self.options.start_timeout)]  # fmt: skip
@@ -288,6 +288,11 @@ def in_a_plan_set(name: str) -> bool:
     return name == INDEX_FILE or name.endswith(PLAN_SUFFIX)
 
 
+def dialled(plan) -> list[int]:
+    """Whom an agent dials: its lower-numbered neighbours (the others dial it)."""
+    return [int(j) for j in plan.neighbours if j < plan.index]
+
+
 def write_plan_set(system, folder: Path, run: RunParams, *, plans=None, endpoints=None) -> dict:
     """Every agent's plan file, from one :func:`agent_plans` call, and :data:`INDEX_FILE`.
 
@@ -312,16 +317,13 @@ def write_plan_set(system, folder: Path, run: RunParams, *, plans=None, endpoint
     files = plan_file_names(labels)
     run = replace(run, run=run_of(plans[0].plan_set) if run.run is None else run.run)
 
-    def lower(plan) -> list[int]:  # whom an agent dials: its lower-numbered neighbours
-        return [int(j) for j in plan.neighbours if j < plan.index]
-
     def write_all(tmp: Path) -> dict:
         out = {}
         for plan, name in zip(plans, files, strict=True):
             where = {}
             if endpoints is not None:
                 where = {"listen": endpoints[plan.index],
-                         "connect": [endpoints[j] for j in lower(plan)],
+                         "connect": [endpoints[j] for j in dialled(plan)],
                          "endpoints": [endpoints[int(j)] for j in plan.neighbours]}  # fmt: skip
             out[plan.index] = write_plan(plan, tmp / name, labels=labels, run=run, **where)
         sc = system.scenario
@@ -337,7 +339,7 @@ def write_plan_set(system, folder: Path, run: RunParams, *, plans=None, endpoint
             "agents": [
                 {"index": p.index, "label": p.label, "file": name,
                  "neighbours": [labels[int(j)] for j in p.neighbours],
-                 "connect": [labels[j] for j in lower(p)]}
+                 "connect": [labels[j] for j in dialled(p)]}
                 for p, name in zip(plans, files, strict=True)
             ],  # fmt: skip
         }
