@@ -36,7 +36,7 @@ from khop.control.dynamics import AgentModel
 from khop.control.team import Team
 from khop.errors import KhopInputError
 from khop.network.graph import PairStructure
-from khop.network.pairs import error_norms
+from khop.network.norms import error_norms
 
 __all__ = [
     "AUTO_INPUT_FLOOR",

@@ -342,7 +342,12 @@ class PairStructure:
 
 
 def pair_structure(
-    network: Network, k: int, scheme: str = "khop", *, phase: Callable[[str], None] | None = None
+    network: Network,
+    k: int,
+    scheme: str = "khop",
+    *,
+    phase: Callable[[str], None] | None = None,
+    on_pairs: Callable[[int], None] | None = None,
 ) -> PairStructure:
     """Build the pair index and ``M = blockdiag(M_l)`` for a scheme, in sparse operations.
 
@@ -357,6 +362,10 @@ def pair_structure(
     phase : callable, optional
         Called as ``phase(name)`` as each step starts (k-hop sets, innovation
         terms, spectra of ``M_l``), for progress displays.
+    on_pairs : callable, optional
+        Called as ``on_pairs(n_pairs)`` once the k-hop sets are known, before
+        anything that grows with the pairs is built: the place to refuse a
+        network too large for the machine (:func:`khop.results.memory.check_pairs`).
 
     Raises
     ------
@@ -384,6 +393,8 @@ def pair_structure(
     target_ptr = by_target.indptr.astype(np.intp)
     estimators = by_target.indices.astype(np.intp)
     targets = np.repeat(np.arange(n), np.diff(target_ptr)).astype(np.intp)
+    if on_pairs is not None:
+        on_pairs(len(targets))
     if scheme == "khop":
         # Common neighbours relay the true target state: h[(i, l)] = |N_i ∩ N_l|.
         pin = entries(adj @ adj, estimators, targets).astype(float)

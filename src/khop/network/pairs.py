@@ -19,7 +19,6 @@ import scipy.sparse as sp
 
 __all__ = [
     "PhaseClock",
-    "error_norms",
     "InnovationTerms",
     "block_extremes",
     "block_spectra",
@@ -305,26 +304,6 @@ def dense_blocks(M: sp.csr_array, target_ptr: np.ndarray) -> tuple[np.ndarray, .
         for b, l in enumerate(targets):
             blocks[l] = stack[b]
     return tuple(blocks)
-
-
-def error_norms(structure, true: np.ndarray, estimate: np.ndarray) -> np.ndarray:
-    """Norm of all estimation errors *of* each agent, over time.
-
-    Parameters
-    ----------
-    structure : PairStructure
-    true : ndarray, shape (n_samples, n, N)
-    estimate : ndarray, shape (n_samples, n_pairs, N)
-
-    Returns
-    -------
-    ndarray, shape (n_samples, n)
-        ``||x~_l(t)||``: zero for agents nobody estimates.
-    """
-    err2 = ((true[:, structure.target] - estimate) ** 2).sum(axis=-1)
-    out = np.zeros(true.shape[:2])
-    np.add.at(out, (slice(None), structure.target), err2)
-    return np.sqrt(out)
 
 
 class PhaseClock:

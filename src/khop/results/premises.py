@@ -9,7 +9,7 @@ the recorded samples: a premise broken between two samples is broken) and
 keeps, per agent ``l``,
 
 * ``sup_t ||u~_l(t)||``, the stacked norm over ``l``'s estimators, as
-  ``input_error`` is measured (:func:`khop.network.pairs.error_norms`), and
+  ``input_error`` is measured (:func:`khop.network.norms.error_norms`), and
   the same for ``x~_l``;
 * ``sup_k ||u_l(k) - u_l(k-1)|| / dt``: ``u'_l`` from the step-to-step
   change of ``u_l`` (a mean over each step, so below ``sup ||u'_l||`` for a

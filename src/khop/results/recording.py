@@ -1,7 +1,7 @@
 """What a run records of each sample, and the NetCDF file it streams to as it goes.
 
 Every recorded sample keeps the *measures* of all agents: each agent's state
-and input estimation-error norms (:func:`khop.network.pairs.error_norms`), the
+and input estimation-error norms (:func:`khop.network.norms.error_norms`), the
 objective error and the largest state and input magnitudes, ``2 n + 4``
 numbers.  The full arrays (``x_l, u_l`` and every estimate of ``l``) are
 kept for every agent when the whole results file fits in ``[output]
@@ -31,7 +31,7 @@ import numpy as np
 
 from khop import __version__
 from khop.errors import KhopInputError
-from khop.network.pairs import error_norms
+from khop.network.norms import error_norms
 from khop.results.files import StoredArray, create_netcdf
 from khop.results.summaries import largest
 from khop.results.trajectory import (

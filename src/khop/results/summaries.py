@@ -17,7 +17,7 @@ import numpy as np
 
 from khop.control.stability import recommended_steps
 from khop.errors import KhopInputError
-from khop.network.pairs import error_norms
+from khop.network.norms import error_norms
 from khop.results.contract_base import Distribution
 from khop.results.metrics import FLOOR_FACTOR
 from khop.results.report_contracts import (

@@ -24,7 +24,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from khop.errors import KhopInputError
-from khop.network.pairs import error_norms
+from khop.network.norms import error_norms
 
 __all__ = [
     "FLOAT_BYTES",
@@ -118,7 +118,7 @@ class Trajectory:
         Which pairs ``xhat, uhat`` hold (sorted; every estimate of each agent
         of ``agents``); None: all of them.
     state_error, input_error : ndarray, shape (n_samples, n), optional
-        ``||x~_l||``, ``||u~_l||`` of every agent (:func:`khop.network.pairs.error_norms`),
+        ``||x~_l||``, ``||u~_l||`` of every agent (:func:`khop.network.norms.error_norms`),
         where a recorder measured them; None: to be computed from the full arrays.
     objective_error, state_scale, input_scale : ndarray, shape (n_samples,), optional
         The objective error and ``max |x|``, ``max |u|`` over all agents, likewise.
