@@ -14,6 +14,7 @@ from khop.cli.main import main
 from khop.engines.run import run_to_folder
 from khop.errors import KhopInputError, KhopWarning
 from khop.results import recording
+from khop.stepping import budget
 from khop.results.recording import SampleRecorder, measure
 from khop.results.trajectory import (
     PRIORITY_AGENTS,
@@ -262,18 +263,25 @@ def test_a_run_killed_mid_way_leaves_a_file_marked_incomplete(tmp_path, monkeypa
 
 
 # ----------------------------------------------------------------- memory
-def test_a_run_beyond_the_available_memory_is_refused_and_writes_nothing(
+def test_a_run_beyond_the_machines_memory_is_refused_and_writes_nothing(
     tmp_path, monkeypatch, capsys
 ):
     scenario = tmp_path / "paper.toml"
     scenario.write_text(khop.scenario.spec.example_text("paper"))
-    monkeypatch.setattr("khop.results.trajectory.available_memory", lambda: 200_000)
+    st = khop.build_system(khop.builtin_scenario("paper")).structure
+    estimate = budget.scenario_estimate(
+        khop.builtin_scenario("paper"), st.network.n, st.n_pairs, 2, 2
+    ).memory
+    # Room for the loop and a tenth of the samples: the recorded samples are what is too much.
+    machine = estimate.loop + estimate.recorded // 10
+    monkeypatch.setattr(budget, "machine_memory", lambda: machine)
     out = tmp_path / "out"
     assert main(["run", str(scenario), "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "KiB of memory" in err and "record_every to at least" in err
+    assert err.count("\n") == 0 and "of memory" in err and "record_every to at least" in err
+    assert "when it started" in err
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["paper.toml"]
-    with pytest.raises(KhopInputError, match="KiB is available; raise"):
+    with pytest.raises(KhopInputError, match="for khop when it started; raise"):
         run_to_folder(khop.builtin_scenario("paper"), out)
     assert not out.exists()
     # The suggested record_every fits.
@@ -282,8 +290,27 @@ def test_a_run_beyond_the_available_memory_is_refused_and_writes_nothing(
     check_recording(khop.build_system(sc))
 
 
+def test_a_network_too_large_is_refused_once_its_pairs_are_counted(monkeypatch):
+    """The early check: after the k-hop sets, before the innovation terms and the spectra."""
+    monkeypatch.setattr(budget, "machine_memory", lambda: budget.BASE_BYTES // 2)
+    phases, estimates = [], []
+    with pytest.raises(KhopInputError, match="too large for this machine") as caught:
+        khop.build_system(paper(), phase=phases.append, estimate=estimates.append)
+    assert str(caught.value).count("\n") == 0
+    assert phases == ["network", "k-hop sets"]
+    (estimate,) = estimates
+    n, n_pairs = 4, 6  # the paper's path of four agents, k = 3
+    assert (estimate.n, estimate.n_pairs) == (n, n_pairs)
+    expected = (
+        budget.BASE_BYTES
+        + budget.AGENT_BYTES * n
+        + n_pairs * (budget.PAIR_BYTES + 4 * budget.PAIR_COMPONENT_BYTES)
+    )
+    assert estimate.memory.loop == expected
+
+
 def test_memory_unknown_refuses_nothing(monkeypatch):
-    monkeypatch.setattr("khop.results.trajectory.available_memory", lambda: None)
+    monkeypatch.setattr(budget, "machine_memory", lambda: None)
     check_recording(khop.build_system(paper()))
 
 

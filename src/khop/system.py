@@ -39,9 +39,10 @@ from khop.network.generators import generated_network
 from khop.network.graph import Network, PairStructure, pair_structure
 from khop.network.pairs import PhaseClock
 from khop.network.tasks import offsets_of, task_edges_of
-from khop.scenario.schema import CommunicationSpec, FlockingGain, OffsetsSpec, Uniform
+from khop.scenario.schema import FlockingGain, OffsetsSpec, Uniform
 from khop.scenario.spec import Scenario
 from khop.scenario.team_checks import second_order_law
+from khop.stepping.budget import RunEstimate, machine_memory, pair_count_check
 from khop.stepping.methods import ClosedLoop, LoopState
 from khop.stepping.perturbed import perturbations_of
 
@@ -221,6 +222,7 @@ def build_system(
     *,
     scheme: str | None = None,
     phase: Callable[[str], None] | None = None,
+    estimate: Callable[[RunEstimate], None] | None = None,
 ) -> System:
     """Build the network, pair structure, model, controller, design and closed loop.
 
@@ -234,19 +236,24 @@ def build_system(
         the k-hop sets, the innovation terms, the spectra of ``M_l``, the
         design, the controller, the plant's step bound), for progress
         displays; the phases' wall times are kept in ``System.setup_seconds``.
+    estimate : callable, optional
+        Called as ``estimate(RunEstimate)`` once the pair count is known, before
+        anything that grows with the pairs (:func:`khop.stepping.budget.scenario_estimate`).
 
     Raises
     ------
     KhopInputError
         What the specs alone could not rule out: a disconnected graph, a task
         edge beyond k hops, ``G`` failing the paper's condition, a gain below
-        zero.  The message starts with the scenario's source.
+        zero, a run too large for the machine's memory (refused as soon as the
+        pair count is known).  The message starts with the scenario's source.
     """
+    machine_memory()  # what the machine had when khop started, before any of its arrays
     clock = PhaseClock(phase)
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", KhopWarning)
-            system = _build(scenario, scheme, clock)
+            system = _build(scenario, scheme, clock, estimate)
     except KhopInputError as exc:
         raise exc.within(scenario.source) from None
     messages = []
@@ -258,7 +265,7 @@ def build_system(
     return replace_cached(system, warnings=tuple(messages), setup_seconds=clock.finish())
 
 
-def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None]) -> System:
+def _build(scenario: Scenario, scheme: str | None, phase, estimate) -> System:
     net, agents, ctrl, obs = (
         scenario.network,
         scenario.agents,
@@ -274,7 +281,10 @@ def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None])
         except KhopInputError as exc:
             raise KhopInputError(f"[network] {exc}") from None
     team = team_from_spec(agents, network.labels)
-    structure = pair_structure(network, net.k, scheme or obs.scheme, phase=phase)
+    on_pairs = pair_count_check(scenario, network.n, team.dim, team.input_dim, estimate)
+    structure = pair_structure(
+        network, net.k, scheme or obs.scheme, phase=phase, on_pairs=on_pairs
+    )
     farthest = int(structure.hops.data.max(initial=0))
     if network.n > 1 and farthest < net.k:
         warnings.warn(
@@ -318,7 +328,7 @@ def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None])
         team,
         controller,
         ObserverGains.from_design(structure, design),
-        **_perturbations(scenario, network.labels, team.dim),
+        **perturbations_of(scenario, network.labels, team.dim),
     )
     system = System(
         scenario=scenario,
@@ -351,18 +361,6 @@ def _build(scenario: Scenario, scheme: str | None, phase: Callable[[str], None])
             stacklevel=3,
         )
     return system
-
-
-#: A scenario without a ``[communication]`` table has this one: the paper's perfect channel.
-_NO_CHANNEL = CommunicationSpec()
-
-
-def _perturbations(scenario: Scenario, labels, dim: int) -> dict:
-    """:func:`~khop.stepping.perturbed.perturbations_of`, unless the scenario plainly has none
-    (the paper's world never enters the perturbed code, not even to be told it is perfect)."""
-    if scenario.communication == _NO_CHANNEL and not scenario.agents.disturbance:
-        return {"communication": None, "disturbance": None}
-    return perturbations_of(scenario, labels, dim)
 
 
 def _complex(mu: complex) -> str:

@@ -33,6 +33,7 @@ from khop import __version__
 from khop.errors import KhopInputError
 from khop.network.norms import error_norms
 from khop.results.files import StoredArray, create_netcdf
+from khop.stepping.methods import kernel_choice
 from khop.results.summaries import largest
 from khop.results.trajectory import (
     FLOAT_BYTES,
@@ -77,11 +78,12 @@ def measure(system, x, u, xhat, uhat) -> dict[str, np.ndarray]:
         If a norm leaves floating point (states near 1e300: their squares overflow).
     """
     st = system.structure
+    kernel = kernel_choice(st.n_pairs)  # the Euler step's: numba is loaded already, or never
     with np.errstate(over="raise", invalid="raise"):
         try:
             return {
-                "state_error": error_norms(st, x, xhat),
-                "input_error": error_norms(st, u, uhat),
+                "state_error": error_norms(st, x, xhat, kernel=kernel),
+                "input_error": error_norms(st, u, uhat, kernel=kernel),
                 "objective_error": system.controller.objective_error(x),
                 "state_scale": np.abs(x).max(axis=(1, 2)),
                 "input_scale": np.abs(u).max(axis=(1, 2)),

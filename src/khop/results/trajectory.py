@@ -16,8 +16,6 @@
 
 from __future__ import annotations
 
-import math
-import os
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -25,6 +23,17 @@ import numpy as np
 
 from khop.errors import KhopInputError
 from khop.network.norms import error_norms
+from khop.stepping.budget import (
+    FLOAT_BYTES,
+    agent_sample_bytes,
+    available_memory,
+    check_memory,
+    measures_sample_bytes,
+    recorded_bytes,
+    recorded_steps,
+    run_length,
+    run_memory,
+)
 
 __all__ = [
     "FLOAT_BYTES",
@@ -44,10 +53,6 @@ __all__ = [
     "step_times",
 ]
 
-#: Bytes of one recorded value (float64; labels and indices are not per sample).
-FLOAT_BYTES = 8
-
-
 def step_times(steps: np.ndarray, dt: float) -> np.ndarray:
     """Times ``k dt`` of steps ``k``, rounded to the step's precision.
 
@@ -56,44 +61,6 @@ def step_times(steps: np.ndarray, dt: float) -> np.ndarray:
     """
     decimals = max(0, int(np.ceil(-np.log10(dt)))) + 6
     return np.round(np.asarray(steps, dtype=float) * dt, decimals)
-
-
-def recorded_steps(total: int, record_every: int) -> np.ndarray:
-    """Indices of the recorded steps: every ``record_every``-th, plus the last one."""
-    at = np.arange(0, total + 1, record_every)
-    return at if at[-1] == total else np.append(at, total)
-
-
-def agent_sample_bytes(
-    block_sizes: np.ndarray, dim: int, input_dim: int | None = None
-) -> np.ndarray:
-    """Bytes one sample of each agent's full arrays takes: ``x_l, u_l`` and its estimates.
-
-    Parameters
-    ----------
-    block_sizes : ndarray of int, shape (n,)
-        ``|K_l|``, the estimators of each agent (:meth:`PairStructure.block_sizes`).
-    dim : int
-        ``N``.
-    input_dim : int, optional
-        ``m`` (default ``N``).
-
-    Returns
-    -------
-    ndarray of int, shape (n,)
-        ``(N + m) (1 + |K_l|)`` values of :data:`FLOAT_BYTES` each.
-    """
-    width = dim + (dim if input_dim is None else input_dim)
-    return width * (1 + np.asarray(block_sizes, dtype=np.int64)) * FLOAT_BYTES
-
-
-def measures_sample_bytes(n: int) -> int:
-    """Bytes of what every sample records for all ``n`` agents, whatever else it keeps.
-
-    The time, the state and input error norm of each agent, the objective
-    error and the largest state and input magnitudes: ``2 n + 4`` values.
-    """
-    return (2 * n + 4) * FLOAT_BYTES
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -243,32 +210,6 @@ class ArrayRecorder:
         )
 
 
-def run_length(T: float, dt: float, record_every: int) -> tuple[int, np.ndarray]:
-    """The steps a run takes, ``round(T / dt)`` (at least 1), and the recorded ones."""
-    total = max(1, int(round(T / dt)))
-    return total, recorded_steps(total, record_every)
-
-
-def available_memory() -> int | None:
-    """Bytes of memory the machine can give a new allocation now, or None if unknown.
-
-    Linux's ``MemAvailable`` (free memory plus the caches it can drop); where
-    there is no ``/proc/meminfo``, the free physical pages (an underestimate
-    on systems that cache much).
-    """
-    try:
-        with open("/proc/meminfo", encoding="ascii") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
-
-
 def check_run(system) -> None:
     """The checks every engine makes once before a run: the step bounds and the memory."""
     system.check_step()
@@ -314,49 +255,32 @@ class RecordingPlan:
 def check_recording(system) -> None:
     """Refuse, before anything is allocated, a run that would not fit in memory.
 
-    The estimate is what the run holds beyond the built system: the
-    loop's state and a step's temporaries (about 24 arrays of its size,
-    measured for forward Euler), and the recorded samples as
-    :func:`khop.results.trajectory.plan_recording` will choose them under
-    ``[output]`` (at most ``max_bytes``, or the named agents' arrays, beside
-    every agent's error norms), which a streamed run writes as it goes
-    and the summary and the figures read back.  It is compared with the
-    machine's available memory (:func:`available_memory`);
-    where that is unknown, nothing is refused.
+    The estimate (:func:`khop.stepping.budget.run_memory`) is the run's
+    modelled peak: the built network and the loop, and the recorded samples
+    as :func:`plan_recording` will choose them under ``[output]`` (at most
+    ``max_bytes``, or the named agents' arrays, beside every agent's error
+    norms), which a streamed run writes as it goes and the summary and the
+    figures read back.  It is compared with what the machine had for khop
+    when khop started (:func:`khop.stepping.budget.machine_memory`); where
+    that is unknown, nothing is refused.  ``build_system`` made the same
+    check with the pair count alone; this one knows the named agents' blocks.
     """
-    sim, st, dim = system.scenario.simulation, system.structure, system.team.dim
+    sim, st, team = system.scenario.simulation, system.structure, system.team
     out = system.scenario.output
-    n = st.network.n
     samples = len(run_length(sim.T, sim.dt, sim.record_every)[1])
-    per_agent = samples * agent_sample_bytes(st.block_sizes(), dim, system.team.input_dim)
-    base = samples * measures_sample_bytes(n)
-    full = base + int(per_agent.sum())
+    per_agent = samples * agent_sample_bytes(st.block_sizes(), team.dim, team.input_dim)
+    base = samples * measures_sample_bytes(st.network.n)
     index = {lab: i for i, lab in enumerate(st.network.labels)}
     named = int(sum(per_agent[index[lab]] for lab in out.agents or () if lab in index))
-    recorded = full if full <= out.max_bytes else min(full, max(out.max_bytes, base + named))
-    working = 24 * (n + 2 * st.n_pairs) * dim * 8
-    available = available_memory()
-    if available is None or recorded + working <= available:
-        return
-
-    def size(count: int) -> str:  # 1.5 GiB, 230 MiB, 12 KiB
-        unit, scale = next((u, s) for u, s in (("GiB", 30), ("MiB", 20), ("KiB", 10))
-                           if count >= 2**s or u == "KiB")  # fmt: skip
-        return f"{count / 2**scale:.3g} {unit}"
-
-    if working >= available:
-        hint = "the network is too large for this machine: fewer agents or a smaller k"
-    else:
-        every = math.ceil(sim.record_every * recorded / (available - working))
-        hint = (
-            f"raise [simulation] record_every to at least {every}"
-            + (f", or lower [output] max_bytes ({size(out.max_bytes)})" if full > base else "")
-            + (", or name fewer [output] agents" if out.agents else "")
-        )
-    raise KhopInputError(
-        f"{system.scenario.source}: the run needs about {size(recorded + working)} of memory "
-        f"({size(working)} for the loop, {size(recorded)} for {samples} recorded samples "
-        f"of {n} agents) but {size(available)} is available; {hint}"
+    recorded = recorded_bytes(base, int(per_agent.sum()), named, out.max_bytes)
+    check_memory(
+        system.scenario.source,
+        run_memory(st.network.n, st.n_pairs, team.dim, team.input_dim, recorded),
+        n=st.network.n,
+        samples=samples,
+        record_every=sim.record_every,
+        max_bytes=out.max_bytes if per_agent.sum() else None,
+        named=bool(out.agents),
     )
 
 

@@ -318,8 +318,9 @@ class SimulationSpec(_Spec, kw_only=True):
     ) = 1e-2
 
 
-#: The default of ``[output] max_bytes``: 1 GiB, what a laptop keeps and reads back at ease.
-MAX_OUTPUT_BYTES = 2**30
+#: The default of ``[output] max_bytes``: 256 MiB, what a laptop writes, keeps and reads back
+#: at ease, whatever n: the full arrays of a sample of agents beside every agent's norms.
+MAX_OUTPUT_BYTES = 2**28
 
 
 class OutputSpec(_Spec, kw_only=True):
@@ -339,7 +340,7 @@ class OutputSpec(_Spec, kw_only=True):
     max_bytes: _described(
         int,
         "the results file's budget in bytes; above it, full arrays are kept only for the "
-        "named agents and as many more as fit (default 1 GiB)",
+        "named agents and as many more as fit (default 256 MiB)",
         ge=0,
     ) = MAX_OUTPUT_BYTES
 
