@@ -32,16 +32,26 @@ Usage::
     python benchmarks/scale.py --big            # and 10^6 (about 20 minutes, 16 GB)
     python benchmarks/scale.py --sizes 1000 3000 --steps 20
     python benchmarks/scale.py --ranks 2        # and the MPI step speed-up at the largest n
+    python benchmarks/scale.py --memory --sizes 10000 100000 1000000
+
+``--memory`` checks the memory model of :mod:`khop.stepping.budget` instead:
+per n, one ``khop run`` of the scenario (3 Euler steps, agents 1, 2, 3
+recorded in full) in its own process, its estimate as printed before the
+set-up against the peak resident set the kernel measured for that process
+(``wait4``), and the model's constants fitted (least squares) to the peaks.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -58,8 +68,10 @@ from khop.stepping.methods import METHODS, LoopState  # noqa: E402
 MEAN_DEGREE = 8
 
 
-def scenario_text(n: int, T: float = 1.0, dt: float = 1e-4, method: str = "euler") -> str:
-    """The benchmark's scenario: ten lines of TOML."""
+def scenario_text(
+    n: int, T: float = 1.0, dt: float = 1e-4, method: str = "euler", output: str = ""
+) -> str:
+    """The benchmark's scenario: ten lines of TOML (and an ``[output]`` table's lines)."""
     generator = (
         f'type = "random_geometric", n = {n}, mean_degree = {MEAN_DEGREE}, seed = 1, '
         'component = "largest"'
@@ -75,7 +87,7 @@ task = {{ type = "hops", hops = [2, 3], per_agent = 1, seed = 1 }}
 T = {T}
 dt = {dt}
 method = "{method}"
-"""
+{output}"""
 
 
 def build(n: int):
@@ -169,6 +181,63 @@ def measure_one(n: int, steps: int) -> dict:
     }
 
 
+def memory_one(n: int, folder: Path) -> dict:
+    """One ``khop run`` of 3 Euler steps at ``n``: its printed estimate and its peak RSS."""
+    scenario = folder / f"scale-{n}.toml"
+    scenario.write_text(scenario_text(n, T=3e-4, output="[output]\nagents = [1, 2, 3]\n"))
+    start = time.perf_counter()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "khop", "run", str(scenario), "--out", str(folder / f"out-{n}")],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    stderr = proc.stderr.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    line = next((ln for ln in stderr.splitlines() if " pairs: about " in ln), None)
+    if line is None or status:
+        raise SystemExit(f"n = {n}: khop run failed or printed no estimate:\n{stderr[-2000:]}")
+    # "khop: 99893 agents, 3160180 pairs: about 1.9 GiB of memory of 20 GiB; writes ..."
+    agents, pairs = (int(w) for w in re.findall(r"(\d+) (?:agents|pairs)", line))
+    amount, unit = re.search(r"about ([\d.]+) (GiB|MiB|KiB) of memory", line).groups()
+    scale = {"GiB": 2**30, "MiB": 2**20, "KiB": 2**10}[unit]
+    return {
+        "n": agents,
+        "pairs": pairs,
+        "estimate_mib": float(amount) * scale / 2**20,
+        "peak_mib": usage.ru_maxrss / 1024,
+        "wall_s": time.perf_counter() - start,
+    }
+
+
+def memory_report(sizes: list[int]) -> None:
+    """``--memory``: the model's estimate against the measured peak, per n."""
+    from khop.stepping import budget
+
+    print(f"{'n':>9} {'pairs':>11} {'estimate MiB':>12} {'peak MiB':>9} {'ratio':>6} {'wall s':>7}")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in sizes:
+            r = memory_one(n, Path(tmp))
+            rows.append(r)
+            print(
+                f"{r['n']:>9,} {r['pairs']:>11,} {r['estimate_mib']:>12,.0f} "
+                f"{r['peak_mib']:>9,.0f} {r['estimate_mib'] / r['peak_mib']:>6.2f} "
+                f"{r['wall_s']:>7.1f}"
+            )
+    # The base and the per-pair bytes fitted to the peaks (N = m = 2 here), the model's
+    # per-agent bytes taken as they are: at a fixed mean degree pairs / n hardly moves,
+    # so the peaks cannot tell the two apart.
+    per_pair = budget.PAIR_BYTES + 4 * budget.PAIR_COMPONENT_BYTES
+    if len(rows) >= 2:
+        a = np.array([[1.0, r["pairs"]] for r in rows])
+        b = np.array([r["peak_mib"] * 2**20 - budget.AGENT_BYTES * r["n"] for r in rows])
+        (base, pair), *_ = np.linalg.lstsq(a, b, rcond=None)
+        print(
+            f"fitted: base {base / 2**20:,.0f} MiB, {pair:,.0f} bytes per pair (N = m = 2), "
+            f"beside {budget.AGENT_BYTES:,} per agent; the model: "
+            f"{budget.BASE_BYTES / 2**20:,.0f} MiB and {per_pair:,}"
+        )
+
+
 def slope(xs, ys) -> float:
     return float(np.polyfit(np.log(xs), np.log(ys), 1)[0])
 
@@ -179,12 +248,16 @@ def main() -> None:
     parser.add_argument("--big", action="store_true", help="add n = 10^6")
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--ranks", type=int, help="also the MPI step speed-up on R ranks")
+    parser.add_argument("--memory", action="store_true", help="the memory model against khop run")
     parser.add_argument("--one", type=int, help=argparse.SUPPRESS)  # a child's size
     args = parser.parse_args()
     if args.one is not None:
         print(json.dumps(measure_one(args.one, args.steps)))
         return
     sizes = args.sizes + ([1_000_000] if args.big else [])
+    if args.memory:
+        memory_report(sizes)
+        return
     print(
         f"{'n':>9} {'pairs':>11} {'set-up s':>9} {'euler ms':>9} {'implicit ms':>11}"
         f" {'peak MiB':>9} {'triad GB/s':>10} {'bandwidth':>10}"

@@ -401,6 +401,9 @@ def test_a_divergence_on_one_rank_ends_both_with_one_line(tmp_path):
     done = _mpiexec(2, str(path), "--engine", "mpi", "--out", "out", cwd=tmp_path)
     assert done.returncode == 2
     lines = [line for line in done.stderr.splitlines() if line.strip()]
+    # Before the steps, rank 0 warns once that four agents are too few for ranks to pay.
+    warned, lines = lines[:1], lines[1:]
+    assert len(warned) == 1 and "ranks do not pay" in warned[0], warned
     assert len(lines) == 1 and lines[0].startswith("khop: error: "), lines
     assert "the run diverged (overflow" in lines[0] and "in step 0" in lines[0]
     assert not (tmp_path / "out").exists()
@@ -435,3 +438,14 @@ def test_ranks_launches_mpiexec(tmp_path):
     got = json.loads(done.stdout)
     assert got["agents"] == ref.summary()["agents"]
     assert (tmp_path / "out" / "results.nc").exists()
+
+
+def test_ranks_warn_below_the_pairs_where_they_pay():
+    from khop.cli import mpi as cli_mpi
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cli_mpi._warn_small(cli_mpi.RANKS_MIN_PAIRS, 2)  # enough pairs: silent
+        cli_mpi._warn_small(10, 1)  # one process: nothing to warn of
+    with pytest.warns(khop.KhopWarning, match=r"2 MPI ranks for 999 pairs.*do not pay"):
+        cli_mpi._warn_small(999, 2)

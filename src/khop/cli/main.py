@@ -17,6 +17,7 @@ import signal
 import sys
 import threading
 import warnings
+from functools import partial
 from pathlib import Path
 
 from khop.cli.parser import COMPARE_FOLDER, TABLE_AGENTS, build_parser, study_folder
@@ -55,12 +56,28 @@ def _build(scenario, args):
     from khop.system import build_system
 
     with SetupProgress(enabled=_shows_progress(args), label=scenario.name) as phase:
-        system = build_system(scenario, phase=phase)
+        system = build_system(scenario, phase=phase, estimate=partial(_say_estimate, args))
     if getattr(args, "animate", False):
         from khop.plotting.animation import position_components
 
         position_components(system.team)  # refuse before any work, on every engine
     return system
+
+
+#: A run from this many pairs says, before its set-up's pair-sized phases, the memory it
+#: will need and the bytes it will write (smaller runs take a blink and a few MiB).
+SAY_ESTIMATE_PAIRS = 20_000
+#: ... and so does any run that writes this much.
+SAY_ESTIMATE_BYTES = 64 * 2**20
+
+
+def _say_estimate(args, estimate) -> None:
+    """One line on stderr: the run's modelled memory and output (unless ``--quiet``/``--json``)."""
+    quiet = getattr(args, "quiet", False) or getattr(args, "json", False)
+    quiet = quiet or os.environ.get("PMI_RANK", "0") != "0"  # an MPI rank: rank 0 says it
+    large = estimate.n_pairs >= SAY_ESTIMATE_PAIRS or estimate.written >= SAY_ESTIMATE_BYTES
+    if large and not quiet:
+        print(f"khop: {estimate.line()}", file=sys.stderr, flush=True)
 
 
 def _output_folder(args, scenario, sub: str | None = None) -> Path:

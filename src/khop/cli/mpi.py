@@ -26,7 +26,7 @@ from pathlib import Path
 
 from khop.cli.hooks import CliHooks
 from khop.engines.mpi.transport import EXTRA_HINT, RankFailure, agree, mpi_transport
-from khop.errors import KhopInputError, interruption
+from khop.errors import KhopInputError, KhopWarning, interruption
 from khop.results.files import AFTER_SWAP, NOT_WRITTEN
 
 __all__ = ["launch", "mpiexec_path", "require_extras", "run_command"]
@@ -264,6 +264,8 @@ def _run_rank(args, hooks: CliHooks, transport) -> int:
 
     system, out = agree(transport, prepare)
     setup = prepare_rank(system, transport)
+    if root:  # once the run is known to go ahead
+        _warn_small(system.structure.n_pairs, transport.size)
     if not root:
         run_rank(system, transport, setup)
         return 0
@@ -290,6 +292,24 @@ def _run_rank(args, hooks: CliHooks, transport) -> int:
     _ignore_signals()  # the folder is in place: nothing left to stop (the launcher says so)
     with complete_in(out):
         return hooks.finish(result.summary(), written)
+
+
+#: Below about this many pairs, ranks do not pay: a step is too short for what a rank
+#: saves to outweigh its halo exchange and the ranks' start (``benchmarks/mpi_step.py``;
+#: docs/performance.md, "Where ranks pay").
+RANKS_MIN_PAIRS = 1_000_000
+
+
+def _warn_small(n_pairs: int, ranks: int) -> None:
+    """A :class:`~khop.errors.KhopWarning` where ``ranks > 1`` for too few pairs to pay."""
+    if ranks > 1 and n_pairs < RANKS_MIN_PAIRS:
+        warnings.warn(
+            f"{ranks} MPI ranks for {n_pairs} pairs: below about {RANKS_MIN_PAIRS:,} pairs "
+            "ranks do not pay (a step is too short to outweigh their exchanges and start); "
+            "one process is likely faster (leave --ranks out)",
+            KhopWarning,
+            stacklevel=2,
+        )
 
 
 def _hand_signals_to(stop) -> None:
