@@ -260,15 +260,18 @@ def print_run_table(summary: RunSummary) -> None:
         rows,
     )
     if len(shown) < len(everyone):
+        from collections import Counter
+
+        from khop.report.guarantees import agents_home
+
         for side, bound in (("state", "Tx"), ("input", "Tu")):
-            counts = {}
-            for a in everyone:
-                counts[a[f"{side}_verdict"]] = counts.get(a[f"{side}_verdict"], 0) + 1
+            # Attributes, not a["..."] (which converts each value): 10^5 agents here.
+            counts = Counter(getattr(a, f"{side}_verdict") for a in everyone)
             listed = ", ".join(f"{n:,} {v}" for v, n in counts.items() if v is not None)
             print(f"{bound} bounds over all {len(everyone):,} agents: {listed}")
         print(
             f"(the table lists {len(shown)} of {len(everyone):,} agents: violated bounds first, "
-            "then open ones, then the slowest; summary.json lists all)"
+            f"then open ones, then the slowest; {agents_home(summary)} lists all)"
         )
     # Why bounds are open or violated, over every agent, once per kind of reason.
     for line in [*verdict_lines(everyone), *premise_lines(summary["premises"])]:

@@ -50,11 +50,6 @@ MAX_POINTS = 2000
 _LEGEND_LIMIT = 12
 #: Run figures with one panel per target (inputs, estimates) show at most this many.
 TARGET_PANELS = 4
-#: How many of the worst agents a distribution names, and their colours.
-_WORST = 3
-_WORST_COLORS = ("tab:red", "tab:orange", "tab:purple")
-#: The inner band of a distribution: these quantiles over agents.
-_BAND = (0.1, 0.9)
 #: Inches right of the axes for a legend that must hide nothing (bars, bands).
 _LEGEND_MARGIN = 2.0
 #: zlib level of the PNGs: 3 compresses these flat-coloured figures within
@@ -171,74 +166,6 @@ def decimate(t, *ys, max_points: int = MAX_POINTS) -> tuple[np.ndarray, ...]:
     return (t[idx], *(y[idx] for y in ys))
 
 
-def _worst(scores, k: int = _WORST, *, at: int = -1) -> np.ndarray:
-    """The ``k`` columns of ``scores`` highest at row ``at``: at the end, the slowest.
-
-    Parameters
-    ----------
-    scores : ndarray, shape (n_time, m)
-        Nonnegative (errors, distances).
-    k : int
-    at : int
-        The row ranked: -1 (the final values) or 0 (the initial ones).
-
-    Returns
-    -------
-    ndarray of int, shape (min(k, m),)
-        Worst first: largest value at row ``at``; ties (exact zeros all)
-        broken by the larger mean of ``log10`` over the run, the slower
-        convergence.
-    """
-    v = np.maximum(np.asarray(scores, dtype=float), LOG_FLOOR)
-    order = np.lexsort((-np.log10(v).mean(axis=0), -v[at]))
-    return order[:k]
-
-
-def _distribution(
-    ax, t, values, labels, worst, *, what: str = "agents", log: bool = False, color="tab:blue"
-) -> bool:
-    """Draw many curves as their distribution: median, bands, and a few named curves.
-
-    Parameters
-    ----------
-    ax : Axes
-    t : ndarray, shape (n_time,)
-    values : ndarray, shape (n_time, m)
-        One column per agent (or estimator).
-    labels : sequence, length m
-        Legend labels of the columns.
-    worst : sequence of int
-        Columns drawn as lines of their own, labelled, in :data:`_WORST_COLORS`.
-    what : str
-        What a column is, for the legend ("agents", "estimates").
-    log : bool
-        Floor the values at :data:`LOG_FLOOR` and use a log y axis.
-    color : color
-        Of the median and the bands.
-
-    Returns
-    -------
-    bool
-        Whether some value is exactly 0 (always False unless ``log``).
-    """
-    v = np.asarray(values, dtype=float)
-    zeros = False
-    if log:
-        v, zeros = _floored(v)
-    lo, q_lo, med, q_hi, hi = np.quantile(v, (0.0, _BAND[0], 0.5, _BAND[1], 1.0), axis=1)
-    m = v.shape[1]
-    # A polygon each, not m lines: the cost and the ink no longer grow with m.
-    ax.fill_between(*decimate(t, lo, hi), color=color, alpha=0.13, lw=0, label=f"all {m} {what}")
-    band = f"{100 * _BAND[0]:.0f}\u2013{100 * _BAND[1]:.0f} % of {what}"
-    ax.fill_between(*decimate(t, q_lo, q_hi), color=color, alpha=0.3, lw=0, label=band)
-    ax.plot(*decimate(t, med), color=color, lw=1.6, label="median")
-    for k, j in enumerate(worst):
-        ax.plot(*decimate(t, v[:, j]), color=_WORST_COLORS[k], lw=1.0, label=str(labels[j]))
-    if log:
-        ax.set_yscale("log")
-    return zeros
-
-
 def _figure(
     nrows: int,
     ncols: int = 1,
@@ -318,11 +245,21 @@ def _panel_title(ax, text: str) -> None:
     ax.set_title(text, fontsize="small", y=1.0)
 
 
-def _colors(n: int):
+def _colors(n: int) -> list[tuple]:
+    """``n`` line colours: tab10's up to ten, else evenly spaced along viridis.
+
+    Returns
+    -------
+    list of tuple, length n
+        RGBA, from one call of the colormap on every index at once (a call
+        per line cost seconds for the 10^5 agents of a large run).
+    """
     from matplotlib import colormaps
 
     cmap = colormaps["tab10" if n <= 10 else "viridis"]
-    return [cmap(i if n <= 10 else i / max(1, n - 1)) for i in range(n)]
+    # The same floats as cmap(i) and cmap(i / (n - 1)) one at a time.
+    where = np.arange(n) if n <= 10 else np.arange(n) / max(1, n - 1)
+    return [tuple(c) for c in cmap(where).tolist()]
 
 
 #: Exponents written as superscript characters: "10" + "\u207b\u2074" is 10^-4.

@@ -13,25 +13,23 @@ from __future__ import annotations
 
 import numpy as np
 
+from khop.plotting.bands import _bands, _distribution, _draw_bands, _worst
 from khop.plotting.common import (
     _LEGEND_LIMIT,
     _LEGEND_MARGIN,
     _colors,
-    _distribution,
     _figure,
     _floored,
     _legend,
     _mark_exact_zero,
     _panel_title,
     _thin_log_ticks,
-    _worst,
     decimate,
 )
+from khop.plotting.reads import RunReads
 from khop.plotting.selection import (
     _columns,
     _many_estimators,
-    _pairs_of,
-    _recorded,
     _shown_targets,
     _window,
     incomplete_note,
@@ -43,7 +41,7 @@ def _many(ds) -> bool:
     return ds.sizes["agent"] > _LEGEND_LIMIT
 
 
-def plot_run_states(ds):
+def plot_run_states(ds, *, reads: RunReads | None = None):
     """Agent states over time, one panel per component.
 
     Up to :data:`_LEGEND_LIMIT` agents, one line each; above, the
@@ -54,24 +52,31 @@ def plot_run_states(ds):
     ----------
     ds : xarray.Dataset
         A run's Dataset (:data:`REQUIRED`).
+    reads : RunReads, optional
+        ``ds`` read once for every figure (:func:`plot_run`); else read here.
 
     Returns
     -------
     Figure
     """
-    t = ds["time"].values
+    reads = RunReads(ds) if reads is None else reads
+    t = reads.values("time")
+    # Only this figure draws every recorded state: read here, not kept for the others.
     x = ds["x"].values
-    _, agents, _ = _recorded(ds)
+    _, agents, _ = reads.recorded()
     many = len(agents) > _LEGEND_LIMIT
     fig, axes = _figure(x.shape[-1], sharex=True, right=_LEGEND_MARGIN if many else 0.2)
-    colors = _colors(len(agents))
+    colors = None if many else _colors(len(agents))
     for c in range(x.shape[-1]):
         ax = axes[c, 0]
         if many:
+            states = x[:, :, c]
+            bands = _bands(states)
             # Farthest from the median at the end: the agents still off consensus.
-            dev = np.abs(x[:, :, c] - np.median(x[:, :, c], axis=1, keepdims=True))
-            labels = [f"agent {a}" for a in agents]
-            _distribution(ax, t, x[:, :, c], labels, _worst(dev))
+            # The median is the bands' own (quantiles of 10^5 agents once, not twice).
+            worst = _worst(np.abs(states - bands[2][:, None]))
+            labels = [f"agent {agents[j]}" for j in worst]
+            _draw_bands(ax, t, bands, states.shape[1], states[:, worst], labels, what="agents")
             _legend(ax, outside=True)
         else:
             for i, label in enumerate(agents):
@@ -94,7 +99,7 @@ def plot_run_states(ds):
     return fig
 
 
-def plot_run_errors(ds):
+def plot_run_errors(ds, *, reads: RunReads | None = None):
     """Norms of the state and input estimation errors of each target, on log axes.
 
     Up to :data:`_LEGEND_LIMIT` agents, one line each; above, the
@@ -105,40 +110,42 @@ def plot_run_errors(ds):
     ----------
     ds : xarray.Dataset
         A run's Dataset (:data:`REQUIRED`).
+    reads : RunReads, optional
+        ``ds`` read once for every figure (:func:`plot_run`); else read here.
 
     Returns
     -------
     Figure
         Two panels; an agent nobody estimates is left out.
     """
-    t = ds["time"].values
-    agents = ds["agent"].values
+    reads = RunReads(ds) if reads is None else reads
+    t = reads.values("time")
+    agents = reads.values("agent")
     many = _many(ds)
     fig, axes = _figure(2, sharex=True, right=_LEGEND_MARGIN if many else 0.2)
-    colors = _colors(len(agents))
+    colors = None if many else _colors(len(agents))
     tol = ds.attrs.get("tolerance")
-    omega = ds["omega"].values
     for ax, name, sym in (
         (axes[0, 0], "state_error", r"$\|\tilde{\mathbf{x}}_l\|$"),
         (axes[1, 0], "input_error", r"$\|\tilde{\mathbf{u}}_l\|$"),
     ):
-        err = ds[name].values
-        # An agent nobody estimates has a zero error by construction, not by convergence.
-        kept = [i for i in range(len(agents)) if not (np.all(err[:, i] == 0) and omega[i] == 0)]
+        # Reduced once (kept agents, quantiles, the worst) and shared with the figures
+        # that rank the targets by the same norm.
+        norms = reads.norms(name)
+        zeros = norms.zeros
         if many:
-            labels = [f"agent {agents[i]}" for i in kept]
-            zeros = _distribution(
-                ax, t, err[:, kept], labels, _worst(err[:, kept]), what="targets", log=True
+            labels = [f"agent {agents[i]}" for i in norms.line_agents]
+            _draw_bands(
+                ax, t, norms.bands, len(norms.kept), norms.lines, labels, what="targets", log=True
             )
         else:
-            zeros = False
-            for i in kept:
-                # The implicit method reaches exact zeros, which a log axis cannot show.
-                values, zero = _floored(err[:, i])
-                zeros |= zero
+            for k, i in enumerate(norms.line_agents):
+                # The implicit method reaches exact zeros, which a log axis cannot show:
+                # the lines are floored, and the floor labelled below.
                 ax.semilogy(
-                    *decimate(t, values), color=colors[i], lw=1.2, label=f"agent {agents[i]}"
-                )
+                    *decimate(t, norms.lines[:, k]), color=colors[i], lw=1.2,
+                    label=f"agent {agents[i]}",
+                )  # fmt: skip
         if zeros:
             _mark_exact_zero(ax)
         if tol:
@@ -194,7 +201,7 @@ def _estimator_lines(ax, t, truth, estimates, names, *, ls, lw) -> str:
     return f"{m} estimates; lines: the {len(worst)} farthest from the truth at the end"
 
 
-def plot_run_inputs(ds):
+def plot_run_inputs(ds, *, reads: RunReads | None = None):
     """True inputs (solid) beside their estimates (dashed), for at most four targets.
 
     With more than four targets, those shown are the four with the largest
@@ -204,17 +211,20 @@ def plot_run_inputs(ds):
     ----------
     ds : xarray.Dataset
         A run's Dataset (:data:`REQUIRED`).
+    reads : RunReads, optional
+        ``ds`` read once for every figure (:func:`plot_run`); else read here.
 
     Returns
     -------
     Figure
         One panel per target shown.
     """
-    t = ds["time"].values
-    _, agents, _ = _recorded(ds)
-    estimator = ds["estimator"].values
-    rows, which = _shown_targets(ds, ds["input_error"].values, "largest final input error")
-    wide = _many_estimators(ds, rows)
+    reads = RunReads(ds) if reads is None else reads
+    t = reads.values("time")
+    _, agents, _ = reads.recorded()
+    estimator = reads.values("estimator")
+    rows, which = _shown_targets(reads, "input_error", "largest final input error")
+    wide = _many_estimators(reads, rows)
     # Room above each panel for its title.
     fig, axes = _figure(
         max(1, len(rows)), sharex=True, top=0.75, hgap=0.4, right=_LEGEND_MARGIN if wide else 0.2
@@ -225,7 +235,7 @@ def plot_run_inputs(ds):
     for row, i in enumerate(rows):
         ax = axes[row, 0]
         label = agents[i]
-        pairs = _pairs_of(ds, label)
+        pairs = reads.pairs_of(label)
         u = _columns(ds, "u", [i])[:, 0]
         uhat = _columns(ds, "uhat", pairs)
         for c in range(dim):
@@ -251,7 +261,7 @@ def plot_run_inputs(ds):
     return fig
 
 
-def plot_run_estimates(ds):
+def plot_run_estimates(ds, *, reads: RunReads | None = None):
     """The first state component of a few targets beside every estimate of it.
 
     What the observers do: for each target ``l`` shown, the true
@@ -265,21 +275,24 @@ def plot_run_estimates(ds):
     ----------
     ds : xarray.Dataset
         A run's Dataset (:data:`REQUIRED`).
+    reads : RunReads, optional
+        ``ds`` read once for every figure (:func:`plot_run`); else read here.
 
     Returns
     -------
     Figure
         One panel per target shown; the title says which and the time shown.
     """
-    t = ds["time"].values
-    _, agents, _ = _recorded(ds)
-    estimator = ds["estimator"].values
-    rows, which = _shown_targets(ds, ds["state_error"].values, "largest initial state error", at=0)
-    end, converged = _window(ds, rows)
+    reads = RunReads(ds) if reads is None else reads
+    t = reads.values("time")
+    _, agents, _ = reads.recorded()
+    estimator = reads.values("estimator")
+    rows, which = _shown_targets(reads, "state_error", "largest initial state error", at=0)
+    end, converged = _window(reads, rows)
     # Cut before drawing: samples past the axis would be clipped anyway.
     cut = int(np.searchsorted(t, end, side="right"))
     t = t[:cut]
-    wide = _many_estimators(ds, rows)
+    wide = _many_estimators(reads, rows)
     # Room for a two-line title, and above each panel for its own.
     fig, axes = _figure(
         max(1, len(rows)), sharex=True, top=1.0, hgap=0.4, right=_LEGEND_MARGIN if wide else 0.2
@@ -287,7 +300,7 @@ def plot_run_estimates(ds):
     for row, i in enumerate(rows):
         ax = axes[row, 0]
         label = agents[i]
-        pairs = _pairs_of(ds, label)
+        pairs = reads.pairs_of(label)
         truth = _columns(ds, "x", [i])[:cut, 0, 0]
         ax.plot(*decimate(t, truth), color="k", lw=2.6, label="true", zorder=3)
         estimates = _columns(ds, "xhat", pairs)[:cut, :, 0]
@@ -300,7 +313,7 @@ def plot_run_estimates(ds):
         _legend(ax, outside=wide, ncols=min(4, len(pairs) + 1))
     axes[-1, 0].set_xlabel("time [s]")
     axes[-1, 0].set_xlim(float(t[0]), end)
-    total = float(ds["time"].values[-1])
+    total = float(reads.values("time")[-1])
     span = f"the first {end:.3g} s of {total:.3g} s" if end < total else f"all {total:.3g} s"
     if np.isfinite(converged):
         span += f"; all shown within tolerance {ds.attrs['tolerance']:g} from {converged:.3g} s"
@@ -349,12 +362,19 @@ def plot_run(ds) -> dict:
     -------
     dict
         ``{"states", "estimates", "errors", "inputs", "objective"}`` -> Figure.
+
+    Notes
+    -----
+    The figures share one :class:`~khop.plotting.reads.RunReads`: each
+    per-agent array they have in common is read once and reduced once (the
+    error norms' quantiles over agents and their ranking of the targets).
     """
+    reads = RunReads(ds)
     figures = {
-        "states": plot_run_states(ds),
-        "estimates": plot_run_estimates(ds),
-        "errors": plot_run_errors(ds),
-        "inputs": plot_run_inputs(ds),
+        "states": plot_run_states(ds, reads=reads),
+        "estimates": plot_run_estimates(ds, reads=reads),
+        "errors": plot_run_errors(ds, reads=reads),
+        "inputs": plot_run_inputs(ds, reads=reads),
         "objective": plot_run_objective(ds),
     }
     note = incomplete_note(ds)

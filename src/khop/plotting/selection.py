@@ -5,7 +5,9 @@ run, some agents' only (``recorded_agent``, ``recorded_pair``:
 :func:`khop.results.recording.dataset_layout`); the error norms are over every
 agent either way.  These helpers hide the difference from the figures of
 :mod:`khop.plotting.run`, and index before reading, so that a Dataset
-opened lazily from a large ``results.nc`` is read only where drawn.
+opened lazily from a large ``results.nc`` is read only where drawn.  What
+several figures share (the labels, ``target``, the error norms reduced
+once) they take from the run's :class:`khop.plotting.reads.RunReads`.
 
 :func:`telling_agents` picks the rows a table of a large run shows (the
 terminal's and the report's).
@@ -13,31 +15,16 @@ terminal's and the report's).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from khop.plotting.common import _LEGEND_LIMIT, TARGET_PANELS, _worst
+from khop.plotting.common import _LEGEND_LIMIT, TARGET_PANELS
+
+if TYPE_CHECKING:
+    from khop.plotting.reads import RunReads
 
 __all__ = ["incomplete_note", "telling_agents"]
-
-
-def _recorded(ds) -> tuple[str, np.ndarray, np.ndarray]:
-    """The dimension of ``x``'s agents, their labels, and each one's index along ``agent``.
-
-    Every agent (``agent``) or those a partial recording kept (``recorded_agent``).
-    """
-    along = ds["x"].dims[1]
-    labels = ds[along].values
-    if along == "agent":
-        return along, labels, np.arange(len(labels))
-    where = {a: i for i, a in enumerate(ds["agent"].values.tolist())}
-    return along, labels, np.array([where[a] for a in labels.tolist()], dtype=int)
-
-
-def _estimated(ds) -> np.ndarray:
-    """Columns of ``x`` whose agent some recorded pair estimates (the targets), shape (m,)."""
-    targets = set(ds["target"].values.tolist())
-    labels = _recorded(ds)[1]
-    return np.array([i for i, a in enumerate(labels.tolist()) if a in targets], dtype=int)
 
 
 def _columns(ds, name: str, rows) -> np.ndarray:
@@ -51,11 +38,6 @@ def _columns(ds, name: str, rows) -> np.ndarray:
     return var.isel({var.dims[1]: np.asarray(rows, dtype=int)}).values
 
 
-def _pairs_of(ds, label) -> np.ndarray:
-    """Positions along ``xhat``'s pair dimension of the estimates of ``label``."""
-    return np.flatnonzero(ds["target"].values == label)
-
-
 def incomplete_note(ds) -> str:
     """``""``, or what a title adds for the file of an interrupted run."""
     if int(ds.attrs.get("complete", 1)):
@@ -64,18 +46,21 @@ def incomplete_note(ds) -> str:
     return f" [incomplete run: {steps} of {total} steps]"
 
 
-def _shown_targets(ds, score, what: str, *, at: int = -1) -> tuple[list[int], str]:
-    """At most :data:`TARGET_PANELS` targets, the largest ``score`` first, and what they are.
+def _shown_targets(reads: RunReads, norm: str, what: str, *, at: int = -1):
+    """At most :data:`TARGET_PANELS` targets, the largest ``norm`` first, and what they are.
 
     Parameters
     ----------
-    ds : xarray.Dataset
-    score : ndarray, shape (n_time, n_agents)
-        Ranked by :func:`_worst`, on its row ``at``.
+    reads : RunReads
+        The run's Dataset, read once for every figure.
+    norm : str
+        The error norm the targets are ranked by (``"input_error"``,
+        ``"state_error"``), as :func:`khop.plotting.bands._worst` ranks
+        them, on its sample ``at``.
     what : str
         The ranking in words, for the title ("largest final input error").
     at : int
-        The row ranked: -1 the final errors, 0 the initial ones.
+        The sample ranked: -1 the final errors, 0 the initial ones.
 
     Returns
     -------
@@ -85,12 +70,12 @@ def _shown_targets(ds, score, what: str, *, at: int = -1) -> tuple[list[int], st
     words : str
         "all 4 targets", or "4 of 10 targets (<what>)".
     """
-    targets = _estimated(ds)
-    index = _recorded(ds)[2]
+    targets = reads.estimated()
+    index = reads.recorded()[2]
     if len(targets) <= TARGET_PANELS:
-        return list(targets), f"all {len(targets)} {_targets_word(ds)}"
-    rows = targets[_worst(score[:, index[targets]], TARGET_PANELS, at=at)]
-    return list(rows), f"{len(rows)} of {len(targets)} {_targets_word(ds)} ({what})"
+        return list(targets), f"all {len(targets)} {_targets_word(reads.ds)}"
+    rows = targets[reads.norms(norm).worst(index[targets], TARGET_PANELS, at=at)]
+    return list(rows), f"{len(rows)} of {len(targets)} {_targets_word(reads.ds)} ({what})"
 
 
 def _targets_word(ds) -> str:
@@ -100,14 +85,13 @@ def _targets_word(ds) -> str:
     return f"recorded targets of {ds.sizes['agent']} agents"
 
 
-def _many_estimators(ds, rows) -> bool:
+def _many_estimators(reads: RunReads, rows) -> bool:
     """Whether some target of ``rows`` has too many estimators for one line each."""
-    target = ds["target"].values
-    labels = _recorded(ds)[1]
-    return any(np.count_nonzero(target == labels[i]) > _LEGEND_LIMIT for i in rows)
+    labels = reads.recorded()[1]
+    return any(len(reads.pairs_of(labels[i])) > _LEGEND_LIMIT for i in rows)
 
 
-def _window(ds, rows) -> tuple[float, float]:
+def _window(reads: RunReads, rows) -> tuple[float, float]:
     """Where :func:`plot_run_estimates` cuts its time axis, and why.
 
     Returns
@@ -121,11 +105,12 @@ def _window(ds, rows) -> tuple[float, float]:
     """
     from khop.results.metrics import converged_at
 
-    t = ds["time"].values
+    ds = reads.ds
+    t = reads.values("time")
     tol = ds.attrs.get("tolerance")
     if not tol or len(rows) == 0:
         return float(t[-1]), float("nan")
-    conv = converged_at(t, _columns(ds, "state_error", _recorded(ds)[2][rows]), tol)
+    conv = converged_at(t, _columns(ds, "state_error", reads.recorded()[2][rows]), tol)
     if np.any(np.isnan(conv)):
         return float(t[-1]), float("nan")
     converged = float(np.max(conv))
@@ -150,17 +135,32 @@ def telling_agents(summary, limit: int) -> list[int]:
     summary : RunSummary
         :meth:`khop.results.result.SimulationResult.summary`.
     limit : int
+
+    Returns
+    -------
+    list of int, length min(limit, n_agents) or fewer
+        Indices into ``summary.agents``; above ``limit`` agents, only
+        targets (so fewer than ``limit`` when fewer are estimated).
     """
+    import heapq
+
     agents = summary.agents
     if len(agents) <= limit:
         return list(range(len(agents)))
-
-    def key(i: int):
-        a = agents[i]
-        verdict = min(_VERDICT_RANK[a.state_verdict], _VERDICT_RANK[a.input_verdict])
-        times = [a.state_converged_at, a.input_converged_at]
-        latest = max((t if t is not None else float("inf")) for t in times)
-        return (verdict, -latest, i)
-
-    live = [i for i, a in enumerate(agents) if a.estimators]
-    return sorted(sorted(live, key=key)[:limit])
+    rank, inf = _VERDICT_RANK, float("inf")
+    # One key tuple per target, in one pass; the smallest ``limit`` of them
+    # without sorting all 10^5.
+    keys = [
+        (
+            min(rank[a.state_verdict], rank[a.input_verdict]),
+            # The latest convergence first; an unconverged error (None) latest of all.
+            -max(
+                inf if a.state_converged_at is None else a.state_converged_at,
+                inf if a.input_converged_at is None else a.input_converged_at,
+            ),
+            i,
+        )
+        for i, a in enumerate(agents)
+        if a.estimators
+    ]
+    return sorted(key[2] for key in heapq.nsmallest(limit, keys))

@@ -9,17 +9,33 @@ set-ISS envelope) for :func:`khop.report.run.run_report`.
 
 from __future__ import annotations
 
+import heapq
+import math
+from collections import Counter
+from operator import attrgetter
 from typing import TYPE_CHECKING
 
 from khop.plotting.selection import telling_agents
 from khop.report.html import escape, gain_verdict, html_table, number, verdict_tag
+from khop.results.files import ROWS_SAMPLE, rows_apart
+from khop.results.folder import AGENTS_FILE
+from khop.results.folder import SUMMARY_FILE as SUMMARY
 from khop.results.premise_verdicts import judge_premise
 
 if TYPE_CHECKING:
     from khop.results.contracts import RunSummary
     from khop.results.report_contracts import DesignReport
 
-__all__ = ["REPORT_ROWS", "design_table", "objective_rows", "premises_table", "verdict_row"]
+__all__ = [
+    "REASON_LINES",
+    "REPORT_ROWS",
+    "agents_home",
+    "design_table",
+    "objective_rows",
+    "premises_table",
+    "rows_shown",
+    "verdict_row",
+]
 
 
 #: The design table lists every target up to this many; above, this many of
@@ -27,25 +43,97 @@ __all__ = ["REPORT_ROWS", "design_table", "objective_rows", "premises_table", "v
 REPORT_ROWS = 30
 
 
-def verdict_row(title: str, observed: list[dict], side: str) -> list[str]:
-    """A summary row: how many observers' bounds hold, are violated or stay open, and why."""
-    counts = {
-        v: sum(a[f"{side}_verdict"] == v for a in observed) for v in ("holds", "violated", "open")
-    }
+#: A summary row of a large run gives at most this many of the reasons for its verdict.
+REASON_LINES = 5
+
+
+def verdict_row(
+    title: str, observed: list, side: str, *, listed: list | None = None, home: str = SUMMARY
+) -> list[str]:
+    """A summary row: how many observers' bounds hold, are violated or stay open, and why.
+
+    Parameters
+    ----------
+    title : str
+        The row's first cell (HTML).
+    observed : list of AgentSummary, length m
+        Every agent someone estimates: the counts are over all of them.
+    side : {"state", "input"}
+        Which bound: ``<side>_verdict`` and ``<side>_verdict_reason``.
+    listed : list of AgentSummary, optional
+        The agents the report's tables list, when they are not all of
+        ``observed`` (a large run): the reasons given are theirs first, at
+        most :data:`REASON_LINES`, and the row says how many more there are
+        and where (``home``).  None: every distinct reason of the worst verdict.
+    home : str
+        Where every agent's row is (:func:`agents_home`).
+
+    Returns
+    -------
+    list of str, length 3
+        The title, the counts ("3 holds, 1 open (of 4)") and the worst
+        verdict with its reasons.
+    """
+    # Attributes, not a["..."]: the dict view converts each value, 10^5 times here.
+    verdict_of = attrgetter(f"{side}_verdict")
+    reason_of = attrgetter(f"{side}_verdict_reason")
+    tally = Counter(map(verdict_of, observed))
+    counts = {v: tally.get(v, 0) for v in ("holds", "violated", "open")}
     shown = ", ".join(f"{n} {v}" for v, n in counts.items() if n) or "none"
     worst = "violated" if counts["violated"] else ("open" if counts["open"] else "holds")
-    reasons = sorted(
-        {a[f"{side}_verdict_reason"] for a in observed if a[f"{side}_verdict"] == worst} - {None}
-    )
-    why = "".join(f"<br><small>{escape(r)}</small>" for r in reasons)
+
+    def reasons_of(agents) -> set:
+        """The distinct reasons of ``agents`` whose verdict is the worst."""
+        pairs = zip(map(verdict_of, agents), map(reason_of, agents), strict=True)
+        return {reason for verdict, reason in pairs if verdict == worst} - {None}
+
+    everyone = reasons_of(observed)
+    more = ""
+    if listed is None:
+        reasons = sorted(everyone)
+    else:
+        # A large run: every agent's reason is its own text (its numbers, its label), so
+        # the listed agents' stand for the rest, and the file beside holds all.  Not
+        # sorted all: 10^5 long texts took most of a second.
+        reasons = sorted(reasons_of(listed))[:REASON_LINES] or heapq.nsmallest(
+            REASON_LINES, everyone
+        )
+        if len(everyone) > len(reasons):
+            more = (
+                f"<br><small>and {len(everyone) - len(reasons):,} more reasons: "
+                f"{escape(home)} lists every agent&#x27;s</small>"
+            )
+    why = "".join(f"<br><small>{escape(r)}</small>" for r in reasons) + more
     return [title, f"{shown} (of {len(observed)})", verdict_tag(worst if observed else None) + why]
 
 
-def _rows_shown(summary: RunSummary) -> tuple[list[int], str]:
-    """The agents the design table lists, and a sentence saying which, if not all.
+def agents_home(summary: RunSummary) -> str:
+    """Where a run folder keeps every agent's row: ``summary.json``, or the CSV file beside it.
+
+    As :func:`khop.results.files.write_summary` will decide, from the size
+    of the first rows (:func:`khop.results.files.rows_apart`): the report
+    is written before or after the summary, and names the same file.
+    """
+    agents = summary.agents
+    sample = [a.to_dict() for a in agents[:ROWS_SAMPLE]]
+    if rows_apart(sample, len(agents)):
+        return f"{AGENTS_FILE} beside {SUMMARY}"
+    return SUMMARY
+
+
+def rows_shown(summary: RunSummary) -> tuple[list[int], str]:
+    """The agents the design and premises tables list, and a sentence saying which, if not all.
 
     Up to :data:`REPORT_ROWS` agents, all; above, the :data:`REPORT_ROWS`
     most telling targets (:func:`khop.plotting.selection.telling_agents`).
+
+    Returns
+    -------
+    shown : list of int
+        Indices into ``summary.agents``, ascending.
+    which : str
+        ``""`` when every agent is listed, else a paragraph (HTML) that says
+        which are and where the rest are (:func:`agents_home`).
     """
     agents = summary.agents
     shown = telling_agents(summary, REPORT_ROWS)
@@ -54,12 +142,28 @@ def _rows_shown(summary: RunSummary) -> tuple[list[int], str]:
     live = sum(1 for a in agents if a.estimators)
     return shown, (
         f"<p>{len(shown)} of {live} targets ({len(agents)} agents): violated bounds "
-        "first, then open ones, then the slowest to converge; summary.json lists all.</p>"
+        f"first, then open ones, then the slowest to converge; {escape(agents_home(summary))} "
+        "lists all.</p>"
     )
 
 
-def design_table(design: DesignReport, summary: RunSummary) -> str:
-    """Per target: spectrum, each gain beside its bound, each time beside its bound."""
+def design_table(
+    design: DesignReport, summary: RunSummary, *, shown: tuple[list[int], str] | None = None
+) -> str:
+    """Per target: spectrum, each gain beside its bound, each time beside its bound.
+
+    Parameters
+    ----------
+    design : DesignReport
+    summary : RunSummary
+    shown : tuple, optional
+        :func:`rows_shown` of ``summary``, if the caller has it already.
+
+    Returns
+    -------
+    str
+        HTML: which agents are listed (if not all), the table and its notes.
+    """
 
     def pair(value, relation: str, bound, *, strict: bool) -> str:
         verdict = gain_verdict(value, bound, strict=strict)
@@ -69,9 +173,9 @@ def design_table(design: DesignReport, summary: RunSummary) -> str:
         return f"{number(measured)} &le; {number(bound)} {verdict_tag(verdict, reason)}"
 
     rows = []
-    shown, which = _rows_shown(summary)
+    shown, which = rows_shown(summary) if shown is None else shown
     # A mixed team: each agent's group beside its label (its own model sets its bounds).
-    grouped = len({a["group"] for a in design["agents"]}) > 1
+    grouped = len({a.group for a in design.agents}) > 1
     for k in shown:
         d, s = design.agents[k], summary.agents[k]
         group = [escape(d["group"])] if grouped else []
@@ -133,8 +237,9 @@ def design_table(design: DesignReport, summary: RunSummary) -> str:
         "(or no bound).</p>"
     )
     floor_note = ""
+    # Attributes, not a["..."] (which converts each value): 10^5 agents here.
     unreached = any(
-        a[bound] is not None and a[f"{side}_converged_at"] is None
+        _known(getattr(a, bound)) and not _known(getattr(a, f"{side}_converged_at"))
         for a in summary.agents
         for side, bound in (("input", "Tu_bound"), ("state", "Tx_bound"))
     )
@@ -153,8 +258,20 @@ def design_table(design: DesignReport, summary: RunSummary) -> str:
     return which + html_table(header, rows) + notes + floor_note + warnings
 
 
-def premises_table(summary: RunSummary) -> str:
-    """Per target: each theorem's premise, the bound beside the supremum measured at every step."""
+def premises_table(summary: RunSummary, *, shown: tuple[list[int], str] | None = None) -> str:
+    """Per target: each theorem's premise, the bound beside the supremum measured at every step.
+
+    Parameters
+    ----------
+    summary : RunSummary
+    shown : tuple, optional
+        :func:`rows_shown` of ``summary``, if the caller has it already.
+
+    Returns
+    -------
+    str
+        HTML: which agents are listed (if not all), the table and its note.
+    """
     euler = summary["method"] == "euler"
 
     def measured(value, bound, at, premise, excess=None) -> str:
@@ -162,12 +279,10 @@ def premises_table(summary: RunSummary) -> str:
             return '<span class="na">n/a</span>'
         allowance = "" if excess is None else f" + {number(excess)} (Euler)"
         when = "" if at is None else f" at t = {number(at)}"
-        return (
-            f"{number(value)} &le; {number(bound)}{allowance}{when} {verdict_tag(premise)}"
-        )
+        return f"{number(value)} &le; {number(bound)}{allowance}{when} {verdict_tag(premise)}"
 
     rows = []
-    shown, which = _rows_shown(summary)
+    shown, which = rows_shown(summary) if shown is None else shown
     for k in shown:
         a = summary.agents[k]
         row = [
@@ -274,6 +389,11 @@ def _is_scalar_identity(g) -> bool:
     return all(
         (v == g[0][0]) if r == c else (v == 0) for r, row in enumerate(g) for c, v in enumerate(row)
     )
+
+
+def _known(value) -> bool:
+    """Whether a summary value is given: not null (nor a NaN or infinity, which JSON nulls)."""
+    return value is not None and math.isfinite(value)
 
 
 def _within(value, bound) -> str | None:

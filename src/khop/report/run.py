@@ -22,9 +22,11 @@ from typing import TYPE_CHECKING
 
 from khop.report.guarantees import (
     REPORT_ROWS,
+    agents_home,
     design_table,
     objective_rows,
     premises_table,
+    rows_shown,
     verdict_row,
 )
 from khop.report.html import (
@@ -37,11 +39,13 @@ from khop.report.html import (
 )
 from khop.report.team import team_table
 from khop.results.files import atomic_write
+from khop.results.folder import SUMMARY_FILE
 
 if TYPE_CHECKING:
     from khop.results.contracts import RunSummary
 
 __all__ = ["REPORT_ROWS", "compare_report", "run_report", "write_report"]
+
 
 def _scenario_section(scenario) -> str:
     return f"<h2>Scenario</h2><pre>{escape(scenario.text)}</pre>"
@@ -90,6 +94,15 @@ def run_report(result, figures: Mapping | None = None, *, summary: RunSummary | 
     -------
     str
         A complete HTML document that references nothing outside itself.
+
+    Notes
+    -----
+    A run of more agents than :data:`REPORT_ROWS` lists the most telling
+    of them (:func:`khop.report.guarantees.rows_shown`), counts every
+    agent's verdicts, gives the listed agents' reasons (at most
+    :data:`khop.report.guarantees.REASON_LINES`), and names the file that
+    holds every agent's row (:func:`khop.report.guarantees.agents_home`):
+    a report of 10^5 agents stays a few hundred kilobytes.
     """
     from khop.results.summaries import design_report
 
@@ -100,6 +113,14 @@ def run_report(result, figures: Mapping | None = None, *, summary: RunSummary | 
         figures = result.plot()
     agents = summary.agents
     observed = [a for a in agents if a.estimators]
+    # Which agents the tables list, chosen once for all three of them.
+    shown = rows_shown(summary)
+    listed = None
+    home = SUMMARY_FILE
+    if len(shown[0]) < len(agents):
+        # A large run: the summary rows give the listed agents' reasons and every count.
+        listed = [agents[k] for k in shown[0] if agents[k].estimators]
+        home = agents_home(summary)
     obj_ok = summary["objective_error_final"] < summary["tolerance"]
     facts = html_table(
         ["", "value", ""],
@@ -116,8 +137,12 @@ def run_report(result, figures: Mapping | None = None, *, summary: RunSummary | 
                 "",
             ],
             *objective_rows(summary),
-            verdict_row("state observers against T<sub>x</sub>", observed, "state"),
-            verdict_row("input observers against T<sub>u</sub>", observed, "input"),
+            verdict_row(
+                "state observers against T<sub>x</sub>", observed, "state", listed=listed, home=home
+            ),
+            verdict_row(
+                "input observers against T<sub>u</sub>", observed, "input", listed=listed, home=home
+            ),
             ["steps (wall time)", f"{summary['steps']} ({summary['wall_time']:.2f} s)", ""],
             *_recorded_row(summary),
         ],
@@ -141,12 +166,12 @@ def run_report(result, figures: Mapping | None = None, *, summary: RunSummary | 
             "<p>Per target l: gains beside the lower bounds of Lemma 3 and Theorems 1 and 2, "
             "and the measured convergence times beside the bounds T<sub>x,l</sub>, "
             "T<sub>u,l</sub> computed from this run's initial errors.</p>",
-            design_table(des, summary),
+            design_table(des, summary, shown=shown),
             "<h2>The theorems' premises, measured</h2>",
             "<p>Theorem 1 assumes |u&#771;<sub>l</sub>| &le; d<sub>&#361;</sub> and Theorem 2 "
             "|u&#775;<sub>l</sub>| &le; d<sub>u&#775;</sub>; this run measured both at every "
             "step.</p>",
-            premises_table(summary),
+            premises_table(summary, shown=shown),
             "<h2>Figures</h2>",
             figure_section(figures, _run_captions(len(observed))),
             _scenario_section(sc),

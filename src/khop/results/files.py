@@ -23,10 +23,12 @@ from pathlib import Path
 __all__ = [
     "AFTER_SWAP",
     "NOT_WRITTEN",
+    "ROWS_SAMPLE",
     "StoredArray",
     "atomic_write",
     "create_netcdf",
     "ordinary_permissions",
+    "rows_apart",
     "write_json",
 ]
 
@@ -254,31 +256,131 @@ def write_summary(path: Path, data: dict, rows_path: Path) -> dict[str, Path]:
         ``{"summary": path}``, and ``"agents": rows_path`` when the rows went there.
     """
     rows = data.get("agents") or []
-    # The size from the first rows: encoding every row of 10^5 agents only to measure it
-    # would cost seconds.
-    sample = rows[:64]
-    per_row = len(json.dumps(sample, allow_nan=False)) / max(1, len(sample))
-    if per_row * len(rows) <= SUMMARY_MAX_BYTES:
+    if not rows_apart(rows[:ROWS_SAMPLE], len(rows)):
         return {"summary": write_json(path, data)}
     write_rows_csv(rows_path, rows)
     trimmed = {**data, "agents": [], "agents_file": rows_path.name}
     return {"summary": write_json(path, trimmed), "agents": rows_path}
 
 
+#: How many of its first rows measure a summary's size (:func:`rows_apart`).
+ROWS_SAMPLE = 64
+
+
+def rows_apart(sample: list[dict], count: int) -> bool:
+    """Whether :func:`write_summary` puts ``count`` rows into their own CSV file.
+
+    Parameters
+    ----------
+    sample : list of dict
+        The first :data:`ROWS_SAMPLE` rows (all of them, if fewer), as
+        ``summary.json`` holds them.
+    count : int
+        How many rows there are.
+
+    Returns
+    -------
+    bool
+        True when the rows, at the sample's mean size, come to more than
+        :data:`SUMMARY_MAX_BYTES`: a report can say where they are before
+        the summary is written.
+    """
+    # The size from the first rows: encoding every row of 10^5 agents only to measure it
+    # would cost seconds.
+    per_row = len(json.dumps(sample, allow_nan=False)) / max(1, len(sample))
+    return per_row * count > SUMMARY_MAX_BYTES
+
+
 def write_rows_csv(path: Path, rows: list[dict]) -> Path:
-    """``rows`` (dicts with the same keys) as CSV with a header line, atomically."""
+    """``rows`` (dicts with the same keys) as CSV with a header line, atomically.
+
+    Parameters
+    ----------
+    path : Path
+    rows : list of dict, length n_rows
+        The columns are the first row's keys, in its order; a key a row
+        lacks is an empty cell.  Each cell as :func:`_cell` makes it.
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Notes
+    -----
+    Columnar: the values are gathered a row at a time in C and transposed
+    (:func:`_columns`), each column's cells are made at once
+    (:func:`_column_cells`: most columns are written as they are), and
+    ``csv.writer.writerows`` writes the lines in C, straight to the file.
+    A loop over the rows that formatted each cell in Python took 9 s under
+    cProfile for 10^5 agents of 43 columns (3 s without it, now 2.5 s: the
+    rest is the writer's own formatting of 2 million floats).  The bytes
+    are the same: the same writer quotes and formats every cell.
+    """
     import csv
-    import io
 
     columns = list(rows[0]) if rows else []
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(columns)
-    for row in rows:
-        writer.writerow([_cell(row.get(key)) for key in columns])
-    text = buffer.getvalue()
-    atomic_write(path, lambda p: p.write_text(text, encoding="utf-8"))
+    cells = [_column_cells(values) for values in _columns(rows, columns)]
+
+    def write(tmp: Path) -> None:
+        # The default newline, as Path.write_text of the whole text wrote it.
+        with open(tmp, "w", encoding="utf-8") as f:
+            writer = csv.writer(f, lineterminator="\n")
+            writer.writerow(columns)
+            # No columns (rows of no keys): an empty line per row, as writerow([]) writes.
+            writer.writerows(zip(*cells, strict=True) if cells else ([] for _ in rows))
+
+    atomic_write(path, write)
     return path
+
+
+def _columns(rows: list[dict], columns: list) -> list[tuple]:
+    """The values of each of ``columns`` in every row, ``None`` where a row lacks the key.
+
+    Returns
+    -------
+    list of tuple, length len(columns)
+        Each of length n_rows.
+    """
+    from operator import itemgetter
+
+    if len(columns) <= 1:  # itemgetter of one key gives the value, not a 1-tuple
+        return [tuple(row.get(key) for row in rows) for key in columns]
+    try:
+        # One C call per row for all its values, then one transpose: twice as fast as
+        # a comprehension per column.
+        return list(zip(*map(itemgetter(*columns), rows), strict=True))
+    except KeyError:  # some row lacks a key: an empty cell there
+        return [tuple(row.get(key) for row in rows) for key in columns]
+
+
+#: Cells of these types go to the CSV writer as they are: it formats the numbers
+#: and writes None as an empty cell, as :func:`_cell` makes them.
+_PLAIN_CELLS = frozenset({int, float, str, type(None)})
+
+
+def _column_cells(values) -> list | tuple:
+    """One column's cells, each as :func:`_cell` makes it, with one look at their types.
+
+    Parameters
+    ----------
+    values : tuple, length n_rows
+        The column's values, one per row.
+
+    Returns
+    -------
+    tuple or list, length n_rows
+        ``values`` itself when every value is a plain number, text or null
+        (the usual column), booleans as JSON's ``true``/``false`` when the
+        others are, else :func:`_cell` of each.
+    """
+    kinds = set(map(type, values))
+    if kinds <= _PLAIN_CELLS:
+        return values
+    if kinds <= _PLAIN_CELLS | {bool}:
+        # A flag column (state_rose_again): JSON's words without a json.dumps per cell.
+        return ["true" if v is True else "false" if v is False else v for v in values]
+    return [_cell(v) for v in values]
 
 
 def _cell(value):
