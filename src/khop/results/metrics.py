@@ -2,6 +2,9 @@
 
 Pure functions of recorded arrays, shared by the run summary, the
 comparison and the studies, so that "converged" means one thing everywhere.
+:func:`time_verdict` judges one time bound; :func:`time_verdicts` every
+agent's at once (numpy for the cases, Python only to word each reason), equal
+to it agent by agent (tests/test_summary_scale_columns.py).
 """
 
 from __future__ import annotations
@@ -18,6 +21,9 @@ __all__ = [
     "euler_floor",
     "reached_at",
     "time_verdict",
+    "time_verdict_cases",
+    "time_verdicts",
+    "verdicts_of_cases",
 ]
 
 #: What a run says of a convergence-time bound (Theorems 1 and 2):
@@ -145,3 +151,117 @@ def time_verdict(
     if T >= bound:
         return "violated", f"not converged by T = {T:g} s, past the bound {bound:.4g} s"
     return "open", f"not converged by T = {T:g} s, before the bound {bound:.4g} s"
+
+
+# The cases of :func:`time_verdict`, in its order, as :func:`time_verdict_cases` numbers them.
+_NO_BOUND, _NO_FINITE_BOUND, _HOLDS, _LATE, _ON_FLOOR, _PAST, _BEFORE = range(7)
+#: Each case's verdict.
+_VERDICT_OF_CASE = np.array([None, None, "holds", "violated", "open", "violated", "open"],
+                            dtype=object)  # fmt: skip
+
+
+def time_verdict_cases(
+    measured, bound, T: float, *, floor=None, tolerance: float | None = None,
+    resolution: float = 0.0,
+) -> np.ndarray:  # fmt: skip
+    """Which of :func:`time_verdict`'s cases each agent is in, shape (m,).
+
+    Parameters
+    ----------
+    measured, bound : array_like, shape (m,)
+    T, tolerance, resolution : float
+        As :func:`time_verdict`'s.
+    floor : array_like, shape (m,), optional
+        Each agent's Euler floor (None: no floors).
+
+    Returns
+    -------
+    ndarray of int, shape (m,)
+        Codes for: no bound (NaN), no finite bound, holds, converged after the
+        bound, on Euler's floor, not converged past the bound, not converged
+        before it; :func:`verdicts_of_cases` names their verdicts.
+    """
+    measured = np.asarray(measured, dtype=float)
+    bound = np.asarray(bound, dtype=float)
+    judged = np.isfinite(bound)
+    converged = judged & ~np.isnan(measured)
+    waiting = judged & np.isnan(measured)
+    with np.errstate(invalid="ignore"):  # NaN compares false; the masks above sort NaNs out
+        in_time = measured <= bound + resolution
+        if floor is not None and tolerance is not None:
+            on_floor = waiting & (np.asarray(floor, dtype=float) >= tolerance)
+        else:
+            on_floor = np.zeros_like(waiting)
+        past = T >= bound
+    return np.select(
+        [np.isnan(bound), ~judged, converged & in_time, converged, on_floor, waiting & past],
+        [_NO_BOUND, _NO_FINITE_BOUND, _HOLDS, _LATE, _ON_FLOOR, _PAST],
+        default=_BEFORE,
+    )
+
+
+def verdicts_of_cases(cases: np.ndarray) -> list[str | None]:
+    """The verdict of each :func:`time_verdict_cases` code, a list of length m."""
+    return _VERDICT_OF_CASE[cases].tolist()
+
+
+def time_verdicts(
+    measured,
+    bound,
+    T: float,
+    *,
+    floor=None,
+    tolerance: float | None = None,
+    gain: str = "gain",
+    resolution: float = 0.0,
+    euler_dt: float | None = None,
+) -> tuple[list[str | None], list[str | None]]:
+    """:func:`time_verdict` of every agent at once.
+
+    Parameters
+    ----------
+    measured, bound : array_like, shape (m,)
+    floor : array_like, shape (m,), optional
+        Each agent's Euler floor (:func:`euler_floor`); None: no floors.
+    T, tolerance, gain, resolution, euler_dt
+        As :func:`time_verdict`'s.
+
+    Returns
+    -------
+    verdicts, reasons : list, length m each
+        What :func:`time_verdict` returns for each agent.
+    """
+    cases = time_verdict_cases(
+        measured, bound, T, floor=floor, tolerance=tolerance, resolution=resolution
+    )
+    measured = np.asarray(measured, dtype=float)
+    bound = np.asarray(bound, dtype=float)
+    reasons = [None] * len(cases)
+
+    def word(case: int, text) -> None:
+        """Each agent of ``case`` its reason, ``text(measured, bound, floor)``."""
+        rows = np.flatnonzero(cases == case)
+        floors = np.asarray(floor, dtype=float)[rows].tolist() if floor is not None else None
+        for j, (i, m, b) in enumerate(
+            zip(rows.tolist(), measured[rows].tolist(), bound[rows].tolist(), strict=True)
+        ):
+            reasons[i] = text(m, b, None if floors is None else floors[j])
+
+    no_bound = "no finite bound (a rate is not positive)"
+    word(_NO_FINITE_BOUND, lambda m, b, f: no_bound)
+    word(_LATE, lambda m, b, f: f"converged at {m:g} s, after the bound {b:.4g} s")
+    tail = (
+        "method = 'implicit' or a smaller dt reaches it"
+        if euler_dt is None
+        else f"use dt ≤ {euler_dt:g} or method = 'implicit'"  # the concrete step
+    )
+    word(
+        _ON_FLOOR,
+        lambda m, b, f: (
+            f"Euler floor ≈ {gain}·dt·√(N|K|) = {f:.2g} above the tolerance "
+            f"{tolerance:g}: the error chatters there; " + tail
+        ),
+    )
+    word(_PAST, lambda m, b, f: f"not converged by T = {T:g} s, past the bound {b:.4g} s")
+    word(_BEFORE, lambda m, b, f: f"not converged by T = {T:g} s, before the bound {b:.4g} s")
+    return verdicts_of_cases(cases), reasons

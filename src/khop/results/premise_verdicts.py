@@ -1,9 +1,14 @@
 """The premises a run measured, judged: *met*, *broken* or *unknown*, agent by agent.
 
-:func:`judge_premise` judges one supremum against its bound;
+:func:`judge_premise` judges one supremum against its bound and
+:func:`judge_premises` every agent's at once;
 :class:`JudgedPremises` holds a run's measures
 (:class:`~khop.results.premises.PremiseMeasures`) beside the design's bounds
-and says, for each agent, what the summary writes and how a premise broke.
+and says what the summary writes and how a premise broke: column by column
+over every agent (:meth:`~JudgedPremises.columns`,
+:meth:`~JudgedPremises.breach_texts`), which the summary reads, or for one
+agent (:meth:`~JudgedPremises.agent`, :meth:`~JudgedPremises.breach_text`),
+the per-agent reference the columns equal (tests/test_summary_scale_columns.py).
 """
 
 from __future__ import annotations
@@ -15,13 +20,15 @@ import numpy as np
 
 from khop.results.contracts import PremiseBreach, PremiseCounts, PremiseSummary
 from khop.results.premises import PREMISE_RTOL, PREMISES, PremiseMeasures
+from khop.results.summaries import numbers
 
-__all__ = ["JudgedPremises", "judge_premise"]
+__all__ = ["JudgedPremises", "judge_premise", "judge_premises"]
+
+#: :func:`judge_premises`' codes: 0 no premise, then met, broken, unknown.
+_PREMISE_OF_CODE = np.array([None, "met", "broken", "unknown"], dtype=object)
 
 
-def judge_premise(
-    measured: float | None, bound: float, *, allowance: float = 0.0
-) -> str | None:
+def judge_premise(measured: float | None, bound: float, *, allowance: float = 0.0) -> str | None:
     """``met`` when ``measured <= bound`` (to :data:`PREMISE_RTOL`), else ``broken``.
 
     Parameters
@@ -44,6 +51,34 @@ def judge_premise(
     if measured <= bound + allowance + slack:
         return "unknown"
     return "broken"
+
+
+def judge_premises(measured, bound, *, allowance=0.0) -> list[str | None]:
+    """:func:`judge_premise` of every agent at once.
+
+    Parameters
+    ----------
+    measured : array_like, shape (m,)
+        The suprema, NaN where not measured.
+    bound, allowance : float or array_like, shape (m,)
+        As :func:`judge_premise`'s, NaN ``bound`` for no premise.
+
+    Returns
+    -------
+    list of {"met", "broken", "unknown", None}, length m
+    """
+    measured = np.asarray(measured, dtype=float)
+    bound = np.broadcast_to(np.asarray(bound, dtype=float), measured.shape)
+    slack = PREMISE_RTOL * np.maximum(np.abs(bound), 1e-300)
+    with np.errstate(invalid="ignore"):  # NaN compares false: caught by the NaN cases first
+        within_bound = measured <= bound + slack
+        within_allowance = measured <= bound + allowance + slack  # the scalar's order of sums
+    code = np.select(
+        [np.isnan(bound), np.isnan(measured), within_bound, within_allowance],
+        [0, 3, 1, 3],
+        default=2,
+    )
+    return _PREMISE_OF_CODE[code].tolist()
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -102,6 +137,7 @@ class JudgedPremises:
         d = self.design
         live = not math.isnan(d.input_bound[i])
         excess = None if self.euler_excess is None else float(self.euler_excess[i])
+        shown_excess = None if excess is None or not math.isfinite(excess) else excess
         rate = self._value("input_rate_sup", i)
         box_excess = self._value("box_excess", i)
         return {
@@ -122,7 +158,7 @@ class JudgedPremises:
             "input_error_sup_at": self._time("input_error_sup", i),
             "input_rate_sup": rate,
             "input_rate_sup_at": self._time("input_rate_sup", i),
-            "input_rate_euler_excess": excess,
+            "input_rate_euler_excess": shown_excess,
             "input_sup": self._value("input_sup", i),
             "box_excess": box_excess,
             "box_excess_at": self._time("box_excess", i) if box_excess else None,
@@ -139,41 +175,128 @@ class JudgedPremises:
         if self.euler_excess is not None:
             excess = f" + Euler's excess {self.euler_excess[i]:.3g}"
         return (
-            f"sup‖u̇_{who}‖ = {value:.3g} > d_u̇ = {d.input_rate_bound[i]:.3g}{excess} "
-            f"at t = {at:g}"
+            f"sup‖u̇_{who}‖ = {value:.3g} > d_u̇ = {d.input_rate_bound[i]:.3g}{excess} at t = {at:g}"
         )
 
-    def summary(self, rows: list[dict] | None = None):
+    # ------------------------------------------------ every agent at once
+    def _raws(self, name: str) -> np.ndarray:
+        """:meth:`_raw` of every agent, shape (n,)."""
+        if self.measures is None:
+            return np.full(len(self.labels), np.nan)
+        return np.asarray(getattr(self.measures, name), dtype=float)
+
+    def _times(self, name: str, rows: np.ndarray | None = None) -> list[float | None]:
+        """:meth:`_time` of the agents ``rows`` (indices; default every agent)."""
+        if self.measures is None:
+            return [None] * (len(self.labels) if rows is None else len(rows))
+        steps = np.asarray(getattr(self.measures, f"{name}_step"))
+        steps = (steps if rows is None else steps[rows]).astype(np.int64)
+        # A supremum's step is one of the run's few steps: round each distinct one once
+        # (Python's round, as the per-agent value: numpy's can differ in the last digit).
+        distinct, where = np.unique(steps, return_inverse=True)
+        times = [None if k < 0 else round(k * self.dt, 12) for k in distinct.tolist()]
+        return [times[j] for j in where.ravel().tolist()]
+
+    def columns(self) -> dict[str, list]:
+        """Every agent's :meth:`agent`, as one list per key (length n), in :meth:`agent`'s order."""
+        d = self.design
+        live = ~np.isnan(np.asarray(d.input_bound, dtype=float))
+        no_premise = np.full(len(self.labels), np.nan)  # an agent nobody estimates has none
+        excess = None if self.euler_excess is None else np.asarray(self.euler_excess, float)
+        if self.measures is None:
+            theorem2 = np.where(live, "unknown", None).tolist()
+        else:
+            # A rate needs a step: a run stopped at its first sample cannot tell.
+            rate = self._raws("input_rate_sup") if self.measures.steps >= 1 else no_premise
+            theorem2 = judge_premises(
+                rate,
+                np.where(live, d.input_rate_bound, np.nan),
+                allowance=0.0 if excess is None else excess,
+            )
+        box_excess = self._raws("box_excess")
+        # Never outside the box (or not measured): no time to give.
+        outside = np.flatnonzero(np.isfinite(box_excess) & (box_excess != 0.0))
+        box_excess_at = [None] * len(self.labels)
+        for i, at in zip(outside.tolist(), self._times("box_excess", outside), strict=True):
+            box_excess_at[i] = at
+        return {
+            "theorem1": judge_premises(self._raws("input_error_sup"), d.input_bound),
+            "theorem2": theorem2,
+            "box": judge_premises(box_excess, self.tolerance),
+            "state_error_sup": numbers(self._raws("state_error_sup")),
+            "input_error_sup": numbers(self._raws("input_error_sup")),
+            "input_error_sup_at": self._times("input_error_sup"),
+            "input_rate_sup": numbers(self._raws("input_rate_sup")),
+            "input_rate_sup_at": self._times("input_rate_sup"),
+            "input_rate_euler_excess": [None] * len(self.labels) if excess is None
+            else numbers(excess),
+            "input_sup": numbers(self._raws("input_sup")),
+            "box_excess": numbers(box_excess),
+            "box_excess_at": box_excess_at,
+        }  # fmt: skip
+
+    def breach_texts(self, rows, which: str) -> list[str]:
+        """:meth:`breach_text` of each agent in ``rows`` (indices, shape (m,)), a list of m."""
+        rows = np.asarray(rows, dtype=np.intp)
+        who = [self.labels[i] for i in rows.tolist()]
+        if which == "theorem1":
+            values = self._raws("input_error_sup")[rows].tolist()
+            bounds = np.asarray(self.design.input_bound, dtype=float)[rows].tolist()
+            times = self._times("input_error_sup", rows)
+            return [
+                f"sup‖ũ_{w}‖ = {v:.3g} > d_ũ = {b:.3g} at t = {at:g}"
+                for w, v, b, at in zip(who, values, bounds, times, strict=True)
+            ]
+        values = self._raws("input_rate_sup")[rows].tolist()
+        bounds = np.asarray(self.design.input_rate_bound, dtype=float)[rows].tolist()
+        times = self._times("input_rate_sup", rows)
+        if self.euler_excess is None:
+            excesses = [""] * len(rows)
+        else:
+            excesses = [
+                f" + Euler's excess {e:.3g}"
+                for e in np.asarray(self.euler_excess, dtype=float)[rows].tolist()
+            ]
+        return [
+            f"sup‖u̇_{w}‖ = {v:.3g} > d_u̇ = {b:.3g}{e} at t = {at:g}"
+            for w, v, b, e, at in zip(who, values, bounds, excesses, times, strict=True)
+        ]
+
+    def summary(self, columns: dict[str, list] | None = None) -> PremiseSummary:
         """The :class:`~khop.results.contracts.PremiseSummary` over every agent.
 
-        ``rows``: every agent's :meth:`agent`, in order, if the caller has them already.
+        ``columns``: :meth:`columns`, if the caller has them already.
         """
-        if rows is None:
-            rows = [self.agent(i) for i in range(len(self.labels))]
+        if columns is None:
+            columns = self.columns()
         d = self.design
 
-        def counts(key):
-            seen = [r[key] for r in rows if r[key] is not None]
+        def counts(key) -> PremiseCounts:
+            seen = columns[key]
             return PremiseCounts(**{name: seen.count(name) for name in PREMISES})
 
-        def worst(key, measure, bounds):
-            best, pick = 0.0, None
-            for i, r in enumerate(rows):
-                if r[key] != "broken":
-                    continue
-                bound = 0.0 if bounds is None else float(bounds[i])
-                value = self._raw(measure, i)
-                ratio = value / bound if bound > 0 else math.inf if bounds is not None else value
-                if pick is None or ratio > best:
-                    best, pick = ratio, i
-            if pick is None:
+        def worst(key, measure, bounds) -> PremiseBreach | None:
+            broken = np.flatnonzero(np.asarray(columns[key], dtype=object) == "broken")
+            if not len(broken):
                 return None
-            r = rows[pick]
+            value = self._raws(measure)[broken]
+            if bounds is None:  # the box: the excess itself
+                ratio = value
+            else:
+                bound = np.asarray(bounds, dtype=float)[broken]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ratio = np.where(bound > 0, value / np.where(bound > 0, bound, 1.0), np.inf)
+            # The first agent of the largest ratio, as a scan keeping the first strictly larger
+            # one finds it (a NaN first ratio is never exceeded).
+            first = ratio[0]
+            pick = 0 if math.isnan(first) else int(np.argmax(np.where(np.isnan(ratio), -np.inf,
+                                                                       ratio)))  # fmt: skip
+            i = int(broken[pick])
             return PremiseBreach(
-                label=self.labels[pick],
-                measured=r[measure],
-                bound=0.0 if bounds is None else float(bounds[pick]),
-                at=r[f"{measure}_at"] or 0.0,
+                label=self.labels[i],
+                measured=columns[measure][i],
+                bound=0.0 if bounds is None else float(bounds[i]),
+                at=columns[f"{measure}_at"][i] or 0.0,
             )
 
         lo, hi = self.box

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from khop.results.contracts import RunSummary
@@ -123,7 +124,7 @@ class SimulationResult:
             computed; ``T_scenario`` is the planned one.
         """
         if "summary" not in self._cache:
-            from khop.results.run_summary import run_summary
+            from khop.results.run_summary import summary_and_rows
 
             judged = self
             tr = self.trajectory
@@ -133,8 +134,28 @@ class SimulationResult:
                 # The measures are the same samples' whatever T the bounds are judged by.
                 judged = replace_cached(self, system=system)
             planned = None if tr.complete else self.scenario.simulation.T
-            self._cache["summary"] = run_summary(judged, T_scenario=planned)
+            # The rows as the JSON holds them come with it: save() writes them as they are.
+            summary, rows = summary_and_rows(judged, T_scenario=planned)
+            self._cache["summary"], self._cache["summary_rows"] = summary, rows
         return self._cache["summary"]
+
+    def _summary_document(self) -> dict:
+        """``self.summary().to_dict()``, its rows those made with the summary, for the writer.
+
+        Encoding 10^5 rows to JSON, checking them and decoding them again to
+        dicts (what ``to_dict()`` does) would cost seconds only to copy them;
+        the summary's other keys, few, go through ``to_dict()`` and its checks.
+        The rows are handed over once: kept, 10^5 of them would hold some 100 MB
+        for the result's life, through the figures and the report (a later call
+        converts the summary, as before).
+        """
+        summary = self.summary()
+        rows = self._cache.pop("summary_rows", None)
+        if rows is None:  # handed over already, or a NaN where null is refused: to_dict() says
+            return summary.to_dict()
+        document = msgspec.structs.replace(summary, agents=()).to_dict()
+        document["agents"] = rows  # not copied: the writer only reads them
+        return document
 
     def to_xarray(self):
         """The run as an ``xarray.Dataset`` (dims ``time, agent, component, pair``).
@@ -218,7 +239,7 @@ class SimulationResult:
 
         summary = self.summary()
         written: dict[str, Path] = write_summary(
-            out / SUMMARY_FILE, summary.to_dict(), out / AGENTS_FILE
+            out / SUMMARY_FILE, self._summary_document(), out / AGENTS_FILE
         )
         pngs: dict[str, Path] = {}
         if figures and self.complete:

@@ -1,12 +1,18 @@
 """A run's ``summary.json``: measured convergence beside Theorems 1 and 2, with their premises.
 
 :func:`run_summary` judges each agent's measured convergence times against
-the theorems' bounds (:func:`khop.results.metrics.time_verdict`) and each
+the theorems' bounds (:func:`khop.results.metrics.time_verdicts`) and each
 bound's premise as the run measured it at every step
 (:mod:`khop.results.premises`, :mod:`khop.results.premise_verdicts`): a
 bound whose premise broke is never *holds*, and where only Theorem 1's broke
 the state is judged against the Lemma's ``T_u + T_x``.  It adds the
 objective's verdict (:func:`khop.results.objective.objective_verdict`).
+
+The work is column by column over every agent (numpy for the numbers and
+the cases, Python only to word the reasons and make the rows), so that a
+run of 10^5 agents is summarised in a second or two; :func:`summary_and_rows`
+also gives the rows as the JSON holds them, which the writer takes instead
+of converting the summary back (:meth:`khop.results.result.SimulationResult.save`).
 """
 
 from __future__ import annotations
@@ -26,17 +32,25 @@ from khop.results.metrics import (
     EXACT_RTOL,
     FLOOR_FACTOR,
     converged_at,
-    euler_floor,
     reached_at,
-    time_verdict,
+    time_verdict_cases,
+    time_verdicts,
+    verdicts_of_cases,
 )
 from khop.results.objective import objective_verdict
 from khop.results.premise_verdicts import JudgedPremises
 from khop.results.premises import premise_box
-from khop.results.summaries import label, number
+from khop.results.summaries import labels_of, number, numbers, structs_of_columns
 from khop.stepping.perturbed import perturbation
 
-__all__ = ["run_summary"]
+__all__ = ["run_summary", "summary_and_rows"]
+
+#: The rows' float fields that cannot be null: a NaN there is a bug upstream, which
+#: ``to_dict()`` refuses.
+_FINITE_FIELDS = (
+    "state_error_initial", "state_error_max", "state_error_final", "input_error_initial",
+    "input_error_max", "input_error_final", "input_box_bound",
+)  # fmt: skip
 
 
 def run_summary(result, *, T_scenario: float | None = None) -> RunSummary:
@@ -56,6 +70,20 @@ def run_summary(result, *, T_scenario: float | None = None) -> RunSummary:
     :meth:`khop.results.result.SimulationResult.summary` and
     :class:`~khop.results.contracts.RunSummary` for the keys.
     """
+    return summary_and_rows(result, T_scenario=T_scenario)[0]
+
+
+def summary_and_rows(result, *, T_scenario: float | None = None) -> tuple[RunSummary, list | None]:
+    """:func:`run_summary`, and its ``agents`` as the JSON holds them.
+
+    Returns
+    -------
+    summary : RunSummary
+    rows : list of dict, length n, or None
+        ``summary.to_dict()["agents"]``, made beside the typed rows rather than
+        from them (every float finite or None, as the JSON has it); None where a
+        field that cannot be null holds a NaN or infinity, for ``to_dict()`` to refuse.
+    """
     system, tr = result.system, result.trajectory
     sc, d = system.scenario, system.design
     tol = sc.simulation.tolerance
@@ -67,109 +95,116 @@ def run_summary(result, *, T_scenario: float | None = None) -> RunSummary:
     # Every agent's magnitudes (recorded always), not only those recorded in full.
     zx = converged_at(t, ex, EXACT_RTOL * max(result.state_scale(), 1e-300))
     zu = converged_at(t, eu, EXACT_RTOL * max(result.input_scale(), 1e-300))
-    labels = system.structure.network.labels
-    T, dt, dim, method = sc.simulation.T, sc.simulation.dt, system.team.dim, sc.simulation.method
+    labels = labels_of(system.structure.network.labels)
+    T, dt, method = sc.simulation.T, sc.simulation.dt, sc.simulation.method
+    dim, input_dim = system.team.dim, system.team.input_dim
     interval = sc.simulation.record_every * dt  # how finely a convergence time is known
     modelled = perturbation(system.loop)
-    premises = _premises(result)
+    premises = _premises(result, labels)
+    premise = premises.columns()
     txu = _combined_time_bound(system, t, ex, tu, zu)
-    # The step that keeps Euler's floors under the tolerance, for the floor's reason.
-    euler_dt = (
-        recommended_steps(d, system.plant_dt_max(), tol, FLOOR_FACTOR, system.team.input_dim)[
+    size = np.asarray(d.block_size).astype(int)
+    if method == "euler":
+        # Euler's floors (khop.results.metrics.euler_floor, theta dt sqrt(|K_l| N) in its
+        # order of operations), and the step that keeps them under the tolerance.
+        floor_x = d.theta * dt * np.sqrt(size * dim)
+        floor_u = d.pi * dt * np.sqrt(size * input_dim)
+        euler_dt = recommended_steps(d, system.plant_dt_max(), tol, FLOOR_FACTOR, input_dim)[
             "euler"
         ]
-        if method == "euler"
-        else None
-    )
-    agents, judged = [], []  # the summary rows, and each agent's judged premises
-    for i in range(len(labels)):
-        size = int(d.block_size[i])
-        p = premises.agent(i)
-        judged.append(p)
-        floors = (
-            (
-                euler_floor(d.theta[i], dt, size, dim),
-                euler_floor(d.pi[i], dt, size, system.team.input_dim),
+    else:
+        floor_x = floor_u = euler_dt = None
+    theorem1 = np.asarray(premise["theorem1"], dtype=object)
+    theorem2 = np.asarray(premise["theorem2"], dtype=object)
+    # The state is judged against Theorem 1's T_x unless its premise is broken;
+    # then against the Lemma's T_u + T_x where Theorem 2's premise is met.
+    broken1, broken2 = theorem1 == "broken", theorem2 == "broken"
+    combined = broken1 & (theorem2 == "met")
+    bound_x = np.where(combined, txu, tx)
+    state, state_why = time_verdicts(cx, bound_x, T, floor=floor_x, tolerance=tol, gain="θ",
+                                     resolution=interval, euler_dt=euler_dt)  # fmt: skip
+    inputs, inputs_why = time_verdicts(cu, tu, T, floor=floor_u, tolerance=tol, gain="π",
+                                       resolution=interval, euler_dt=euler_dt)  # fmt: skip
+    zero_x = verdicts_of_cases(time_verdict_cases(zx, bound_x, T, resolution=interval))
+    zero_u = verdicts_of_cases(time_verdict_cases(zu, tu, T, resolution=interval))
+    # A broken premise: the bound is no guarantee.  Python only here, to word the reasons.
+    cx_list, bound_x_list, cu_list, tu_list = (v.tolist() for v in (cx, bound_x, cu, tu))
+    rows1 = np.flatnonzero(broken1)
+    combined_list, no_txu = combined.tolist(), (combined & np.isnan(txu)).tolist()
+    zu_list, final_u = zu.tolist(), eu[-1].tolist()
+    for i, breach in zip(rows1.tolist(), premises.breach_texts(rows1, "theorem1"), strict=True):
+        if no_txu[i]:
+            why = _why_no_txu(tu_list[i], zu_list[i], final_u[i])
+            state[i], state_why[i], zero_x[i] = "open", f"{breach}; {why}", None
+        elif not combined_list[i]:
+            state[i], state_why[i] = _no_guarantee(
+                state[i], state_why[i], cx_list[i], bound_x_list[i], breach
             )
-            if method == "euler"
-            else (None, None)
+            zero_x[i] = None if zero_x[i] is None else "open"
+    rows2 = np.flatnonzero(broken2)
+    for i, breach in zip(rows2.tolist(), premises.breach_texts(rows2, "theorem2"), strict=True):
+        inputs[i], inputs_why[i] = _no_guarantee(
+            inputs[i], inputs_why[i], cu_list[i], tu_list[i], breach
         )
-        # The state is judged against Theorem 1's T_x unless its premise is broken;
-        # then against the Lemma's T_u + T_x where Theorem 2's premise is met.
-        combined = p["theorem1"] == "broken" and p["theorem2"] == "met"
-        bound_x = txu[i] if combined else tx[i]
-        state = time_verdict(cx[i], bound_x, T, floor=floors[0], tolerance=tol, gain="θ",
-                             resolution=interval, euler_dt=euler_dt)  # fmt: skip
-        inputs = time_verdict(cu[i], tu[i], T, floor=floors[1], tolerance=tol, gain="π",
-                              resolution=interval, euler_dt=euler_dt)  # fmt: skip
-        zero = (
-            time_verdict(zx[i], bound_x, T, resolution=interval)[0],
-            time_verdict(zu[i], tu[i], T, resolution=interval)[0],
-        )
-        if p["theorem1"] == "broken":
-            breach = premises.breach_text(i, "theorem1")
-            if combined and math.isnan(txu[i]):
-                state = ("open", f"{breach}; {_why_no_txu(tu[i], zu[i], eu[-1, i])}")
-                zero = (None, zero[1])
-            elif not combined:
-                state = _no_guarantee(state, cx[i], bound_x, breach)
-                zero = (None if zero[0] is None else "open", zero[1])
-        if p["theorem2"] == "broken":
-            inputs = _no_guarantee(inputs, cu[i], tu[i], premises.breach_text(i, "theorem2"))
-            zero = (zero[0], None if zero[1] is None else "open")
-        if modelled is not None:  # the theorems say nothing of this run
-            state, inputs, zero = _outside(state, bound_x), _outside(inputs, tu[i]), (None, None)
-        agents.append(
-            AgentSummary(
-                label=label(labels[i]),
-                estimators=size,
-                state_error_initial=float(ex[0, i]),
-                state_error_max=float(ex[:, i].max()),
-                state_error_final=float(ex[-1, i]),
-                state_converged_at=number(cx[i]),
-                Tx_bound=number(tx[i]),
-                state_verdict=state[0],
-                state_verdict_reason=state[1],
-                state_bound="Txu" if combined else ("Tx" if np.isfinite(tx[i]) else None),
-                Txu_bound=number(txu[i]) if combined else None,
-                state_euler_floor=floors[0],
-                state_first_below_at=number(rx[i]),
-                state_rose_again=bool(not math.isnan(rx[i]) and rx[i] != cx[i]),
-                state_zero_at=number(zx[i]),
-                state_zero_verdict=zero[0],
-                state_error_sup=p["state_error_sup"],
-                input_error_initial=float(eu[0, i]),
-                input_error_max=float(eu[:, i].max()),
-                input_error_final=float(eu[-1, i]),
-                input_converged_at=number(cu[i]),
-                Tu_bound=number(tu[i]),
-                input_verdict=inputs[0],
-                input_verdict_reason=inputs[1],
-                input_euler_floor=floors[1],
-                input_first_below_at=number(ru[i]),
-                input_rose_again=bool(not math.isnan(ru[i]) and ru[i] != cu[i]),
-                input_zero_at=number(zu[i]),
-                input_zero_verdict=zero[1],
-                input_bound=number(d.input_bound[i]),
-                input_error_sup=p["input_error_sup"],
-                input_error_sup_at=p["input_error_sup_at"],
-                theorem1_premise=p["theorem1"],
-                input_rate_bound=number(d.input_rate_bound[i]),
-                input_rate_sup=p["input_rate_sup"],
-                input_rate_sup_at=p["input_rate_sup_at"],
-                input_rate_euler_excess=p["input_rate_euler_excess"],
-                theorem2_premise=p["theorem2"],
-                input_sup=p["input_sup"],
-                input_box_bound=float(premises.input_box[i]),
-                box_excess=p["box_excess"],
-                box_excess_at=p["box_excess_at"],
-                box_premise=p["box"],
-            )
-        )
+        zero_u[i] = None if zero_u[i] is None else "open"
+    if modelled is not None:  # the theorems say nothing of this run
+        _outside(state, state_why, bound_x_list)
+        _outside(inputs, inputs_why, tu_list)
+        zero_x = zero_u = [None] * len(labels)
+    no_floors = [None] * len(labels)
+    # In AgentSummary's field order: the rows' keys are the JSON's.
+    columns = {
+        "label": labels,
+        "estimators": size.tolist(),
+        "state_error_initial": ex[0].tolist(),
+        "state_error_max": ex.max(axis=0).tolist(),
+        "state_error_final": ex[-1].tolist(),
+        "state_converged_at": numbers(cx),
+        "Tx_bound": numbers(tx),
+        "state_verdict": state,
+        "state_verdict_reason": state_why,
+        "state_bound": np.array([None, "Tx", "Txu"], dtype=object)[
+            np.where(combined, 2, np.isfinite(tx).astype(int))
+        ].tolist(),
+        "Txu_bound": numbers(np.where(combined, txu, np.nan)),
+        "state_euler_floor": no_floors if floor_x is None else numbers(floor_x),
+        "state_first_below_at": numbers(rx),
+        "state_rose_again": (~np.isnan(rx) & (rx != cx)).tolist(),
+        "state_zero_at": numbers(zx),
+        "state_zero_verdict": zero_x,
+        "state_error_sup": premise["state_error_sup"],
+        "input_error_initial": eu[0].tolist(),
+        "input_error_max": eu.max(axis=0).tolist(),
+        "input_error_final": eu[-1].tolist(),
+        "input_converged_at": numbers(cu),
+        "Tu_bound": numbers(tu),
+        "input_verdict": inputs,
+        "input_verdict_reason": inputs_why,
+        "input_euler_floor": no_floors if floor_u is None else numbers(floor_u),
+        "input_first_below_at": numbers(ru),
+        "input_rose_again": (~np.isnan(ru) & (ru != cu)).tolist(),
+        "input_zero_at": numbers(zu),
+        "input_zero_verdict": zero_u,
+        "input_bound": numbers(d.input_bound),
+        "input_error_sup": premise["input_error_sup"],
+        "input_error_sup_at": premise["input_error_sup_at"],
+        "theorem1_premise": premise["theorem1"],
+        "input_rate_bound": numbers(d.input_rate_bound),
+        "input_rate_sup": premise["input_rate_sup"],
+        "input_rate_sup_at": premise["input_rate_sup_at"],
+        "input_rate_euler_excess": premise["input_rate_euler_excess"],
+        "theorem2_premise": premise["theorem2"],
+        "input_sup": premise["input_sup"],
+        "input_box_bound": np.asarray(premises.input_box, dtype=float).tolist(),
+        "box_excess": premise["box_excess"],
+        "box_excess_at": premise["box_excess_at"],
+        "box_premise": premise["box"],
+    }
+    rows, agents = structs_of_columns(AgentSummary, columns)
     obj = result.objective_errors()
     # An engine's own measures (wire counts, ranks) as it reported them, validated.
     engine = from_plain(tr.engine if tr.engine is not None else {"name": "local"}, EngineInfo)
-    return RunSummary(
+    summary = RunSummary(
         scenario=sc.name,
         scheme=system.structure.scheme,
         controller_feed="true states (centralised)" if result.centralised else "observers",
@@ -183,24 +218,25 @@ def run_summary(result, *, T_scenario: float | None = None) -> RunSummary:
         objective_error_initial=float(obj[0]),
         objective_error_final=float(obj[-1]),
         objective_converged_at=number(converged_at(t, obj[:, None], tol)[0]),
-        objective_verdict=objective_verdict(
-            result, input_rate_premises=[a.theorem2_premise for a in agents]
-        ),
-        premises=premises.summary(judged),
+        objective_verdict=objective_verdict(result, input_rate_premises=premise["theorem2"]),
+        premises=premises.summary(premise),
         warnings=tuple(system.warnings),
         modelled=None if modelled is None else from_plain(modelled, Modelled),
         khop_version=__version__,
-        agents=tuple(agents),
+        agents=agents,
         complete=bool(tr.complete),
         steps_total=int(tr.steps_total if tr.steps_total is not None else tr.steps),
         recorded_agents=int(system.network.n if tr.agents is None else len(tr.agents)),
         T_scenario=UNSET if T_scenario is None else T_scenario,
         engine=engine,
     )
+    # Every other float of a row went through numbers(): finite or None, as the JSON has it.
+    clean = all(np.isfinite(np.asarray(columns[f], dtype=float)).all() for f in _FINITE_FIELDS)
+    return summary, rows if clean else None
 
 
-def _premises(result) -> JudgedPremises:
-    """The run's measured premises judged against the design's bounds."""
+def _premises(result, labels: list) -> JudgedPremises:
+    """The run's measured premises judged against the design's bounds (``labels``: as stored)."""
     system = result.system
     sim = system.scenario.simulation
     excess = (
@@ -213,7 +249,7 @@ def _premises(result) -> JudgedPremises:
     return JudgedPremises(
         measures=result.trajectory.premises,
         design=system.design,
-        labels=tuple(label(v) for v in system.structure.network.labels),
+        labels=tuple(labels),
         box=box,
         input_box=input_box_bound(system.controller, box),
         euler_excess=excess,
@@ -261,12 +297,15 @@ def _why_no_txu(tu: float, zu: float, final: float) -> str:
     )
 
 
-def _no_guarantee(verdict, measured: float, bound: float, breach: str):
-    """A bound whose premise broke: *open*, saying what happened and why it is no guarantee."""
-    if verdict[0] is None:  # no finite bound: nothing to judge, the premise aside
-        return verdict
+def _no_guarantee(verdict, reason, measured: float, bound: float, breach: str):
+    """A bound whose premise broke: *open*, saying what happened and why it is no guarantee.
+
+    ``verdict, reason``: what :func:`~khop.results.metrics.time_verdict` said; returns the pair.
+    """
+    if verdict is None:  # no finite bound: nothing to judge, the premise aside
+        return verdict, reason
     if math.isnan(measured):  # why it did not converge (Euler's floor, T), as judged
-        happened = verdict[1]
+        happened = reason
     elif measured <= bound:
         happened = f"converged at {measured:g} s, before the bound {bound:.4g} s"
     else:
@@ -274,13 +313,14 @@ def _no_guarantee(verdict, measured: float, bound: float, breach: str):
     return "open", f"{happened}; but the bound is not a guarantee here: {breach}"
 
 
-def _outside(verdict: tuple, bound: float) -> tuple[str | None, str | None]:
-    """A time bound's verdict on a run the theorems do not cover (a channel, a disturbance):
-    open, saying why; None where there was no bound to judge."""
-    if verdict[0] is None:
-        return verdict
-    return "open", (
-        f"this run models [communication] or a disturbance, outside the theorems' "
-        f"assumptions (a perfect channel, exact plants): the bound {bound:.4g} s is no "
-        "guarantee here"
-    )
+def _outside(verdicts: list, reasons: list, bounds: list) -> None:
+    """Each time bound's verdict on a run the theorems do not cover (a channel, a
+    disturbance), in place: open, saying why; None where there was no bound to judge."""
+    for i, (verdict, bound) in enumerate(zip(verdicts, bounds, strict=True)):
+        if verdict is not None:
+            verdicts[i] = "open"
+            reasons[i] = (
+                f"this run models [communication] or a disturbance, outside the theorems' "
+                f"assumptions (a perfect channel, exact plants): the bound {bound:.4g} s is no "
+                "guarantee here"
+            )

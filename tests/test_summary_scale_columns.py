@@ -1,0 +1,167 @@
+"""The summary's columnar verdicts equal the per-agent scalar ones, on random inputs.
+
+The run summary judges every agent at once (:func:`khop.results.metrics.time_verdicts`,
+:func:`khop.results.premise_verdicts.judge_premises`,
+:meth:`~khop.results.premise_verdicts.JudgedPremises.columns`); each must say
+exactly what its one-agent reference says, agent by agent.  The inputs are
+drawn from small pools of values, so that ties (a time exactly at its bound,
+a supremum exactly at its bound plus its slack), NaN and infinity all occur.
+"""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from khop.results.contracts import PremiseBreach, PremiseCounts
+from khop.results.metrics import (
+    time_verdict,
+    time_verdict_cases,
+    time_verdicts,
+    verdicts_of_cases,
+)
+from khop.results.premise_verdicts import JudgedPremises, judge_premise, judge_premises
+from khop.results.premises import PREMISE_RTOL, PREMISES, PremiseMeasures
+from khop.results.summaries import labels_of, number, numbers
+
+NAN, INF = math.nan, math.inf
+SEEDS = range(12)
+M = 400  # agents per draw
+
+
+def _pick(rng, pool, size=M) -> np.ndarray:
+    return np.asarray(pool, dtype=float)[rng.integers(0, len(pool), size)]
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_time_verdicts_equal_time_verdict_agent_by_agent(seed):
+    rng = np.random.default_rng(seed)
+    measured = _pick(rng, [NAN, 0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 10.0])
+    bound = _pick(rng, [NAN, INF, 0.0, 1.0, 1.5, 2.0, 236.0])
+    T = float(rng.choice([1.0, 2.0, 300.0]))
+    resolution = float(rng.choice([0.0, 0.5]))
+    floor = None if seed % 3 == 0 else _pick(rng, [0.0, 0.005, 0.01, 0.02])
+    euler_dt = None if seed % 2 else 7e-8
+    kwargs = dict(tolerance=0.01, gain="θ", resolution=resolution, euler_dt=euler_dt)
+    verdicts, reasons = time_verdicts(measured, bound, T, floor=floor, **kwargs)
+    for i in range(M):
+        f = None if floor is None else float(floor[i])
+        want = time_verdict(measured[i], bound[i], T, floor=f, **kwargs)
+        assert (verdicts[i], reasons[i]) == want, (i, measured[i], bound[i], f)
+    # The zero verdicts read the cases alone: the same verdicts, without the reasons.
+    cases = time_verdict_cases(measured, bound, T, floor=floor, tolerance=0.01,
+                               resolution=resolution)  # fmt: skip
+    assert verdicts_of_cases(cases) == verdicts
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_judge_premises_equal_judge_premise(seed):
+    rng = np.random.default_rng(seed)
+    bound = _pick(rng, [NAN, 0.0, 1.0, -1.0, 0.5, INF])
+    # Values at, just inside and just outside each bound's slack.
+    edge = bound + PREMISE_RTOL * np.maximum(np.abs(bound), 1e-300)
+    measured = np.where(rng.random(M) < 0.3, edge, _pick(rng, [NAN, INF, 0.0, 0.5, 1.0, 1.5, 2.0]))
+    measured = np.where(rng.random(M) < 0.1, np.nextafter(measured, INF), measured)
+    allowance = _pick(rng, [0.0, 0.5, 1.0, NAN, INF]) if seed % 2 else 0.0
+    got = judge_premises(measured, bound, allowance=allowance)
+    for i in range(M):
+        a = allowance if np.isscalar(allowance) else float(allowance[i])
+        assert got[i] == judge_premise(float(measured[i]), float(bound[i]), allowance=a), i
+
+
+def _judged(seed: int, *, measured: bool = True, steps: int = 20, euler: bool = True):
+    """A run's premises of random measures, bounds and labels (some agents nobody estimates)."""
+    rng = np.random.default_rng(seed)
+    values = {}
+    for name in ("state_error_sup", "input_error_sup", "input_rate_sup", "input_sup", "box_excess"):
+        pool = [NAN, 0.0, 0.0, 1e-3, 0.02, 1.0] if name == "box_excess" else [
+            NAN, INF, 0.0, 0.25, 0.5, 1.0, 3.0, 40.5, 7005.3]  # fmt: skip
+        values[name] = _pick(rng, pool)
+        # A supremum's step: -1 where none was measured, as the monitor leaves it.
+        values[f"{name}_step"] = np.where(np.isnan(values[name]), -1, rng.integers(0, steps + 1, M))
+    measures = PremiseMeasures(steps=steps, disturbance_interval=np.zeros(3), **values)
+    design = SimpleNamespace(
+        input_bound=_pick(rng, [NAN, 0.5, 1.0, 3.0, 0.0]),
+        input_rate_bound=_pick(rng, [NAN, 1.0, 40.0, 0.0]),
+    )
+    labels = tuple(f"a{i}" for i in range(M)) if seed % 4 == 1 else tuple(range(M))
+    return JudgedPremises(
+        measures=measures if measured else None,
+        design=design,
+        labels=labels,
+        box=(np.array([-1.0, -2.0]), np.array([1.0, 2.0])),
+        input_box=rng.random(M),
+        euler_excess=_pick(rng, [0.0, 1.05, 146.0, NAN, INF]) if euler else None,
+        dt=float(rng.choice([1e-4, 1e-3, 0.086 / 86])),
+        tolerance=0.01,
+    )
+
+
+def _reference_summary(p: JudgedPremises):
+    """The premise summary's counts and worst breaches, scanned agent by agent."""
+    rows = [p.agent(i) for i in range(len(p.labels))]
+
+    def counts(key):
+        seen = [r[key] for r in rows if r[key] is not None]
+        return PremiseCounts(**{name: seen.count(name) for name in PREMISES})
+
+    def worst(key, measure, bounds):
+        best, pick = 0.0, None
+        for i, r in enumerate(rows):
+            if r[key] != "broken":
+                continue
+            bound = 0.0 if bounds is None else float(bounds[i])
+            value = p._raw(measure, i)
+            ratio = value / bound if bound > 0 else math.inf if bounds is not None else value
+            if pick is None or ratio > best:
+                best, pick = ratio, i
+        if pick is None:
+            return None
+        return PremiseBreach(
+            label=p.labels[pick],
+            measured=rows[pick][measure],
+            bound=0.0 if bounds is None else float(bounds[pick]),
+            at=rows[pick][f"{measure}_at"] or 0.0,
+        )
+
+    d = p.design
+    return (
+        counts("theorem1"), counts("theorem2"), counts("box"),
+        worst("theorem1", "input_error_sup", d.input_bound),
+        worst("theorem2", "input_rate_sup", d.input_rate_bound),
+        worst("box", "box_excess", None),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize(
+    "case",
+    [{}, {"measured": False}, {"steps": 0}, {"euler": False}],
+    ids=["measured", "not-measured", "no-step", "implicit"],
+)
+def test_judged_premise_columns_equal_each_agent(seed, case):
+    p = _judged(seed, **case)
+    columns = p.columns()
+    for i in range(M):
+        assert {key: values[i] for key, values in columns.items()} == p.agent(i), i
+    for which in ("theorem1", "theorem2"):
+        broken = np.flatnonzero(np.asarray(columns[which], dtype=object) == "broken")
+        assert p.breach_texts(broken, which) == [p.breach_text(i, which) for i in broken]
+    s = p.summary(columns)
+    assert (s.theorem1, s.theorem2, s.box, s.theorem1_worst, s.theorem2_worst,
+            s.box_worst) == _reference_summary(p)  # fmt: skip
+    assert p.summary() == s
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_numbers_and_labels_equal_number_and_label(seed):
+    rng = np.random.default_rng(seed)
+    values = _pick(rng, [NAN, INF, -INF, 0.0, -0.0, 1e-300, 2.5, 1e308])
+    assert numbers(values) == [number(v) for v in values]
+    ints = rng.integers(-5, 10**6, 50)
+    assert labels_of(ints) == labels_of(tuple(ints)) == [int(v) for v in ints]
+    assert all(type(v) is int for v in labels_of(tuple(ints)))
+    assert labels_of(("a", 3, np.int32(4))) == ["a", 3, 4]
