@@ -140,11 +140,17 @@ def test_the_budget_keeps_the_worst_initial_targets_and_stays_under_max_bytes():
     assert plan.full  # a small run: everything
     st = system.structure
     samples = plan.samples
-    base = samples * measures_sample_bytes(system.network.n)
-    per_agent = samples * agent_sample_bytes(st.block_sizes(), system.model.dim)
-    budget = base + int(per_agent[:10].sum())
-    small = khop.build_system(ring(40, max_bytes=budget))
+    # Every sample's measures, and once each agent's label and six design values.
+    base = samples * measures_sample_bytes(system.network.n) + system.network.n * 7 * 8
+    # Each agent's samples, and once its label and its pairs' index, estimator and target.
+    sizes = st.block_sizes()
+    per_agent = samples * agent_sample_bytes(sizes, system.model.dim) + (1 + 3 * sizes) * 8
+    # Room for ten agents' values once the file's own overhead (a 64 KiB header, 3% for
+    # chunk indices and padding) is kept out of max_bytes.
+    max_bytes = int(np.ceil((base + int(per_agent[:10].sum()) + 64 * 1024) / 0.97))
+    small = khop.build_system(ring(40, max_bytes=max_bytes))
     plan = plan_recording(small)
+    budget = int(max_bytes * (1 - 0.03)) - 64 * 1024
     assert not plan.full and plan.bytes <= budget
     assert plan.bytes == base + int(per_agent[plan.agents].sum())
     init = small.initial_state()
@@ -154,6 +160,26 @@ def test_the_budget_keeps_the_worst_initial_targets_and_stays_under_max_bytes():
     # On a ring every agent costs the same: none left out would still have fitted.
     assert len(set(per_agent.tolist())) == 1
     assert plan.bytes + per_agent[0] > budget
+
+
+@pytest.mark.filterwarnings("ignore::khop.KhopWarning")
+def test_a_results_file_stays_under_max_bytes(tmp_path):
+    scenario = khop.parse_scenario("""
+name = "budget"
+[network]
+generator = { type = "random_geometric", n = 600, mean_degree = 8, seed = 3, component = "largest" }
+k = 3
+[controller]
+task = { type = "hops", hops = [2, 3], per_agent = 1, seed = 1 }
+[simulation]
+T = 0.003
+dt = 1e-4
+[output]
+max_bytes = 1500000
+""")
+    _, written = run_to_folder(scenario, tmp_path / "out", figures=False)
+    size = (tmp_path / "out" / "results.nc").stat().st_size
+    assert 1_000_000 < size <= 1_500_000
 
 
 @pytest.mark.parametrize(

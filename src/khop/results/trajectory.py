@@ -25,9 +25,12 @@ from khop.errors import KhopInputError
 from khop.network.norms import error_norms
 from khop.stepping.budget import (
     FLOAT_BYTES,
+    agent_record_bytes,
     agent_sample_bytes,
     available_memory,
+    file_values_budget,
     check_memory,
+    measures_bytes,
     measures_sample_bytes,
     recorded_bytes,
     recorded_steps,
@@ -46,6 +49,7 @@ __all__ = [
     "ArrayRecorder",
     "Recorder",
     "Trajectory",
+    "agent_record_bytes",
     "agent_sample_bytes",
     "measures_sample_bytes",
     "recorded_steps",
@@ -267,19 +271,24 @@ def check_recording(system) -> None:
     """
     sim, st, team = system.scenario.simulation, system.structure, system.team
     out = system.scenario.output
-    samples = len(run_length(sim.T, sim.dt, sim.record_every)[1])
-    per_agent = samples * agent_sample_bytes(st.block_sizes(), team.dim, team.input_dim)
-    base = samples * measures_sample_bytes(st.network.n)
+    steps, at = run_length(sim.T, sim.dt, sim.record_every)
     index = {lab: i for i, lab in enumerate(st.network.labels)}
-    named = int(sum(per_agent[index[lab]] for lab in out.agents or () if lab in index))
-    recorded = recorded_bytes(base, int(per_agent.sum()), named, out.max_bytes)
+    named_rows = [index[lab] for lab in out.agents or () if lab in index]
+
+    def recorded_for(samples: int) -> int:
+        per_agent = agent_record_bytes(st.block_sizes(), team.dim, team.input_dim, samples)
+        named = int(per_agent[named_rows].sum())
+        base = measures_bytes(st.network.n, samples)
+        return recorded_bytes(base, int(per_agent.sum()), named, out.max_bytes)
+
     check_memory(
         system.scenario.source,
-        run_memory(st.network.n, st.n_pairs, team.dim, team.input_dim, recorded),
+        run_memory(st.network.n, st.n_pairs, team.dim, team.input_dim, recorded_for(len(at))),
         n=st.network.n,
-        samples=samples,
+        steps=steps,
         record_every=sim.record_every,
-        max_bytes=out.max_bytes if per_agent.sum() else None,
+        recorded_for=recorded_for,
+        max_bytes=out.max_bytes,
         named=bool(out.agents),
     )
 
@@ -305,9 +314,10 @@ def plan_recording(system) -> RecordingPlan:
     times = step_times(at, sim.dt)
     n = st.network.n
     team = system.team
-    per_agent = len(times) * agent_sample_bytes(st.block_sizes(), team.dim, team.input_dim)
-    base = len(times) * measures_sample_bytes(n)
-    if base + int(per_agent.sum()) <= out.max_bytes:
+    per_agent = agent_record_bytes(st.block_sizes(), team.dim, team.input_dim, len(times))
+    base = measures_bytes(n, len(times))
+    limit = file_values_budget(out.max_bytes)  # the file's own overhead aside
+    if base + int(per_agent.sum()) <= limit:
         return RecordingPlan(times, total, None, None, base + int(per_agent.sum()))
     named = _named(system, out.agents or ())
     init = system.initial_state()
@@ -318,7 +328,7 @@ def plan_recording(system) -> RecordingPlan:
     order = order[~np.isin(order, named)]
     _, keep = np.unique(order, return_index=True)  # first occurrence of each, in order
     order = order[np.sort(keep)]
-    budget = out.max_bytes - base - int(per_agent[named].sum())
+    budget = limit - base - int(per_agent[named].sum())
     fits = order[np.cumsum(per_agent[order]) <= budget]
     if len(named) + len(fits) == 0:  # at least one agent, so that every figure draws something
         fits = order[:1]

@@ -18,7 +18,6 @@ network too large for the machine is refused in seconds, not minutes.
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -32,7 +31,10 @@ __all__ = [
     "RunEstimate",
     "pair_count_check",
     "scenario_estimate",
+    "agent_record_bytes",
     "agent_sample_bytes",
+    "file_values_budget",
+    "measures_bytes",
     "measures_sample_bytes",
     "MemoryEstimate",
     "available_memory",
@@ -43,6 +45,7 @@ __all__ = [
     "recorded_steps",
     "run_length",
     "run_memory",
+    "sample_count",
 ]
 
 #: Bytes of one recorded value (float64; labels and indices are not per sample).
@@ -117,6 +120,55 @@ def agent_sample_bytes(
     """
     width = dim + (dim if input_dim is None else input_dim)
     return width * (1 + np.asarray(block_sizes, dtype=np.int64)) * FLOAT_BYTES
+
+
+#: Per recorded agent and pair, once per file: the agent's label, and each pair's index,
+#: estimator and target along ``recorded_pair`` (int64).
+COORD_BYTES = 8
+
+
+def agent_record_bytes(
+    block_sizes: np.ndarray, dim: int, input_dim: int | None, samples: int
+) -> np.ndarray:
+    """Bytes each agent's full arrays take in a results file of ``samples`` samples.
+
+    Its samples (:func:`agent_sample_bytes`) and, once, the coordinates that
+    name them: its label and, per estimate of it, the pair's index,
+    estimator and target, ``(1 + 3 |K_l|)`` values of :data:`COORD_BYTES`.
+    With few samples the coordinates weigh as much as a sample or two.
+
+    Returns
+    -------
+    ndarray of int, shape (n,)
+    """
+    sizes = np.asarray(block_sizes, dtype=np.int64)
+    coords = (1 + 3 * sizes) * COORD_BYTES
+    return samples * agent_sample_bytes(sizes, dim, input_dim) + coords
+
+
+#: Per agent, once per file: its label and its six design values (``omega, theta, pi``
+#: and their bounds), whatever else the file records.
+AGENT_FILE_VALUES = 7
+
+
+#: What a NetCDF (HDF5) file spends beyond its values: a fixed header, and per variable
+#: its chunk index and padding, a share of the values (1.7% measured at 3 samples).
+FILE_HEADER_BYTES = 64 * 2**10
+FILE_SLACK = 0.03
+
+
+def file_values_budget(max_bytes: int) -> int:
+    """The bytes of values a results file may hold so that the file stays under ``max_bytes``."""
+    return max(0, int(max_bytes * (1 - FILE_SLACK)) - FILE_HEADER_BYTES)
+
+
+def measures_bytes(n: int, samples: int) -> int:
+    """Bytes a results file holds for all ``n`` agents whatever else it keeps.
+
+    Per sample the measures (:func:`measures_sample_bytes`), and once each
+    agent's label and design values (:data:`AGENT_FILE_VALUES`).
+    """
+    return samples * measures_sample_bytes(n) + n * AGENT_FILE_VALUES * FLOAT_BYTES
 
 
 def measures_sample_bytes(n: int) -> int:
@@ -218,8 +270,8 @@ def human_bytes(count: int) -> str:
 
 
 def check_memory(
-    source: str | None, estimate: MemoryEstimate, *, n: int, samples: int, record_every: int,
-    max_bytes: int | None = None, named: bool = False,
+    source: str | None, estimate: MemoryEstimate, *, n: int, steps: int, record_every: int,
+    recorded_for: Callable[[int], int], max_bytes: int | None = None, named: bool = False,
 ) -> None:  # fmt: skip
     """Refuse a run whose modelled peak exceeds what the machine had for khop.
 
@@ -229,8 +281,11 @@ def check_memory(
         The scenario's source, which the message starts with (None: the
         caller prefixes it, as ``build_system`` does).
     estimate : MemoryEstimate
-    n, samples, record_every : int
-        For the message and its hint.
+    n, steps, record_every : int
+        Agents, the run's steps and ``[simulation] record_every``.
+    recorded_for : callable
+        ``recorded_for(samples)``: the recorded bytes of a run of that many
+        samples, for the hint's ``record_every`` (the smallest that fits).
     max_bytes : int, optional
         ``[output] max_bytes``, named in the hint where lowering it would help.
     named : bool
@@ -245,22 +300,46 @@ def check_memory(
     if machine is None or estimate.total <= machine:
         return
     loop, recorded = estimate.loop, estimate.recorded
-    if loop >= machine or recorded == 0:
+    every = _every_that_fits(steps, record_every, machine - loop, recorded_for)
+    if every is None:
         hint = "the network is too large for this machine: fewer agents or a smaller k"
     else:
-        every = math.ceil(record_every * recorded / (machine - loop))
         hint = (
             f"raise [simulation] record_every to at least {every}"
             + (f", or lower [output] max_bytes ({human_bytes(max_bytes)})" if max_bytes else "")
             + (", or name fewer [output] agents" if named else "")
         )
     prefix = "" if source is None else f"{source}: "
+    samples = sample_count(steps, record_every)
     raise KhopInputError(
         f"{prefix}the run needs about {human_bytes(estimate.total)} of memory "
         f"({human_bytes(loop)} for the network and the loop, {human_bytes(recorded)} for "
         f"{samples} recorded samples of {n} agents) but the machine had "
         f"{human_bytes(machine)} for khop when it started; {hint}"
     )
+
+
+def sample_count(steps: int, record_every: int) -> int:
+    """``len(recorded_steps(steps, record_every))``, without building the steps."""
+    return steps // record_every + 1 + (1 if steps % record_every else 0)
+
+
+def _every_that_fits(steps: int, record_every: int, room: int, recorded_for) -> int | None:
+    """The smallest ``record_every`` above the given one whose samples fit in ``room`` bytes.
+
+    The recorded bytes fall as ``record_every`` grows (fewer samples); None
+    where even two samples (the first and the last) do not fit.
+    """
+    lo, hi = record_every, max(steps, record_every + 1)
+    if room <= 0 or recorded_for(sample_count(steps, hi)) > room:
+        return None
+    while hi - lo > 1:  # recorded_for(lo) does not fit, recorded_for(hi) does
+        mid = (lo + hi) // 2
+        if recorded_for(sample_count(steps, mid)) <= room:
+            hi = mid
+        else:
+            lo = mid
+    return hi
 
 
 @dataclass(frozen=True, slots=True)
@@ -301,10 +380,9 @@ def scenario_estimate(scenario, n: int, n_pairs: int, dim: int, input_dim: int) 
     arrays left out (their blocks are not known yet; the check after the
     build, :func:`khop.results.trajectory.check_recording`, counts them).
     """
-    sim, out = scenario.simulation, scenario.output
+    sim = scenario.simulation
     samples = len(run_length(sim.T, sim.dt, sim.record_every)[1])
-    arrays = samples * (dim + input_dim) * (n + n_pairs) * FLOAT_BYTES
-    recorded = recorded_bytes(samples * measures_sample_bytes(n), arrays, 0, out.max_bytes)
+    recorded = _scenario_recorded(scenario, n, n_pairs, dim + input_dim)(samples)
     return RunEstimate(
         n=n,
         n_pairs=n_pairs,
@@ -313,6 +391,18 @@ def scenario_estimate(scenario, n: int, n_pairs: int, dim: int, input_dim: int) 
         written=recorded + WRITTEN_AGENT_BYTES * n + WRITTEN_BASE_BYTES,
         machine=machine_memory(),
     )
+
+
+def _scenario_recorded(scenario, n: int, n_pairs: int, width: int) -> Callable[[int], int]:
+    """``recorded_for(samples)`` from the pair count: every agent's arrays as one sum."""
+    max_bytes = scenario.output.max_bytes
+
+    def recorded_for(samples: int) -> int:
+        arrays = samples * width * (n + n_pairs) * FLOAT_BYTES
+        arrays += (n + 3 * n_pairs) * COORD_BYTES  # as agent_record_bytes counts them
+        return recorded_bytes(measures_bytes(n, samples), arrays, 0, max_bytes)
+
+    return recorded_for
 
 
 def pair_count_check(
@@ -331,12 +421,14 @@ def pair_count_check(
         estimate = scenario_estimate(scenario, n, n_pairs, dim, input_dim)
         if report is not None:
             report(estimate)
+        sim = scenario.simulation
         check_memory(
             None,  # build_system names the source
             estimate.memory,
             n=n,
-            samples=estimate.samples,
-            record_every=scenario.simulation.record_every,
+            steps=run_length(sim.T, sim.dt, sim.record_every)[0],
+            record_every=sim.record_every,
+            recorded_for=_scenario_recorded(scenario, n, n_pairs, dim + input_dim),
             max_bytes=scenario.output.max_bytes,
             named=bool(scenario.output.agents),
         )
