@@ -363,7 +363,7 @@ def test_an_interrupt_while_drawing_leaves_the_previous_folder_as_it_was(tmp_pat
 
 
 def test_a_partial_recording_is_plotted_and_reported_from_its_file(tmp_path):
-    sc = ring(40, agents=[5], max_bytes=60_000)
+    sc = ring(40, agents=[5], max_bytes=130_000)  # 64 KiB of it the file's own header
     result, written = run_to_folder(sc, tmp_path / "out", figures=False)
     assert 1 < result.summary()["recorded_agents"] < 40
     assert main(["plot", str(written["results"])]) == 0
