@@ -284,7 +284,8 @@ class JudgedPremises:
                 ratio = value
             else:
                 bound = np.asarray(bounds, dtype=float)[broken]
-                with np.errstate(divide="ignore", invalid="ignore"):
+                # A huge value over a tiny bound is an infinite ratio, as in Python floats.
+                with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
                     ratio = np.where(bound > 0, value / np.where(bound > 0, bound, 1.0), np.inf)
             # The first agent of the largest ratio, as a scan keeping the first strictly larger
             # one finds it (a NaN first ratio is never exceeded).
