@@ -360,7 +360,7 @@ def make_controller(
         edges = task_edge_indices(structure, task_edges)
     directed = np.r_[edges, edges[:, ::-1]]
     rows, cols = directed[:, 0], directed[:, 1]
-    adjacent = entries(structure.hops, rows, cols) == 1
+    adjacent = np.tile(entries(structure.hops, edges[:, 0], edges[:, 1]) == 1, 2)  # d symmetric
     true_part = sp.csr_array(
         (np.ones(adjacent.sum()), (rows[adjacent], cols[adjacent])), shape=(n, n)
     )

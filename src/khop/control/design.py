@@ -53,7 +53,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from khop.control.dynamics import AgentModel
-from khop.control.g_matrix import g_condition, make_G
+from khop.control.g_matrix import block_eigenvalues, g_condition, make_G
 from khop.control.premises import as_team, checked_bound
 from khop.control.team import Team
 from khop.errors import KhopInputError, KhopWarning
@@ -424,7 +424,7 @@ def euler_dt_max_per_target(
         owner = target[start : start + _MODES_AT_ONCE]
         drift = single[None, :, :] if single is not None else stacked[group[owner]]
         blocks = drift - chunk[:, None, None] * G[None, :, :]
-        mu = np.linalg.eigvals(blocks)
+        mu = block_eigenvalues(blocks)  # eigvals' floats, without LAPACK where diagonal
         # Each block's round-off scale: its own norm (see MARGINAL_RTOL).
         tol = MARGINAL_RTOL * np.linalg.norm(blocks, axis=(1, 2))[:, None]
         np.minimum.at(bound, owner[np.any(mu.real > tol, axis=1)], 0.0)

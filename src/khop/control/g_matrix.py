@@ -19,7 +19,11 @@ import numpy as np
 
 from khop.errors import KhopInputError
 
-__all__ = ["g_condition", "make_G"]
+__all__ = ["block_eigenvalues", "g_condition", "make_G"]
+
+#: ``dgeev`` scales a matrix whose largest entry lies outside ``[2^-459, 2^459]``
+#: (``sqrt(safe minimum) / precision``, and its inverse); these bounds lie inside.
+_UNSCALED = (1e-130, 1e130)
 
 
 def _drift_matrices(A) -> list[np.ndarray]:
@@ -124,3 +128,33 @@ def g_condition(G: np.ndarray, A) -> float:
         lhs = G.T @ a + a.T @ G - 2.0 * G.T @ G
         worst = max(worst, float(np.linalg.eigvalsh((lhs + lhs.T) / 2)[-1]))
     return worst
+
+
+def block_eigenvalues(blocks: np.ndarray) -> np.ndarray:
+    """``np.linalg.eigvals(blocks)``, read off the diagonals when every block is diagonal.
+
+    The observers' blocks ``A_l - c G`` are diagonal for the paper's agents
+    (``A = 0``, ``G = g I``).  On a diagonal matrix LAPACK's ``dgeev`` finds
+    every eigenvalue isolated while balancing (``dgebal``: row and column
+    swaps, no scaling), so ``dhseqr`` copies the diagonal out as it stands: the
+    same floats, in the swaps' order, which :func:`khop.control.design.euler_dt_max_per_target`
+    does not see (it takes ``any`` and minima).  ``dgeev`` would first scale a
+    block whose largest entry lies outside :data:`_UNSCALED` (and cannot be
+    trusted on non-finite ones): those keep ``eigvals``.
+
+    Parameters
+    ----------
+    blocks : ndarray, shape (m, N, N)
+
+    Returns
+    -------
+    ndarray, shape (m, N)
+        Real where every block's eigenvalues are (as ``eigvals`` returns them).
+    """
+    diagonal = np.diagonal(blocks, axis1=1, axis2=2)
+    size = np.abs(blocks)
+    # Every entry 0 or in range: so is every block's largest (whole-array tests, fast).
+    plain = size.max(initial=0.0) <= _UNSCALED[1] and np.all((size == 0) | (size >= _UNSCALED[0]))
+    if plain and np.count_nonzero(blocks) == np.count_nonzero(diagonal):
+        return diagonal.copy()
+    return np.linalg.eigvals(blocks)

@@ -10,6 +10,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from khop.errors import KhopInputError, KhopWarning
+from khop.network.generators import unique_pairs
 from khop.network.graph import PairStructure
 from khop.network.pairs import entries
 
@@ -53,7 +54,7 @@ def within_k(structure: PairStructure, ends: np.ndarray) -> np.ndarray:
             f"task edge {[a, b]!r} joins agents {d} hops apart, beyond k = {structure.k}; "
             f"raise k to at least {d} or drop the edge"
         )
-    return np.unique(np.sort(ends, axis=1), axis=0)
+    return unique_pairs(ends[:, 0], ends[:, 1], network.n)  # np.unique's rows, one sort
 
 
 def warn_if_disconnected(structure: PairStructure, edges: np.ndarray) -> None:

@@ -87,7 +87,10 @@ class TermPhase:
     def of(cls, matrix: sp.csr_array) -> TermPhase:
         """The layout of ``matrix``'s entries, row ``i``'s in storage order."""
         counts = np.diff(matrix.indptr)
-        order = np.argsort(-counts, kind="stable").astype(np.intp)
+        # Descending count, ties by row: a stable sort, by radix where counts fit 16 bits.
+        top = int(counts.max(initial=0))
+        key = top - counts if top >= 2**16 else (top - counts).astype(np.uint16)
+        order = np.argsort(key, kind="stable").astype(np.intp)
         position = np.empty_like(order)
         position[order] = np.arange(len(order))
         row = np.repeat(np.arange(len(counts)), counts)
@@ -271,12 +274,21 @@ def central_parts(true_part, adjacency) -> tuple[sp.csr_array, sp.csr_array]:
     n, width = adjacency.shape
     row = np.repeat(np.arange(n, dtype=np.int64), np.diff(adjacency.indptr))
     true_row = np.repeat(np.arange(true_part.shape[0], dtype=np.int64), np.diff(true_part.indptr))
-    others = ~np.isin(row * width + adjacency.indices, true_row * width + true_part.indices)
+    others = ~_member(row * width + adjacency.indices, true_row * width + true_part.indices)
     indptr = np.concatenate([[0], np.cumsum(np.bincount(row[others], minlength=n))])
     rest = sp.csr_array(
         (adjacency.data[others], adjacency.indices[others], indptr), shape=adjacency.shape
     )
     return true_part, rest
+
+
+def _member(values: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """``np.isin(values, table)``, by binary search where ``table`` is strictly ascending
+    (a canonical CSR's keys): no sort of both, the same booleans."""
+    if len(table) < 2 or not np.all(table[1:] > table[:-1]):
+        return np.isin(values, table)
+    at = np.minimum(np.searchsorted(table, values), len(table) - 1)
+    return table[at] == values
 
 
 @dataclass(frozen=True, slots=True, eq=False)

@@ -1,27 +1,172 @@
-"""Generated communication graphs: ``[network] generator = { type = ..., n = ... }``.
+"""Communication graphs: the :class:`Network`, given by its edges or generated.
 
-Each family builds its edge array directly with numpy (the random geometric
-graph with a k-d tree), in time and memory linear in the number of edges, so
-that a scenario of 10^5 or 10^6 agents is a few lines of TOML.  Agents are
+``[network] generator = { type = ..., n = ... }`` generates one: each family
+builds its edge array directly with numpy (the random geometric graph with a
+k-d tree), in time and memory linear in the number of edges, so that a
+scenario of 10^5 or 10^6 agents is a few lines of TOML.  Agents are
 ``0..n-1``.  A generated graph that is not connected is refused, naming the
 number of components and the parameter that would connect it (the paper's
-Lemma 2 needs a connected graph).
+Lemma 2 needs a connected graph).  (The :class:`Network` lived in
+:mod:`khop.network.graph`, which still exports it.)
 """
 
 from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Hashable, Iterable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import csgraph
 
 from khop.errors import KhopInputError, KhopWarning
-from khop.network.graph import Network
 from khop.scenario.schema import COMPONENT_NAMES
 
-__all__ = ["generate", "generated_network"]
+__all__ = ["Network", "generate", "generated_network", "unique_pairs"]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Network:
+    """An undirected, connected communication graph with labelled agents.
+
+    Agents are indexed ``0..n-1`` in the order their labels were given; every
+    array in khop that has an ``agent`` axis uses that order.
+
+    Attributes
+    ----------
+    labels : tuple of hashable, length n
+        Agent labels (ints or strings), in index order.
+    edges : ndarray of int, shape (n_edges, 2)
+        Each undirected edge once, as index pairs with ``i < j``.
+    adjacency : scipy.sparse.csr_array, shape (n, n)
+        Symmetric 0/1 adjacency matrix.
+    """
+
+    labels: tuple[Hashable, ...]
+    edges: np.ndarray
+    adjacency: sp.csr_array
+
+    @classmethod
+    def from_edges(
+        cls,
+        edges: Iterable[Sequence[Hashable]],
+        nodes: Iterable[Hashable] | None = None,
+    ) -> Network:
+        """Build a network from an edge list.
+
+        Parameters
+        ----------
+        edges : iterable of (label, label)
+            Undirected edges; duplicates are merged.
+        nodes : iterable of label, optional
+            Agent order.  By default, labels in order of first appearance in
+            ``edges``.
+
+        Raises
+        ------
+        KhopInputError
+            On a self-loop, an edge that is not a pair, a label in ``edges``
+            missing from ``nodes``, or a disconnected graph (Lemma 2 needs a
+            connected one); the message names the components.
+        """
+        edge_list = [tuple(e) for e in edges]
+        for e in edge_list:
+            if len(e) != 2:
+                raise KhopInputError(f"edge {list(e)!r} is not a pair of agent labels")
+            if e[0] == e[1]:
+                raise KhopInputError(
+                    f"edge {list(e)!r} is a self-loop; an agent is not its own neighbour"
+                )
+        if nodes is None:
+            labels: list[Hashable] = []
+            seen: set[Hashable] = set()
+            for e in edge_list:
+                for v in e:
+                    if v not in seen:
+                        seen.add(v)
+                        labels.append(v)
+        else:
+            labels = list(nodes)
+            if len(set(labels)) != len(labels):
+                raise KhopInputError("agent labels are not unique")
+        if len(labels) < 1:
+            raise KhopInputError("the network has no agents; give at least one edge")
+        if len({str(v) for v in labels}) != len(labels):
+            raise KhopInputError(
+                "agent labels collide when written as text (e.g. 1 and '1'); use one type"
+            )
+        index = {v: i for i, v in enumerate(labels)}
+        pairs = set()
+        for a, b in edge_list:
+            for v in (a, b):
+                if v not in index:
+                    raise KhopInputError(f"edge {[a, b]!r} names unknown agent {v!r}")
+            i, j = sorted((index[a], index[b]))
+            pairs.add((i, j))
+        n = len(labels)
+        edge_arr = np.array(sorted(pairs), dtype=np.intp).reshape(-1, 2)
+        data = np.ones(2 * len(edge_arr))
+        rows = np.concatenate([edge_arr[:, 0], edge_arr[:, 1]])
+        cols = np.concatenate([edge_arr[:, 1], edge_arr[:, 0]])
+        adjacency = sp.csr_array((data, (rows, cols)), shape=(n, n))
+        network = cls(tuple(labels), edge_arr, adjacency)
+        network._check_connected()
+        return network
+
+    @classmethod
+    def from_networkx(cls, graph) -> Network:
+        """Build a network from an undirected ``networkx.Graph`` (node order kept)."""
+        if graph.is_directed():
+            raise KhopInputError("the communication graph must be undirected")
+        return cls.from_edges(graph.edges(), nodes=graph.nodes())
+
+    def to_networkx(self):
+        """Return the graph as a ``networkx.Graph`` with the agent labels as nodes."""
+        import networkx as nx
+
+        graph = nx.Graph()
+        graph.add_nodes_from(self.labels)
+        graph.add_edges_from((self.labels[i], self.labels[j]) for i, j in self.edges)
+        return graph
+
+    @property
+    def n(self) -> int:
+        """Number of agents."""
+        return len(self.labels)
+
+    def index(self, label: Hashable) -> int:
+        """Index of the agent with ``label``; a clear error if there is none."""
+        try:
+            return self.labels.index(label)
+        except ValueError:
+            raise KhopInputError(
+                f"unknown agent {label!r}; agents are {list(self.labels)!r}"
+            ) from None
+
+    def neighbors(self, i: int) -> np.ndarray:
+        """Indices of the 1-hop neighbours of agent ``i``, ascending."""
+        a = self.adjacency
+        return np.sort(a.indices[a.indptr[i] : a.indptr[i + 1]])
+
+    def _check_connected(self) -> None:
+        count, component = csgraph.connected_components(self.adjacency, directed=False)
+        if count > 1:
+            groups = [
+                [self.labels[i] for i in np.flatnonzero(component == c)] for c in range(count)
+            ]
+            shown = "; ".join(_short_list(g) for g in groups[:5])
+            more = f"; and {count - 5} more" if count > 5 else ""
+            raise KhopInputError(
+                f"the communication graph is disconnected ({count} components: {shown}{more}); "
+                "the k-hop observers need a connected graph (the paper's Lemma 2)"
+            )
+
+
+def _short_list(items: list, limit: int = 8) -> str:
+    shown = ", ".join(repr(v) for v in items[:limit])
+    return "{" + shown + (f", ... {len(items) - limit} more" if len(items) > limit else "") + "}"
 
 
 def generated_network(spec) -> Network:
@@ -174,10 +319,30 @@ def _near_square(n: int) -> int:
     return rows
 
 
+def unique_pairs(first: np.ndarray, second: np.ndarray, n: int) -> np.ndarray:
+    """``np.unique(np.sort(np.stack([first, second], axis=1), axis=1), axis=0)``, faster.
+
+    Each pair of agents ``0..n-1`` as one integer ``min n + max``: one sort of
+    integers, not of rows, and the same rows in the same (lexicographic) order.
+
+    Returns
+    -------
+    ndarray of first's dtype, shape (m, 2)
+    """
+    if n >= 2**31:  # min n + max would leave 64 bits
+        return np.unique(np.sort(np.stack([first, second], axis=1), axis=1), axis=0)
+    low, high = np.minimum(first, second), np.maximum(first, second)
+    key = np.sort(low.astype(np.int64) * n + high)
+    first_of_run = np.ones(len(key), dtype=bool)  # np.unique's, without its hashing
+    first_of_run[1:] = key[1:] != key[:-1]
+    key = key[first_of_run]
+    return np.stack([key // n, key % n], axis=1).astype(np.result_type(first, second))
+
+
 def _canonical(edges: np.ndarray) -> np.ndarray:
-    edges = np.sort(np.asarray(edges, dtype=np.intp).reshape(-1, 2), axis=1)
+    edges = np.asarray(edges, dtype=np.intp).reshape(-1, 2)
     edges = edges[edges[:, 0] != edges[:, 1]]
-    return np.unique(edges, axis=0)
+    return unique_pairs(edges[:, 0], edges[:, 1], int(edges.max(initial=0)) + 1)
 
 
 def _random_geometric(n: int, radius: float, rng: np.random.Generator) -> np.ndarray:

@@ -1,4 +1,6 @@
-"""Communication graphs, k-hop neighbourhoods and the observers' pair operators.
+"""K-hop neighbourhoods and the observers' pair operators on a communication graph.
+
+The graph itself is a :class:`Network` (:mod:`khop.network.generators`, re-exported here).
 
 The observer's unknowns are the pairs ``(i, l)``: estimator ``i`` holds an
 estimate of agent ``l``.  Grouped by *target* ``l``, the estimators of ``l``
@@ -28,7 +30,7 @@ Two schemes share the code:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Hashable, Iterable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,15 +38,17 @@ import scipy.sparse as sp
 from scipy.sparse import csgraph
 
 from khop.errors import KhopInputError
+from khop.network.generators import Network
 from khop.network.pairs import (
     InnovationTerms,
-    block_extremes,
     block_spectra,
     dense_blocks,
     entries,
     hop_levels,
     innovation_terms,
+    numba_kernel,
 )
+from khop.network.tasks import renamed
 
 __all__ = [
     "SCHEMES",
@@ -59,148 +63,6 @@ SCHEMES = ("khop", "predecessor")
 
 #: ``M_l`` is positive definite to round-off when ``lmin > _PD_SLACK |K_l| lmax``.
 _PD_SLACK = 16.0 * float(np.finfo(float).eps)
-
-
-@dataclass(frozen=True, slots=True, eq=False)
-class Network:
-    """An undirected, connected communication graph with labelled agents.
-
-    Agents are indexed ``0..n-1`` in the order their labels were given; every
-    array in khop that has an ``agent`` axis uses that order.
-
-    Attributes
-    ----------
-    labels : tuple of hashable, length n
-        Agent labels (ints or strings), in index order.
-    edges : ndarray of int, shape (n_edges, 2)
-        Each undirected edge once, as index pairs with ``i < j``.
-    adjacency : scipy.sparse.csr_array, shape (n, n)
-        Symmetric 0/1 adjacency matrix.
-    """
-
-    labels: tuple[Hashable, ...]
-    edges: np.ndarray
-    adjacency: sp.csr_array
-
-    @classmethod
-    def from_edges(
-        cls,
-        edges: Iterable[Sequence[Hashable]],
-        nodes: Iterable[Hashable] | None = None,
-    ) -> Network:
-        """Build a network from an edge list.
-
-        Parameters
-        ----------
-        edges : iterable of (label, label)
-            Undirected edges; duplicates are merged.
-        nodes : iterable of label, optional
-            Agent order.  By default, labels in order of first appearance in
-            ``edges``.
-
-        Raises
-        ------
-        KhopInputError
-            On a self-loop, an edge that is not a pair, a label in ``edges``
-            missing from ``nodes``, or a disconnected graph (Lemma 2 needs a
-            connected one); the message names the components.
-        """
-        edge_list = [tuple(e) for e in edges]
-        for e in edge_list:
-            if len(e) != 2:
-                raise KhopInputError(f"edge {list(e)!r} is not a pair of agent labels")
-            if e[0] == e[1]:
-                raise KhopInputError(
-                    f"edge {list(e)!r} is a self-loop; an agent is not its own neighbour"
-                )
-        if nodes is None:
-            labels: list[Hashable] = []
-            seen: set[Hashable] = set()
-            for e in edge_list:
-                for v in e:
-                    if v not in seen:
-                        seen.add(v)
-                        labels.append(v)
-        else:
-            labels = list(nodes)
-            if len(set(labels)) != len(labels):
-                raise KhopInputError("agent labels are not unique")
-        if len(labels) < 1:
-            raise KhopInputError("the network has no agents; give at least one edge")
-        if len({str(v) for v in labels}) != len(labels):
-            raise KhopInputError(
-                "agent labels collide when written as text (e.g. 1 and '1'); use one type"
-            )
-        index = {v: i for i, v in enumerate(labels)}
-        pairs = set()
-        for a, b in edge_list:
-            for v in (a, b):
-                if v not in index:
-                    raise KhopInputError(f"edge {[a, b]!r} names unknown agent {v!r}")
-            i, j = sorted((index[a], index[b]))
-            pairs.add((i, j))
-        n = len(labels)
-        edge_arr = np.array(sorted(pairs), dtype=np.intp).reshape(-1, 2)
-        data = np.ones(2 * len(edge_arr))
-        rows = np.concatenate([edge_arr[:, 0], edge_arr[:, 1]])
-        cols = np.concatenate([edge_arr[:, 1], edge_arr[:, 0]])
-        adjacency = sp.csr_array((data, (rows, cols)), shape=(n, n))
-        network = cls(tuple(labels), edge_arr, adjacency)
-        network._check_connected()
-        return network
-
-    @classmethod
-    def from_networkx(cls, graph) -> Network:
-        """Build a network from an undirected ``networkx.Graph`` (node order kept)."""
-        if graph.is_directed():
-            raise KhopInputError("the communication graph must be undirected")
-        return cls.from_edges(graph.edges(), nodes=graph.nodes())
-
-    def to_networkx(self):
-        """Return the graph as a ``networkx.Graph`` with the agent labels as nodes."""
-        import networkx as nx
-
-        graph = nx.Graph()
-        graph.add_nodes_from(self.labels)
-        graph.add_edges_from((self.labels[i], self.labels[j]) for i, j in self.edges)
-        return graph
-
-    @property
-    def n(self) -> int:
-        """Number of agents."""
-        return len(self.labels)
-
-    def index(self, label: Hashable) -> int:
-        """Index of the agent with ``label``; a clear error if there is none."""
-        try:
-            return self.labels.index(label)
-        except ValueError:
-            raise KhopInputError(
-                f"unknown agent {label!r}; agents are {list(self.labels)!r}"
-            ) from None
-
-    def neighbors(self, i: int) -> np.ndarray:
-        """Indices of the 1-hop neighbours of agent ``i``, ascending."""
-        a = self.adjacency
-        return np.sort(a.indices[a.indptr[i] : a.indptr[i + 1]])
-
-    def _check_connected(self) -> None:
-        count, component = csgraph.connected_components(self.adjacency, directed=False)
-        if count > 1:
-            groups = [
-                [self.labels[i] for i in np.flatnonzero(component == c)] for c in range(count)
-            ]
-            shown = "; ".join(_short_list(g) for g in groups[:5])
-            more = f"; and {count - 5} more" if count > 5 else ""
-            raise KhopInputError(
-                f"the communication graph is disconnected ({count} components: {shown}{more}); "
-                "the k-hop observers need a connected graph (the paper's Lemma 2)"
-            )
-
-
-def _short_list(items: list, limit: int = 8) -> str:
-    shown = ", ".join(repr(v) for v in items[:limit])
-    return "{" + shown + (f", ... {len(items) - limit} more" if len(items) > limit else "") + "}"
 
 
 def hop_distances(network: Network) -> np.ndarray:
@@ -223,7 +85,7 @@ def khop_sets(network: Network, k: int, distances: np.ndarray | None = None) -> 
     intent ("2-hop distant or more") and its example fix shortest-path
     distance, which is what this returns.
 
-    By the sparse breadth-first search of :func:`khop.network.pairs.hop_levels`,
+    By the sparse breadth-first search of :func:`khop.network.tasks.hop_levels`,
     as the pair structure finds them, unless ``distances`` (all-pairs, shape
     ``(n, n)``) are given.
 
@@ -249,6 +111,136 @@ def _check_k(k) -> None:
         raise KhopInputError(
             f"k = {k} is below 2; the observers estimate agents 2..k hops away, so k >= 2"
         )
+
+
+def block_extremes(values: np.ndarray, target_ptr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest and largest of each block's ascending eigenvalues (:func:`block_spectra`).
+
+    Returns
+    -------
+    eig_min, eig_max : ndarray, shape (n,)
+        NaN where a block is empty.
+    """
+    n = len(target_ptr) - 1
+    eig_min, eig_max = np.full(n, np.nan), np.full(n, np.nan)
+    live = np.diff(target_ptr) > 0
+    eig_min[live] = values[target_ptr[:-1][live]]
+    eig_max[live] = values[target_ptr[1:][live] - 1]
+    return eig_min, eig_max
+
+
+def pair_rows(adjacency: sp.csr_array, k: int, scheme: str):
+    """The hop matrix and every target's estimators, by a compiled search; or None.
+
+    The compiled path of what :func:`hop_levels`, its sums and ``adjacency @
+    adjacency`` give :func:`khop.network.graph.pair_structure`: one
+    breadth-first search per agent, bounded at ``k`` hops, on the
+    :func:`renamed` graph (:func:`_hop_rows`).  ``d`` is symmetric, so row
+    ``l`` of the hop matrix lists ``l``'s estimators as well.  None where
+    :func:`numba_kernel` declines, or for an adjacency that is not canonical
+    CSR with 64-bit indices (the numpy path's products would index
+    differently) or holds explicit zeros.
+
+    Returns
+    -------
+    hops : scipy.sparse.csr_array of int8, shape (n, n)
+        ``d(i, j)`` for ``1 <= d <= k``, columns ascending (the numpy path's).
+    target_ptr, estimators : ndarray of int
+        Target ``l``'s estimators, ascending, at ``target_ptr[l]:target_ptr[l + 1]``:
+        shapes (n + 1,) and (n_pairs,).
+    common : ndarray of int32, shape (n_pairs,)
+        ``|N_i ∩ N_l|`` per pair (0 beyond 2 hops).
+    graph : tuple of ndarray
+        The :func:`renamed` graph, for :func:`innovation_terms`.
+    """
+    n = adjacency.shape[0]
+    search = numba_kernel(_hop_rows, n)
+    index = (adjacency.indices.dtype, adjacency.indptr.dtype)
+    if search is None or index != (np.int64, np.int64) or n >= 2**31:
+        return None
+    if not adjacency.has_canonical_format or not np.all(adjacency.data != 0):
+        return None
+    graph = renamed(adjacency)
+    hop_ptr, columns, distance, target_ptr, estimators, common = search(
+        *graph[:3], k, 2 if scheme == "khop" else 1
+    )
+    hops = sp.csr_array((distance, columns, hop_ptr), shape=(n, n))
+    target_ptr, estimators = (a.astype(np.intp, copy=False) for a in (target_ptr, estimators))
+    return hops, target_ptr, estimators, common, graph
+
+
+def _hop_rows(indptr, indices, order, k, first):
+    """The search of :func:`pair_rows`: plain Python that numba compiles.
+
+    From each agent (new name ``r``, old ``order[r]``: :func:`renamed`) level
+    by level to ``k`` hops, counting for each level-2 agent the level-1 ones
+    that reach it (its common neighbours); the row, by old names ascending,
+    goes to a buffer that grows as needed, then every row to its place in
+    index order.  Pairs are the agents at levels ``first..k``, and for
+    ``first = 1`` (the predecessor's closed ball) the agent itself among them.
+
+    Returns
+    -------
+    hop_ptr, columns, distance : the hop matrix's CSR (int64, int64, int8)
+    pair_ptr, estimators, common : the pairs' CSR by target (int64, int64, int32)
+    """
+    n = len(indptr) - 1
+    seen = np.full(n, -1, np.int64)  # the last search to reach each agent: nothing to clear
+    level, shared = np.zeros(n, np.int8), np.zeros(n, np.int32)
+    queue, start, length = np.empty(n, np.int64), np.zeros(n, np.int64), np.zeros(n, np.int64)
+    # Room for 64 agents a row (pages untouched cost nothing); more is grown into.
+    found, depth = np.empty(64 * n, np.int64), np.empty(64 * n, np.int8)
+    common, used = np.empty(64 * n, np.int32), 0
+    for r in range(n):
+        seen[r], level[r], queue[0], head, tail = r, 0, r, 0, 1
+        for h in range(1, k + 1):
+            stop = tail
+            while head < stop:
+                u = queue[head]
+                head += 1
+                for e in range(indptr[u], indptr[u + 1]):
+                    v = indices[e]
+                    if seen[v] != r:
+                        seen[v], level[v], shared[v], queue[tail] = r, h, 1, v
+                        tail += 1
+                    elif h == 2 and level[v] == 2:
+                        shared[v] += 1
+        row = queue[1:tail]
+        for m in range(len(row)):  # old name and new, in one key, sorted by the old
+            row[m] = (order[row[m]] << 31) | row[m]
+        row.sort()
+        if used + len(row) > len(found):  # grow the buffers: amortised, by half again
+            size = max(used + len(row), len(found) * 3 // 2)
+            found = np.concatenate((found[:used], np.empty(size - used, np.int64)))
+            depth = np.concatenate((depth[:used], np.empty(size - used, np.int8)))
+            common = np.concatenate((common[:used], np.empty(size - used, np.int32)))
+        start[order[r]], length[order[r]] = used, len(row)
+        for m in range(len(row)):
+            v = row[m] & (2**31 - 1)
+            found[used + m], depth[used + m] = row[m] >> 31, level[v]
+            common[used + m] = shared[v] if level[v] == 2 else 0
+        used += len(row)
+    hop_ptr, pair_ptr = np.zeros(n + 1, np.int64), np.zeros(n + 1, np.int64)
+    for i in range(n):
+        inside = 0
+        for m in range(start[i], start[i] + length[i]):
+            inside += depth[m] >= first
+        hop_ptr[i + 1] = hop_ptr[i] + length[i]
+        pair_ptr[i + 1] = pair_ptr[i] + inside + (first == 1)
+    columns, distance = np.empty(hop_ptr[n], np.int64), np.empty(hop_ptr[n], np.int8)
+    estimators, pair_common = np.empty(pair_ptr[n], np.int64), np.empty(pair_ptr[n], np.int32)
+    for i in range(n):
+        at, own = pair_ptr[i], first == 1  # own: i itself still to slot in
+        for m in range(length[i]):
+            v, h, c = found[start[i] + m], depth[start[i] + m], common[start[i] + m]
+            columns[hop_ptr[i] + m], distance[hop_ptr[i] + m] = v, h
+            if own and v > i:
+                estimators[at], pair_common[at], at, own = i, 0, at + 1, False
+            if h >= first:
+                estimators[at], pair_common[at], at = v, c, at + 1
+        if own:
+            estimators[at], pair_common[at] = i, 0
+    return hop_ptr, columns, distance, pair_ptr, estimators, pair_common
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -381,27 +373,32 @@ def pair_structure(
     adj = sp.csr_array(network.adjacency)
     adj.sort_indices()
     phase("k-hop sets")
-    levels = hop_levels(adj, k)
-    hops = sum(h * level.astype(np.int8) for h, level in enumerate(levels, start=1)).tocsr()
-    first = 2 if scheme == "khop" else 1
-    member = sum(level.astype(np.int8) for level in levels[first - 1 :])
-    if scheme == "predecessor":  # the closed ball: the target estimates itself
-        member = member + sp.eye_array(n, dtype=np.int8, format="csr")
-    # member[i, l]: i estimates l.  Target-major, estimators ascending: CSR of the transpose.
-    by_target = sp.csr_array(member.T)
-    by_target.sort_indices()
-    target_ptr = by_target.indptr.astype(np.intp)
-    estimators = by_target.indices.astype(np.intp)
-    targets = np.repeat(np.arange(n), np.diff(target_ptr)).astype(np.intp)
+    searched = pair_rows(adj, k, scheme)  # compiled, for large networks; the same arrays
+    if searched is not None:
+        hops, target_ptr, estimators, common, graph = searched
+    else:
+        graph, levels = None, hop_levels(adj, k)
+        hops = sum(h * level.astype(np.int8) for h, level in enumerate(levels, start=1)).tocsr()
+        first = 2 if scheme == "khop" else 1
+        member = sum(level.astype(np.int8) for level in levels[first - 1 :])
+        if scheme == "predecessor":  # the closed ball: the target estimates itself
+            member = member + sp.eye_array(n, dtype=np.int8, format="csr")
+        # member[i, l]: i estimates l.  Target-major, estimators ascending: CSR of the transpose.
+        by_target = sp.csr_array(member.T)
+        by_target.sort_indices()
+        target_ptr = by_target.indptr.astype(np.intp)
+        estimators = by_target.indices.astype(np.intp)
+    targets = np.repeat(np.arange(n, dtype=np.intp), np.diff(target_ptr))
     if on_pairs is not None:
         on_pairs(len(targets))
     if scheme == "khop":
         # Common neighbours relay the true target state: h[(i, l)] = |N_i ∩ N_l|.
-        pin = entries(adj @ adj, estimators, targets).astype(float)
+        counted = entries(adj @ adj, estimators, targets) if searched is None else common
+        pin = counted.astype(float)
     else:
         pin = (estimators == targets).astype(float)
     phase("innovation terms")
-    terms, M = innovation_terms(estimators, targets, adj, scheme)
+    terms, M = innovation_terms(estimators, targets, adj, scheme, graph=graph)
     phase("spectra of M_l")
     eigenvalues = block_spectra(M, target_ptr)
     eig_min, eig_max = block_extremes(eigenvalues, target_ptr)

@@ -1,5 +1,7 @@
-"""Generated task graphs and formation offsets, for networks too large to list.
+"""Hops: who is how many hops from whom, the task graphs picked by hops, formation offsets.
 
+:func:`hop_levels` finds every agent's hop distances up to a radius, by
+sparse products (the numpy path of :mod:`khop.network.graph`'s search).
 ``[controller] task = { type = "hops", hops = [2, 3], per_agent = m, seed = s }``
 lets each agent pick ``m`` partners, at random among the agents exactly
 ``h`` hops away for ``h`` in ``hops`` (each at most k, so the observers can
@@ -7,20 +9,147 @@ serve it); the task graph is the union of those picks, undirected.
 ``offsets = { shape = "lattice" | "circle" | "random", spacing = ... }``
 places agent ``i`` at the ``i``-th point of the shape.  Both are built with
 sparse and vectorised operations, linear in the pairs they touch.
+
+The set-up's compiled loops (here, in :mod:`khop.network.pairs` and
+:mod:`khop.network.graph`) are chosen by :func:`numba_kernel` and walk the
+graph :func:`renamed` in :func:`locality_order`, so that an agent's
+neighbourhood lies close in memory to the last one's.
 """
 
 from __future__ import annotations
 
 import math
+import os
+from collections.abc import Callable
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from khop.errors import KhopInputError
-from khop.network.graph import Network
-from khop.network.pairs import hop_levels
+from khop.network.generators import Network, unique_pairs
 
-__all__ = ["offsets_of", "task_edges_of"]
+__all__ = [
+    "NUMBA_MIN_AGENTS",
+    "hop_levels",
+    "locality_order",
+    "numba_kernel",
+    "offsets_of",
+    "renamed",
+    "task_edges_of",
+]
+
+#: From this many agents on the set-up's loops run compiled (:func:`numba_kernel`):
+#: importing numba and loading its cached kernels costs about half a second once
+#: per process, which a set-up of fewer agents (well under a second) would not repay.
+NUMBA_MIN_AGENTS = 20_000
+_COMPILED: dict = {}
+
+
+def numba_kernel(function: Callable, agents: int) -> Callable | None:
+    """``function`` compiled by numba, or None where the numpy path is taken.
+
+    ``KHOP_KERNEL=numpy`` (the step kernels' switch) keeps every numpy path and
+    ``KHOP_KERNEL=numba`` compiles at every size.  ``cache=True`` keeps the
+    machine code on disk between processes; no fastmath, so the arithmetic is
+    the plain Python's, operation for operation.
+
+    Parameters
+    ----------
+    function : callable
+        Plain Python that numba can compile (its loops run as Python when not).
+    agents : int
+        The network's size: below :data:`NUMBA_MIN_AGENTS` numba is not even imported.
+
+    Returns
+    -------
+    callable or None
+        None below the threshold, with ``KHOP_KERNEL=numpy``, or without numba
+        (or with one that does not import).
+    """
+    wanted = os.environ.get("KHOP_KERNEL", "").strip().lower()
+    if wanted == "numpy" or (wanted != "numba" and agents < NUMBA_MIN_AGENTS):
+        return None
+    if function not in _COMPILED:
+        try:
+            import numba
+        except ImportError:
+            return None
+        try:
+            _COMPILED[function] = numba.njit(cache=True, nogil=True)(function)
+        except RuntimeError:  # no writable cache directory: compile in every process
+            _COMPILED[function] = numba.njit(nogil=True)(function)
+    return _COMPILED[function]
+
+
+def hop_levels(adjacency, max_hops: int) -> list[sp.csr_array]:
+    """Who is exactly ``h`` hops from whom, for ``h = 1..max_hops``.
+
+    A breadth-first search from every agent at once, by sparse products
+    bounded at ``max_hops``: memory follows the pairs within that distance,
+    never ``n x n``.
+
+    Returns
+    -------
+    list of scipy.sparse.csr_array of bool, shape (n, n)
+        ``levels[h - 1][i, j]`` is true iff ``d(i, j) == h``.
+    """
+    step = sp.csr_array(adjacency, dtype=np.int8)
+    step.data[:] = 1
+    n = step.shape[0]
+    reached = sp.eye_array(n, dtype=np.int8, format="csr") + step
+    frontier = step
+    levels = [step.astype(bool)]
+    for _ in range(2, max_hops + 1):
+        grown = frontier @ step
+        grown.data[:] = 1
+        # New at this level: reached now but not before (grown - grown * reached).
+        fresh = (grown - grown.multiply(reached)).tocsr()
+        fresh.eliminate_zeros()
+        fresh.data[:] = 1
+        levels.append(fresh.astype(bool))
+        reached = reached + fresh
+        reached.data[:] = 1
+        frontier = fresh
+    return levels
+
+
+def locality_order(adjacency: sp.csr_array) -> np.ndarray:
+    """The agents in reverse Cuthill-McKee order: neighbours close together.
+
+    Only the order in which the compiled loops visit agents (their results do
+    not depend on it): agents' indices carry no geometry (a generated graph's
+    are random), so in index order each agent's neighbourhood is a new set of
+    cache misses, and in this order mostly the last one's.
+
+    Returns
+    -------
+    ndarray of int64, shape (n,)
+        A permutation of the agents.
+    """
+    matrix = sp.csr_matrix((np.ones(len(adjacency.indices)), adjacency.indices, adjacency.indptr))
+    return reverse_cuthill_mckee(matrix, symmetric_mode=True).astype(np.int64)
+
+
+def renamed(adjacency: sp.csr_array) -> tuple[np.ndarray, ...]:
+    """The adjacency with its agents renamed in :func:`locality_order`, for compiled loops.
+
+    Returns
+    -------
+    indptr, indices : ndarray of int
+        Row ``r``: agent ``order[r]``'s neighbours, by their new names, in
+        their old (ascending) order, the order the sums add them in.
+    order, rank : ndarray of int, shape (n,)
+        The new names' agents, and each agent's new name (int32 below 2^31 agents).
+    """
+    order = locality_order(adjacency)
+    rank = np.empty(len(order), np.int32 if len(order) < 2**31 else np.int64)  # half the bytes
+    rank[order] = np.arange(len(order))
+    degree = np.diff(adjacency.indptr)[order]
+    indptr = np.zeros(len(order) + 1, np.int64)
+    np.cumsum(degree, out=indptr[1:])
+    entry = np.repeat(adjacency.indptr[order] - indptr[:-1], degree) + np.arange(indptr[-1])
+    return indptr, rank[adjacency.indices[entry]], order, rank
 
 
 def task_edges_of(network: Network, spec, hops=None) -> np.ndarray:
@@ -33,7 +162,7 @@ def task_edges_of(network: Network, spec, hops=None) -> np.ndarray:
     hops : scipy.sparse.csr_array, optional
         ``d(i, j)`` for agents up to some radius at least ``max(spec.hops)``
         apart (:attr:`khop.network.graph.PairStructure.hops`, already built for the
-        run); found by :func:`khop.network.pairs.hop_levels` when not given.
+        run); found by :func:`hop_levels` when not given.
 
     Returns
     -------
@@ -48,12 +177,22 @@ def task_edges_of(network: Network, spec, hops=None) -> np.ndarray:
     if hops is None:
         levels = hop_levels(network.adjacency, max(spec.hops))
         hops = sum(h * level.astype(np.int8) for h, level in enumerate(levels, start=1))
-    found = sp.coo_array(hops)
-    wanted = np.isin(found.data, list(spec.hops))
-    # Row-major order, as the per-row pick below needs.
-    order = np.lexsort((found.col[wanted], found.row[wanted]))
-    rows, cols = found.row[wanted][order], found.col[wanted][order]
-    lonely = np.setdiff1d(np.arange(network.n), rows)
+    if sp.issparse(hops) and hops.format == "csr" and hops.has_canonical_format:
+        # Row-major already, as the per-row pick below needs; np.isin's answer, by
+        # one comparison per distance.
+        wanted = np.zeros(hops.nnz, dtype=bool)
+        for h in set(spec.hops):
+            wanted |= hops.data == h
+        partners = np.diff(np.concatenate([[0], np.cumsum(wanted)])[hops.indptr])
+        rows = np.repeat(np.arange(network.n, dtype=hops.indices.dtype), partners)
+        cols = hops.indices[wanted]
+    else:
+        found = sp.coo_array(hops)
+        wanted = np.isin(found.data, list(spec.hops))
+        order = np.lexsort((found.col[wanted], found.row[wanted]))  # row-major order
+        rows, cols = found.row[wanted][order], found.col[wanted][order]
+        partners = np.bincount(rows, minlength=network.n)
+    lonely = np.flatnonzero(partners == 0)
     if lonely.size:
         shown = ", ".join(repr(network.labels[i]) for i in lonely[:5])
         raise KhopInputError(
@@ -61,11 +200,41 @@ def task_edges_of(network: Network, spec, hops=None) -> np.ndarray:
             f"{list(spec.hops)} (e.g. {shown}); add hop distances or use task_edges"
         )
     rng = np.random.default_rng(spec.seed)
-    order = np.lexsort((rng.random(len(rows)), rows))  # random order within each row
-    rows, cols = rows[order], cols[order]
-    start = np.searchsorted(rows, np.arange(network.n))
-    keep = np.arange(len(rows)) - start[rows] < spec.per_agent
-    return np.unique(np.sort(np.stack([rows[keep], cols[keep]], axis=1), axis=1), axis=0)
+    key = rng.random(len(rows))
+    pick = numba_kernel(_first_picks, network.n)
+    if pick is not None:  # compiled: each row's few smallest keys, without a global sort
+        keep = np.zeros(len(rows), dtype=bool)
+        pick(np.concatenate([[0], np.cumsum(partners)]), key, spec.per_agent, keep)
+    else:
+        order = np.lexsort((key, rows))  # random order within each row
+        rows, cols = rows[order], cols[order]
+        start = np.searchsorted(rows, np.arange(network.n))
+        keep = np.arange(len(rows)) - start[rows] < spec.per_agent
+    return unique_pairs(rows[keep], cols[keep], network.n)
+
+
+def _first_picks(row_ptr, key, per_agent, keep) -> None:
+    """Mark in ``keep`` each row's first ``per_agent`` entries in a stable sort by ``key``:
+    those that ``np.lexsort((key, rows))`` puts first (plain Python that numba compiles).
+
+    A few picks are found by as many scans for the smallest key not yet kept
+    (the first of equal ones, as a stable sort has it); more, by a sort.
+    """
+    for r in range(len(row_ptr) - 1):
+        start, stop = row_ptr[r], row_ptr[r + 1]
+        if stop - start <= per_agent:
+            keep[start:stop] = True
+        elif per_agent <= 4:
+            for _ in range(per_agent):
+                best = -1
+                for m in range(start, stop):
+                    if not keep[m] and (best < 0 or key[m] < key[best]):
+                        best = m
+                keep[best] = True
+        else:
+            ranked = np.argsort(key[start:stop], kind="mergesort")
+            for t in range(per_agent):
+                keep[start + ranked[t]] = True
 
 
 def offsets_of(spec, n: int, width: int) -> np.ndarray:
