@@ -227,3 +227,21 @@ def test_a_comparison_keeps_the_scenarios_own_method_and_prints_the_one_it_ran(c
     report = switched.to_dict()
     print_compare_tables(report)
     assert capsys.readouterr().out.splitlines()[0] == compare_method(report)
+
+
+@pytest.mark.parametrize(
+    ("text", "label"),
+    [
+        ("sup‖ũ_3‖ = 11.8 > d = 0.5", "3"),
+        ("ũ_3 and ũ_31 and x_3_b and _3", "3"),
+        ("T_1: ũ_1‖ at_1", "1"),
+        ("no subscript here", "7"),
+        ("ũ_a.b(c) then ũ_a.b", "a.b(c)"),
+        ("__3_3 _33 _3", "3"),
+        ("ũ_é then ũ_éa", "é"),
+    ],
+)
+def test_an_agents_own_subscript_reads_l_as_the_pattern_says(text, label):
+    from khop.cli.lines import _subscript_as_l
+
+    assert _subscript_as_l(text, label) == re.sub(rf"_{re.escape(label)}(?!\w)", "_l", text)

@@ -46,6 +46,8 @@ VERDICT_ORDER = {"violated": 0, "broken": 0, "open": 1, "unknown": 1}
 #: that is part of a word or label (``x2``, ``T_1``), nor a hyphen's digits (``k-2``):
 #: no letter, digit, ``_``, ``.`` or ``-`` before it, no letter or digit after.
 _NUMBER = re.compile(r"(?<![\w.\-])-?(?:\d+(?:\.\d+)?|\.\d+)(?:[eE][-+]?\d+)?(?!\w|\.\d)")
+#: :data:`_NUMBER` as the one group of a pattern, for ``split`` to keep the numbers.
+_NUMBER_GROUP = re.compile(f"({_NUMBER.pattern})")
 
 
 def reason_template(text: str, label=None) -> tuple[str, tuple[str, ...]]:
@@ -69,11 +71,35 @@ def reason_template(text: str, label=None) -> tuple[str, tuple[str, ...]]:
         The numbers, as written in ``text`` (``"2.31"``, ``"8.7e-07"``).
     """
     if label is not None:
-        text = re.sub(rf"_{re.escape(str(label))}(?!\w)", "_l", text)
-    numbers = tuple(m.group() for m in _NUMBER.finditer(text))
-    pieces = _NUMBER.split(text)  # the pattern has no groups: only the text between
-    template = "{}".join(p.replace("{", "{{").replace("}", "}}") for p in pieces)
-    return template, numbers
+        text = _subscript_as_l(text, str(label))
+    # One pass: with its one group, the split alternates text between and the numbers.
+    parts = _NUMBER_GROUP.split(text)
+    pieces = parts[::2]
+    if "{" in text or "}" in text:
+        pieces = [p.replace("{", "{{").replace("}", "}}") for p in pieces]
+    return "{}".join(pieces), tuple(parts[1::2])
+
+
+def _subscript_as_l(text: str, label: str) -> str:
+    """``text`` with each ``_<label>`` not followed by a word character read as ``_l``.
+
+    What ``re.sub(rf"_{re.escape(label)}(?!\\w)", "_l", text)`` does, without
+    compiling a pattern per agent: 10^5 labels overflow ``re``'s cache, and
+    compiling each cost 0.1 ms, most of a large run's table.
+    """
+    needle = "_" + label
+    if needle not in text:
+        return text
+    pieces, start = [], 0
+    while (at := text.find(needle, start)) >= 0:
+        end = at + len(needle)
+        if end < len(text) and (text[end].isalnum() or text[end] == "_"):  # \w follows
+            pieces.append(text[start:end])
+        else:
+            pieces.append(text[start:at] + "_l")
+        start = end
+    pieces.append(text[start:])
+    return "".join(pieces)
 
 
 def verdict_lines(agents, limit: int = VERDICT_LINES) -> list[str]:
