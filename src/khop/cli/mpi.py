@@ -297,7 +297,7 @@ def _run_rank(args, hooks: CliHooks, transport) -> int:
 #: Below about this many pairs, ranks do not pay: a step is too short for what a rank
 #: saves to outweigh its halo exchange and the ranks' start (``benchmarks/mpi_step.py``;
 #: docs/performance.md, "Where ranks pay").
-RANKS_MIN_PAIRS = 1_000_000
+RANKS_MIN_PAIRS = 100_000
 
 
 def _warn_small(n_pairs: int, ranks: int) -> None:
