@@ -9,7 +9,9 @@ partners 2 and 3 hops away (one each), it prints per n:
 * the number of (estimator, target) pairs;
 * the set-up time (``khop.build_system``, the plant's step bound included),
   after a 200-agent build in the same process has paid for the imports;
-* the median time of a forward-Euler step, and of an implicit step once every
+* the median time of a forward-Euler step, the error norms a recorded step
+  costs beside it (``norms/step``: ``||x~_l||`` and ``||u~_l||`` of every agent,
+  as the recorder computes them), and the median time of an implicit step once every
   error is exactly zero (started from the settled state: every estimate equal
   to the truth, which the implicit method keeps exactly; see ``settled_state``);
 * the peak resident memory of the process that did it (each n runs in its
@@ -111,6 +113,25 @@ def median_step(system, method: str, state: LoopState, steps: int, warm: int):
     return statistics.median(times), state
 
 
+def median_norms(system, state: LoopState, repeats: int = 7) -> float:
+    """Median seconds of a recorded sample's two error norms (``||x~_l||``, ``||u~_l||``).
+
+    With the kernel the run's recorder picks (:func:`khop.results.recording.measure`).
+    """
+    from khop.network.norms import error_norms
+    from khop.stepping.methods import kernel_choice
+
+    st, kernel = system.structure, kernel_choice(system.structure.n_pairs)
+    u = system.loop.input(state.x, state.xhat)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        error_norms(st, state.x[None], state.xhat[None], kernel=kernel)
+        error_norms(st, u[None], state.uhat[None], kernel=kernel)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
 def settled_state(system) -> LoopState:
     """Every estimate equal to the truth: the state the implicit method reaches and keeps.
 
@@ -156,7 +177,9 @@ def measure_one(n: int, steps: int) -> dict:
     st, dim = system.structure, system.model.dim
     # Only the time: the last state's estimates are views of the Euler kernel's
     # buffers, which would otherwise stay alive through the implicit measurement.
-    euler = median_step(system, "euler", system.initial_state(), steps, warm=3)[0]
+    euler, state = median_step(system, "euler", system.initial_state(), steps, warm=3)
+    norms = median_norms(system, state)
+    del state
     implicit, after = median_step(system, "implicit", settled_state(system), steps, warm=3)
     settled = bool(
         np.array_equal(after.xhat, np.take(after.x, st.target, axis=0)) and after.resolved == 0
@@ -172,6 +195,7 @@ def measure_one(n: int, steps: int) -> dict:
         "setup_s": setup,
         "setup_phases": dict(system.setup_seconds),
         "euler_ms": euler * 1e3,
+        "norms_ms": norms * 1e3,
         "implicit_ms": implicit * 1e3,
         "implicit_settled": settled,
         "peak_mib": peak,
@@ -259,7 +283,8 @@ def main() -> None:
         memory_report(sizes)
         return
     print(
-        f"{'n':>9} {'pairs':>11} {'set-up s':>9} {'euler ms':>9} {'implicit ms':>11}"
+        f"{'n':>9} {'pairs':>11} {'set-up s':>9} {'euler ms':>9} {'norms/step':>10}"
+        f" {'implicit ms':>11}"
         f" {'peak MiB':>9} {'triad GB/s':>10} {'bandwidth':>10}"
     )
     rows = []
@@ -277,7 +302,7 @@ def main() -> None:
         settled = "" if r["implicit_settled"] else " (not settled!)"
         print(
             f"{r['n']:>9,} {r['pairs']:>11,} {r['setup_s']:>9.1f} {r['euler_ms']:>9.2f}"
-            f" {r['implicit_ms']:>11.2f}{settled} {r['peak_mib']:>9,.0f}"
+            f" {r['norms_ms'] / r['euler_ms']:>10.0%} {r['implicit_ms']:>11.2f}{settled} {r['peak_mib']:>9,.0f}"
             f" {r['triad_gb_s']:>10.1f} {r['bandwidth_fraction']:>10.0%}"
         )
     if len(rows) > 1:
