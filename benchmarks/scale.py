@@ -302,7 +302,8 @@ def main() -> None:
         settled = "" if r["implicit_settled"] else " (not settled!)"
         print(
             f"{r['n']:>9,} {r['pairs']:>11,} {r['setup_s']:>9.1f} {r['euler_ms']:>9.2f}"
-            f" {r['norms_ms'] / r['euler_ms']:>10.0%} {r['implicit_ms']:>11.2f}{settled} {r['peak_mib']:>9,.0f}"
+            f" {r['norms_ms'] / r['euler_ms']:>10.0%} {r['implicit_ms']:>11.2f}{settled}"
+            f" {r['peak_mib']:>9,.0f}"
             f" {r['triad_gb_s']:>10.1f} {r['bandwidth_fraction']:>10.0%}"
         )
     if len(rows) > 1:

@@ -14,7 +14,6 @@ from khop.cli.main import main
 from khop.engines.run import run_to_folder
 from khop.errors import KhopInputError, KhopWarning
 from khop.results import recording
-from khop.stepping import budget
 from khop.results.recording import SampleRecorder, measure
 from khop.results.trajectory import (
     PRIORITY_AGENTS,
@@ -23,6 +22,7 @@ from khop.results.trajectory import (
     measures_sample_bytes,
     plan_recording,
 )
+from khop.stepping import budget
 
 
 def paper(T: float = 0.5, **output):
@@ -155,7 +155,7 @@ def test_the_budget_keeps_the_worst_initial_targets_and_stays_under_max_bytes():
     assert plan.bytes == base + int(per_agent[plan.agents].sum())
     init = small.initial_state()
     err0 = literal_norms(st, init.x[None], init.xhat[None])[0]
-    worst = np.argsort(-err0, kind="stable")[: PRIORITY_AGENTS]
+    worst = np.argsort(-err0, kind="stable")[:PRIORITY_AGENTS]
     assert set(worst) <= set(plan.agents.tolist())
     # On a ring every agent costs the same: none left out would still have fitted.
     assert len(set(per_agent.tolist())) == 1

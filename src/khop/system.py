@@ -282,9 +282,7 @@ def _build(scenario: Scenario, scheme: str | None, phase, estimate) -> System:
             raise KhopInputError(f"[network] {exc}") from None
     team = team_from_spec(agents, network.labels)
     on_pairs = pair_count_check(scenario, network.n, team.dim, team.input_dim, estimate)
-    structure = pair_structure(
-        network, net.k, scheme or obs.scheme, phase=phase, on_pairs=on_pairs
-    )
+    structure = pair_structure(network, net.k, scheme or obs.scheme, phase=phase, on_pairs=on_pairs)
     farthest = int(structure.hops.data.max(initial=0))
     if network.n > 1 and farthest < net.k:
         warnings.warn(

@@ -249,8 +249,7 @@ def design_round_line(r) -> str:
     floors = ""
     if r["input_euler_floor_max"] is not None:
         floors = (
-            f"; Euler floors x~ {g(r['state_euler_floor_max'])}, "
-            f"u~ {g(r['input_euler_floor_max'])}"
+            f"; Euler floors x~ {g(r['state_euler_floor_max'])}, u~ {g(r['input_euler_floor_max'])}"
         )
     return (
         f"round {r['round']}: d_ũ ≤ {g(r['input_bound_max'])} (θ ≤ {g(r['theta_max'])}), "

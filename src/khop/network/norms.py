@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from khop.network.jit import compiled
+
 __all__ = ["COMPILED_MAX_DIM", "compiled_norms", "error_norms"]
 
 #: States up to this many components may use the compiled pass: below eight,
@@ -76,17 +78,6 @@ def norms_pass(true, estimate, ptr, out):
         out[ell] = np.sqrt(total)
 
 
-_COMPILED = None
-
-
 def compiled_norms():
-    """:func:`norms_pass` compiled by numba (cached on disk, as the Euler kernel is)."""
-    global _COMPILED
-    if _COMPILED is None:
-        import numba
-
-        try:
-            _COMPILED = numba.njit(cache=True, nogil=True)(norms_pass)
-        except RuntimeError:  # no writable cache directory
-            _COMPILED = numba.njit(nogil=True)(norms_pass)
-    return _COMPILED
+    """:func:`norms_pass` compiled by numba (:func:`khop.network.jit.compiled`)."""
+    return compiled(norms_pass)

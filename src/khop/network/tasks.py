@@ -28,6 +28,7 @@ from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from khop.errors import KhopInputError
 from khop.network.generators import Network, unique_pairs
+from khop.network.jit import compiled
 
 __all__ = [
     "NUMBA_MIN_AGENTS",
@@ -43,7 +44,6 @@ __all__ = [
 #: importing numba and loading its cached kernels costs about half a second once
 #: per process, which a set-up of fewer agents (well under a second) would not repay.
 NUMBA_MIN_AGENTS = 20_000
-_COMPILED: dict = {}
 
 
 def numba_kernel(function: Callable, agents: int) -> Callable | None:
@@ -70,16 +70,10 @@ def numba_kernel(function: Callable, agents: int) -> Callable | None:
     wanted = os.environ.get("KHOP_KERNEL", "").strip().lower()
     if wanted == "numpy" or (wanted != "numba" and agents < NUMBA_MIN_AGENTS):
         return None
-    if function not in _COMPILED:
-        try:
-            import numba
-        except ImportError:
-            return None
-        try:
-            _COMPILED[function] = numba.njit(cache=True, nogil=True)(function)
-        except RuntimeError:  # no writable cache directory: compile in every process
-            _COMPILED[function] = numba.njit(nogil=True)(function)
-    return _COMPILED[function]
+    try:
+        return compiled(function)
+    except ImportError:
+        return None
 
 
 def hop_levels(adjacency, max_hops: int) -> list[sp.csr_array]:

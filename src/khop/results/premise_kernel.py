@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import os
 
+from khop.network.jit import compiled
 from khop.stepping.kernels import KERNEL_ENV
 from khop.stepping.methods import kernel_choice, numba_installed
 
@@ -67,20 +68,9 @@ def premise_pass(k, x, u, xhat, uhat, ptr, previous, has_previous, lo, hi, box_o
     return v2
 
 
-_COMPILED_PASS = None
-
-
 def compiled_pass():
-    """:func:`premise_pass` compiled by numba (cached on disk, as the Euler kernel is)."""
-    global _COMPILED_PASS
-    if _COMPILED_PASS is None:
-        import numba
-
-        try:
-            _COMPILED_PASS = numba.njit(cache=True, nogil=True)(premise_pass)
-        except RuntimeError:  # no writable cache directory
-            _COMPILED_PASS = numba.njit(nogil=True)(premise_pass)
-    return _COMPILED_PASS
+    """:func:`premise_pass` compiled by numba (:func:`khop.network.jit.compiled`)."""
+    return compiled(premise_pass)
 
 
 #: Pair-steps (``n_pairs x steps``) from which an ``auto`` monitor loads numba even where

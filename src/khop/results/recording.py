@@ -33,13 +33,13 @@ from khop import __version__
 from khop.errors import KhopInputError
 from khop.network.norms import error_norms
 from khop.results.files import StoredArray, create_netcdf
-from khop.stepping.methods import kernel_choice
 from khop.results.summaries import largest
 from khop.results.trajectory import (
     FLOAT_BYTES,
     RecordingPlan,
     Trajectory,
 )
+from khop.stepping.methods import kernel_choice
 
 __all__ = [
     "CHUNK_BYTES",

@@ -28,8 +28,8 @@ from khop.stepping.budget import (
     agent_record_bytes,
     agent_sample_bytes,
     available_memory,
-    file_values_budget,
     check_memory,
+    file_values_budget,
     measures_bytes,
     measures_sample_bytes,
     recorded_bytes,
@@ -56,6 +56,7 @@ __all__ = [
     "run_length",
     "step_times",
 ]
+
 
 def step_times(steps: np.ndarray, dt: float) -> np.ndarray:
     """Times ``k dt`` of steps ``k``, rounded to the step's precision.
@@ -223,6 +224,7 @@ def check_run(system) -> None:
 #: Without ``[output] agents``, the targets with the largest initial state error
 #: that a partial recording keeps first: the ones the estimates figure shows.
 PRIORITY_AGENTS = 4
+
 
 @dataclass(frozen=True, slots=True, eq=False)
 class RecordingPlan:

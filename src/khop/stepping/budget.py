@@ -93,8 +93,10 @@ def run_memory(n: int, n_pairs: int, dim: int, input_dim: int, recorded: int) ->
     recorded : int
         Bytes of the recorded samples the run holds.
     """
-    loop = BASE_BYTES + AGENT_BYTES * n + n_pairs * (
-        PAIR_BYTES + PAIR_COMPONENT_BYTES * (dim + input_dim)
+    loop = (
+        BASE_BYTES
+        + AGENT_BYTES * n
+        + n_pairs * (PAIR_BYTES + PAIR_COMPONENT_BYTES * (dim + input_dim))
     )
     return MemoryEstimate(loop=int(loop), recorded=int(recorded))
 

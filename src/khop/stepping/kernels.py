@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from khop.network.jit import compiled
 from khop.stepping.pair_terms import PairTerms, pair_terms
 
 __all__ = [
@@ -206,25 +207,10 @@ def fused_euler_pairs(
     return bad
 
 
-_COMPILED = None
-
-
 def compiled_kernel():
-    """:func:`fused_euler_pairs` compiled by numba (imported here, on first use).
-
-    ``cache=True`` keeps the machine code on disk between processes (next to
-    this file, or numba's user cache directory where that is read-only); no
-    fastmath, so that the floats are numpy's.
-    """
-    global _COMPILED
-    if _COMPILED is None:
-        import numba
-
-        try:
-            _COMPILED = numba.njit(cache=True, nogil=True)(fused_euler_pairs)
-        except RuntimeError:  # no writable cache directory: compile in every process
-            _COMPILED = numba.njit(nogil=True)(fused_euler_pairs)
-    return _COMPILED
+    """:func:`fused_euler_pairs` compiled by numba (:func:`khop.network.jit.compiled`), on
+    first use: no fastmath, so that the floats are numpy's."""
+    return compiled(fused_euler_pairs)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
