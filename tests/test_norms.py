@@ -48,9 +48,11 @@ def test_norms_are_the_formula_and_both_paths_agree_bit_for_bit(seed, dim):
 
 
 @pytest.mark.filterwarnings("ignore:.*largest component")
-def test_an_overflow_still_raises_on_the_compiled_path():
+@pytest.mark.parametrize("kernel", ["numpy", "numba"])
+@pytest.mark.parametrize("value", [1e300, 6e153])  # the square overflows; or only the sum
+def test_an_overflow_still_raises_on_either_path(kernel, value):
     st = _structure(30, 4)
-    true = np.full((1, st.network.n, 2), 1e300)
-    estimate = np.full((1, st.n_pairs, 2), -1e300)
+    true = np.full((1, st.network.n, 2), value)
+    estimate = np.full((1, st.n_pairs, 2), -value)
     with np.errstate(over="raise"), pytest.raises(FloatingPointError):
-        error_norms(st, true, estimate, kernel="numba")
+        error_norms(st, true, estimate, kernel=kernel)

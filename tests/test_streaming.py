@@ -145,12 +145,17 @@ def test_the_budget_keeps_the_worst_initial_targets_and_stays_under_max_bytes():
     # Each agent's samples, and once its label and its pairs' index, estimator and target.
     sizes = st.block_sizes()
     per_agent = samples * agent_sample_bytes(sizes, system.model.dim) + (1 + 3 * sizes) * 8
-    # Room for ten agents' values once the file's own overhead (a 64 KiB header, 3% for
-    # chunk indices and padding) is kept out of max_bytes.
-    max_bytes = int(np.ceil((base + int(per_agent[:10].sum()) + 64 * 1024) / 0.97))
+    # The file's own overhead kept out of max_bytes: 3% for chunk indices, a 64 KiB header,
+    # and each series' last chunk, stored whole (a tenth of a small file, 24 MiB at most).
+    def values_budget(max_bytes: int) -> int:
+        return int(max_bytes * 0.97) - 64 * 1024 - min(24 * 2**20, max_bytes // 10)
+
+    max_bytes = base + int(per_agent[:10].sum())  # room for ten agents' values, no more
+    while values_budget(max_bytes) < base + int(per_agent[:10].sum()):
+        max_bytes += 64
     small = khop.build_system(ring(40, max_bytes=max_bytes))
     plan = plan_recording(small)
-    budget = int(max_bytes * (1 - 0.03)) - 64 * 1024
+    budget = values_budget(max_bytes)
     assert not plan.full and plan.bytes <= budget
     assert plan.bytes == base + int(per_agent[plan.agents].sum())
     init = small.initial_state()
@@ -324,6 +329,9 @@ def test_a_network_too_large_is_refused_once_its_pairs_are_counted(monkeypatch):
         khop.build_system(paper(), phase=phases.append, estimate=estimates.append)
     assert str(caught.value).count("\n") == 0
     assert phases == ["network", "k-hop sets"]
+    assert estimates == []  # the refusal says the numbers, in its one line
+    monkeypatch.setattr(budget, "machine_memory", lambda: None)
+    khop.build_system(paper(), estimate=estimates.append)
     (estimate,) = estimates
     n, n_pairs = 4, 6  # the paper's path of four agents, k = 3
     assert (estimate.n, estimate.n_pairs) == (n, n_pairs)
@@ -374,3 +382,22 @@ def test_a_partial_recording_is_plotted_and_reported_from_its_file(tmp_path):
     # Two per-target tables (the design, the premises), each cut to REPORT_ROWS of 40.
     rows = khop.report.run.REPORT_ROWS
     assert report.count("<tr>") < 2 * 40 and report.count("<tr>") <= 2 * (rows + 1) + 20
+
+
+def test_where_no_record_every_fits_the_hint_is_to_keep_less_a_sample(monkeypatch):
+    """The loop fits; even two samples do not: lower max_bytes, not a smaller network."""
+    estimate = budget.MemoryEstimate(loop=1000, recorded=5000)
+    monkeypatch.setattr(budget, "machine_memory", lambda: 2000)
+    with pytest.raises(KhopInputError) as caught:
+        budget.check_memory(
+            "s.toml", estimate, n=10, steps=100, record_every=1,
+            recorded_for=lambda samples: 5000, max_bytes=5000,
+        )  # fmt: skip
+    message = str(caught.value)
+    assert "lower [output] max_bytes below" in message and "too large" not in message
+    monkeypatch.setattr(budget, "machine_memory", lambda: 900)  # not even the loop
+    with pytest.raises(KhopInputError, match="too large for this machine"):
+        budget.check_memory(
+            "s.toml", estimate, n=10, steps=100, record_every=1,
+            recorded_for=lambda samples: 5000, max_bytes=5000,
+        )  # fmt: skip

@@ -239,6 +239,8 @@ def test_a_comparison_keeps_the_scenarios_own_method_and_prints_the_one_it_ran(c
         ("ũ_a.b(c) then ũ_a.b", "a.b(c)"),
         ("__3_3 _33 _3", "3"),
         ("ũ_é then ũ_éa", "é"),
+        ("_a_a_a", "a_a"),  # a match may start inside a refused one
+        ("x_a_a_ab _a_a", "a_a"),
     ],
 )
 def test_an_agents_own_subscript_reads_l_as_the_pattern_says(text, label):

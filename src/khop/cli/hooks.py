@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -40,3 +41,7 @@ class CliHooks:
     shows_progress: bool = False
 
 
+def launcher_rank() -> str:
+    """This process's MPI rank as its launcher set it (MPICH ``PMI_RANK``, Open MPI
+    ``OMPI_COMM_WORLD_RANK``), before MPI starts; ``"0"`` outside ``mpiexec``."""
+    return os.environ.get("PMI_RANK", os.environ.get("OMPI_COMM_WORLD_RANK", "0"))

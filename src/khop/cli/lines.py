@@ -90,14 +90,14 @@ def _subscript_as_l(text: str, label: str) -> str:
     needle = "_" + label
     if needle not in text:
         return text
-    pieces, start = [], 0
-    while (at := text.find(needle, start)) >= 0:
+    pieces, start, search = [], 0, 0
+    while (at := text.find(needle, search)) >= 0:
         end = at + len(needle)
         if end < len(text) and (text[end].isalnum() or text[end] == "_"):  # \w follows
-            pieces.append(text[start:end])
+            search = at + 1  # as re.sub: the next match may start inside this one
         else:
             pieces.append(text[start:at] + "_l")
-        start = end
+            start = search = end
     pieces.append(text[start:])
     return "".join(pieces)
 

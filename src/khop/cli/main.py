@@ -20,6 +20,7 @@ import warnings
 from functools import partial
 from pathlib import Path
 
+from khop.cli.hooks import launcher_rank
 from khop.cli.parser import COMPARE_FOLDER, TABLE_AGENTS, build_parser, study_folder
 from khop.errors import KhopInputError, KhopWarning, Terminated
 
@@ -74,7 +75,7 @@ SAY_ESTIMATE_BYTES = 64 * 2**20
 def _say_estimate(args, estimate) -> None:
     """One line on stderr: the run's modelled memory and output (unless ``--quiet``/``--json``)."""
     quiet = getattr(args, "quiet", False) or getattr(args, "json", False)
-    quiet = quiet or os.environ.get("PMI_RANK", "0") != "0"  # an MPI rank: rank 0 says it
+    quiet = quiet or launcher_rank() != "0"  # an MPI rank: rank 0 says it
     large = estimate.n_pairs >= SAY_ESTIMATE_PAIRS or estimate.written >= SAY_ESTIMATE_BYTES
     if large and not quiet:
         print(f"khop: {estimate.line()}", file=sys.stderr, flush=True)

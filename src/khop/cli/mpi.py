@@ -24,7 +24,7 @@ import time
 import warnings
 from pathlib import Path
 
-from khop.cli.hooks import CliHooks
+from khop.cli.hooks import CliHooks, launcher_rank
 from khop.engines.mpi.transport import EXTRA_HINT, RankFailure, agree, mpi_transport
 from khop.errors import KhopInputError, KhopWarning, interruption
 from khop.results.files import AFTER_SWAP, NOT_WRITTEN
@@ -213,7 +213,7 @@ def run_command(args, hooks: CliHooks) -> int:
     """
     if args.engine != "mpi":
         return launch(args, hooks)
-    rank_env = os.environ.get("PMI_RANK", os.environ.get("OMPI_COMM_WORLD_RANK", "0"))
+    rank_env = launcher_rank()
     control = os.environ.get(CONTROL_ENV)
     if control:  # so that the launcher can end a rank that is still setting up
         with contextlib.suppress(OSError):

@@ -357,7 +357,7 @@ def pair_structure(
     on_pairs : callable, optional
         Called as ``on_pairs(n_pairs)`` once the k-hop sets are known, before
         anything that grows with the pairs is built: the place to refuse a
-        network too large for the machine (:func:`khop.results.memory.check_pairs`).
+        network too large for the machine (:func:`khop.stepping.budget.pair_count_check`).
 
     Raises
     ------

@@ -57,6 +57,11 @@ def error_norms(structure, true: np.ndarray, estimate: np.ndarray, *, kernel: st
     for s in range(samples):
         err2 = ((true[s, target] - estimate[s]) ** 2).sum(axis=-1)
         out[s] = np.bincount(target, weights=err2, minlength=n)
+        if not np.isfinite(out[s]).all():
+            # bincount ignores np.errstate: a sum that overflows goes again through
+            # np.add.at (the same floats), which raises under the caller's errstate.
+            out[s] = 0.0
+            np.add.at(out[s], target, err2)
     return np.sqrt(out, out=out)
 
 

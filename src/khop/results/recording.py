@@ -78,7 +78,7 @@ def measure(system, x, u, xhat, uhat) -> dict[str, np.ndarray]:
         If a norm leaves floating point (states near 1e300: their squares overflow).
     """
     st = system.structure
-    kernel = kernel_choice(st.n_pairs)  # the Euler step's: numba is loaded already, or never
+    kernel = kernel_choice(st.n_pairs)  # the Euler step's choice, by the pair count
     with np.errstate(over="raise", invalid="raise"):
         try:
             return {

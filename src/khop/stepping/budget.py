@@ -153,15 +153,19 @@ def agent_record_bytes(
 AGENT_FILE_VALUES = 7
 
 
-#: What a NetCDF (HDF5) file spends beyond its values: a fixed header, and per variable
-#: its chunk index and padding, a share of the values (1.7% measured at 3 samples).
+#: What a NetCDF (HDF5) file spends beyond its values: a fixed header; per variable its
+#: chunk index (a share of the values, 3%); and the padding of each series' last chunk,
+#: which HDF5 stores whole: at most one chunk (4 MiB, ``khop.results.files``) for each of
+#: the six large series, or a tenth of a small file.
 FILE_HEADER_BYTES = 64 * 2**10
 FILE_SLACK = 0.03
+FILE_PADDING_BYTES = 6 * 4 * 2**20
 
 
 def file_values_budget(max_bytes: int) -> int:
     """The bytes of values a results file may hold so that the file stays under ``max_bytes``."""
-    return max(0, int(max_bytes * (1 - FILE_SLACK)) - FILE_HEADER_BYTES)
+    padding = min(FILE_PADDING_BYTES, max_bytes // 10)
+    return max(0, int(max_bytes * (1 - FILE_SLACK)) - FILE_HEADER_BYTES - padding)
 
 
 def measures_bytes(n: int, samples: int) -> int:
@@ -303,8 +307,14 @@ def check_memory(
         return
     loop, recorded = estimate.loop, estimate.recorded
     every = _every_that_fits(steps, record_every, machine - loop, recorded_for)
-    if every is None:
+    if loop >= machine:
         hint = "the network is too large for this machine: fewer agents or a smaller k"
+    elif every is None:  # even two samples do not fit: what each sample keeps must shrink
+        hint = (
+            f"lower [output] max_bytes below {human_bytes(machine - loop)}"
+            + (", name fewer [output] agents" if named else "")
+            + " and raise [simulation] record_every"
+        )
     else:
         hint = (
             f"raise [simulation] record_every to at least {every}"
@@ -421,8 +431,6 @@ def pair_count_check(
 
     def on_pairs(n_pairs: int) -> None:
         estimate = scenario_estimate(scenario, n, n_pairs, dim, input_dim)
-        if report is not None:
-            report(estimate)
         sim = scenario.simulation
         check_memory(
             None,  # build_system names the source
@@ -434,5 +442,7 @@ def pair_count_check(
             max_bytes=scenario.output.max_bytes,
             named=bool(scenario.output.agents),
         )
+        if report is not None:  # a refusal says its numbers itself, in its one line
+            report(estimate)
 
     return on_pairs
