@@ -36,6 +36,30 @@ def _pick(rng, pool, size=M) -> np.ndarray:
     return np.asarray(pool, dtype=float)[rng.integers(0, len(pool), size)]
 
 
+def literal_time_verdict(measured, bound, T, *, floor=None, tolerance=None, gain="gain",
+                         resolution=0.0, euler_dt=None):  # fmt: skip
+    """One bound judged as the paper's reading says, case by case: the oracle written out."""
+    if math.isnan(bound) or math.isinf(bound):
+        return None, None if math.isnan(bound) else "no finite bound (a rate is not positive)"
+    if not math.isnan(measured):
+        if measured <= bound + resolution:
+            return "holds", None
+        return "violated", f"converged at {measured:g} s, after the bound {bound:.4g} s"
+    # Euler's floor above the tolerance: the discretisation, not the theorem,
+    # keeps the error up, however long the run; the run cannot judge the bound.
+    if floor is not None and tolerance is not None and floor >= tolerance:
+        head = (
+            f"Euler floor ≈ {gain}·dt·√(N|K|) = {floor:.2g} above the tolerance "
+            f"{tolerance:g}: the error chatters there; "
+        )
+        if euler_dt is not None:  # the concrete step, not "a smaller dt"
+            return "open", head + f"use dt ≤ {euler_dt:g} or method = 'implicit'"
+        return "open", head + "method = 'implicit' or a smaller dt reaches it"
+    if T >= bound:
+        return "violated", f"not converged by T = {T:g} s, past the bound {bound:.4g} s"
+    return "open", f"not converged by T = {T:g} s, before the bound {bound:.4g} s"
+
+
 @pytest.mark.parametrize("seed", SEEDS)
 def test_time_verdicts_equal_time_verdict_agent_by_agent(seed):
     rng = np.random.default_rng(seed)
@@ -49,8 +73,9 @@ def test_time_verdicts_equal_time_verdict_agent_by_agent(seed):
     verdicts, reasons = time_verdicts(measured, bound, T, floor=floor, **kwargs)
     for i in range(M):
         f = None if floor is None else float(floor[i])
-        want = time_verdict(measured[i], bound[i], T, floor=f, **kwargs)
+        want = literal_time_verdict(measured[i], bound[i], T, floor=f, **kwargs)
         assert (verdicts[i], reasons[i]) == want, (i, measured[i], bound[i], f)
+        assert time_verdict(measured[i], bound[i], T, floor=f, **kwargs) == want
     # The zero verdicts read the cases alone: the same verdicts, without the reasons.
     cases = time_verdict_cases(measured, bound, T, floor=floor, tolerance=0.01,
                                resolution=resolution)  # fmt: skip

@@ -132,25 +132,13 @@ def time_verdict(
     reason : str or None
         Why, for ``violated`` and ``open``.
     """
-    if math.isnan(bound) or math.isinf(bound):
-        return None, None if math.isnan(bound) else "no finite bound (a rate is not positive)"
-    if not math.isnan(measured):
-        if measured <= bound + resolution:
-            return "holds", None
-        return "violated", f"converged at {measured:g} s, after the bound {bound:.4g} s"
-    # Euler's floor above the tolerance: the discretisation, not the theorem,
-    # keeps the error up, however long the run; the run cannot judge the bound.
-    if floor is not None and tolerance is not None and floor >= tolerance:
-        head = (
-            f"Euler floor ≈ {gain}·dt·√(N|K|) = {floor:.2g} above the tolerance "
-            f"{tolerance:g}: the error chatters there; "
-        )
-        if euler_dt is not None:  # the concrete step, not "a smaller dt"
-            return "open", head + f"use dt ≤ {euler_dt:g} or method = 'implicit'"
-        return "open", head + "method = 'implicit' or a smaller dt reaches it"
-    if T >= bound:
-        return "violated", f"not converged by T = {T:g} s, past the bound {bound:.4g} s"
-    return "open", f"not converged by T = {T:g} s, before the bound {bound:.4g} s"
+    # One agent of time_verdicts: the cases and their wording live there, once.
+    verdicts, reasons = time_verdicts(
+        [measured], [bound], T,
+        floor=None if floor is None else [floor],
+        tolerance=tolerance, gain=gain, resolution=resolution, euler_dt=euler_dt,
+    )  # fmt: skip
+    return verdicts[0], reasons[0]
 
 
 # The cases of :func:`time_verdict`, in its order, as :func:`time_verdict_cases` numbers them.
