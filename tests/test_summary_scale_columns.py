@@ -125,9 +125,72 @@ def _judged(seed: int, *, measured: bool = True, steps: int = 20, euler: bool = 
     )
 
 
+# The per-agent reading of the premises, written out: what the columns must equal.
+def _raw(p: JudgedPremises, name: str, i: int) -> float:
+    """The measure as measured: NaN when not measured, infinite when it overflowed."""
+    return math.nan if p.measures is None else float(getattr(p.measures, name)[i])
+
+def _value(p: JudgedPremises, name: str, i: int) -> float | None:
+    """The measure as the summary writes it (None for NaN or infinity)."""
+    v = _raw(p, name, i)
+    return v if math.isfinite(v) else None
+
+def _time(p: JudgedPremises, name: str, i: int) -> float | None:
+    if p.measures is None:
+        return None
+    step = int(getattr(p.measures, f"{name}_step")[i])
+    return None if step < 0 else round(step * p.dt, 12)
+
+def literal_agent(p: JudgedPremises, i: int) -> dict:
+    """Agent ``i``'s premises (``theorem1``, ``theorem2``, ``box``) and measures."""
+    d = p.design
+    live = not math.isnan(d.input_bound[i])
+    excess = None if p.euler_excess is None else float(p.euler_excess[i])
+    shown_excess = None if excess is None or not math.isfinite(excess) else excess
+    rate = _value(p, "input_rate_sup", i)
+    box_excess = _value(p, "box_excess", i)
+    return {
+        "theorem1": judge_premise(_raw(p, "input_error_sup", i), d.input_bound[i])
+        if live
+        else None,
+        # A rate needs a step: a run stopped at its first sample cannot tell.
+        "theorem2": judge_premise(
+            _raw(p, "input_rate_sup", i) if p.measures.steps >= 1 else math.nan,
+            d.input_rate_bound[i],
+            allowance=excess or 0.0,
+        )
+        if live and p.measures is not None
+        else ("unknown" if live else None),
+        "box": judge_premise(_raw(p, "box_excess", i), p.tolerance),
+        "state_error_sup": _value(p, "state_error_sup", i),
+        "input_error_sup": _value(p, "input_error_sup", i),
+        "input_error_sup_at": _time(p, "input_error_sup", i),
+        "input_rate_sup": rate,
+        "input_rate_sup_at": _time(p, "input_rate_sup", i),
+        "input_rate_euler_excess": shown_excess,
+        "input_sup": _value(p, "input_sup", i),
+        "box_excess": box_excess,
+        "box_excess_at": _time(p, "box_excess", i) if box_excess else None,
+    }
+
+def literal_breach_text(p: JudgedPremises, i: int, which: str) -> str:
+    """How agent ``i`` broke a premise: ``"sup||u~_1|| = 11.8 > d_utilde = 0.5 at t = 0"``."""
+    who, d = p.labels[i], p.design
+    if which == "theorem1":
+        value, at = _raw(p, "input_error_sup", i), _time(p, "input_error_sup", i)
+        return f"sup‖ũ_{who}‖ = {value:.3g} > d_ũ = {d.input_bound[i]:.3g} at t = {at:g}"
+    value, at = _raw(p, "input_rate_sup", i), _time(p, "input_rate_sup", i)
+    excess = ""
+    if p.euler_excess is not None:
+        excess = f" + Euler's excess {p.euler_excess[i]:.3g}"
+    return (
+        f"sup‖u̇_{who}‖ = {value:.3g} > d_u̇ = {d.input_rate_bound[i]:.3g}{excess} at t = {at:g}"
+    )
+
+
 def _reference_summary(p: JudgedPremises):
     """The premise summary's counts and worst breaches, scanned agent by agent."""
-    rows = [p.agent(i) for i in range(len(p.labels))]
+    rows = [literal_agent(p, i) for i in range(len(p.labels))]
 
     def counts(key):
         seen = [r[key] for r in rows if r[key] is not None]
@@ -139,7 +202,7 @@ def _reference_summary(p: JudgedPremises):
             if r[key] != "broken":
                 continue
             bound = 0.0 if bounds is None else float(bounds[i])
-            value = p._raw(measure, i)
+            value = _raw(p, measure, i)
             ratio = value / bound if bound > 0 else math.inf if bounds is not None else value
             if pick is None or ratio > best:
                 best, pick = ratio, i
@@ -171,10 +234,10 @@ def test_judged_premise_columns_equal_each_agent(seed, case):
     p = _judged(seed, **case)
     columns = p.columns()
     for i in range(M):
-        assert {key: values[i] for key, values in columns.items()} == p.agent(i), i
+        assert {key: values[i] for key, values in columns.items()} == literal_agent(p, i), i
     for which in ("theorem1", "theorem2"):
         broken = np.flatnonzero(np.asarray(columns[which], dtype=object) == "broken")
-        assert p.breach_texts(broken, which) == [p.breach_text(i, which) for i in broken]
+        assert p.breach_texts(broken, which) == [literal_breach_text(p, i, which) for i in broken]
     s = p.summary(columns)
     assert (s.theorem1, s.theorem2, s.box, s.theorem1_worst, s.theorem2_worst,
             s.box_worst) == _reference_summary(p)  # fmt: skip

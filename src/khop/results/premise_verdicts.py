@@ -4,11 +4,10 @@
 :func:`judge_premises` every agent's at once;
 :class:`JudgedPremises` holds a run's measures
 (:class:`~khop.results.premises.PremiseMeasures`) beside the design's bounds
-and says what the summary writes and how a premise broke: column by column
+and says what the summary writes and how a premise broke, column by column
 over every agent (:meth:`~JudgedPremises.columns`,
-:meth:`~JudgedPremises.breach_texts`), which the summary reads, or for one
-agent (:meth:`~JudgedPremises.agent`, :meth:`~JudgedPremises.breach_text`),
-the per-agent reference the columns equal (tests/test_summary_scale_columns.py).
+:meth:`~JudgedPremises.breach_texts`); tests/test_summary_scale_columns.py
+holds the per-agent reading, written out, that the columns equal.
 """
 
 from __future__ import annotations
@@ -117,76 +116,17 @@ class JudgedPremises:
         if self.measures is not None and self.measures.steps < 0:
             object.__setattr__(self, "measures", None)
 
-    def _raw(self, name: str, i: int) -> float:
-        """The measure as measured: NaN when not measured, infinite when it overflowed."""
-        return math.nan if self.measures is None else float(getattr(self.measures, name)[i])
-
-    def _value(self, name: str, i: int) -> float | None:
-        """The measure as the summary writes it (None for NaN or infinity)."""
-        v = self._raw(name, i)
-        return v if math.isfinite(v) else None
-
-    def _time(self, name: str, i: int) -> float | None:
-        if self.measures is None:
-            return None
-        step = int(getattr(self.measures, f"{name}_step")[i])
-        return None if step < 0 else round(step * self.dt, 12)
-
-    def agent(self, i: int) -> dict:
-        """Agent ``i``'s premises (``theorem1``, ``theorem2``, ``box``) and measures."""
-        d = self.design
-        live = not math.isnan(d.input_bound[i])
-        excess = None if self.euler_excess is None else float(self.euler_excess[i])
-        shown_excess = None if excess is None or not math.isfinite(excess) else excess
-        rate = self._value("input_rate_sup", i)
-        box_excess = self._value("box_excess", i)
-        return {
-            "theorem1": judge_premise(self._raw("input_error_sup", i), d.input_bound[i])
-            if live
-            else None,
-            # A rate needs a step: a run stopped at its first sample cannot tell.
-            "theorem2": judge_premise(
-                self._raw("input_rate_sup", i) if self.measures.steps >= 1 else math.nan,
-                d.input_rate_bound[i],
-                allowance=excess or 0.0,
-            )
-            if live and self.measures is not None
-            else ("unknown" if live else None),
-            "box": judge_premise(self._raw("box_excess", i), self.tolerance),
-            "state_error_sup": self._value("state_error_sup", i),
-            "input_error_sup": self._value("input_error_sup", i),
-            "input_error_sup_at": self._time("input_error_sup", i),
-            "input_rate_sup": rate,
-            "input_rate_sup_at": self._time("input_rate_sup", i),
-            "input_rate_euler_excess": shown_excess,
-            "input_sup": self._value("input_sup", i),
-            "box_excess": box_excess,
-            "box_excess_at": self._time("box_excess", i) if box_excess else None,
-        }
-
-    def breach_text(self, i: int, which: str) -> str:
-        """How agent ``i`` broke a premise: ``"sup||u~_1|| = 11.8 > d_utilde = 0.5 at t = 0"``."""
-        who, d = self.labels[i], self.design
-        if which == "theorem1":
-            value, at = self._raw("input_error_sup", i), self._time("input_error_sup", i)
-            return f"sup‖ũ_{who}‖ = {value:.3g} > d_ũ = {d.input_bound[i]:.3g} at t = {at:g}"
-        value, at = self._raw("input_rate_sup", i), self._time("input_rate_sup", i)
-        excess = ""
-        if self.euler_excess is not None:
-            excess = f" + Euler's excess {self.euler_excess[i]:.3g}"
-        return (
-            f"sup‖u̇_{who}‖ = {value:.3g} > d_u̇ = {d.input_rate_bound[i]:.3g}{excess} at t = {at:g}"
-        )
-
     # ------------------------------------------------ every agent at once
     def _raws(self, name: str) -> np.ndarray:
-        """:meth:`_raw` of every agent, shape (n,)."""
+        """Every agent's measure as measured, shape (n,): NaN when not measured,
+        infinite when it overflowed."""
         if self.measures is None:
             return np.full(len(self.labels), np.nan)
         return np.asarray(getattr(self.measures, name), dtype=float)
 
     def _times(self, name: str, rows: np.ndarray | None = None) -> list[float | None]:
-        """:meth:`_time` of the agents ``rows`` (indices; default every agent)."""
+        """When the agents ``rows`` (indices; default every agent) reached each supremum
+        (its step times ``dt``), None for a supremum never reached."""
         if self.measures is None:
             return [None] * (len(self.labels) if rows is None else len(rows))
         steps = np.asarray(getattr(self.measures, f"{name}_step"))
@@ -198,7 +138,8 @@ class JudgedPremises:
         return [times[j] for j in where.ravel().tolist()]
 
     def columns(self) -> dict[str, list]:
-        """Every agent's :meth:`agent`, as one list per key (length n), in :meth:`agent`'s order."""
+        """Every agent's premises (``theorem1``, ``theorem2``, ``box``) and measures, one
+        list per key (length n), in the order of the summary's agent rows."""
         d = self.design
         live = ~np.isnan(np.asarray(d.input_bound, dtype=float))
         no_premise = np.full(len(self.labels), np.nan)  # an agent nobody estimates has none
@@ -236,7 +177,8 @@ class JudgedPremises:
         }  # fmt: skip
 
     def breach_texts(self, rows, which: str) -> list[str]:
-        """:meth:`breach_text` of each agent in ``rows`` (indices, shape (m,)), a list of m."""
+        """How each agent in ``rows`` (indices, shape (m,)) broke a premise, a list of m:
+        ``"sup||u~_1|| = 11.8 > d_utilde = 0.5 at t = 0"``."""
         rows = np.asarray(rows, dtype=np.intp)
         who = [self.labels[i] for i in rows.tolist()]
         if which == "theorem1":
