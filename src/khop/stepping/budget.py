@@ -203,11 +203,13 @@ def recorded_bytes(measures: int, arrays: int, named: int, max_bytes: int) -> in
     Returns
     -------
     int
-        Everything where it fits in ``max_bytes``; otherwise ``max_bytes``
-        (filled with a sample of agents), or more where the named agents need it.
+        Everything where it fits in the file's values budget
+        (:func:`file_values_budget`, the limit
+        :func:`khop.results.trajectory.plan_recording` fills); otherwise that
+        budget (filled with a sample of agents), or more where the named agents need it.
     """
-    full = measures + arrays
-    return full if full <= max_bytes else min(full, max(max_bytes, measures + named))
+    full, limit = measures + arrays, file_values_budget(max_bytes)
+    return full if full <= limit else min(full, max(limit, measures + named))
 
 
 def run_length(T: float, dt: float, record_every: int) -> tuple[int, np.ndarray]:
