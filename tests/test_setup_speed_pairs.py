@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 
 import khop.network.graph as graph
 import khop.network.pairs as pairs
+import khop.network.search as search
 import khop.network.tasks as tasks
 from khop.network.graph import Network, pair_structure
 from khop.network.tasks import task_edges_of, unique_pairs
@@ -59,7 +60,7 @@ def on_path(path: str, call):
         if path == "numpy":
             m.setenv("KHOP_KERNEL", "numpy")
         elif path == "python":
-            for module in (pairs, graph, tasks):
+            for module in (pairs, search, tasks):
                 m.setattr(module, "numba_kernel", lambda function, agents: function)
         else:
             m.setenv("KHOP_KERNEL", "numba")

@@ -33,11 +33,15 @@ from khop.network.jit import compiled
 __all__ = [
     "NUMBA_MIN_AGENTS",
     "hop_levels",
+    "keys_at",
     "locality_order",
     "numba_kernel",
     "offsets_of",
+    "refuse_lonely",
     "renamed",
+    "task_candidates",
     "task_edges_of",
+    "task_picks",
 ]
 
 #: From this many agents on the set-up's loops run compiled (:func:`numba_kernel`):
@@ -171,6 +175,22 @@ def task_edges_of(network: Network, spec, hops=None) -> np.ndarray:
     if hops is None:
         levels = hop_levels(network.adjacency, max(spec.hops))
         hops = sum(h * level.astype(np.int8) for h, level in enumerate(levels, start=1))
+    rows, cols, partners = task_candidates(network, spec, hops)
+    refuse_lonely(network, spec, np.flatnonzero(partners == 0))
+    key = np.random.default_rng(spec.seed).random(len(rows))
+    return unique_pairs(*task_picks(rows, cols, partners, key, spec.per_agent), network.n)
+
+
+def task_candidates(network: Network, spec, hops) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every agent's candidate partners at ``spec.hops``, row-major (rows, then columns).
+
+    Returns
+    -------
+    rows, cols : ndarray of int, shape (c,)
+        The candidates ``(i, j)``, ``i`` ascending, then ``j``.
+    partners : ndarray of int, shape (n,)
+        Candidates per agent (0 for a row ``hops`` does not hold).
+    """
     if sp.issparse(hops) and hops.format == "csr" and hops.has_canonical_format:
         # Row-major already, as the per-row pick below needs; np.isin's answer, by
         # one comparison per distance.
@@ -186,25 +206,51 @@ def task_edges_of(network: Network, spec, hops=None) -> np.ndarray:
         order = np.lexsort((found.col[wanted], found.row[wanted]))  # row-major order
         rows, cols = found.row[wanted][order], found.col[wanted][order]
         partners = np.bincount(rows, minlength=network.n)
-    lonely = np.flatnonzero(partners == 0)
+    return rows, cols, partners
+
+
+def refuse_lonely(network: Network, spec, lonely: np.ndarray) -> None:
+    """Raise, naming the first few, if some agents (``lonely``, ascending) have no partner."""
     if lonely.size:
         shown = ", ".join(repr(network.labels[i]) for i in lonely[:5])
         raise KhopInputError(
             f"[controller] task: {lonely.size} agent(s) have no partner at hops "
             f"{list(spec.hops)} (e.g. {shown}); add hop distances or use task_edges"
         )
-    rng = np.random.default_rng(spec.seed)
-    key = rng.random(len(rows))
-    pick = numba_kernel(_first_picks, network.n)
+
+
+def task_picks(rows, cols, partners, key, per_agent: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's ``per_agent`` candidates of smallest ``key`` (ties: the first), as (rows, cols).
+
+    ``key`` holds one uniform draw per candidate, in the candidates' order:
+    the scenario's generator drawn over every agent's candidates in turn
+    (an MPI rank draws only its own rows' share: :func:`keys_at`).
+    """
+    pick = numba_kernel(_first_picks, len(partners))
     if pick is not None:  # compiled: each row's few smallest keys, without a global sort
         keep = np.zeros(len(rows), dtype=bool)
-        pick(np.concatenate([[0], np.cumsum(partners)]), key, spec.per_agent, keep)
-    else:
-        order = np.lexsort((key, rows))  # random order within each row
-        rows, cols = rows[order], cols[order]
-        start = np.searchsorted(rows, np.arange(network.n))
-        keep = np.arange(len(rows)) - start[rows] < spec.per_agent
-    return unique_pairs(rows[keep], cols[keep], network.n)
+        pick(np.concatenate([[0], np.cumsum(partners)]), key, per_agent, keep)
+        return rows[keep], cols[keep]
+    order = np.lexsort((key, rows))  # random order within each row
+    rows, cols = rows[order], cols[order]
+    start = np.searchsorted(rows, np.arange(len(partners)))
+    keep = np.arange(len(rows)) - start[rows] < per_agent
+    return rows[keep], cols[keep]
+
+
+def keys_at(seed: int, positions: np.ndarray, chunk: int = 2**22) -> np.ndarray:
+    """``default_rng(seed).random(total)[positions]`` without the whole draw held at once.
+
+    ``positions`` ascending: the draws are made in chunks and each keeps its
+    share, so the floats are those of one draw over every candidate.
+    """
+    rng, out, done = np.random.default_rng(seed), np.empty(len(positions)), 0
+    for start in range(0, int(positions[-1]) + 1 if len(positions) else 0, chunk):
+        stop = np.searchsorted(positions, start + chunk)
+        values = rng.random(min(chunk, int(positions[-1]) + 1 - start))
+        out[done:stop] = values[positions[done:stop] - start]
+        done = stop
+    return out
 
 
 def _first_picks(row_ptr, key, per_agent, keep) -> None:
