@@ -320,13 +320,13 @@ def test_every_example_keeps_its_design_and_euler_bound(name):
 @pytest.mark.parametrize("chunk", [1, 3, 1000])
 def test_the_euler_bound_does_not_depend_on_its_chunking(chunk, monkeypatch):
     import khop
-    import khop.control.design
+    import khop.control.euler_bound
 
     system = khop.build_system(khop.builtin_scenario("formation"))
     st, d = system.structure, system.design
     A = np.array([[0.0, 1.0], [-1.0, -0.1]])
     whole = euler_dt_max(st, A, d.G, d.omega)
-    monkeypatch.setattr(khop.control.design, "_MODES_AT_ONCE", chunk)
+    monkeypatch.setattr(khop.control.euler_bound, "_MODES_AT_ONCE", chunk)
     assert (
         euler_dt_max(st, A, d.G, d.omega) == whole == _euler_dt_max_per_block(st, A, d.G, d.omega)
     )

@@ -53,13 +53,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from khop.control.dynamics import AgentModel
-from khop.control.g_matrix import block_eigenvalues, g_condition, make_G
+from khop.control.euler_bound import MARGINAL_RTOL, euler_dt_max, euler_dt_max_per_target
+from khop.control.g_matrix import g_condition, make_G
 from khop.control.premises import as_team, checked_bound
 from khop.control.team import Team
 from khop.errors import KhopInputError, KhopWarning
 from khop.network.graph import PairStructure
 
 __all__ = [
+    "bound_warnings",
     "AUTO_STEP",
     "MARGINAL_RTOL",
     "STRICT_SLACK",
@@ -76,12 +78,6 @@ _EPS = float(np.finfo(float).eps)
 STRICT_SLACK = 16 * _EPS
 #: ``"auto"`` strict gains are at least ``(1 + AUTO_STEP) x bound``.
 AUTO_STEP = float(np.sqrt(_EPS))
-#: A mode ``mu`` of a matrix ``J`` is marginal (neither decays nor grows) when
-#: ``|Re mu| <= MARGINAL_RTOL ||J||_F``.  Computed eigenvalues carry errors of
-#: ``eps ||J||`` (``eps^(1/m) ||J||`` in a defective m-block, whose spurious
-#: step bounds ``2 |Re mu| / |mu|^2`` stay above ``2 / ||J||`` once ``|Re mu|``
-#: exceeds ``eps^(2/m) ||J||``): 1e-9 covers blocks up to m = 3.
-MARGINAL_RTOL = 1e-9
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -327,25 +323,48 @@ def _gain(name, spec, lower, margin, labels, empty, found, *, strict) -> np.ndar
     else:
         values = np.full(n, _number(name, spec))
     values = np.where(empty, 0.0, values)
-    live = ~empty
-    below = live & (~_strictly_above(values, lower) if strict else (values < lower))
-    if np.any(below):
-        relation = ">" if strict else ">="
-        listed = ", ".join(
-            f"agent {labels[i]!r} {values[i]:.4g} (bound {name} {relation} {lower[i]:.4g})"
-            for i in np.flatnonzero(below)[:6]
-        )
-        more = f", and {below.sum() - 6} more" if below.sum() > 6 else ""
-        # A strict bound met with equality (to round-off) is "at", not "below".
-        with np.errstate(invalid="ignore"):
-            at = below & (np.abs(values - lower) <= STRICT_SLACK * np.abs(lower))
-        where = "at" if np.all(at[below]) else ("at or below" if np.any(at) else "below")
-        found.append(
-            f"{name} is {where} its bound for {listed}{more}; "
-            "the paper's convergence guarantee does not apply there"
-            + (" (the bound is strict)" if strict and np.any(at) else "")
-        )
+    message = _bound_warning(name, values, lower, labels, ~empty, strict=strict)
+    if message is not None:
+        found.append(message)
     return values
+
+
+def _bound_warning(name, values, lower, labels, live, *, strict) -> str | None:
+    """The warning for a gain below its bound on some live target, or None."""
+    below = live & (~_strictly_above(values, lower) if strict else (values < lower))
+    if not np.any(below):
+        return None
+    relation = ">" if strict else ">="
+    listed = ", ".join(
+        f"agent {labels[i]!r} {values[i]:.4g} (bound {name} {relation} {lower[i]:.4g})"
+        for i in np.flatnonzero(below)[:6]
+    )
+    more = f", and {below.sum() - 6} more" if below.sum() > 6 else ""
+    # A strict bound met with equality (to round-off) is "at", not "below".
+    with np.errstate(invalid="ignore"):
+        at = below & (np.abs(values - lower) <= STRICT_SLACK * np.abs(lower))
+    where = "at" if np.all(at[below]) else ("at or below" if np.any(at) else "below")
+    return (
+        f"{name} is {where} its bound for {listed}{more}; "
+        "the paper's convergence guarantee does not apply there"
+        + (" (the bound is strict)" if strict and np.any(at) else "")
+    )
+
+
+def bound_warnings(design: ObserverDesign, labels) -> tuple[str, ...]:
+    """The design's gain warnings, as :func:`design_observer` words them, from its arrays.
+
+    For a design put together from parts (an MPI rank's targets each), so that
+    the words count and name agents over the whole team.
+    """
+    live = design.block_size > 0
+    found = []
+    for name, strict in (("omega", False), ("theta", True), ("pi", True)):
+        values, lower = getattr(design, name), getattr(design, f"{name}_min")
+        message = _bound_warning(name, values, lower, labels, live, strict=strict)
+        if message is not None:
+            found.append(message)
+    return tuple(found)
 
 
 def _strictly_above(values: np.ndarray, lower: np.ndarray) -> np.ndarray:
@@ -364,83 +383,3 @@ def _number(name: str, value) -> float:
     if v < 0:
         raise KhopInputError(f"observer.{name} = {v} is negative; gains must be >= 0")
     return v
-
-
-#: Modes ``A - c G`` whose eigenvalues :func:`euler_dt_max` computes at once.
-_MODES_AT_ONCE = 2**18
-
-
-def euler_dt_max(structure: PairStructure, A, G: np.ndarray, omega: np.ndarray) -> float:
-    """Largest step for which forward Euler is stable on the observers' linear part.
-
-    The smallest of :func:`euler_dt_max_per_target` (same arguments): ``inf``
-    when there are no pairs or no decaying mode, 0 if some mode grows.
-    """
-    return float(np.min(euler_dt_max_per_target(structure, A, G, omega), initial=np.inf))
-
-
-def euler_dt_max_per_target(
-    structure: PairStructure, A, G: np.ndarray, omega: np.ndarray
-) -> np.ndarray:
-    """Forward Euler's stability bound on each target's observer linear part, shape (n,).
-
-    The linear part of the state-error dynamics of target ``l`` is
-    ``I ⊗ A_l - omega_l (M_l ⊗ G)``, with ``A_l`` that target's own;
-    with ``M_l = T diag(lambda_j) T^T`` it splits into the ``N x N`` blocks
-    ``A_l - omega_l lambda_j G``.  Euler is stable iff ``|1 + dt mu| < 1``
-    for every eigenvalue ``mu`` of every block, i.e. ``dt < -2 Re(mu) /
-    |mu|^2``.
-
-    Modes with ``|Re mu| <= MARGINAL_RTOL ||block||_F`` are marginal: zero
-    modes (``omega_l = 0`` with a singular ``A_l``) and rotations, along which
-    the continuous error does not decay either and no step size helps; they
-    set no bound.  Exact ``>= 0`` tests would let round-off (``Re mu =
-    +-1e-17``) decide between ``0``, a spurious tiny bound and ``inf``.
-
-    Parameters
-    ----------
-    structure : PairStructure
-    A : ndarray of shape (N, N), Team or AgentModel
-        One ``A`` for every target, or the team (each target its own model's).
-    G : ndarray, shape (N, N)
-    omega : ndarray, shape (n,)
-
-    Returns
-    -------
-    ndarray, shape (n,)
-        ``inf`` where the target has no pairs or no decaying mode; 0 where
-        some mode grows, ``Re mu > MARGINAL_RTOL ||block||_F``, so that no
-        step is stable.
-    """
-    n = structure.network.n
-    sizes = structure.block_sizes()
-    c = np.repeat(omega, sizes) * structure.eigenvalues
-    target = np.repeat(np.arange(n), sizes)  # each mode's target
-    single, stacked, group = _drift_of_targets(A, n)
-    bound = np.full(n, np.inf)
-    # In chunks of modes: the N x N blocks of 10^7 modes would take gigabytes at once.
-    for start in range(0, c.size, _MODES_AT_ONCE):
-        chunk = c[start : start + _MODES_AT_ONCE]
-        owner = target[start : start + _MODES_AT_ONCE]
-        drift = single[None, :, :] if single is not None else stacked[group[owner]]
-        blocks = drift - chunk[:, None, None] * G[None, :, :]
-        mu = block_eigenvalues(blocks)  # eigvals' floats, without LAPACK where diagonal
-        # Each block's round-off scale: its own norm (see MARGINAL_RTOL).
-        tol = MARGINAL_RTOL * np.linalg.norm(blocks, axis=(1, 2))[:, None]
-        np.minimum.at(bound, owner[np.any(mu.real > tol, axis=1)], 0.0)
-        mask = mu.real < -tol
-        decaying = mu[mask]
-        if decaying.size:
-            rows = np.nonzero(mask)[0]  # the block of each decaying mode, in mu[mask]'s order
-            np.minimum.at(bound, owner[rows], -2.0 * decaying.real / np.abs(decaying) ** 2)
-    return bound
-
-
-def _drift_of_targets(A, n: int):
-    """``(A, None, None)`` for one ``A``, or ``(None, stacked A_g, group)`` for a team."""
-    if isinstance(A, (Team, AgentModel)):
-        team = as_team(A, n)
-        if team.is_homogeneous:
-            return team.model.A, None, None
-        return None, np.stack([m.A for m in team.models]), team.group
-    return np.asarray(A, dtype=float), None, None

@@ -110,10 +110,9 @@ def disturbance_weights(controller: TaskController, structure: PairStructure) ->
     pairs of target ``l`` that a law reads (0 if none does).
     """
     part = controller.estimate_part.tocoo()
-    reads = np.zeros(structure.n_pairs)
-    np.maximum.at(reads, part.col, estimate_partners(controller)[part.row].astype(float))
-    out = np.zeros(structure.network.n)
-    np.maximum.at(out, structure.target, reads)
+    out = np.zeros(structure.network.n)  # a maximum: the order of the entries does not matter
+    reads = estimate_partners(controller)[part.row].astype(float)
+    np.maximum.at(out, structure.target_of(part.col), reads)
     return out
 
 
@@ -132,7 +131,7 @@ def euler_rate_excess(
     theta_j sqrt(N)``: ``sum_{p in S_i} 2 ||K_i|| theta_target(p) sqrt(N)``.
     """
     part = controller.estimate_part.tocoo()
-    per_pair = 2.0 * theta[structure.target[part.col]] * np.sqrt(dim)
+    per_pair = 2.0 * theta[structure.target_of(part.col)] * np.sqrt(dim)
     out = np.zeros(structure.network.n)
     np.add.at(out, part.row, per_pair)
     k_norm, _ = controller.gains.norms()
@@ -248,7 +247,7 @@ def auto_input_rate_bound(
     est_part = controller.estimate_part.tocoo()
     partners = np.zeros(structure.network.n)
     np.add.at(partners, true_part.row, moves[true_part.col])
-    np.add.at(partners, est_part.row, est_rate[structure.target[est_part.col]])
+    np.add.at(partners, est_part.row, est_rate[structure.target_of(est_part.col)])
     degree = np.asarray(controller.degree, dtype=float).ravel()
     k_norm, kd_norm = controller.gains.norms()
     return k_norm * (partners + degree * moves) + kd_norm * moves
@@ -294,9 +293,12 @@ def premise_bounds(
     labels = structure.network.labels
     xhat0 = np.full((structure.n_pairs, team.dim), float(obs.xhat0))
     uhat0 = np.full((structure.n_pairs, team.input_dim), float(obs.uhat0))
+    # What the law reads, over every pair it may name: an MPI rank's structure holds its
+    # own blocks, its controller the run's pair indices (equal values: a broadcast view).
+    read = np.broadcast_to(float(obs.xhat0), (controller.estimate_part.shape[1], team.dim))
     input_bound = _bound_values("input_bound", obs.input_bound, labels, 0.5)
     if isinstance(input_bound, str):
-        u0 = controller.input(x0, xhat0)
+        u0 = controller.input(x0, read)
         floor = AUTO_INPUT_FLOOR * max(1.0, float(np.linalg.norm(u0, axis=1).max(initial=0.0)))
         input_bound = auto_input_bound(structure, u0, uhat0, floor)
     rate = _bound_values("input_rate_bound", obs.input_rate_bound, labels, 1.0)
@@ -306,7 +308,7 @@ def premise_bounds(
             structure,
             team,
             controller,
-            state_box(x0, xhat0, controller.offsets),
+            state_box(x0, read, controller.offsets),
             input_bound=np.nan_to_num(np.broadcast_to(input_bound, (len(labels),))),
             state_error0=error_norms(structure, x0[None], xhat0[None])[0],
         )

@@ -14,12 +14,17 @@ from khop.network.generators import unique_pairs
 from khop.network.graph import PairStructure
 from khop.network.pairs import entries
 
-__all__ = ["task_edge_indices", "warn_if_disconnected", "within_k"]
+__all__ = ["task_edge_ends", "task_edge_indices", "warn_if_disconnected", "within_k"]
 
 
 def task_edge_indices(structure: PairStructure, task_edges) -> np.ndarray:
     """Task edges as sorted index pairs, each checked against the network and ``k``."""
-    network = structure.network
+    return within_k(structure, task_edge_ends(structure.network, task_edges))
+
+
+def task_edge_ends(network, task_edges) -> np.ndarray:
+    """Task edges given by labels as index pairs, shape (m, 2), as given (unknown labels and
+    self-loops refused); :func:`within_k` checks their distance."""
     index = {v: i for i, v in enumerate(network.labels)}
     ends = []
     for edge in task_edges:
@@ -36,7 +41,7 @@ def task_edge_indices(structure: PairStructure, task_edges) -> np.ndarray:
         if index[a] == index[b]:
             raise KhopInputError(f"task edge {[a, b]!r} is a self-loop")
         ends.append((index[a], index[b]))
-    return within_k(structure, np.array(ends, dtype=np.intp).reshape(-1, 2))
+    return np.array(ends, dtype=np.intp).reshape(-1, 2)
 
 
 def within_k(structure: PairStructure, ends: np.ndarray) -> np.ndarray:

@@ -213,6 +213,10 @@ class PairStructure:
         """Targets that agent ``i`` estimates (its ``K_i`` for the khop scheme), ascending."""
         return np.sort(self.target[self.estimator == i])
 
+    def target_of(self, pairs: np.ndarray) -> np.ndarray:
+        """The target of each pair (``target[pairs]``), from the block bounds alone."""
+        return np.searchsorted(self.target_ptr, pairs, side="right") - 1
+
     def pair_index(self, estimator: int, target: int) -> int:
         """Index of the pair ``(estimator, target)``; ``-1`` if there is none."""
         return int(self.pair_of[estimator, target]) - 1
