@@ -23,14 +23,19 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-import msgspec
 import numpy as np
 
-from khop.control.controllers import TaskController, make_controller
-from khop.control.design import ObserverDesign, design_observer
+from khop.control.controllers import TaskController
+from khop.control.design import ObserverDesign
 from khop.control.dynamics import AgentModel
+from khop.control.from_scenario import (
+    controller_of,
+    design_of,
+    guarded_design,
+    initial_states,
+    task_keywords,
+)
 from khop.control.observer import ObserverGains
-from khop.control.premises import premise_bounds
 from khop.control.stability import NominalSpectrum, nominal_spectrum, plant_dt_max, round_down
 from khop.control.team import Team
 from khop.control.team_spec import team_from_spec
@@ -38,15 +43,19 @@ from khop.errors import KhopInputError, KhopWarning
 from khop.network.generators import generated_network
 from khop.network.graph import Network, PairStructure, pair_structure
 from khop.network.pairs import PhaseClock
-from khop.network.tasks import offsets_of, task_edges_of
-from khop.scenario.schema import FlockingGain, OffsetsSpec, Uniform
 from khop.scenario.spec import Scenario
-from khop.scenario.team_checks import second_order_law
 from khop.stepping.budget import RunEstimate, machine_memory, pair_count_check
 from khop.stepping.methods import ClosedLoop, LoopState
 from khop.stepping.perturbed import perturbations_of
 
-__all__ = ["System", "build_system", "replace_cached"]
+__all__ = [
+    "System",
+    "build_system",
+    "check_plant",
+    "network_of",
+    "replace_cached",
+    "warn_beyond_diameter",
+]
 
 
 def replace_cached(obj, **changes):
@@ -266,61 +275,20 @@ def build_system(
 
 
 def _build(scenario: Scenario, scheme: str | None, phase, estimate) -> System:
-    net, agents, ctrl, obs = (
-        scenario.network,
-        scenario.agents,
-        scenario.controller,
-        scenario.observer,
-    )
+    net, obs = scenario.network, scenario.observer
     phase("network")
-    if net.generator is not None:
-        network = generated_network(net.generator)
-    else:
-        try:
-            network = Network.from_edges(list(net.edges), nodes=net.nodes)
-        except KhopInputError as exc:
-            raise KhopInputError(f"[network] {exc}") from None
-    team = team_from_spec(agents, network.labels)
+    network = network_of(scenario)
+    team = team_from_spec(scenario.agents, network.labels)
     on_pairs = pair_count_check(scenario, network.n, team.dim, team.input_dim, estimate)
     structure = pair_structure(network, net.k, scheme or obs.scheme, phase=phase, on_pairs=on_pairs)
-    farthest = int(structure.hops.data.max(initial=0))
-    if network.n > 1 and farthest < net.k:
-        warnings.warn(
-            f"k = {net.k} is larger than the graph's diameter {farthest}: the hops beyond "
-            f"{farthest} add nothing (each agent already reaches every other within "
-            f"{farthest}); k = {farthest} gives the same observers",
-            KhopWarning,
-            stacklevel=3,
-        )
+    warn_beyond_diameter(int(structure.hops.data.max(initial=0)), network.n, net.k)
     phase("controller")
-    try:
-        controller = make_controller(
-            structure,
-            ctrl.type,
-            dim=team.dim,
-            offsets=_offsets(ctrl, network.n, team.dim),
-            gain=_controller_gain(ctrl.gain),
-            team=team,
-            feedback=_matrices(ctrl.feedback),
-            damping=_matrices(ctrl.damping),
-            **_task_edges(ctrl, structure),
-        )
-    except KhopInputError as exc:
-        message = str(exc)
-        raise KhopInputError(
-            f"[controller] {message}" if message.startswith("task edge") else message
-        ) from None
-    x0 = _initial_states(scenario, network.n)
+    controller = controller_of(
+        scenario, structure, team, task_keywords(scenario.controller, structure)
+    )
+    x0 = initial_states(scenario, network.n)
     phase("observer design")
-    with np.errstate(over="raise", invalid="raise", divide="raise"):
-        try:
-            design = _design(structure, team, obs, controller, x0)
-        except FloatingPointError as exc:
-            raise KhopInputError(
-                f"[observer] the design's arithmetic leaves floating point ({exc}): G or a "
-                "gain is too large (or too small) to compute the bounds with; "
-                f"G = {obs.G!r}, omega = {obs.omega!r}, theta = {obs.theta!r}, pi = {obs.pi!r}"
-            ) from None
+    design = guarded_design(scenario, lambda: design_of(structure, team, obs, controller, x0))
     loop = ClosedLoop(
         structure,
         team,
@@ -338,6 +306,35 @@ def _build(scenario: Scenario, scheme: str | None, phase, estimate) -> System:
         x0=x0,
     )
     phase("plant step bound")
+    check_plant(system)
+    return system
+
+
+def network_of(scenario: Scenario) -> Network:
+    """The scenario's communication graph: generated, or from its edges."""
+    net = scenario.network
+    if net.generator is not None:
+        return generated_network(net.generator)
+    try:
+        return Network.from_edges(list(net.edges), nodes=net.nodes)
+    except KhopInputError as exc:
+        raise KhopInputError(f"[network] {exc}") from None
+
+
+def warn_beyond_diameter(farthest: int, n: int, k: int) -> None:
+    """Say so where ``k`` exceeds the graph's diameter (``farthest``: the largest hop found)."""
+    if n > 1 and farthest < k:
+        warnings.warn(
+            f"k = {k} is larger than the graph's diameter {farthest}: the hops beyond "
+            f"{farthest} add nothing (each agent already reaches every other within "
+            f"{farthest}); k = {farthest} gives the same observers",
+            KhopWarning,
+            stacklevel=3,
+        )
+
+
+def check_plant(system: System) -> None:
+    """Compute the plant's step bound (kept in the system) and warn if the nominal loop grows."""
     with np.errstate(over="raise", invalid="raise", divide="raise"):
         try:
             growing = system.nominal_spectrum().growing()
@@ -346,7 +343,7 @@ def _build(scenario: Scenario, scheme: str | None, phase, estimate) -> System:
             raise KhopInputError(
                 f"[controller] the nominal closed loop's arithmetic leaves floating point "
                 f"({exc}): the controller gain or A is too large (or too small); "
-                f"gain = {ctrl.gain!r}"
+                f"gain = {system.scenario.controller.gain!r}"
             ) from None
     if growing.size:
         # The observers cannot help: even true states everywhere diverge.
@@ -358,81 +355,10 @@ def _build(scenario: Scenario, scheme: str | None, phase, estimate) -> System:
             KhopWarning,
             stacklevel=3,
         )
-    return system
 
 
 def _complex(mu: complex) -> str:
     return f"{mu.real:.4g}" if abs(mu.imag) <= 1e-12 * abs(mu) else f"{mu.real:.4g}{mu.imag:+.4g}j"
-
-
-def _design(
-    structure: PairStructure, team: Team, obs, controller: TaskController, x0: np.ndarray
-) -> ObserverDesign:
-    """The observer design, the premises' bounds resolved (``"auto"`` derived in the design's
-    order: :func:`khop.control.premises.premise_bounds`)."""
-    input_bound, input_rate_bound = premise_bounds(structure, team, obs, controller, x0)
-    return design_observer(
-        structure,
-        team,
-        _array_or_value(obs.G),
-        omega=_gain(obs.omega),
-        theta=_gain(obs.theta),
-        pi=_gain(obs.pi),
-        margin=obs.margin,
-        input_bound=input_bound,
-        input_rate_bound=input_rate_bound,
-    )
-
-
-def _task_edges(ctrl, structure: PairStructure) -> dict:
-    """``make_controller``'s task keywords: generated index pairs, or the labels given."""
-    if ctrl.task is not None:  # hops <= k (checked), so the structure's hop matrix has them
-        picked = task_edges_of(structure.network, ctrl.task, structure.hops)
-        return {"task_edges": None, "task_index": picked}
-    return {"task_edges": [list(e) for e in ctrl.task_edges]}
-
-
-def _offsets(ctrl, n: int, dim: int) -> np.ndarray | None:
-    if ctrl.offsets is None:
-        return None
-    if isinstance(ctrl.offsets, OffsetsSpec):
-        # A flock's offsets are positions only: the first half of the state.
-        width = dim // 2 if second_order_law(ctrl.type, ctrl.gain) else dim
-        return offsets_of(ctrl.offsets, n, width)
-    return np.asarray(ctrl.offsets, dtype=float)
-
-
-def _initial_states(scenario: Scenario, n: int) -> np.ndarray:
-    """``x0``: drawn from ``seed`` for ``{uniform = [lo, hi]}``, else the rows given."""
-    x0, dim = scenario.agents.x0, scenario.agents.dim
-    if isinstance(x0, Uniform):
-        lo, hi = x0.uniform
-        return np.random.default_rng(scenario.seed).uniform(lo, hi, size=(n, dim))
-    return np.asarray(x0, dtype=float).reshape(n, dim)
-
-
-def _array_or_value(value):
-    return np.asarray(value, dtype=float) if isinstance(value, tuple) else value
-
-
-def _gain(value):
-    """A gain spec as :func:`khop.control.design.design_observer` takes it."""
-    if isinstance(value, tuple):
-        return list(value)
-    return dict(value) if isinstance(value, Mapping) else value
-
-
-def _matrices(spec):
-    """``[controller] feedback`` or ``damping``: a matrix for all, or a table {group = matrix}."""
-    if spec is None or not isinstance(spec, Mapping):
-        return spec
-    return dict(spec)
-
-
-def _controller_gain(gain):
-    if gain is None:
-        return 1.0
-    return msgspec.structs.asdict(gain) if isinstance(gain, FlockingGain) else gain
 
 
 def _rounded(value: float) -> str:
