@@ -188,6 +188,19 @@ class System:
             uhat=np.full((n_pairs, self.team.input_dim), float(spec.uhat0)),
         )
 
+    def initial_view(self) -> LoopState:
+        """:meth:`initial_state` for reading: its estimates as read-only broadcast views.
+
+        The same values, without ``n_pairs x N`` arrays: what the design report,
+        the recording plan and the premises read at ``t = 0``.
+        """
+        n_pairs, spec, team = self.structure.n_pairs, self.scenario.observer, self.team
+        return LoopState(
+            x=self.x0,
+            xhat=np.broadcast_to(float(spec.xhat0), (n_pairs, team.dim)),
+            uhat=np.broadcast_to(float(spec.uhat0), (n_pairs, team.input_dim)),
+        )
+
     def check_step(self) -> None:
         """Refuse a step that the chosen method cannot take stably, saying what would work.
 

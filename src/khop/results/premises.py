@@ -359,7 +359,7 @@ def _outside(z: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 def premise_box(system) -> tuple[np.ndarray, np.ndarray]:
     """The box of a system's run (:func:`khop.control.premises.state_box` of its initial state)."""
-    init = system.initial_state()
+    init = system.initial_view()
     return state_box(init.x, init.xhat, system.controller.offsets)
 
 

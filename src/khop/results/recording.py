@@ -57,7 +57,7 @@ MEASURES = ("state_error", "input_error", "objective_error", "state_scale", "inp
 _FULL = ("x", "u", "xhat", "uhat")
 
 
-def measure(system, x, u, xhat, uhat) -> dict[str, np.ndarray]:
+def measure(system, x, u, xhat, uhat, *, norms=None) -> dict[str, np.ndarray]:
     """The measures of samples, computed from their full arrays.
 
     Parameters
@@ -65,6 +65,10 @@ def measure(system, x, u, xhat, uhat) -> dict[str, np.ndarray]:
     system : System
     x, u : ndarray, shape (s, n, N)
     xhat, uhat : ndarray, shape (s, n_pairs, N)
+        Not read where ``norms`` is given.
+    norms : (ndarray, ndarray) of shape (s, n), optional
+        ``state_error`` and ``input_error`` as an engine measured them
+        (MPI ranks, each over its own blocks: the same floats).
 
     Returns
     -------
@@ -81,9 +85,12 @@ def measure(system, x, u, xhat, uhat) -> dict[str, np.ndarray]:
     kernel = kernel_choice(st.n_pairs)  # the Euler step's choice, by the pair count
     with np.errstate(over="raise", invalid="raise"):
         try:
+            state_error, input_error = norms or (
+                error_norms(st, x, xhat, kernel=kernel), error_norms(st, u, uhat, kernel=kernel)
+            )
             return {
-                "state_error": error_norms(st, x, xhat, kernel=kernel),
-                "input_error": error_norms(st, u, uhat, kernel=kernel),
+                "state_error": state_error,
+                "input_error": input_error,
                 "objective_error": system.controller.objective_error(x),
                 "state_scale": np.abs(x).max(axis=(1, 2)),
                 "input_scale": np.abs(u).max(axis=(1, 2)),
@@ -256,16 +263,25 @@ class SampleRecorder:
             layout.attrs.update(complete=0, steps=0, steps_total=plan.steps_total)
             self._nc = create_netcdf(self.path, layout, shapes, self.chunk)
 
-    def record(self, index, t, x, u, xhat, uhat) -> None:
-        """Keep one sample (see :class:`khop.results.trajectory.Recorder`)."""
+    def record(self, index, t, x, u, xhat, uhat, norms=None) -> None:
+        """Keep one sample (see :class:`khop.results.trajectory.Recorder`).
+
+        With ``norms`` (``state_error``, ``input_error``, shape (n,) each, as
+        the MPI ranks measure them over their blocks) ``xhat`` and ``uhat``
+        hold the plan's pairs only, in its order (every pair for a full plan).
+        """
         i, b, plan = self.rows, self.buffer, self.plan
         self.t[i] = t
         if plan.full:
             b["x"][i], b["u"][i], b["xhat"][i], b["uhat"][i] = x, u, xhat, uhat
         else:
             b["x"][i], b["u"][i] = x[plan.agents], u[plan.agents]
-            b["xhat"][i], b["uhat"][i] = xhat[plan.pairs], uhat[plan.pairs]
-            self._store(i, i + 1, measure(self.system, x[None], u[None], xhat[None], uhat[None]))
+            shown = (xhat, uhat) if norms is not None else (xhat[plan.pairs], uhat[plan.pairs])
+            b["xhat"][i], b["uhat"][i] = shown
+        if norms is not None or not plan.full:
+            given = None if norms is None else (norms[0][None], norms[1][None])
+            values = measure(self.system, x[None], u[None], xhat[None], uhat[None], norms=given)
+            self._store(i, i + 1, values)
         self.rows = i + 1
         if self.rows == self.chunk and self._nc is not None:
             self._flush()

@@ -237,7 +237,7 @@ def design_report(target: Scenario | System, agents=None) -> DesignReport:
     system = _system(target)
     scenario = system.scenario
     d, st = system.design, system.structure
-    init = system.initial_state()
+    init = system.initial_view()
     # Initial errors too large for floating point give no finite bound (null),
     # not warnings: the run itself refuses such a scenario.
     with np.errstate(over="ignore", invalid="ignore"):

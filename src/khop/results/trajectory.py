@@ -322,7 +322,7 @@ def plan_recording(system) -> RecordingPlan:
     if base + int(per_agent.sum()) <= limit:
         return RecordingPlan(times, total, None, None, base + int(per_agent.sum()))
     named = _named(system, out.agents or ())
-    init = system.initial_state()
+    init = system.initial_view()
     err0 = error_norms(st, init.x[None], init.xhat[None])[0]
     targets = np.flatnonzero(st.block_sizes() > 0)
     first = targets[np.argsort(-err0[targets], kind="stable")[:PRIORITY_AGENTS]]

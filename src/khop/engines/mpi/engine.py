@@ -44,7 +44,7 @@ from collections.abc import Callable
 import numpy as np
 
 from khop.engines.mpi.loop import STEP_EXCHANGES, StepLoop, StopRequest
-from khop.engines.mpi.messages import Exchange, Gather, PremiseGather
+from khop.engines.mpi.messages import Exchange, Gather, PlanGather, PremiseGather
 from khop.engines.mpi.partition import HaloController, LocalPart, check_ranks, local_part
 from khop.engines.mpi.partition import partition_agents as _partition
 from khop.engines.mpi.transport import (
@@ -66,7 +66,7 @@ from khop.results.trajectory import (
     run_length,
     step_times,
 )
-from khop.stepping.methods import METHODS
+from khop.stepping.methods import METHODS, kernel_choice
 from khop.stepping.perturbed import require_ideal
 from khop.system import System
 
@@ -74,9 +74,11 @@ __all__ = [
     "MpiRankEngine",
     "RankSetup",
     "abandon",
+    "prepare_built",
     "prepare_rank",
     "run_rank",
     "simulate_mpi",
+    "simulate_ranks",
 ]
 
 
@@ -106,6 +108,53 @@ class RankSetup:
     membership: np.ndarray
     monitor: PremiseMonitor
     premises: PremiseGather
+    pair_ptr: np.ndarray | None = None  # a run built by ranks: its block bounds (PlanGather)
+
+
+def prepare_built(build, transport: Transport) -> RankSetup:
+    """:func:`prepare_rank` for a run the ranks built each their share of
+    (:func:`khop.engines.mpi.build.build_rank`): rank 0 checks the run on its
+    :class:`~khop.system.System`, each rank lays out its own part.
+
+    Raises
+    ------
+    RankFailure
+        On every rank, when any rank failed.
+    """
+    sim, system = build.scenario.simulation, build.system
+
+    def checks():
+        _check_method(sim.method)
+        if system is not None:  # rank 0's: the others hold no System
+            require_ideal(system, "the MPI engine")
+            system.check_step()
+            check_recording(system)
+
+    agree(transport, checks)
+
+    def share() -> RankSetup:
+        part = build.part(transport.rank, transport.size)
+        exchange = Exchange(transport, part, build.team.dim)
+        loop = dataclasses.replace(
+            part.loop, controller=HaloController(part.controller, exchange, part.n_own)
+        )
+        aux = METHODS[sim.method].init(loop, sim.dt)
+        _, record_at = run_length(sim.T, sim.dt, sim.record_every)
+        monitor = monitor_for(build, record_at, part=(loop.structure, part.agents))
+        premises = PremiseGather(transport, build.membership, len(record_at))
+        return RankSetup(
+            part, loop, aux, build.initial_state(part), exchange, build.membership, monitor,
+            premises, build.pair_ptr,
+        )  # fmt: skip
+
+    return agree(transport, share)
+
+
+def _check_method(method: str) -> None:
+    if method not in STEP_EXCHANGES:
+        raise KhopInputError(
+            f"method {method!r} is not available under MPI; use one of {', '.join(STEP_EXCHANGES)}"
+        )
 
 
 def prepare_rank(system: System, transport: Transport) -> RankSetup:
@@ -120,11 +169,7 @@ def prepare_rank(system: System, transport: Transport) -> RankSetup:
 
     def checks():
         check_ranks(transport.size, system.network.n)
-        if sim.method not in STEP_EXCHANGES:
-            raise KhopInputError(
-                f"method {sim.method!r} is not available under MPI; use one of "
-                f"{', '.join(STEP_EXCHANGES)}"
-            )
+        _check_method(sim.method)
         require_ideal(system, "the MPI engine")
         system.check_step()
         check_recording(system)
@@ -190,6 +235,29 @@ def simulate_mpi(
     return None if trajectory is None else check_measurable(SimulationResult(system, trajectory))
 
 
+def simulate_ranks(
+    scenario, transport: Transport, *, progress: Callable[[int, int], None] | None = None
+) -> SimulationResult | None:
+    """Build and run ``scenario`` on every rank of ``transport``, each rank building only its
+    share (:func:`khop.engines.mpi.build.build_rank`); rank 0 gets the result.
+
+    The result's floats equal :func:`khop.simulate`'s (Euler and implicit alike); its system
+    is rank 0's :func:`~khop.engines.mpi.build.output_system`.
+
+    Raises
+    ------
+    RankFailure
+        On every rank, when any rank failed.
+    """
+    from khop.engines.mpi.build import build_rank
+
+    build = build_rank(scenario, transport)
+    setup = prepare_built(build, transport)
+    system = build.system if transport.rank == 0 else build
+    trajectory = run_rank(system, transport, setup, progress=progress)
+    return None if trajectory is None else check_measurable(SimulationResult(system, trajectory))
+
+
 def run_rank(
     system: System,
     transport: Transport,
@@ -239,14 +307,19 @@ def run_rank(
     sim, st = system.scenario.simulation, system.structure
     dim, input_dim = system.team.dim, system.team.input_dim
     membership = setup.membership
-    pairs_of = [np.flatnonzero(membership[st.target] == r) for r in range(transport.size)]
-    gather = Gather(transport, membership, pairs_of, st.n_pairs, dim, input_dim)
     total, record_at = run_length(sim.T, sim.dt, sim.record_every)
     samples = None
     if transport.rank == 0:
         times = step_times(record_at, sim.dt)
+        if recorder is None and setup.pair_ptr is not None:  # what the plan keeps, in memory
+            recorder = SampleRecorder(system, plan_recording(system))
         samples = recorder or ArrayRecorder(times, st.network.n, st.n_pairs, dim, total, input_dim)
         samples.engine_info = {"name": "mpi", "ranks": transport.size}  # in results.nc
+    if setup.pair_ptr is None:  # every rank holds the whole system
+        pairs_of = [np.flatnonzero(membership[st.target] == r) for r in range(transport.size)]
+        gather = Gather(transport, membership, pairs_of, st.n_pairs, dim, input_dim)
+    else:
+        gather = _plan_gather(transport, setup, samples, dim, input_dim)
     run = StepLoop(
         transport,
         setup.loop,
@@ -297,6 +370,19 @@ def run_rank(
         progress(total, total)
     samples.premises = premises
     return samples.close(total, wall, True)
+
+
+def _plan_gather(transport: Transport, setup: RankSetup, samples, dim: int, input_dim: int):
+    """The gather of a run built by ranks: rank 0's recording plan, told to every rank."""
+    plan = None if samples is None else samples.plan
+    recorded = transport.allgather(None if plan is None or plan.full else plan.pairs)[0]
+    n_pairs = int(setup.pair_ptr[-1])
+    if recorded is None:  # a full plan: every pair
+        recorded = np.arange(n_pairs)
+    return PlanGather(
+        transport, setup.part, setup.membership, setup.pair_ptr, np.asarray(recorded, np.intp),
+        dim, input_dim, kernel_choice(n_pairs),
+    )  # fmt: skip
 
 
 def _gather_premises(setup: RankSetup):

@@ -4,6 +4,9 @@
 one (and a failure flag, :mod:`khop.engines.mpi.engine`); :class:`Gather` brings a
 recorded sample to rank 0 in the 1-process order; :class:`PremiseGather`
 brings each rank's premise measures to rank 0 once, after the steps.
+:class:`PlanGather` is the gather of a run built by ranks
+(:mod:`khop.engines.mpi.build`): only what the recording plan keeps, and
+each rank's agents' error norms, measured over its own blocks.
 Buffers are float64 numpy arrays laid out once.
 """
 
@@ -15,9 +18,10 @@ import numpy as np
 
 from khop.engines.mpi.partition import LocalPart
 from khop.engines.mpi.transport import PeerFailure, Transport
+from khop.network.norms import error_norms
 from khop.results.premises import PremiseMeasures
 
-__all__ = ["Exchange", "Gather", "PremiseGather"]
+__all__ = ["Exchange", "Gather", "PlanGather", "PremiseGather"]
 
 
 class Exchange:
@@ -131,6 +135,77 @@ class Gather:
                 arr[rows] = self.recv[off : off + size].reshape(-1, width)
                 off += size
         return tuple(out)
+
+
+class PlanGather:
+    """A recorded sample as the recording plan keeps it, gathered to rank 0.
+
+    Each rank sends its agents' ``x`` and ``u``, the estimates ``xhat, uhat``
+    of the recorded pairs it holds, and its agents' error norms
+    ``||x~_l||, ||u~_l||`` (each a sum over ``l``'s block, which the rank
+    holds whole: the floats of one process).  Rank 0 gets ``(x, u, xhat,
+    uhat, (state_error, input_error))``: ``x, u`` of every agent, the
+    estimates of the ``recorded`` pairs in their order, the norms of every
+    agent; what :meth:`khop.results.recording.SampleRecorder.record` takes.
+
+    Parameters
+    ----------
+    transport : Transport
+    part : LocalPart
+        This rank's (its pairs' global indices ascending, its loop's structure).
+    membership : ndarray of int, shape (n,)
+    pair_ptr : ndarray of int, shape (n + 1,)
+        The run's block bounds.
+    recorded : ndarray of int
+        The recorded pairs' global indices, ascending (every pair for a full plan).
+    dim, input_dim : int
+    kernel : {"numpy", "numba"}
+        The norms' path (:func:`khop.network.norms.error_norms`).
+    """
+
+    def __init__(self, transport, part, membership, pair_ptr, recorded, dim, input_dim, kernel):
+        self.transport, self.part, self.kernel = transport, part, kernel
+        self.dim, self.input_dim = dim, input_dim
+        ranks = transport.size
+        owner = membership[np.searchsorted(pair_ptr, recorded, side="right") - 1]
+        self.mine = np.searchsorted(part.pairs, recorded[owner == transport.rank])
+        agents = np.bincount(membership, minlength=ranks)
+        held = np.bincount(owner, minlength=ranks)
+        width = dim + input_dim
+        self.counts = ((agents + held) * width + 2 * agents).astype(np.int64)
+        self.n, self.n_recorded = len(membership), len(recorded)
+        root = transport.rank == 0
+        self.recv = np.empty(int(self.counts.sum())) if root else None
+        if root:  # where each rank's rows go
+            self.agents_of = [np.flatnonzero(membership == r) for r in range(ranks)]
+            self.recorded_of = [np.flatnonzero(owner == r) for r in range(ranks)]
+
+    def __call__(self, x, u, xhat, uhat):
+        structure = self.part.loop.structure
+        state_error = error_norms(structure, x[None], xhat[None], kernel=self.kernel)[0]
+        input_error = error_norms(structure, u[None], uhat[None], kernel=self.kernel)[0]
+        parts = (x, u, xhat[self.mine], uhat[self.mine], state_error, input_error)
+        return self._collective(np.concatenate([a.ravel() for a in parts]))
+
+    def dummy(self) -> None:
+        """This rank's share as zeros (a failed rank keeps the sequence of collectives)."""
+        self._collective(np.zeros(int(self.counts[self.transport.rank])))
+
+    def _collective(self, send):
+        self.transport.gatherv(send, self.recv, self.counts)
+        if self.recv is None:
+            return None
+        n, q, dim, m = self.n, self.n_recorded, self.dim, self.input_dim
+        out = [np.empty((n, dim)), np.empty((n, m)), np.empty((q, dim)), np.empty((q, m))]
+        norms = [np.empty(n), np.empty(n)]
+        off = 0
+        for agents, held in zip(self.agents_of, self.recorded_of, strict=True):
+            for arr, rows in zip([*out, *norms], (agents, agents, held, held, agents, agents),
+                                 strict=True):  # fmt: skip
+                size = int(np.prod(arr.shape[1:], dtype=np.int64)) * len(rows)
+                arr[rows] = self.recv[off : off + size].reshape((len(rows), *arr.shape[1:]))
+                off += size
+        return (*out, tuple(norms))
 
 
 class PremiseGather:

@@ -44,6 +44,8 @@ __all__ = [
     "local_team",
     "owned_pairs",
     "partition_agents",
+    "partition_graph",
+    "share",
 ]
 
 
@@ -74,6 +76,26 @@ def block_work(structure: PairStructure) -> np.ndarray:
     return work if total < 2**30 else 1 + (work * (2**30 / total)).astype(np.int64)
 
 
+def partition_graph(network: Network, parts: int, weights: np.ndarray) -> np.ndarray:
+    """Every agent's rank among ``parts``: METIS (pymetis) on the communication graph,
+    vertices weighted by ``weights`` (shape (n,), integers), shape (n,)."""
+    n = network.n
+    check_ranks(parts, n)
+    if parts == 1:
+        return np.zeros(n, dtype=np.intp)
+    import pymetis
+
+    adj = sp.csr_array(network.adjacency)
+    adj.sort_indices()
+    xadj, adjncy = adj.indptr.astype(np.int64), adj.indices.astype(np.int64)
+    if hasattr(pymetis, "CSRAdjacency"):  # pymetis >= 2025.2; older ones take xadj, adjncy
+        graph = {"adjacency": pymetis.CSRAdjacency(adj_starts=xadj, adjacent=adjncy)}
+    else:
+        graph = {"xadj": xadj, "adjncy": adjncy}
+    _, membership = pymetis.part_graph(parts, **graph, vweights=weights)
+    return np.asarray(membership, dtype=np.intp)
+
+
 def partition_agents(structure: PairStructure, parts: int) -> np.ndarray:
     """Assign every agent to one of ``parts`` ranks: METIS (pymetis) on the communication graph.
 
@@ -86,21 +108,8 @@ def partition_agents(structure: PairStructure, parts: int) -> np.ndarray:
     ndarray of int, shape (n,)
         The rank of each agent.
     """
-    n = structure.network.n
-    check_ranks(parts, n)
-    if parts == 1:
-        return np.zeros(n, dtype=np.intp)
-    import pymetis
-
-    adj = sp.csr_array(structure.network.adjacency)
-    adj.sort_indices()
-    xadj, adjncy = adj.indptr.astype(np.int64), adj.indices.astype(np.int64)
-    if hasattr(pymetis, "CSRAdjacency"):  # pymetis >= 2025.2; older ones take xadj, adjncy
-        graph = {"adjacency": pymetis.CSRAdjacency(adj_starts=xadj, adjacent=adjncy)}
-    else:
-        graph = {"xadj": xadj, "adjncy": adjncy}
-    _, membership = pymetis.part_graph(parts, **graph, vweights=block_work(structure))
-    return np.asarray(membership, dtype=np.intp)
+    check_ranks(parts, structure.network.n)
+    return partition_graph(structure.network, parts, block_work(structure))
 
 
 def owned_pairs(structure: PairStructure, membership: np.ndarray, rank: int) -> np.ndarray:
@@ -194,15 +203,43 @@ def local_part(system: System, membership: np.ndarray, rank: int, ranks: int) ->
     Every rank holds the full system, so each one derives every other
     rank's needs itself: the halo plan takes no messages to set up.
     """
-    st, ctrl = system.structure, system.controller
-    n = st.network.n
-    agents = np.flatnonzero(membership == rank)
+    st = system.structure
     pairs = owned_pairs(st, membership, rank)
-    agent_local = np.full(n, -1, dtype=np.intp)
-    agent_local[agents] = np.arange(len(agents))
-    pair_owner = membership[st.target]
     pair_local = np.full(st.n_pairs, -1, dtype=np.intp)
     pair_local[pairs] = np.arange(len(pairs))
+    return share(
+        st, pairs, pair_local, pairs, st.target_ptr, system.controller, system.design,
+        system.team, membership, rank, ranks,
+    )  # fmt: skip
+
+
+def share(
+    st, rows, pair_local, pairs, pair_ptr, ctrl, design, team, membership, rank, ranks
+) -> LocalPart:
+    """A rank's :class:`LocalPart` from a structure that holds its blocks.
+
+    Parameters
+    ----------
+    st : PairStructure
+        The whole run's, or the rank's own (:func:`khop.engines.mpi.build.build_rank`).
+    rows : ndarray of int
+        The rank's pairs in ``st``, ascending.
+    pair_local : ndarray of int, shape (st.n_pairs,)
+        Each pair of ``st``'s local index (``-1``: not the rank's).
+    pairs : ndarray of int
+        The rank's pairs' global indices, ascending (the controller's columns).
+    pair_ptr : ndarray of int, shape (n + 1,)
+        The run's block bounds, for the target (so the rank) of a global pair.
+    ctrl, design, team
+        The whole run's controller, design and team.
+    """
+    n = st.network.n
+    agents = np.flatnonzero(membership == rank)
+    agent_local = np.full(n, -1, dtype=np.intp)
+    agent_local[agents] = np.arange(len(agents))
+
+    def pair_owner(columns):
+        return membership[np.searchsorted(pair_ptr, columns, side="right") - 1]
 
     # What each rank's controllers read that lives elsewhere (every rank computes all of it).
     true_part, est_part = sp.csr_array(ctrl.true_part), sp.csr_array(ctrl.estimate_part)
@@ -210,27 +247,32 @@ def local_part(system: System, membership: np.ndarray, rank: int, ranks: int) ->
     row_of_e = np.repeat(np.arange(n), np.diff(est_part.indptr))
     reader_x, col_x = membership[row_of_x], true_part.indices
     reader_e, col_e = membership[row_of_e], est_part.indices
+    owner_e = pair_owner(col_e)
     need_x = [np.unique(col_x[(reader_x == r) & (membership[col_x] != r)]) for r in range(ranks)]
-    need_e = [np.unique(col_e[(reader_e == r) & (pair_owner[col_e] != r)]) for r in range(ranks)]
+    need_e = [np.unique(col_e[(reader_e == r) & (owner_e != r)]) for r in range(ranks)]
     send_agents = tuple(agent_local[need[membership[need] == rank]] for need in need_x)
-    send_pairs = tuple(pair_local[need[pair_owner[need] == rank]] for need in need_e)
+    send_pairs = tuple(np.searchsorted(pairs, need[pair_owner(need) == rank]) for need in need_e)
     recv_agents = tuple(need_x[rank][membership[need_x[rank]] == s] for s in range(ranks))
-    recv_pairs = tuple(need_e[rank][pair_owner[need_e[rank]] == s] for s in range(ranks))
+    recv_pairs = tuple(need_e[rank][pair_owner(need_e[rank]) == s] for s in range(ranks))
     halo_x, halo_e = np.concatenate(recv_agents), np.concatenate(recv_pairs)
     x_ext = agent_local.copy()
     x_ext[halo_x] = len(agents) + np.arange(len(halo_x))
-    est_own = np.unique(col_e[reader_e == rank])
-    est_own = est_own[pair_owner[est_own] == rank]
-    e_ext = np.full(st.n_pairs, -1, dtype=np.intp)
-    e_ext[est_own] = np.arange(len(est_own))
-    e_ext[halo_e] = len(est_own) + np.arange(len(halo_e))
+    est_own = np.unique(col_e[(reader_e == rank) & (owner_e == rank)])
+    # e_ext: [own estimates read here; the halo's], as a lookup over the columns read (no
+    # array over every pair of the run).
+    e_ext = _Lookup(np.concatenate([est_own, halo_e]))
     n_ext = len(agents) + len(halo_x)
     controller = _local_controller(ctrl, agents, n_ext, x_ext, e_ext, len(est_own) + len(halo_e))
 
-    structure = _local_structure(st, agents, pairs, agent_local, pair_local)
-    g = system.loop.gains
-    gains = ObserverGains(G=g.G, omega=g.omega[pairs], theta=g.theta[pairs], pi=g.pi[pairs])
-    loop = ClosedLoop(structure, local_team(system.team, agents), controller, gains)
+    structure = _local_structure(st, agents, rows, agent_local, pair_local)
+    local_targets = agents[structure.target]
+    gains = ObserverGains(
+        G=design.G,
+        omega=design.omega[local_targets][:, None],
+        theta=design.theta[local_targets][:, None],
+        pi=design.pi[local_targets][:, None],
+    )
+    loop = ClosedLoop(structure, local_team(team, agents), controller, gains)
     return LocalPart(
         rank=rank,
         ranks=ranks,
@@ -238,12 +280,27 @@ def local_part(system: System, membership: np.ndarray, rank: int, ranks: int) ->
         pairs=pairs,
         loop=loop,
         controller=controller,
-        est_own=pair_local[est_own],
+        est_own=np.searchsorted(pairs, est_own),
         send_agents=send_agents,
         send_pairs=send_pairs,
         recv_agents=recv_agents,
         recv_pairs=recv_pairs,
     )
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _Lookup:
+    """``keys[m] -> m`` as an index map (``lookup[keys]``), -1 for a key not held."""
+
+    keys: np.ndarray
+
+    def __getitem__(self, asked: np.ndarray) -> np.ndarray:
+        order = np.argsort(self.keys, kind="stable")
+        sorted_keys = self.keys[order]
+        at = np.minimum(np.searchsorted(sorted_keys, asked), max(len(sorted_keys) - 1, 0))
+        if not len(sorted_keys):
+            return np.full(len(asked), -1, dtype=np.intp)
+        return np.where(sorted_keys[at] == asked, order[at], -1).astype(np.intp)
 
 
 def _rows(matrix: sp.csr_array, rows: np.ndarray, column_map: np.ndarray, shape) -> sp.csr_array:
