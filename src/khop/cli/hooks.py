@@ -20,6 +20,9 @@ class CliHooks:
         ``load(path_or_name) -> Scenario``.
     build : callable
         ``build(scenario) -> System`` (the engine checks its step and memory).
+    build_share : callable
+        ``build_share(scenario, transport) -> RankBuild``: an MPI rank's share
+        (:func:`khop.engines.mpi.build.build_rank`), every rank at once.
     output_folder : callable
         ``output_folder(scenario) -> Path``, checked (rank 0 only).
     output_path : callable
@@ -39,6 +42,7 @@ class CliHooks:
     progress: Callable
     finish: Callable
     shows_progress: bool = False
+    build_share: Callable | None = None
 
 
 def launcher_rank() -> str:

@@ -65,6 +65,22 @@ def _build(scenario, args):
     return system
 
 
+def _build_share(scenario, transport, args):
+    """This MPI rank's share of the scenario (:func:`khop.engines.mpi.build.build_rank`),
+    rank 0 showing the set-up's phases as :func:`_build` does."""
+    from khop.cli.terminal import SetupProgress
+    from khop.engines.mpi.build import build_rank
+
+    shown = _shows_progress(args) and transport.rank == 0
+    with SetupProgress(enabled=shown, label=scenario.name) as phase:
+        built = build_rank(scenario, transport, phase=phase)
+    if getattr(args, "animate", False) and built.system is not None:
+        from khop.plotting.animation import position_components
+
+        position_components(built.team)
+    return built
+
+
 #: A run from this many pairs says, before its set-up's pair-sized phases, the memory it
 #: will need and the bytes it will write (smaller runs take a blink and a few MiB).
 SAY_ESTIMATE_PAIRS = 20_000
@@ -155,6 +171,7 @@ def _hooks(args):
     return CliHooks(
         load=_load,
         build=lambda scenario: _build(scenario, args),
+        build_share=lambda scenario, transport: _build_share(scenario, transport, args),
         output_folder=lambda scenario: _output_folder(args, scenario),
         output_path=lambda scenario: _output_path(args, scenario),
         progress=lambda label: _progress_for(args, label),

@@ -3,8 +3,9 @@
 ``khop run S --ranks R`` starts ``mpiexec -n R <python> -m khop run S --engine
 mpi ...`` with the ``mpiexec`` installed beside the running Python (the
 mpich wheel puts it there) and returns its exit status.  Under
-``mpiexec``, every rank loads and builds the scenario, and rank 0 alone
-checks the output folder, prints and writes; every failure is agreed on
+``mpiexec``, every rank loads the scenario and builds its own share of it
+(:mod:`khop.engines.mpi.build`), and rank 0 alone checks the output
+folder, prints and writes; every failure is agreed on
 (:mod:`khop.engines.mpi.transport`), so rank 0 prints one line and the other ranks
 stay silent.
 """
@@ -242,7 +243,7 @@ def _run_rank(args, hooks: CliHooks, transport) -> int:
     from khop.engines.mpi.engine import (
         MpiRankEngine,
         abandon,
-        prepare_rank,
+        prepare_built,
         run_rank,
     )
     from khop.engines.run import run_to_folder
@@ -259,19 +260,20 @@ def _run_rank(args, hooks: CliHooks, transport) -> int:
 
     def prepare():
         scenario = hooks.load(args.scenario)
-        system = hooks.build(scenario)
-        return system, hooks.output_folder(scenario) if root else None
+        return scenario, hooks.output_folder(scenario) if root else None
 
-    system, out = agree(transport, prepare)
-    setup = prepare_rank(system, transport)
-    if root:  # once the run is known to go ahead
-        _warn_small(system.structure.n_pairs, transport.size)
+    scenario, out = agree(transport, prepare)
+    built = hooks.build_share(scenario, transport)  # each rank its own blocks (agreed inside)
+    setup = prepare_built(built, transport)
     if not root:
-        run_rank(system, transport, setup)
+        run_rank(built, transport, setup)
         return 0
+    system = built.system
+    _warn_small(system.structure.n_pairs, transport.size)  # once the run is known to go ahead
     from khop.engines.mpi.loop import StopRequest
 
     engine = MpiRankEngine(transport, setup, StopRequest())
+    del setup, built  # the engine holds the steps' share, and lets it go after the run
     _hand_signals_to(engine.stop)
     try:
         with hooks.progress(system.scenario.name) as progress:  # streamed, as khop run does
@@ -287,7 +289,7 @@ def _run_rank(args, hooks: CliHooks, transport) -> int:
         raise
     except BaseException as exc:
         if not engine.started:  # the other ranks wait in the first step: they must hear of it
-            abandon(transport, setup, exc)
+            abandon(transport, engine.setup, exc)
         raise
     _ignore_signals()  # the folder is in place: nothing left to stop (the launcher says so)
     with complete_in(out):

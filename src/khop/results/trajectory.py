@@ -37,6 +37,7 @@ from khop.stepping.budget import (
     run_length,
     run_memory,
 )
+from khop.stepping.methods import kernel_choice
 
 __all__ = [
     "FLOAT_BYTES",
@@ -323,7 +324,9 @@ def plan_recording(system) -> RecordingPlan:
         return RecordingPlan(times, total, None, None, base + int(per_agent.sum()))
     named = _named(system, out.agents or ())
     init = system.initial_view()
-    err0 = error_norms(st, init.x[None], init.xhat[None])[0]
+    # The step's path by the pair count (the same floats): the compiled one forms no
+    # n_pairs x N temporaries.
+    err0 = error_norms(st, init.x[None], init.xhat[None], kernel=kernel_choice(st.n_pairs))[0]
     targets = np.flatnonzero(st.block_sizes() > 0)
     first = targets[np.argsort(-err0[targets], kind="stable")[:PRIORITY_AGENTS]]
     order = np.concatenate([first, np.random.default_rng(0).permutation(n)])
@@ -345,7 +348,8 @@ def plan_recording(system) -> RecordingPlan:
 
 
 def _named(system, labels) -> np.ndarray:
-    index = {lab: i for i, lab in enumerate(system.network.labels)}
+    wanted = set(labels)
+    index = {lab: i for i, lab in enumerate(system.network.labels) if lab in wanted}
     missing = [lab for lab in labels if lab not in index]
     if missing:
         raise KhopInputError(

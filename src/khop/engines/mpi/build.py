@@ -32,34 +32,33 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse import csgraph
 
 from khop.control.controllers import TaskController
-from khop.control.design import ObserverDesign, bound_warnings, design_observer
-from khop.control.from_scenario import (
-    controller_of,
-    design_arguments,
-    guarded_design,
-    initial_states,
-)
+from khop.control.design import ObserverDesign
+from khop.control.from_scenario import controller_of, guarded_design, initial_states
 from khop.control.observer import ObserverGains
-from khop.control.premises import premise_bounds
-from khop.control.task_edges import task_edge_ends
 from khop.control.team_spec import team_from_spec
+from khop.engines.mpi.global_parts import (
+    Blocks,
+    TaskView,
+    gathered,
+    shared_design,
+    task_ends,
+    task_view,
+)
 from khop.engines.mpi.partition import LocalPart, check_ranks, partition_graph, share
 from khop.engines.mpi.transport import Transport, agree
 from khop.errors import KhopInputError, KhopWarning
-from khop.network.generators import Network, unique_pairs
+from khop.network.generators import Network
 from khop.network.graph import PairStructure, pair_structure
-from khop.network.pairs import InnovationTerms, PhaseClock, entries
-from khop.network.tasks import keys_at, refuse_lonely, task_candidates, task_picks
+from khop.network.pairs import InnovationTerms, PhaseClock
 from khop.scenario.spec import Scenario
 from khop.stepping.budget import machine_memory, pair_count_check
 from khop.stepping.methods import ClosedLoop, LoopState
 from khop.stepping.perturbed import perturbations_of
 from khop.system import System, check_plant, network_of, replace_cached, warn_beyond_diameter
 
-__all__ = ["RankBuild", "TaskView", "agent_weights", "build_rank"]
+__all__ = ["RankBuild", "TaskView", "agent_weights", "build_rank", "output_system"]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -68,9 +67,12 @@ class RankBuild:
 
     Attributes
     ----------
-    own : PairStructure
+    network : Network
+        The communication graph.
+    own : PairStructure or None
         The rank's target blocks (every other block empty), global agent
-        indices, its own pair indices (ascending global order).
+        indices, its own pair indices (ascending global order); None once
+        :meth:`part` has made the rank's part of it.
     pairs : ndarray of int, shape (own.n_pairs,)
         The global index of each of its pairs.
     pair_ptr : ndarray of int, shape (n + 1,)
@@ -89,7 +91,8 @@ class RankBuild:
     """
 
     scenario: Scenario
-    own: PairStructure
+    network: Network
+    own: PairStructure | None
     pairs: np.ndarray
     pair_ptr: np.ndarray
     membership: np.ndarray
@@ -101,9 +104,9 @@ class RankBuild:
     setup_seconds: tuple[tuple[str, float], ...] = ()
 
     @property
-    def structure(self) -> _Blocks:
+    def structure(self) -> Blocks:
         """The run's blocks (bounds and extreme eigenvalues), as the premises read them."""
-        return _Blocks(self.own.network, self.pair_ptr, self.design.eig_min, self.design.eig_max)
+        return Blocks(self.network, self.pair_ptr, self.design.eig_min, self.design.eig_max)
 
     def initial_view(self) -> LoopState:
         """The run's initial state for reading (:meth:`khop.system.System.initial_view`)."""
@@ -116,11 +119,16 @@ class RankBuild:
 
     def part(self, rank: int, ranks: int) -> LocalPart:
         """This rank's :class:`~khop.engines.mpi.partition.LocalPart` (its blocks, in local
-        indices, and the halo plan)."""
-        rows = np.arange(self.own.n_pairs)
+        indices, and the halo plan), made once: it takes :attr:`own`'s arrays as they are
+        (no second copy of the blocks), and :attr:`own` is None after."""
+        own = self.own
+        if own is None:
+            raise RuntimeError("RankBuild.part() was called already: its blocks are spent")
+        object.__setattr__(self, "own", None)  # the part holds what the steps need of it
+        rows = np.arange(own.n_pairs)
         return share(
-            self.own, rows, rows, self.pairs, self.pair_ptr, self.controller, self.design,
-            self.team, self.membership, rank, ranks,
+            own, rows, rows, self.pairs, self.pair_ptr, self.controller, self.design,
+            self.team, self.membership, rank, ranks, own_blocks=True,
         )  # fmt: skip
 
     def initial_state(self, part: LocalPart) -> LoopState:
@@ -131,30 +139,6 @@ class RankBuild:
             xhat=np.full((len(part.pairs), team.dim), float(spec.xhat0)),
             uhat=np.full((len(part.pairs), team.input_dim), float(spec.uhat0)),
         )
-
-
-@dataclass(frozen=True, slots=True, eq=False)
-class TaskView:
-    """The pair facts a controller reads for its task edges, answered by the edges' owners.
-
-    Stands for a :class:`~khop.network.graph.PairStructure` in
-    :func:`khop.control.controllers.make_controller`: ``hops`` and
-    ``pair_of`` hold the task edges' entries only (both orientations), with
-    global pair indices, and ``n_pairs`` is the run's.
-    """
-
-    network: Network
-    k: int
-    hops: sp.csr_array
-    pair_of: sp.csr_array
-    n_pairs: int
-
-    def distance(self, i: int, j: int) -> int:
-        """``d(i, j)``: the hop matrix's entry, else a breadth-first search."""
-        d = int(entries(self.hops, [i], [j])[0])
-        if d or i == j:
-            return d
-        return int(csgraph.shortest_path(self.network.adjacency, unweighted=True, indices=i)[j])
 
 
 def agent_weights(network: Network) -> np.ndarray:
@@ -240,18 +224,16 @@ def _build(scenario: Scenario, transport: Transport, phase, scheme) -> RankBuild
         )  # fmt: skip
 
     own = _within(scenario, transport, blocks)
-    sizes = _gathered(transport, membership, [np.diff(own.target_ptr)[agents]])[0]
+    sizes = gathered(transport, membership, [np.diff(own.target_ptr)[agents]])[0]
     pair_ptr = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)
     own_sizes = np.diff(own.target_ptr)[agents]
-    pairs = np.repeat(pair_ptr[agents] - own.target_ptr[agents], own_sizes) + np.arange(
-        own.n_pairs
-    )
+    pairs = np.repeat(pair_ptr[agents] - own.target_ptr[agents], own_sizes) + np.arange(own.n_pairs)
     farthest = max(transport.allgather(int(own.hops.data.max(initial=0))))
     warn_beyond_diameter(farthest, n, net.k)
 
     phase("controller")
-    ends = _within(scenario, transport, lambda: _task_ends(scenario, own, membership, transport))
-    view = _task_view(own, ends, membership, pairs, int(pair_ptr[-1]), transport)
+    ends = _within(scenario, transport, lambda: task_ends(scenario, own, membership, transport))
+    view = task_view(own, ends, membership, pairs, int(pair_ptr[-1]), transport)
     controller = _within(
         scenario, transport,
         lambda: controller_of(scenario, view, team, {"task_edges": None, "task_index": ends}),
@@ -262,7 +244,7 @@ def _build(scenario: Scenario, transport: Transport, phase, scheme) -> RankBuild
     design = _within(
         scenario, transport,
         lambda: guarded_design(
-            scenario, lambda: _design(own, team, obs, controller, x0, membership, transport)
+            scenario, lambda: shared_design(own, team, obs, controller, x0, membership, transport)
         ),
     )  # fmt: skip
     for message in design.warnings:
@@ -279,118 +261,8 @@ def _build(scenario: Scenario, transport: Transport, phase, scheme) -> RankBuild
         _gather_estimators(transport, own, membership, pair_ptr)  # rank 0 keeps the pair index
         _within(scenario, transport, lambda: None)
     return RankBuild(
-        scenario, own, pairs, pair_ptr, membership, team, controller, design, x0, system
+        scenario, network, own, pairs, pair_ptr, membership, team, controller, design, x0, system
     )
-
-
-def _gathered(transport: Transport, membership: np.ndarray, arrays: list) -> list[np.ndarray]:
-    """Per-agent arrays, each given as this rank's agents' rows, whole on every rank (floats)."""
-    mine = np.stack([np.asarray(a, dtype=float) for a in arrays])
-    out = [np.empty(len(membership)) for _ in arrays]
-    for r, part in enumerate(transport.allgather(mine)):
-        rows = np.flatnonzero(membership == r)
-        for value, column in zip(out, part, strict=True):
-            value[rows] = column
-    return out
-
-
-def _task_ends(scenario: Scenario, own: PairStructure, membership, transport) -> np.ndarray:
-    """The task edges as index pairs ``i < j``, sorted and unique, the same on every rank.
-
-    Generated picks: every rank picks for its own rows, drawing their keys
-    at their places in the one stream over every agent's candidates.
-    """
-    ctrl, network = scenario.controller, own.network
-    if ctrl.task is None:
-        ends = task_edge_ends(network, ctrl.task_edges)
-        return unique_pairs(ends[:, 0], ends[:, 1], network.n) if len(ends) else ends
-    rows, cols, partners = task_candidates(network, ctrl.task, own.hops)
-    counts = _gathered(transport, membership, [partners[membership == transport.rank]])[0]
-    counts = counts.astype(np.int64)
-    refuse_lonely(network, ctrl.task, np.flatnonzero(counts == 0))
-    starts = np.concatenate([[0], np.cumsum(counts)])
-    mine = np.repeat(starts[:-1] - np.concatenate([[0], np.cumsum(partners)])[:-1], partners)
-    key = keys_at(ctrl.task.seed, mine + np.arange(len(rows)))
-    picked = np.stack(task_picks(rows, cols, partners, key, ctrl.task.per_agent), axis=1)
-    every = np.concatenate(transport.allgather(picked.astype(np.int64)))
-    return unique_pairs(every[:, 0], every[:, 1], network.n)
-
-
-def _task_view(own, ends, membership, pairs, n_pairs, transport) -> TaskView:
-    """Each task edge's distance and (both ways) pair index, from its target's owner."""
-    network, n = own.network, own.network.n
-    rows = np.concatenate([ends[:, 0], ends[:, 1]]).astype(np.intp)
-    cols = np.concatenate([ends[:, 1], ends[:, 0]]).astype(np.intp)
-    asked = np.flatnonzero(membership[cols] == transport.rank)  # row cols[m] is this rank's
-    distance = entries(own.hops, cols[asked], rows[asked]).astype(np.int64)  # d is symmetric
-    local = entries(own.pair_of, rows[asked], cols[asked]).astype(np.int64)
-    index = np.where(local > 0, pairs[np.maximum(local - 1, 0)] + 1, 0)
-    answers = transport.allgather(np.stack([asked, distance, index]))
-    d, p = np.zeros(len(rows), np.int64), np.zeros(len(rows), np.int64)
-    for at, dist, idx in answers:
-        d[at], p[at] = dist, idx
-    hops = sp.csr_array((d[d > 0].astype(np.int8), (rows[d > 0], cols[d > 0])), shape=(n, n))
-    pair_of = sp.csr_array((p[p > 0], (rows[p > 0], cols[p > 0])), shape=(n, n))
-    return TaskView(network, own.k, hops, pair_of, n_pairs)
-
-
-def _design(own, team, obs, controller, x0, membership, transport) -> ObserverDesign:
-    """The design of the rank's targets, then gathered whole (module docstring)."""
-    input_bound, rate = premise_bounds(own, team, obs, controller, x0)
-    arguments = design_arguments(obs)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", KhopWarning)  # worded over the whole team below
-        if callable(rate):  # "auto": d_udot,i reads its partners' gains, on other ranks too
-            first = design_observer(own, team, **arguments, input_bound=input_bound)
-            omega, theta, bound, error0, lmin, lmax, size = _gathered(
-                transport, membership,
-                [a[membership == transport.rank] for a in (
-                    first.omega, first.theta, np.broadcast_to(rate.keywords["input_bound"],
-                                                              (len(membership),)),
-                    rate.keywords["state_error0"], own.eig_min, own.eig_max, own.block_sizes(),
-                )],
-            )  # fmt: skip
-            whole = _Blocks(own.network, np.concatenate([[0], np.cumsum(size)]), lmin, lmax)
-            rate = rate.func(
-                whole, *rate.args[1:], input_bound=bound, state_error0=error0,
-                omega=omega, theta=theta, G=first.G,
-            )  # fmt: skip
-        design = design_observer(
-            own, team, **arguments, input_bound=input_bound, input_rate_bound=rate
-        )
-    per_target = [  # the (n,) arrays; G, the scalars and the warnings are every rank's
-        f.name for f in dataclasses.fields(design)
-        if np.shape(getattr(design, f.name)) == (len(membership),)
-        and isinstance(getattr(design, f.name), np.ndarray)
-    ]  # fmt: skip
-    mine = membership == transport.rank
-    values = _gathered(transport, membership, [getattr(design, name)[mine] for name in per_target])
-    merged = dict(zip(per_target, values, strict=True))
-    merged["block_size"] = merged["block_size"].astype(design.block_size.dtype)
-    per = merged["euler_dt_max_per_target"]
-    merged["euler_dt_max"] = float(np.min(per, initial=np.inf))
-    whole = dataclasses.replace(design, **merged)
-    return dataclasses.replace(whole, warnings=bound_warnings(whole, own.network.labels))
-
-
-@dataclass(frozen=True, slots=True, eq=False)
-class _Blocks:
-    """The run's blocks as ``auto_input_rate_bound`` reads them: sizes and extreme eigenvalues."""
-
-    network: Network
-    target_ptr: np.ndarray
-    eig_min: np.ndarray
-    eig_max: np.ndarray
-
-    def block_sizes(self) -> np.ndarray:
-        return np.diff(self.target_ptr)
-
-    def target_of(self, pairs: np.ndarray) -> np.ndarray:
-        return np.searchsorted(self.target_ptr, pairs, side="right") - 1
-
-    @property
-    def n_pairs(self) -> int:
-        return int(self.target_ptr[-1])
 
 
 def output_system(
@@ -406,7 +278,7 @@ def output_system(
     """
     estimator = _gather_estimators(transport, own, membership, pair_ptr)
     n = own.network.n
-    target = np.repeat(np.arange(n, dtype=np.intp), np.diff(pair_ptr))
+    target = np.repeat(np.arange(n, dtype=estimator.dtype), np.diff(pair_ptr))
     empty_int = np.zeros(0, dtype=np.intp)
     index = PairStructure(
         network=own.network,
@@ -445,7 +317,9 @@ def _gather_estimators(transport, own, membership, pair_ptr) -> np.ndarray | Non
     transport.gatherv(own.estimator.astype(float), received, counts.astype(np.int64))
     if not root:
         return None
-    estimator, off = np.empty(int(pair_ptr[-1]), dtype=np.intp), 0
+    # Half the bytes where agents' indices fit (all but 2^31 agents and more).
+    narrow = np.int32 if len(membership) < 2**31 else np.intp
+    estimator, off = np.empty(int(pair_ptr[-1]), dtype=narrow), 0
     for r, count in enumerate(counts.astype(np.int64)):
         at = np.flatnonzero(membership == r)
         estimator[_ranges(pair_ptr[at], pair_ptr[at + 1])] = received[off : off + count]

@@ -411,7 +411,7 @@ class MpiRankEngine:
     """
 
     transport: Transport
-    setup: RankSetup
+    setup: RankSetup | None  # None once run() took it
     stop: StopRequest | None = None
     started: bool = False  # whether run() was entered: the others then hear of a failure
     name: str = "mpi"
@@ -421,9 +421,12 @@ class MpiRankEngine:
 
     def run(self, system: System, recorder, progress=None):
         self.started = True
+        # The steps' arrays go with the run: the summary, the report and the figures
+        # that follow on rank 0 read none of them.
+        setup, self.setup = self.setup, None
         try:
             return run_rank(
-                system, self.transport, self.setup, recorder=recorder, progress=progress,
+                system, self.transport, setup, recorder=recorder, progress=progress,
                 stop=self.stop,
             )  # fmt: skip
         except RankFailure as failure:

@@ -19,7 +19,6 @@ rows equal the 1-process rows bit for bit.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,9 +28,9 @@ from khop.control.controllers import TaskController
 from khop.control.input_gains import TeamGains
 from khop.control.observer import ObserverGains
 from khop.control.team import Team
+from khop.engines.mpi.local_structure import local_structure, rows_of
 from khop.errors import KhopInputError
 from khop.network.graph import Network, PairStructure
-from khop.network.pairs import InnovationTerms
 from khop.stepping.methods import ClosedLoop, LoopState
 from khop.system import System
 
@@ -214,7 +213,19 @@ def local_part(system: System, membership: np.ndarray, rank: int, ranks: int) ->
 
 
 def share(
-    st, rows, pair_local, pairs, pair_ptr, ctrl, design, team, membership, rank, ranks
+    st,
+    rows,
+    pair_local,
+    pairs,
+    pair_ptr,
+    ctrl,
+    design,
+    team,
+    membership,
+    rank,
+    ranks,
+    *,
+    own_blocks: bool = False,
 ) -> LocalPart:
     """A rank's :class:`LocalPart` from a structure that holds its blocks.
 
@@ -232,6 +243,8 @@ def share(
         The run's block bounds, for the target (so the rank) of a global pair.
     ctrl, design, team
         The whole run's controller, design and team.
+    own_blocks : bool
+        ``st`` holds the rank's blocks alone, and is spent (:func:`_local_structure`).
     """
     n = st.network.n
     agents = np.flatnonzero(membership == rank)
@@ -264,7 +277,7 @@ def share(
     n_ext = len(agents) + len(halo_x)
     controller = _local_controller(ctrl, agents, n_ext, x_ext, e_ext, len(est_own) + len(halo_e))
 
-    structure = _local_structure(st, agents, rows, agent_local, pair_local)
+    structure = local_structure(st, agents, rows, agent_local, pair_local, own_blocks=own_blocks)
     local_targets = agents[structure.target]
     gains = ObserverGains(
         G=design.G,
@@ -303,23 +316,6 @@ class _Lookup:
         return np.where(sorted_keys[at] == asked, order[at], -1).astype(np.intp)
 
 
-def _rows(matrix: sp.csr_array, rows: np.ndarray, column_map: np.ndarray, shape) -> sp.csr_array:
-    """``matrix[rows]`` with columns relabelled, entries in their stored order.
-
-    Keeping the storage order keeps each row's summation order in a product,
-    so a row's result is the 1-process one bit for bit.
-    """
-    starts, stops = matrix.indptr[rows], matrix.indptr[rows + 1]
-    length = stops - starts
-    take = np.repeat(starts - np.cumsum(length) + length, length) + np.arange(length.sum())
-    indptr = np.zeros(shape[0] + 1, dtype=np.intp)
-    indptr[1 : len(rows) + 1] = np.cumsum(length)
-    indptr[len(rows) + 1 :] = indptr[len(rows)]
-    indices = column_map[matrix.indices[take]]
-    assert not len(indices) or indices.min() >= 0, "a controller reads a row not in the halo"
-    return sp.csr_array((matrix.data[take], indices.astype(np.intp), indptr), shape=shape)
-
-
 def local_team(team: Team, agents: np.ndarray) -> Team:
     """The team of a rank's agents, local agent ``a`` being global ``agents[a]``.
 
@@ -351,83 +347,11 @@ def _local_controller(ctrl, agents, n_ext, x_ext, e_ext, n_est) -> TaskControlle
         task_edges=ctrl.task_edges,
         feedback=ctrl.feedback,
         damping=ctrl.damping,
-        true_part=_rows(sp.csr_array(ctrl.true_part), agents, x_ext, (n_ext, n_ext)),
-        estimate_part=_rows(sp.csr_array(ctrl.estimate_part), agents, e_ext, (n_ext, n_est)),
+        true_part=rows_of(sp.csr_array(ctrl.true_part), agents, x_ext, (n_ext, n_ext)),
+        estimate_part=rows_of(sp.csr_array(ctrl.estimate_part), agents, e_ext, (n_ext, n_est)),
         adjacency=sp.csr_array((n_ext, n_ext)),  # the centralised law is not served here
         degree=degree,
         bias=bias,
         offsets=offsets,
         input_gains=input_gains,
     )
-
-
-def _local_terms(terms: InnovationTerms, own: np.ndarray, pair_local, agent_local, n_pairs):
-    """The owned pairs' innovation terms, each pair's sources in its own order.
-
-    The global layout filtered to the owned pairs stays sorted by descending
-    term count (ties by pair index), as :func:`khop.network.pairs.innovation_terms`
-    lays it out, and a pair's sources are all in its own target's block.
-    """
-    n_local = int(own.sum())
-    kept = own[terms.order]
-    order = pair_local[terms.order[kept]]
-    position = np.empty(n_local, dtype=np.intp)
-    position[order] = np.arange(n_local)
-    before = np.concatenate([[0], np.cumsum(kept)])
-    counts = before[terms.counts]
-    counts = counts[counts > 0].astype(np.intp)
-    rank_of = np.repeat(np.arange(len(terms.counts)), terms.counts)
-    column = np.arange(len(terms.source)) - terms.offsets[rank_of]
-    src = terms.source[kept[column]]
-    is_estimate = src < n_pairs
-    local_src = np.where(
-        is_estimate,
-        pair_local[np.where(is_estimate, src, 0)],
-        n_local + agent_local[np.where(is_estimate, 0, src - n_pairs)],
-    )
-    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.intp)
-    return InnovationTerms(order, position, counts, local_src.astype(np.intp), offsets)
-
-
-def _local_structure(st: PairStructure, agents, pairs, agent_local, pair_local) -> PairStructure:
-    """The rank's target blocks as a pair structure over its own agents (a view for stepping).
-
-    ``estimator`` keeps global agent indices (estimators may live on other
-    ranks); ``pair_of`` is empty.  What the steps read (``terms``,
-    ``target``, ``target_ptr``, ``M``, the gains' layout) is local and exact.
-    """
-    net = st.network
-    adjacency = sp.csr_array(net.adjacency[agents][:, agents])
-    upper = sp.triu(adjacency, k=1).tocoo()
-    network = Network(
-        tuple(net.labels[i] for i in agents),
-        np.stack([upper.row, upper.col], axis=1).astype(np.intp).reshape(-1, 2),
-        adjacency,
-    )
-    own = np.zeros(st.n_pairs, dtype=bool)
-    own[pairs] = True
-    n_own = len(agents)
-    sizes = np.diff(st.target_ptr)[agents]
-    fields = {
-        "network": network,
-        "hops": sp.csr_array(st.hops[agents][:, agents]),
-        "target": agent_local[st.target[pairs]],
-        "target_ptr": np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp),
-        "M": _rows(st.M, pairs, pair_local, (len(pairs), len(pairs))),
-        "pair_of": sp.csr_array((n_own, n_own), dtype=np.intp),
-        "terms": _local_terms(st.terms, own, pair_local, agent_local, st.n_pairs),
-    }
-    for f in dataclasses.fields(PairStructure):
-        if not f.init or f.name in fields:
-            continue
-        value = getattr(st, f.name)
-        # Per-pair and per-agent arrays (estimator, pin, the spectra) keep the rank's rows;
-        # whole blocks are kept, so per-block layouts stay valid.
-        if isinstance(value, np.ndarray) and value.shape[:1] == (st.n_pairs,):
-            value = value[pairs]
-        elif isinstance(value, np.ndarray) and value.shape[:1] == (net.n,):
-            value = value[agents]
-        elif isinstance(value, (np.ndarray, sp.sparray)):
-            raise TypeError(f"PairStructure.{f.name}: no rule to split it between ranks")
-        fields[f.name] = value
-    return PairStructure(**fields)
