@@ -201,7 +201,9 @@ def test_dict_and_attribute_reading_agree(paper_run):
     first = summary["agents"][0]
     assert isinstance(first, dict) and first["label"] == summary.agents[0].label == 1
     assert summary["warnings"] == list(summary.warnings)
-    assert summary["engine"] == {"name": "local"} and summary.engine.name == "local"
+    setup = sum(seconds for _, seconds in paper_run.system.setup_seconds)  # build_system's
+    assert summary["engine"] == {"name": "local", "setup_s": setup}
+    assert summary.engine.name == "local"
     assert summary.keys() == list(json.loads(json.dumps(summary.to_dict())))
     assert dict(summary.items()) == summary.to_dict()
     assert "T_scenario" not in summary and summary.get("T_scenario", "absent") == "absent"

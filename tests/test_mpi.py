@@ -182,7 +182,7 @@ def test_ranks_on_threads_equal_one_process(small, monkeypatch, method, ranks, s
     got, want = results[0].summary().to_dict(), ref.summary().to_dict()
     got.pop("wall_time"), want.pop("wall_time")
     assert got.pop("engine") == {"name": "mpi", "ranks": ranks}
-    assert want.pop("engine") == {"name": "local"}
+    assert want.pop("engine")["name"] == "local"
     assert same_numbers(got, want, tol=0.0 if method == "euler" else 1e-9)
 
 
@@ -368,16 +368,18 @@ def test_2000_agents_on_2_ranks_equal_one_process(tmp_path):
         ref = khop.simulate(khop.load_scenario(path))
     assert ref.system.network.n > 1900 and ref.trajectory.t.size > 3
     ds, want = xr.load_dataset(tmp_path / "out" / "results.nc"), ref.to_xarray()
+    # Each rank built only its share (Euler): every recorded array bit for bit.
     for name in ("time", "x", "u", "xhat", "uhat", "state_error", "input_error"):
-        np.testing.assert_allclose(
-            ds[name].values, want[name].values, rtol=0, atol=1e-12, err_msg=name
-        )
+        assert np.array_equal(ds[name].values, want[name].values), name
     summary = json.loads(done.stdout)
     expected = ref.summary()
-    for key in ("objective_error_final", "steps", "agents"):
+    for key in ("objective_error_final", "steps", "agents", "warnings"):
         assert summary[key] == expected[key]
     assert ds.attrs["engine"] == "mpi" and want.attrs["engine"] == "local"
-    assert summary["engine"] == {"name": "mpi", "ranks": 2}
+    engine = summary["engine"]
+    assert (engine["name"], engine["ranks"]) == ("mpi", 2)
+    assert sum(engine["rank_pairs"]) == ref.system.structure.n_pairs  # each pair on one rank
+    assert len(engine["rank_setup_s"]) == 2 and min(engine["rank_setup_s"]) > 0
 
 
 @needs_mpiexec

@@ -263,8 +263,9 @@ def _run_rank(args, hooks: CliHooks, transport) -> int:
         return scenario, hooks.output_folder(scenario) if root else None
 
     scenario, out = agree(transport, prepare)
+    started = time.perf_counter()
     built = hooks.build_share(scenario, transport)  # each rank its own blocks (agreed inside)
-    setup = prepare_built(built, transport)
+    setup = prepare_built(built, transport, started=started)
     if not root:
         run_rank(built, transport, setup)
         return 0

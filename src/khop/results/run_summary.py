@@ -203,7 +203,10 @@ def summary_and_rows(result, *, T_scenario: float | None = None) -> tuple[RunSum
     rows, agents = structs_of_columns(AgentSummary, columns)
     obj = result.objective_errors()
     # An engine's own measures (wire counts, ranks) as it reported them, validated.
-    engine = from_plain(tr.engine if tr.engine is not None else {"name": "local"}, EngineInfo)
+    local = {"name": "local"}
+    if system.setup_seconds:  # a system built here, by build_system: its set-up's wall time
+        local["setup_s"] = float(sum(seconds for _, seconds in system.setup_seconds))
+    engine = from_plain(tr.engine if tr.engine is not None else local, EngineInfo)
     summary = RunSummary(
         scenario=sc.name,
         scheme=system.structure.scheme,

@@ -109,12 +109,17 @@ class RankSetup:
     monitor: PremiseMonitor
     premises: PremiseGather
     pair_ptr: np.ndarray | None = None  # a run built by ranks: its block bounds (PlanGather)
+    info: dict = dataclasses.field(default_factory=dict)  # for the summary's engine block
 
 
-def prepare_built(build, transport: Transport) -> RankSetup:
+def prepare_built(build, transport: Transport, *, started: float | None = None) -> RankSetup:
     """:func:`prepare_rank` for a run the ranks built each their share of
     (:func:`khop.engines.mpi.build.build_rank`): rank 0 checks the run on its
     :class:`~khop.system.System`, each rank lays out its own part.
+
+    ``started`` (a :func:`time.perf_counter` reading before the build) makes
+    each rank's set-up time part of the summary's ``engine`` block
+    (``rank_setup_s``, with ``rank_pairs``).
 
     Raises
     ------
@@ -147,7 +152,13 @@ def prepare_built(build, transport: Transport) -> RankSetup:
             premises, build.pair_ptr,
         )  # fmt: skip
 
-    return agree(transport, share)
+    setup = agree(transport, share)
+    seconds = None if started is None else time.perf_counter() - started
+    facts = transport.allgather((seconds, len(setup.part.pairs)))
+    info = {"rank_pairs": [pairs for _, pairs in facts]}
+    if started is not None:
+        info["rank_setup_s"] = [s for s, _ in facts]
+    return dataclasses.replace(setup, info=info)
 
 
 def _check_method(method: str) -> None:
@@ -251,8 +262,9 @@ def simulate_ranks(
     """
     from khop.engines.mpi.build import build_rank
 
+    started = time.perf_counter()
     build = build_rank(scenario, transport)
-    setup = prepare_built(build, transport)
+    setup = prepare_built(build, transport, started=started)
     system = build.system if transport.rank == 0 else build
     trajectory = run_rank(system, transport, setup, progress=progress)
     return None if trajectory is None else check_measurable(SimulationResult(system, trajectory))
@@ -314,7 +326,7 @@ def run_rank(
         if recorder is None and setup.pair_ptr is not None:  # what the plan keeps, in memory
             recorder = SampleRecorder(system, plan_recording(system))
         samples = recorder or ArrayRecorder(times, st.network.n, st.n_pairs, dim, total, input_dim)
-        samples.engine_info = {"name": "mpi", "ranks": transport.size}  # in results.nc
+        samples.engine_info = {"name": "mpi", "ranks": transport.size, **setup.info}
     if setup.pair_ptr is None:  # every rank holds the whole system
         pairs_of = [np.flatnonzero(membership[st.target] == r) for r in range(transport.size)]
         gather = Gather(transport, membership, pairs_of, st.n_pairs, dim, input_dim)
