@@ -35,12 +35,22 @@ Usage::
     python benchmarks/scale.py --sizes 1000 3000 --steps 20
     python benchmarks/scale.py --ranks 2        # and the MPI step speed-up at the largest n
     python benchmarks/scale.py --memory --sizes 10000 100000 1000000
+    python benchmarks/scale.py --mpi-setup --sizes 100000 1000000 [--ranks 2]
 
 ``--memory`` checks the memory model of :mod:`khop.stepping.budget` instead:
 per n, one ``khop run`` of the scenario (3 Euler steps, agents 1, 2, 3
 recorded in full) in its own process, its estimate as printed before the
 set-up against the peak resident set the kernel measured for that process
 (``wait4``), and the model's constants fitted (least squares) to the peaks.
+
+``--mpi-setup`` compares ``khop run`` of the scenario (2 Euler steps, agents
+1, 2, 3 recorded in full: set-up dominates) on one process and on R ranks
+(``--ranks``, default 2), each in its own process tree: the largest peak
+resident set of the ranks (``wait4`` on the launcher gives the largest of
+its descendants) against the one process's, the set-up time (the summary's
+``engine.setup_s``, ``build_system``; on ranks ``engine.rank_setup_s``, each
+rank's build of its share and of its part, the largest) and whether every
+recorded array of ``results.nc`` is equal bit for bit.
 """
 
 from __future__ import annotations
@@ -262,6 +272,67 @@ def memory_report(sizes: list[int]) -> None:
         )
 
 
+def khop_run(scenario: Path, out: Path, *extra: str) -> dict:
+    """One ``khop run`` in its own process tree: its summary, peak RSS and wall time."""
+    start = time.perf_counter()
+    command = [sys.executable, "-m", "khop", "run", str(scenario), "--out", str(out)]
+    proc = subprocess.Popen(
+        [*command, "--quiet", "--no-figures", *extra], stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    stderr = proc.stderr.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    if status:
+        raise SystemExit(f"khop run {' '.join(extra)} failed:\n{stderr[-2000:]}")
+    summary = json.loads((out / "summary.json").read_text())
+    return {
+        "summary": summary,
+        "peak_mib": usage.ru_maxrss / 1024,  # the largest of the process and its descendants
+        "wall_s": time.perf_counter() - start,
+    }
+
+
+def same_arrays(a: Path, b: Path) -> tuple[bool, int]:
+    """Whether two runs' recorded arrays are equal bit for bit, and the agents."""
+    import xarray as xr
+
+    with xr.open_dataset(a) as x, xr.open_dataset(b) as y:
+        names = ("time", "x", "u", "xhat", "uhat", "state_error", "input_error")
+        return all(np.array_equal(x[v].values, y[v].values) for v in names), x.sizes["agent"]
+
+
+def mpi_setup_report(sizes: list[int], ranks: int) -> None:
+    """``--mpi-setup``: one process against ``ranks`` ranks, per n (module docstring)."""
+    print(
+        f"{'n':>9} {'pairs':>11} {'peak 1p MiB':>11} {'rank peak MiB':>13} {'ratio':>6}"
+        f" {'set-up 1p s':>11} {'set-up ranks s':>14} {'ratio':>6}"
+        f" {'wall 1p s':>9} {'wall ranks s':>12} {'bit for bit':>11}"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        for n in sizes:
+            scenario = folder / f"scale-{n}.toml"
+            T = 2e-4  # two steps of 1e-4
+            scenario.write_text(scenario_text(n, T=T, output="[output]\nagents = [1, 2, 3]\n"))
+            one = khop_run(scenario, folder / f"one-{n}")
+            many = khop_run(scenario, folder / f"ranks-{n}", "--ranks", str(ranks))
+            setup_one = one["summary"]["engine"]["setup_s"]
+            engine = many["summary"]["engine"]
+            setup_many = max(engine["rank_setup_s"])
+            files = [folder / f"{kind}-{n}" / "results.nc" for kind in ("one", "ranks")]
+            equal, agents = same_arrays(*files)
+            pairs = sum(engine["rank_pairs"])
+            print(
+                f"{agents:>9,} {pairs:>11,} {one['peak_mib']:>11,.0f}"
+                f" {many['peak_mib']:>13,.0f} {many['peak_mib'] / one['peak_mib']:>6.2f}"
+                f" {setup_one:>11.1f} {setup_many:>14.1f} {setup_many / setup_one:>6.2f}"
+                f" {one['wall_s']:>9.1f} {many['wall_s']:>12.1f} {str(equal):>11}"
+            )
+            each = zip(engine["rank_pairs"], engine["rank_setup_s"], strict=True)
+            shares = ", ".join(f"rank {r}: {p:,} pairs, {s:.1f} s" for r, (p, s) in enumerate(each))
+            print(f"{'':>9} {shares}", flush=True)
+
+
 def slope(xs, ys) -> float:
     return float(np.polyfit(np.log(xs), np.log(ys), 1)[0])
 
@@ -273,6 +344,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--ranks", type=int, help="also the MPI step speed-up on R ranks")
     parser.add_argument("--memory", action="store_true", help="the memory model against khop run")
+    parser.add_argument(
+        "--mpi-setup", action="store_true", help="khop run on one process against --ranks ranks"
+    )
     parser.add_argument("--one", type=int, help=argparse.SUPPRESS)  # a child's size
     args = parser.parse_args()
     if args.one is not None:
@@ -281,6 +355,9 @@ def main() -> None:
     sizes = args.sizes + ([1_000_000] if args.big else [])
     if args.memory:
         memory_report(sizes)
+        return
+    if args.mpi_setup:
+        mpi_setup_report(sizes, args.ranks or 2)
         return
     print(
         f"{'n':>9} {'pairs':>11} {'set-up s':>9} {'euler ms':>9} {'norms/step':>10}"

@@ -20,8 +20,7 @@ import scipy.sparse as sp
 from test_mpi import generated, ranks_as_threads
 
 import khop
-from khop.engines.mpi.build import agent_weights, build_rank
-from khop.engines.mpi.engine import simulate_ranks
+from khop.engines.mpi.build import agent_weights, build_rank, simulate_ranks
 from khop.engines.mpi.transport import RankFailure
 from khop.network.generators import Network
 from khop.network.tasks import keys_at, task_edges_of

@@ -213,7 +213,8 @@ def test_khop_run_on_2_mpi_ranks_writes_the_local_premises(local, tmp_path):
     assert done.returncode == 0, done.stderr
     got = json.loads(done.stdout)
     want = json.loads(json.dumps(local.summary().to_dict()))
-    assert got["engine"] == {"name": "mpi", "ranks": 2}
+    assert (got["engine"]["name"], got["engine"]["ranks"]) == ("mpi", 2)
+    assert sum(got["engine"]["rank_pairs"]) == local.system.structure.n_pairs
     assert premise_fields(got) == premise_fields(want)
     assert got["premises"]["measured"] == "every step" and got["premises"]["steps"] == 500
 

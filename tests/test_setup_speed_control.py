@@ -16,7 +16,7 @@ import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import khop.control.design as design
+import khop.control.euler_bound as euler_bound
 from khop.control import task_terms
 from khop.control.controllers import make_controller
 from khop.control.g_matrix import block_eigenvalues
@@ -61,9 +61,9 @@ def test_the_euler_bound_is_the_one_from_eigvals(A, g, monkeypatch):
     omega = np.random.default_rng(1).uniform(0.0, 5.0, size=network.n)
     omega[::7] = 0.0  # zero modes, which set no bound
     G = g * np.eye(2)
-    fast = design.euler_dt_max_per_target(structure, A, G, omega)
-    monkeypatch.setattr(design, "block_eigenvalues", np.linalg.eigvals)
-    slow = design.euler_dt_max_per_target(structure, A, G, omega)
+    fast = euler_bound.euler_dt_max_per_target(structure, A, G, omega)
+    monkeypatch.setattr(euler_bound, "block_eigenvalues", np.linalg.eigvals)
+    slow = euler_bound.euler_dt_max_per_target(structure, A, G, omega)
     assert fast.tobytes() == slow.tobytes()
 
 

@@ -59,7 +59,11 @@ def literal_norms(structure, true, estimate):
 
 
 def without(summary: dict, *keys) -> dict:
-    return {k: v for k, v in summary.items() if k not in ("wall_time", *keys)}
+    """The summary but its wall-clock times (``wall_time``, the engine's ``setup_s``)."""
+    out = {k: v for k, v in summary.items() if k not in ("wall_time", *keys)}
+    if isinstance(out.get("engine"), dict):
+        out["engine"] = {k: v for k, v in out["engine"].items() if k != "setup_s"}
+    return out
 
 
 # ----------------------------------------------------------------- equality

@@ -100,6 +100,10 @@ def launch(args, hooks: CliHooks) -> int:
     command = [str(mpiexec_path()), "-n", str(ranks), sys.executable, "-m", "khop", "run"]
     command += [*_forwarded(args), "--engine", "mpi"]
     env = dict(os.environ)
+    for threads in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        # A rank a core: BLAS threads of several ranks would fight over the same cores
+        # (and a rank waiting in a collective spins on its own), and the blocks are small.
+        env.setdefault(threads, "1")
     here = str(Path(__file__).resolve().parents[2])  # where this khop is imported from
     env["PYTHONPATH"] = os.pathsep.join(p for p in (here, env.get("PYTHONPATH")) if p)
     if hooks.shows_progress:  # rank 0's stderr reaches this terminal through mpiexec's pipes
@@ -240,12 +244,8 @@ def run_command(args, hooks: CliHooks) -> int:
 
 
 def _run_rank(args, hooks: CliHooks, transport) -> int:
-    from khop.engines.mpi.engine import (
-        MpiRankEngine,
-        abandon,
-        prepare_built,
-        run_rank,
-    )
+    from khop.engines.mpi.build import prepare_built
+    from khop.engines.mpi.engine import MpiRankEngine, abandon, run_rank
     from khop.engines.run import run_to_folder
     from khop.results.folder import complete_in
 
@@ -263,9 +263,8 @@ def _run_rank(args, hooks: CliHooks, transport) -> int:
         return scenario, hooks.output_folder(scenario) if root else None
 
     scenario, out = agree(transport, prepare)
-    started = time.perf_counter()
     built = hooks.build_share(scenario, transport)  # each rank its own blocks (agreed inside)
-    setup = prepare_built(built, transport, started=started)
+    setup = prepare_built(built, transport)
     if not root:
         run_rank(built, transport, setup)
         return 0

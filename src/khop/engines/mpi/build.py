@@ -27,7 +27,9 @@ only their index (each pair's estimator and target), not their operators.
 from __future__ import annotations
 
 import dataclasses
+import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +40,7 @@ from khop.control.design import ObserverDesign
 from khop.control.from_scenario import controller_of, guarded_design, initial_states
 from khop.control.observer import ObserverGains
 from khop.control.team_spec import team_from_spec
+from khop.engines.mpi.engine import RankSetup, check_method, run_rank
 from khop.engines.mpi.global_parts import (
     Blocks,
     TaskView,
@@ -46,19 +49,38 @@ from khop.engines.mpi.global_parts import (
     task_ends,
     task_view,
 )
-from khop.engines.mpi.partition import LocalPart, check_ranks, partition_graph, share
+from khop.engines.mpi.messages import Exchange, PremiseGather
+from khop.engines.mpi.partition import (
+    HaloController,
+    LocalPart,
+    check_ranks,
+    partition_graph,
+    share,
+)
 from khop.engines.mpi.transport import Transport, agree
+from khop.engines.run import check_measurable
 from khop.errors import KhopInputError, KhopWarning
 from khop.network.generators import Network
 from khop.network.graph import PairStructure, pair_structure
 from khop.network.pairs import InnovationTerms, PhaseClock
+from khop.results.premises import monitor_for
+from khop.results.result import SimulationResult
+from khop.results.trajectory import check_recording, run_length
 from khop.scenario.spec import Scenario
 from khop.stepping.budget import machine_memory, pair_count_check
-from khop.stepping.methods import ClosedLoop, LoopState
-from khop.stepping.perturbed import perturbations_of
+from khop.stepping.methods import METHODS, ClosedLoop, LoopState
+from khop.stepping.perturbed import perturbations_of, require_ideal
 from khop.system import System, check_plant, network_of, replace_cached, warn_beyond_diameter
 
-__all__ = ["RankBuild", "TaskView", "agent_weights", "build_rank", "output_system"]
+__all__ = [
+    "RankBuild",
+    "TaskView",
+    "agent_weights",
+    "build_rank",
+    "output_system",
+    "prepare_built",
+    "simulate_ranks",
+]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -176,10 +198,10 @@ def build_rank(
     for w in caught:  # rank 0 passes the build's warnings on (the CLI silences the others)
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     messages = tuple(str(w.message) for w in caught if issubclass(w.category, KhopWarning))
-    system = built.system
+    system, seconds = built.system, clock.finish()
     if system is not None:
-        system = replace_cached(system, warnings=messages, setup_seconds=clock.finish())
-    return dataclasses.replace(built, system=system, setup_seconds=clock.finish())
+        system = replace_cached(system, warnings=messages, setup_seconds=seconds)
+    return dataclasses.replace(built, system=system, setup_seconds=seconds)
 
 
 def _within(scenario: Scenario, transport: Transport, fn):
@@ -331,3 +353,72 @@ def _ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """The indices ``lo[0]:hi[0], lo[1]:hi[1], ...`` in one array."""
     length = hi - lo
     return np.repeat(lo - np.cumsum(length) + length, length) + np.arange(int(length.sum()))
+
+
+def prepare_built(build, transport: Transport) -> RankSetup:
+    """:func:`prepare_rank` for a run the ranks built each their share of
+    (:func:`khop.engines.mpi.build.build_rank`): rank 0 checks the run on its
+    :class:`~khop.system.System`, each rank lays out its own part.
+
+    Each rank's set-up time (its build's phases, as ``build_system``'s are
+    counted, then this) goes to the summary's ``engine`` block
+    (``rank_setup_s``, with ``rank_pairs``).
+
+    Raises
+    ------
+    RankFailure
+        On every rank, when any rank failed.
+    """
+    sim, system = build.scenario.simulation, build.system
+    started = time.perf_counter()
+
+    def checks():
+        check_method(sim.method)
+        if system is not None:  # rank 0's: the others hold no System
+            require_ideal(system, "the MPI engine")
+            system.check_step()
+            check_recording(system)
+
+    agree(transport, checks)
+
+    def share() -> RankSetup:
+        part = build.part(transport.rank, transport.size)
+        exchange = Exchange(transport, part, build.team.dim)
+        loop = dataclasses.replace(
+            part.loop, controller=HaloController(part.controller, exchange, part.n_own)
+        )
+        aux = METHODS[sim.method].init(loop, sim.dt)
+        _, record_at = run_length(sim.T, sim.dt, sim.record_every)
+        monitor = monitor_for(build, record_at, part=(loop.structure, part.agents))
+        premises = PremiseGather(transport, build.membership, len(record_at))
+        return RankSetup(
+            part, loop, aux, build.initial_state(part), exchange, build.membership, monitor,
+            premises, build.pair_ptr,
+        )  # fmt: skip
+
+    setup = agree(transport, share)
+    seconds = sum(s for _, s in build.setup_seconds) + time.perf_counter() - started
+    facts = transport.allgather((seconds, len(setup.part.pairs)))
+    info = {"rank_setup_s": [s for s, _ in facts], "rank_pairs": [p for _, p in facts]}
+    return dataclasses.replace(setup, info=info)
+
+
+def simulate_ranks(
+    scenario, transport: Transport, *, progress: Callable[[int, int], None] | None = None
+) -> SimulationResult | None:
+    """Build and run ``scenario`` on every rank of ``transport``, each rank building only its
+    share (:func:`khop.engines.mpi.build.build_rank`); rank 0 gets the result.
+
+    The result's floats equal :func:`khop.simulate`'s (Euler and implicit alike); its system
+    is rank 0's :func:`~khop.engines.mpi.build.output_system`.
+
+    Raises
+    ------
+    RankFailure
+        On every rank, when any rank failed.
+    """
+    build = build_rank(scenario, transport)
+    setup = prepare_built(build, transport)
+    system = build.system if transport.rank == 0 else build
+    trajectory = run_rank(system, transport, setup, progress=progress)
+    return None if trajectory is None else check_measurable(SimulationResult(system, trajectory))

@@ -74,11 +74,10 @@ __all__ = [
     "MpiRankEngine",
     "RankSetup",
     "abandon",
-    "prepare_built",
+    "check_method",
     "prepare_rank",
     "run_rank",
     "simulate_mpi",
-    "simulate_ranks",
 ]
 
 
@@ -112,56 +111,7 @@ class RankSetup:
     info: dict = dataclasses.field(default_factory=dict)  # for the summary's engine block
 
 
-def prepare_built(build, transport: Transport, *, started: float | None = None) -> RankSetup:
-    """:func:`prepare_rank` for a run the ranks built each their share of
-    (:func:`khop.engines.mpi.build.build_rank`): rank 0 checks the run on its
-    :class:`~khop.system.System`, each rank lays out its own part.
-
-    ``started`` (a :func:`time.perf_counter` reading before the build) makes
-    each rank's set-up time part of the summary's ``engine`` block
-    (``rank_setup_s``, with ``rank_pairs``).
-
-    Raises
-    ------
-    RankFailure
-        On every rank, when any rank failed.
-    """
-    sim, system = build.scenario.simulation, build.system
-
-    def checks():
-        _check_method(sim.method)
-        if system is not None:  # rank 0's: the others hold no System
-            require_ideal(system, "the MPI engine")
-            system.check_step()
-            check_recording(system)
-
-    agree(transport, checks)
-
-    def share() -> RankSetup:
-        part = build.part(transport.rank, transport.size)
-        exchange = Exchange(transport, part, build.team.dim)
-        loop = dataclasses.replace(
-            part.loop, controller=HaloController(part.controller, exchange, part.n_own)
-        )
-        aux = METHODS[sim.method].init(loop, sim.dt)
-        _, record_at = run_length(sim.T, sim.dt, sim.record_every)
-        monitor = monitor_for(build, record_at, part=(loop.structure, part.agents))
-        premises = PremiseGather(transport, build.membership, len(record_at))
-        return RankSetup(
-            part, loop, aux, build.initial_state(part), exchange, build.membership, monitor,
-            premises, build.pair_ptr,
-        )  # fmt: skip
-
-    setup = agree(transport, share)
-    seconds = None if started is None else time.perf_counter() - started
-    facts = transport.allgather((seconds, len(setup.part.pairs)))
-    info = {"rank_pairs": [pairs for _, pairs in facts]}
-    if started is not None:
-        info["rank_setup_s"] = [s for s, _ in facts]
-    return dataclasses.replace(setup, info=info)
-
-
-def _check_method(method: str) -> None:
+def check_method(method: str) -> None:
     if method not in STEP_EXCHANGES:
         raise KhopInputError(
             f"method {method!r} is not available under MPI; use one of {', '.join(STEP_EXCHANGES)}"
@@ -180,7 +130,7 @@ def prepare_rank(system: System, transport: Transport) -> RankSetup:
 
     def checks():
         check_ranks(transport.size, system.network.n)
-        _check_method(sim.method)
+        check_method(sim.method)
         require_ideal(system, "the MPI engine")
         system.check_step()
         check_recording(system)
@@ -243,30 +193,6 @@ def simulate_mpi(
             transport, lambda: SampleRecorder(system, plan_recording(system)) if root else None
         )
     trajectory = run_rank(system, transport, setup, recorder=recorder, progress=progress)
-    return None if trajectory is None else check_measurable(SimulationResult(system, trajectory))
-
-
-def simulate_ranks(
-    scenario, transport: Transport, *, progress: Callable[[int, int], None] | None = None
-) -> SimulationResult | None:
-    """Build and run ``scenario`` on every rank of ``transport``, each rank building only its
-    share (:func:`khop.engines.mpi.build.build_rank`); rank 0 gets the result.
-
-    The result's floats equal :func:`khop.simulate`'s (Euler and implicit alike); its system
-    is rank 0's :func:`~khop.engines.mpi.build.output_system`.
-
-    Raises
-    ------
-    RankFailure
-        On every rank, when any rank failed.
-    """
-    from khop.engines.mpi.build import build_rank
-
-    started = time.perf_counter()
-    build = build_rank(scenario, transport)
-    setup = prepare_built(build, transport, started=started)
-    system = build.system if transport.rank == 0 else build
-    trajectory = run_rank(system, transport, setup, progress=progress)
     return None if trajectory is None else check_measurable(SimulationResult(system, trajectory))
 
 
