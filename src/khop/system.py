@@ -45,6 +45,7 @@ from khop.network.graph import Network, PairStructure, pair_structure
 from khop.network.pairs import PhaseClock
 from khop.scenario.spec import Scenario
 from khop.stepping.budget import RunEstimate, machine_memory, pair_count_check
+from khop.stepping.heap import release_free_memory
 from khop.stepping.methods import ClosedLoop, LoopState
 from khop.stepping.perturbed import perturbations_of
 
@@ -283,6 +284,7 @@ def build_system(
         if issubclass(w.category, KhopWarning):
             messages.append(str(w.message))
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    release_free_memory()  # the set-up's temporaries, before the run's arrays
     # The plant's bound, computed once during the build, stays.
     return replace_cached(system, warnings=tuple(messages), setup_seconds=clock.finish())
 

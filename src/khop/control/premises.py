@@ -308,7 +308,7 @@ def premise_bounds(
             structure,
             team,
             controller,
-            state_box(x0, read, controller.offsets),
+            state_box(x0, read[:1], controller.offsets),  # equal rows: one spans the box
             input_bound=np.nan_to_num(np.broadcast_to(input_bound, (len(labels),))),
             state_error0=error_norms(structure, x0[None], xhat0[None])[0],
         )

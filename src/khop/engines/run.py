@@ -21,6 +21,7 @@ from khop.results.recording import SampleRecorder, relocated
 from khop.results.result import MIN_PARTIAL_SAMPLES, SimulationResult
 from khop.results.trajectory import plan_recording
 from khop.scenario.spec import Scenario
+from khop.stepping.heap import release_free_memory
 from khop.system import System, build_system, replace_cached
 
 __all__ = [
@@ -195,6 +196,7 @@ def run_system(
         message = str(exc)
         source = system.scenario.source
         raise (exc if message.startswith(source) else exc.within(source)) from None
+    release_free_memory()  # what the steps freed, before the output's per-agent work
     centralised = bool(getattr(engine, "centralised", False))
     return SimulationResult(system, trajectory, centralised=centralised)
 

@@ -360,7 +360,8 @@ def _outside(z: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 def premise_box(system) -> tuple[np.ndarray, np.ndarray]:
     """The box of a system's run (:func:`khop.control.premises.state_box` of its initial state)."""
     init = system.initial_view()
-    return state_box(init.x, init.xhat, system.controller.offsets)
+    # Every estimate starts at the same value: one row of them spans the same box.
+    return state_box(init.x, init.xhat[:1], system.controller.offsets)
 
 
 def monitor_for(system, record_at: np.ndarray, *, part=None) -> PremiseMonitor:

@@ -263,6 +263,16 @@ class SampleRecorder:
             layout.attrs.update(complete=0, steps=0, steps_total=plan.steps_total)
             self._nc = create_netcdf(self.path, layout, shapes, self.chunk)
 
+    def next_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where the next sample's recorded estimates go: ``(xhat, uhat)`` views of the
+        buffer, shapes ``(p, N)`` and ``(p, m)``, the plan's pairs in its order.
+
+        An engine that gathers the estimates (MPI rank 0) unpacks them there and
+        hands the same views to :meth:`record`: no copy of its own.
+        """
+        i = self.rows
+        return self.buffer["xhat"][i], self.buffer["uhat"][i]
+
     def record(self, index, t, x, u, xhat, uhat, norms=None) -> None:
         """Keep one sample (see :class:`khop.results.trajectory.Recorder`).
 
@@ -331,6 +341,8 @@ class SampleRecorder:
             if self._nc is not None:
                 self._nc.close()
         self.result = self._trajectory(steps, wall_time, complete)
+        if self._nc is not None:  # the record reads the file now: the buffer goes
+            self.buffer = {}
         return self.result
 
     def _engine_attrs(self) -> dict:

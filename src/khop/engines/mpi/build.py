@@ -68,6 +68,7 @@ from khop.results.result import SimulationResult
 from khop.results.trajectory import check_recording, run_length
 from khop.scenario.spec import Scenario
 from khop.stepping.budget import machine_memory, pair_count_check
+from khop.stepping.heap import release_free_memory
 from khop.stepping.methods import METHODS, ClosedLoop, LoopState
 from khop.stepping.perturbed import perturbations_of, require_ideal
 from khop.system import System, check_plant, network_of, replace_cached, warn_beyond_diameter
@@ -198,6 +199,7 @@ def build_rank(
     for w in caught:  # rank 0 passes the build's warnings on (the CLI silences the others)
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     messages = tuple(str(w.message) for w in caught if issubclass(w.category, KhopWarning))
+    release_free_memory()  # the build's temporaries, before the steps' arrays
     system, seconds = built.system, clock.finish()
     if system is not None:
         system = replace_cached(system, warnings=messages, setup_seconds=seconds)
@@ -397,6 +399,7 @@ def prepare_built(build, transport: Transport) -> RankSetup:
         )  # fmt: skip
 
     setup = agree(transport, share)
+    release_free_memory()  # the blocks' arrays the part did not take (hops, pair_of, ...)
     seconds = sum(s for _, s in build.setup_seconds) + time.perf_counter() - started
     facts = transport.allgather((seconds, len(setup.part.pairs)))
     info = {"rank_setup_s": [s for s, _ in facts], "rank_pairs": [p for _, p in facts]}

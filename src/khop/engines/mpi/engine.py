@@ -312,15 +312,31 @@ def run_rank(
 
 def _plan_gather(transport: Transport, setup: RankSetup, samples, dim: int, input_dim: int):
     """The gather of a run built by ranks: rank 0's recording plan, told to every rank."""
+
+    def recorder_check():  # rank 0's recorder must take measured norms (every rank hears)
+        if samples is not None and not isinstance(samples, SampleRecorder):
+            raise TypeError(
+                "a run that the ranks built each their share of records through a "
+                f"khop.results.recording.SampleRecorder, not {type(samples).__name__}"
+            )
+
+    agree(transport, recorder_check)
     plan = None if samples is None else samples.plan
-    recorded = transport.allgather(None if plan is None or plan.full else plan.pairs)[0]
+    # Rank 0 says how many pairs it records (-1: all), then which: one broadcast, no pickle.
+    count = np.array([-1 if plan is None or plan.full else len(plan.pairs)], dtype=np.int64)
+    count = int(transport.bcast(count)[0])
     n_pairs = int(setup.pair_ptr[-1])
-    if recorded is None:  # a full plan: every pair
+    if count < 0:  # a full plan: every pair
         recorded = np.arange(n_pairs)
-    return PlanGather(
+    else:
+        given = None if plan is None else np.ascontiguousarray(plan.pairs, dtype=np.int64)
+        recorded = transport.bcast(np.empty(count, np.int64) if given is None else given)
+    gather = PlanGather(
         transport, setup.part, setup.membership, setup.pair_ptr, np.asarray(recorded, np.intp),
         dim, input_dim, kernel_choice(n_pairs),
     )  # fmt: skip
+    gather.into = getattr(samples, "next_rows", None)  # a SampleRecorder's own rows
+    return gather
 
 
 def _gather_premises(setup: RankSetup):

@@ -147,6 +147,9 @@ class PlanGather:
     uhat, (state_error, input_error))``: ``x, u`` of every agent, the
     estimates of the ``recorded`` pairs in their order, the norms of every
     agent; what :meth:`khop.results.recording.SampleRecorder.record` takes.
+    The arrays are reused from sample to sample (a recorder copies what it
+    keeps); with :attr:`into` set (``into() -> (xhat, uhat)``, the recorder's
+    own rows for the next sample) the estimates are unpacked there.
 
     Parameters
     ----------
@@ -174,38 +177,57 @@ class PlanGather:
         width = dim + input_dim
         self.counts = ((agents + held) * width + 2 * agents).astype(np.int64)
         self.n, self.n_recorded = len(membership), len(recorded)
+        # Laid out once: a sample is written into these, never concatenated anew.
+        self.send = np.empty(int(self.counts[transport.rank]))
+        self.into = None  # rank 0: a callable giving where the recorded estimates go
         root = transport.rank == 0
         self.recv = np.empty(int(self.counts.sum())) if root else None
         if root:  # where each rank's rows go
             self.agents_of = [np.flatnonzero(membership == r) for r in range(ranks)]
             self.recorded_of = [np.flatnonzero(owner == r) for r in range(ranks)]
+            n = self.n
+            self.out = [np.empty((n, dim)), np.empty((n, input_dim))]
+            self.norms = (np.empty(n), np.empty(n))
 
     def __call__(self, x, u, xhat, uhat):
         structure = self.part.loop.structure
         state_error = error_norms(structure, x[None], xhat[None], kernel=self.kernel)[0]
         input_error = error_norms(structure, u[None], uhat[None], kernel=self.kernel)[0]
-        parts = (x, u, xhat[self.mine], uhat[self.mine], state_error, input_error)
-        return self._collective(np.concatenate([a.ravel() for a in parts]))
+        off, send, mine = 0, self.send, self.mine
+        for value, rows in ((x, None), (u, None), (xhat, mine), (uhat, mine),
+                            (state_error, None), (input_error, None)):  # fmt: skip
+            count = (len(value) if rows is None else len(rows)) * int(np.prod(value.shape[1:]))
+            into = send[off : off + count].reshape((-1, *value.shape[1:]))
+            if rows is None:
+                into[...] = value
+            else:
+                np.take(value, rows, axis=0, out=into)
+            off += count
+        return self._collective(send)
 
     def dummy(self) -> None:
         """This rank's share as zeros (a failed rank keeps the sequence of collectives)."""
-        self._collective(np.zeros(int(self.counts[self.transport.rank])))
+        self.send[:] = 0.0
+        self.transport.gatherv(self.send, self.recv, self.counts)  # nothing is unpacked
 
     def _collective(self, send):
         self.transport.gatherv(send, self.recv, self.counts)
         if self.recv is None:
             return None
-        n, q, dim, m = self.n, self.n_recorded, self.dim, self.input_dim
-        out = [np.empty((n, dim)), np.empty((n, m)), np.empty((q, dim)), np.empty((q, m))]
-        norms = [np.empty(n), np.empty(n)]
+        q, dim, m = self.n_recorded, self.dim, self.input_dim
+        # The recorded estimates go straight where the recorder keeps them, if it says where.
+        xhat, uhat = (
+            self.into() if self.into is not None else (np.empty((q, dim)), np.empty((q, m)))
+        )
+        out = [self.out[0], self.out[1], xhat, uhat]
         off = 0
         for agents, held in zip(self.agents_of, self.recorded_of, strict=True):
-            for arr, rows in zip([*out, *norms], (agents, agents, held, held, agents, agents),
+            for arr, rows in zip([*out, *self.norms], (agents, agents, held, held, agents, agents),
                                  strict=True):  # fmt: skip
                 size = int(np.prod(arr.shape[1:], dtype=np.int64)) * len(rows)
                 arr[rows] = self.recv[off : off + size].reshape((len(rows), *arr.shape[1:]))
                 off += size
-        return (*out, tuple(norms))
+        return (*out, self.norms)
 
 
 class PremiseGather:
