@@ -53,6 +53,7 @@ __all__ = [
     "System",
     "build_system",
     "check_plant",
+    "initial_loop_state",
     "network_of",
     "replace_cached",
     "warn_beyond_diameter",
@@ -181,13 +182,7 @@ class System:
 
     def initial_state(self) -> LoopState:
         """The run's initial state: ``x0`` and the estimates' starting values."""
-        n_pairs = self.structure.n_pairs
-        spec = self.scenario.observer
-        return LoopState(
-            x=self.x0.copy(),
-            xhat=np.full((n_pairs, self.team.dim), float(spec.xhat0)),
-            uhat=np.full((n_pairs, self.team.input_dim), float(spec.uhat0)),
-        )
+        return initial_loop_state(self.scenario, self.team, self.x0.copy(), self.structure.n_pairs)
 
     def initial_view(self) -> LoopState:
         """:meth:`initial_state` for reading: its estimates as read-only broadcast views.
@@ -195,11 +190,8 @@ class System:
         The same values, without ``n_pairs x N`` arrays: what the design report,
         the recording plan and the premises read at ``t = 0``.
         """
-        n_pairs, spec, team = self.structure.n_pairs, self.scenario.observer, self.team
-        return LoopState(
-            x=self.x0,
-            xhat=np.broadcast_to(float(spec.xhat0), (n_pairs, team.dim)),
-            uhat=np.broadcast_to(float(spec.uhat0), (n_pairs, team.input_dim)),
+        return initial_loop_state(
+            self.scenario, self.team, self.x0, self.structure.n_pairs, view=True
         )
 
     def check_step(self) -> None:
@@ -238,6 +230,20 @@ class System:
                 f"{plant:.4g} of the plant's explicit step under its controller; "
                 f"use dt <= {_rounded(0.9 * plant)}"
             )
+
+
+def initial_loop_state(scenario, team, x, n_pairs: int, *, view: bool = False) -> LoopState:
+    """``x`` and ``n_pairs`` estimates at ``[observer] xhat0`` and ``uhat0``: arrays, or
+    read-only broadcast views (``view``)."""
+    spec = scenario.observer
+    def make(value, shape):
+        return np.broadcast_to(value, shape) if view else np.full(shape, value)
+
+    return LoopState(
+        x=x,
+        xhat=make(float(spec.xhat0), (n_pairs, team.dim)),
+        uhat=make(float(spec.uhat0), (n_pairs, team.input_dim)),
+    )
 
 
 def build_system(

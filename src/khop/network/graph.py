@@ -53,6 +53,7 @@ __all__ = [
     "SCHEMES",
     "Network",
     "PairStructure",
+    "block_of",
     "hop_distances",
     "khop_sets",
     "pair_structure",
@@ -215,11 +216,20 @@ class PairStructure:
 
     def target_of(self, pairs: np.ndarray) -> np.ndarray:
         """The target of each pair (``target[pairs]``), from the block bounds alone."""
-        return np.searchsorted(self.target_ptr, pairs, side="right") - 1
+        return block_of(self.target_ptr, pairs)
 
     def pair_index(self, estimator: int, target: int) -> int:
         """Index of the pair ``(estimator, target)``; ``-1`` if there is none."""
         return int(self.pair_of[estimator, target]) - 1
+
+
+def block_of(target_ptr: np.ndarray, pairs) -> np.ndarray:
+    """The block (target) of each pair index, given the blocks' bounds ``target_ptr``.
+
+    Empty blocks share their bound with the next one: the last block whose
+    start is ``<= p`` holds pair ``p``.
+    """
+    return np.searchsorted(target_ptr, pairs, side="right") - 1
 
 
 def pair_structure(

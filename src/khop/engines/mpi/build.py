@@ -71,7 +71,14 @@ from khop.stepping.budget import machine_memory, pair_count_check
 from khop.stepping.heap import release_free_memory
 from khop.stepping.methods import METHODS, ClosedLoop, LoopState
 from khop.stepping.perturbed import perturbations_of, require_ideal
-from khop.system import System, check_plant, network_of, replace_cached, warn_beyond_diameter
+from khop.system import (
+    System,
+    check_plant,
+    initial_loop_state,
+    network_of,
+    replace_cached,
+    warn_beyond_diameter,
+)
 
 __all__ = [
     "RankBuild",
@@ -133,12 +140,8 @@ class RankBuild:
 
     def initial_view(self) -> LoopState:
         """The run's initial state for reading (:meth:`khop.system.System.initial_view`)."""
-        spec, team, n_pairs = self.scenario.observer, self.team, int(self.pair_ptr[-1])
-        return LoopState(
-            x=self.x0,
-            xhat=np.broadcast_to(float(spec.xhat0), (n_pairs, team.dim)),
-            uhat=np.broadcast_to(float(spec.uhat0), (n_pairs, team.input_dim)),
-        )
+        n_pairs = int(self.pair_ptr[-1])
+        return initial_loop_state(self.scenario, self.team, self.x0, n_pairs, view=True)
 
     def part(self, rank: int, ranks: int) -> LocalPart:
         """This rank's :class:`~khop.engines.mpi.partition.LocalPart` (its blocks, in local
@@ -156,12 +159,8 @@ class RankBuild:
 
     def initial_state(self, part: LocalPart) -> LoopState:
         """``part``'s rows of the run's initial state (:meth:`khop.system.System.initial_state`)."""
-        spec, team = self.scenario.observer, self.team
-        return LoopState(
-            x=self.x0[part.agents].copy(),
-            xhat=np.full((len(part.pairs), team.dim), float(spec.xhat0)),
-            uhat=np.full((len(part.pairs), team.input_dim), float(spec.uhat0)),
-        )
+        x = self.x0[part.agents]
+        return initial_loop_state(self.scenario, self.team, x, len(part.pairs))
 
 
 def agent_weights(network: Network) -> np.ndarray:

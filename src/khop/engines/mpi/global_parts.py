@@ -23,7 +23,7 @@ from khop.control.task_edges import task_edge_ends
 from khop.engines.mpi.transport import Transport
 from khop.errors import KhopWarning
 from khop.network.generators import Network, unique_pairs
-from khop.network.graph import PairStructure
+from khop.network.graph import PairStructure, block_of
 from khop.network.pairs import entries
 from khop.network.tasks import keys_at, refuse_lonely, task_candidates, task_picks
 from khop.scenario.spec import Scenario
@@ -158,7 +158,7 @@ class Blocks:
         return np.diff(self.target_ptr)
 
     def target_of(self, pairs: np.ndarray) -> np.ndarray:
-        return np.searchsorted(self.target_ptr, pairs, side="right") - 1
+        return block_of(self.target_ptr, pairs)
 
     @property
     def n_pairs(self) -> int:

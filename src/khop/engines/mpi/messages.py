@@ -18,6 +18,7 @@ import numpy as np
 
 from khop.engines.mpi.partition import LocalPart
 from khop.engines.mpi.transport import PeerFailure, Transport
+from khop.network.graph import block_of
 from khop.network.norms import error_norms
 from khop.results.premises import PremiseMeasures
 
@@ -170,7 +171,7 @@ class PlanGather:
         self.transport, self.part, self.kernel = transport, part, kernel
         self.dim, self.input_dim = dim, input_dim
         ranks = transport.size
-        owner = membership[np.searchsorted(pair_ptr, recorded, side="right") - 1]
+        owner = membership[block_of(pair_ptr, recorded)]
         self.mine = np.searchsorted(part.pairs, recorded[owner == transport.rank])
         agents = np.bincount(membership, minlength=ranks)
         held = np.bincount(owner, minlength=ranks)

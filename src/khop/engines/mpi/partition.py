@@ -30,7 +30,7 @@ from khop.control.observer import ObserverGains
 from khop.control.team import Team
 from khop.engines.mpi.local_structure import local_structure, rows_of
 from khop.errors import KhopInputError
-from khop.network.graph import Network, PairStructure
+from khop.network.graph import Network, PairStructure, block_of
 from khop.stepping.methods import ClosedLoop, LoopState
 from khop.system import System
 
@@ -252,7 +252,7 @@ def share(
     agent_local[agents] = np.arange(len(agents))
 
     def pair_owner(columns):
-        return membership[np.searchsorted(pair_ptr, columns, side="right") - 1]
+        return membership[block_of(pair_ptr, columns)]
 
     # What each rank's controllers read that lives elsewhere (every rank computes all of it).
     true_part, est_part = sp.csr_array(ctrl.true_part), sp.csr_array(ctrl.estimate_part)
