@@ -49,7 +49,8 @@ set-up against the peak resident set the kernel measured for that process
 resident set of the ranks (``wait4`` on the launcher gives the largest of
 its descendants) against the one process's, the set-up time (the summary's
 ``engine.setup_s``, ``build_system``; on ranks ``engine.rank_setup_s``, each
-rank's build of its share and of its part, the largest) and whether every
+rank's build of its share and its part's layout, the largest; the method's
+own set-up and the premise monitor are the run's on both sides) and whether every
 recorded array of ``results.nc`` is equal bit for bit.
 """
 

@@ -11,13 +11,17 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import msgspec
 import numpy as np
 import pytest
 import scipy.sparse as sp
-from test_mpi import generated, ranks_as_threads
+from test_mpi import _mpiexec, generated, needs_mpiexec, ranks_as_threads
 
 import khop
 from khop.engines.mpi.build import agent_weights, build_rank, simulate_ranks
@@ -208,3 +212,86 @@ def test_a_task_edge_beyond_k_is_refused_on_every_rank_as_on_one_process():
     out = ranks_as_threads(2, lambda r, t: quiet(lambda: build_rank(scenario, t)))
     assert all(isinstance(o, RankFailure) for o in out)
     assert {o.message for o in out} == {str(one.value)}
+
+
+def test_a_rank_whose_agents_estimate_nobody_builds_and_runs_as_one_process():
+    # A star, k = 2: the hub is 1 hop from everyone, so nobody estimates it and its rank
+    # (one agent a rank) holds no pairs, yet it answers for the task edges it owns.
+    edges = ", ".join(f"[1, {leaf}]" for leaf in range(2, 7))
+    scenario = khop.parse_scenario(f"""
+name = "star"
+[network]
+edges = [{edges}]
+k = 2
+[controller]
+task_edges = [[2, 3], [3, 4], [1, 5], [5, 6]]
+[simulation]
+T = 0.02
+dt = 1e-3
+""")
+    one = quiet(lambda: khop.simulate(scenario))
+    got = on_ranks(6, lambda r, t: quiet(lambda: simulate_ranks(scenario, t)))[0]
+    for field in ("x", "u", "xhat", "uhat"):
+        same_arrays(getattr(got.trajectory, field), getattr(one.trajectory, field), field)
+
+
+@pytest.mark.parametrize(
+    "edges, k",
+    [
+        ([[1, 2], [2, 2]], 3),  # a self-loop: "[controller] task edge [2, 2] is a self-loop"
+        ([[6, 1], [4, 1], [1, 3]], 2),  # two beyond k: the first as written is named
+        ([[1, 2], [1, 99]], 3),  # an unknown agent
+    ],
+)
+def test_bad_task_edges_are_refused_on_every_rank_in_one_processs_words(edges, k):
+    ring = ", ".join(f"[{i}, {i % 8 + 1}]" for i in range(1, 9))
+    scenario = khop.parse_scenario(f"""
+name = "ring"
+[network]
+edges = [{ring}]
+k = {k}
+[controller]
+task_edges = {edges}
+""")
+    with pytest.raises(khop.KhopInputError) as one:
+        quiet(lambda: khop.build_system(scenario))
+    out = ranks_as_threads(3, lambda r, t: quiet(lambda: build_rank(scenario, t)))
+    assert all(isinstance(o, RankFailure) for o in out)
+    assert {o.message for o in out} == {str(one.value)}
+
+
+def test_rank_0s_system_describes_the_run_but_refuses_to_step_it():
+    scenario = khop.builtin_scenario("paper")
+    got = on_ranks(2, lambda r, t: quiet(lambda: simulate_ranks(scenario, t)))[0]
+    with pytest.raises(khop.KhopInputError, match="MPI ranks built each their share"):
+        khop.simulate(got.system)
+
+
+@needs_mpiexec
+@pytest.mark.parametrize("case", ["recorded agent missing", "animation of 1-D states"])
+def test_a_refusal_on_rank_0_after_the_build_ends_every_rank_with_one_line(case, tmp_path):
+    # Found on rank 0 alone, after every rank built its share and before the steps (the
+    # recording plan's named agents; the animation's positions): no rank may hang.
+    if case == "recorded agent missing":
+        # 240 declared, 238 in the largest component: agent 239 is gone after the build.
+        scenario = generated(240).replace(output={"agents": [239], "max_bytes": 0})
+        extra = []
+    else:
+        scenario = generated(300).replace(agents={"dim": 1})
+        extra = ["--animate"]
+    path = tmp_path / "s.toml"
+    path.write_text(scenario.text)
+    command = [sys.executable, "-m", "khop", "run", str(path), "--no-figures", *extra]
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1] / "src"))
+    one = subprocess.run([*command, "--out", "one"], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    done = _mpiexec(2, str(path), "--engine", "mpi", "--out", "out", "--no-figures", *extra,
+                    cwd=tmp_path)  # fmt: skip
+
+    def errors(stderr: str) -> list[str]:
+        return [line for line in stderr.splitlines() if not line.startswith("khop: warning")]
+
+    assert one.returncode == 2 and len(errors(one.stderr)) == 1, one.stderr
+    assert done.returncode == 2, done.stderr
+    assert errors(done.stderr) == errors(one.stderr)
+    assert not (tmp_path / "out").exists()

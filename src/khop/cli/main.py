@@ -70,14 +70,15 @@ def _build_share(scenario, transport, args):
     rank 0 showing the set-up's phases as :func:`_build` does."""
     from khop.cli.terminal import SetupProgress
     from khop.engines.mpi.build import build_rank
+    from khop.engines.mpi.transport import agree
 
     shown = _shows_progress(args) and transport.rank == 0
     with SetupProgress(enabled=shown, label=scenario.name) as phase:
         built = build_rank(scenario, transport, phase=phase)
-    if getattr(args, "animate", False) and built.system is not None:
+    if getattr(args, "animate", False):  # refused on every rank at once, before any step
         from khop.plotting.animation import position_components
 
-        position_components(built.team)
+        agree(transport, lambda: position_components(built.team))
     return built
 
 

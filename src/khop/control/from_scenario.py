@@ -24,6 +24,7 @@ from khop.scenario.spec import Scenario
 from khop.scenario.team_checks import second_order_law
 
 __all__ = [
+    "controller_error",
     "controller_of",
     "design_arguments",
     "design_of",
@@ -50,10 +51,13 @@ def controller_of(scenario: Scenario, structure, team: Team, task: dict) -> Task
             **task,
         )
     except KhopInputError as exc:
-        message = str(exc)
-        raise KhopInputError(
-            f"[controller] {message}" if message.startswith("task edge") else message
-        ) from None
+        raise controller_error(exc) from None
+
+
+def controller_error(exc: KhopInputError) -> KhopInputError:
+    """A task edge's refusal as ``[controller]``'s (other messages name their key already)."""
+    message = str(exc)
+    return KhopInputError(f"[controller] {message}" if message.startswith("task edge") else message)
 
 
 def guarded_design(scenario: Scenario, design: Callable[[], ObserverDesign]) -> ObserverDesign:

@@ -104,7 +104,7 @@ class EngineInfo(Contract, frozen=True, kw_only=True, forbid_unknown_fields=True
     ranks: maybe(int, "mpi: MPI processes") = UNSET
     setup_s: maybe(Seconds, "local: the set-up's wall time (build_system), s") = UNSET
     rank_setup_s: maybe(
-        tuple[Seconds, ...], "mpi: each rank's set-up (its share's build, then its part), s"
+        tuple[Seconds, ...], "mpi: each rank's set-up (its share's build and its part's layout), s"
     ) = UNSET
     rank_pairs: maybe(tuple[int, ...], "mpi: the pairs each rank built and steps") = UNSET
     mode: maybe(Literal["sync", "async"], "deploy: rounds in lock-step, or not") = UNSET

@@ -218,6 +218,12 @@ class ArrayRecorder:
 
 def check_run(system) -> None:
     """The checks every engine makes once before a run: the step bounds and the memory."""
+    if system.structure._cache.get("index_only"):  # rank 0's record of a run built by ranks
+        raise KhopInputError(
+            f"{system.scenario.source}: this system describes a run that MPI ranks built each "
+            "their share of (its pairs' operators stayed on the ranks); build the scenario "
+            "with khop.build_system to run it on one process"
+        )
     system.check_step()
     check_recording(system)
 

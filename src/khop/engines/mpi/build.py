@@ -44,9 +44,13 @@ from khop.engines.mpi.engine import RankSetup, check_method, run_rank
 from khop.engines.mpi.global_parts import (
     Blocks,
     TaskView,
+    design_first,
+    design_second,
+    design_whole,
     gathered,
-    shared_design,
-    task_ends,
+    task_answers,
+    task_candidates_of,
+    task_picks_of,
     task_view,
 )
 from khop.engines.mpi.messages import Exchange, PremiseGather
@@ -60,12 +64,12 @@ from khop.engines.mpi.partition import (
 from khop.engines.mpi.transport import Transport, agree
 from khop.engines.run import check_measurable
 from khop.errors import KhopInputError, KhopWarning
-from khop.network.generators import Network
+from khop.network.generators import Network, unique_pairs
 from khop.network.graph import PairStructure, pair_structure
 from khop.network.pairs import InnovationTerms, PhaseClock
 from khop.results.premises import monitor_for
 from khop.results.result import SimulationResult
-from khop.results.trajectory import check_recording, run_length
+from khop.results.trajectory import run_length
 from khop.scenario.spec import Scenario
 from khop.stepping.budget import machine_memory, pair_count_check
 from khop.stepping.heap import release_free_memory
@@ -247,6 +251,8 @@ def _build(scenario: Scenario, transport: Transport, phase, scheme) -> RankBuild
         )  # fmt: skip
 
     own = _within(scenario, transport, blocks)
+    # From here: each local step under a checkpoint, each collective outside any (a rank
+    # that fails is heard at the next checkpoint; nobody waits in a collective alone).
     sizes = gathered(transport, membership, [np.diff(own.target_ptr)[agents]])[0]
     pair_ptr = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)
     own_sizes = np.diff(own.target_ptr)[agents]
@@ -255,42 +261,62 @@ def _build(scenario: Scenario, transport: Transport, phase, scheme) -> RankBuild
     warn_beyond_diameter(farthest, n, net.k)
 
     phase("controller")
-    ends = _within(scenario, transport, lambda: task_ends(scenario, own, membership, transport))
-    view = task_view(own, ends, membership, pairs, int(pair_ptr[-1]), transport)
-    controller = _within(
-        scenario, transport,
-        lambda: controller_of(scenario, view, team, {"task_edges": None, "task_index": ends}),
-    )  # fmt: skip
-    x0 = initial_states(scenario, n)
+    given, candidates = _within(scenario, transport, lambda: task_candidates_of(scenario, own))
+    if candidates is not None:  # generated picks: each rank its rows', from the one stream
+        counts = gathered(transport, membership, [candidates[2][agents]])[0].astype(np.int64)
+        picked = _within(
+            scenario, transport, lambda: task_picks_of(scenario, network, candidates, counts)
+        )
+        every = np.concatenate(transport.allgather(picked))
+        given = ends = unique_pairs(every[:, 0], every[:, 1], n)
+    else:  # as written (the first edge beyond k is named as one process names it)
+        ends = unique_pairs(given[:, 0], given[:, 1], n) if len(given) else given
+    answers = _within(scenario, transport, lambda: task_answers(own, ends, membership, pairs, rank))
+    view = task_view(own, ends, transport.allgather(answers), int(pair_ptr[-1]))
+
+    def law():
+        task = {"task_edges": None, "task_index": given}
+        return controller_of(scenario, view, team, task), initial_states(scenario, n)
+
+    controller, x0 = _within(scenario, transport, law)
 
     phase("observer design")
-    design = _within(
+    mine = membership == rank
+    step = _within(
         scenario, transport,
         lambda: guarded_design(
-            scenario, lambda: shared_design(own, team, obs, controller, x0, membership, transport)
+            scenario, lambda: design_first(own, team, obs, controller, x0, mine)
         ),
     )  # fmt: skip
+    whole = None if step.shared is None else gathered(transport, membership, step.shared)
+    rank_design, names = _within(
+        scenario, transport,
+        lambda: guarded_design(scenario, lambda: design_second(own, team, obs, step, whole)),
+    )  # fmt: skip
+    values = gathered(transport, membership, [getattr(rank_design, f)[mine] for f in names])
+    design = _within(
+        scenario, transport, lambda: design_whole(rank_design, names, values, network.labels)
+    )
     for message in design.warnings:
         warnings.warn(message, KhopWarning, stacklevel=2)
+    send = _within(scenario, transport, lambda: own.estimator.astype(float))
+    estimator = _gather_estimators(transport, send, membership, pair_ptr)  # to rank 0
     system = None
     if rank == 0:
         phase("plant step bound")
         system = _within(
             scenario, transport,
-            lambda: output_system(scenario, own, pairs, pair_ptr, membership, transport, team,
-                                  controller, design, x0),
+            lambda: output_system(scenario, own, estimator, pair_ptr, team, controller, design,
+                                  x0),
         )  # fmt: skip
     else:
-        _gather_estimators(transport, own, membership, pair_ptr)  # rank 0 keeps the pair index
         _within(scenario, transport, lambda: None)
     return RankBuild(
         scenario, network, own, pairs, pair_ptr, membership, team, controller, design, x0, system
     )
 
 
-def output_system(
-    scenario, own, pairs, pair_ptr, membership, transport, team, controller, design, x0
-) -> System:
+def output_system(scenario, own, estimator, pair_ptr, team, controller, design, x0) -> System:
     """Rank 0's :class:`System`: the run's O(n) parts whole, and the pair index gathered.
 
     Its structure holds each pair's estimator and target (what the reports
@@ -299,7 +325,6 @@ def output_system(
     spectra are empty): it describes the run, the ranks step it.  The
     plant's step bound is computed here, once.
     """
-    estimator = _gather_estimators(transport, own, membership, pair_ptr)
     n = own.network.n
     target = np.repeat(np.arange(n, dtype=estimator.dtype), np.diff(pair_ptr))
     empty_int = np.zeros(0, dtype=np.intp)
@@ -319,7 +344,7 @@ def output_system(
         pair_of=sp.csr_array((n, n), dtype=np.intp),
         terms=InnovationTerms(empty_int, empty_int, empty_int, empty_int, np.zeros(1, np.intp)),
     )
-    del pairs
+    index._cache["index_only"] = True  # no engine steps it (check_run says so)
     gains = ObserverGains(G=design.G, omega=design.omega, theta=design.theta, pi=design.pi)
     loop = ClosedLoop(
         index, team, controller, gains, **perturbations_of(scenario, own.network.labels, team.dim)
@@ -332,12 +357,13 @@ def output_system(
     return system
 
 
-def _gather_estimators(transport, own, membership, pair_ptr) -> np.ndarray | None:
-    """Every pair's estimator, in the run's pair order, on rank 0 (None elsewhere)."""
+def _gather_estimators(transport, send, membership, pair_ptr) -> np.ndarray | None:
+    """Every pair's estimator (``send``: this rank's, as floats), in the run's pair order,
+    on rank 0 (None elsewhere)."""
     counts = np.bincount(membership, weights=np.diff(pair_ptr), minlength=transport.size)
     root = transport.rank == 0
     received = np.empty(int(pair_ptr[-1])) if root else None
-    transport.gatherv(own.estimator.astype(float), received, counts.astype(np.int64))
+    transport.gatherv(send, received, counts.astype(np.int64))
     if not root:
         return None
     # Half the bytes where agents' indices fit (all but 2^31 agents and more).
@@ -362,7 +388,7 @@ def prepare_built(build, transport: Transport) -> RankSetup:
     :class:`~khop.system.System`, each rank lays out its own part.
 
     Each rank's set-up time (its build's phases, as ``build_system``'s are
-    counted, then this) goes to the summary's ``engine`` block
+    counted, and its part's layout) goes to the summary's ``engine`` block
     (``rank_setup_s``, with ``rank_pairs``).
 
     Raises
@@ -371,19 +397,23 @@ def prepare_built(build, transport: Transport) -> RankSetup:
         On every rank, when any rank failed.
     """
     sim, system = build.scenario.simulation, build.system
-    started = time.perf_counter()
+    parted = [0.0]  # the part's wall time: with the build's phases, the rank's set-up
 
     def checks():
         check_method(sim.method)
         if system is not None:  # rank 0's: the others hold no System
             require_ideal(system, "the MPI engine")
             system.check_step()
-            check_recording(system)
+            # Memory: each rank checked its own share's estimate when its pairs were known
+            # (its pairs, the whole run's recording); a 1-process check here would refuse
+            # what the ranks were started to hold.
 
     agree(transport, checks)
 
     def share() -> RankSetup:
+        started = time.perf_counter()
         part = build.part(transport.rank, transport.size)
+        parted[0] = time.perf_counter() - started
         exchange = Exchange(transport, part, build.team.dim)
         loop = dataclasses.replace(
             part.loop, controller=HaloController(part.controller, exchange, part.n_own)
@@ -399,7 +429,9 @@ def prepare_built(build, transport: Transport) -> RankSetup:
 
     setup = agree(transport, share)
     release_free_memory()  # the blocks' arrays the part did not take (hops, pair_of, ...)
-    seconds = sum(s for _, s in build.setup_seconds) + time.perf_counter() - started
+    # As build_system's phases count one process's set-up: the method's own set-up, the
+    # monitor and the checks are the run's, on one process as here.
+    seconds = sum(s for _, s in build.setup_seconds) + parted[0]
     facts = transport.allgather((seconds, len(setup.part.pairs)))
     info = {"rank_setup_s": [s for s, _ in facts], "rank_pairs": [p for _, p in facts]}
     return dataclasses.replace(setup, info=info)
@@ -411,8 +443,9 @@ def simulate_ranks(
     """Build and run ``scenario`` on every rank of ``transport``, each rank building only its
     share (:func:`khop.engines.mpi.build.build_rank`); rank 0 gets the result.
 
-    The result's floats equal :func:`khop.simulate`'s (Euler and implicit alike); its system
-    is rank 0's :func:`~khop.engines.mpi.build.output_system`.
+    The result's floats equal :func:`khop.simulate`'s, bit for bit with the Euler method (the
+    implicit one to round-off: docs/mpi.md); its system is rank 0's
+    :func:`~khop.engines.mpi.build.output_system`, which describes the run but cannot step it.
 
     Raises
     ------

@@ -247,10 +247,10 @@ def run_rank(
     membership = setup.membership
     total, record_at = run_length(sim.T, sim.dt, sim.record_every)
     samples = None
+    if setup.pair_ptr is not None:  # built by ranks: rank 0's recorder made under a checkpoint
+        recorder = _plan_recorder(transport, system, recorder)
     if transport.rank == 0:
         times = step_times(record_at, sim.dt)
-        if recorder is None and setup.pair_ptr is not None:  # what the plan keeps, in memory
-            recorder = SampleRecorder(system, plan_recording(system))
         samples = recorder or ArrayRecorder(times, st.network.n, st.n_pairs, dim, total, input_dim)
         samples.engine_info = {"name": "mpi", "ranks": transport.size, **setup.info}
     if setup.pair_ptr is None:  # every rank holds the whole system
@@ -310,17 +310,26 @@ def run_rank(
     return samples.close(total, wall, True)
 
 
-def _plan_gather(transport: Transport, setup: RankSetup, samples, dim: int, input_dim: int):
-    """The gather of a run built by ranks: rank 0's recording plan, told to every rank."""
+def _plan_recorder(transport: Transport, system, recorder):
+    """Rank 0's recorder of a run built by ranks (what the plan keeps, in memory, unless
+    given), made or checked where every rank hears of a failure; None elsewhere."""
 
-    def recorder_check():  # rank 0's recorder must take measured norms (every rank hears)
-        if samples is not None and not isinstance(samples, SampleRecorder):
+    def made():
+        if transport.rank != 0:
+            return None
+        chosen = SampleRecorder(system, plan_recording(system)) if recorder is None else recorder
+        if not isinstance(chosen, SampleRecorder):  # it must take the ranks' measured norms
             raise TypeError(
                 "a run that the ranks built each their share of records through a "
-                f"khop.results.recording.SampleRecorder, not {type(samples).__name__}"
+                f"khop.results.recording.SampleRecorder, not {type(chosen).__name__}"
             )
+        return chosen
 
-    agree(transport, recorder_check)
+    return agree(transport, made)
+
+
+def _plan_gather(transport: Transport, setup: RankSetup, samples, dim: int, input_dim: int):
+    """The gather of a run built by ranks: rank 0's recording plan, told to every rank."""
     plan = None if samples is None else samples.plan
     # Rank 0 says how many pairs it records (-1: all), then which: one broadcast, no pickle.
     count = np.array([-1 if plan is None or plan.full else len(plan.pairs)], dtype=np.int64)
@@ -394,9 +403,13 @@ def abandon(transport: Transport, setup: RankSetup, exc: BaseException) -> None:
 
     They are waiting in the first exchange of the step loop; this sends it
     with the failure flag, joins the premises' gather that follows, and every
-    rank raises the failure.
+    rank raises the failure.  In a run built by ranks (``setup.pair_ptr`` set)
+    they wait at :func:`run_rank`'s first checkpoint instead, the recorder's,
+    which this joins.
     """
     failure = describe(exc, transport.rank)
+    if setup.pair_ptr is not None:  # built by ranks: the others wait at run_rank's checkpoint
+        settle(transport, failure)  # (the recorder's), which raises it on every rank
     setup.exchange.signal(True)
     try:
         settle(transport, failure)

@@ -1,9 +1,14 @@
 """The run's O(n) parts, put together from the ranks' shares (:mod:`khop.engines.mpi.build`).
 
-Small collectives, each the same on every rank: per-agent arrays gathered
-(:func:`gathered`), the task picks drawn each at its place in the one stream
-(:func:`task_ends`), each task edge's facts from its target's owner
-(:func:`task_view`), and the design (:func:`shared_design`).
+Each step here is local to a rank; :func:`khop.engines.mpi.build.build_rank`
+runs them under checkpoints (``agree``) and the collectives between them
+outside any, so that a rank that fails is heard at the next checkpoint and
+no rank waits in a collective the others never reach: per-agent arrays
+gathered (:func:`gathered`), the task picks drawn each at its place in the one
+stream (:func:`task_candidates_of`, :func:`task_picks_of`), each task edge's facts
+from its target's owner (:func:`task_answers`, :func:`task_view`), and the
+design in two passes (:func:`design_first`, :func:`design_second`,
+:func:`design_whole`).
 """
 
 from __future__ import annotations
@@ -17,18 +22,30 @@ import scipy.sparse as sp
 from scipy.sparse import csgraph
 
 from khop.control.design import ObserverDesign, bound_warnings, design_observer
-from khop.control.from_scenario import design_arguments
+from khop.control.from_scenario import controller_error, design_arguments
 from khop.control.premises import premise_bounds
 from khop.control.task_edges import task_edge_ends
 from khop.engines.mpi.transport import Transport
-from khop.errors import KhopWarning
-from khop.network.generators import Network, unique_pairs
+from khop.errors import KhopInputError, KhopWarning
+from khop.network.generators import Network
 from khop.network.graph import PairStructure, block_of
 from khop.network.pairs import entries
 from khop.network.tasks import keys_at, refuse_lonely, task_candidates, task_picks
 from khop.scenario.spec import Scenario
 
-__all__ = ["Blocks", "TaskView", "gathered", "shared_design", "task_ends", "task_view"]
+__all__ = [
+    "Blocks",
+    "DesignStep",
+    "TaskView",
+    "design_first",
+    "design_second",
+    "design_whole",
+    "gathered",
+    "task_answers",
+    "task_candidates_of",
+    "task_picks_of",
+    "task_view",
+]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -66,38 +83,51 @@ def gathered(transport: Transport, membership: np.ndarray, arrays: list) -> list
     return out
 
 
-def task_ends(scenario: Scenario, own: PairStructure, membership, transport) -> np.ndarray:
-    """The task edges as index pairs ``i < j``, sorted and unique, the same on every rank.
+def task_candidates_of(scenario: Scenario, own: PairStructure):
+    """A rank's local first step towards the task edges: ``(given, candidates)``.
 
-    Generated picks: every rank picks for its own rows, drawing their keys
-    at their places in the one stream over every agent's candidates.
+    ``given``: the ``task_edges`` as index pairs, as written (None for generated
+    picks); ``candidates``: :func:`task_candidates` of the rank's rows (None for
+    given edges).
     """
-    ctrl, network = scenario.controller, own.network
+    ctrl = scenario.controller
     if ctrl.task is None:
-        ends = task_edge_ends(network, ctrl.task_edges)
-        return unique_pairs(ends[:, 0], ends[:, 1], network.n) if len(ends) else ends
-    rows, cols, partners = task_candidates(network, ctrl.task, own.hops)
-    counts = gathered(transport, membership, [partners[membership == transport.rank]])[0]
-    counts = counts.astype(np.int64)
-    refuse_lonely(network, ctrl.task, np.flatnonzero(counts == 0))
+        try:
+            return task_edge_ends(own.network, ctrl.task_edges), None
+        except KhopInputError as exc:
+            raise controller_error(exc) from None
+    return None, task_candidates(own.network, ctrl.task, own.hops)
+
+
+def task_picks_of(scenario: Scenario, network: Network, candidates, counts) -> np.ndarray:
+    """A rank's picks, shape (p, 2), once every agent's candidate ``counts`` are known:
+    its rows' keys drawn at their places in the one stream over every agent's candidates."""
+    spec = scenario.controller.task
+    rows, cols, partners = candidates
+    refuse_lonely(network, spec, np.flatnonzero(counts == 0))
     starts = np.concatenate([[0], np.cumsum(counts)])
     mine = np.repeat(starts[:-1] - np.concatenate([[0], np.cumsum(partners)])[:-1], partners)
-    key = keys_at(ctrl.task.seed, mine + np.arange(len(rows)))
-    picked = np.stack(task_picks(rows, cols, partners, key, ctrl.task.per_agent), axis=1)
-    every = np.concatenate(transport.allgather(picked.astype(np.int64)))
-    return unique_pairs(every[:, 0], every[:, 1], network.n)
+    key = keys_at(spec.seed, mine + np.arange(len(rows)))
+    return np.stack(task_picks(rows, cols, partners, key, spec.per_agent), axis=1).astype(np.int64)
 
 
-def task_view(own, ends, membership, pairs, n_pairs, transport) -> TaskView:
-    """Each task edge's distance and (both ways) pair index, from its target's owner."""
-    network, n = own.network, own.network.n
-    rows = np.concatenate([ends[:, 0], ends[:, 1]]).astype(np.intp)
-    cols = np.concatenate([ends[:, 1], ends[:, 0]]).astype(np.intp)
-    asked = np.flatnonzero(membership[cols] == transport.rank)  # row cols[m] is this rank's
+def task_answers(own: PairStructure, ends, membership, pairs, rank: int) -> np.ndarray:
+    """What this rank answers of the task edges (``ends`` unique): for each directed edge
+    whose target is its own, the distance and the global pair index + 1, shape (3, a)."""
+    rows, cols = _directed(ends)
+    asked = np.flatnonzero(membership[cols] == rank)  # row cols[m] is this rank's
     distance = entries(own.hops, cols[asked], rows[asked]).astype(np.int64)  # d is symmetric
     local = entries(own.pair_of, rows[asked], cols[asked]).astype(np.int64)
-    index = np.where(local > 0, pairs[np.maximum(local - 1, 0)] + 1, 0)
-    answers = transport.allgather(np.stack([asked, distance, index]))
+    index = np.zeros(len(local), np.int64)
+    hit = local > 0
+    index[hit] = pairs[local[hit] - 1] + 1
+    return np.stack([asked.astype(np.int64), distance, index])
+
+
+def task_view(own: PairStructure, ends, answers, n_pairs: int) -> TaskView:
+    """The :class:`TaskView` of the task edges ``ends`` from every rank's :func:`task_answers`."""
+    network, n = own.network, own.network.n
+    rows, cols = _directed(ends)
     d, p = np.zeros(len(rows), np.int64), np.zeros(len(rows), np.int64)
     for at, dist, idx in answers:
         d[at], p[at] = dist, idx
@@ -106,43 +136,69 @@ def task_view(own, ends, membership, pairs, n_pairs, transport) -> TaskView:
     return TaskView(network, own.k, hops, pair_of, n_pairs)
 
 
-def shared_design(own, team, obs, controller, x0, membership, transport) -> ObserverDesign:
-    """The design of the rank's targets, then gathered whole (module docstring)."""
+def _directed(ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    rows = np.concatenate([ends[:, 0], ends[:, 1]]).astype(np.intp)
+    return rows, np.concatenate([ends[:, 1], ends[:, 0]]).astype(np.intp)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class DesignStep:
+    """Between the design's passes: the premises' bounds, and what goes to every rank."""
+
+    input_bound: object
+    rate: object
+    first: ObserverDesign | None  # the first pass (``input_rate_bound = "auto"`` only)
+    shared: list | None  # this rank's rows of the arrays the rate bound reads
+
+
+def design_first(own, team, obs, controller, x0, mine) -> DesignStep:
+    """The premises' bounds and, for ``input_rate_bound = "auto"`` (which reads the partners'
+    gains, on other ranks too), a first pass whose gains every rank will read."""
     input_bound, rate = premise_bounds(own, team, obs, controller, x0)
-    arguments = design_arguments(obs)
+    if not callable(rate):
+        return DesignStep(input_bound, rate, None, None)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", KhopWarning)  # worded over the whole team below
-        if callable(rate):  # "auto": d_udot,i reads its partners' gains, on other ranks too
-            first = design_observer(own, team, **arguments, input_bound=input_bound)
-            omega, theta, bound, error0, lmin, lmax, size = gathered(
-                transport, membership,
-                [a[membership == transport.rank] for a in (
-                    first.omega, first.theta, np.broadcast_to(rate.keywords["input_bound"],
-                                                              (len(membership),)),
-                    rate.keywords["state_error0"], own.eig_min, own.eig_max, own.block_sizes(),
-                )],
-            )  # fmt: skip
-            whole = Blocks(own.network, np.concatenate([[0], np.cumsum(size)]), lmin, lmax)
-            rate = rate.func(
-                whole, *rate.args[1:], input_bound=bound, state_error0=error0,
-                omega=omega, theta=theta, G=first.G,
-            )  # fmt: skip
+        warnings.simplefilter("ignore", KhopWarning)  # worded over the whole team at the end
+        first = design_observer(own, team, **design_arguments(obs), input_bound=input_bound)
+    bound = np.broadcast_to(rate.keywords["input_bound"], (len(mine),))
+    shared = [first.omega, first.theta, bound, rate.keywords["state_error0"]]
+    shared += [own.eig_min, own.eig_max, own.block_sizes()]
+    return DesignStep(input_bound, rate, first, [a[mine] for a in shared])
+
+
+def design_second(own, team, obs, step: DesignStep, whole: list | None):
+    """The rank's design (``whole``: the gathered :attr:`DesignStep.shared`), and its rows
+    of each per-target array, for every rank: ``(design, names, rows)``."""
+    rate = step.rate
+    if whole is not None:  # d_udot computed whole, as one process does it in its design order
+        omega, theta, bound, error0, lmin, lmax, size = whole
+        blocks = Blocks(own.network, np.concatenate([[0], np.cumsum(size)]), lmin, lmax)
+        rate = rate.func(
+            blocks, *rate.args[1:], input_bound=bound, state_error0=error0,
+            omega=omega, theta=theta, G=step.first.G,
+        )  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", KhopWarning)  # worded over the whole team at the end
         design = design_observer(
-            own, team, **arguments, input_bound=input_bound, input_rate_bound=rate
+            own, team, **design_arguments(obs), input_bound=step.input_bound, input_rate_bound=rate
         )
-    per_target = [  # the (n,) arrays; G, the scalars and the warnings are every rank's
+    n = own.network.n
+    names = [  # the (n,) arrays; G, the scalars and the warnings are every rank's
         f.name for f in dataclasses.fields(design)
-        if np.shape(getattr(design, f.name)) == (len(membership),)
-        and isinstance(getattr(design, f.name), np.ndarray)
+        if isinstance(getattr(design, f.name), np.ndarray)
+        and np.shape(getattr(design, f.name)) == (n,)
     ]  # fmt: skip
-    mine = membership == transport.rank
-    values = gathered(transport, membership, [getattr(design, name)[mine] for name in per_target])
-    merged = dict(zip(per_target, values, strict=True))
+    return design, names
+
+
+def design_whole(design: ObserverDesign, names: list[str], values: list, labels) -> ObserverDesign:
+    """The rank's design with every per-target array gathered whole, the Euler bound the
+    smallest of all, and the gain warnings worded over the whole team."""
+    merged = dict(zip(names, values, strict=True))
     merged["block_size"] = merged["block_size"].astype(design.block_size.dtype)
-    per = merged["euler_dt_max_per_target"]
-    merged["euler_dt_max"] = float(np.min(per, initial=np.inf))
+    merged["euler_dt_max"] = float(np.min(merged["euler_dt_max_per_target"], initial=np.inf))
     whole = dataclasses.replace(design, **merged)
-    return dataclasses.replace(whole, warnings=bound_warnings(whole, own.network.labels))
+    return dataclasses.replace(whole, warnings=bound_warnings(whole, labels))
 
 
 @dataclass(frozen=True, slots=True, eq=False)
