@@ -38,7 +38,6 @@ import scipy.sparse as sp
 from khop.control.controllers import TaskController
 from khop.control.design import ObserverDesign
 from khop.control.from_scenario import controller_of, guarded_design, initial_states
-from khop.control.observer import ObserverGains
 from khop.control.team_spec import team_from_spec
 from khop.engines.mpi.engine import RankSetup, check_method, run_rank
 from khop.engines.mpi.global_parts import (
@@ -54,6 +53,7 @@ from khop.engines.mpi.global_parts import (
     task_view,
 )
 from khop.engines.mpi.messages import Exchange, PremiseGather
+from khop.engines.mpi.output import gather_estimators, output_system
 from khop.engines.mpi.partition import (
     HaloController,
     LocalPart,
@@ -66,18 +66,17 @@ from khop.engines.run import check_measurable
 from khop.errors import KhopInputError, KhopWarning
 from khop.network.generators import Network, unique_pairs
 from khop.network.graph import PairStructure, pair_structure
-from khop.network.pairs import InnovationTerms, PhaseClock
+from khop.network.pairs import PhaseClock
 from khop.results.premises import monitor_for
 from khop.results.result import SimulationResult
 from khop.results.trajectory import run_length
 from khop.scenario.spec import Scenario
 from khop.stepping.budget import machine_memory, pair_count_check
 from khop.stepping.heap import release_free_memory
-from khop.stepping.methods import METHODS, ClosedLoop, LoopState
-from khop.stepping.perturbed import perturbations_of, require_ideal
+from khop.stepping.methods import METHODS, LoopState
+from khop.stepping.perturbed import require_ideal
 from khop.system import (
     System,
-    check_plant,
     initial_loop_state,
     network_of,
     replace_cached,
@@ -89,7 +88,6 @@ __all__ = [
     "TaskView",
     "agent_weights",
     "build_rank",
-    "output_system",
     "prepare_built",
     "simulate_ranks",
 ]
@@ -300,7 +298,7 @@ def _build(scenario: Scenario, transport: Transport, phase, scheme) -> RankBuild
     for message in design.warnings:
         warnings.warn(message, KhopWarning, stacklevel=2)
     send = _within(scenario, transport, lambda: own.estimator.astype(float))
-    estimator = _gather_estimators(transport, send, membership, pair_ptr)  # to rank 0
+    estimator = gather_estimators(transport, send, membership, pair_ptr)  # to rank 0
     system = None
     if rank == 0:
         phase("plant step bound")
@@ -314,72 +312,6 @@ def _build(scenario: Scenario, transport: Transport, phase, scheme) -> RankBuild
     return RankBuild(
         scenario, network, own, pairs, pair_ptr, membership, team, controller, design, x0, system
     )
-
-
-def output_system(scenario, own, estimator, pair_ptr, team, controller, design, x0) -> System:
-    """Rank 0's :class:`System`: the run's O(n) parts whole, and the pair index gathered.
-
-    Its structure holds each pair's estimator and target (what the reports
-    and the recording plan read) and the blocks' extreme eigenvalues, but no
-    operator (``M``, the innovation terms, the hop matrix, ``pair_of``, the
-    spectra are empty): it describes the run, the ranks step it.  The
-    plant's step bound is computed here, once.
-    """
-    n = own.network.n
-    target = np.repeat(np.arange(n, dtype=estimator.dtype), np.diff(pair_ptr))
-    empty_int = np.zeros(0, dtype=np.intp)
-    index = PairStructure(
-        network=own.network,
-        k=own.k,
-        scheme=own.scheme,
-        hops=sp.csr_array((n, n), dtype=np.int8),
-        estimator=estimator,
-        target=target,
-        target_ptr=pair_ptr,
-        pin=np.zeros(0),
-        M=sp.csr_array((0, 0)),
-        eig_min=design.eig_min,
-        eig_max=design.eig_max,
-        eigenvalues=np.zeros(0),
-        pair_of=sp.csr_array((n, n), dtype=np.intp),
-        terms=InnovationTerms(empty_int, empty_int, empty_int, empty_int, np.zeros(1, np.intp)),
-    )
-    index._cache["index_only"] = True  # no engine steps it (check_run says so)
-    gains = ObserverGains(G=design.G, omega=design.omega, theta=design.theta, pi=design.pi)
-    loop = ClosedLoop(
-        index, team, controller, gains, **perturbations_of(scenario, own.network.labels, team.dim)
-    )
-    system = System(
-        scenario=scenario, structure=index, team=team, controller=controller, design=design,
-        loop=loop, x0=x0,
-    )  # fmt: skip
-    check_plant(system)
-    return system
-
-
-def _gather_estimators(transport, send, membership, pair_ptr) -> np.ndarray | None:
-    """Every pair's estimator (``send``: this rank's, as floats), in the run's pair order,
-    on rank 0 (None elsewhere)."""
-    counts = np.bincount(membership, weights=np.diff(pair_ptr), minlength=transport.size)
-    root = transport.rank == 0
-    received = np.empty(int(pair_ptr[-1])) if root else None
-    transport.gatherv(send, received, counts.astype(np.int64))
-    if not root:
-        return None
-    # Half the bytes where agents' indices fit (all but 2^31 agents and more).
-    narrow = np.int32 if len(membership) < 2**31 else np.intp
-    estimator, off = np.empty(int(pair_ptr[-1]), dtype=narrow), 0
-    for r, count in enumerate(counts.astype(np.int64)):
-        at = np.flatnonzero(membership == r)
-        estimator[_ranges(pair_ptr[at], pair_ptr[at + 1])] = received[off : off + count]
-        off += count
-    return estimator
-
-
-def _ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """The indices ``lo[0]:hi[0], lo[1]:hi[1], ...`` in one array."""
-    length = hi - lo
-    return np.repeat(lo - np.cumsum(length) + length, length) + np.arange(int(length.sum()))
 
 
 def prepare_built(build, transport: Transport) -> RankSetup:
@@ -445,7 +377,7 @@ def simulate_ranks(
 
     The result's floats equal :func:`khop.simulate`'s, bit for bit with the Euler method (the
     implicit one to round-off: docs/mpi.md); its system is rank 0's
-    :func:`~khop.engines.mpi.build.output_system`, which describes the run but cannot step it.
+    :func:`~khop.engines.mpi.output.output_system`, which describes the run but cannot step it.
 
     Raises
     ------
