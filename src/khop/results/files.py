@@ -242,7 +242,9 @@ class StoredArray:
 SUMMARY_MAX_BYTES = 1_000_000
 
 
-def write_summary(path: Path, data: dict, rows_path: Path) -> dict[str, Path]:
+def write_summary(
+    path: Path, data: dict, rows_path: Path, *, columns: dict[str, list] | None = None
+) -> dict[str, Path]:
     """Write a run's summary: its rows inside while it stays under :data:`SUMMARY_MAX_BYTES`.
 
     Above, the rows (``data["agents"]``) go to ``rows_path`` as CSV, one line per
@@ -250,17 +252,39 @@ def write_summary(path: Path, data: dict, rows_path: Path) -> dict[str, Path]:
     null as JSON), and the summary names that file in ``agents_file`` with an
     empty ``agents``: a summary that any reader opens at once, at any n.
 
+    ``columns`` (key -> every row's value, in order; not empty), if given, are
+    the rows instead of ``data["agents"]``: written column by column to the
+    CSV (:func:`write_columns_csv`, the bytes of :func:`write_rows_csv` of
+    their rows), made into rows only for the JSON.
+
     Returns
     -------
     dict
         ``{"summary": path}``, and ``"agents": rows_path`` when the rows went there.
     """
-    rows = data.get("agents") or []
-    if not rows_apart(rows[:ROWS_SAMPLE], len(rows)):
+    if columns is None:
+        rows = data.get("agents") or []
+        count, sample = len(rows), rows[:ROWS_SAMPLE]
+    else:
+        count, sample = len(next(iter(columns.values()))), row_dicts(columns, 0, ROWS_SAMPLE)
+    if not rows_apart(sample, count):
+        if columns is not None:
+            data = {**data, "agents": row_dicts(columns)}
         return {"summary": write_json(path, data)}
-    write_rows_csv(rows_path, rows)
+    if columns is None:
+        write_rows_csv(rows_path, rows)
+    else:
+        write_columns_csv(rows_path, columns)
     trimmed = {**data, "agents": [], "agents_file": rows_path.name}
     return {"summary": write_json(path, trimmed), "agents": rows_path}
+
+
+def row_dicts(columns: dict[str, list], start: int = 0, stop: int | None = None) -> list[dict]:
+    """Rows ``start:stop`` of ``columns`` (key -> every row's value, in order) as dicts,
+    each dict's keys in ``columns``' order."""
+    names = list(columns)
+    picked = [values[start:stop] for values in columns.values()]
+    return [dict(zip(names, row, strict=True)) for row in zip(*picked, strict=True)]
 
 
 #: How many of its first rows measure a summary's size (:func:`rows_apart`).
@@ -317,18 +341,34 @@ def write_rows_csv(path: Path, rows: list[dict]) -> Path:
     rest is the writer's own formatting of 2 million floats).  The bytes
     are the same: the same writer quotes and formats every cell.
     """
-    import csv
-
     columns = list(rows[0]) if rows else []
-    cells = [_column_cells(values) for values in _columns(rows, columns)]
+    return _write_csv(path, columns, [_column_cells(v) for v in _columns(rows, columns)], len(rows))
+
+
+def write_columns_csv(path: Path, columns: dict[str, list]) -> Path:
+    """``columns`` (key -> every row's value, in order) as CSV, atomically.
+
+    The bytes :func:`write_rows_csv` writes of the same rows (a dict per row,
+    the keys in ``columns``' order), without making them: each column's cells
+    at once (:func:`_column_cells`), the lines one at a time as the writer
+    takes them.  For 10^5 agents of 43 columns the rows as dicts came to some
+    200 MB, their columns gathered again as tuples to 70 MB more.
+    """
+    cells = [_column_cells(values) for values in columns.values()]
+    return _write_csv(path, list(columns), cells, len(cells[0]) if cells else 0)
+
+
+def _write_csv(path: Path, header: list, cells: list, count: int) -> Path:
+    """The ``header`` line, then ``count`` lines of the columns ``cells``, atomically."""
+    import csv
 
     def write(tmp: Path) -> None:
         # The default newline, as Path.write_text of the whole text wrote it.
         with open(tmp, "w", encoding="utf-8") as f:
             writer = csv.writer(f, lineterminator="\n")
-            writer.writerow(columns)
+            writer.writerow(header)
             # No columns (rows of no keys): an empty line per row, as writerow([]) writes.
-            writer.writerows(zip(*cells, strict=True) if cells else ([] for _ in rows))
+            writer.writerows(zip(*cells, strict=True) if cells else ([] for _ in range(count)))
 
     atomic_write(path, write)
     return path

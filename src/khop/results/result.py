@@ -19,7 +19,7 @@ import msgspec
 import numpy as np
 
 from khop.results.contracts import RunSummary
-from khop.results.files import atomic_write, write_summary
+from khop.results.files import atomic_write, row_dicts, write_summary
 from khop.results.folder import (
     AGENTS_FILE,
     ANIMATION_FILE,
@@ -134,28 +134,43 @@ class SimulationResult:
                 # The measures are the same samples' whatever T the bounds are judged by.
                 judged = replace_cached(self, system=system)
             planned = None if tr.complete else self.scenario.simulation.T
-            # The rows as the JSON holds them come with it: save() writes them as they are.
-            summary, rows = summary_and_rows(judged, T_scenario=planned)
-            self._cache["summary"], self._cache["summary_rows"] = summary, rows
+            # The rows' values as the JSON holds them, as columns, come with it: save()
+            # writes them as they are.
+            summary, columns = summary_and_rows(judged, T_scenario=planned)
+            self._cache["summary"], self._cache["summary_rows"] = summary, columns
         return self._cache["summary"]
 
-    def _summary_document(self) -> dict:
-        """``self.summary().to_dict()``, its rows those made with the summary, for the writer.
+    def _summary_parts(self) -> tuple[dict, dict | None]:
+        """``self.summary().to_dict()`` for the writer: the document, and its rows' columns.
 
         Encoding 10^5 rows to JSON, checking them and decoding them again to
         dicts (what ``to_dict()`` does) would cost seconds only to copy them;
-        the summary's other keys, few, go through ``to_dict()`` and its checks.
-        The rows are handed over once: kept, 10^5 of them would hold some 100 MB
-        for the result's life, through the figures and the report (a later call
-        converts the summary, as before).
+        the summary's other keys, few, go through ``to_dict()`` and its checks,
+        and the rows are the columns made with the summary
+        (:func:`khop.results.run_summary.summary_and_rows`), the document's
+        ``agents`` empty.  The columns are handed over once: kept, they would
+        hold a pointer per value of 10^5 rows for the result's life (a later call
+        converts the summary, as before; then the columns are None).
         """
         summary = self.summary()
-        rows = self._cache.pop("summary_rows", None)
-        if rows is None:  # handed over already, or a NaN where null is refused: to_dict() says
-            return summary.to_dict()
-        document = msgspec.structs.replace(summary, agents=()).to_dict()
-        document["agents"] = rows  # not copied: the writer only reads them
+        columns = self._cache.pop("summary_rows", None)
+        if columns is None:  # handed over already, or a NaN where null is refused: to_dict() says
+            return summary.to_dict(), None
+        return msgspec.structs.replace(summary, agents=()).to_dict(), columns
+
+    def _summary_document(self) -> dict:
+        """``self.summary().to_dict()``, its rows made from the columns made with the summary."""
+        document, columns = self._summary_parts()
+        if columns is not None:
+            document["agents"] = row_dicts(columns)
         return document
+
+    def _write_summary(self, out: Path) -> dict[str, Path]:
+        """``summary.json`` (and ``agents.csv``) in ``out``, of :meth:`_summary_parts`.
+
+        The columns go when it returns, before the report is made."""
+        document, columns = self._summary_parts()
+        return write_summary(out / SUMMARY_FILE, document, out / AGENTS_FILE, columns=columns)
 
     def to_xarray(self):
         """The run as an ``xarray.Dataset`` (dims ``time, agent, component, pair``).
@@ -238,9 +253,7 @@ class SimulationResult:
         from khop.report.run import run_report, write_report
 
         summary = self.summary()
-        written: dict[str, Path] = write_summary(
-            out / SUMMARY_FILE, self._summary_document(), out / AGENTS_FILE
-        )
+        written: dict[str, Path] = self._write_summary(out)
         pngs: dict[str, Path] = {}
         if figures and self.complete:
             from khop.plotting import plot_run, save_figures

@@ -11,8 +11,10 @@ objective's verdict (:func:`khop.results.objective.objective_verdict`).
 The work is column by column over every agent (numpy for the numbers and
 the cases, Python only to word the reasons and make the rows), so that a
 run of 10^5 agents is summarised in a second or two; :func:`summary_and_rows`
-also gives the rows as the JSON holds them, which the writer takes instead
-of converting the summary back (:meth:`khop.results.result.SimulationResult.save`).
+also gives the rows' values as the JSON holds them, as columns, which the
+writer takes instead of converting the summary back
+(:meth:`khop.results.result.SimulationResult.save`): no dict per agent is
+made for the file, and the typed rows hold the columns' objects.
 """
 
 from __future__ import annotations
@@ -40,7 +42,14 @@ from khop.results.metrics import (
 from khop.results.objective import objective_verdict
 from khop.results.premise_verdicts import JudgedPremises
 from khop.results.premises import premise_box
-from khop.results.summaries import labels_of, number, numbers, structs_of_columns
+from khop.results.summaries import (
+    floats,
+    labels_of,
+    number,
+    numbers,
+    shared_floats,
+    structs_of_columns,
+)
 from khop.stepping.perturbed import perturbation
 
 __all__ = ["run_summary", "summary_and_rows"]
@@ -73,16 +82,22 @@ def run_summary(result, *, T_scenario: float | None = None) -> RunSummary:
     return summary_and_rows(result, T_scenario=T_scenario)[0]
 
 
-def summary_and_rows(result, *, T_scenario: float | None = None) -> tuple[RunSummary, list | None]:
-    """:func:`run_summary`, and its ``agents`` as the JSON holds them.
+def summary_and_rows(
+    result, *, T_scenario: float | None = None
+) -> tuple[RunSummary, dict[str, list] | None]:
+    """:func:`run_summary`, and its ``agents`` as the JSON holds them, as columns.
 
     Returns
     -------
     summary : RunSummary
-    rows : list of dict, length n, or None
-        ``summary.to_dict()["agents"]``, made beside the typed rows rather than
-        from them (every float finite or None, as the JSON has it); None where a
-        field that cannot be null holds a NaN or infinity, for ``to_dict()`` to refuse.
+    columns : dict of list, or None
+        AgentSummary's fields in order, each -> its value for every agent (length
+        n): the values of ``summary.to_dict()["agents"]``, whose rows are
+        :func:`khop.results.files.row_dicts` of them, made beside the typed rows
+        rather than from them (every float finite or None, as the JSON has it);
+        None where a field that cannot be null holds a NaN or infinity, for
+        ``to_dict()`` to refuse.  The typed rows hold the same objects: the
+        columns cost a pointer per value, and no dict per row is made for them.
     """
     system, tr = result.system, result.trajectory
     sc, d = system.scenario, system.design
@@ -127,38 +142,23 @@ def summary_and_rows(result, *, T_scenario: float | None = None) -> tuple[RunSum
                                        resolution=interval, euler_dt=euler_dt)  # fmt: skip
     zero_x = verdicts_of_cases(time_verdict_cases(zx, bound_x, T, resolution=interval))
     zero_u = verdicts_of_cases(time_verdict_cases(zu, tu, T, resolution=interval))
-    # A broken premise: the bound is no guarantee.  Python only here, to word the reasons.
-    cx_list, bound_x_list, cu_list, tu_list = (v.tolist() for v in (cx, bound_x, cu, tu))
-    rows1 = np.flatnonzero(broken1)
-    combined_list, no_txu = combined.tolist(), (combined & np.isnan(txu)).tolist()
-    zu_list, final_u = zu.tolist(), eu[-1].tolist()
-    for i, breach in zip(rows1.tolist(), premises.breach_texts(rows1, "theorem1"), strict=True):
-        if no_txu[i]:
-            why = _why_no_txu(tu_list[i], zu_list[i], final_u[i])
-            state[i], state_why[i], zero_x[i] = "open", f"{breach}; {why}", None
-        elif not combined_list[i]:
-            state[i], state_why[i] = _no_guarantee(
-                state[i], state_why[i], cx_list[i], bound_x_list[i], breach
-            )
-            zero_x[i] = None if zero_x[i] is None else "open"
-    rows2 = np.flatnonzero(broken2)
-    for i, breach in zip(rows2.tolist(), premises.breach_texts(rows2, "theorem2"), strict=True):
-        inputs[i], inputs_why[i] = _no_guarantee(
-            inputs[i], inputs_why[i], cu_list[i], tu_list[i], breach
-        )
-        zero_u[i] = None if zero_u[i] is None else "open"
-    if modelled is not None:  # the theorems say nothing of this run
-        _outside(state, state_why, bound_x_list)
-        _outside(inputs, inputs_why, tu_list)
-        zero_x = zero_u = [None] * len(labels)
+    zero_x, zero_u = _judge_breaches(
+        premises, broken1, broken2, combined, txu, (state, state_why, zero_x),
+        (inputs, inputs_why, zero_u), cx, bound_x, cu, tu, zu, eu[-1], modelled is not None,
+    )  # fmt: skip
+    # Agents' equal reasons (the same words and numbers) held once, not once per agent.
+    state_why, inputs_why = _shared(state_why), _shared(inputs_why)
     no_floors = [None] * len(labels)
+    # Floats as the JSON holds them, an equal one (bit for bit) of an agent's row one
+    # object: its largest error is often its first.
+    state0, input0 = floats(ex[0]), floats(eu[0])
     # In AgentSummary's field order: the rows' keys are the JSON's.
     columns = {
         "label": labels,
         "estimators": size.tolist(),
-        "state_error_initial": ex[0].tolist(),
-        "state_error_max": ex.max(axis=0).tolist(),
-        "state_error_final": ex[-1].tolist(),
+        "state_error_initial": state0,
+        "state_error_max": shared_floats(ex.max(axis=0), ex[0], state0),
+        "state_error_final": shared_floats(ex[-1], ex[0], state0),
         "state_converged_at": numbers(cx),
         "Tx_bound": numbers(tx),
         "state_verdict": state,
@@ -172,10 +172,10 @@ def summary_and_rows(result, *, T_scenario: float | None = None) -> tuple[RunSum
         "state_rose_again": (~np.isnan(rx) & (rx != cx)).tolist(),
         "state_zero_at": numbers(zx),
         "state_zero_verdict": zero_x,
-        "state_error_sup": premise["state_error_sup"],
-        "input_error_initial": eu[0].tolist(),
-        "input_error_max": eu.max(axis=0).tolist(),
-        "input_error_final": eu[-1].tolist(),
+        "state_error_sup": shared_floats(premise["state_error_sup"], ex[0], state0),
+        "input_error_initial": input0,
+        "input_error_max": shared_floats(eu.max(axis=0), eu[0], input0),
+        "input_error_final": shared_floats(eu[-1], eu[0], input0),
         "input_converged_at": numbers(cu),
         "Tu_bound": numbers(tu),
         "input_verdict": inputs,
@@ -186,7 +186,7 @@ def summary_and_rows(result, *, T_scenario: float | None = None) -> tuple[RunSum
         "input_zero_at": numbers(zu),
         "input_zero_verdict": zero_u,
         "input_bound": numbers(d.input_bound),
-        "input_error_sup": premise["input_error_sup"],
+        "input_error_sup": shared_floats(premise["input_error_sup"], eu[0], input0),
         "input_error_sup_at": premise["input_error_sup_at"],
         "theorem1_premise": premise["theorem1"],
         "input_rate_bound": numbers(d.input_rate_bound),
@@ -195,12 +195,12 @@ def summary_and_rows(result, *, T_scenario: float | None = None) -> tuple[RunSum
         "input_rate_euler_excess": premise["input_rate_euler_excess"],
         "theorem2_premise": premise["theorem2"],
         "input_sup": premise["input_sup"],
-        "input_box_bound": np.asarray(premises.input_box, dtype=float).tolist(),
+        "input_box_bound": floats(premises.input_box),
         "box_excess": premise["box_excess"],
         "box_excess_at": premise["box_excess_at"],
         "box_premise": premise["box"],
     }
-    rows, agents = structs_of_columns(AgentSummary, columns)
+    agents = structs_of_columns(AgentSummary, columns)
     obj = result.objective_errors()
     # An engine's own measures (wire counts, ranks) as it reported them, validated.
     local = {"name": "local"}
@@ -235,7 +235,7 @@ def summary_and_rows(result, *, T_scenario: float | None = None) -> tuple[RunSum
     )
     # Every other float of a row went through numbers(): finite or None, as the JSON has it.
     clean = all(np.isfinite(np.asarray(columns[f], dtype=float)).all() for f in _FINITE_FIELDS)
-    return summary, rows if clean else None
+    return summary, columns if clean else None
 
 
 def _premises(result, labels: list) -> JudgedPremises:
@@ -283,6 +283,48 @@ def _combined_time_bound(system, t, ex, tu, zu) -> np.ndarray:
     phi0 = d.theta[idx] * d.eig_min[idx] * g[0]
     out[idx] = t[rows] + d.eig_max[idx] * g[-1] / phi0 * ex[rows, idx]
     return out
+
+
+def _judge_breaches(premises, broken1, broken2, combined, txu, state, inputs,
+                    cx, bound_x, cu, tu, zu, final_u, outside: bool):  # fmt: skip
+    """A broken premise: the bound is no guarantee; a modelled run: none is.
+
+    ``state``, ``inputs``: each ``(verdicts, reasons, zero_verdicts)``, the
+    verdicts and reasons changed in place.  Python only here, to word the
+    reasons; its lists of every agent's floats go when it returns.  Returns
+    the zero verdicts of the state and the input.
+    """
+    (verdict_x, why_x, zero_x), (verdict_u, why_u, zero_u) = state, inputs
+    cx_list, bound_x_list, cu_list, tu_list = (v.tolist() for v in (cx, bound_x, cu, tu))
+    rows1 = np.flatnonzero(broken1)
+    combined_list, no_txu = combined.tolist(), (combined & np.isnan(txu)).tolist()
+    zu_list, final_list = zu.tolist(), final_u.tolist()
+    for i, breach in zip(rows1.tolist(), premises.breach_texts(rows1, "theorem1"), strict=True):
+        if no_txu[i]:
+            why = _why_no_txu(tu_list[i], zu_list[i], final_list[i])
+            verdict_x[i], why_x[i], zero_x[i] = "open", f"{breach}; {why}", None
+        elif not combined_list[i]:
+            verdict_x[i], why_x[i] = _no_guarantee(
+                verdict_x[i], why_x[i], cx_list[i], bound_x_list[i], breach
+            )
+            zero_x[i] = None if zero_x[i] is None else "open"
+    rows2 = np.flatnonzero(broken2)
+    for i, breach in zip(rows2.tolist(), premises.breach_texts(rows2, "theorem2"), strict=True):
+        verdict_u[i], why_u[i] = _no_guarantee(
+            verdict_u[i], why_u[i], cu_list[i], tu_list[i], breach
+        )
+        zero_u[i] = None if zero_u[i] is None else "open"
+    if outside:  # the theorems say nothing of this run
+        _outside(verdict_x, why_x, bound_x_list)
+        _outside(verdict_u, why_u, tu_list)
+        zero_x = zero_u = [None] * len(verdict_x)
+    return zero_x, zero_u
+
+
+def _shared(texts: list) -> list:
+    """``texts`` with each distinct text held once (equal strings: one object)."""
+    seen: dict = {}
+    return [seen.setdefault(text, text) for text in texts]
 
 
 def _why_no_txu(tu: float, zu: float, final: float) -> str:

@@ -12,6 +12,7 @@ They read a built :class:`~khop.system.System`; given a
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import msgspec
 import numpy as np
@@ -20,6 +21,7 @@ from khop.control.stability import recommended_steps
 from khop.errors import KhopInputError
 from khop.network.norms import error_norms
 from khop.results.contract_base import Distribution
+from khop.results.files import row_dicts
 from khop.results.metrics import FLOOR_FACTOR
 from khop.results.report_contracts import (
     AnalysisAgent,
@@ -37,12 +39,14 @@ __all__ = [
     "analyze_report",
     "design_report",
     "distribution",
+    "floats",
     "label",
     "labels_of",
     "largest",
     "number",
     "numbers",
     "select_agents",
+    "shared_floats",
     "structs_of_columns",
 ]
 
@@ -71,33 +75,96 @@ def labels_of(values) -> list:
 def numbers(values) -> list[float | None]:
     """:func:`number` of each value: floats for JSON, ``None`` for NaN or infinity.
 
-    ``values``: array_like, shape (n,); returns a list of length n.
+    ``values``: array_like, shape (n,); returns a list of length n, equal
+    floats (bit for bit) one object (:func:`floats`).
     """
     values = np.asarray(values, dtype=float)
-    out = values.tolist()
-    for i in np.flatnonzero(~np.isfinite(values)).tolist():
-        out[i] = None
+    return floats(values, nulls=~np.isfinite(values))
+
+
+#: Columns shorter than this are listed as they are (:func:`floats`).
+_SHARED_MIN = 256
+
+
+def floats(values, *, nulls=None) -> list:
+    """``values.tolist()`` (None where ``nulls``, a mask, is true), each distinct float
+    (bit for bit: 0.0 and -0.0 apart) one object where few are distinct.
+
+    A run's column of 10^5 agents repeats values (a scenario's bound, sample
+    times): a float object each, 24 bytes, is 2.4 MB a column.  Where the
+    first values are mostly distinct, as measured errors are, the column is
+    listed as it is.  ``values``: array_like, shape (n,).
+    """
+    values = np.asarray(values, dtype=float)
+    out = None
+    if values.ndim == 1 and values.size >= _SHARED_MIN:
+        bits = np.ascontiguousarray(values).view(np.int64)
+        if 4 * len(np.unique(bits[:_SHARED_MIN])) <= _SHARED_MIN:  # a quarter distinct, or less
+            distinct, where = np.unique(bits, return_inverse=True)
+            if 4 * len(distinct) <= len(bits):
+                table = distinct.view(float).tolist()
+                out = np.array(table, dtype=object)[where.reshape(-1)].tolist()
+    if out is None:
+        out = values.tolist()
+    if nulls is not None:
+        for i in np.flatnonzero(nulls).tolist():
+            out[i] = None
     return out
 
 
-def structs_of_columns(kind: type, columns: dict[str, list]) -> tuple[list[dict], tuple]:
-    """One row per index of ``columns`` (field name -> its value for every row, in order).
+def shared_floats(values, base, base_list: list) -> list:
+    """``values`` listed (:func:`floats`; a list as it is), holding the objects of
+    ``base_list`` (``base`` listed) where a value equals ``base``'s bit for bit.
 
-    Returns
-    -------
-    rows : list of dict
-        The rows as plain builtins, each dict's keys in ``columns``' order: what
-        ``to_dict()`` gives of them when the values are builtins (floats finite or None).
-    structs : tuple of ``kind``
-        The same rows as typed structs, validated (a value of the wrong type raises
-        ``msgspec.ValidationError``).  msgspec builds them from the dicts in C: for
-        10^5 summary rows 0.2 s, where ``kind(**row)`` row by row takes 0.4 to 0.6 s.
+    A run's largest error is often its first: one float for both.
+    ``values``: an array or a list (None for null) of n; ``base``: an array of n.
+    """
+    listed = isinstance(values, list)
+    arr = np.asarray(values, dtype=float)  # a list's None as NaN
+    base = np.asarray(base, dtype=float)
+    same = np.isfinite(base) & (
+        np.ascontiguousarray(arr).view(np.int64) == np.ascontiguousarray(base).view(np.int64)
+    )
+    if not same.any():
+        return values if listed else floats(arr)
+    out = np.array(base_list, dtype=object)
+    rest = np.flatnonzero(~same)
+    picked = [values[i] for i in rest.tolist()] if listed else arr[rest].tolist()
+    out[rest] = np.array(picked + [None], dtype=object)[:-1]  # a 1-D array of the objects
+    return out.tolist()
+
+
+#: Rows made into typed structs at a time (:func:`structs_of_columns`): msgspec reads
+#: dicts, and one dict per row of 10^5 agents held at once came to some 200 MB.
+STRUCT_CHUNK = 1024
+
+
+def structs_of_columns(kind: type, columns: dict[str, list]) -> tuple:
+    """One typed struct ``kind`` per index of ``columns`` (field name -> its value for
+    every row, in order), validated: a value of the wrong type raises
+    ``msgspec.ValidationError``, naming the row as of all of them.
+
+    msgspec builds them from dicts in C (for 10^5 summary rows 0.2 s, where
+    ``kind(**row)`` row by row takes 0.4 to 0.6 s), :data:`STRUCT_CHUNK` rows at a
+    time, so that only that many dicts live at once.  The structs hold the
+    columns' values themselves, not copies.
     """
     names = list(columns)
     if tuple(names) != kind.__struct_fields__:  # the rows' keys in the JSON's order
         raise ValueError(f"columns {names} are not {kind.__name__}'s fields in order")
-    rows = [dict(zip(names, row, strict=True)) for row in zip(*columns.values(), strict=True)]
-    return rows, msgspec.convert(rows, tuple[kind, ...])
+    lengths = {len(values) for values in columns.values()}
+    if len(lengths) > 1:
+        raise ValueError(f"columns of different lengths {sorted(lengths)}")
+    structs: list = []
+    for start in range(0, lengths.pop() if lengths else 0, STRUCT_CHUNK):
+        rows = row_dicts(columns, start, start + STRUCT_CHUNK)
+        try:
+            structs.extend(msgspec.convert(rows, list[kind]))
+        except msgspec.ValidationError:
+            del rows
+            msgspec.convert(row_dicts(columns), tuple[kind, ...])  # the message of all rows
+            raise
+    return tuple(structs)
 
 
 def largest(values) -> float | None:
@@ -242,8 +309,8 @@ def design_report(target: Scenario | System, agents=None) -> DesignReport:
     # not warnings: the run itself refuses such a scenario.
     with np.errstate(over="ignore", invalid="ignore"):
         u0 = system.loop.input(init.x, init.xhat)
-        ex0 = error_norms(st, init.x[None], init.xhat[None])[0]
-        eu0 = error_norms(st, u0[None], init.uhat[None])[0]
+        ex0 = _initial_norms(st, init.x, init.xhat)
+        eu0 = _initial_norms(st, u0, init.uhat)
         tx, tu = d.state_time_bound(ex0), d.input_time_bound(eu0)
     plant = system.plant_dt_max()
     recommended = recommended_steps(
@@ -276,15 +343,15 @@ def design_report(target: Scenario | System, agents=None) -> DesignReport:
     listed = {
         "label": labels_of([labels[i] for i in shown.tolist()]),
         "group": [team.names[g] for g in np.asarray(team.group)[shown].tolist()],
-        "lipschitz": np.asarray(lipschitz, dtype=float)[shown].tolist(),
-        "input_gain": np.asarray(input_gain, dtype=float)[shown].tolist(),
+        "lipschitz": floats(np.asarray(lipschitz, dtype=float)[shown]),
+        "input_gain": floats(np.asarray(input_gain, dtype=float)[shown]),
         "estimators": np.asarray(d.block_size)[shown].astype(int).tolist(),
     }
     for key, values in columns.items():
         if key != "estimators":
             picked = np.asarray(values, dtype=float)[shown]
-            listed[key] = picked.tolist() if key in always_finite else numbers(picked)
-    _, rows = structs_of_columns(DesignAgent, listed)
+            listed[key] = floats(picked) if key in always_finite else numbers(picked)
+    rows = structs_of_columns(DesignAgent, listed)
     return DesignReport(
         scenario=scenario.name,
         scheme=st.scheme,
@@ -311,3 +378,28 @@ def design_report(target: Scenario | System, agents=None) -> DesignReport:
         ),
         agents=tuple(rows),
     )
+
+
+#: Pairs whose errors :func:`_initial_norms` takes at a time.
+NORM_PAIRS = 2**17
+
+
+def _initial_norms(st, true: np.ndarray, estimate: np.ndarray) -> np.ndarray:
+    """``error_norms(st, true[None], estimate[None])[0]``, shape (n,), whole targets' blocks
+    of about :data:`NORM_PAIRS` pairs at a time.
+
+    The same floats (each target's pairs summed in order from zero, as the
+    whole does), without its ``n_pairs x N`` temporaries: some 70 MB for
+    10^5 agents of 3 * 10^6 pairs, while a run's summary is held.
+    """
+    ptr = np.asarray(st.target_ptr)
+    n = len(ptr) - 1
+    out = np.empty(n)
+    a = 0
+    while a < n:
+        b = min(max(int(np.searchsorted(ptr, ptr[a] + NORM_PAIRS, side="right")) - 1, a + 1), n)
+        lo, hi = int(ptr[a]), int(ptr[b])
+        block = SimpleNamespace(target=st.target[lo:hi] - a)
+        out[a:b] = error_norms(block, true[None, a:b], estimate[None, lo:hi])[0]
+        a = b
+    return out
