@@ -32,6 +32,7 @@ from khop.results.folder import (
 from khop.results.recording import MEASURES, dataset_layout, measure
 from khop.results.trajectory import Trajectory
 from khop.scenario.spec import Scenario
+from khop.stepping.heap import release_free_memory
 from khop.system import System, replace_cached
 
 __all__ = ["MIN_PARTIAL_SAMPLES", "SimulationResult"]
@@ -254,6 +255,7 @@ class SimulationResult:
 
         summary = self.summary()
         written: dict[str, Path] = self._write_summary(out)
+        release_free_memory()  # the rows' columns, gone: room for the report's work
         pngs: dict[str, Path] = {}
         if figures and self.complete:
             from khop.plotting import plot_run, save_figures
