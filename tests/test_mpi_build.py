@@ -192,26 +192,27 @@ def test_agent_weights_are_one_plus_degree_plus_the_neighbours_degrees():
     assert np.array_equal(agent_weights(network), want)
 
 
+def refused_alike(scenario, *, ranks: int) -> None:
+    """The scenario is refused on one process and on every rank, in the same words."""
+    with pytest.raises(khop.KhopInputError) as one:
+        quiet(lambda: khop.build_system(scenario))
+    out = ranks_as_threads(ranks, lambda r, t: quiet(lambda: build_rank(scenario, t)))
+    assert all(isinstance(o, RankFailure) for o in out)
+    assert {o.message for o in out} == {str(one.value)}
+
+
 def test_a_lonely_agent_is_refused_on_every_rank_as_on_one_process():
     # A path of five: the middle agent has nobody 3 hops away.
     text = network_scenario(Network.from_edges([(i, i + 1) for i in range(1, 5)]), 1, 0)
     scenario = khop.parse_scenario(text.replace("hops = [2, 3]", "hops = [3]"))
-    with pytest.raises(khop.KhopInputError) as one:
-        quiet(lambda: khop.build_system(scenario))
-    out = ranks_as_threads(2, lambda r, t: quiet(lambda: build_rank(scenario, t)))
-    assert all(isinstance(o, RankFailure) for o in out)
-    assert {o.message for o in out} == {str(one.value)}
+    refused_alike(scenario, ranks=2)
 
 
 def test_a_task_edge_beyond_k_is_refused_on_every_rank_as_on_one_process():
     scenario = khop.builtin_scenario("paper").replace(
         network={"k": 2}, controller={"task_edges": [[1, 2], [1, 4]]}
     )
-    with pytest.raises(khop.KhopInputError) as one:
-        quiet(lambda: khop.build_system(scenario))
-    out = ranks_as_threads(2, lambda r, t: quiet(lambda: build_rank(scenario, t)))
-    assert all(isinstance(o, RankFailure) for o in out)
-    assert {o.message for o in out} == {str(one.value)}
+    refused_alike(scenario, ranks=2)
 
 
 def test_a_rank_whose_agents_estimate_nobody_builds_and_runs_as_one_process():
@@ -253,11 +254,7 @@ k = {k}
 [controller]
 task_edges = {edges}
 """)
-    with pytest.raises(khop.KhopInputError) as one:
-        quiet(lambda: khop.build_system(scenario))
-    out = ranks_as_threads(3, lambda r, t: quiet(lambda: build_rank(scenario, t)))
-    assert all(isinstance(o, RankFailure) for o in out)
-    assert {o.message for o in out} == {str(one.value)}
+    refused_alike(scenario, ranks=3)
 
 
 def test_rank_0s_system_describes_the_run_but_refuses_to_step_it():

@@ -10,7 +10,6 @@ exactly what the row-wise path wrote, and hold less while it does.
 from __future__ import annotations
 
 import csv
-import io
 import json
 import math
 import tracemalloc
@@ -18,6 +17,7 @@ import tracemalloc
 import msgspec
 import numpy as np
 import pytest
+from test_output_scale_csv import _per_row_reference  # the row-wise writer, as it was
 
 import khop
 from khop.network.norms import error_norms
@@ -26,25 +26,6 @@ from khop.results.contracts import AgentSummary
 from khop.results.summaries import floats, number, numbers, shared_floats, structs_of_columns
 
 NAN, INF = math.nan, math.inf
-
-
-def _per_row_reference(rows: list[dict]) -> str:
-    """agents.csv as the writer first wrote it: each cell formatted, one writerow per row."""
-
-    def cell(value):
-        if value is None:
-            return ""
-        if isinstance(value, (bool, dict, list, tuple)):
-            return json.dumps(value, allow_nan=False)
-        return value
-
-    columns = list(rows[0]) if rows else []
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(columns)
-    for row in rows:
-        writer.writerow([cell(row.get(key)) for key in columns])
-    return buffer.getvalue()
 
 
 def _awkward_columns(n: int = 300, seed: int = 5) -> dict[str, list]:
