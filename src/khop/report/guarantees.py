@@ -148,7 +148,11 @@ def rows_shown(summary: RunSummary) -> tuple[list[int], str]:
 
 
 def design_table(
-    design: DesignReport, summary: RunSummary, *, shown: tuple[list[int], str] | None = None
+    design: DesignReport,
+    summary: RunSummary,
+    *,
+    shown: tuple[list[int], str] | None = None,
+    grouped: bool | None = None,
 ) -> str:
     """Per target: spectrum, each gain beside its bound, each time beside its bound.
 
@@ -157,7 +161,12 @@ def design_table(
     design : DesignReport
     summary : RunSummary
     shown : tuple, optional
-        :func:`rows_shown` of ``summary``, if the caller has it already.
+        :func:`rows_shown` of ``summary``, if the caller has it already.  A
+        ``design`` of fewer agents than the summary holds those agents' rows
+        alone, in that order (``design_report(..., rows=shown[0])``).
+    grouped : bool, optional
+        Whether the team has several groups (a column of each agent's group);
+        by default, whether ``design``'s agents do.
 
     Returns
     -------
@@ -175,9 +184,12 @@ def design_table(
     rows = []
     shown, which = rows_shown(summary) if shown is None else shown
     # A mixed team: each agent's group beside its label (its own model sets its bounds).
-    grouped = len({a.group for a in design.agents}) > 1
+    if grouped is None:
+        grouped = len({a.group for a in design.agents}) > 1
+    partial = len(design.agents) < len(summary.agents)  # the shown agents' rows alone
+    by_row = dict(zip(shown, design.agents, strict=True)) if partial else design.agents
     for k in shown:
-        d, s = design.agents[k], summary.agents[k]
+        d, s = by_row[k], summary.agents[k]
         group = [escape(d["group"])] if grouped else []
         rows.append(
             [

@@ -108,13 +108,17 @@ def run_report(result, figures: Mapping | None = None, *, summary: RunSummary | 
 
     sc = result.scenario
     summary = result.summary() if summary is None else summary
-    des = design_report(result.system)
-    if figures is None:
-        figures = result.plot()
     agents = summary.agents
-    observed = [a for a in agents if a.estimators]
     # Which agents the tables list, chosen once for all three of them.
     shown = rows_shown(summary)
+    # The design's rows of the listed agents only (its distributions cover every agent).
+    listing = len(shown[0]) < len(agents)
+    des = design_report(result.system, rows=shown[0] if listing else None)
+    team = result.system.team
+    grouped = len(set(team.group.tolist())) > 1  # as the design rows of every agent say
+    if figures is None:
+        figures = result.plot()
+    observed = [a for a in agents if a.estimators]
     listed = None
     home = SUMMARY_FILE
     if len(shown[0]) < len(agents):
@@ -166,7 +170,7 @@ def run_report(result, figures: Mapping | None = None, *, summary: RunSummary | 
             "<p>Per target l: gains beside the lower bounds of Lemma 3 and Theorems 1 and 2, "
             "and the measured convergence times beside the bounds T<sub>x,l</sub>, "
             "T<sub>u,l</sub> computed from this run's initial errors.</p>",
-            design_table(des, summary, shown=shown),
+            design_table(des, summary, shown=shown, grouped=grouped),
             "<h2>The theorems' premises, measured</h2>",
             "<p>Theorem 1 assumes |u&#771;<sub>l</sub>| &le; d<sub>&#361;</sub> and Theorem 2 "
             "|u&#775;<sub>l</sub>| &le; d<sub>u&#775;</sub>; this run measured both at every "

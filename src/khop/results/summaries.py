@@ -279,7 +279,7 @@ def analyze_report(target: Scenario | System, agents=None) -> AnalysisReport:
     )
 
 
-def design_report(target: Scenario | System, agents=None) -> DesignReport:
+def design_report(target: Scenario | System, agents=None, *, rows=None) -> DesignReport:
     """The observer design: ``G``, each gain beside its bound, time bounds, step bound.
 
     Time bounds use the scenario's initial conditions (``x0`` and the
@@ -339,7 +339,7 @@ def design_report(target: Scenario | System, agents=None) -> DesignReport:
     lipschitz = team.per_agent(lambda m: m.lipschitz)
     input_gain = team.per_agent(lambda m: m.input_gain)
     # Column by column over the agents listed: numpy picks them, one tolist() each.
-    shown = select_agents(system, agents)
+    shown = select_agents(system, agents) if rows is None else np.asarray(rows, dtype=np.intp)
     listed = {
         "label": labels_of([labels[i] for i in shown.tolist()]),
         "group": [team.names[g] for g in np.asarray(team.group)[shown].tolist()],

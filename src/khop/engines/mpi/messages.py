@@ -175,6 +175,7 @@ class PlanGather:
         self.mine = np.searchsorted(part.pairs, recorded[owner == transport.rank])
         agents = np.bincount(membership, minlength=ranks)
         held = np.bincount(owner, minlength=ranks)
+        held[0] = 0  # rank 0 puts its own recorded estimates in place: they are not sent
         width = dim + input_dim
         self.counts = ((agents + held) * width + 2 * agents).astype(np.int64)
         self.n, self.n_recorded = len(membership), len(recorded)
@@ -186,6 +187,7 @@ class PlanGather:
         if root:  # where each rank's rows go
             self.agents_of = [np.flatnonzero(membership == r) for r in range(ranks)]
             self.recorded_of = [np.flatnonzero(owner == r) for r in range(ranks)]
+            self.own_recorded, self.recorded_of[0] = self.recorded_of[0], self.recorded_of[0][:0]
             n = self.n
             self.out = [np.empty((n, dim)), np.empty((n, input_dim))]
             self.norms = (np.empty(n), np.empty(n))
@@ -194,7 +196,8 @@ class PlanGather:
         structure = self.part.loop.structure
         state_error = error_norms(structure, x[None], xhat[None], kernel=self.kernel)[0]
         input_error = error_norms(structure, u[None], uhat[None], kernel=self.kernel)[0]
-        off, send, mine = 0, self.send, self.mine
+        off, send = 0, self.send
+        mine = self.mine if self.recv is None else self.mine[:0]  # rank 0's: in place, below
         for value, rows in ((x, None), (u, None), (xhat, mine), (uhat, mine),
                             (state_error, None), (input_error, None)):  # fmt: skip
             count = (len(value) if rows is None else len(rows)) * int(np.prod(value.shape[1:]))
@@ -204,14 +207,14 @@ class PlanGather:
             else:
                 np.take(value, rows, axis=0, out=into)
             off += count
-        return self._collective(send)
+        return self._collective(send, (xhat, uhat))
 
     def dummy(self) -> None:
         """This rank's share as zeros (a failed rank keeps the sequence of collectives)."""
         self.send[:] = 0.0
         self.transport.gatherv(self.send, self.recv, self.counts)  # nothing is unpacked
 
-    def _collective(self, send):
+    def _collective(self, send, own):
         self.transport.gatherv(send, self.recv, self.counts)
         if self.recv is None:
             return None
@@ -228,6 +231,8 @@ class PlanGather:
                 size = int(np.prod(arr.shape[1:], dtype=np.int64)) * len(rows)
                 arr[rows] = self.recv[off : off + size].reshape((len(rows), *arr.shape[1:]))
                 off += size
+        for arr, local in zip((xhat, uhat), own, strict=True):  # rank 0's own, not sent
+            arr[self.own_recorded] = np.take(local, self.mine, axis=0)
         return (*out, self.norms)
 
 
