@@ -54,6 +54,7 @@ __all__ = [
     "Network",
     "PairStructure",
     "block_of",
+    "hop_distance",
     "hop_distances",
     "khop_sets",
     "pair_structure",
@@ -195,12 +196,7 @@ class PairStructure:
 
     def distance(self, i: int, j: int) -> int:
         """The hop distance ``d(i, j)`` (a breadth-first search when beyond ``k``)."""
-        if i == j:
-            return 0
-        d = int(entries(self.hops, [i], [j])[0])
-        if d:
-            return d
-        return int(csgraph.shortest_path(self.network.adjacency, unweighted=True, indices=i)[j])
+        return hop_distance(self.hops, self.network.adjacency, i, j)
 
     def block(self, target: int) -> slice:
         """The slice of pairs whose target is ``target``."""
@@ -221,6 +217,17 @@ class PairStructure:
     def pair_index(self, estimator: int, target: int) -> int:
         """Index of the pair ``(estimator, target)``; ``-1`` if there is none."""
         return int(self.pair_of[estimator, target]) - 1
+
+
+def hop_distance(hops: sp.csr_array, adjacency, i: int, j: int) -> int:
+    """``d(i, j)``: ``hops``'s entry (distances within some radius), else a breadth-first
+    search of ``adjacency``."""
+    if i == j:
+        return 0
+    d = int(entries(hops, [i], [j])[0])
+    if d:
+        return d
+    return int(csgraph.shortest_path(adjacency, unweighted=True, indices=i)[j])
 
 
 def block_of(target_ptr: np.ndarray, pairs) -> np.ndarray:

@@ -39,7 +39,7 @@ from khop.control.controllers import TaskController
 from khop.control.design import ObserverDesign
 from khop.control.from_scenario import controller_of, guarded_design, initial_states
 from khop.control.team_spec import team_from_spec
-from khop.engines.mpi.engine import RankSetup, check_method, run_rank
+from khop.engines.mpi.engine import RankSetup, check_method, rank_setup, run_rank
 from khop.engines.mpi.global_parts import (
     Blocks,
     TaskView,
@@ -52,10 +52,8 @@ from khop.engines.mpi.global_parts import (
     task_picks_of,
     task_view,
 )
-from khop.engines.mpi.messages import Exchange, PremiseGather
 from khop.engines.mpi.output import gather_estimators, output_system
 from khop.engines.mpi.partition import (
-    HaloController,
     LocalPart,
     check_ranks,
     partition_graph,
@@ -67,13 +65,11 @@ from khop.errors import KhopInputError, KhopWarning
 from khop.network.generators import Network, unique_pairs
 from khop.network.graph import PairStructure, pair_structure
 from khop.network.pairs import PhaseClock
-from khop.results.premises import monitor_for
 from khop.results.result import SimulationResult
-from khop.results.trajectory import run_length
 from khop.scenario.spec import Scenario
 from khop.stepping.budget import machine_memory, pair_count_check
 from khop.stepping.heap import release_free_memory
-from khop.stepping.methods import METHODS, LoopState
+from khop.stepping.methods import LoopState
 from khop.stepping.perturbed import require_ideal
 from khop.system import (
     System,
@@ -251,9 +247,9 @@ def _build(scenario: Scenario, transport: Transport, phase, scheme) -> RankBuild
     own = _within(scenario, transport, blocks)
     # From here: each local step under a checkpoint, each collective outside any (a rank
     # that fails is heard at the next checkpoint; nobody waits in a collective alone).
-    sizes = gathered(transport, membership, [np.diff(own.target_ptr)[agents]])[0]
-    pair_ptr = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)
     own_sizes = np.diff(own.target_ptr)[agents]
+    sizes = gathered(transport, membership, [own_sizes])[0]
+    pair_ptr = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)
     pairs = np.repeat(pair_ptr[agents] - own.target_ptr[agents], own_sizes) + np.arange(own.n_pairs)
     farthest = max(transport.allgather(int(own.hops.data.max(initial=0))))
     warn_beyond_diameter(farthest, n, net.k)
@@ -346,18 +342,8 @@ def prepare_built(build, transport: Transport) -> RankSetup:
         started = time.perf_counter()
         part = build.part(transport.rank, transport.size)
         parted[0] = time.perf_counter() - started
-        exchange = Exchange(transport, part, build.team.dim)
-        loop = dataclasses.replace(
-            part.loop, controller=HaloController(part.controller, exchange, part.n_own)
-        )
-        aux = METHODS[sim.method].init(loop, sim.dt)
-        _, record_at = run_length(sim.T, sim.dt, sim.record_every)
-        monitor = monitor_for(build, record_at, part=(loop.structure, part.agents))
-        premises = PremiseGather(transport, build.membership, len(record_at))
-        return RankSetup(
-            part, loop, aux, build.initial_state(part), exchange, build.membership, monitor,
-            premises, build.pair_ptr,
-        )  # fmt: skip
+        initial = build.initial_state(part)
+        return rank_setup(transport, build, part, initial, build.membership, build.pair_ptr)
 
     setup = agree(transport, share)
     release_free_memory()  # the blocks' arrays the part did not take (hops, pair_of, ...)

@@ -75,6 +75,7 @@ __all__ = [
     "RankSetup",
     "abandon",
     "check_method",
+    "rank_setup",
     "prepare_rank",
     "run_rank",
     "simulate_mpi",
@@ -140,18 +141,31 @@ def prepare_rank(system: System, transport: Transport) -> RankSetup:
 
     def share() -> RankSetup:
         part = local_part(system, membership, transport.rank, transport.size)
-        exchange = Exchange(transport, part, system.team.dim)
-        loop = dataclasses.replace(
-            part.loop, controller=HaloController(part.controller, exchange, part.n_own)
-        )
-        aux = METHODS[sim.method].init(loop, sim.dt)
         initial = part.initial_state(system.initial_state())
-        _, record_at = run_length(sim.T, sim.dt, sim.record_every)
-        monitor = monitor_for(system, record_at, part=(loop.structure, part.agents))
-        premises = PremiseGather(transport, membership, len(record_at))
-        return RankSetup(part, loop, aux, initial, exchange, membership, monitor, premises)
+        return rank_setup(transport, system, part, initial, membership)
 
     return agree(transport, share)
+
+
+def rank_setup(transport, run, part: LocalPart, initial, membership, pair_ptr=None) -> RankSetup:
+    """A rank's :class:`RankSetup` around its ``part``: the halo exchange, the loop that
+    exchanges, the method's per-run constants, the premise monitor of its agents and
+    the premises' gather.
+
+    ``run`` is what the monitor reads of the whole run (a :class:`~khop.system.System`,
+    or a rank's :class:`~khop.engines.mpi.build.RankBuild`); ``pair_ptr``: the run's
+    block bounds where the ranks built it (:class:`PlanGather` then).
+    """
+    sim = run.scenario.simulation
+    exchange = Exchange(transport, part, run.team.dim)
+    loop = dataclasses.replace(
+        part.loop, controller=HaloController(part.controller, exchange, part.n_own)
+    )
+    aux = METHODS[sim.method].init(loop, sim.dt)
+    _, record_at = run_length(sim.T, sim.dt, sim.record_every)
+    monitor = monitor_for(run, record_at, part=(loop.structure, part.agents))
+    premises = PremiseGather(transport, membership, len(record_at))
+    return RankSetup(part, loop, aux, initial, exchange, membership, monitor, premises, pair_ptr)
 
 
 def simulate_mpi(

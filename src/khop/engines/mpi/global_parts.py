@@ -19,7 +19,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse import csgraph
 
 from khop.control.design import ObserverDesign, bound_warnings, design_observer
 from khop.control.from_scenario import controller_error, design_arguments
@@ -28,7 +27,7 @@ from khop.control.task_edges import task_edge_ends
 from khop.engines.mpi.transport import Transport
 from khop.errors import KhopInputError, KhopWarning
 from khop.network.generators import Network
-from khop.network.graph import PairStructure, block_of
+from khop.network.graph import PairStructure, block_of, hop_distance
 from khop.network.pairs import entries
 from khop.network.tasks import keys_at, refuse_lonely, task_candidates, task_picks
 from khop.scenario.spec import Scenario
@@ -66,10 +65,7 @@ class TaskView:
 
     def distance(self, i: int, j: int) -> int:
         """``d(i, j)``: the hop matrix's entry, else a breadth-first search."""
-        d = int(entries(self.hops, [i], [j])[0])
-        if d or i == j:
-            return d
-        return int(csgraph.shortest_path(self.network.adjacency, unweighted=True, indices=i)[j])
+        return hop_distance(self.hops, self.network.adjacency, i, j)
 
 
 def gathered(transport: Transport, membership: np.ndarray, arrays: list) -> list[np.ndarray]:
