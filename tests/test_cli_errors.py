@@ -29,6 +29,7 @@ from pathlib import Path
 import pytest
 import tomli_w
 
+import khop
 from khop.cli.main import main
 from khop.control.controllers import CONTROLLERS
 from khop.control.dynamics import MODELS
@@ -170,7 +171,7 @@ CASES = {
         setter("network", "k", 2),
     ),
     "task-edge-unknown-label": Case(
-        ("task", "[1, 9]", "unknown", "9", "[1, 2, 3, 4]"),
+        ("[controller] task edge", "[1, 9]", "unknown", "9", "agents are 1, 2, 3, 4"),
         setter("controller", "task_edges", [[1, 3], [1, 9]]),
     ),
     # --- x0
@@ -236,7 +237,8 @@ CASES = {
     ),
     "pi-negative": Case(("pi", "-0.5", ">= 0"), setter("observer", "pi", -0.5)),
     "theta-table-unknown-agent": Case(
-        ("theta", "7", "[1, 2, 3, 4]"), setter("observer", "theta", {"7": 10.0})
+        ("[observer] theta", "'7'", "agents are 1, 2, 3, 4"),
+        setter("observer", "theta", {"7": 10.0}),
     ),
     "controller-gain-zero": Case(("gain", "0", "> 0"), setter("controller", "gain", 0.0)),
     # --- simulation numbers
@@ -501,6 +503,17 @@ def test_plot_netcdf_that_is_not_a_khop_run(tmp_path, capsys):
     line = error_line(rc, err)
     assert_mentions(line, (str(other), "not a khop results file", "x", "xhat"))
     assert not figs.exists() or not list(figs.glob("*.png"))
+
+
+def test_plot_a_results_file_without_samples(tmp_path, capsys):
+    run = khop.simulate(khop.builtin_scenario("paper").replace(simulation={"T": 0.1}))
+    empty = tmp_path / "results.nc"
+    run.to_xarray().isel(time=slice(0, 0)).to_netcdf(empty)  # as a run stopped at once
+    figs = tmp_path / "figs"
+    rc, _, err = call(["plot", str(empty), "--out", str(figs)], capsys)
+    line = error_line(rc, err)
+    assert_mentions(line, (str(empty), "no samples"))
+    assert not figs.exists()
 
 
 # ----------------------------------------------------------------- khop example

@@ -189,11 +189,17 @@ def test_flocking_nominal_loop_is_hurwitz_off_the_flock():
 def test_flocking_gains_parsing():
     assert flocking_gains(2.0) == (2.0, 2.0, 0.0)
     assert flocking_gains({"velocity": 3}) == (1.0, 3.0, 0.0)
-    with pytest.raises(KhopInputError, match=r"controller.gain.velocty \(did you mean 'velocity'"):
+    with pytest.raises(
+        KhopInputError, match=r"\[controller\] gain\.velocty \(did you mean 'velocity'"
+    ):
         flocking_gains({"velocty": 1.0})
-    with pytest.raises(KhopInputError, match="controller.gain.velocity = 0 is not a positive"):
+    with pytest.raises(
+        KhopInputError, match=r"\[controller\] gain\.velocity = 0 is not a positive"
+    ):
         flocking_gains({"velocity": 0})
-    with pytest.raises(KhopInputError, match="controller.gain.damping = -1 is not a non-negative"):
+    with pytest.raises(
+        KhopInputError, match=r"\[controller\] gain\.damping = -1 is not a non-negative"
+    ):
         flocking_gains({"damping": -1})
 
 

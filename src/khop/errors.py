@@ -12,7 +12,17 @@ from __future__ import annotations
 import difflib
 from collections.abc import Iterable
 
-__all__ = ["KhopInputError", "KhopWarning", "Terminated", "closest", "interruption"]
+__all__ = [
+    "KhopInputError",
+    "KhopWarning",
+    "Terminated",
+    "closest",
+    "interrupted_behind",
+    "raise_lost_signal",
+    "signalled",
+    "listed",
+    "interruption",
+]
 
 
 class KhopInputError(ValueError):
@@ -53,6 +63,62 @@ def interruption(signum: int) -> BaseException:
     import signal
 
     return Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+
+#: The signals the command line's handlers raised on (SIGINT, SIGTERM), until it forgets them.
+_RAISED: list[int] = []
+
+
+def signalled(signum: int | None) -> BaseException | None:
+    """Note that a handler raises on ``signum`` and return what it raises; None forgets them.
+
+    The command line's SIGINT and SIGTERM handlers raise through here. An
+    exception raised inside Python code that C code called and cleared the
+    error of (an attribute lookup during an import, say) is lost, and with
+    it the user's Ctrl-C: :func:`raise_lost_signal` raises it again.
+    """
+    if signum is None:
+        _RAISED.clear()
+        return None
+    _RAISED.append(signum)
+    return interruption(signum)
+
+
+def raise_lost_signal() -> None:
+    """Raise again a Ctrl-C or SIGTERM that a handler raised but that never unwound.
+
+    Called where work goes on only if no interruption unwound it (the command
+    line's progress callbacks): a signal noted by :func:`signalled` and still
+    pending there was swallowed on its way up.
+    """
+    if _RAISED:
+        signum = _RAISED[-1]
+        _RAISED.clear()
+        raise interruption(signum)
+
+
+def interrupted_behind(exc: BaseException | None) -> bool:
+    """Whether a Ctrl-C or SIGTERM lies behind ``exc``: itself, or its cause or context at any
+    depth.
+
+    numpy, for one, reports a Ctrl-C during the import of its C parts as an
+    ``ImportError`` raised while handling it: that is the user's interruption,
+    not a bug.
+    """
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, (KeyboardInterrupt, Terminated)):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def listed(labels, limit: int = 8) -> str:
+    """Up to ``limit`` labels for a message, ``'a', 'b', 'c' ...``: a one-line message names
+    a few agents, never all of 10^5."""
+    shown = ", ".join(repr(lab) for lab in list(labels[:limit]))
+    return shown + (" ..." if len(labels) > limit else "")
 
 
 def closest(word: str, choices: Iterable[str]) -> str:

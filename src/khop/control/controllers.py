@@ -239,19 +239,19 @@ def flocking_gains(gain) -> tuple[float, float, float]:
         For an unknown key, a non-positive ``k_p`` or ``k_v`` or a negative ``k_d``.
     """
     if not isinstance(gain, Mapping):
-        k = _gain_value("controller.gain", gain, positive=True)
+        k = _gain_value("[controller] gain", gain, positive=True)
         return k, k, 0.0
     for key in gain:
         if key not in FLOCKING_GAINS:
             raise KhopInputError(
-                f"unknown key controller.gain.{key}{closest(str(key), FLOCKING_GAINS)}; "
+                f"unknown key [controller] gain.{key}{closest(str(key), FLOCKING_GAINS)}; "
                 f"valid keys: {', '.join(FLOCKING_GAINS)}"
             )
     values = {**FLOCKING_GAINS, **gain}
     return (
-        _gain_value("controller.gain.position", values["position"], positive=True),
-        _gain_value("controller.gain.velocity", values["velocity"], positive=True),
-        _gain_value("controller.gain.damping", values["damping"], positive=False),
+        _gain_value("[controller] gain.position", values["position"], positive=True),
+        _gain_value("[controller] gain.velocity", values["velocity"], positive=True),
+        _gain_value("[controller] gain.damping", values["damping"], positive=False),
     )
 
 
@@ -344,10 +344,10 @@ def make_controller(
     else:
         if isinstance(gain, Mapping):
             raise KhopInputError(
-                f"controller.gain is a table; a table of gains is for flocking or a "
+                f"[controller] gain is a table; a table of gains is for flocking or a "
                 f"formation, {kind} takes one positive number"
             )
-        feedback = _gain_value("controller.gain", gain, positive=True) * np.eye(dim)
+        feedback = _gain_value("[controller] gain", gain, positive=True) * np.eye(dim)
         damping = np.zeros((dim, dim))
     if team is not None and team.has_input_matrix and input_gains is None:
         input_gains = realised_gains(team, feedback, damping)
@@ -428,23 +428,23 @@ def _offsets(kind: str, offsets, n: int, dim: int, second_order: bool) -> np.nda
     if kind == "consensus":
         if offsets is not None:
             raise KhopInputError(
-                "controller.offsets is set for consensus; offsets are for a formation or flocking"
+                "[controller] offsets is set for consensus; offsets are for a formation or flocking"
             )
         return np.zeros((n, dim))
     if kind in ("flocking", "linear") and offsets is None:
         return np.zeros((n, dim))
     if offsets is None:
-        raise KhopInputError("controller.offsets is required for a formation")
+        raise KhopInputError("[controller] offsets is required for a formation")
     c = np.asarray(offsets, dtype=float)
     width = dim // 2 if second_order else dim
     what = "position offset" if second_order else "offset"
     if c.shape != (n, width):
         raise KhopInputError(
-            f"controller.offsets has shape {c.shape}, expected ({n}, {width}): one {what} row "
+            f"[controller] offsets has shape {c.shape}, expected ({n}, {width}): one {what} row "
             "per agent"
         )
     if not np.all(np.isfinite(c)):
-        raise KhopInputError("controller.offsets contains NaN or infinity")
+        raise KhopInputError("[controller] offsets contains NaN or infinity")
     if second_order:  # positions only: a velocity offset has no steady flock
         c = np.concatenate([c, np.zeros((n, dim - width))], axis=1)
     return c

@@ -177,7 +177,7 @@ def make_model(name: str, dim: int, A=None, amplitude=None, B=None) -> AgentMode
     return AgentModel(model.name, model.A, model.nonlinearity, model.amplitude, B)
 
 
-def input_matrix(B, dim: int, where: str = "agents.B") -> np.ndarray:
+def input_matrix(B, dim: int, where: str = "[agents] B") -> np.ndarray:
     """Check an input matrix: ``dim x m``, ``1 <= m <= dim``, finite, full column rank.
 
     Returns
@@ -213,45 +213,45 @@ def _named_model(name: str, dim: int, A, amplitude) -> AgentModel:
             f"unknown agent model {name!r}{closest(name, MODELS)}; valid: {', '.join(MODELS)}"
         )
     if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or dim < 1:
-        raise KhopInputError(f"agents.dim = {dim!r} is not a positive integer")
+        raise KhopInputError(f"[agents] dim = {dim!r} is not a positive integer")
     if A is not None:
         A = np.asarray(A, dtype=float)
         if A.shape != (dim, dim):
             raise KhopInputError(
-                f"agents.A has shape {A.shape}, expected ({dim}, {dim}) for dim = {dim}"
+                f"[agents] A has shape {A.shape}, expected ({dim}, {dim}) for dim = {dim}"
             )
         if not np.all(np.isfinite(A)):
-            raise KhopInputError("agents.A contains NaN or infinity")
+            raise KhopInputError("[agents] A contains NaN or infinity")
     zero = np.zeros((dim, dim))
     if amplitude is not None and name not in ("sinusoidal", "saturated"):
         raise KhopInputError(
-            f"agents.amplitude is set for model {name!r}; it is the drift amplitude of "
+            f"[agents] amplitude is set for model {name!r}; it is the drift amplitude of "
             "'sinusoidal' and 'saturated'"
         )
     if name == "single_integrator":
         if A is not None and np.any(A):
-            raise KhopInputError("agents.A is set for a single_integrator; use model = 'linear'")
+            raise KhopInputError("[agents] A is set for a single_integrator; use model = 'linear'")
         return AgentModel(name, zero)
     if name == "double_integrator":
         if dim % 2:
             raise KhopInputError(
-                f"agents.dim = {dim} is odd; a double integrator has positions then velocities"
+                f"[agents] dim = {dim} is odd; a double integrator has positions then velocities"
             )
         half = dim // 2
         a = zero.copy()
         a[:half, half:] = np.eye(half)
         if A is not None and not np.array_equal(A, a):
             raise KhopInputError(
-                "agents.A is set for a double_integrator, whose A is fixed; use model = 'linear'"
+                "[agents] A is set for a double_integrator, whose A is fixed; use model = 'linear'"
             )
         return AgentModel(name, a)
     if name == "linear":
         if A is None:
-            raise KhopInputError("agents.A is required for model = 'linear'")
+            raise KhopInputError("[agents] A is required for model = 'linear'")
         return AgentModel(name, A)
     amp = _amplitude(amplitude, dim)
     if not np.all(np.isfinite(amp)):
-        raise KhopInputError("agents.amplitude is NaN or infinity")
+        raise KhopInputError("[agents] amplitude is NaN or infinity")
     kind = "sin" if name == "sinusoidal" else "tanh"
     return AgentModel(name, zero if A is None else A, kind, amp)
 
@@ -265,7 +265,7 @@ def _amplitude(amplitude, dim: int):
     amp = np.array(amplitude, dtype=float)
     if amp.shape != (dim,):
         raise KhopInputError(
-            f"agents.amplitude lists {amp.size} values for dim = {dim}; give one number "
+            f"[agents] amplitude lists {amp.size} values for dim = {dim}; give one number "
             f"or one per component"
         )
     amp.setflags(write=False)

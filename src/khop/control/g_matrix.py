@@ -62,40 +62,40 @@ def make_G(G, A, names: Sequence[str] | None = None) -> np.ndarray:
     if isinstance(G, str):
         if G != "auto":
             raise KhopInputError(
-                f"observer.G = {G!r}; give a number g (G = g I), a matrix or 'auto'"
+                f"[observer] G = {G!r}; give a number g (G = g I), a matrix or 'auto'"
             )
         G = max(1.0, 2.0 * sym_a_max)
     if isinstance(G, bool):
-        raise KhopInputError(f"observer.G = {G!r}; give a number g (G = g I), a matrix or 'auto'")
+        raise KhopInputError(f"[observer] G = {G!r}; give a number g (G = g I), a matrix or 'auto'")
     try:
         G = G if np.ndim(G) == 0 else np.asarray(G, dtype=float)
     except (TypeError, ValueError):
         raise KhopInputError(
-            f"observer.G is not a number or a {dim} x {dim} numeric matrix"
+            f"[observer] G is not a number or a {dim} x {dim} numeric matrix"
         ) from None
     if np.ndim(G) == 0:
         g = float(G)
         if not np.isfinite(g):
-            raise KhopInputError("observer.G is NaN or infinity")
+            raise KhopInputError("[observer] G is NaN or infinity")
         if g <= 0:
-            raise KhopInputError(f"observer.G = {g} is not positive; G = g I needs g > 0")
+            raise KhopInputError(f"[observer] G = {g} is not positive; G = g I needs g > 0")
         matrix = g * np.eye(dim)
     else:
         matrix = np.asarray(G, dtype=float)
         if matrix.shape != (dim, dim):
-            raise KhopInputError(f"observer.G has shape {matrix.shape}, expected ({dim}, {dim})")
+            raise KhopInputError(f"[observer] G has shape {matrix.shape}, expected ({dim}, {dim})")
         if not np.all(np.isfinite(matrix)):
-            raise KhopInputError("observer.G contains NaN or infinity")
+            raise KhopInputError("[observer] G contains NaN or infinity")
         if not np.allclose(matrix, matrix.T, rtol=0, atol=1e-12 * max(1.0, np.abs(matrix).max())):
             raise KhopInputError(
-                "observer.G is not symmetric; G must be symmetric positive definite"
+                "[observer] G is not symmetric; G must be symmetric positive definite"
             )
         # Exactly symmetric from here on: the observers compute G xi_p from G's
         # columns, and the design and the implicit step assume G = G^T.
         matrix = (matrix + matrix.T) / 2
         if np.linalg.eigvalsh(matrix)[0] <= 0:
             raise KhopInputError(
-                "observer.G is not positive definite (smallest eigenvalue "
+                "[observer] G is not positive definite (smallest eigenvalue "
                 f"{np.linalg.eigvalsh(matrix)[0]:.4g}); G must be symmetric positive definite"
             )
     conditions = [g_condition(matrix, a) for a in As]
@@ -110,7 +110,7 @@ def make_G(G, A, names: Sequence[str] | None = None) -> np.ndarray:
         )
         every = " for every group" if len(As) > 1 else ""
         raise KhopInputError(
-            f"observer.G fails the condition G^T A + A^T G - 2 G^T G < 0{which} (largest "
+            f"[observer] G fails the condition G^T A + A^T G - 2 G^T G < 0{which} (largest "
             f"eigenvalue {conditions[first]:.4g}); G = g I passes{every} for any g > "
             f"{max(sym_a_max, 0.0):.4g}"
         )

@@ -34,7 +34,7 @@ import numpy as np
 from khop.control.controllers import TaskController
 from khop.control.dynamics import AgentModel
 from khop.control.team import Team
-from khop.errors import KhopInputError
+from khop.errors import KhopInputError, listed
 from khop.network.graph import PairStructure
 from khop.network.norms import error_norms
 
@@ -327,7 +327,7 @@ def _bound_values(name: str, spec, labels, default: float):
         if i is None:
             raise KhopInputError(
                 f"[observer] {name} names unknown agent {key!r}; agents are "
-                f"{list(labels)[:8]!r}{' ...' if len(labels) > 8 else ''}"
+                f"{listed(labels)}"
             )
         values[i] = value
     return values
@@ -352,13 +352,13 @@ def checked_bound(name: str, value, empty: np.ndarray) -> np.ndarray:
     values = np.asarray(value, dtype=float)
     if values.ndim and values.shape != empty.shape:
         raise KhopInputError(
-            f"observer.{name} lists {values.size} values for {empty.size} agents"
+            f"[observer] {name} lists {values.size} values for {empty.size} agents"
         )
     live = values if values.ndim == 0 else values[~empty]
     if not np.all(np.isfinite(live)):
-        raise KhopInputError(f"observer.{name} is NaN or infinity")
+        raise KhopInputError(f"[observer] {name} is NaN or infinity")
     if np.any(live < 0):
         raise KhopInputError(
-            f"observer.{name} = {float(np.min(live))} is negative; it must be >= 0"
+            f"[observer] {name} = {float(np.min(live))} is negative; it must be >= 0"
         )
     return np.where(empty, np.nan, np.broadcast_to(values, empty.shape)).astype(float)

@@ -9,7 +9,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from khop.errors import KhopInputError, KhopWarning
+from khop.errors import KhopInputError, KhopWarning, listed
 from khop.network.generators import unique_pairs
 from khop.network.graph import PairStructure
 from khop.network.pairs import entries
@@ -30,16 +30,18 @@ def task_edge_ends(network, task_edges) -> np.ndarray:
     for edge in task_edges:
         edge = tuple(edge)
         if len(edge) != 2:
-            raise KhopInputError(f"task edge {list(edge)!r} is not a pair of agent labels")
+            raise KhopInputError(
+                f"[controller] task edge {list(edge)!r} is not a pair of agent labels"
+            )
         a, b = edge
         for v in (a, b):
             if v not in index:
                 raise KhopInputError(
-                    f"task edge {[a, b]!r} names unknown agent {v!r}; "
-                    f"agents are {list(network.labels)!r}"
+                    f"[controller] task edge {[a, b]!r} names unknown agent {v!r}; "
+                    f"agents are {listed(network.labels)}"
                 )
         if index[a] == index[b]:
-            raise KhopInputError(f"task edge {[a, b]!r} is a self-loop")
+            raise KhopInputError(f"[controller] task edge {[a, b]!r} is a self-loop")
         ends.append((index[a], index[b]))
     return np.array(ends, dtype=np.intp).reshape(-1, 2)
 
@@ -48,7 +50,7 @@ def within_k(structure: PairStructure, ends: np.ndarray) -> np.ndarray:
     """``ends``, shape (m, 2), sorted and unique, once every edge is checked to be within k."""
     network = structure.network
     if not len(ends):
-        raise KhopInputError("controller.task_edges is empty; give at least one task edge")
+        raise KhopInputError("[controller] task_edges is empty; give at least one task edge")
     # Within k hops is what the sparse hop matrix holds; the first edge beyond is named.
     beyond = np.flatnonzero(entries(structure.hops, ends[:, 0], ends[:, 1]) == 0)
     if beyond.size:
@@ -56,8 +58,8 @@ def within_k(structure: PairStructure, ends: np.ndarray) -> np.ndarray:
         d = structure.distance(int(i), int(j))
         a, b = network.labels[i], network.labels[j]
         raise KhopInputError(
-            f"task edge {[a, b]!r} joins agents {d} hops apart, beyond k = {structure.k}; "
-            f"raise k to at least {d} or drop the edge"
+            f"[controller] task edge {[a, b]!r} joins agents {d} hops apart, beyond k = "
+            f"{structure.k}; raise k to at least {d} or drop the edge"
         )
     return unique_pairs(ends[:, 0], ends[:, 1], network.n)  # np.unique's rows, one sort
 

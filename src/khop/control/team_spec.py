@@ -22,8 +22,14 @@ def _model(name: str, dim: int, A, amplitude, B, where: str) -> AgentModel:
             amplitude=amplitude,
             B=B,
         )
-    except KhopInputError as exc:  # name the group in the model's own message
-        raise KhopInputError(f"{where}: {exc}") from None
+    except KhopInputError as exc:
+        # The model's checks name the top-level table; a group's key is the group's.
+        message, top = str(exc), "[agents] "
+        if where == top.strip():
+            raise
+        if message.startswith(top):
+            raise KhopInputError(f"{where} {message[len(top):]}") from None
+        raise KhopInputError(f"{where}: {message}") from None
 
 
 def team_from_spec(agents: AgentsSpec, labels) -> Team:
