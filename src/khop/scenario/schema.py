@@ -416,6 +416,17 @@ class ScenarioSpec(_Spec, kw_only=True):
 def json_schema() -> dict:
     """The scenario format as a JSON Schema, for editors that validate and complete TOML."""
     schema = msgspec.json.schema(ScenarioSpec)
+    # Rows by label (khop.scenario.by_label) are read apart from the schema's structs.
+    for spec, key in (("AgentsSpec", "x0"), ("ControllerSpec", "offsets")):
+        field = schema["$defs"][spec]["properties"][key]
+        field["anyOf"].append(
+            {
+                "type": "object",
+                "description": "one row per agent, by label (integer labels as text keys)",
+                "additionalProperties": {"type": "array", "items": {"type": "number"}},
+            }
+        )
+        field["description"] += ", or {label = row, ...}"
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
     schema["title"] = "khop scenario"
     return schema

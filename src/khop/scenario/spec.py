@@ -32,6 +32,7 @@ import msgspec
 import tomli_w
 
 from khop.errors import KhopInputError, closest
+from khop.scenario import by_label as by_label_rows
 from khop.scenario.checks import check_values, network_source
 from khop.scenario.messages import check_finite, check_keys, validation_message
 from khop.scenario.schema import (
@@ -101,6 +102,18 @@ class Scenario:
     def k(self) -> int:
         """The hop radius."""
         return self.network.k
+
+    def __repr__(self) -> str:
+        # A few lines of facts: the default would print every spec, x0's rows included.
+        from khop.scenario.display import scenario_repr
+
+        return scenario_repr(self)
+
+    def _repr_html_(self) -> str:
+        """A small table of the scenario's facts, for notebooks."""
+        from khop.scenario.display import scenario_html
+
+        return scenario_html(self)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], *, text: str | None = None) -> Scenario:
@@ -372,13 +385,16 @@ def _build(data: dict, text: str | None, source: str = "<scenario>") -> Scenario
     for table in TABLES:
         if table in data and not isinstance(data[table], Mapping):
             raise KhopInputError(f"[{table}] must be a table, got {type(data[table]).__name__}")
-    check_keys(data, ScenarioSpec, [])
+    # Rows given by label wait for the labels: the schema reads the rest first.
+    rest, by_label = by_label_rows.split(data)
+    check_keys(rest, ScenarioSpec, [])
     check_finite(data, [])
     try:
-        spec = msgspec.convert(data, ScenarioSpec)
+        spec = msgspec.convert(rest, ScenarioSpec)
     except msgspec.ValidationError as exc:
-        raise KhopInputError(validation_message(exc, data)) from None
+        raise KhopInputError(validation_message(exc, rest)) from None
     spec = msgspec.structs.replace(spec, network=network_source(spec.network, source))
+    spec = by_label_rows.resolve(spec, by_label)
     check_values(spec)
     return Scenario(
         name=spec.name,
