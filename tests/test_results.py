@@ -27,7 +27,8 @@ def short_run():
 
 def test_dataset_layout(short_run):
     ds = short_run.to_xarray()
-    assert set(ds.dims) == {"time", "agent", "component", "pair"}
+    # The graphs' edges have dimensions of their own (no coordinate variables).
+    assert set(ds.dims) == {"time", "agent", "component", "pair", "comm_edge", "task_edge"}
     assert ds["x"].dims == ("time", "agent", "component")
     assert ds["xhat"].dims == ("time", "pair", "component")
     assert ds["estimator"].dims == ("pair",) and ds["target"].dims == ("pair",)
@@ -114,6 +115,8 @@ def test_cli_run_writes_results(tmp_path, capsys):
         "report.html",
     }
     assert {p.name for p in (out / "figures").iterdir()} == {
+        "graph.png",
+        "plane.png",
         "states.png",
         "errors.png",
         "inputs.png",

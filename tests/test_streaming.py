@@ -144,8 +144,11 @@ def test_the_budget_keeps_the_worst_initial_targets_and_stays_under_max_bytes():
     assert plan.full  # a small run: everything
     st = system.structure
     samples = plan.samples
-    # Every sample's measures, and once each agent's label and six design values.
-    base = samples * measures_sample_bytes(system.network.n) + system.network.n * 7 * 8
+    # Every sample's measures; once each agent's label, six design values and final state
+    # (x_final); and two indices per communication and task edge.
+    n, dim = system.network.n, system.model.dim
+    edges = len(system.network.edges) + len(system.controller.task_edges)
+    base = samples * measures_sample_bytes(n) + n * (7 + dim) * 8 + 2 * edges * 8
     # Each agent's samples, and once its label and its pairs' index, estimator and target.
     sizes = st.block_sizes()
     per_agent = samples * agent_sample_bytes(sizes, system.model.dim) + (1 + 3 * sizes) * 8

@@ -125,9 +125,14 @@ def create_netcdf(path: Path, layout, shapes: dict, rows: int):
     Written as ``xarray.Dataset.to_netcdf`` writes the same Dataset
     (``_FillValue`` NaN on floats, non-dimension coordinates named in each
     variable's ``coordinates`` attribute), so that xarray reads both alike.
+    Every variable's CF attributes are those of :func:`khop.results.cf.variable_attrs`
+    as ``to_xarray`` gives them; ``x_final`` is NaN, its ``time`` NaN, until
+    the recorder writes the samples.
     """
     import netCDF4
     import numpy as np
+
+    from khop.results.cf import variable_attrs
 
     nc = netCDF4.Dataset(path, "w", format="NETCDF4")
     try:
@@ -137,7 +142,7 @@ def create_netcdf(path: Path, layout, shapes: dict, rows: int):
         var = nc.createVariable(
             "time", "f8", ("time",), fill_value=np.nan, chunksizes=(max(rows, 512),)
         )
-        var.units = "s"
+        var.setncatts(variable_attrs("time"))
         aux = {name: dims for name, (dims, _) in layout.coords.items() if dims != (name,)}
 
         def coordinates(var, dims) -> None:
@@ -152,6 +157,7 @@ def create_netcdf(path: Path, layout, shapes: dict, rows: int):
             var = nc.createVariable(name, kind, dims, fill_value=fill)
             if name not in layout.coords:
                 coordinates(var, dims)
+            var.setncatts(variable_attrs(name))
             var[:] = values
 
         # In xarray's order: coordinates, the series, the per-agent values.
@@ -163,9 +169,12 @@ def create_netcdf(path: Path, layout, shapes: dict, rows: int):
                 name, "f8", ("time", *dims), fill_value=np.nan, chunksizes=chunks
             )
             coordinates(var, ("time", *dims))
+            var.setncatts(variable_attrs(name))
         for name, (dims, values) in layout.static.items():
             static(name, dims, values)
+        nc["x_final"].setncattr("time", np.nan)
         nc.setncatts(layout.attrs)
+        nc.sync()  # the header on disk now: a run killed before its first samples is described
     except BaseException:
         nc.close()
         raise

@@ -17,7 +17,10 @@ is created until :meth:`~SampleRecorder.close` marks it ``complete = 1``, so
 a run stopped part-way leaves a valid file of the samples written so far,
 marked as such.  :func:`dataset_layout` is the one description of the file's
 variables, shared by the writer and by
-:meth:`khop.results.result.SimulationResult.to_xarray`.
+:meth:`khop.results.result.SimulationResult.to_xarray`; what each means (the
+CF attributes) is :mod:`khop.results.cf`'s.
+Whatever it records, the file holds every agent's last recorded state
+(``x_final``) and both graphs' edges: O(n + edges) values.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ import numpy as np
 from khop import __version__
 from khop.errors import KhopInputError
 from khop.network.norms import error_norms
+from khop.results.cf import global_attrs
 from khop.results.files import StoredArray, create_netcdf
 from khop.results.summaries import largest
 from khop.results.trajectory import (
@@ -46,6 +50,7 @@ __all__ = [
     "MEASURES",
     "SampleRecorder",
     "dataset_layout",
+    "final_state",
     "measure",
     "relocated",
 ]
@@ -108,7 +113,9 @@ class Layout:
 
     dims: dict  # name -> size, besides the unlimited "time"
     coords: dict  # name -> (dims, values): the coordinates besides "time"
-    static: dict  # name -> (dims, values): per-agent design values
+    # name -> (dims, values): per-agent design values, x_final (NaN: written as the
+    # samples come) and the graphs' edges
+    static: dict
     series: dict  # name -> dims after "time"
     attrs: dict
 
@@ -127,6 +134,13 @@ def dataset_layout(system, agents=None, pairs=None, *, centralised=False) -> Lay
     ``recorded_agent`` (their labels) and ``xhat, uhat`` along
     ``recorded_pair`` (the pairs' indices), with ``estimator`` and
     ``target`` along it.  The measures are always over ``agent`` or ``time``.
+
+    Whatever is recorded, ``x_final (agent, component)`` holds every agent's
+    state at the last sample (NaN here: the recorder fills it), and
+    ``comm_edge_source, comm_edge_target (comm_edge)`` and
+    ``task_edge_source, task_edge_target (task_edge)`` (int64) the
+    communication graph's and the controller's undirected edges as agent
+    indices, source < target, sorted (:func:`_edges`).
     """
     st, d, sc = system.structure, system.design, system.scenario
     labels = _coord_labels(st.network.labels)
@@ -155,6 +169,12 @@ def dataset_layout(system, agents=None, pairs=None, *, centralised=False) -> Lay
         name: (("agent",), getattr(d, name))
         for name in ("omega", "theta", "pi", "omega_min", "theta_min", "pi_min")
     }
+    static["x_final"] = (("agent", "component"), np.full((st.network.n, dim), np.nan))
+    for kind, edges in (("comm", st.network.edges), ("task", system.controller.task_edges)):
+        ends = _edges(edges)
+        dims[f"{kind}_edge"] = len(ends)
+        static[f"{kind}_edge_source"] = ((f"{kind}_edge",), ends[:, 0])
+        static[f"{kind}_edge_target"] = ((f"{kind}_edge",), ends[:, 1])
     series = {
         "x": (along, "component"),
         "u": (along, inputs),
@@ -167,6 +187,7 @@ def dataset_layout(system, agents=None, pairs=None, *, centralised=False) -> Lay
         "input_scale": (),
     }
     attrs = {
+        **global_attrs(__version__),
         "title": f"khop run of scenario {sc.name}",
         "scenario_name": sc.name,
         "scenario": sc.text,
@@ -189,6 +210,31 @@ def dataset_layout(system, agents=None, pairs=None, *, centralised=False) -> Lay
         "khop_version": __version__,
     }
     return Layout(dims, coords, static, series, attrs)
+
+
+def _edges(edges) -> np.ndarray:
+    """Undirected edges as int64 index pairs, shape (m, 2): each ``i < j``, sorted.
+
+    The network's and the controller's are kept so already: sorting again makes
+    the file's order a promise, not a coincidence."""
+    ends = np.sort(np.asarray(edges, dtype=np.int64).reshape(-1, 2), axis=1)
+    return ends[np.lexsort((ends[:, 1], ends[:, 0]))]
+
+
+def final_state(system, trajectory: Trajectory) -> tuple[np.ndarray, float]:
+    """Every agent's state at a record's last sample and its time (s).
+
+    Returns
+    -------
+    x_final : ndarray, shape (n, N)
+        The recorder's; a record without it (``ArrayRecorder``'s: every
+        array) its last ``x``; NaN before any sample.
+    time : float
+    """
+    if not len(trajectory.t):
+        return np.full((system.network.n, system.team.dim), np.nan), float("nan")
+    x = trajectory.x_final if trajectory.x_final is not None else np.asarray(trajectory.x[-1])
+    return x, float(trajectory.t[-1])
 
 
 def _coord_labels(labels) -> np.ndarray:
@@ -250,6 +296,10 @@ class SampleRecorder:
         self.shapes = shapes
         self.buffer = {name: np.empty((self.chunk, *shape)) for name, shape in shapes.items()}
         self.t = np.empty(self.chunk)
+        # Every agent's x at the last sample counted in ``rows``, and its time: copied (the
+        # caller reuses its arrays) into the spare, then swapped in with the count.
+        self.last = (np.full((n, dim), np.nan), float("nan"))
+        self._x_spare = np.empty((n, dim))
         self.rows = 0  # samples in the buffer
         self.measured = 0  # of those, how many have their measures (full plans measure late)
         self.written = 0  # samples already in the file
@@ -282,6 +332,7 @@ class SampleRecorder:
         """
         i, b, plan = self.rows, self.buffer, self.plan
         self.t[i] = t
+        self._x_spare[...] = x
         if plan.full:
             b["x"][i], b["u"][i], b["xhat"][i], b["uhat"][i] = x, u, xhat, uhat
         else:
@@ -292,7 +343,9 @@ class SampleRecorder:
             given = None if norms is None else (norms[0][None], norms[1][None])
             values = measure(self.system, x[None], u[None], xhat[None], uhat[None], norms=given)
             self._store(i, i + 1, values)
-        self.rows = i + 1
+        # One statement, no call: a Ctrl-C lands before or after it, so x_final is never a
+        # sample ahead of (or behind) the samples counted.
+        self.rows, self.last, self._x_spare = i + 1, (self._x_spare, float(t)), self.last[0]
         if self.rows == self.chunk and self._nc is not None:
             self._flush()
 
@@ -318,6 +371,9 @@ class SampleRecorder:
         # written again whole by the next one, so rows never mix two samples.
         for name in self.shapes:
             nc[name][lo : lo + rows] = self.buffer[name][:rows]
+        if rows:  # the last of these rows is the last recorded sample
+            nc["x_final"][...] = self.last[0]
+            nc["x_final"].setncattr("time", self.last[1])
         nc["time"][lo : lo + rows] = self.t[:rows]
         nc.sync()  # what is on disk is a readable file, even after a kill
         self.written, self.rows, self.measured = lo + rows, 0, 0
@@ -374,6 +430,7 @@ class SampleRecorder:
             source=self.path,
             engine=self.engine_info,
             premises=self.premises,
+            x_final=self.last[0] if k else None,
             **arrays,
         )
 

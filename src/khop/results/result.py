@@ -60,6 +60,18 @@ class SimulationResult:
     # The summary is read by save(), the CLI and the report: compute it once.
     _cache: dict = field(default_factory=dict, init=False, repr=False)
 
+    def __repr__(self) -> str:
+        # A few lines of facts: the default would print every recorded array.
+        from khop.results.display import result_repr
+
+        return result_repr(self)
+
+    def _repr_html_(self) -> str:
+        """A small table of the run's facts, final errors and verdicts, for notebooks."""
+        from khop.results.display import result_html
+
+        return result_html(self)
+
     @property
     def scenario(self) -> Scenario:
         """The scenario that was run (its ``[simulation]`` table is the run's)."""
@@ -183,9 +195,16 @@ class SimulationResult:
         scenario text, the gains, ``complete`` and ``steps`` in attrs; with
         some agents recorded, ``x, u`` along ``recorded_agent`` and ``xhat,
         uhat`` along ``recorded_pair`` (:func:`khop.results.recording.dataset_layout`).
+        Whatever is recorded, ``x_final (agent, component)`` (every agent's
+        state at the last sample, its ``time`` an attribute) and the graphs'
+        edges ``comm_edge_*``, ``task_edge_*``; every variable has its CF
+        attributes (:mod:`khop.results.cf`).
         A streamed run's Dataset is its file, opened lazily.
         """
         import xarray as xr
+
+        from khop.results.cf import describe
+        from khop.results.recording import final_state
 
         tr = self.trajectory
         if tr.source is not None:
@@ -195,25 +214,40 @@ class SimulationResult:
         values = {"x": tr.x, "u": tr.u, "xhat": tr.xhat, "uhat": tr.uhat}
         values.update({name: self._measures(name) for name in MEASURES})
         data = {name: (("time", *dims), values[name]) for name, dims in layout.series.items()}
-        ds = xr.Dataset({**data, **layout.static}, coords=coords)
+        x_final, final_time = final_state(self.system, tr)
+        static = {**layout.static, "x_final": (layout.static["x_final"][0], x_final)}
+        ds = xr.Dataset({**data, **static}, coords=coords)
         ds.attrs.update(layout.attrs)
         ds.attrs.update(
             complete=int(tr.complete),
             steps=tr.steps,
             steps_total=tr.steps_total if tr.steps_total is not None else tr.steps,
         )
-        ds["time"].attrs["units"] = "s"
+        describe(ds, final_time)
         return ds
 
-    def plot(self) -> dict:
-        """Figures: ``{"states", "errors", "inputs", "estimates", "objective"}`` -> Figure.
+    def plot(self, kind: str | None = None):
+        """The run's figures, or one of them.
 
         In the manner of the paper's Fig. 3, plus each state beside its
         estimates (:func:`khop.plotting.plot_run_estimates`).
+
+        Parameters
+        ----------
+        kind : str, optional
+            One figure's name (``"states"``, ``"errors"``, ...: those of
+            :data:`khop.plotting.run.RUN_FIGURES`), drawn alone.
+
+        Returns
+        -------
+        dict or Figure
+            Without ``kind``, every figure: name -> Figure; with it, that Figure.
         """
         from khop.plotting import plot_run
 
-        return plot_run(self.to_xarray())
+        if kind is None:
+            return plot_run(self.to_xarray())
+        return plot_run(self.to_xarray(), kinds=(kind,))[kind]
 
     def save(
         self,

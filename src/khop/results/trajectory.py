@@ -108,6 +108,9 @@ class Trajectory:
     premises : PremiseMeasures, optional
         The theorems' premises measured at every step
         (:class:`khop.results.premises.PremiseMeasures`); None: not measured.
+    x_final : ndarray, shape (n, N), optional
+        Every agent's state at the last sample, whatever ``agents`` holds
+        (:class:`khop.results.recording.SampleRecorder` keeps it); None: ``x[-1]``.
     """
 
     t: np.ndarray
@@ -129,6 +132,7 @@ class Trajectory:
     source: Any = None
     engine: dict | None = None
     premises: Any = None
+    x_final: np.ndarray | None = None
 
     @property
     def full(self) -> bool:
@@ -287,7 +291,7 @@ def check_recording(system) -> None:
     def recorded_for(samples: int) -> int:
         per_agent = agent_record_bytes(st.block_sizes(), team.dim, team.input_dim, samples)
         named = int(per_agent[named_rows].sum())
-        base = measures_bytes(st.network.n, samples)
+        base = measures_bytes(st.network.n, samples, team.dim, _edge_count(system))
         return recorded_bytes(base, int(per_agent.sum()), named, out.max_bytes)
 
     check_memory(
@@ -300,6 +304,11 @@ def check_recording(system) -> None:
         max_bytes=out.max_bytes,
         named=bool(out.agents),
     )
+
+
+def _edge_count(system) -> int:
+    """The communication and task edges a results file lists (``comm_edge``, ``task_edge``)."""
+    return len(system.structure.network.edges) + len(system.controller.task_edges)
 
 
 def plan_recording(system) -> RecordingPlan:
@@ -324,7 +333,7 @@ def plan_recording(system) -> RecordingPlan:
     n = st.network.n
     team = system.team
     per_agent = agent_record_bytes(st.block_sizes(), team.dim, team.input_dim, len(times))
-    base = measures_bytes(n, len(times))
+    base = measures_bytes(n, len(times), team.dim, _edge_count(system))
     limit = file_values_budget(out.max_bytes)  # the file's own overhead aside
     if base + int(per_agent.sum()) <= limit:
         return RecordingPlan(times, total, None, None, base + int(per_agent.sum()))

@@ -26,26 +26,11 @@ import numpy as np
 
 from khop.errors import KhopInputError
 
-__all__ = [
-    "FLOAT_BYTES",
-    "RunEstimate",
-    "pair_count_check",
-    "scenario_estimate",
-    "agent_record_bytes",
-    "agent_sample_bytes",
-    "file_values_budget",
-    "measures_bytes",
-    "measures_sample_bytes",
-    "MemoryEstimate",
-    "available_memory",
-    "check_memory",
-    "human_bytes",
-    "machine_memory",
-    "recorded_bytes",
-    "recorded_steps",
-    "run_length",
-    "run_memory",
-    "sample_count",
+__all__ = [  # fmt: skip
+    "FLOAT_BYTES", "RunEstimate", "pair_count_check", "scenario_estimate", "agent_record_bytes",
+    "agent_sample_bytes", "file_values_budget", "measures_bytes", "measures_sample_bytes",
+    "MemoryEstimate", "available_memory", "check_memory", "human_bytes", "machine_memory",
+    "recorded_bytes", "recorded_steps", "run_length", "run_memory", "sample_count",
 ]
 
 #: Bytes of one recorded value (float64; labels and indices are not per sample).
@@ -168,13 +153,12 @@ def file_values_budget(max_bytes: int) -> int:
     return max(0, int(max_bytes * (1 - FILE_SLACK)) - FILE_HEADER_BYTES - padding)
 
 
-def measures_bytes(n: int, samples: int) -> int:
-    """Bytes a results file holds for all ``n`` agents whatever else it keeps.
-
-    Per sample the measures (:func:`measures_sample_bytes`), and once each
-    agent's label and design values (:data:`AGENT_FILE_VALUES`).
-    """
-    return samples * measures_sample_bytes(n) + n * AGENT_FILE_VALUES * FLOAT_BYTES
+def measures_bytes(n: int, samples: int, dim: int = 0, edges: int = 0) -> int:
+    """Bytes a results file holds for all ``n`` agents whatever else it keeps: per sample
+    the measures (:func:`measures_sample_bytes`); once each agent's label, design values
+    (:data:`AGENT_FILE_VALUES`) and final state (``dim``), and two indices per edge."""
+    once = n * (AGENT_FILE_VALUES + dim) * FLOAT_BYTES + 2 * edges * COORD_BYTES
+    return samples * measures_sample_bytes(n) + once
 
 
 def measures_sample_bytes(n: int) -> int:
@@ -387,7 +371,9 @@ class RunEstimate:
         )
 
 
-def scenario_estimate(scenario, n: int, n_pairs: int, dim: int, input_dim: int) -> RunEstimate:
+def scenario_estimate(
+    scenario, n: int, n_pairs: int, dim: int, input_dim: int, edges: int = 0
+) -> RunEstimate:
     """A run's memory and output from its pair count alone, before anything pair-sized.
 
     The recorded samples as ``[output]`` will choose them, the named agents'
@@ -396,7 +382,7 @@ def scenario_estimate(scenario, n: int, n_pairs: int, dim: int, input_dim: int) 
     """
     sim = scenario.simulation
     samples = len(run_length(sim.T, sim.dt, sim.record_every)[1])
-    recorded = _scenario_recorded(scenario, n, n_pairs, dim + input_dim)(samples)
+    recorded = _scenario_recorded(scenario, n, n_pairs, dim, input_dim, edges)(samples)
     return RunEstimate(
         n=n,
         n_pairs=n_pairs,
@@ -407,22 +393,24 @@ def scenario_estimate(scenario, n: int, n_pairs: int, dim: int, input_dim: int) 
     )
 
 
-def _scenario_recorded(scenario, n: int, n_pairs: int, width: int) -> Callable[[int], int]:
+def _scenario_recorded(scenario, n, n_pairs, dim, input_dim, edges) -> Callable[[int], int]:
     """``recorded_for(samples)`` from the pair count: every agent's arrays as one sum."""
     max_bytes = scenario.output.max_bytes
 
     def recorded_for(samples: int) -> int:
-        arrays = samples * width * (n + n_pairs) * FLOAT_BYTES
+        arrays = samples * (dim + input_dim) * (n + n_pairs) * FLOAT_BYTES
         arrays += (n + 3 * n_pairs) * COORD_BYTES  # as agent_record_bytes counts them
-        return recorded_bytes(measures_bytes(n, samples), arrays, 0, max_bytes)
+        return recorded_bytes(measures_bytes(n, samples, dim, edges), arrays, 0, max_bytes)
 
     return recorded_for
 
 
 def pair_count_check(
-    scenario, n: int, dim: int, input_dim: int, report: Callable[[RunEstimate], None] | None
-) -> Callable[[int], None]:
-    """``pair_structure``'s ``on_pairs``: estimate the run, say it, and refuse it if too large.
+    scenario, n: int, dim: int, input_dim: int, report: Callable[[RunEstimate], None] | None,
+    edges: int = 0,
+) -> Callable[[int], None]:  # fmt: skip
+    """``pair_structure``'s ``on_pairs``: estimate the run, say it, and refuse it if too large
+    (``edges``: the communication graph's, which the results file lists).
 
     Raises
     ------
@@ -432,7 +420,7 @@ def pair_count_check(
     """
 
     def on_pairs(n_pairs: int) -> None:
-        estimate = scenario_estimate(scenario, n, n_pairs, dim, input_dim)
+        estimate = scenario_estimate(scenario, n, n_pairs, dim, input_dim, edges)
         sim = scenario.simulation
         check_memory(
             None,  # build_system names the source
@@ -440,7 +428,7 @@ def pair_count_check(
             n=n,
             steps=run_length(sim.T, sim.dt, sim.record_every)[0],
             record_every=sim.record_every,
-            recorded_for=_scenario_recorded(scenario, n, n_pairs, dim + input_dim),
+            recorded_for=_scenario_recorded(scenario, n, n_pairs, dim, input_dim, edges),
             max_bytes=scenario.output.max_bytes,
             named=bool(scenario.output.agents),
         )

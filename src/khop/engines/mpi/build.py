@@ -238,7 +238,7 @@ def _build(scenario: Scenario, transport: Transport, phase, scheme) -> RankBuild
     agents = np.flatnonzero(membership == rank)
 
     def blocks():
-        check = pair_count_check(scenario, n, team.dim, team.input_dim, None)
+        check = pair_count_check(scenario, n, team.dim, team.input_dim, None, len(network.edges))
         return pair_structure(
             network, net.k, scheme or obs.scheme, phase=phase, on_pairs=check,
             targets=membership == rank,
