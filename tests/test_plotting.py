@@ -142,7 +142,7 @@ def _inside(fig) -> bool:
 # ----------------------------------------------------------------- one DPI, one helper
 def test_every_figure_renders_at_the_one_dpi(run_ds, comparison, tmp_path):
     figures = _every_figure(run_ds, comparison)
-    assert len(figures) == 10
+    assert len(figures) == len(plotting.RUN_FIGURES) + 5
     for name, fig in figures.items():
         w, h = fig.get_size_inches()
         png = plotting.figure_png(fig)
@@ -231,7 +231,7 @@ def test_the_plot_methods_delegate_to_the_plotting_layer(comparison):
     # A run: one states panel per component, one line per agent holding its x.
     run = comparison.results["khop"]
     figs = run.plot()
-    assert set(figs) == {"states", "estimates", "errors", "inputs", "objective"}
+    assert tuple(figs) == plotting.RUN_FIGURES
     assert all(isinstance(f, Figure) for f in figs.values())
     n_samples, n_agents, dim = run.trajectory.x.shape
     assert n_samples <= MAX_POINTS  # drawn undecimated: every sample is on the line
@@ -270,7 +270,7 @@ def test_run_errors_label_the_floor_only_where_an_error_is_exactly_zero(run_ds):
     zeroed = run_ds.copy(deep=True)
     zeroed["state_error"].values[-50:, 1] = 0.0  # as the implicit method gives
     fig = plotting.plot_run_errors(zeroed)
-    state_ax, input_ax = fig.axes
+    state_ax, input_ax = fig.axes[:2]  # the whole run's panels; then the transient's
     assert _has_exact_zero_label(state_ax) and not _has_exact_zero_label(input_ax)
     assert _lowest(state_ax) == LOG_FLOOR
     floor_lines = [
@@ -374,7 +374,7 @@ def test_above_the_legend_limit_the_figures_draw_the_distribution(thousand):
         assert _inside(fig)
     # The worst agent is named, in both panels of the errors and in x_1.
     assert "agent 7" in _legend_texts(states.axes[0])
-    assert all("agent 7" in _legend_texts(ax) for ax in errors.axes)
+    assert all("agent 7" in _legend_texts(ax) for ax in errors.axes[:2])
     assert "median" in _legend_texts(errors.axes[0])
     # The bands span all agents: the range reaches the spike of the worst.
     top = errors.axes[0].collections[0].get_paths()[0].vertices[:, 1].max()
@@ -411,14 +411,15 @@ def test_a_target_with_many_estimators_draws_their_distribution(thousand):
 def test_inputs_of_a_subset_say_how_many_of_how_many_and_which():
     ds = _synthetic(10)
     fig = plotting.plot_run_inputs(ds)
-    assert len(fig.axes) == TARGET_PANELS
+    assert len(fig.axes) == 2 * TARGET_PANELS  # each beside its transient panel
     title = fig.get_suptitle()
     assert f"{TARGET_PANELS} of 10 targets" in title and "largest final input error" in title
     # Largest final error first; ties (exact zeros) to the slower mean log-error.
     err = np.maximum(ds["input_error"].values, LOG_FLOOR)
     rank = np.lexsort((-np.log10(err).mean(axis=0), -err[-1]))
     slowest = ds["agent"].values[rank[:TARGET_PANELS]]
-    shown = [ax.get_title().split(";")[0].removeprefix("input of l = ") for ax in fig.axes]
+    panels = fig.axes[:TARGET_PANELS]
+    shown = [ax.get_title().split(";")[0].removeprefix("input of l = ") for ax in panels]
     assert shown == [str(a) for a in slowest]
     assert shown[0] == "7"
 
@@ -426,7 +427,7 @@ def test_inputs_of_a_subset_say_how_many_of_how_many_and_which():
 def test_inputs_of_every_target_say_so(run_ds):
     fig = plotting.plot_run_inputs(run_ds)
     assert "all 4 targets" in fig.get_suptitle()
-    assert len(fig.axes) == 4
+    assert len(fig.axes) == 2 * 4
 
 
 def test_report_captions_name_the_subset():

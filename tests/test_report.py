@@ -15,6 +15,7 @@ import khop
 from khop.cli.main import main
 from khop.control.dynamics import make_model
 from khop.errors import KhopInputError
+from khop.plotting import RUN_FIGURES
 from khop.plotting.animation import animate, frame_indices, position_components
 from khop.report.run import compare_report, run_report
 from khop.studies.compare import compare
@@ -65,7 +66,8 @@ def assert_self_contained(text: str) -> _Refs:
 def test_run_report_is_self_contained(short_run):
     text = run_report(short_run)
     refs = assert_self_contained(text)
-    assert len(refs.refs) == 5  # states, errors, inputs, estimates, objective
+    # graph, plane, states, errors, inputs, estimates, objective
+    assert len(refs.refs) == len(RUN_FIGURES) == 7
     assert text.startswith("<!DOCTYPE html>")
     # The design table: each gain beside its bound and whether it holds.
     assert "<table" in text and "&omega;<sub>l</sub>" in text and "T<sub>x,l</sub>" in text

@@ -180,6 +180,12 @@ def _add_reports(sub) -> None:
     plot = sub.add_parser("plot", help=f"draw the figures of a {RESULTS_FILE} file")
     plot.add_argument("results", type=Path, help=f"a {RESULTS_FILE} written by 'khop run'")
     plot.add_argument("--out", type=Path, help="figure folder (default: figures/ beside the file)")
+    plot.add_argument(
+        "--agent",
+        metavar="LABEL",
+        help="the agent whose k-hop set graph.png highlights (default: the one with the most "
+        "task edges that need estimates)",
+    )
 
 
 def _add_studies(sub) -> None:

@@ -9,14 +9,20 @@ from khop.errors import KhopInputError
 __all__ = ["plot_command"]
 
 
-def plot_command(path: Path, out: Path | None = None) -> dict[str, Path]:
+def plot_command(path: Path, out: Path | None = None, *, agent=None) -> dict[str, Path]:
     """Draw the figures of ``path`` (a ``results.nc``) into ``out`` (default: ``figures/``
     beside it), swapped in whole; returns what was written, name -> path.
+
+    Every figure of :data:`khop.plotting.RUN_FIGURES` that the file can give:
+    ``graph.png`` needs the edges a file of an older khop lacks.  ``agent``
+    (a label, as typed: ``"3"`` finds the int label 3) is the agent the
+    graph figure highlights.
 
     Raises
     ------
     KhopInputError
-        For a folder, a missing file, a scenario file, or a file that is not khop results.
+        For a folder, a missing file, a scenario file, a file that is not khop
+        results, or an ``agent`` it does not have.
     """
     import xarray as xr
 
@@ -40,12 +46,19 @@ def plot_command(path: Path, out: Path | None = None) -> dict[str, Path]:
         raise KhopInputError(f"{path}: not a readable NetCDF results file ({first})") from None
     missing = set(REQUIRED) - set(ds.variables)
     if missing:
+        ds.close()
         raise KhopInputError(
             f"{path}: not a khop results file (missing {', '.join(sorted(missing))})"
         )
+    if ds.sizes["time"] == 0:
+        ds.close()
+        raise KhopInputError(
+            f"{path}: holds no samples (its run was stopped before the first was recorded): "
+            "no figure to draw"
+        )
     out = Path(out) if out is not None else path.parent / FIGURES_FOLDER
     with ds:
-        figures = plot_run(ds)
+        figures = plot_run(ds, agent=agent)
     return write_folder(
         out, lambda tmp: save_figures(figures, tmp), owns=lambda name: name.endswith(".png")
     )

@@ -2,9 +2,12 @@
 
 Three families, each named after what it draws:
 
-- a run (:func:`plot_run` and its parts ``plot_run_*``), from the
-  ``xarray.Dataset`` of :meth:`khop.results.result.SimulationResult.to_xarray` or
-  one read back from ``results.nc``, in the manner of the paper's Fig. 3;
+- a run (:func:`plot_run` and its parts ``plot_run_*``, named in
+  :data:`RUN_FIGURES`), from the ``xarray.Dataset`` of
+  :meth:`khop.results.result.SimulationResult.to_xarray` or one read back from
+  ``results.nc``, in the manner of the paper's Fig. 3, plus the agents' paths
+  in the plane (:func:`plot_run_plane`) and the communication graph with one
+  agent's k-hop set (:func:`plot_run_graph`), see ``docs/figures.md``;
 - a comparison (:func:`plot_compare` and its parts ``plot_compare_*``), from
   a :class:`~khop.studies.compare.Comparison` or its ``to_dict()``;
 - a step-size study (:func:`plot_study_dt`), from a
@@ -47,7 +50,10 @@ from khop.plotting.compare import (
     plot_compare_objective,
     plot_compare_spectra,
 )
+from khop.plotting.graph import plot_run_graph
+from khop.plotting.plane import plot_run_plane
 from khop.plotting.run import (
+    RUN_FIGURES,
     plot_run,
     plot_run_errors,
     plot_run_estimates,
@@ -63,6 +69,7 @@ __all__ = [
     "LOG_FLOOR",
     "MAX_POINTS",
     "REQUIRED",
+    "RUN_FIGURES",
     "TARGET_PANELS",
     "decimate",
     "figure_png",
@@ -74,8 +81,10 @@ __all__ = [
     "plot_run",
     "plot_run_errors",
     "plot_run_estimates",
+    "plot_run_graph",
     "plot_run_inputs",
     "plot_run_objective",
+    "plot_run_plane",
     "plot_run_states",
     "plot_study_dt",
     "plot_study_sweep",

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from khop.plotting.common import LOG_FLOOR, _floored, decimate
+from khop.plotting.common import _LEGEND_LIMIT, LOG_FLOOR, _floored, decimate
 
 __all__: list[str] = []
 
@@ -179,3 +179,44 @@ def _draw_bands(
         ax.plot(*decimate(t, lines[:, k]), color=_WORST_COLORS[k], lw=1.0, label=str(label))
     if log:
         ax.set_yscale("log")
+
+
+def _estimator_lines(ax, t, truth, estimates, names, *, ls, lw, worst=None) -> str:
+    """Each estimate of one target as a line or, when there are many, as their distribution.
+
+    Parameters
+    ----------
+    ax : Axes
+    t : ndarray, shape (n_time,)
+    truth : ndarray, shape (n_time,)
+    estimates : ndarray, shape (n_time, m)
+        One column per estimator.
+    names : sequence, length m
+        The estimators' labels.
+    ls, lw : str, float
+        Line style and width of an estimate.
+    worst : ndarray of int, optional
+        The columns drawn as lines among many (default: the farthest from the
+        truth at the end of ``t``); a panel on part of a run passes the whole run's.
+
+    Returns
+    -------
+    str
+        How the estimates are drawn, for the panel's title.
+    """
+    m = estimates.shape[1]
+    if m <= _LEGEND_LIMIT:
+        for k in range(m):
+            ax.plot(
+                *decimate(t, estimates[:, k]),
+                color=f"C{k + 1}",
+                ls=ls,
+                lw=lw,
+                label=f"by {names[k]}",
+            )
+        return "estimates by " + ", ".join(str(n) for n in names)
+    if worst is None:
+        worst = _worst(np.abs(estimates - truth[:, None]))
+    labels = [f"by {n}" for n in names]
+    _distribution(ax, t, estimates, labels, worst, what="estimates", color="0.45")
+    return f"{m} estimates; lines: the {len(worst)} farthest from the truth at the end"

@@ -193,6 +193,12 @@ class RunReads:
 
         return self._once("estimated", make)
 
+    def structure(self):
+        """The run's edges and scenario (:func:`~khop.plotting.structure.run_structure`), once."""
+        from khop.plotting.structure import run_structure
+
+        return self._once("structure", lambda: run_structure(self.ds))
+
     def pairs_of(self, label) -> np.ndarray:
         """Positions along ``xhat``'s pair dimension of the estimates of ``label``."""
         return np.flatnonzero(self.values("target") == label)

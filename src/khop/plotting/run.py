@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from khop.plotting.bands import _bands, _distribution, _draw_bands, _worst
+from khop.plotting.bands import _bands, _draw_bands, _estimator_lines, _worst
 from khop.plotting.common import (
     _LEGEND_LIMIT,
     _LEGEND_MARGIN,
@@ -34,6 +34,11 @@ from khop.plotting.selection import (
     _window,
     incomplete_note,
 )
+from khop.plotting.transient import finish_transient, transient_end, transient_figure
+
+#: Every figure of a run, in the order :func:`plot_run` draws them and the report shows
+#: them: the setting (the graph, the plane), then the signals over time.
+RUN_FIGURES = ("graph", "plane", "states", "estimates", "errors", "inputs", "objective")
 
 
 def _many(ds) -> bool:
@@ -116,89 +121,68 @@ def plot_run_errors(ds, *, reads: RunReads | None = None):
     Returns
     -------
     Figure
-        Two panels; an agent nobody estimates is left out.
+        Two rows (state, input), each a whole-run panel (``axes[0]``,
+        ``axes[1]``) right of a panel on the first seconds (``axes[2]``,
+        ``axes[3]``: :mod:`khop.plotting.transient`); an agent nobody
+        estimates is left out.
     """
     reads = RunReads(ds) if reads is None else reads
     t = reads.values("time")
     agents = reads.values("agent")
     many = _many(ds)
-    fig, axes = _figure(2, sharex=True, right=_LEGEND_MARGIN if many else 0.2)
+    fig, main, zoom = transient_figure(2, right=_LEGEND_MARGIN if many else 0.2)
+    end = transient_end(reads)
+    # The transient panels draw the samples inside their window only: decimated on
+    # their own, they keep the transient's detail.
+    cut = _through(t, end)
     colors = None if many else _colors(len(agents))
     tol = ds.attrs.get("tolerance")
-    for ax, name, sym in (
-        (axes[0, 0], "state_error", r"$\|\tilde{\mathbf{x}}_l\|$"),
-        (axes[1, 0], "input_error", r"$\|\tilde{\mathbf{u}}_l\|$"),
+    for row, (name, sym) in enumerate(
+        (
+            ("state_error", r"$\|\tilde{\mathbf{x}}_l\|$"),
+            ("input_error", r"$\|\tilde{\mathbf{u}}_l\|$"),
+        )
     ):
         # Reduced once (kept agents, quantiles, the worst) and shared with the figures
         # that rank the targets by the same norm.
         norms = reads.norms(name)
-        zeros = norms.zeros
-        if many:
-            labels = [f"agent {agents[i]}" for i in norms.line_agents]
-            _draw_bands(
-                ax, t, norms.bands, len(norms.kept), norms.lines, labels, what="targets", log=True
-            )
-        else:
-            for k, i in enumerate(norms.line_agents):
-                # The implicit method reaches exact zeros, which a log axis cannot show:
-                # the lines are floored, and the floor labelled below.
-                ax.semilogy(
-                    *decimate(t, norms.lines[:, k]), color=colors[i], lw=1.2,
-                    label=f"agent {agents[i]}",
+        for ax, upto in ((main[row], len(t)), (zoom[row], cut)):
+            if many:
+                labels = [f"agent {agents[i]}" for i in norms.line_agents]
+                _draw_bands(
+                    ax, t[:upto], norms.bands[:, :upto], len(norms.kept), norms.lines[:upto],
+                    labels, what="targets", log=True,
                 )  # fmt: skip
-        if zeros:
-            _mark_exact_zero(ax)
-        if tol:
-            ax.axhline(tol, color="0.4", ls="--", lw=1, label="tolerance")
-        ax.set_ylabel(sym)
-        ax.grid(alpha=0.3, which="both")
-        _thin_log_ticks(ax)
+            else:
+                for k, i in enumerate(norms.line_agents):
+                    # The implicit method reaches exact zeros, which a log axis cannot show:
+                    # the lines are floored, and the floor labelled below.
+                    ax.semilogy(
+                        *decimate(t[:upto], norms.lines[:upto, k]), color=colors[i], lw=1.2,
+                        label=f"agent {agents[i]}",
+                    )  # fmt: skip
+            if norms.zeros:
+                _mark_exact_zero(ax)
+            if tol:
+                ax.axhline(tol, color="0.4", ls="--", lw=1, label="tolerance")
+            ax.grid(alpha=0.3, which="both")
+            _thin_log_ticks(ax)
+        zoom[row].set_ylabel(sym)
         if many:
-            _legend(ax, outside=True)
-    axes[-1, 0].set_xlabel("time [s]")
+            _legend(main[row], outside=True)
+    finish_transient(t, main, zoom, end)
     if many:
         fig.suptitle("Estimation errors; lines: the targets with the largest final error")
     else:
-        _legend(axes[0, 0], ncols=min(4, len(agents) + 1))
+        _legend(main[0], ncols=min(4, len(agents) + 1))
         fig.suptitle("Estimation errors")
     return fig
 
 
-def _estimator_lines(ax, t, truth, estimates, names, *, ls, lw) -> str:
-    """Each estimate of one target as a line or, when there are many, as their distribution.
-
-    Parameters
-    ----------
-    ax : Axes
-    t : ndarray, shape (n_time,)
-    truth : ndarray, shape (n_time,)
-    estimates : ndarray, shape (n_time, m)
-        One column per estimator.
-    names : sequence, length m
-        The estimators' labels.
-    ls, lw : str, float
-        Line style and width of an estimate.
-
-    Returns
-    -------
-    str
-        How the estimates are drawn, for the panel's title.
-    """
-    m = estimates.shape[1]
-    if m <= _LEGEND_LIMIT:
-        for k in range(m):
-            ax.plot(
-                *decimate(t, estimates[:, k]),
-                color=f"C{k + 1}",
-                ls=ls,
-                lw=lw,
-                label=f"by {names[k]}",
-            )
-        return "estimates by " + ", ".join(str(n) for n in names)
-    worst = _worst(np.abs(estimates - truth[:, None]))
-    labels = [f"by {n}" for n in names]
-    _distribution(ax, t, estimates, labels, worst, what="estimates", color="0.45")
-    return f"{m} estimates; lines: the {len(worst)} farthest from the truth at the end"
+def _through(t, end: float) -> int:
+    """The samples a transient panel draws: those up to ``end`` and the first past it
+    (clipped by the panel's limit), so that its curves reach the window's edge."""
+    return min(int(np.searchsorted(t, end, side="right")) + 1, len(t))
 
 
 def plot_run_inputs(ds, *, reads: RunReads | None = None):
@@ -217,7 +201,9 @@ def plot_run_inputs(ds, *, reads: RunReads | None = None):
     Returns
     -------
     Figure
-        One panel per target shown.
+        One row per target shown: its whole-run panel (``axes[:rows]``) right
+        of a panel on the first seconds (``axes[rows:]``:
+        :mod:`khop.plotting.transient`).
     """
     reads = RunReads(ds) if reads is None else reads
     t = reads.values("time")
@@ -226,37 +212,45 @@ def plot_run_inputs(ds, *, reads: RunReads | None = None):
     rows, which = _shown_targets(reads, "input_error", "largest final input error")
     wide = _many_estimators(reads, rows)
     # Room above each panel for its title.
-    fig, axes = _figure(
-        max(1, len(rows)), sharex=True, top=0.75, hgap=0.4, right=_LEGEND_MARGIN if wide else 0.2
+    fig, main, zoom = transient_figure(
+        max(1, len(rows)), top=0.75, hgap=0.4, right=_LEGEND_MARGIN if wide else 0.2
     )
+    end = transient_end(reads)
+    cut = _through(t, end)
     # Inputs of another width than the states (B_i of shape N x m) lie along input_component.
     dim = ds.sizes.get("input_component", ds.sizes["component"])
     colors = _colors(dim)
     for row, i in enumerate(rows):
-        ax = axes[row, 0]
         label = agents[i]
         pairs = reads.pairs_of(label)
         u = _columns(ds, "u", [i])[:, 0]
         uhat = _columns(ds, "uhat", pairs)
-        for c in range(dim):
-            ax.plot(*decimate(t, u[:, c]), color=colors[c], lw=1.4, label=f"$u_{{l,{c + 1}}}$")
-        if len(pairs) <= _LEGEND_LIMIT:
+        # Both panels highlight the same estimates: the farthest at the run's end.
+        worst = _worst(np.abs(uhat[:, :, 0] - u[:, None, 0])) if uhat.shape[1] else None
+        for ax, upto in ((main[row], len(t)), (zoom[row], cut)):
+            tt = t[:upto]
             for c in range(dim):
-                for k in range(len(pairs)):
-                    ax.plot(
-                        *decimate(t, uhat[:, k, c]), color=colors[c], lw=0.9, ls="--", alpha=0.8
-                    )
-            how = "dashed: estimates by " + ", ".join(str(e) for e in estimator[pairs])
-        else:
-            # Many estimators: the first component's estimates as a distribution.
-            how = _estimator_lines(ax, t, u[:, 0], uhat[:, :, 0], estimator[pairs], ls="--", lw=0.9)
-            how += " (component 1)"
-        ax.set_ylabel(f"agent {label}")
-        ax.grid(alpha=0.3)
+                ax.plot(*decimate(tt, u[:upto, c]), color=colors[c], lw=1.4,
+                        label=f"$u_{{l,{c + 1}}}$")  # fmt: skip
+            if len(pairs) <= _LEGEND_LIMIT:
+                for c in range(dim):
+                    for k in range(len(pairs)):
+                        ax.plot(*decimate(tt, uhat[:upto, k, c]), color=colors[c], lw=0.9,
+                                ls="--", alpha=0.8)  # fmt: skip
+                how = "dashed: estimates by " + ", ".join(str(e) for e in estimator[pairs])
+            else:
+                # Many estimators: the first component's estimates as a distribution.
+                how = _estimator_lines(
+                    ax, tt, u[:upto, 0], uhat[:upto, :, 0], estimator[pairs], ls="--", lw=0.9,
+                    worst=worst,
+                )  # fmt: skip
+                how += " (component 1)"
+            ax.grid(alpha=0.3)
+        zoom[row].set_ylabel(f"agent {label}")
         # The legend says $u_{l,c}$ in every panel, the title which l.
-        _panel_title(ax, f"input of l = {label}; {how}")
-        _legend(ax, outside=wide, ncols=2)
-    axes[-1, 0].set_xlabel("time [s]")
+        _panel_title(main[row], f"input of l = {label}; {how}")
+        _legend(main[row], outside=wide, ncols=2)
+    finish_transient(t, main, zoom, end)
     fig.suptitle(f"Input estimates of {which}")
     return fig
 
@@ -350,18 +344,30 @@ def plot_run_objective(ds):
     return fig
 
 
-def plot_run(ds) -> dict:
-    """All figures of a run.
+def plot_run(ds, kinds=None, *, agent=None) -> dict:
+    """The figures of a run: all of them, or those named.
 
     Parameters
     ----------
     ds : xarray.Dataset
         A run's Dataset (:data:`REQUIRED`).
+    kinds : iterable of str, optional
+        Names of :data:`RUN_FIGURES` to draw; by default every one this
+        Dataset can give: ``"plane"`` needs two state components, ``"graph"``
+        the run's communication edges (a file of an older khop lacks them).
+    agent : label, optional
+        The agent the graph figure highlights (:func:`khop.plotting.graph.plot_run_graph`).
 
     Returns
     -------
     dict
-        ``{"states", "estimates", "errors", "inputs", "objective"}`` -> Figure.
+        Name -> Figure, in :data:`RUN_FIGURES` order.
+
+    Raises
+    ------
+    KhopInputError
+        For a name not in :data:`RUN_FIGURES`, or a figure named that this
+        Dataset cannot give (the message says why).
 
     Notes
     -----
@@ -369,14 +375,30 @@ def plot_run(ds) -> dict:
     per-agent array they have in common is read once and reduced once (the
     error norms' quantiles over agents and their ranking of the targets).
     """
+    from khop.errors import KhopInputError
+    from khop.plotting.graph import plot_run_graph
+    from khop.plotting.plane import plot_run_plane
+
     reads = RunReads(ds)
-    figures = {
-        "states": plot_run_states(ds, reads=reads),
-        "estimates": plot_run_estimates(ds, reads=reads),
-        "errors": plot_run_errors(ds, reads=reads),
-        "inputs": plot_run_inputs(ds, reads=reads),
-        "objective": plot_run_objective(ds),
+    if kinds is None:
+        wanted = [k for k in RUN_FIGURES if _drawable(k, ds, reads)]
+    else:
+        wanted = [kinds] if isinstance(kinds, str) else list(kinds)
+        unknown = [k for k in wanted if k not in RUN_FIGURES]
+        if unknown:
+            raise KhopInputError(
+                f"unknown run figure {unknown[0]!r}; valid: {', '.join(RUN_FIGURES)}"
+            )
+    draw = {
+        "graph": lambda: plot_run_graph(ds, reads=reads, agent=agent),
+        "plane": lambda: plot_run_plane(ds, reads=reads),
+        "states": lambda: plot_run_states(ds, reads=reads),
+        "estimates": lambda: plot_run_estimates(ds, reads=reads),
+        "errors": lambda: plot_run_errors(ds, reads=reads),
+        "inputs": lambda: plot_run_inputs(ds, reads=reads),
+        "objective": lambda: plot_run_objective(ds),
     }
+    figures = {name: draw[name]() for name in RUN_FIGURES if name in wanted}
     note = incomplete_note(ds)
     if note:
         import warnings
@@ -392,3 +414,13 @@ def plot_run(ds) -> dict:
             stacklevel=2,
         )
     return figures
+
+
+def _drawable(kind: str, ds, reads: RunReads) -> bool:
+    """Whether :func:`plot_run` draws ``kind`` unasked: the plane needs two state
+    components, the graph the run's communication edges."""
+    if kind == "plane":
+        return ds.sizes["component"] >= 2
+    if kind == "graph":
+        return reads.structure().comm is not None
+    return True

@@ -1,4 +1,8 @@
-"""The studies' figures: the step-size study and the robustness sweeps."""
+"""The studies' figures: the step-size study and the robustness sweeps.
+
+Each draws the study's rows as they are; an interrupted study's figure says,
+in its title, that it holds only some of the planned runs.
+"""
 
 from __future__ import annotations
 
@@ -60,7 +64,7 @@ def plot_study_dt(study):
         _thin_log_ticks(ax)
         if ax.get_legend_handles_labels()[0]:  # every run may have been skipped
             ax.legend(fontsize="small")
-    fig.suptitle(f"Step-size study: {study.scenario.name}, T = {study.T:g} s")
+    fig.suptitle(f"Step-size study: {study.scenario.name}, T = {study.T:g} s{_incomplete(study)}")
     return fig
 
 
@@ -130,5 +134,15 @@ def plot_study_sweep(study):
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize="small")
     _thin_log_ticks(ax_floor)
-    fig.suptitle(f"{study.parameter.capitalize()} study: {study.scenario.name}, T = {study.T:g} s")
+    fig.suptitle(
+        f"{study.parameter.capitalize()} study: {study.scenario.name}, T = {study.T:g} s"
+        f"{_incomplete(study)}"
+    )
     return fig
+
+
+def _incomplete(study) -> str:
+    """``" (interrupted: 3 of 8 runs)"`` for a study interrupted part-way, else nothing."""
+    if getattr(study, "complete", True):
+        return ""
+    return f" (interrupted: {len(study.rows)} of {study.points_total} runs)"

@@ -56,8 +56,17 @@ def _scenario_section(scenario) -> str:
 _CAPTIONS = {
     "states": "Agent states, one panel per component; above 12 agents, their median, "
     "10-90 % band and range, and the 3 farthest from the median.",
-    "errors": "Norms of the state and input estimation errors of each target (log axis); "
+    "errors": "Norms of the state and input estimation errors of each target (log axis), "
+    "the first seconds (left) beside the whole run (right, the first seconds shaded); "
     "above 12 agents, their median, 10-90 % band and range, and the 3 largest at the end.",
+    "graph": "The communication graph, its agents coloured by hop distance from one agent "
+    "(the one named in the title): its neighbours, and the agents 2..k hops away whose "
+    "states it estimates; dashed arcs are the task edges that need estimates. Above 150 "
+    "agents: the degree and hop-distance histograms, and that agent's k-hop neighbourhood.",
+    "plane": "Each agent's path in the plane of the first two state components (positions "
+    "for double integrators), from a hollow start to a filled end, with the communication "
+    "(solid) and task (dashed) edges at the final time and a formation's target shape; "
+    "above 200 agents, 40 sampled paths over the density of every agent's final position.",
     "objective": "Objective error over time (log axis).",
     "spectra": "Extreme eigenvalues of each target's M_l, k-hop beside predecessor.",
     "communication": "Estimates stored and floats sent per step, per agent.",
@@ -71,7 +80,8 @@ def _run_captions(n: int) -> dict[str, str]:
 
     some = f"{k} of {n} targets, those with the largest"
     return _CAPTIONS | {
-        "inputs": "True inputs (solid) and their estimates (dashed), for "
+        "inputs": "True inputs (solid) and their estimates (dashed), the first seconds (left) "
+        "beside the whole run (right), for "
         + (f"all {n} targets." if n <= k else f"{some} final input error."),
         "estimates": "What the observers do: each target's first state component (thick) and "
         "each estimate of it (thin, by estimator) until they converge, for "
