@@ -51,6 +51,7 @@ DELEGATIONS = {
     ("khop.studies.compare", "Comparison.save.write", "khop.plotting"),
     ("khop.studies.dt", "DtStudy.plot", "khop.plotting"),
     ("khop.studies.dt", "DtStudy.save", "khop.plotting"),
+    ("khop.studies.dt", "DtStudy.save", "khop.report.sweep"),
     ("khop.studies.sweeps", "RobustnessStudy.plot", "khop.plotting"),
     ("khop.studies.sweeps", "RobustnessStudy.save", "khop.plotting"),
     ("khop.studies.sweeps", "RobustnessStudy.save", "khop.report.sweep"),

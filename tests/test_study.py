@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 
 import numpy as np
@@ -125,6 +126,20 @@ def test_cli_study_dt(tmp_path, capsys):
         ("implicit", 2e-3),
     }
     assert (out / "study_dt.png").is_file()
+    assert data["complete"] is True and (data["points"], data["points_total"]) == (4, 4)
+    # A report like the sweeps': the dt table, one row per run, and the figure inside.
+    assert data["written"]["report"] == str(out / "report.html")
+    page = (out / "report.html").read_text()
+    assert "khop study dt: paper-consensus" in page and "Incomplete" not in page
+    runs = page.split("<h2>Runs</h2>", 1)[1].split("<h2>Figure</h2>", 1)[0]
+    assert "floor / max |x|" in runs and runs.count("<tr>") == 1 + 4
+    assert "data:image/png" in page
+    # The table as CSV: the JSON's runs, line for line.
+    with open(out / "study_dt.csv", newline="") as table:
+        lines = list(csv.DictReader(table))
+    assert [(r["method"], float(r["dt"])) for r in lines] == [
+        (r["method"], r["dt"]) for r in data["runs"]
+    ]
 
 
 def test_cli_study_refuses_bad_steps(tmp_path, capsys):

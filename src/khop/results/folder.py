@@ -68,7 +68,7 @@ RUN_NAMES = frozenset(
 
 #: The other outputs' names: their word, then ``-what`` for a default folder
 #: (``study-delay``) or ``_what`` for a file (``study_dt.json``), and a file's suffix.
-_OTHER_OUTPUT = re.compile(r"(?:compare|study)(?:[-_][a-z0-9]+)?(?P<suffix>\.json|\.png)?")
+_OTHER_OUTPUT = re.compile(r"(?:compare|study)(?:[-_][a-z0-9]+)?(?P<suffix>\.json|\.csv|\.png)?")
 
 
 def names_another_output(name: str) -> bool:

@@ -28,10 +28,9 @@ import numpy as np
 
 from khop.engines.run import simulate
 from khop.errors import KhopInputError
-from khop.results.files import atomic_write, write_json
-from khop.results.folder import write_folder
 from khop.scenario.spec import Scenario
-from khop.studies.catalogue import study_stem
+from khop.studies.files import save_study
+from khop.studies.interrupted import keeping_finished
 from khop.system import build_system
 
 __all__ = [
@@ -101,16 +100,38 @@ class DtStudy:
         is ``"ok"`` or why the run was skipped).  ``floor`` and
         ``input_floor`` are :func:`floor_max` of the state and input errors,
         ``floor_relative`` the state's over the largest ``|x|``.
+    planned : int or None
+        How many runs the study was to make; more than ``len(rows)`` when it was
+        interrupted (:mod:`khop.studies.interrupted`).  None: all of them were made.
     """
 
     scenario: Scenario
     T: float
     rows: tuple[dict, ...]
+    planned: int | None = None
+
+    @property
+    def points_total(self) -> int:
+        """How many runs the study was to make."""
+        return len(self.rows) if self.planned is None else self.planned
+
+    @property
+    def complete(self) -> bool:
+        """Whether every planned run was made (False: interrupted part-way)."""
+        return len(self.rows) >= self.points_total
+
+    def methods(self) -> list[str]:
+        """The methods of the rows, in order."""
+        return list(dict.fromkeys(r["method"] for r in self.rows))
 
     def to_dict(self) -> dict:
-        """JSON-ready: ``{"scenario", "T", "tail_fraction", "floor_statistic", "runs"}``;
-        ``floor_statistic`` is ``"max"`` (:func:`floor_max`)."""
+        """JSON-ready: ``{"complete", "points", "points_total", "scenario", "T",
+        "tail_fraction", "floor_statistic", "runs"}``; ``floor_statistic`` is ``"max"``
+        (:func:`floor_max`); ``complete`` is false for an interrupted study."""
         return {
+            "complete": self.complete,
+            "points": len(self.rows),
+            "points_total": self.points_total,
             "scenario": self.scenario.name,
             "T": self.T,
             "tail_fraction": TAIL_FRACTION,
@@ -171,18 +192,13 @@ class DtStudy:
         return plot_study_dt(self)
 
     def save(self, folder: str | Path) -> dict[str, Path]:
-        """Write ``study_dt.json`` and ``study_dt.png`` into ``folder``, swapped in whole."""
+        """Write ``study_dt.json``, ``.csv``, ``.png`` and ``report.html`` into ``folder``,
+        swapped in whole (:func:`khop.studies.files.save_study`)."""
         from khop.plotting import figure_png
+        from khop.report.sweep import dt_report
 
         png_bytes = figure_png(self.plot())
-
-        def write(out: Path) -> dict[str, Path]:
-            stem = study_stem("dt")
-            png = out / f"{stem}.png"
-            atomic_write(png, lambda p: p.write_bytes(png_bytes))
-            return {"json": write_json(out / f"{stem}.json", self.to_dict()), "figure": png}
-
-        return write_folder(folder, write)
+        return save_study(folder, "dt", self.to_dict(), png_bytes, dt_report(self, png_bytes))
 
 
 def study_dt(
@@ -192,6 +208,8 @@ def study_dt(
     *,
     T: float | None = None,
     progress=None,
+    on_run=None,
+    keep: str | Path | None = None,
 ) -> DtStudy:
     """Run ``scenario`` for every method and step; measure error floors and wall times.
 
@@ -207,6 +225,12 @@ def study_dt(
         behind in the first ``1 - TAIL_FRACTION`` of the run.
     progress : callable, optional
         ``progress(done, total)`` over the runs.
+    on_run : callable, optional
+        ``on_run(row, done, total)`` as each run finishes, with its row.
+    keep : path, optional
+        The study's folder: Ctrl-C or SIGTERM after some runs writes the study
+        so far there (:meth:`DtStudy.save`, ``"complete": false``) and continues
+        up with a note that says so (:mod:`khop.studies.interrupted`).
 
     Returns
     -------
@@ -221,16 +245,19 @@ def study_dt(
     system = build_system(scenario)  # nothing built depends on the method or the step
     rows = []
     total = len(dts) * len(methods)
-    for method in methods:
-        for dt in dts:
-            try:
-                result, wall = timed_run(system, method=method, dt=dt, T=horizon)
-            except KhopInputError as exc:
-                rows.append(_skipped(method, dt, exc.detail))
-            else:
-                rows.append(_measure(result, method, dt, wall))
-            if progress is not None:
-                progress(len(rows), total)
+    with keeping_finished(rows, lambda done: DtStudy(scenario, horizon, done, total), keep):
+        for method in methods:
+            for dt in dts:
+                try:
+                    result, wall = timed_run(system, method=method, dt=dt, T=horizon)
+                except KhopInputError as exc:
+                    rows.append(_skipped(method, dt, exc.detail))
+                else:
+                    rows.append(_measure(result, method, dt, wall))
+                if progress is not None:
+                    progress(len(rows), total)
+                if on_run is not None:
+                    on_run(rows[-1], len(rows), total)
     check_some_ran(rows, "dt", scenario.source)
     return DtStudy(scenario, horizon, tuple(rows))
 

@@ -31,13 +31,11 @@ from pathlib import Path
 import numpy as np
 
 from khop.errors import KhopInputError
-from khop.results.files import atomic_write, write_json
-from khop.results.folder import write_folder
 from khop.results.metrics import converged_at
 from khop.results.summaries import label
 from khop.scenario.schema import DisturbanceSpec
 from khop.scenario.spec import Scenario
-from khop.studies.catalogue import DEFAULT_VALUES, DELAY_KEYS, SWEEPS, study_stem
+from khop.studies.catalogue import DEFAULT_VALUES, DELAY_KEYS, SWEEPS
 from khop.studies.dt import (
     MIN_SLOPE_POINTS,
     TAIL_FRACTION,
@@ -45,6 +43,8 @@ from khop.studies.dt import (
     floor_median,
     timed_run,
 )
+from khop.studies.files import save_study
+from khop.studies.interrupted import keeping_finished
 from khop.system import System, build_system
 
 __all__ = [
@@ -81,6 +81,9 @@ class RobustnessStudy:
     labels : tuple
         The agents' labels, in the order of the rows' per-agent lists (empty:
         their positions stand for them).
+    planned : int or None
+        How many runs the study was to make; more than ``len(rows)`` when it was
+        interrupted (:mod:`khop.studies.interrupted`).  None: all of them were made.
     """
 
     scenario: Scenario
@@ -90,6 +93,17 @@ class RobustnessStudy:
     tolerance: float
     rows: tuple[dict, ...]
     labels: tuple = ()
+    planned: int | None = None
+
+    @property
+    def points_total(self) -> int:
+        """How many runs the study was to make."""
+        return len(self.rows) if self.planned is None else self.planned
+
+    @property
+    def complete(self) -> bool:
+        """Whether every planned run was made (False: interrupted part-way)."""
+        return len(self.rows) >= self.points_total
 
     @property
     def label(self) -> str:
@@ -104,8 +118,13 @@ class RobustnessStudy:
 
     def to_dict(self) -> dict:
         """JSON-ready: the sweep, its findings per method, and every run;
-        ``floor_statistic`` is ``"median_of_worst"`` (:func:`~khop.studies.dt.floor_median`)."""
+        ``floor_statistic`` is ``"median_of_worst"`` (:func:`~khop.studies.dt.floor_median`);
+        ``complete`` is false for an interrupted study, whose ``points`` (its runs) are
+        fewer than ``points_total``."""
         return {
+            "complete": self.complete,
+            "points": len(self.rows),
+            "points_total": self.points_total,
             "scenario": self.scenario.name,
             "parameter": self.parameter,
             "on": self.on,
@@ -216,23 +235,14 @@ class RobustnessStudy:
         return plot_study_sweep(self)
 
     def save(self, folder: str | Path) -> dict[str, Path]:
-        """Write ``study_<parameter>.json``, ``.png`` and ``report.html`` into ``folder``,
-        swapped in whole."""
+        """Write ``study_<parameter>.json``, ``.csv``, ``.png`` and ``report.html`` into
+        ``folder``, swapped in whole (:func:`khop.studies.files.save_study`)."""
         from khop.plotting import figure_png
         from khop.report.sweep import sweep_report
 
         png_bytes = figure_png(self.plot())
-        page = sweep_report(self, png_bytes)
-        stem = study_stem(self.parameter)
-
-        def write(out: Path) -> dict[str, Path]:
-            png, html = out / f"{stem}.png", out / "report.html"
-            atomic_write(png, lambda p: p.write_bytes(png_bytes))
-            atomic_write(html, lambda p: p.write_text(page, encoding="utf-8"))
-            return {"json": write_json(out / f"{stem}.json", self.to_dict()), "figure": png,
-                    "report": html}  # fmt: skip
-
-        return write_folder(folder, write)
+        return save_study(folder, self.parameter, self.to_dict(), png_bytes,
+                          sweep_report(self, png_bytes))  # fmt: skip
 
 
 def study_robustness(
@@ -244,6 +254,8 @@ def study_robustness(
     on: str = "relay",
     T: float | None = None,
     progress=None,
+    on_run=None,
+    keep: str | Path | None = None,
 ) -> RobustnessStudy:
     """Run ``scenario`` for every method and value of ``parameter``; measure floors and
     convergence.
@@ -264,6 +276,12 @@ def study_robustness(
         Horizon (default: the scenario's).
     progress : callable, optional
         ``progress(done, total)`` over the runs.
+    on_run : callable, optional
+        ``on_run(row, done, total)`` as each run finishes, with its row.
+    keep : path, optional
+        The study's folder: Ctrl-C or SIGTERM after some runs writes the study
+        so far there (:meth:`RobustnessStudy.save`, ``"complete": false``) and
+        continues up with a note that says so (:mod:`khop.studies.interrupted`).
 
     Returns
     -------
@@ -284,23 +302,29 @@ def study_robustness(
     # bad input (one line, nothing written), not a row to skip.
     variants = {v: _with_value(base, parameter, v, on) for v in chosen}
     rows, total = [], len(chosen) * len(methods)
-    for method in methods:
-        for value in chosen:
-            try:
-                result, wall = timed_run(variants[value], method=method)
-            except KhopInputError as exc:  # a diverging run: its row says why
-                rows.append({"method": method, "value": value, "status": exc.detail})
-            else:
-                rows.append(_measure(result, method, value, wall))
-            if progress is not None:
-                progress(len(rows), total)
-    check_some_ran(rows, parameter, scenario.source)
-    tolerance = scenario.simulation.tolerance
     labels = tuple(label(v) for v in base.structure.network.labels)
-    return RobustnessStudy(
-        scenario, parameter, on if parameter == "delay" else None, horizon, tolerance,
-        tuple(rows), labels,
-    )  # fmt: skip
+
+    def study(done: tuple, planned: int | None = None) -> RobustnessStudy:
+        return RobustnessStudy(
+            scenario, parameter, on if parameter == "delay" else None, horizon,
+            scenario.simulation.tolerance, done, labels, planned,
+        )  # fmt: skip
+
+    with keeping_finished(rows, lambda done: study(done, total), keep):
+        for method in methods:
+            for value in chosen:
+                try:
+                    result, wall = timed_run(variants[value], method=method)
+                except KhopInputError as exc:  # a diverging run: its row says why
+                    rows.append({"method": method, "value": value, "status": exc.detail})
+                else:
+                    rows.append(_measure(result, method, value, wall))
+                if progress is not None:
+                    progress(len(rows), total)
+                if on_run is not None:
+                    on_run(rows[-1], len(rows), total)
+    check_some_ran(rows, parameter, scenario.source)
+    return study(tuple(rows))
 
 
 def _agents(labels: list, limit: int = 5) -> str:
