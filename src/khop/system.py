@@ -121,6 +121,18 @@ class System:
         """The agents' one model (:attr:`team` ``.model``; a mixed team has several)."""
         return self.team.model
 
+    def __repr__(self) -> str:
+        # A few lines of facts: the default would print x0 and every part's arrays.
+        from khop.control.display import system_repr
+
+        return system_repr(self)
+
+    def _repr_html_(self) -> str:
+        """A small table of the structure, model and gains, for notebooks."""
+        from khop.control.display import system_html
+
+        return system_html(self)
+
     def nominal_spectrum(self) -> NominalSpectrum:
         """:func:`khop.control.stability.nominal_spectrum` of this closed loop, computed once."""
         if "spectrum" not in self._cache:
@@ -300,7 +312,9 @@ def _build(scenario: Scenario, scheme: str | None, phase, estimate) -> System:
     phase("network")
     network = network_of(scenario)
     team = team_from_spec(scenario.agents, network.labels)
-    on_pairs = pair_count_check(scenario, network.n, team.dim, team.input_dim, estimate)
+    on_pairs = pair_count_check(
+        scenario, network.n, team.dim, team.input_dim, estimate, len(network.edges)
+    )
     structure = pair_structure(network, net.k, scheme or obs.scheme, phase=phase, on_pairs=on_pairs)
     warn_beyond_diameter(int(structure.hops.data.max(initial=0)), network.n, net.k)
     phase("controller")

@@ -57,7 +57,7 @@ from khop.control.euler_bound import MARGINAL_RTOL, euler_dt_max, euler_dt_max_p
 from khop.control.g_matrix import g_condition, make_G
 from khop.control.premises import as_team, checked_bound
 from khop.control.team import Team
-from khop.errors import KhopInputError, KhopWarning
+from khop.errors import KhopInputError, KhopWarning, listed
 from khop.network.graph import PairStructure
 
 __all__ = [
@@ -140,6 +140,18 @@ class ObserverDesign:
     euler_dt_max: float
     euler_dt_max_per_target: np.ndarray
     warnings: tuple[str, ...] = ()
+
+    def __repr__(self) -> str:
+        # G and each gain's range: the default would print every per-agent array.
+        from khop.control.display import design_repr
+
+        return design_repr(self)
+
+    def _repr_html_(self) -> str:
+        """A small table of the gains' ranges and the step bound, for notebooks."""
+        from khop.control.display import design_html
+
+        return design_html(self)
 
     def state_time_bound(self, initial_error: np.ndarray) -> np.ndarray:
         """Theorem 1's ``T_x,l`` for the given ``||x~_l(0)||``, shape (n,).
@@ -224,14 +236,16 @@ def design_observer(
     team = as_team(team, network.n)
     empty = structure.block_sizes() == 0
     if not np.isfinite(margin):
-        raise KhopInputError("observer.margin is NaN or infinity")
+        raise KhopInputError("[observer] margin is NaN or infinity")
     if margin < 0:
-        raise KhopInputError(f"observer.margin = {margin} is negative; it must be >= 0")
+        raise KhopInputError(f"[observer] margin = {margin} is negative; it must be >= 0")
     input_bound = checked_bound("input_bound", input_bound, empty)
     if not callable(input_rate_bound):
         input_rate_bound = checked_bound("input_rate_bound", input_rate_bound, empty)
     if margin < 1:
-        raise KhopInputError(f"observer.margin = {margin} is below 1; auto gains need margin >= 1")
+        raise KhopInputError(
+            f"[observer] margin = {margin} is below 1; auto gains need margin >= 1"
+        )
     drifts = [m.A for m in team.models]
     Gm = make_G(G, drifts, team.names)
     g_eig = np.linalg.eigvalsh(Gm)
@@ -298,23 +312,24 @@ def _gain(name, spec, lower, margin, labels, empty, found, *, strict) -> np.ndar
     if isinstance(spec, str):
         if spec != "auto":
             raise KhopInputError(
-                f"observer.{name} = {spec!r}; give 'auto', a number or a table {{label = value}}"
+                f"[observer] {name} = {spec!r}; give 'auto', a number or a table {{label = value}}"
             )
         values = auto
     elif isinstance(spec, Mapping):
         values = auto.copy()
+        # By the label as text, as files write them (labels are distinct as text).
         lookup = {str(v): i for i, v in enumerate(labels)}
         for key, val in spec.items():
-            i = labels.index(key) if key in labels else lookup.get(str(key))
+            i = lookup.get(str(key))
             if i is None:
                 raise KhopInputError(
-                    f"observer.{name} names unknown agent {key!r}; agents are {list(labels)!r}"
+                    f"[observer] {name} names unknown agent {key!r}; agents are {listed(labels)}"
                 )
             values[i] = _number(f"{name} for agent {labels[i]!r}", val)
     elif isinstance(spec, (list, tuple, np.ndarray)):
         if len(spec) != n:
             raise KhopInputError(
-                f"observer.{name} lists {len(spec)} values for {n} agents; give one per agent, "
+                f"[observer] {name} lists {len(spec)} values for {n} agents; give one per agent, "
                 "a number, 'auto' or a table {label = value}"
             )
         values = np.array(
@@ -376,10 +391,10 @@ def _strictly_above(values: np.ndarray, lower: np.ndarray) -> np.ndarray:
 def _number(name: str, value) -> float:
     # bool is an int in Python; a gain of `true` is a typo, not 1.0.
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
-        raise KhopInputError(f"observer.{name} value {value!r} is not a number")
+        raise KhopInputError(f"[observer] {name} value {value!r} is not a number")
     v = float(value)
     if not np.isfinite(v):
-        raise KhopInputError(f"observer.{name} is NaN or infinity")
+        raise KhopInputError(f"[observer] {name} is NaN or infinity")
     if v < 0:
-        raise KhopInputError(f"observer.{name} = {v} is negative; gains must be >= 0")
+        raise KhopInputError(f"[observer] {name} = {v} is negative; gains must be >= 0")
     return v

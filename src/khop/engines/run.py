@@ -15,6 +15,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from khop.engines.local import LocalEngine
+from khop.engines.progress_bar import progress_of
 from khop.errors import KhopInputError
 from khop.results.folder import RESULTS_FILE, complete_in, write_run_folder
 from khop.results.recording import SampleRecorder, relocated
@@ -127,7 +128,7 @@ def simulate(
     engine: str | Engine = "local",
     scheme: str | None = None,
     centralised: bool = False,
-    progress: Callable[[int, int], None] | None = None,
+    progress: Callable[[int, int], None] | bool | None = None,
 ) -> SimulationResult:
     """Run a scenario on an engine: build it (unless given a built system), check it, step it.
 
@@ -151,8 +152,10 @@ def simulate(
     centralised : bool
         Feed the controller true states everywhere (the reference run); the
         observers still run alongside.  The local engine only.
-    progress : callable, optional
-        ``progress(done, total)``, called now and then.
+    progress : callable or bool, optional
+        ``progress(done, total)``, called now and then; ``True`` draws a
+        ready-made bar (:class:`khop.engines.progress_bar.ProgressBar`: rich's
+        in a terminal, an HTML one in a notebook).
 
     Raises
     ------
@@ -172,10 +175,17 @@ def simulate(
     True
     """
     chosen = _engine(engine, centralised)
-    system = system_of(target, scheme)
-    chosen.check(system)
-    recorder = SampleRecorder(system, plan_recording(system), centralised=centralised)
-    return check_measurable(run_system(system, recorder, chosen, progress))
+    with progress_of(progress, _label(target)) as report:  # a bad value: refused before the build
+        system = system_of(target, scheme)
+        chosen.check(system)
+        recorder = SampleRecorder(system, plan_recording(system), centralised=centralised)
+        result = run_system(system, recorder, chosen, report)
+    return check_measurable(result)
+
+
+def _label(target) -> str:
+    """What a ready-made progress bar says: the run of a scenario, or of a system's."""
+    return f"simulating {getattr(getattr(target, 'scenario', target), 'name', 'a scenario')}"
 
 
 def _engine(engine: str | Engine, centralised: bool) -> Engine:
@@ -233,7 +243,7 @@ def run_to_folder(
     folder: str | Path,
     *,
     scheme: str | None = None,
-    progress: Callable[[int, int], None] | None = None,
+    progress: Callable[[int, int], None] | bool | None = None,
     figures: bool = True,
     animation: bool = False,
     engine: str | Engine = "local",
@@ -262,8 +272,9 @@ def run_to_folder(
     folder : path
     scheme : {"khop", "predecessor"}, optional
         Override the scenario's observer scheme (only with a scenario).
-    progress : callable, optional
-        ``progress(done, total)``, called now and then.
+    progress : callable or bool, optional
+        ``progress(done, total)``, called now and then; ``True``: a ready-made
+        bar, as in :func:`simulate`.
     figures, animation : bool
         As in :meth:`SimulationResult.save`.
     engine : {"local", "agents"} or Engine
@@ -296,7 +307,7 @@ def run_to_folder(
         nc = out / RESULTS_FILE
         recorder = SampleRecorder(system, plan, nc)
         try:
-            result = run_system(system, recorder, chosen, progress)
+            result = run_system(system, recorder, chosen, report)
         except BaseException as exc:  # Ctrl-C, SIGTERM: keep what was computed
             partial = recorder.result  # None if the recorder failed too
             if isinstance(exc, Exception) or len(getattr(partial, "t", ())) < MIN_PARTIAL_SAMPLES:
@@ -307,7 +318,9 @@ def run_to_folder(
         runs.append(result)
         return {"results": nc, **result.save(out, figures=figures, animation=animation, swap=False)}
 
-    written = write_run_folder(folder, write)
+    # The bar ends with the stepping's last call; closed here too should the writing fail.
+    with progress_of(progress, _label(system)) as report:
+        written = write_run_folder(folder, write)
     with complete_in(folder, partial=bool(stopped)):
         result = _moved(runs[0], written["results"])
     if stopped:
