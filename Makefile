@@ -3,7 +3,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench bench-scale lint clean
+.PHONY: demo test test-fast bench bench-scale lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -16,6 +16,11 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# The edit-and-test loop: every test not marked slow (tests/conftest.py), on every core,
+# in under a minute.  `make test` (and CI) runs the whole suite, one test at a time.
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow" -n auto
 
 bench: $(STAMP)
 	$(PY) benchmarks/observer_step.py

@@ -21,8 +21,8 @@ from functools import partial
 from pathlib import Path
 
 from khop.cli.hooks import launcher_rank
-from khop.cli.parser import COMPARE_FOLDER, TABLE_AGENTS, build_parser, study_folder
-from khop.errors import KhopInputError, KhopWarning, Terminated
+from khop.cli.parser import COMPARE_FOLDER, TABLE_AGENTS, build_parser
+from khop.errors import KhopInputError, KhopWarning, Terminated, interrupted_behind, signalled
 
 EXIT_BAD_INPUT = 2
 
@@ -294,7 +294,7 @@ def _cmd_schema(args) -> int:
 def _cmd_plot(args) -> int:
     from khop.cli.plot import plot_command
 
-    written = plot_command(args.results, args.out)
+    written = plot_command(args.results, args.out, agent=args.agent)
     print(f"wrote {', '.join(str(p) for p in written.values())}")
     return 0
 
@@ -311,19 +311,10 @@ def _cmd_example(args) -> int:
 
 
 def _cmd_study(args) -> int:
-    if args.study != "dt":  # the robustness sweeps (khop.cli.study)
-        from khop.cli.study import sweep_command
+    """``khop study dt`` and the sweeps (:mod:`khop.cli.study`), with the CLI's own steps."""
+    from khop.cli.study import study_command
 
-        return sweep_command(args, _load, _output_folder, _progress_for, _finish)
-    from khop.cli.terminal import print_study_table
-    from khop.studies.dt import DEFAULT_DTS, study_dt
-
-    scenario = _load(args.scenario)
-    out = _output_folder(args, scenario, study_folder("dt"))
-    with _progress_for(args, f"{scenario.name} (dt study)") as progress:
-        result = study_dt(scenario, args.dt or DEFAULT_DTS, T=args.T, progress=progress)
-    written = result.save(out)
-    return _finish(args, result, print_study_table, written, json_data=result.to_dict())
+    return study_command(args, _load, _output_folder, _progress_for, _finish)
 
 
 def _finish(args, report, print_table, written: dict, *, json_data=None) -> int:
@@ -363,7 +354,6 @@ COMMANDS = {
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit status (2 for bad input)."""
     os.environ.setdefault("MPLBACKEND", "Agg")
-    args = build_parser().parse_args(argv)
 
     def show_warning(message, category, filename, lineno, file=None, line=None):
         prefix = "warning" if issubclass(category, KhopWarning) else category.__name__
@@ -373,8 +363,15 @@ def main(argv: list[str] | None = None) -> int:
     warnings.showwarning = show_warning
     # SIGTERM unwinds like Ctrl-C, so that every partial file and folder is removed.
     in_main = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main else None
+    signalled(None)
+    previous = {}
+    for s in (signal.SIGINT, signal.SIGTERM) if in_main else ():
+        # A Ctrl-C ignored by whoever started khop (a background job) stays ignored.
+        if s == signal.SIGTERM or signal.getsignal(s) is not signal.SIG_IGN:
+            previous[s] = signal.signal(s, _raise_signalled)
     try:
+        # Parsed inside: a Ctrl-C this early is an interruption like any other.
+        args = build_parser().parse_args(argv)
         return COMMANDS[args.command](args)
     except KhopInputError as exc:
         print(f"khop: error: {exc}", file=sys.stderr)
@@ -399,6 +396,13 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # a bug in khop, not bad input: one line, unless debugging
         if os.environ.get("KHOP_DEBUG"):
             raise
+        if isinstance(exc, ImportError) and interrupted_behind(exc):
+            # An import that turned the user's Ctrl-C into its own error (numpy's C parts
+            # do): still an interruption, and before anything was written.
+            from khop.results.files import NOT_WRITTEN
+
+            print(f"khop: interrupted; {NOT_WRITTEN}", file=sys.stderr)
+            return 130
         print(
             f"khop: internal error: {type(exc).__name__}: {exc} (please report it; "
             "KHOP_DEBUG=1 shows the traceback)",
@@ -407,8 +411,10 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         warnings.showwarning = shown_before
-        if in_main and previous is not None:  # None: a handler set outside Python
-            signal.signal(signal.SIGTERM, previous)
+        signalled(None)
+        for s, handler in previous.items():
+            if handler is not None:  # None: a handler set outside Python
+                signal.signal(s, handler)
 
 
 def entry() -> None:
@@ -419,14 +425,22 @@ def entry() -> None:
     let pass instead of turning a finished run's status into a signal's.
     """
     status = main()
+    # CPython marks a KeyboardInterrupt that leaves any exec()/eval() of a string as
+    # "unhandled", even when it is caught further out (an import that execs, as numpy's
+    # and scipy's do), and under ``python -m`` then ends the process by SIGINT after
+    # this status (-2, not 130).  Each exec of a string clears that mark first, so one
+    # that finishes clears it for good: the status below is the one that stands.
+    exec("None")
     if threading.current_thread() is threading.main_thread():
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, signal.SIG_IGN)
     sys.exit(status)
 
 
-def _raise_terminated(signum, frame):
-    raise Terminated
+def _raise_signalled(signum, frame):
+    # Ctrl-C as Python's own handler raises it, SIGTERM as Terminated: both noted, so that
+    # one lost on its way up is raised again (khop.errors.raise_lost_signal).
+    raise signalled(signum)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -9,8 +9,9 @@ and :mod:`khop.studies.contracts`, read as dicts) or a study of
 from __future__ import annotations
 
 import sys
-import time
 from typing import TYPE_CHECKING
+
+from khop.errors import raise_lost_signal
 
 if TYPE_CHECKING:
     from khop.results.contracts import RunSummary
@@ -360,39 +361,37 @@ def print_compare_tables(report: ComparisonReport) -> None:
 
 
 class Progress:
-    """A rich progress bar that appears only once a run has taken a couple of seconds."""
+    """The command line's ``progress(done, total)``: a
+    :class:`khop.engines.progress_bar.ProgressBar` that appears once a run has taken
+    :data:`PROGRESS_AFTER_S` seconds and goes when it ends, where one is shown.
+
+    Given to every run, bar or not: each call first raises a Ctrl-C that was
+    lost on its way up (:func:`khop.errors.raise_lost_signal`).
+    """
 
     def __init__(self, *, enabled: bool, label: str):
         self.enabled = enabled
         self.label = label
-        self.start = time.perf_counter()
         self.bar = None
-        self.task = None
 
     def __enter__(self):
-        self.start = time.perf_counter()
-        return self if self.enabled else None
+        if self.enabled:
+            from khop.engines.progress_bar import ProgressBar
+
+            self.bar = ProgressBar(
+                f"simulating {self.label}", notebook=False, after_s=PROGRESS_AFTER_S,
+                transient=True,
+            )  # fmt: skip
+        return self
 
     def __call__(self, done: int, total: int) -> None:
-        if self.bar is None:
-            if time.perf_counter() - self.start < PROGRESS_AFTER_S or done >= total:
-                return
-            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-            self.bar = Progress(
-                TextColumn("{task.description}"),
-                BarColumn(),
-                TextColumn("{task.percentage:>3.0f}%"),
-                TimeRemainingColumn(),
-                transient=True,
-            )
-            self.bar.start()
-            self.task = self.bar.add_task(f"simulating {self.label}", total=total)
-        self.bar.update(self.task, completed=done)
+        raise_lost_signal()
+        if self.bar is not None:
+            self.bar(done, total)
 
     def __exit__(self, *exc) -> None:
         if self.bar is not None:
-            self.bar.stop()
+            self.bar.close()
 
 
 class SetupProgress:
@@ -432,6 +431,7 @@ class SetupProgress:
         return self
 
     def __call__(self, phase: str) -> None:
+        raise_lost_signal()  # a Ctrl-C lost on its way up, raised again between phases
         with self.lock:
             self.phase = phase
             if self.status is not None:
