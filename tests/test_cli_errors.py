@@ -572,13 +572,14 @@ def test_schema_output_of_another_word_names_the_choices(capsys):
 
 
 # ----------------------------------------------------------------- the installed command
-def test_console_script_bad_file(tmp_path):
+def console_script_error(scenario, out) -> str:
+    """``khop run scenario --out out`` through the console script: its one error line.
+
+    Checks what every bad input gets: exit status 2, one line on stderr
+    starting ``khop: error:``, no traceback, nothing on stdout.
+    """
     exe = shutil.which("khop", path=os.path.dirname(sys.executable))
     assert exe, "the khop console script is not installed beside the interpreter"
-    data = short(paper())
-    data["network"]["k"] = 1
-    scenario = write_scenario(tmp_path / "k1.toml", data)
-    out = tmp_path / "out"
     proc = subprocess.run(
         [exe, "run", str(scenario), "--out", str(out), "--quiet"],
         capture_output=True,
@@ -590,9 +591,18 @@ def test_console_script_bad_file(tmp_path):
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.splitlines()
     assert len(lines) == 1, proc.stderr
-    assert lines[0].startswith("khop: error: ")
-    assert_mentions(lines[0], ("k1.toml", "k = 1", ">= 2"))
+    assert lines[0].startswith("khop: error: "), lines[0]
     assert proc.stdout == ""
+    return lines[0]
+
+
+def test_console_script_bad_file(tmp_path):
+    data = short(paper())
+    data["network"]["k"] = 1
+    scenario = write_scenario(tmp_path / "k1.toml", data)
+    out = tmp_path / "out"
+    line = console_script_error(scenario, out)
+    assert_mentions(line, ("k1.toml", "k = 1", ">= 2"))
     assert_nothing_written(out)
 
 

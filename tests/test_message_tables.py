@@ -12,11 +12,7 @@ that raises it, and checks its table and that no dotted form is left.
 from __future__ import annotations
 
 import copy
-import os
 import re
-import shutil
-import subprocess
-import sys
 import tomllib
 from collections.abc import Callable
 from importlib import resources
@@ -24,6 +20,7 @@ from importlib import resources
 import numpy as np
 import pytest
 import tomli_w
+from test_cli_errors import console_script_error
 
 import khop
 from khop.control.controllers import flocking_gains, make_controller
@@ -247,23 +244,10 @@ def test_function_message_names_its_table(call, table, words):
     ids=["formation-no-offsets", "G-negative"],
 )
 def test_cli_prints_the_table_on_one_line(tmp_path, edit, table, words):
-    exe = shutil.which("khop", path=os.path.dirname(sys.executable))
-    assert exe, "the khop console script is not installed beside the interpreter"
     scenario = tmp_path / "bad.toml"
     scenario.write_text(tomli_w.dumps(edited(edit)), encoding="utf-8")
     out = tmp_path / "out"
-    proc = subprocess.run(
-        [exe, "run", str(scenario), "--out", str(out), "--quiet"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env={**os.environ, "MPLBACKEND": "Agg"},
-    )
-    assert "Traceback" not in proc.stderr, proc.stderr
-    assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.splitlines()
-    assert len(lines) == 1, proc.stderr
-    assert lines[0].startswith("khop: error: "), lines[0]
-    assert "bad.toml" in lines[0], lines[0]
-    check_words(lines[0], table, words)
+    line = console_script_error(scenario, out)
+    assert "bad.toml" in line, line
+    check_words(line, table, words)
     assert not (out / "results.nc").exists()

@@ -199,6 +199,23 @@ def _figure(
         With an Agg canvas attached, so saving needs no backend switch.
     axes : ndarray of Axes, shape (nrows, ncols)
     """
+    fig, spacing = _fixed_figure(nrows, ncols, height, width, left, right, top, bottom, hgap, wgap)
+    fig.subplots_adjust(**spacing)
+    axes = fig.subplots(nrows, ncols, squeeze=False, sharex=sharex)
+    return fig, axes
+
+
+def _fixed_figure(nrows, ncols, height, width, left, right, top, bottom, hgap, wgap):
+    """A figure of ``width x height * nrows`` inches and the grid spacing of its fixed margins.
+
+    Returns
+    -------
+    fig : Figure
+        With an Agg canvas attached, so saving needs no backend switch.
+    spacing : dict
+        ``left, right, bottom, top, hspace, wspace`` as ``subplots_adjust`` and
+        ``add_gridspec`` take them, from the margins and gaps in inches.
+    """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -211,16 +228,11 @@ def _figure(
     FigureCanvasAgg(fig)
     ax_h = (h - top - bottom - hgap * (nrows - 1)) / nrows
     ax_w = (width - left - right - wgap * (ncols - 1)) / ncols
-    fig.subplots_adjust(
-        left=left / width,
-        right=1 - right / width,
-        bottom=bottom / h,
-        top=1 - top / h,
-        hspace=hgap / ax_h,
-        wspace=wgap / ax_w,
-    )
-    axes = fig.subplots(nrows, ncols, squeeze=False, sharex=sharex)
-    return fig, axes
+    spacing = dict(
+        left=left / width, right=1 - right / width, bottom=bottom / h, top=1 - top / h,
+        hspace=hgap / ax_h, wspace=wgap / ax_w,
+    )  # fmt: skip
+    return fig, spacing
 
 
 def _legend(ax, *, outside: bool = False, ncols: int = 1) -> None:

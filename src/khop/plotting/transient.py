@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from khop.plotting.common import DPI, LOG_FLOOR
+from khop.plotting.common import LOG_FLOOR, _fixed_figure
 
 __all__ = ["transient_end", "transient_figure"]
 
@@ -116,25 +116,8 @@ def transient_figure(
     zoom : list of Axes, length nrows
         The transient window; x shared down the column.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    h = height * nrows
-    fig = Figure(figsize=(width, h), dpi=DPI, layout="none")
-    FigureCanvasAgg(fig)
-    ax_h = (h - top - bottom - hgap * (nrows - 1)) / nrows
-    ax_w = (width - left - right - wgap) / 2
-    grid = fig.add_gridspec(
-        nrows,
-        2,
-        left=left / width,
-        right=1 - right / width,
-        bottom=bottom / h,
-        top=1 - top / h,
-        hspace=hgap / ax_h,
-        wspace=wgap / ax_w,
-        width_ratios=(1.0, 2.2),
-    )
+    fig, spacing = _fixed_figure(nrows, 2, height, width, left, right, top, bottom, hgap, wgap)
+    grid = fig.add_gridspec(nrows, 2, width_ratios=(1.0, 2.2), **spacing)
     main, zoom = [], []
     for r in range(nrows):
         main.append(fig.add_subplot(grid[r, 1], sharex=main[0] if main else None))

@@ -30,7 +30,7 @@ from khop.engines.run import simulate
 from khop.errors import KhopInputError
 from khop.scenario.spec import Scenario
 from khop.studies.files import save_study
-from khop.studies.interrupted import keeping_finished
+from khop.studies.interrupted import PlannedRuns, keeping_finished
 from khop.system import build_system
 
 __all__ = [
@@ -86,7 +86,7 @@ def floor_median(t: np.ndarray, errors: np.ndarray) -> float:
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class DtStudy:
+class DtStudy(PlannedRuns):
     """Results of :func:`study_dt`.
 
     Attributes
@@ -110,19 +110,6 @@ class DtStudy:
     rows: tuple[dict, ...]
     planned: int | None = None
 
-    @property
-    def points_total(self) -> int:
-        """How many runs the study was to make."""
-        return len(self.rows) if self.planned is None else self.planned
-
-    @property
-    def complete(self) -> bool:
-        """Whether every planned run was made (False: interrupted part-way)."""
-        return len(self.rows) >= self.points_total
-
-    def methods(self) -> list[str]:
-        """The methods of the rows, in order."""
-        return list(dict.fromkeys(r["method"] for r in self.rows))
 
     def to_dict(self) -> dict:
         """JSON-ready: ``{"complete", "points", "points_total", "scenario", "T",

@@ -21,10 +21,31 @@ from pathlib import Path
 from khop.errors import KhopInputError, Terminated
 from khop.results.files import AFTER_SWAP, NOT_WRITTEN
 
-__all__ = ["INTERRUPTIONS", "kept_note", "keeping_finished"]
+__all__ = ["INTERRUPTIONS", "PlannedRuns", "kept_note", "keeping_finished"]
 
 #: What stops a study part-way and keeps its points: Ctrl-C and SIGTERM, not an error.
 INTERRUPTIONS = (KeyboardInterrupt, Terminated)
+
+
+class PlannedRuns:
+    """What a study's ``rows`` and ``planned`` say of it: how many runs, whether all, which
+    methods.  A base of the studies' dataclasses (their fields ``rows``, ``planned``)."""
+
+    __slots__ = ()
+
+    @property
+    def points_total(self) -> int:
+        """How many runs the study was to make."""
+        return len(self.rows) if self.planned is None else self.planned
+
+    @property
+    def complete(self) -> bool:
+        """Whether every planned run was made (False: interrupted part-way)."""
+        return len(self.rows) >= self.points_total
+
+    def methods(self) -> list[str]:
+        """The methods of the rows, in order."""
+        return list(dict.fromkeys(r["method"] for r in self.rows))
 
 
 def kept_note(points: int, total: int, folder: str | Path) -> str:

@@ -44,7 +44,7 @@ from khop.studies.dt import (
     timed_run,
 )
 from khop.studies.files import save_study
-from khop.studies.interrupted import keeping_finished
+from khop.studies.interrupted import PlannedRuns, keeping_finished
 from khop.system import System, build_system
 
 __all__ = [
@@ -59,7 +59,7 @@ __all__ = [
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class RobustnessStudy:
+class RobustnessStudy(PlannedRuns):
     """Results of :func:`study_robustness`.
 
     Attributes
@@ -96,25 +96,11 @@ class RobustnessStudy:
     planned: int | None = None
 
     @property
-    def points_total(self) -> int:
-        """How many runs the study was to make."""
-        return len(self.rows) if self.planned is None else self.planned
-
-    @property
-    def complete(self) -> bool:
-        """Whether every planned run was made (False: interrupted part-way)."""
-        return len(self.rows) >= self.points_total
-
-    @property
     def label(self) -> str:
         """What was swept, in words: ``relay delay [s]``, ``loss``, ..."""
         if self.parameter == "delay":
             return f"{self.on} delay [s]" if self.on != "all" else "every hop's delay [s]"
         return SWEEPS[self.parameter]
-
-    def methods(self) -> list[str]:
-        """The methods swept, in order."""
-        return list(dict.fromkeys(r["method"] for r in self.rows))
 
     def to_dict(self) -> dict:
         """JSON-ready: the sweep, its findings per method, and every run;
