@@ -258,7 +258,7 @@ def test_khop_study_delay_writes_its_folder_and_a_run_keeps_it(tmp_path, capsys,
     data = json.loads(capsys.readouterr().out)
     folder = tmp_path / "results" / "paper-consensus" / "study-delay"
     assert sorted(p.name for p in folder.iterdir()) == [
-        "report.html", "study_delay.json", "study_delay.png",
+        "report.html", "study_delay.csv", "study_delay.json", "study_delay.png",
     ]  # fmt: skip
     assert [r["value"] for r in data["runs"]] == [0.0, 0.002]
     assert math.isfinite(data["runs"][1]["state_floor"])
