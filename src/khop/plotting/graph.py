@@ -8,9 +8,9 @@ warm colours one per hop; agents beyond k hops are light grey.  Dashed red
 curves are the task edges that need estimates (those outside the
 communication graph), thicker at ``a``.
 
-Up to :data:`GRAPH_NODES` agents the whole graph is drawn (networkx's
-layout: classical MDS of hop distances up to :data:`_MDS_NODES` agents, else spring; nodes by
-networkx in agent order).  Above, the graph is no hairball but histograms:
+Up to :data:`GRAPH_NODES` agents the whole graph is drawn (the layout:
+classical MDS of hop distances up to :data:`_MDS_NODES` agents, else networkx's spring;
+nodes in agent order).  Above, the graph is no hairball but histograms:
 the agents' degrees and every agent's hop distance from ``a``, and below
 them ``a``'s own k-hop neighbourhood drawn as a graph when it has at most
 :data:`GRAPH_NODES` agents.
@@ -84,67 +84,82 @@ def _curves(pos: np.ndarray, edges: np.ndarray) -> np.ndarray:
     return p0[:, None, :] + s * d[:, None, :] + bulge
 
 
-def _mds_layout(g) -> dict:
-    """Node -> position: classical multidimensional scaling of the hop distances.
+def _mds_layout(n: int, edges: np.ndarray) -> np.ndarray:
+    """Positions, shape (n, 2): classical multidimensional scaling of the hop distances.
 
-    The top two eigenvectors of the double-centred squared distances, scaled
-    to [-1, 1].  Deterministic, and without Kamada-Kawai's optimiser (whose
-    first call, importing scipy.optimize, took 0.5 s of a 4-agent run).
+    The top two eigenvectors of the double-centred squared distances of the
+    connected graph of ``n`` nodes and ``edges`` (index pairs, shape (m, 2)),
+    scaled to [-1, 1].  Deterministic, and without Kamada-Kawai's optimiser
+    (whose first call, importing scipy.optimize, took 0.5 s of a 4-agent run).
     """
-    import networkx as nx
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import shortest_path
 
-    order = list(g)
-    index = {v: i for i, v in enumerate(order)}
-    d = np.zeros((len(order), len(order)))
-    for v, lengths in nx.all_pairs_shortest_path_length(g):
-        for w, hops in lengths.items():
-            d[index[v], index[w]] = hops
-    centre = np.eye(len(order)) - 1.0 / len(order)
+    adjacency = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
+    d = shortest_path(adjacency, directed=False, unweighted=True)
+    centre = np.eye(n) - 1.0 / n
     values, vectors = np.linalg.eigh(-0.5 * centre @ (d**2) @ centre)
     xy = vectors[:, ::-1][:, :2] * np.sqrt(np.clip(values[::-1][:2], 0.0, None))
     xy /= max(float(np.abs(xy).max()), 1e-12)
     xy[:, xy[0] > 0] *= -1  # eigenvectors' signs are arbitrary: the first agent left, low
-    return {v: xy[index[v]] for v in order}
+    return xy
+
+
+def _layout(nodes: np.ndarray, comm: np.ndarray, n: int) -> np.ndarray:
+    """Every agent's drawn position, shape (n, 2), set for ``nodes`` (ascending indices).
+
+    Classical MDS up to :data:`_MDS_NODES` connected nodes; else networkx's
+    spring layout (seeded), whose import the small graphs do without.
+    """
+    local = np.searchsorted(nodes, comm)  # the edges among nodes, renumbered 0..len-1
+    xy = np.zeros((n, 2))
+    if len(nodes) <= _MDS_NODES:
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        m = len(nodes)
+        parts, _ = connected_components(
+            coo_matrix((np.ones(len(local)), (local[:, 0], local[:, 1])), shape=(m, m)),
+            directed=False,
+        )
+        if parts == 1:
+            xy[nodes] = _mds_layout(m, local)
+            return xy
+    import networkx as nx
+
+    g = nx.Graph()
+    g.add_nodes_from(range(len(nodes)))
+    g.add_edges_from(local.tolist())
+    pos = nx.spring_layout(g, seed=1)
+    xy[nodes] = np.array([pos[i] for i in range(len(nodes))])
+    return xy
 
 
 def _draw_graph(ax, st: RunStructure, nodes, hops, agent: int, *, own: bool = False) -> None:
     """``nodes`` (agent indices, ascending) of the communication graph, coloured by ``hops``.
 
-    Draws the communication edges among them (networkx's LineCollection),
-    the nodes (networkx's scatter, in the order of ``nodes``) and the task
-    edges needing estimates between them (dashed arcs, labelled
-    ``"task edge needing estimates"``): with ``own``, only ``agent``'s, since
-    those of a whole neighbourhood hide it.
+    Draws the communication edges among them (a LineCollection), the nodes
+    (a scatter, in the order of ``nodes``) and the task edges needing
+    estimates between them (dashed arcs, labelled ``"task edge needing
+    estimates"``): with ``own``, only ``agent``'s, since those of a whole
+    neighbourhood hide it.  Drawn with matplotlib itself: networkx's drawing
+    imports pyplot, a third of a second of a small run.
     """
-    import networkx as nx
     from matplotlib.collections import LineCollection
 
     inside = np.zeros(st.n, dtype=bool)
     inside[nodes] = True
     comm = st.comm[inside[st.comm].all(axis=1)]
-    g = nx.Graph()
-    g.add_nodes_from(nodes.tolist())
-    g.add_edges_from(comm.tolist())
-    if len(nodes) <= _MDS_NODES and nx.is_connected(g):
-        pos = _mds_layout(g)
-    else:
-        pos = nx.spring_layout(g, seed=1)
-    xy = np.zeros((st.n, 2))
-    xy[nodes] = np.array([pos[i] for i in nodes.tolist()])
+    xy = _layout(nodes, comm, st.n)
     k = st.k or 1
-    nx.draw_networkx_edges(g, pos, ax=ax, edge_color="0.55", width=1.2, label="communication edge")
-    drawn = nx.draw_networkx_nodes(
-        g,
-        pos,
-        nodelist=nodes.tolist(),
-        node_color=hop_colors(hops[nodes], k),
-        ax=ax,
-        node_size=160 if len(nodes) <= _LABEL_NODES else 40,
-        edgecolors="k",
-        linewidths=0.5,
-    )
-    drawn.set_label("agent")
-    drawn.set_zorder(3)
+    ax.add_collection(
+        LineCollection(xy[comm], colors="0.55", linewidths=1.2, zorder=1,
+                       label="communication edge")
+    )  # fmt: skip
+    ax.scatter(
+        xy[nodes, 0], xy[nodes, 1], s=160 if len(nodes) <= _LABEL_NODES else 40,
+        c=hop_colors(hops[nodes], k), edgecolors="k", linewidths=0.5, zorder=3, label="agent",
+    )  # fmt: skip
     if st.task is not None:
         keep = st.needs_estimates & inside[st.task].all(axis=1)
         if own:
