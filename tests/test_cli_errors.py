@@ -516,6 +516,18 @@ def test_plot_a_results_file_without_samples(tmp_path, capsys):
     assert not figs.exists()
 
 
+def test_plot_an_agent_the_run_has_not(tmp_path, capsys):
+    run = khop.simulate(khop.builtin_scenario("paper").replace(simulation={"T": 0.1}))
+    path = tmp_path / "results.nc"
+    # Without the edges, as a file of an earlier khop: no graph is drawn, the label still checked.
+    run.to_xarray().drop_vars(["comm_edge_source", "comm_edge_target"]).to_netcdf(path)
+    figs = tmp_path / "figs"
+    rc, _, err = call(["plot", str(path), "--out", str(figs), "--agent", "9"], capsys)
+    line = error_line(rc, err)
+    assert_mentions(line, (str(path), "--agent '9'", "not an agent"))
+    assert not figs.exists()
+
+
 # ----------------------------------------------------------------- khop example
 def test_example_unknown_lists_valid(capsys):
     rc, out, err = call(["example", "nosuch"], capsys)

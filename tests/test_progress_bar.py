@@ -155,3 +155,21 @@ def test_a_waiting_bar_is_not_drawn_for_a_run_over_before_it():
         bar(done, 10)
     bar.close()
     assert out.getvalue() == "" and bar.finished
+
+
+def test_a_bar_started_long_ago_shows_at_its_first_call():
+    import io
+    import time
+
+    from rich.console import Console
+
+    from khop.engines.progress_bar import ProgressBar
+
+    out = io.StringIO()
+    # A study's bar: the clock runs from the study's start, the first call comes a run later.
+    bar = ProgressBar(
+        "study", console=Console(file=out, width=100), after_s=2.0, started=time.perf_counter() - 5
+    )
+    bar(1, 4)
+    bar.close()
+    assert "1/4" in out.getvalue(), out.getvalue()

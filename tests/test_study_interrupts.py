@@ -231,3 +231,19 @@ def test_after_the_swap_the_line_says_the_study_is_complete(tmp_path, capsys, mo
     assert captured.out.splitlines()[0].startswith("run 1 of 2: euler, delay 0: state floor")
     data = json.loads((out / "study_delay.json").read_text())
     assert (data["complete"], data["points"], data["points_total"]) == (True, 2, 2)
+
+
+def test_a_reader_that_goes_away_leaves_the_study_to_finish_and_be_saved(tmp_path):
+    out = tmp_path / "dt"
+    proc = subprocess.Popen(
+        [PYTHON, "-m", "khop", "study", "dt", "--dt", "1e-3", "--T", "0.5", "--out", str(out)],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    first = proc.stdout.readline()  # as `| head -1` reads
+    proc.stdout.close()
+    _, stderr = proc.communicate(timeout=120)
+    assert first.startswith("run 1 of 2"), first
+    assert proc.returncode == 0 and "Traceback" not in stderr, stderr
+    data = json.loads((out / "study_dt.json").read_text())
+    assert data["complete"] is True and data["points"] == 2
+

@@ -1,12 +1,21 @@
-"""``python -m khop``: the ``khop`` command (what ``khop run --ranks R`` hands to mpiexec)."""
+"""The ``khop`` command (``python -m khop``, and the console script: :func:`main`).
 
-try:
-    from khop.cli.main import entry
-except KeyboardInterrupt:  # Ctrl-C while khop itself loads, before any command has begun
-    import sys
+``khop run --ranks R`` hands ``python -m khop`` to mpiexec.
+"""
 
-    print("khop: interrupted before it began; nothing was written", file=sys.stderr)
-    raise SystemExit(130) from None
+
+def main() -> None:
+    """:func:`khop.cli.main.entry`, imported under a guard: a Ctrl-C while khop itself
+    loads, before any command has begun, is one line and status 130, not a traceback."""
+    try:
+        from khop.cli.main import entry
+    except KeyboardInterrupt:
+        import sys
+
+        print("khop: interrupted before it began; nothing was written", file=sys.stderr)
+        raise SystemExit(130) from None
+    entry()
+
 
 if __name__ == "__main__":
-    entry()
+    main()

@@ -10,6 +10,7 @@ line and exits with status 2; library users can catch it like any
 from __future__ import annotations
 
 import difflib
+import threading
 from collections.abc import Iterable
 
 __all__ = [
@@ -91,7 +92,8 @@ def raise_lost_signal() -> None:
     line's progress callbacks): a signal noted by :func:`signalled` and still
     pending there was swallowed on its way up.
     """
-    if _RAISED:
+    # Signals are handled in the main thread; another thread's callbacks are not its.
+    if _RAISED and threading.current_thread() is threading.main_thread():
         signum = _RAISED[-1]
         _RAISED.clear()
         raise interruption(signum)

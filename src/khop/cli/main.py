@@ -363,7 +363,8 @@ def main(argv: list[str] | None = None) -> int:
     warnings.showwarning = show_warning
     # SIGTERM unwinds like Ctrl-C, so that every partial file and folder is removed.
     in_main = threading.current_thread() is threading.main_thread()
-    signalled(None)
+    if in_main:
+        signalled(None)
     previous = {}
     for s in (signal.SIGINT, signal.SIGTERM) if in_main else ():
         # A Ctrl-C ignored by whoever started khop (a background job) stays ignored.
@@ -411,7 +412,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         warnings.showwarning = shown_before
-        signalled(None)
+        if in_main:
+            signalled(None)
         for s, handler in previous.items():
             if handler is not None:  # None: a handler set outside Python
                 signal.signal(s, handler)

@@ -56,6 +56,9 @@ def plot_command(path: Path, out: Path | None = None, *, agent=None) -> dict[str
             f"{path}: holds no samples (its run was stopped before the first was recorded): "
             "no figure to draw"
         )
+    if agent is not None and str(agent) not in {str(a) for a in ds["agent"].values.tolist()}:
+        ds.close()  # refused before drawing, whether or not the file has a graph to draw
+        raise KhopInputError(f"{path}: --agent {agent!r} is not an agent of this run")
     out = Path(out) if out is not None else path.parent / FIGURES_FOLDER
     with ds:
         figures = plot_run(ds, agent=agent)

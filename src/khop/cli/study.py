@@ -99,7 +99,15 @@ def run_line(study: str, row: dict, done: int, total: int) -> str:
 
 def _say_run(study: str, row: dict, done: int, total: int) -> None:
     # Flushed: a pipe (a log, a test waiting for the third run) sees each run as it ends.
-    print(run_line(study, row, done, total), flush=True)
+    try:
+        print(run_line(study, row, done, total), flush=True)
+    except BrokenPipeError:
+        # The reader went away (| head -1): the study goes on and is saved; what it
+        # would print from here on goes nowhere, as Python's docs advise.
+        import os
+        import sys
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
 @contextlib.contextmanager

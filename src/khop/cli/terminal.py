@@ -9,6 +9,7 @@ and :mod:`khop.studies.contracts`, read as dicts) or a study of
 from __future__ import annotations
 
 import sys
+import time
 from typing import TYPE_CHECKING
 
 from khop.errors import raise_lost_signal
@@ -378,9 +379,10 @@ class Progress:
         if self.enabled:
             from khop.engines.progress_bar import ProgressBar
 
+            # The clock starts now: a study reports once per finished run.
             self.bar = ProgressBar(
                 f"simulating {self.label}", notebook=False, after_s=PROGRESS_AFTER_S,
-                transient=True,
+                transient=True, started=time.perf_counter(),
             )  # fmt: skip
         return self
 

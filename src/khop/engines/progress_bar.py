@@ -61,6 +61,9 @@ class ProgressBar:
         line's: a short run prints nothing); 0: at once.
     transient : bool
         Remove rich's bar when it finishes (the command line's: its table follows).
+    started : float, optional
+        When the work began (``time.perf_counter()``), for ``after_s``; default:
+        the first call.
 
     A call after the bar finished that starts again (``done < total``) is a
     new run reported to the same bar: it is drawn afresh.
@@ -85,6 +88,7 @@ class ProgressBar:
         notebook: bool | None = None,
         after_s: float = 0.0,
         transient: bool = False,
+        started: float | None = None,
     ):
         self.label = label
         self.after_s, self.transient = float(after_s), transient
@@ -92,7 +96,7 @@ class ProgressBar:
         self.notebook = (console is None and in_notebook()) if notebook is None else notebook
         self.done = self.total = 0
         self.finished = False
-        self._start: float | None = None
+        self._start: float | None = started
         self._drawn = 0.0  # when the notebook's bar was last redrawn
         self._bar: Any = None  # rich's Progress, or IPython's display handle
         self._task = None
@@ -147,6 +151,9 @@ class ProgressBar:
             TimeRemainingColumn(),
             console=self.console or Console(stderr=True),
             transient=self.transient,
+            # What the run prints meanwhile (a study's line per run) goes above the bar only
+            # when stdout is the bar's terminal; into a file or a pipe it goes as printed.
+            redirect_stdout=self.console is None and sys.stdout.isatty(),
         )
         self._bar.start()
         self._task = self._bar.add_task(self.label, total=self.total)
