@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from khop.scenario.display import fmt, html_table, text_block
+from khop.scenario.display import fmt, html_table, steps_text, text_block
 
 __all__ = [
     "design_facts",
@@ -89,7 +89,6 @@ def system_facts(system) -> list[tuple[str, str]]:
     sc, design = system.scenario, system.design
     sim = sc.simulation
     live = np.asarray(design.block_size) > 0
-    steps = f"{sim.method}, dt = {sim.dt:g} s, T = {sim.T:g} s"
     bounds = f"observers {fmt(float(design.euler_dt_max))}"
     if "plant_dt_max" in system._cache:  # computed by the build: free to read
         bounds += f", plant {fmt(float(system._cache['plant_dt_max']))}"
@@ -99,7 +98,7 @@ def system_facts(system) -> list[tuple[str, str]]:
         ("controller", sc.controller.type),
         ("gains", f"omega {_span(design.omega, live)}, theta {_span(design.theta, live)}, "
                   f"pi {_span(design.pi, live)}; G = {_G_text(np.asarray(design.G))}"),
-        ("method", steps),
+        ("method", steps_text(sim)),
         ("Euler dt bound", bounds),
     ]  # fmt: skip
     if system.warnings:

@@ -23,7 +23,7 @@ import numpy as np
 from khop.errors import KhopInputError
 from khop.plotting.common import DPI
 from khop.plotting.reads import RunReads
-from khop.plotting.structure import RunStructure, hops_from, telling_agent
+from khop.plotting.structure import RunStructure, _adjacency, hops_from, telling_agent
 
 __all__ = ["GRAPH_NODES", "hop_colors", "plot_run_graph"]
 
@@ -84,20 +84,16 @@ def _curves(pos: np.ndarray, edges: np.ndarray) -> np.ndarray:
     return p0[:, None, :] + s * d[:, None, :] + bulge
 
 
-def _mds_layout(n: int, edges: np.ndarray) -> np.ndarray:
-    """Positions, shape (n, 2): classical multidimensional scaling of the hop distances.
+def _mds_layout(d: np.ndarray) -> np.ndarray:
+    """Positions, shape (m, 2): classical multidimensional scaling of hop distances ``d``.
 
-    The top two eigenvectors of the double-centred squared distances of the
-    connected graph of ``n`` nodes and ``edges`` (index pairs, shape (m, 2)),
-    scaled to [-1, 1].  Deterministic, and without Kamada-Kawai's optimiser
-    (whose first call, importing scipy.optimize, took 0.5 s of a 4-agent run).
+    The top two eigenvectors of the double-centred squared distances (``d``,
+    shape (m, m), all finite: a connected graph), scaled to [-1, 1].
+    Deterministic, and without Kamada-Kawai's optimiser (whose first call,
+    importing scipy.optimize, took 0.5 s of a 4-agent run).
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import shortest_path
-
-    adjacency = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
-    d = shortest_path(adjacency, directed=False, unweighted=True)
-    centre = np.eye(n) - 1.0 / n
+    m = len(d)
+    centre = np.eye(m) - 1.0 / m
     values, vectors = np.linalg.eigh(-0.5 * centre @ (d**2) @ centre)
     xy = vectors[:, ::-1][:, :2] * np.sqrt(np.clip(values[::-1][:2], 0.0, None))
     xy /= max(float(np.abs(xy).max()), 1e-12)
@@ -114,16 +110,11 @@ def _layout(nodes: np.ndarray, comm: np.ndarray, n: int) -> np.ndarray:
     local = np.searchsorted(nodes, comm)  # the edges among nodes, renumbered 0..len-1
     xy = np.zeros((n, 2))
     if len(nodes) <= _MDS_NODES:
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
+        from scipy.sparse.csgraph import shortest_path
 
-        m = len(nodes)
-        parts, _ = connected_components(
-            coo_matrix((np.ones(len(local)), (local[:, 0], local[:, 1])), shape=(m, m)),
-            directed=False,
-        )
-        if parts == 1:
-            xy[nodes] = _mds_layout(m, local)
+        d = shortest_path(_adjacency(len(nodes), local), directed=False, unweighted=True)
+        if np.isfinite(d).all():  # connected
+            xy[nodes] = _mds_layout(d)
             return xy
     import networkx as nx
 

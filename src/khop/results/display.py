@@ -17,7 +17,7 @@ from collections import Counter
 import numpy as np
 
 from khop.control.display import structure_facts
-from khop.scenario.display import fmt, html_table, text_block
+from khop.scenario.display import fmt, html_table, steps_text, text_block
 
 __all__ = [
     "SUMMARY_IN_REPR_AGENTS",
@@ -88,7 +88,7 @@ def result_facts(result) -> list[tuple[str, str]]:
     facts = [
         *structure_facts(result.system),
         ("controllers read", "true states (centralised)" if result.centralised else "observers"),
-        ("method", f"{sim.method}, dt = {sim.dt:g} s, T = {sim.T:g} s"),
+        ("method", steps_text(sim)),
         (
             "complete",
             f"{tr.complete}: {tr.steps:,} of {total:,} steps{reached}, {samples:,} samples, "

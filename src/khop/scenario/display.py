@@ -25,6 +25,7 @@ __all__ = [
     "scenario_facts",
     "scenario_html",
     "scenario_repr",
+    "steps_text",
     "text_block",
 ]
 
@@ -41,6 +42,11 @@ Facts = Sequence[tuple[str, str]]
 def fmt(value: float | None) -> str:
     """A number in four significant digits (``-`` for none), as the CLI's tables show it."""
     return "-" if value is None else f"{value:.4g}"
+
+
+def steps_text(sim) -> str:
+    """How a run steps, from its ``[simulation]``: ``euler, dt = 0.001 s, T = 15 s``."""
+    return f"{sim.method}, dt = {sim.dt:g} s, T = {sim.T:g} s"
 
 
 def _cut(text: str, limit: int = MAX_VALUE) -> str:
@@ -119,7 +125,7 @@ def scenario_facts(scenario) -> list[tuple[str, str]]:
         ("agents", f"{model}, N = {agents.dim}"),
         ("controller", scenario.controller.type),
         ("scheme", scenario.observer.scheme),
-        ("method", f"{sim.method}, dt = {sim.dt:g} s, T = {sim.T:g} s"),
+        ("method", steps_text(sim)),
         ("tolerance", f"{sim.tolerance:g}"),
         ("source", scenario.source),
     ]
