@@ -112,3 +112,38 @@ def test_an_import_error_over_a_ctrl_c_is_an_interruption(
     assert cli.main(["analyze"]) == status
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(words), err
+
+
+#: A command whose Ctrl-C lands in a ``__del__``, where Python reports an exception as
+#: "ignored" with a traceback on stderr (as in a ctypes callback of numba's compiler).
+_IGNORED = """
+import os, signal, sys
+from khop.cli import main as cli
+from khop.cli.terminal import Progress
+
+class Collected:
+    def __del__(self):
+        os.kill(os.getpid(), signal.SIGINT)
+        for _ in range(1000):
+            pass
+
+def command(args):
+    Collected()  # collected at once: the handler raises inside __del__
+    with Progress(enabled=False, label="collected") as progress:
+        progress(1, 2)
+    return 0
+
+cli.COMMANDS["analyze"] = command
+sys.exit(cli.main(["analyze"]))
+"""
+
+
+def test_a_signal_python_cannot_raise_is_one_line_not_an_ignored_traceback():
+    # A process of its own: pytest's own unraisable hook would hide the traceback here.
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", _IGNORED], capture_output=True, text=True)
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 130, proc.stderr
+    assert len(err) == 1 and err[0].startswith("khop: interrupted;"), proc.stderr

@@ -20,6 +20,7 @@ __all__ = [
     "closest",
     "interrupted_behind",
     "raise_lost_signal",
+    "raise_on_signals",
     "signalled",
     "listed",
     "interruption",
@@ -97,6 +98,54 @@ def raise_lost_signal() -> None:
         signum = _RAISED[-1]
         _RAISED.clear()
         raise interruption(signum)
+
+
+def raise_on_signals():
+    """Make SIGINT and SIGTERM raise, noted, for the command line; returns the undo.
+
+    In the main thread (else nothing is changed): Ctrl-C raises
+    ``KeyboardInterrupt`` as Python's own handler does, SIGTERM
+    :class:`Terminated`, each through :func:`signalled`, so that one lost on its
+    way up is raised again (:func:`raise_lost_signal`).  A Ctrl-C ignored by
+    whoever started the process (a background job) stays ignored.  Where Python
+    cannot raise (a ctypes callback, as numba's compiler makes; a ``__del__``),
+    it reports the handler's exception as "ignored" with a traceback on stderr:
+    that report is left out for these two, which are raised again anyway.
+
+    Returns
+    -------
+    callable
+        Puts back the handlers and the unraisable hook, and forgets the noted signals.
+    """
+    import signal
+    import sys
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    signalled(None)
+
+    def handler(signum, frame):
+        raise signalled(signum)
+
+    def hook(unraisable) -> None:
+        if not isinstance(unraisable.exc_value, (KeyboardInterrupt, Terminated)):
+            unraisable_before(unraisable)
+
+    unraisable_before, sys.unraisablehook = sys.unraisablehook, hook
+    before = {
+        s: signal.signal(s, handler)
+        for s in (signal.SIGINT, signal.SIGTERM)
+        if s == signal.SIGTERM or signal.getsignal(s) is not signal.SIG_IGN
+    }
+
+    def restore() -> None:
+        signalled(None)
+        sys.unraisablehook = unraisable_before
+        for s, previous in before.items():
+            if previous is not None:  # None: a handler set outside Python
+                signal.signal(s, previous)
+
+    return restore
 
 
 def interrupted_behind(exc: BaseException | None) -> bool:

@@ -22,7 +22,13 @@ from pathlib import Path
 
 from khop.cli.hooks import launcher_rank
 from khop.cli.parser import COMPARE_FOLDER, TABLE_AGENTS, build_parser
-from khop.errors import KhopInputError, KhopWarning, Terminated, interrupted_behind, signalled
+from khop.errors import (
+    KhopInputError,
+    KhopWarning,
+    Terminated,
+    interrupted_behind,
+    raise_on_signals,
+)
 
 EXIT_BAD_INPUT = 2
 
@@ -362,14 +368,7 @@ def main(argv: list[str] | None = None) -> int:
     shown_before = warnings.showwarning
     warnings.showwarning = show_warning
     # SIGTERM unwinds like Ctrl-C, so that every partial file and folder is removed.
-    in_main = threading.current_thread() is threading.main_thread()
-    if in_main:
-        signalled(None)
-    previous = {}
-    for s in (signal.SIGINT, signal.SIGTERM) if in_main else ():
-        # A Ctrl-C ignored by whoever started khop (a background job) stays ignored.
-        if s == signal.SIGTERM or signal.getsignal(s) is not signal.SIG_IGN:
-            previous[s] = signal.signal(s, _raise_signalled)
+    restore_signals = raise_on_signals()
     try:
         # Parsed inside: a Ctrl-C this early is an interruption like any other.
         args = build_parser().parse_args(argv)
@@ -412,11 +411,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         warnings.showwarning = shown_before
-        if in_main:
-            signalled(None)
-        for s, handler in previous.items():
-            if handler is not None:  # None: a handler set outside Python
-                signal.signal(s, handler)
+        restore_signals()
 
 
 def entry() -> None:
@@ -427,22 +422,15 @@ def entry() -> None:
     let pass instead of turning a finished run's status into a signal's.
     """
     status = main()
-    # CPython marks a KeyboardInterrupt that leaves any exec()/eval() of a string as
-    # "unhandled", even when it is caught further out (an import that execs, as numpy's
-    # and scipy's do), and under ``python -m`` then ends the process by SIGINT after
-    # this status (-2, not 130).  Each exec of a string clears that mark first, so one
-    # that finishes clears it for good: the status below is the one that stands.
+    # CPython marks a KeyboardInterrupt that leaves any exec() of a string (numpy's and
+    # scipy's imports exec some) as unhandled, even when caught further out, and under
+    # ``python -m`` then ends the process by SIGINT after this status (-2, not 130).
+    # Each exec of a string clears that mark first: the status below is the one that stands.
     exec("None")
     if threading.current_thread() is threading.main_thread():
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, signal.SIG_IGN)
     sys.exit(status)
-
-
-def _raise_signalled(signum, frame):
-    # Ctrl-C as Python's own handler raises it, SIGTERM as Terminated: both noted, so that
-    # one lost on its way up is raised again (khop.errors.raise_lost_signal).
-    raise signalled(signum)
 
 
 if __name__ == "__main__":  # pragma: no cover
